@@ -1,0 +1,199 @@
+//! B environments stepped together across the machine's cores. Each worker
+//! thread owns a fixed chunk of the batch for the batch's lifetime; the
+//! caller's thread steps the first chunk itself, so a step costs one wake-up
+//! per worker and no allocation.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+
+use crossbeam::channel::{bounded, Receiver, Sender};
+
+use crate::assets::RobotModel;
+use crate::env::{check_vector, Env, EnvSpec, Outcome};
+use crate::suite::Suite;
+use crate::SimError;
+
+#[derive(Debug)]
+struct Chunk {
+    envs: Vec<Env>,
+    actions: Vec<f64>,
+    obs: Vec<f64>,
+    outcomes: Vec<Outcome>,
+}
+
+impl Chunk {
+    fn step(&mut self, act_dim: usize, obs_dim: usize) {
+        self.outcomes.clear();
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            let outcome = env
+                .step_into(&self.actions[i * act_dim..(i + 1) * act_dim], &mut self.obs[i * obs_dim..(i + 1) * obs_dim])
+                .expect("batch inputs are validated before the chunks are stepped");
+            self.outcomes.push(outcome);
+        }
+    }
+}
+
+#[derive(Debug)]
+struct Worker {
+    start: Sender<()>,
+    finished: Receiver<()>,
+    thread: Option<JoinHandle<()>>,
+}
+
+/// A batch of environments of one suite (tasks may differ), stepped with one
+/// call. Results are identical to stepping the same environments one by one.
+#[derive(Debug)]
+pub struct BatchEnv {
+    suite: Suite,
+    len: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    /// Chunk k holds environments offsets[k]..offsets[k + 1].
+    offsets: Vec<usize>,
+    chunks: Vec<Arc<Mutex<Chunk>>>,
+    workers: Vec<Worker>,
+}
+
+impl BatchEnv {
+    /// One environment per entry of `tasks`, on as many threads as the
+    /// machine has cores (at most one per environment).
+    pub fn new(suite: Suite, tasks: &[usize]) -> Result<BatchEnv, SimError> {
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        BatchEnv::with_threads(suite, tasks, threads)
+    }
+
+    pub fn with_threads(suite: Suite, tasks: &[usize], threads: usize) -> Result<BatchEnv, SimError> {
+        if tasks.is_empty() {
+            return Err(SimError::EmptyBatch);
+        }
+        for &task in tasks {
+            suite.check_task(task)?;
+        }
+        let info = suite.info();
+        let model = RobotModel::load(info.robot)?;
+        let threads = threads.clamp(1, tasks.len());
+        let offsets: Vec<usize> = (0..=threads).map(|k| k * tasks.len() / threads).collect();
+        let mut chunks = Vec::with_capacity(threads);
+        for k in 0..threads {
+            let envs = tasks[offsets[k]..offsets[k + 1]].iter().map(|&t| Env::with_model(model.clone(), suite, t)).collect::<Result<Vec<_>, _>>()?;
+            let n = envs.len();
+            chunks.push(Arc::new(Mutex::new(Chunk { envs, actions: vec![0.0; n * info.act_dim], obs: vec![0.0; n * info.obs_dim], outcomes: Vec::with_capacity(n) })));
+        }
+        let workers = chunks[1..].iter().map(|chunk| spawn_worker(chunk.clone(), info.act_dim, info.obs_dim)).collect();
+        Ok(BatchEnv { suite, len: tasks.len(), obs_dim: info.obs_dim, act_dim: info.act_dim, offsets, chunks, workers })
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn suite(&self) -> Suite {
+        self.suite
+    }
+
+    pub fn threads(&self) -> usize {
+        self.chunks.len()
+    }
+
+    /// Resets environment i with `seed`s[i]; writes the first observations
+    /// into `obs` (B × obs_dim).
+    pub fn reset(&mut self, seeds: &[u64], obs: &mut [f64]) -> Result<(), SimError> {
+        self.check_batch("seeds", seeds.len(), 1)?;
+        self.check_batch("observations", obs.len(), self.obs_dim)?;
+        for i in 0..self.len {
+            let first = self.with_env(i, |env| env.reset(seeds[i]));
+            obs[i * self.obs_dim..(i + 1) * self.obs_dim].copy_from_slice(&first);
+        }
+        Ok(())
+    }
+
+    /// Steps every environment with its action (B × act_dim, row-major);
+    /// writes the observations into `obs` (B × obs_dim) and returns each
+    /// environment's outcome. All inputs are checked before anything steps,
+    /// so an error leaves every environment as it was.
+    pub fn step(&mut self, actions: &[f64], obs: &mut [f64]) -> Result<Vec<Outcome>, SimError> {
+        let name = self.suite.name();
+        self.check_batch("actions", actions.len(), self.act_dim)?;
+        self.check_batch("observations", obs.len(), self.obs_dim)?;
+        for (k, chunk) in self.chunks.iter().enumerate() {
+            let chunk = lock(chunk);
+            for (j, env) in chunk.envs.iter().enumerate() {
+                let i = self.offsets[k] + j;
+                check_vector(name, "action", &actions[i * self.act_dim..(i + 1) * self.act_dim], self.act_dim)?;
+                if env.is_done() {
+                    return Err(SimError::EpisodeOver { suite: name });
+                }
+            }
+        }
+        for (k, chunk) in self.chunks.iter().enumerate() {
+            lock(chunk).actions.copy_from_slice(&actions[self.offsets[k] * self.act_dim..self.offsets[k + 1] * self.act_dim]);
+        }
+        for worker in &self.workers {
+            worker.start.send(()).expect("batch worker threads live as long as the batch");
+        }
+        lock(&self.chunks[0]).step(self.act_dim, self.obs_dim);
+        for worker in &self.workers {
+            worker.finished.recv().expect("batch worker threads live as long as the batch");
+        }
+        let mut outcomes = Vec::with_capacity(self.len);
+        for (k, chunk) in self.chunks.iter().enumerate() {
+            let chunk = lock(chunk);
+            obs[self.offsets[k] * self.obs_dim..self.offsets[k + 1] * self.obs_dim].copy_from_slice(&chunk.obs);
+            outcomes.extend_from_slice(&chunk.outcomes);
+        }
+        Ok(outcomes)
+    }
+
+    /// Runs `f` on environment i (for resets, state access, body positions).
+    pub fn with_env<R>(&self, i: usize, f: impl FnOnce(&mut Env) -> R) -> R {
+        assert!(i < self.len, "environment {i} of a batch of {}", self.len);
+        let k = self.offsets.partition_point(|&start| start <= i) - 1;
+        f(&mut lock(&self.chunks[k]).envs[i - self.offsets[k]])
+    }
+
+    pub fn spec(&self, i: usize) -> EnvSpec {
+        self.with_env(i, |env| env.spec().clone())
+    }
+
+    fn check_batch(&self, what: &'static str, got: usize, per_env: usize) -> Result<(), SimError> {
+        if got == self.len * per_env { Ok(()) } else { Err(SimError::BatchSize { what, expected: self.len, got: got / per_env.max(1) }) }
+    }
+}
+
+impl Drop for BatchEnv {
+    fn drop(&mut self) {
+        for mut worker in self.workers.drain(..) {
+            drop(worker.start);
+            if let Some(thread) = worker.thread.take() {
+                let _ = thread.join();
+            }
+        }
+    }
+}
+
+fn spawn_worker(chunk: Arc<Mutex<Chunk>>, act_dim: usize, obs_dim: usize) -> Worker {
+    let (start, jobs) = bounded::<()>(1);
+    let (done, finished) = bounded::<()>(1);
+    let thread = std::thread::Builder::new()
+        .name("pd-sim-batch".into())
+        .spawn(move || {
+            while jobs.recv().is_ok() {
+                lock(&chunk).step(act_dim, obs_dim);
+                if done.send(()).is_err() {
+                    break;
+                }
+            }
+        })
+        .expect("spawning a batch worker thread");
+    Worker { start, finished, thread: Some(thread) }
+}
+
+fn lock(chunk: &Mutex<Chunk>) -> MutexGuard<'_, Chunk> {
+    // A chunk is only poisoned if stepping panicked; its data is still the
+    // last consistent state.
+    chunk.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}

@@ -1,0 +1,31 @@
+//! HalfCheetah (cheetah-dir, cheetah-vel): observation and reward terms.
+
+use crate::env::{Physics, RewardTerms, FRAME_SKIP};
+
+/// Weight of Σa² in the cheetah reward (Prompt-DT's cheetah tasks).
+pub const CTRL_COST_WEIGHT: f64 = 0.05;
+
+/// qpos[1:] (8), qvel (9), torso position (3: `xpos`, what gym's `get_body_com` reads).
+pub(crate) fn observe(p: &Physics, obs: &mut [f64]) {
+    let qpos = p.data.qpos();
+    let qvel = p.data.qvel();
+    let (positions, rest) = obs.split_at_mut(qpos.len() - 1);
+    let (velocities, torso) = rest.split_at_mut(qvel.len());
+    positions.copy_from_slice(&qpos[1..]);
+    velocities.copy_from_slice(qvel);
+    torso.copy_from_slice(&p.data.xpos()[p.model.main_body]);
+}
+
+pub(crate) fn step(p: &mut Physics, action: &[f64]) -> RewardTerms {
+    let x_before = p.data.qpos()[0];
+    p.data.ctrl_mut().copy_from_slice(action);
+    p.step_frames(FRAME_SKIP);
+    // Gymnasium's MujocoEnv runs this after every step; it changes no state
+    // but fills cfrc_ext, and doing the same keeps the two in lockstep.
+    p.data.rne_post_constraint();
+    let dt = p.model.mj.opt().timestep * FRAME_SKIP as f64;
+    RewardTerms::Cheetah {
+        forward_vel: (p.data.qpos()[0] - x_before) / dt,
+        ctrl_cost: CTRL_COST_WEIGHT * action.iter().map(|a| a * a).sum::<f64>(),
+    }
+}

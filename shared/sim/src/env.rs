@@ -1,0 +1,274 @@
+//! One environment: a MuJoCo model and its data, a suite and a task, with a
+//! Gymnasium-shaped API (`reset(seed)`, `step(action)`).
+
+use std::sync::Arc;
+
+use mujoco_rs::prelude::{MjData, MjModel};
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::assets::RobotModel;
+use crate::suite::{Robot, Suite, SuiteInfo, TaskParams};
+use crate::{ant, cheetah, reach, SimError};
+
+/// Everything a caller needs to know about an environment before using it.
+#[derive(Debug, Clone, Serialize)]
+pub struct EnvSpec {
+    pub suite: Suite,
+    pub task: usize,
+    pub params: TaskParams,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub horizon: usize,
+}
+
+/// The physics state that `state`/`set_state` move: MuJoCo's qpos and qvel,
+/// plus the mocap targets where the model has any (the Sawyer hand).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PhysicsState {
+    pub qpos: Vec<f64>,
+    pub qvel: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub mocap_pos: Vec<[f64; 3]>,
+}
+
+/// The parts the reward is made of, so callers (and the conformance tests)
+/// can check each one.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum RewardTerms {
+    Cheetah { forward_vel: f64, ctrl_cost: f64 },
+    Ant { forward_reward: f64, ctrl_cost: f64, contact_cost: f64, healthy_reward: f64 },
+    Reach { distance: f64, in_place: f64, success: bool },
+}
+
+/// What one step returns besides the observation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Outcome {
+    pub reward: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub terms: RewardTerms,
+}
+
+/// A step's result with its observation, as Gymnasium returns it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Step {
+    pub obs: Vec<f64>,
+    pub reward: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub terms: RewardTerms,
+}
+
+/// The MuJoCo model and data of one environment.
+#[derive(Debug)]
+pub(crate) struct Physics {
+    pub model: Arc<RobotModel>,
+    pub data: MjData<Arc<MjModel>>,
+}
+
+impl Physics {
+    pub fn step_frames(&mut self, frames: usize) {
+        for _ in 0..frames {
+            self.data.step();
+        }
+    }
+}
+
+/// MuJoCo steps per environment step, for every suite.
+pub const FRAME_SKIP: usize = 5;
+
+#[derive(Debug)]
+pub struct Env {
+    spec: EnvSpec,
+    info: &'static SuiteInfo,
+    physics: Physics,
+    steps: usize,
+    done: bool,
+    /// The reach observation stacks the previous frame.
+    reach_prev: [f64; reach::FRAME_LEN],
+}
+
+impl Env {
+    /// Loads the suite's model and makes task `task` of it.
+    pub fn new(suite: Suite, task: usize) -> Result<Env, SimError> {
+        suite.check_task(task)?;
+        Env::with_model(RobotModel::load(suite.info().robot)?, suite, task)
+    }
+
+    /// Makes an environment on an already loaded model (shared by a batch).
+    pub fn with_model(model: Arc<RobotModel>, suite: Suite, task: usize) -> Result<Env, SimError> {
+        let info = suite.info();
+        let params = suite.task(task)?;
+        debug_assert_eq!(model.robot, info.robot);
+        let data = MjData::new(model.mj.clone());
+        let spec = EnvSpec { suite, task, params, obs_dim: info.obs_dim, act_dim: info.act_dim, horizon: info.horizon };
+        let mut env = Env { spec, info, physics: Physics { model, data }, steps: 0, done: false, reach_prev: [0.0; reach::FRAME_LEN] };
+        env.reset(0);
+        Ok(env)
+    }
+
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    /// Starts an episode from the suite's initial state distribution, drawn
+    /// from `seed`; returns the first observation.
+    pub fn reset(&mut self, seed: u64) -> Vec<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        self.physics.data.reset();
+        match self.spec.params {
+            TaskParams::Goal { object, .. } => reach::reset(&mut self.physics, object),
+            _ => perturb_initial_state(&mut self.physics, &mut rng),
+        }
+        self.start_episode();
+        self.observation()
+    }
+
+    fn start_episode(&mut self) {
+        self.steps = 0;
+        self.done = false;
+        if self.info.robot == Robot::Sawyer {
+            self.reach_prev = reach::frame(&self.physics);
+        }
+    }
+
+    /// Applies `action` for one environment step (FRAME_SKIP MuJoCo steps).
+    pub fn step(&mut self, action: &[f64]) -> Result<Step, SimError> {
+        let mut obs = vec![0.0; self.spec.obs_dim];
+        let outcome = self.step_into(action, &mut obs)?;
+        Ok(Step { obs, reward: outcome.reward, terminated: outcome.terminated, truncated: outcome.truncated, terms: outcome.terms })
+    }
+
+    /// `step`, writing the observation into `obs` (length obs_dim) instead of
+    /// allocating: the form the batched and hot paths use.
+    pub fn step_into(&mut self, action: &[f64], obs: &mut [f64]) -> Result<Outcome, SimError> {
+        let name = self.info.name;
+        check_vector(name, "action", action, self.spec.act_dim)?;
+        if obs.len() != self.spec.obs_dim {
+            return Err(SimError::WrongLength { suite: name, what: "observation buffer", expected: self.spec.obs_dim, got: obs.len() });
+        }
+        if self.done {
+            return Err(SimError::EpisodeOver { suite: name });
+        }
+        let (terms, terminated) = match self.spec.params {
+            TaskParams::Direction { .. } | TaskParams::Velocity { .. } => (cheetah::step(&mut self.physics, action), false),
+            TaskParams::Angle { theta } => ant::step(&mut self.physics, action, theta),
+            TaskParams::Goal { goal, .. } => (reach::step(&mut self.physics, action, goal), false),
+        };
+        self.steps += 1;
+        let truncated = self.steps >= self.spec.horizon;
+        self.done = terminated || truncated;
+        self.write_observation(obs);
+        Ok(Outcome { reward: reward(&terms, &self.spec.params), terminated, truncated, terms })
+    }
+
+    /// The observation of the current state.
+    pub fn observation(&self) -> Vec<f64> {
+        let mut obs = vec![0.0; self.spec.obs_dim];
+        self.observe_into(&mut obs);
+        obs
+    }
+
+    fn observe_into(&self, obs: &mut [f64]) {
+        match self.info.robot {
+            Robot::Cheetah => cheetah::observe(&self.physics, obs),
+            Robot::Ant => ant::observe(&self.physics, obs),
+            Robot::Sawyer => reach::observe(&self.physics, &self.reach_prev, obs),
+        }
+    }
+
+    /// The observation after a step; the reach observation then remembers
+    /// this frame as the previous one.
+    fn write_observation(&mut self, obs: &mut [f64]) {
+        self.observe_into(obs);
+        if self.info.robot == Robot::Sawyer {
+            self.reach_prev = reach::frame(&self.physics);
+        }
+    }
+
+    pub fn state(&self) -> PhysicsState {
+        let data = &self.physics.data;
+        PhysicsState { qpos: data.qpos().to_vec(), qvel: data.qvel().to_vec(), mocap_pos: data.mocap_pos().to_vec() }
+    }
+
+    /// Sets qpos, qvel (and mocap targets, where given), recomputes the
+    /// derived quantities and starts a new episode from there.
+    pub fn set_state(&mut self, state: &PhysicsState) -> Result<(), SimError> {
+        let name = self.info.name;
+        let data = &mut self.physics.data;
+        check_vector(name, "qpos", &state.qpos, data.qpos().len())?;
+        check_vector(name, "qvel", &state.qvel, data.qvel().len())?;
+        if !state.mocap_pos.is_empty() {
+            let flat: Vec<f64> = state.mocap_pos.iter().flatten().copied().collect();
+            check_vector(name, "mocap_pos", &flat, 3 * data.mocap_pos().len())?;
+            data.mocap_pos_mut().copy_from_slice(&state.mocap_pos);
+        }
+        data.qpos_mut().copy_from_slice(&state.qpos);
+        data.qvel_mut().copy_from_slice(&state.qvel);
+        data.forward();
+        self.start_episode();
+        Ok(())
+    }
+
+    /// Names of the bodies (world excluded), matching `body_positions`.
+    pub fn body_names(&self) -> &[String] {
+        &self.physics.model.body_names
+    }
+
+    /// World positions (MuJoCo `xpos`) of the bodies, world excluded.
+    pub fn body_positions(&self) -> &[[f64; 3]] {
+        &self.physics.data.xpos()[1..]
+    }
+
+    /// Whether the episode has ended (terminated or truncated).
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+
+    /// Steps taken in the current episode.
+    pub fn elapsed_steps(&self) -> usize {
+        self.steps
+    }
+
+}
+
+/// Half-width of the uniform noise on qpos and scale of the normal noise on
+/// qvel at reset (the cheetah and the ant, as in Gymnasium's v5 tasks).
+const RESET_NOISE: f64 = 0.1;
+
+/// qpos0 + U(−0.1, 0.1), qvel 0 + 0.1·N(0, 1), then the derived quantities.
+fn perturb_initial_state(p: &mut Physics, rng: &mut ChaCha8Rng) {
+    for q in p.data.qpos_mut() {
+        *q += rng.random_range(-RESET_NOISE..RESET_NOISE);
+    }
+    for v in p.data.qvel_mut() {
+        *v += RESET_NOISE * rng.sample::<f64, _>(StandardNormal);
+    }
+    p.data.forward();
+}
+
+/// The reward of a step from its terms and the task.
+pub fn reward(terms: &RewardTerms, params: &TaskParams) -> f64 {
+    match (*terms, *params) {
+        (RewardTerms::Cheetah { forward_vel, ctrl_cost }, TaskParams::Direction { dir }) => dir * forward_vel - ctrl_cost,
+        (RewardTerms::Cheetah { forward_vel, ctrl_cost }, TaskParams::Velocity { goal_vel }) => -(forward_vel - goal_vel).abs() - ctrl_cost,
+        (RewardTerms::Ant { forward_reward, ctrl_cost, contact_cost, healthy_reward }, _) => forward_reward - ctrl_cost - contact_cost + healthy_reward,
+        (RewardTerms::Reach { in_place, .. }, _) => 10.0 * in_place,
+        (terms, params) => unreachable!("reward terms {terms:?} do not belong to task {params:?}"),
+    }
+}
+
+/// Checks that a user-given vector has the right length and only finite values.
+pub(crate) fn check_vector(suite: &'static str, what: &'static str, values: &[f64], expected: usize) -> Result<(), SimError> {
+    if values.len() != expected {
+        return Err(SimError::WrongLength { suite, what, expected, got: values.len() });
+    }
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(SimError::NonFinite { suite, what, index, value: values[index], values: values.to_vec() }),
+        None => Ok(()),
+    }
+}
