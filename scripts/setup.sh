@@ -100,7 +100,7 @@ if [ "$want_venv" = 1 ] && [ ! -e "$venv/.complete" ]; then
   echo "setup: creating the conformance venv (gymnasium $GYMNASIUM_VERSION, mujoco $MUJOCO_VERSION)"
   rm -rf "$venv"
   "$python" -m venv "$venv" || fail "could not create a venv with $python -m venv. Install venv support (Debian: apt-get install -y python3-venv) and run scripts/setup.sh --venv again."
-  "$venv/bin/python" -m pip install --quiet "gymnasium==$GYMNASIUM_VERSION" "mujoco==$MUJOCO_VERSION" \
+  "$venv/bin/python" -m pip install --quiet "gymnasium[mujoco]==$GYMNASIUM_VERSION" "mujoco==$MUJOCO_VERSION" \
     || { rm -rf "$venv"; fail "could not install gymnasium and mujoco into $venv. Check the network access to the package index and run scripts/setup.sh --venv again."; }
   touch "$venv/.complete"
 fi

@@ -54,8 +54,28 @@ pub struct SawyerIds {
     pub object_qvel: usize,
 }
 
+/// The pinned half_cheetah.xml uses `settotalmass`, which MuJoCo 3.17 warns
+/// is deprecated on every load; the model is what the benchmark defines, so
+/// that one warning is dropped and every other one still reaches stderr.
+const KNOWN_MODEL_WARNING: &str = "compiler attribute 'settotalmass' is deprecated";
+
+unsafe extern "C" fn warn_unless_known(message: *const std::ffi::c_char) {
+    // SAFETY: MuJoCo passes a NUL-terminated message that lives for the call.
+    let message = unsafe { std::ffi::CStr::from_ptr(message) }.to_string_lossy();
+    if !message.contains(KNOWN_MODEL_WARNING) {
+        eprintln!("MuJoCo warning: {message}");
+    }
+}
+
+fn install_warning_filter() {
+    static INSTALL: std::sync::Once = std::sync::Once::new();
+    // SAFETY: written once, before any model is loaded by this crate, under a Once.
+    INSTALL.call_once(|| unsafe { mujoco_rs::mujoco_c::mju_user_warning = Some(warn_unless_known) });
+}
+
 impl RobotModel {
     pub fn load(robot: Robot) -> Result<Arc<RobotModel>, SimError> {
+        install_warning_filter();
         let path = model_path(robot);
         if !path.is_file() {
             return Err(SimError::MissingModel { path });

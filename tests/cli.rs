@@ -1,0 +1,118 @@
+//! The `pd` commands as a user runs them: output of `env list`, `demo` and
+//! `env bench`, and clear errors (file, field, value, what to do) for bad input.
+
+mod common;
+
+use common::{pd, tempdir};
+use serde_json::Value;
+
+fn stdout(out: &std::process::Output) -> String {
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn stderr(out: &std::process::Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[test]
+fn env_list_shows_every_suite_with_its_split() {
+    let out = pd(&["env", "list"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    for line in ["cheetah-vel    20    6      200     40", "ant-dir-ood    27    8      200     50  [8,13,16,20,22,26,32,37]", "reach          39    4      500     50  [1-5,7,8,10-14,17-19]"] {
+        assert!(text.contains(line), "missing {line:?} in:\n{text}");
+    }
+    let out = pd(&["env", "list", "--json"]);
+    let suites: Value = serde_json::from_slice(&out.stdout).expect("env list --json prints JSON");
+    let ant = suites.as_array().unwrap().iter().find(|s| s["info"]["name"] == "ant-dir").expect("ant-dir listed");
+    assert_eq!(ant["test"], serde_json::json!([6, 17, 23, 30, 41]));
+    assert_eq!(ant["train"].as_array().unwrap().len(), 45);
+}
+
+#[test]
+fn demo_runs_every_suite_and_the_reach_expert_reaches_every_goal() {
+    let out = pd(&["demo"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    for suite in ["cheetah-dir", "cheetah-vel", "ant-dir", "ant-dir-ood", "reach"] {
+        assert!(text.lines().any(|l| l.starts_with(&format!("{suite} ("))), "no summary line for {suite} in:\n{text}");
+    }
+    let reach: Vec<&str> = text.lines().skip_while(|l| !l.starts_with("reach (")).skip(1).collect();
+    assert_eq!(reach.len(), 5, "one line per reach test task:\n{text}");
+    assert!(reach.iter().all(|l| l.contains("reached the goal at step")), "{text}");
+}
+
+#[test]
+fn env_bench_reports_every_measurement() {
+    let out = pd(&["env", "bench", "--suite", "cheetah-vel", "--suite", "reach", "--steps", "10", "--repeats", "1", "--batch", "2", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let results: Value = serde_json::from_slice(&out.stdout).expect("env bench --json prints JSON");
+    let results = results.as_array().unwrap();
+    assert_eq!(results.len(), 2);
+    for r in results {
+        for key in ["bare_us", "single_us", "batched_us", "overhead_ratio", "batch_speedup"] {
+            assert!(r[key].as_f64().unwrap() > 0.0, "{key} in {r}");
+        }
+    }
+    let out = pd(&["env", "bench", "--steps", "0"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--steps must be at least 1"), "{}", stderr(&out));
+}
+
+/// Writes state and actions files and runs `pd env replay` on them.
+fn replay(suite: &str, task: &str, state: &str, actions: &str) -> std::process::Output {
+    let dir = tempdir("replay");
+    std::fs::write(dir.join("state.json"), state).unwrap();
+    std::fs::write(dir.join("actions.json"), actions).unwrap();
+    let out = pd(&["env", "replay", "--suite", suite, "--task", task, "--state", dir.join("state.json").to_str().unwrap(), "--actions", dir.join("actions.json").to_str().unwrap()]);
+    std::fs::remove_dir_all(&dir).ok();
+    out
+}
+
+const CHEETAH_STATE: &str = r#"{"qpos": [0, 0, 0, 0, 0, 0, 0, 0, 0], "qvel": [0, 0, 0, 0, 0, 0, 0, 0, 0]}"#;
+
+#[test]
+fn env_replay_prints_one_json_line_per_step() {
+    let out = replay("cheetah-vel", "3", CHEETAH_STATE, "[[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], [1, 1, 1, 1, 1, 1], [0, 0, 0, 0, 0, 0]]");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let lines: Vec<Value> = stdout(&out).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 3);
+    for (i, line) in lines.iter().enumerate() {
+        assert_eq!(line["step"], i);
+        assert_eq!(line["obs"].as_array().unwrap().len(), 20);
+        assert_eq!(line["terminated"], false);
+        assert_eq!(line["truncated"], false);
+        // cheetah-vel task 3: goal 0.3; reward = -|v - 0.3| - 0.05 Σa².
+        let v = line["terms"]["forward_vel"].as_f64().unwrap();
+        let ctrl = line["terms"]["ctrl_cost"].as_f64().unwrap();
+        assert!((line["reward"].as_f64().unwrap() - (-(v - 0.3).abs() - ctrl)).abs() < 1e-12);
+    }
+    assert!((lines[0]["terms"]["ctrl_cost"].as_f64().unwrap() - 0.05 * 0.91).abs() < 1e-12);
+}
+
+#[test]
+fn env_replay_errors_name_the_problem() {
+    let cases: [(&str, &str, &str, &str, &[&str]); 8] = [
+        ("cheetah-run", "0", CHEETAH_STATE, "[]", &["unknown suite 'cheetah-run'", "cheetah-vel"]),
+        ("cheetah-vel", "40", CHEETAH_STATE, "[]", &["cheetah-vel has no task 40", "0 to 39"]),
+        ("cheetah-vel", "0", r#"{"qpos": [0, 0], "qvel": [0, 0, 0, 0, 0, 0, 0, 0, 0]}"#, "[]", &["qpos has length 2, expected 9"]),
+        ("cheetah-vel", "0", r#"{"qvel": []}"#, "[]", &["state.json is not valid physics state JSON", "missing field `qpos`"]),
+        ("cheetah-vel", "0", CHEETAH_STATE, "[[0, 0, 0]]", &["action has length 3, expected 6"]),
+        // JSON has no inf or NaN; an overflowing number is refused by position.
+        ("cheetah-vel", "0", CHEETAH_STATE, "[[0, 0, 0, 0, 0, 1e999]]", &["actions.json is not valid", "number out of range at line 1 column 22"]),
+        ("ant-dir", "0", CHEETAH_STATE, "[]", &["ant-dir: qpos has length 9, expected 15"]),
+        ("cheetah-vel", "0", CHEETAH_STATE, "[[0, 0, 0, 0, 0, 0]", &["actions.json is not valid action list JSON", "line 1"]),
+    ];
+    for (suite, task, state, actions, expected) in cases {
+        let out = replay(suite, task, state, actions);
+        assert!(!out.status.success(), "{suite} {task} {state} {actions} should fail");
+        let err = stderr(&out);
+        assert!(err.starts_with("error: "), "{err}");
+        for needle in expected {
+            assert!(err.contains(needle), "expected {needle:?} in {err:?}");
+        }
+        assert!(stdout(&out).is_empty(), "nothing is printed on stdout when the input is bad");
+    }
+    let out = pd(&["env", "replay", "--suite", "reach", "--task", "0", "--state", "/nonexistent/state.json", "--actions", "/nonexistent/a.json"]);
+    assert!(stderr(&out).contains("cannot read /nonexistent/state.json"), "{}", stderr(&out));
+}
