@@ -123,9 +123,10 @@ impl BatchEnv {
             let chunk = lock(chunk);
             for (j, env) in chunk.envs.iter().enumerate() {
                 let i = self.offsets[k] + j;
-                check_vector(name, "action", &actions[i * self.act_dim..(i + 1) * self.act_dim], self.act_dim)?;
+                let in_batch = |source| SimError::InBatch { env: i, source: Box::new(source) };
+                check_vector(name, "action", &actions[i * self.act_dim..(i + 1) * self.act_dim], self.act_dim).map_err(in_batch)?;
                 if env.is_done() {
-                    return Err(SimError::EpisodeOver { suite: name });
+                    return Err(in_batch(SimError::EpisodeOver { suite: name }));
                 }
             }
         }
@@ -160,7 +161,8 @@ impl BatchEnv {
     }
 
     fn check_batch(&self, what: &'static str, got: usize, per_env: usize) -> Result<(), SimError> {
-        if got == self.len * per_env { Ok(()) } else { Err(SimError::BatchSize { what, expected: self.len, got: got / per_env.max(1) }) }
+        let expected = self.len * per_env;
+        if got == expected { Ok(()) } else { Err(SimError::BatchSize { what, envs: self.len, per_env, expected, got }) }
     }
 }
 

@@ -88,8 +88,9 @@ pub struct Env {
     physics: Physics,
     steps: usize,
     done: bool,
-    /// The reach observation stacks the previous frame.
-    reach_prev: [f64; reach::FRAME_LEN],
+    /// The reach observation stacks the previous frame: the frames of the
+    /// last observation returned, so `observation()` repeats it.
+    reach_frames: ReachFrames,
 }
 
 impl Env {
@@ -106,7 +107,7 @@ impl Env {
         debug_assert_eq!(model.robot, info.robot);
         let data = MjData::new(model.mj.clone());
         let spec = EnvSpec { suite, task, params, obs_dim: info.obs_dim, act_dim: info.act_dim, horizon: info.horizon };
-        let mut env = Env { spec, info, physics: Physics { model, data }, steps: 0, done: false, reach_prev: [0.0; reach::FRAME_LEN] };
+        let mut env = Env { spec, info, physics: Physics { model, data }, steps: 0, done: false, reach_frames: ReachFrames::default() };
         env.reset(0);
         Ok(env)
     }
@@ -132,7 +133,8 @@ impl Env {
         self.steps = 0;
         self.done = false;
         if self.info.robot == Robot::Sawyer {
-            self.reach_prev = reach::frame(&self.physics);
+            let frame = reach::frame(&self.physics);
+            self.reach_frames = ReachFrames { previous: frame, current: frame };
         }
     }
 
@@ -177,17 +179,17 @@ impl Env {
         match self.info.robot {
             Robot::Cheetah => cheetah::observe(&self.physics, obs),
             Robot::Ant => ant::observe(&self.physics, obs),
-            Robot::Sawyer => reach::observe(&self.physics, &self.reach_prev, obs),
+            Robot::Sawyer => reach::observe(&self.physics, &self.reach_frames.previous, obs),
         }
     }
 
-    /// The observation after a step; the reach observation then remembers
-    /// this frame as the previous one.
+    /// The observation after a step: for reach, the frame of the last
+    /// observation becomes the previous one.
     fn write_observation(&mut self, obs: &mut [f64]) {
-        self.observe_into(obs);
         if self.info.robot == Robot::Sawyer {
-            self.reach_prev = reach::frame(&self.physics);
+            self.reach_frames = ReachFrames { previous: self.reach_frames.current, current: reach::frame(&self.physics) };
         }
+        self.observe_into(obs);
     }
 
     pub fn state(&self) -> PhysicsState {
@@ -234,6 +236,18 @@ impl Env {
         self.steps
     }
 
+}
+
+#[derive(Debug, Clone, Copy)]
+struct ReachFrames {
+    previous: [f64; reach::FRAME_LEN],
+    current: [f64; reach::FRAME_LEN],
+}
+
+impl Default for ReachFrames {
+    fn default() -> Self {
+        ReachFrames { previous: [0.0; reach::FRAME_LEN], current: [0.0; reach::FRAME_LEN] }
+    }
 }
 
 /// Half-width of the uniform noise on qpos and scale of the normal noise on

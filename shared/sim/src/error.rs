@@ -26,8 +26,11 @@ pub enum SimError {
     #[error("{suite}: step called after the episode ended (terminated or truncated): call reset first")]
     EpisodeOver { suite: &'static str },
 
-    #[error("batch of {expected} environments got {what} for {got}")]
-    BatchSize { what: &'static str, expected: usize, got: usize },
+    #[error("batch of {envs} environments: {what} has length {got}, expected {expected} ({envs} × {per_env})")]
+    BatchSize { what: &'static str, envs: usize, per_env: usize, expected: usize, got: usize },
+
+    #[error("environment {env} of the batch: {source}")]
+    InBatch { env: usize, source: Box<SimError> },
 
     #[error("policy {policy} cannot run suite {suite}: it is the reach expert, use a random policy for the other suites")]
     PolicyNotForSuite { policy: &'static str, suite: &'static str },
