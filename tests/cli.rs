@@ -50,7 +50,7 @@ fn env_bench_reports_every_measurement() {
     let results = results.as_array().unwrap();
     assert_eq!(results.len(), 2);
     for r in results {
-        for key in ["bare_us", "single_us", "batched_us", "overhead_ratio", "batch_speedup"] {
+        for key in ["bare_us", "single_us", "batch_one_thread_us", "batched_us", "overhead_ratio", "batch_speedup"] {
             assert!(r[key].as_f64().unwrap() > 0.0, "{key} in {r}");
         }
     }

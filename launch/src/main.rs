@@ -58,10 +58,10 @@ struct BenchArgs {
     /// Suites to measure (default: all).
     #[arg(long = "suite")]
     suites: Vec<String>,
-    /// Environment steps per timed repetition.
+    /// Environment steps per timed run.
     #[arg(long, default_value_t = BenchConfig::default().steps)]
     steps: usize,
-    /// Timed repetitions; medians are reported.
+    /// Pairs of timed runs; medians are reported.
     #[arg(long, default_value_t = BenchConfig::default().repeats)]
     repeats: usize,
     /// Environments in the batched measurement.
@@ -179,18 +179,19 @@ fn env_bench(args: &BenchArgs) -> Result<(), CliError> {
     let suites: Vec<Suite> = if args.suites.is_empty() { Suite::ALL.to_vec() } else { args.suites.iter().map(|s| s.parse()).collect::<Result<_, _>>()? };
     let config = BenchConfig { steps: args.steps, repeats: args.repeats, batch: args.batch };
     if !args.json {
-        println!("median µs per environment step over {} repeats of {} steps; batch of {}", config.repeats, config.steps, config.batch);
-        println!("{:<12} {:>9} {:>9} {:>9}  {:>12} {:>13}  bare loop", "suite", "bare", "single", "batched", "single/bare", "single/batch");
+        println!("median µs per environment step over {} pairs of runs of {} steps; batch of {}", config.repeats, config.steps, config.batch);
+        println!("{:<12} {:>8} {:>8} {:>12} {:>12}  {:>12} {:>15}  bare loop", "suite", "bare", "single", "batch 1 thr", "batch all", "single/bare", "1 thr/all thr");
     }
     let mut results = Vec::new();
     for suite in suites {
         let r = pd_sim::bench_suite(suite, &config)?;
         if !args.json {
             println!(
-                "{:<12} {:>9.1} {:>9.1} {:>9.1}  {:>11.3}× {:>12.2}×  {} ({} threads for the batch)",
+                "{:<12} {:>8.1} {:>8.1} {:>12.1} {:>12.1}  {:>11.3}× {:>14.2}×  {} ({} threads)",
                 suite.name(),
                 r.bare_us,
                 r.single_us,
+                r.batch_one_thread_us,
                 r.batched_us,
                 r.overhead_ratio,
                 r.batch_speedup,

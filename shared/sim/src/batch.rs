@@ -1,12 +1,65 @@
 //! B environments stepped together across the machine's cores. Each worker
 //! thread owns a fixed chunk of the batch for the batch's lifetime; the
-//! caller's thread steps the first chunk itself, so a step costs one wake-up
-//! per worker and no allocation.
+//! caller's thread steps the first chunk itself, so a step costs one hand-off
+//! per worker and no allocation. Hand-offs spin briefly before they block: a
+//! blocking wake-up costs ~40 µs on this VM (DESIGN.md section 7), as much as
+//! a whole cheetah step.
 
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
-use crossbeam::channel::{bounded, Receiver, Sender};
+/// How long a hand-off spins before it blocks: longer than a batch step of
+/// the cheap suites, short enough that an idle batch gives its core back.
+const SPIN: Duration = Duration::from_micros(200);
+
+/// A counter that one side bumps and the other waits to move past.
+#[derive(Debug, Default)]
+struct Signal {
+    generation: AtomicU64,
+    lock: Mutex<()>,
+    moved: Condvar,
+}
+
+impl Signal {
+    fn notify(&self) {
+        self.generation.fetch_add(1, Ordering::Release);
+        let _guard = self.lock.lock().unwrap_or_else(|p| p.into_inner());
+        self.moved.notify_all();
+    }
+
+    /// Waits until the generation differs from `seen`; returns the new one.
+    fn wait_past(&self, seen: u64) -> u64 {
+        let deadline = Instant::now() + SPIN;
+        loop {
+            let now = self.generation.load(Ordering::Acquire);
+            if now != seen {
+                return now;
+            }
+            if Instant::now() >= deadline {
+                break;
+            }
+            std::hint::spin_loop();
+        }
+        let mut guard = self.lock.lock().unwrap_or_else(|p| p.into_inner());
+        loop {
+            let now = self.generation.load(Ordering::Acquire);
+            if now != seen {
+                return now;
+            }
+            guard = self.moved.wait(guard).unwrap_or_else(|p| p.into_inner());
+        }
+    }
+}
+
+/// The two signals between the caller and one worker.
+#[derive(Debug, Default)]
+struct HandOff {
+    start: Signal,
+    finished: Signal,
+    shutdown: AtomicBool,
+}
 
 use crate::assets::RobotModel;
 use crate::env::{check_vector, Env, EnvSpec, Outcome};
@@ -35,8 +88,8 @@ impl Chunk {
 
 #[derive(Debug)]
 struct Worker {
-    start: Sender<()>,
-    finished: Receiver<()>,
+    hand_off: Arc<HandOff>,
+    finished_seen: u64,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -134,11 +187,11 @@ impl BatchEnv {
             lock(chunk).actions.copy_from_slice(&actions[self.offsets[k] * self.act_dim..self.offsets[k + 1] * self.act_dim]);
         }
         for worker in &self.workers {
-            worker.start.send(()).expect("batch worker threads live as long as the batch");
+            worker.hand_off.start.notify();
         }
         lock(&self.chunks[0]).step(self.act_dim, self.obs_dim);
-        for worker in &self.workers {
-            worker.finished.recv().expect("batch worker threads live as long as the batch");
+        for worker in &mut self.workers {
+            worker.finished_seen = worker.hand_off.finished.wait_past(worker.finished_seen);
         }
         let mut outcomes = Vec::with_capacity(self.len);
         for (k, chunk) in self.chunks.iter().enumerate() {
@@ -169,7 +222,8 @@ impl BatchEnv {
 impl Drop for BatchEnv {
     fn drop(&mut self) {
         for mut worker in self.workers.drain(..) {
-            drop(worker.start);
+            worker.hand_off.shutdown.store(true, Ordering::Release);
+            worker.hand_off.start.notify();
             if let Some(thread) = worker.thread.take() {
                 let _ = thread.join();
             }
@@ -178,20 +232,23 @@ impl Drop for BatchEnv {
 }
 
 fn spawn_worker(chunk: Arc<Mutex<Chunk>>, act_dim: usize, obs_dim: usize) -> Worker {
-    let (start, jobs) = bounded::<()>(1);
-    let (done, finished) = bounded::<()>(1);
+    let hand_off = Arc::new(HandOff::default());
+    let theirs = hand_off.clone();
     let thread = std::thread::Builder::new()
         .name("pd-sim-batch".into())
         .spawn(move || {
-            while jobs.recv().is_ok() {
-                lock(&chunk).step(act_dim, obs_dim);
-                if done.send(()).is_err() {
+            let mut seen = 0;
+            loop {
+                seen = theirs.start.wait_past(seen);
+                if theirs.shutdown.load(Ordering::Acquire) {
                     break;
                 }
+                lock(&chunk).step(act_dim, obs_dim);
+                theirs.finished.notify();
             }
         })
         .expect("spawning a batch worker thread");
-    Worker { start, finished, thread: Some(thread) }
+    Worker { hand_off, finished_seen: 0, thread: Some(thread) }
 }
 
 fn lock(chunk: &Mutex<Chunk>) -> MutexGuard<'_, Chunk> {

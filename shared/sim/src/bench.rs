@@ -1,6 +1,8 @@
-//! Throughput of the environments: one environment, a batch across the
-//! cores, and the bare MuJoCo calls that the same work needs, measured in
-//! one run so their ratios mean something on a shared, noisy machine.
+//! Throughput of the environments: one environment beside the bare MuJoCo
+//! calls that the same work needs, and a batch across the cores beside the
+//! same batch on one thread. The machine is shared and noisy in bursts, so
+//! each pair is measured back to back on the same start state and actions,
+//! many times, and the medians of the per-pair ratios are reported.
 
 use std::time::Instant;
 
@@ -9,6 +11,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use crate::assets::RobotModel;
 use crate::batch::BatchEnv;
 use crate::env::{Env, FRAME_SKIP};
 use crate::suite::{Robot, Suite};
@@ -16,9 +19,9 @@ use crate::SimError;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchConfig {
-    /// Environment steps per timed repetition (per environment for the batch).
+    /// Environment steps per timed run (fewer if an episode ends first).
     pub steps: usize,
-    /// Repetitions; the median is reported.
+    /// Pairs of runs; medians are reported.
     pub repeats: usize,
     /// Environments in the batched measurement.
     pub batch: usize,
@@ -26,7 +29,7 @@ pub struct BenchConfig {
 
 impl Default for BenchConfig {
     fn default() -> Self {
-        BenchConfig { steps: 200, repeats: 5, batch: 8 }
+        BenchConfig { steps: 50, repeats: 21, batch: 8 }
     }
 }
 
@@ -35,41 +38,60 @@ pub struct SuiteBench {
     pub suite: Suite,
     /// What the bare loop calls per environment step.
     pub bare_calls: String,
-    /// Median microseconds per environment step.
+    /// Median µs per environment step.
     pub bare_us: f64,
     pub single_us: f64,
-    /// Median microseconds per environment step, batch throughput.
+    /// Median µs per environment step of the batch on one thread and on all.
+    pub batch_one_thread_us: f64,
     pub batched_us: f64,
     pub batch: usize,
     pub threads: usize,
-    /// single_us / bare_us: the cost of our step over the bare physics.
+    /// Median over pairs of single / bare: the cost of our step over the bare physics.
     pub overhead_ratio: f64,
-    /// single_us / batched_us: how much faster the batch steps.
+    /// Median over pairs of one-thread / all-threads time: the batch's speed-up.
     pub batch_speedup: f64,
 }
 
 pub fn bench_suite(suite: Suite, config: &BenchConfig) -> Result<SuiteBench, SimError> {
     let info = suite.info();
-    let actions = random_actions(config.steps, info.act_dim, 7);
-    let task = suite.test_tasks()[0];
-
-    let model = crate::RobotModel::load(info.robot)?;
-    let mut env = Env::with_model(model.clone(), suite, task)?;
-    let mut bare_times = Vec::new();
-    let mut single_times = Vec::new();
+    let test = suite.test_tasks();
+    let model = RobotModel::load(info.robot)?;
+    let mut env = Env::with_model(model.clone(), suite, test[0])?;
+    let mut data = MjData::new(model.mj.clone());
     let mut obs = vec![0.0; info.obs_dim];
-    for rep in 0..config.repeats {
+
+    let tasks: Vec<usize> = (0..config.batch).map(|i| test[i % test.len()]).collect();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut batched = BatchEnv::with_threads(suite, &tasks, threads)?;
+    let mut one_thread = BatchEnv::with_threads(suite, &tasks, 1)?;
+    let mut batch_obs = vec![0.0; config.batch * info.obs_dim];
+
+    let (mut bare, mut single, mut overhead) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut on_one, mut on_all, mut speedup) = (Vec::new(), Vec::new(), Vec::new());
+    // The first pair warms caches and the allocator and is not counted.
+    for rep in 0..=config.repeats {
+        let actions = random_actions(config.steps, info.act_dim, rep as u64);
         env.reset(rep as u64);
-        let start_state = env.state();
+        let start = env.state();
+        let t = Instant::now();
+        let mut taken = 0;
+        for action in actions.chunks(info.act_dim) {
+            taken += 1;
+            let outcome = env.step_into(action, &mut obs)?;
+            if outcome.terminated || outcome.truncated {
+                break;
+            }
+        }
+        let single_s = t.elapsed().as_secs_f64() / taken as f64;
 
         // The bare loop: the same start state and actions, straight MuJoCo.
-        let mut data = MjData::new(model.mj.clone());
-        data.qpos_mut().copy_from_slice(&start_state.qpos);
-        data.qvel_mut().copy_from_slice(&start_state.qvel);
-        data.mocap_pos_mut().copy_from_slice(&start_state.mocap_pos);
+        data.reset();
+        data.qpos_mut().copy_from_slice(&start.qpos);
+        data.qvel_mut().copy_from_slice(&start.qvel);
+        data.mocap_pos_mut().copy_from_slice(&start.mocap_pos);
         data.forward();
         let t = Instant::now();
-        for action in actions.chunks(info.act_dim) {
+        for action in actions.chunks(info.act_dim).take(taken) {
             match info.robot {
                 Robot::Sawyer => data.ctrl_mut().copy_from_slice(&[action[3], -action[3]]),
                 _ => data.ctrl_mut().copy_from_slice(action),
@@ -82,39 +104,36 @@ pub fn bench_suite(suite: Suite, config: &BenchConfig) -> Result<SuiteBench, Sim
                 _ => data.rne_post_constraint(),
             }
         }
-        bare_times.push(t.elapsed().as_secs_f64() / config.steps as f64);
+        let bare_s = t.elapsed().as_secs_f64() / taken as f64;
 
-        let t = Instant::now();
-        for action in actions.chunks(info.act_dim) {
-            if env.is_done() {
-                env.reset(rep as u64);
+        let seeds: Vec<u64> = (0..config.batch as u64).map(|i| rep as u64 * 1000 + i).collect();
+        let batch_actions = random_actions(config.steps * config.batch, info.act_dim, 1000 + rep as u64);
+        let mut time_batch = |batch: &mut BatchEnv| -> Result<f64, SimError> {
+            batch.reset(&seeds, &mut batch_obs)?;
+            let t = Instant::now();
+            let mut taken = 0;
+            for step_actions in batch_actions.chunks(config.batch * info.act_dim) {
+                taken += 1;
+                let outcomes = batch.step(step_actions, &mut batch_obs)?;
+                if outcomes.iter().any(|o| o.terminated || o.truncated) {
+                    break;
+                }
             }
-            env.step_into(action, &mut obs)?;
+            Ok(t.elapsed().as_secs_f64() / (taken * config.batch) as f64)
+        };
+        let all_s = time_batch(&mut batched)?;
+        let one_s = time_batch(&mut one_thread)?;
+
+        if rep > 0 {
+            bare.push(bare_s);
+            single.push(single_s);
+            overhead.push(single_s / bare_s);
+            on_one.push(one_s);
+            on_all.push(all_s);
+            speedup.push(one_s / all_s);
         }
-        single_times.push(t.elapsed().as_secs_f64() / config.steps as f64);
     }
 
-    let tasks: Vec<usize> = (0..config.batch).map(|i| suite.test_tasks()[i % info.test.len()]).collect();
-    let mut batch = BatchEnv::new(suite, &tasks)?;
-    let batch_actions: Vec<Vec<f64>> = (0..config.steps).map(|s| random_actions(config.batch, info.act_dim, 1000 + s as u64)).collect();
-    let mut batch_obs = vec![0.0; config.batch * info.obs_dim];
-    let seeds: Vec<u64> = (0..config.batch as u64).collect();
-    let mut batched_times = Vec::new();
-    for _ in 0..config.repeats {
-        batch.reset(&seeds, &mut batch_obs)?;
-        let t = Instant::now();
-        for step_actions in &batch_actions {
-            let outcomes = batch.step(step_actions, &mut batch_obs)?;
-            if outcomes.iter().any(|o| o.terminated || o.truncated) {
-                batch.reset(&seeds, &mut batch_obs)?;
-            }
-        }
-        batched_times.push(t.elapsed().as_secs_f64() / (config.steps * config.batch) as f64);
-    }
-
-    let bare_us = median(bare_times) * 1e6;
-    let single_us = median(single_times) * 1e6;
-    let batched_us = median(batched_times) * 1e6;
     let bare_calls = match info.robot {
         Robot::Sawyer => format!("{FRAME_SKIP}× mj_step + mj_forward"),
         _ => format!("{FRAME_SKIP}× mj_step + mj_rnePostConstraint"),
@@ -122,13 +141,14 @@ pub fn bench_suite(suite: Suite, config: &BenchConfig) -> Result<SuiteBench, Sim
     Ok(SuiteBench {
         suite,
         bare_calls,
-        bare_us,
-        single_us,
-        batched_us,
+        bare_us: median(bare) * 1e6,
+        single_us: median(single) * 1e6,
+        batch_one_thread_us: median(on_one) * 1e6,
+        batched_us: median(on_all) * 1e6,
         batch: config.batch,
-        threads: batch.threads(),
-        overhead_ratio: single_us / bare_us,
-        batch_speedup: single_us / batched_us,
+        threads: batched.threads(),
+        overhead_ratio: median(overhead),
+        batch_speedup: median(speedup),
     })
 }
 
