@@ -236,6 +236,9 @@ impl Env {
         self.steps
     }
 
+    pub(crate) fn physics(&self) -> &Physics {
+        &self.physics
+    }
 }
 
 #[derive(Debug, Clone, Copy)]

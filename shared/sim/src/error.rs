@@ -35,6 +35,15 @@ pub enum SimError {
     #[error("policy {policy} cannot run suite {suite}: it is the reach expert, use a random policy for the other suites")]
     PolicyNotForSuite { policy: &'static str, suite: &'static str },
 
+    #[error("unknown dataset quality '{name}': expected expert, medium or random")]
+    UnknownQuality { name: String },
+
+    #[error("{suite} has no expert policy yet: the ant needs the trained SAC expert, which is not built (issue 3)")]
+    NoExpert { suite: &'static str },
+
+    #[error("invalid {what}: {value}; expected {expected}")]
+    InvalidSetting { what: &'static str, value: String, expected: &'static str },
+
     #[error("batch has no environments: give at least one task")]
     EmptyBatch,
 }

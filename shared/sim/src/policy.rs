@@ -1,0 +1,147 @@
+//! The data-collection policies of the three dataset qualities: `expert`
+//! (MPPI for the cheetah, the scripted expert for reach), `medium` (at each
+//! step, with a per-suite probability, a uniform action instead of the
+//! expert's) and `random` (uniform actions). Gaussian noise on the expert's
+//! actions was tried for medium and rejected: its effect depends on the task
+//! (cheetah-vel kept 76 % of the way from random to expert at goal 0.225 but
+//! 43 % at goal 2.025), while the mixture lands near the middle everywhere.
+
+use std::fmt;
+use std::str::FromStr;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::env::Env;
+use crate::expert::reach_expert_action;
+use crate::mppi::{MppiConfig, MppiExpert};
+use crate::suite::{Suite, TaskParams};
+use crate::SimError;
+
+/// Dataset quality, i.e. which behaviour policy made the data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Quality {
+    Expert,
+    Medium,
+    Random,
+}
+
+impl Quality {
+    pub const ALL: [Quality; 3] = [Quality::Expert, Quality::Medium, Quality::Random];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Quality::Expert => "expert",
+            Quality::Medium => "medium",
+            Quality::Random => "random",
+        }
+    }
+}
+
+impl fmt::Display for Quality {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Quality {
+    type Err = SimError;
+
+    fn from_str(name: &str) -> Result<Self, SimError> {
+        Quality::ALL.into_iter().find(|q| q.name() == name).ok_or_else(|| SimError::UnknownQuality { name: name.to_string() })
+    }
+}
+
+/// The share of steps on which the `medium` policy acts uniformly at random,
+/// set per suite so that medium lands 30–70 % of the way from random to
+/// expert: a random step costs the running cheetah its momentum, while the
+/// reach expert undoes one within a few steps.
+pub fn medium_random_share(suite: Suite) -> f64 {
+    match suite {
+        Suite::CheetahDir => 0.3,
+        Suite::CheetahVel | Suite::AntDir | Suite::AntDirOod => 0.5,
+        Suite::Reach => 0.75,
+    }
+}
+
+/// The MPPI settings of the cheetah expert: direction tasks reward speed and
+/// plan greedily with wide noise; velocity tasks track a target and do better
+/// with gentler noise and softer weights.
+pub fn mppi_config(suite: Suite) -> MppiConfig {
+    match suite {
+        Suite::CheetahDir => MppiConfig { noise_std: 0.8, temperature: 0.01, ..MppiConfig::default() },
+        _ => MppiConfig { noise_std: 0.4, temperature: 0.05, ..MppiConfig::default() },
+    }
+}
+
+enum Expert {
+    Mppi(Box<MppiExpert>),
+    Reach { goal: [f64; 3] },
+}
+
+/// A behaviour policy of one quality on one environment.
+pub struct BehaviourPolicy {
+    quality: Quality,
+    random_share: f64,
+    expert: Option<Expert>,
+    act_dim: usize,
+    rng: ChaCha8Rng,
+}
+
+impl BehaviourPolicy {
+    /// The policy of `quality` for `env`, drawing its randomness from `seed`.
+    pub fn new(env: &Env, quality: Quality, seed: u64) -> Result<BehaviourPolicy, SimError> {
+        let spec = env.spec();
+        let expert = match (quality, spec.params) {
+            (Quality::Random, _) => None,
+            (_, TaskParams::Goal { goal, .. }) => Some(Expert::Reach { goal }),
+            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }) => Some(Expert::Mppi(Box::new(MppiExpert::new(env, mppi_config(spec.suite), seed ^ 0x6d70_7069)?))),
+            (_, TaskParams::Angle { .. }) => return Err(SimError::NoExpert { suite: spec.suite.name() }),
+        };
+        let random_share = match quality {
+            Quality::Expert => 0.0,
+            Quality::Medium => medium_random_share(spec.suite),
+            Quality::Random => 1.0,
+        };
+        Ok(BehaviourPolicy { quality, random_share, expert, act_dim: spec.act_dim, rng: ChaCha8Rng::seed_from_u64(seed) })
+    }
+
+    pub fn quality(&self) -> Quality {
+        self.quality
+    }
+
+    /// What made the actions, for the dataset's metadata.
+    pub fn settings(&self) -> serde_json::Value {
+        let expert = match &self.expert {
+            None => serde_json::json!(null),
+            Some(Expert::Mppi(mppi)) => serde_json::json!({ "mppi": mppi.config() }),
+            Some(Expert::Reach { .. }) => serde_json::json!("scripted reach expert: 5·(goal − hand), gripper 0"),
+        };
+        serde_json::json!({ "expert": expert, "random_action_share": self.random_share })
+    }
+
+    /// Starts an episode (the planner forgets its plan).
+    pub fn reset(&mut self) {
+        if let Some(Expert::Mppi(mppi)) = &mut self.expert {
+            mppi.reset();
+        }
+    }
+
+    /// The action for `env`'s current state; `obs` is its latest observation.
+    pub fn act(&mut self, env: &Env, obs: &[f64]) -> Vec<f64> {
+        // The planner runs on every step, so its plan stays warm through the
+        // random steps of the medium policy.
+        let expert = match &mut self.expert {
+            None => None,
+            Some(Expert::Mppi(mppi)) => Some(mppi.act(env)),
+            Some(Expert::Reach { goal }) => Some(reach_expert_action([obs[0], obs[1], obs[2]], *goal).to_vec()),
+        };
+        let random_step = self.rng.random_bool(self.random_share);
+        match expert {
+            Some(action) if !random_step => action,
+            _ => (0..self.act_dim).map(|_| self.rng.random_range(-1.0..1.0)).collect(),
+        }
+    }
+}
