@@ -1,0 +1,58 @@
+//! The data-collection policies: the MPPI cheetah expert runs at the goal
+//! velocity and stays upright, the three qualities are ordered, and the
+//! ant (whose expert is not built yet) says so instead of acting.
+
+use pd_sim::{BehaviourPolicy, Env, MppiConfig, MppiExpert, Quality, SimError, Suite};
+
+fn episode_return(suite: Suite, task: usize, quality: Quality, steps: usize) -> (f64, f64) {
+    let mut env = Env::new(suite, task).unwrap();
+    let mut policy = BehaviourPolicy::new(&env, quality, 3).unwrap();
+    let mut obs = env.reset(3);
+    let (mut total, mut min_cos_pitch) = (0.0, 1.0f64);
+    for _ in 0..steps {
+        let step = env.step(&policy.act(&env, &obs)).unwrap();
+        total += step.reward;
+        min_cos_pitch = min_cos_pitch.min(env.state().qpos[2].cos());
+        obs = step.obs;
+    }
+    (total, min_cos_pitch)
+}
+
+#[test]
+fn mppi_tracks_the_goal_velocity_upright_and_the_qualities_are_ordered() {
+    // cheetah-vel task 7: goal 0.6. Random actions cost ~0.84 per step here.
+    let steps = 60;
+    let (expert, expert_pitch) = episode_return(Suite::CheetahVel, 7, Quality::Expert, steps);
+    let (medium, _) = episode_return(Suite::CheetahVel, 7, Quality::Medium, steps);
+    let (random, _) = episode_return(Suite::CheetahVel, 7, Quality::Random, steps);
+    assert!(expert > -0.4 * steps as f64, "expert return {expert} over {steps} steps");
+    assert!(expert > medium && medium > random, "expert {expert} > medium {medium} > random {random}");
+    assert!(expert_pitch > 0.5, "the expert stays on its feet: min cos(pitch) {expert_pitch}");
+}
+
+#[test]
+fn reach_qualities_are_ordered() {
+    let (expert, _) = episode_return(Suite::Reach, 6, Quality::Expert, 150);
+    let (random, _) = episode_return(Suite::Reach, 6, Quality::Random, 150);
+    assert!(expert > random, "expert {expert} > random {random}");
+}
+
+#[test]
+fn the_ant_has_no_expert_yet_and_says_so() {
+    let env = Env::new(Suite::AntDir, 6).unwrap();
+    let err = BehaviourPolicy::new(&env, Quality::Expert, 0).err().expect("no ant expert");
+    assert!(matches!(err, SimError::NoExpert { suite: "ant-dir" }), "{err:?}");
+    assert!(err.to_string().contains("SAC"), "{err}");
+    assert!(BehaviourPolicy::new(&env, Quality::Random, 0).is_ok(), "random data needs no expert");
+}
+
+#[test]
+fn bad_mppi_settings_and_qualities_are_refused() {
+    let env = Env::new(Suite::CheetahVel, 0).unwrap();
+    let err = MppiExpert::new(&env, MppiConfig { horizon: 1, ..MppiConfig::default() }, 0).unwrap_err();
+    assert!(matches!(err, SimError::InvalidSetting { what: "MPPI config", .. }), "{err:?}");
+    let ant = Env::new(Suite::AntDir, 0).unwrap();
+    assert!(matches!(MppiExpert::new(&ant, MppiConfig::default(), 0), Err(SimError::PolicyNotForSuite { policy: "mppi", .. })));
+    let err = "excellent".parse::<Quality>().unwrap_err();
+    assert_eq!(err.to_string(), "unknown dataset quality 'excellent': expected expert, medium or random");
+}
