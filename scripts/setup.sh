@@ -4,13 +4,14 @@
 # run finds everything in place and does nothing.
 #
 #   scripts/setup.sh           MuJoCo library, headers and model files
-#   scripts/setup.sh --venv    also the Python venv (gymnasium + mujoco) that
+#   scripts/setup.sh --venv    also the Python venv (gymnasium, mujoco, safetensors) that
 #                              the conformance tests compare against
 set -euo pipefail
 
 MUJOCO_VERSION=3.17.0
 GYMNASIUM_VERSION=1.2.2
 METAWORLD_VERSION=3.1.1
+SAFETENSORS_VERSION=0.6.2
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cache="$root/.cache"
@@ -96,11 +97,14 @@ if [ ! -e "$assets/metaworld/sawyer_xyz/sawyer_reach_v3.xml" ]; then
   echo "setup: Sawyer reach scene in $assets/metaworld"
 fi
 
-if [ "$want_venv" = 1 ] && [ ! -e "$venv/.complete" ]; then
-  echo "setup: creating the conformance venv (gymnasium $GYMNASIUM_VERSION, mujoco $MUJOCO_VERSION)"
+# The venv is remade whenever its requirement list changes.
+requirements="gymnasium[mujoco]==$GYMNASIUM_VERSION mujoco==$MUJOCO_VERSION safetensors==$SAFETENSORS_VERSION"
+if [ "$want_venv" = 1 ] && [ "$(cat "$venv/.complete" 2>/dev/null)" != "$requirements" ]; then
+  echo "setup: creating the conformance venv ($requirements)"
   rm -rf "$venv"
   "$python" -m venv "$venv" || fail "could not create a venv with $python -m venv. Install venv support (Debian: apt-get install -y python3-venv) and run scripts/setup.sh --venv again."
-  "$venv/bin/python" -m pip install --quiet "gymnasium[mujoco]==$GYMNASIUM_VERSION" "mujoco==$MUJOCO_VERSION" \
-    || { rm -rf "$venv"; fail "could not install gymnasium and mujoco into $venv. Check the network access to the package index and run scripts/setup.sh --venv again."; }
-  touch "$venv/.complete"
+  # shellcheck disable=SC2086 # the list is split into one argument per requirement
+  "$venv/bin/python" -m pip install --quiet $requirements \
+    || { rm -rf "$venv"; fail "could not install $requirements into $venv. Check the network access to the package index and run scripts/setup.sh --venv again."; }
+  echo "$requirements" > "$venv/.complete"
 fi

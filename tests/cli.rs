@@ -116,3 +116,40 @@ fn env_replay_errors_name_the_problem() {
     let out = pd(&["env", "replay", "--suite", "reach", "--task", "0", "--state", "/nonexistent/state.json", "--actions", "/nonexistent/a.json"]);
     assert!(stderr(&out).contains("cannot read /nonexistent/state.json"), "{}", stderr(&out));
 }
+
+#[test]
+fn tiny_collect_then_data_info() {
+    let dir = tempdir("collect");
+    let out = dir.to_str().unwrap();
+    let collect = |extra: &[&str]| pd(&[&["collect", "--suite", "reach", "--tasks", "6", "--episodes", "2", "--quality", "expert,random", "--out", out][..], extra].concat());
+    let first = collect(&[]);
+    assert!(first.status.success(), "{}", stderr(&first));
+    assert!(stdout(&first).contains("wrote   reach task 6 (expert): mean return"), "{}", stdout(&first));
+    let second = collect(&[]);
+    assert!(stdout(&second).contains("kept    reach task 6 (expert) (already complete)"), "{}", stdout(&second));
+
+    let info = pd(&["data", "info", out]);
+    assert!(info.status.success(), "{}", stderr(&info));
+    let text = stdout(&info);
+    assert!(text.lines().any(|l| l.starts_with("reach           6 expert         2    1000")), "{text}");
+    let file = dir.join("reach/task006-expert.safetensors");
+    let meta: Value = serde_json::from_slice(&pd(&["data", "info", file.to_str().unwrap()]).stdout).expect("one file's metadata is JSON");
+    assert_eq!(meta["quality"], "expert");
+    assert_eq!(meta["episodes"], 2);
+
+    for (args, needle) in [
+        (vec!["collect", "--suite", "reach", "--tasks", "77", "--out", out], "reach has no task 77"),
+        (vec!["collect", "--suite", "reach", "--tasks", "six", "--out", out], "--tasks: 'six' is not a task index"),
+        (vec!["collect", "--suite", "reach", "--quality", "superb", "--out", out], "unknown dataset quality 'superb'"),
+        (vec!["collect", "--suite", "ant-dir", "--tasks", "6", "--quality", "expert", "--out", out], "ant-dir has no expert policy yet"),
+        (vec!["data", "info", "/nonexistent-data"], "/nonexistent-data"),
+    ] {
+        let out = pd(&args);
+        assert!(!out.status.success(), "{args:?} should fail");
+        assert!(stderr(&out).contains(needle), "expected {needle:?} in {}", stderr(&out));
+    }
+    let empty = tempdir("empty-data");
+    assert!(stderr(&pd(&["data", "info", empty.to_str().unwrap()])).contains("no dataset files under"));
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(&empty).ok();
+}

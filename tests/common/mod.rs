@@ -1,6 +1,9 @@
 //! What the integration tests share: where the repository and the built
 //! binaries are.
 
+// Each test binary uses its own subset of these helpers.
+#![allow(dead_code)]
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 

@@ -44,6 +44,7 @@
 //! ```
 
 mod atomic;
+mod collect;
 mod dataset;
 mod error;
 mod format;
@@ -52,6 +53,7 @@ mod manifest;
 mod sampling;
 mod state_stats;
 
+pub use collect::{collect, find_datasets, CollectEvent, CollectPlan};
 pub use dataset::{Dataset, DatasetMetadata, Episode, Generator, ReturnsSummary, Trajectory, FORMAT_VERSION};
 pub use error::{DataError, EpisodeProblem};
 pub use layout::{dataset_file_name, dataset_path, manifest_path, suite_dir, DatasetKey, Quality};

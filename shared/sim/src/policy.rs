@@ -62,7 +62,7 @@ pub fn medium_random_share(suite: Suite) -> f64 {
     match suite {
         Suite::CheetahDir => 0.3,
         Suite::CheetahVel | Suite::AntDir | Suite::AntDirOod => 0.5,
-        Suite::Reach => 0.75,
+        Suite::Reach => 0.9,
     }
 }
 
@@ -110,6 +110,15 @@ impl BehaviourPolicy {
 
     pub fn quality(&self) -> Quality {
         self.quality
+    }
+
+    /// The expert behind the actions ("uniform-random" when there is none).
+    pub fn name(&self) -> &'static str {
+        match &self.expert {
+            None => "uniform-random",
+            Some(Expert::Mppi(_)) => "mppi",
+            Some(Expert::Reach { .. }) => "reach-scripted",
+        }
     }
 
     /// What made the actions, for the dataset's metadata.
