@@ -153,3 +153,41 @@ fn tiny_collect_then_data_info() {
     std::fs::remove_dir_all(&dir).ok();
     std::fs::remove_dir_all(&empty).ok();
 }
+
+/// Every file under `dir`, recursively.
+fn files_under(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let path = entry.path();
+        if path.is_dir() { found.extend(files_under(&path)) } else { found.push(path) }
+    }
+    found.sort();
+    found
+}
+
+#[test]
+fn killed_collect_leaves_no_partial_file_and_resumes() {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let dir = tempdir("killed-collect");
+    let args = ["collect", "--suite", "cheetah-dir", "--tasks", "0,1", "--quality", "random,expert", "--episodes", "1", "--threads", "2", "--out", dir.to_str().unwrap()];
+    let mut child = Command::new(common::binary("pd")).args(args).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    // Random files are done at once; the MPPI expert takes seconds. Kill it
+    // once the first file is written.
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let first = lines.next().expect("a line").unwrap();
+    assert!(first.starts_with("wrote   cheetah-dir task"), "{first}");
+    child.kill().unwrap();
+    child.wait().unwrap();
+    for file in files_under(&dir) {
+        let name = file.file_name().unwrap().to_string_lossy().into_owned();
+        assert!(name.ends_with(".safetensors") && !name.starts_with('.'), "only complete files are left: {}", file.display());
+        let info = pd(&["data", "info", file.to_str().unwrap()]);
+        assert!(info.status.success(), "{} is valid: {}", file.display(), stderr(&info));
+    }
+    let rerun = pd(&args);
+    assert!(rerun.status.success(), "{}", stderr(&rerun));
+    assert!(stdout(&rerun).contains("kept    cheetah-dir task"), "{}", stdout(&rerun));
+    assert_eq!(files_under(&dir).iter().filter(|f| f.extension().is_some_and(|e| e == "safetensors")).count(), 4);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -55,3 +55,30 @@ fn write_synced(temp: &Path, bytes: &[u8]) -> io::Result<()> {
     file.write_all(bytes)?;
     file.sync_all()
 }
+
+/// Removes the temporary files that writers killed mid-write left in `dir`
+/// (those whose process is gone); returns how many. A missing folder has none.
+pub(crate) fn remove_stale_temp_files(dir: &Path) -> usize {
+    let Ok(entries) = fs::read_dir(dir) else { return 0 };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = temp_file_pid(&name) else { continue };
+        let alive = Path::new("/proc").join(pid.to_string()).exists();
+        if !alive && fs::remove_file(entry.path()).is_ok() {
+            removed += 1;
+        }
+    }
+    removed
+}
+
+/// The writer's process id in a temporary name `.{stem}.tmp-{pid}-{count}`.
+fn temp_file_pid(name: &str) -> Option<u32> {
+    if !name.starts_with('.') {
+        return None;
+    }
+    let (_, suffix) = name.rsplit_once(".tmp-")?;
+    let (pid, count) = suffix.split_once('-')?;
+    count.parse::<u64>().ok()?;
+    pid.parse().ok()
+}

@@ -57,6 +57,7 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
             BehaviourPolicy::new(&env, quality, plan.seed)?;
         }
     }
+    crate::atomic::remove_stale_temp_files(&crate::layout::suite_dir(&plan.root, plan.suite));
     let mut manifest = SuiteManifest::load(&plan.root, plan.suite).unwrap_or_else(|_| SuiteManifest::new(plan.suite));
     let mut jobs = Vec::new();
     for &task in &plan.tasks {

@@ -47,9 +47,14 @@ fn collect_writes_valid_files_keeps_them_and_remakes_damaged_ones() {
     let damaged = dataset_path(&root, DatasetKey::new(Suite::Reach, 9, Quality::Random));
     let original = std::fs::read(&damaged).unwrap();
     std::fs::write(&damaged, &original[..original.len() / 2]).unwrap();
+    // A writer killed mid-write leaves its temporary file; the next run
+    // removes it (its process, pid 2^22 + 1 here, is gone).
+    let stale = root.join("reach/.task009-random.safetensors.tmp-4194305-0");
+    std::fs::write(&stale, b"half a file").unwrap();
     let events = run(&plan);
     let kept = events.iter().filter(|e| matches!(e, CollectEvent::Kept { .. })).count();
     assert_eq!(kept, 3);
     assert_eq!(std::fs::read(&damaged).unwrap(), original);
+    assert!(!stale.exists(), "the stale temporary file is removed");
     std::fs::remove_dir_all(&root).ok();
 }
