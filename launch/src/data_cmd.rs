@@ -1,0 +1,126 @@
+//! `pd collect` and `pd data ...`: make datasets and look into them.
+
+use std::path::{Path, PathBuf};
+
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use pd_data::{CollectEvent, CollectPlan, Dataset, Quality};
+use pd_sim::Suite;
+
+use crate::error::CliError;
+
+#[derive(Subcommand)]
+pub enum DataCommand {
+    /// Metadata and return statistics of a dataset file, or of every file
+    /// under a folder, with the mean per suite and quality.
+    Info {
+        /// A .safetensors file, a suite folder or a data root.
+        path: PathBuf,
+    },
+}
+
+#[derive(Args)]
+pub struct CollectArgs {
+    /// Suite name (see `pd env list`).
+    #[arg(long)]
+    suite: String,
+    /// Task indices (comma-separated), or `test`, `train` or `all`.
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Qualities (comma-separated) among expert, medium, random.
+    #[arg(long = "quality", default_value = "expert,medium,random")]
+    qualities: String,
+    /// Episodes per (task, quality) file.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    /// Data root: files go to OUT/<suite>/task<III>-<quality>.safetensors.
+    #[arg(long, default_value = "datasets")]
+    out: PathBuf,
+    /// Seed of the resets and the policies.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Worker threads (default: one per core).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
+    match list {
+        "test" => Ok(suite.test_tasks()),
+        "train" => Ok(suite.train_tasks()),
+        "all" => Ok((0..suite.info().num_tasks).collect()),
+        _ => list
+            .split(',')
+            .map(|t| {
+                let index: usize = t.trim().parse().map_err(|_| CliError::TaskList { value: t.to_string() })?;
+                suite.check_task(index)?;
+                Ok(index)
+            })
+            .collect(),
+    }
+}
+
+pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
+    let suite: Suite = args.suite.parse()?;
+    if args.episodes == 0 {
+        return Err(CliError::Zero { what: "--episodes" });
+    }
+    let qualities = args.qualities.split(',').map(|q| q.trim().parse::<Quality>()).collect::<Result<Vec<_>, _>>()?;
+    let plan = CollectPlan {
+        suite,
+        tasks: parse_tasks(suite, &args.tasks)?,
+        qualities,
+        episodes: args.episodes,
+        root: args.out.clone(),
+        seed: args.seed,
+        threads: args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+    };
+    let total = (plan.tasks.len() * plan.qualities.len() * plan.episodes) as u64;
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ETA {eta} {msg}").expect("a valid progress template").progress_chars("=> "),
+    );
+    bar.set_prefix(format!("{suite}: {} tasks × {} qualities", plan.tasks.len(), plan.qualities.len()));
+    // A hidden bar (no terminal) prints nothing, not even its println.
+    let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
+    let on_event = |event: CollectEvent| match event {
+        CollectEvent::Kept { key, episodes } => {
+            bar.inc(episodes as u64);
+            say(format!("kept    {key} (already complete)"));
+        }
+        CollectEvent::EpisodeDone { key, episode, episode_return } => {
+            bar.inc(1);
+            bar.set_message(format!("last: {key} episode {episode} return {episode_return:.1}"));
+        }
+        CollectEvent::Written { key, path, mean_return } => say(format!("wrote   {key}: mean return {mean_return:.1} -> {}", path.display())),
+    };
+    let entries = pd_data::collect(&plan, &on_event);
+    bar.finish_and_clear();
+    let entries = entries?;
+    println!("{suite}: {} files in {}", entries.len(), pd_data::suite_dir(&plan.root, suite).display());
+    Ok(())
+}
+
+pub fn data_info(path: &Path) -> Result<(), CliError> {
+    let files = pd_data::find_datasets(path)?;
+    if files.is_empty() {
+        return Err(CliError::NoDatasets { path: path.to_path_buf() });
+    }
+    let datasets = files.iter().map(|f| Dataset::load(f, None)).collect::<Result<Vec<_>, _>>()?;
+    if let [dataset] = datasets.as_slice() {
+        println!("{}", serde_json::to_string_pretty(dataset.metadata()).expect("metadata serialises"));
+        return Ok(());
+    }
+    println!("{:<12} {:>4} {:<7} {:>8} {:>7} {:>10} {:>8} {:>10} {:>10}  generator", "suite", "task", "quality", "episodes", "steps", "mean", "std", "min", "max");
+    let mut groups: std::collections::BTreeMap<(String, Quality), Vec<f64>> = Default::default();
+    for d in &datasets {
+        let r = &d.metadata().returns;
+        println!("{:<12} {:>4} {:<7} {:>8} {:>7} {:>10.1} {:>8.1} {:>10.1} {:>10.1}  {}", d.suite().name(), d.task(), d.quality().name(), d.num_episodes(), d.num_steps(), r.mean, r.std, r.min, r.max, d.metadata().generator.name);
+        groups.entry((d.suite().name().to_string(), d.quality())).or_default().push(r.mean);
+    }
+    println!();
+    println!("{:<12} {:<7} {:>6} {:>14}", "suite", "quality", "tasks", "mean of means");
+    for ((suite, quality), means) in groups {
+        println!("{:<12} {:<7} {:>6} {:>14.1}", suite, quality.name(), means.len(), means.iter().sum::<f64>() / means.len() as f64);
+    }
+    Ok(())
+}

@@ -1,0 +1,24 @@
+//! The errors of the `pd` commands: each names the input and what to do.
+
+use std::path::PathBuf;
+
+use pd_data::DataError;
+use pd_sim::SimError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CliError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error("--tasks: '{value}' is not a task index; expected indices like 2,7,15 or test, train, all")]
+    TaskList { value: String },
+    #[error("no dataset files under {}: make some with `pd collect`", path.display())]
+    NoDatasets { path: PathBuf },
+    #[error("cannot read {}: {source}", path.display())]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{} is not valid {expected}: {source}", path.display())]
+    Json { path: PathBuf, expected: &'static str, source: serde_json::Error },
+    #[error("{what} must be at least 1, got 0")]
+    Zero { what: &'static str },
+}
