@@ -1,0 +1,225 @@
+//! Typed ends of a channel: [`Sender`] stamps, sends and wakes; [`Receiver`]
+//! waits with a [`WaitStrategy`] and reads the sample in place.
+//!
+//! Waking: each channel has an event service next to its publish-subscribe
+//! service. The sender notifies it after every send; a blocked receiver waits
+//! on it. A notification is kept until the listener collects it, so "no sample
+//! yet → wait on the listener" cannot miss a sample sent in between.
+//!
+//! Cost, measured on the 2-core VM (DESIGN section 7): a hop read by busy
+//! polling costs ~0.5 µs; any blocking wake-up between processes costs
+//! ~39 µs (iceoryx2's event service and a Unix socket alike). A loop that
+//! blocks on every hop pays ~80 µs a step, one that spins ~1 µs but burns a
+//! core, and this machine has two: hence [`WaitStrategy::SpinThenBlock`].
+
+use std::ops::Deref;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+
+use crate::error::{ProtocolError, Result};
+use crate::messages::{Message, MessageHeader};
+use crate::monotonic_ns;
+use crate::qos::{self, EventService, PubSubService};
+use crate::names::RunId;
+
+/// How a receiver waits for the next sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WaitStrategy {
+    /// Poll without sleeping: ~0.5 µs a hop, one core busy while waiting.
+    Spin,
+    /// Sleep on the channel's wake-up event: no CPU while waiting, ~39 µs a wake-up.
+    Block,
+    /// Poll for `spin`, then sleep: a quick answer costs a poll, a slow one a wake-up.
+    SpinThenBlock { spin: Duration },
+}
+
+impl WaitStrategy {
+    /// The env↔policy default (DESIGN section 7): spin a little longer than a
+    /// blocking wake-up costs, so an answer that comes within that time is
+    /// caught spinning, then block.
+    pub const HOT_PATH: Self = Self::SpinThenBlock { spin: Duration::from_micros(50) };
+    /// Rare traffic (prompts, telemetry): never spin.
+    pub const RARE: Self = Self::Block;
+}
+
+/// A node of the run: all its iceoryx2 files are named `<run file prefix>...`
+/// ([`RunId::file_prefix`]), so runs are apart even below the service names
+/// and a run's leftovers can be found by name.
+pub fn create_node(run_id: &RunId, node_name: &str) -> Result<Node<ipc::Service>> {
+    // iceoryx2's defaults, not a config file: every process of a run must
+    // agree on the config, and a file present for one of them would split the run.
+    let mut config = Config::default();
+    config.global.prefix = run_id.file_prefix_name()?;
+    let name = NodeName::new(node_name).map_err(|e| ProtocolError::iceoryx(node_name, "making the node name", e))?;
+    NodeBuilder::new()
+        .name(&name)
+        .config(&config)
+        .create::<ipc::Service>()
+        .map_err(|e| ProtocolError::iceoryx(node_name, "creating the node", e))
+}
+
+/// The writing end of `T`'s channel.
+///
+/// Keep it alive until its last messages are read: in iceoryx2 0.10 a
+/// subscriber that has not called `receive` since the publisher connected
+/// loses that publisher's unread samples when it is dropped (iceoryx2 issue
+/// #39, open; checked here: two sends, drop, both gone). An env process that
+/// sends its last `EpisodeResult` and exits at once loses it.
+///
+/// Like every `ipc::Service` port it is not `Send`: make it on the thread that uses it.
+pub struct Sender<T: Message> {
+    name: String,
+    service: PubSubService<T>,
+    publisher: Publisher<ipc::Service, T, ()>,
+    _wake: EventService,
+    notifier: Notifier<ipc::Service>,
+    next_sequence: u64,
+}
+
+impl<T: Message> Sender<T> {
+    pub fn new(node: &Node<ipc::Service>, run_id: &RunId) -> Result<Self> {
+        let name = T::CHANNEL.service_name(run_id);
+        let service = qos::open_or_create::<T>(node, run_id)?;
+        let publisher = qos::create_publisher(&service, &name)?;
+        let wake = qos::open_or_create_wake_event(node, run_id, T::CHANNEL)?;
+        let notifier = wake
+            .notifier_builder()
+            .create()
+            .map_err(|e| ProtocolError::iceoryx(&name, "creating the wake-up notifier", e))?;
+        Ok(Self { name, service, publisher, _wake: wake, notifier, next_sequence: 0 })
+    }
+
+    /// Loans a zeroed message in shared memory, lets `fill` write it in place,
+    /// stamps the header, sends and wakes the receivers. If `fill` fails,
+    /// nothing is sent and its error is returned.
+    pub fn send_with(&mut self, fill: impl FnOnce(&mut T) -> Result<()>) -> Result<MessageHeader> {
+        let mut sample = self.publisher.loan_uninit().map_err(|e| ProtocolError::iceoryx(&self.name, "loaning a sample", e))?;
+        // SAFETY: `Message` guarantees all-zero bytes are a valid `T`.
+        let mut sample = unsafe {
+            sample.payload_mut().as_mut_ptr().write_bytes(0, 1);
+            sample.assume_init()
+        };
+        fill(sample.payload_mut())?;
+        self.stamp_and_send(sample)
+    }
+
+    /// Copies `message` into shared memory, stamps the header, sends and wakes.
+    pub fn send(&mut self, message: &T) -> Result<MessageHeader> {
+        let sample = self.publisher.loan_uninit().map_err(|e| ProtocolError::iceoryx(&self.name, "loaning a sample", e))?;
+        self.stamp_and_send(sample.write_payload(*message))
+    }
+
+    fn stamp_and_send(&mut self, mut sample: iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>) -> Result<MessageHeader> {
+        let header = MessageHeader { sequence: self.next_sequence, send_time_ns: monotonic_ns() };
+        *sample.payload_mut().header_mut() = header;
+        sample.send().map_err(|e| ProtocolError::iceoryx(&self.name, "sending", e))?;
+        self.next_sequence += 1;
+        self.notifier.notify().map_err(|e| ProtocolError::iceoryx(&self.name, "waking the receivers", e))?;
+        Ok(header)
+    }
+
+    /// Subscribers connected to the channel now (the launcher starts a
+    /// lockstep loop once the reader is there; the hot path keeps no history).
+    pub fn subscribers(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+
+    pub fn service_name(&self) -> &str {
+        &self.name
+    }
+}
+
+/// A received message, read in place in shared memory until dropped.
+pub struct Received<T: Message> {
+    sample: Sample<ipc::Service, T, ()>,
+    /// When it was taken off the channel (CLOCK_MONOTONIC ns).
+    pub receive_ns: u64,
+}
+
+impl<T: Message> Received<T> {
+    /// Receive time minus send time.
+    pub fn latency_ns(&self) -> u64 {
+        self.receive_ns.saturating_sub(self.header().send_time_ns)
+    }
+}
+
+impl<T: Message> Deref for Received<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        self.sample.payload()
+    }
+}
+
+/// The reading end of `T`'s channel.
+pub struct Receiver<T: Message> {
+    name: String,
+    _service: PubSubService<T>,
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    _wake: EventService,
+    listener: Listener<ipc::Service>,
+    strategy: WaitStrategy,
+}
+
+impl<T: Message> Receiver<T> {
+    pub fn new(node: &Node<ipc::Service>, run_id: &RunId, strategy: WaitStrategy) -> Result<Self> {
+        let name = T::CHANNEL.service_name(run_id);
+        let service = qos::open_or_create::<T>(node, run_id)?;
+        let subscriber = qos::create_subscriber(&service, &name)?;
+        let wake = qos::open_or_create_wake_event(node, run_id, T::CHANNEL)?;
+        let listener = wake
+            .listener_builder()
+            .create()
+            .map_err(|e| ProtocolError::iceoryx(&name, "creating the wake-up listener", e))?;
+        Ok(Self { name, _service: service, subscriber, _wake: wake, listener, strategy })
+    }
+
+    /// The next sample if one is there, without waiting.
+    pub fn try_receive(&self) -> Result<Option<Received<T>>> {
+        let sample = self.subscriber.receive().map_err(|e| ProtocolError::iceoryx(&self.name, "receiving", e))?;
+        Ok(sample.map(|sample| Received { sample, receive_ns: monotonic_ns() }))
+    }
+
+    /// The next sample, waiting at most `timeout` with the receiver's strategy;
+    /// `None` when none came in time.
+    pub fn receive(&self, timeout: Duration) -> Result<Option<Received<T>>> {
+        let start = Instant::now();
+        let spin = match self.strategy {
+            WaitStrategy::Spin => timeout,
+            WaitStrategy::Block => Duration::ZERO,
+            WaitStrategy::SpinThenBlock { spin } => spin.min(timeout),
+        };
+        loop {
+            if let Some(received) = self.try_receive()? {
+                return Ok(Some(received));
+            }
+            let elapsed = start.elapsed();
+            if elapsed >= timeout {
+                return Ok(None);
+            }
+            if elapsed < spin {
+                std::hint::spin_loop();
+                continue;
+            }
+            // Collects every pending wake-up; a stale one (for a sample already
+            // read while spinning) only costs one more empty `try_receive`.
+            self.listener.timed_wait(|_| {}, timeout - elapsed).map_err(|e| match e {
+                iceoryx2::port::listener::ListenerWaitError::InterruptSignal => ProtocolError::Interrupted,
+                e => ProtocolError::iceoryx(&self.name, "waiting for a wake-up", e),
+            })?;
+        }
+    }
+
+    pub fn strategy(&self) -> WaitStrategy {
+        self.strategy
+    }
+
+    pub fn service_name(&self) -> &str {
+        &self.name
+    }
+}

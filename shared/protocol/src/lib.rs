@@ -1,0 +1,58 @@
+//! The messages and channels of the Prompt Diffuser runtime (DESIGN sections 3 and 7).
+//!
+//! - [`messages`]: fixed-capacity `#[repr(C)]` payloads, zero-copy over iceoryx2.
+//! - [`names`]: the run id and the service name of every channel, derived from it.
+//! - [`qos`]: every quality-of-service number, and opening a channel with them.
+//! - [`version`]: the layout fingerprint that makes two different builds refuse to talk.
+//! - [`Sender`] and [`Receiver`] ends of a channel, and the receiver's [`WaitStrategy`].
+//! - [`cleanup`]: finding and removing a run's files once it has ended.
+//!
+//! A service's loop reads like iceoryx2's examples:
+//!
+//! ```no_run
+//! use std::time::Duration;
+//! use pd_protocol::{ActionBatch, ObservationBatch, Receiver, RunId, Sender, WaitStrategy, create_node};
+//!
+//! # fn main() -> Result<(), pd_protocol::ProtocolError> {
+//! let run = RunId::new("demo")?;
+//! let node = create_node(&run, "policy")?;
+//! let observations = Receiver::<ObservationBatch>::new(&node, &run, WaitStrategy::HOT_PATH)?;
+//! let mut actions = Sender::<ActionBatch>::new(&node, &run)?;
+//! while node.wait(Duration::ZERO).is_ok() {
+//!     let Some(batch) = observations.receive(Duration::from_millis(100))? else { continue };
+//!     let act_dim = 6;
+//!     let zeros = vec![0.0; batch.num_envs() * act_dim];
+//!     actions.send_with(|a| a.write(batch.step(), act_dim, &zeros))?;
+//! }
+//! # Ok(())
+//! # }
+//! ```
+
+mod channel;
+pub mod cleanup;
+mod error;
+pub mod messages;
+pub mod names;
+pub mod qos;
+pub mod version;
+
+pub use channel::{Received, Receiver, Sender, WaitStrategy, create_node};
+pub use error::{ProtocolError, Result};
+pub use messages::{
+    ActionBatch, DenoiseFrame, EpisodeResult, GeneratorId, Hop, LatencySample, MAX_ACT_DIM, MAX_BODIES, MAX_ENVS,
+    MAX_OBS_DIM, Message, MessageHeader, ObservationBatch, PROMPT_TOKENS, Prompt, PromptRequest, RolloutFrame,
+    TokenView,
+};
+pub use names::{Channel, RunId};
+pub use version::{LAYOUT_REVISION, PROTOCOL_FINGERPRINT};
+
+/// Nanoseconds on CLOCK_MONOTONIC: one clock for every process of the machine,
+/// so a send time stamped in one process is comparable with a receive time
+/// read in another (`std::time::Instant` cannot be turned into such a number).
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    debug_assert_eq!(rc, 0, "clock_gettime(CLOCK_MONOTONIC) failed");
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}

@@ -1,0 +1,91 @@
+//! Message helpers without transport: capacities, shapes, the versioned type names.
+
+use pd_protocol::version::type_name_of;
+use pd_protocol::*;
+
+#[test]
+fn oversize_and_misshapen_slices_are_refused_not_panicked_on() {
+    let mut obs = ObservationBatch::zeroed();
+    let too_many_envs = vec![0.0; (MAX_ENVS + 1) * 20];
+    assert_eq!(
+        obs.write(0, 20, &too_many_envs),
+        Err(ProtocolError::Capacity { what: "observation batch", len: MAX_ENVS + 1, capacity: MAX_ENVS })
+    );
+    assert!(matches!(obs.write(0, MAX_OBS_DIM + 1, &[0.0; MAX_OBS_DIM + 1]), Err(ProtocolError::Capacity { .. })));
+    assert!(matches!(obs.write(0, 20, &[0.0; 21]), Err(ProtocolError::Shape { .. })));
+    assert!(matches!(obs.write(0, 0, &[]), Err(ProtocolError::Shape { .. })));
+    obs.write(3, 2, &[1.0, 2.0, 3.0, 4.0]).unwrap();
+    assert!(matches!(obs.set_episode(2, 0, true, false), Err(ProtocolError::OutOfRange { index: 2, len: 2, .. })));
+    assert_eq!(obs.observation(2), None);
+
+    let mut act = ActionBatch::zeroed();
+    assert!(matches!(act.write(0, MAX_ACT_DIM + 1, &[0.0; MAX_ACT_DIM + 1]), Err(ProtocolError::Capacity { .. })));
+    assert!(matches!(act.write(0, 8, &vec![0.0; 8 * (MAX_ENVS + 1)]), Err(ProtocolError::Capacity { .. })));
+
+    let mut prompt = Prompt::zeroed();
+    assert!(matches!(prompt.reset(0, 0, 0, GeneratorId::Diffuser, 40, 4), Err(ProtocolError::Capacity { .. })));
+    prompt.reset(0, 0, 0, GeneratorId::Diffuser, 3, 2).unwrap();
+    assert!(matches!(prompt.push_token(0.0, &[0.0; 4], &[0.0; 2], 0), Err(ProtocolError::Shape { .. })));
+    for t in 0..PROMPT_TOKENS {
+        prompt.push_token(t as f32, &[0.0; 3], &[0.0; 2], t as u32).unwrap();
+    }
+    assert_eq!(
+        prompt.push_token(0.0, &[0.0; 3], &[0.0; 2], 0),
+        Err(ProtocolError::Capacity { what: "prompt tokens", len: PROMPT_TOKENS + 1, capacity: PROMPT_TOKENS })
+    );
+
+    let mut frame = RolloutFrame::zeroed();
+    assert!(matches!(frame.set_action(&[0.0; MAX_ACT_DIM + 1]), Err(ProtocolError::Capacity { .. })));
+    assert!(matches!(frame.set_body_positions(&vec![0.0; 3 * (MAX_BODIES + 1)]), Err(ProtocolError::Capacity { .. })));
+    assert!(matches!(frame.set_body_positions(&[0.0; 4]), Err(ProtocolError::Shape { .. })));
+
+    let mut denoise = DenoiseFrame::zeroed();
+    assert!(matches!(denoise.write(3, 2, &[0.0; 6 * (PROMPT_TOKENS + 1)]), Err(ProtocolError::Capacity { .. })));
+    assert!(matches!(denoise.write(3, 2, &[0.0; 7]), Err(ProtocolError::Shape { .. })));
+}
+
+#[test]
+fn unknown_enum_values_are_errors() {
+    assert!(matches!(GeneratorId::from_u8(9), Err(ProtocolError::UnknownValue { value: 9, .. })));
+    assert!(matches!(Hop::from_u8(200), Err(ProtocolError::UnknownValue { value: 200, .. })));
+    assert_eq!(Hop::from_u8(Hop::Prompt as u8), Ok(Hop::Prompt));
+}
+
+#[test]
+fn every_type_name_carries_the_protocol_fingerprint() {
+    let suffix = format!("@{PROTOCOL_FINGERPRINT:016x}");
+    let names = [
+        type_name_of::<ObservationBatch>(),
+        type_name_of::<ActionBatch>(),
+        type_name_of::<PromptRequest>(),
+        type_name_of::<Prompt>(),
+        type_name_of::<RolloutFrame>(),
+        type_name_of::<EpisodeResult>(),
+        type_name_of::<DenoiseFrame>(),
+        type_name_of::<LatencySample>(),
+    ];
+    for name in names {
+        assert!(name.starts_with("pd_protocol::") && name.ends_with(&suffix), "{name}");
+    }
+    assert_eq!(type_name_of::<ObservationBatch>(), format!("pd_protocol::ObservationBatch{suffix}"));
+}
+
+#[test]
+fn run_ids_are_validated() {
+    for bad in ["", "Upper", "a/b", "a b", "-lead", &"x".repeat(33)] {
+        let err = RunId::new(bad).unwrap_err();
+        assert!(matches!(err, ProtocolError::InvalidRunId { .. }), "{bad:?}");
+        assert!(err.to_string().contains("run id"), "{err}");
+    }
+    let run = RunId::new("exp-7_a").unwrap();
+    assert_eq!(Channel::Observations.service_name(&run), "pd/exp-7_a/observations");
+    assert_eq!(Channel::Denoise.service_name(&run), "pd/exp-7_a/telemetry/denoise");
+    assert_eq!(Channel::Actions.wake_event_name(&run), "pd/exp-7_a/actions/wake");
+}
+
+#[test]
+fn monotonic_clock_moves_forward() {
+    let a = monotonic_ns();
+    let b = monotonic_ns();
+    assert!(a > 0 && b >= a);
+}
