@@ -24,12 +24,10 @@ fn run_setup(root: &Path, path: &str, envs: &[(&str, &str)]) -> Output {
 #[test]
 fn missing_python_is_named_with_the_fix() {
     let root = scratch_root();
-    // A PATH with the tools the script needs before it looks for python3, and no python.
+    // A PATH with the one tool the script needs before it looks for python3, and no python.
     let bin = root.join("bin");
     std::fs::create_dir_all(&bin).unwrap();
-    for tool in ["dirname"] {
-        std::os::unix::fs::symlink(Path::new("/usr/bin").join(tool), bin.join(tool)).unwrap();
-    }
+    std::os::unix::fs::symlink("/usr/bin/dirname", bin.join("dirname")).unwrap();
     let out = run_setup(&root, bin.to_str().unwrap(), &[]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");

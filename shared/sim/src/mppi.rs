@@ -60,7 +60,8 @@ impl MppiExpert {
         if !matches!(env.spec().params, TaskParams::Direction { .. } | TaskParams::Velocity { .. }) {
             return Err(SimError::PolicyNotForSuite { policy: "mppi", suite: env.spec().suite.name() });
         }
-        if config.samples == 0 || config.horizon < 2 || !(config.noise_std.is_finite() && config.noise_std >= 0.0) || !(config.temperature > 0.0) {
+        let valid = config.samples > 0 && config.horizon >= 2 && config.noise_std.is_finite() && config.noise_std >= 0.0 && config.temperature.is_finite() && config.temperature > 0.0;
+        if !valid {
             return Err(SimError::InvalidSetting { what: "MPPI config", value: format!("{config:?}"), expected: "samples ≥ 1, horizon ≥ 2, noise_std ≥ 0, temperature > 0" });
         }
         let act_dim = env.spec().act_dim;
