@@ -31,3 +31,34 @@ fn committed_few_shot_data_is_complete_and_valid() {
         }
     }
 }
+
+/// The README's collect commands reproduce the committed files byte for
+/// byte (here the files that are quick to remake).
+#[test]
+fn readme_collect_commands_reproduce_the_committed_files() {
+    let out = common::tempdir("fewshot");
+    for (suite, quality, task) in [("reach", "expert", "6"), ("cheetah-vel", "random", "23")] {
+        let run = common::pd(&["collect", "--suite", suite, "--tasks", task, "--episodes", "5", "--quality", quality, "--out", out.to_str().unwrap()]);
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        let name = format!("{suite}/task{:03}-{quality}.safetensors", task.parse::<usize>().unwrap());
+        let remade = std::fs::read(out.join(&name)).unwrap();
+        let committed = std::fs::read(common::repo_root().join("data/fewshot").join(&name)).unwrap();
+        assert!(remade == committed, "{name} differs from the committed file");
+    }
+    std::fs::remove_dir_all(&out).ok();
+}
+
+/// The README's Python snippet runs as written (from the repository root,
+/// on the committed data) with the venv of `scripts/setup.sh --venv`.
+#[test]
+fn readme_python_snippet_reads_a_dataset() {
+    let root = common::repo_root();
+    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    let snippet = readme.split("```python\n").nth(1).and_then(|rest| rest.split("```").next()).expect("a python block in the README");
+    let python = root.join(".cache/venv/bin/python");
+    assert!(python.is_file(), "run scripts/setup.sh --venv");
+    let out = std::process::Command::new(python).arg("-c").arg(snippet).current_dir(&root).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let printed = String::from_utf8_lossy(&out.stdout);
+    assert!(printed.starts_with("cheetah-vel 2 expert -"), "{printed}");
+}
