@@ -21,4 +21,8 @@ pub enum CliError {
     Json { path: PathBuf, expected: &'static str, source: serde_json::Error },
     #[error("{what} must be at least 1, got 0")]
     Zero { what: &'static str },
+    #[error(transparent)]
+    Launch(#[from] pd_launch::LaunchError),
+    #[error("the run failed: {what}")]
+    RunFailed { what: String },
 }

@@ -2,7 +2,9 @@
 
 mod data_cmd;
 mod env_cmd;
+mod expert_cmd;
 mod error;
+mod launch_cmd;
 
 use std::process::ExitCode;
 
@@ -31,9 +33,19 @@ enum Command {
     /// behaviour policies, one safetensors file per (task, quality).
     /// Resumable: complete files are kept.
     Collect(CollectArgs),
+    /// Train and measure the learned experts of data collection.
+    #[command(subcommand)]
+    Expert(expert_cmd::ExpertCommand),
     /// Inspect datasets.
     #[command(subcommand)]
     Data(DataCommand),
+    /// Run a launch file: the env, policy and prompt processes over
+    /// shared memory, watched and restarted per the file; prints the returns
+    /// per task and exits non-zero if the run did not complete.
+    Launch(launch_cmd::LaunchArgs),
+    /// Run a launch file with latency samples on and print count, p50, p90,
+    /// p99 and max of every hop, once per hot-path wait strategy.
+    Profile(launch_cmd::ProfileArgs),
 }
 
 #[derive(Args)]
@@ -58,7 +70,10 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Env(command) => command.run(),
         Command::Demo(args) => demo(&args),
         Command::Collect(args) => data_cmd::collect(&args),
+        Command::Expert(command) => command.run(),
         Command::Data(DataCommand::Info { path }) => data_cmd::data_info(&path),
+        Command::Launch(args) => launch_cmd::launch(&args),
+        Command::Profile(args) => launch_cmd::profile(&args),
     }
 }
 

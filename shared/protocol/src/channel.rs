@@ -23,7 +23,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
 use crate::error::{ProtocolError, Result};
-use crate::messages::{Message, MessageHeader};
+use crate::messages::{Hop, LatencySample, Message, MessageHeader};
 use crate::monotonic_ns;
 use crate::qos::{self, EventService, PubSubService};
 use crate::names::RunId;
@@ -48,10 +48,41 @@ impl WaitStrategy {
     pub const RARE: Self = Self::Block;
 }
 
+/// `spin`, `block`, or `spin-then-block:<µs>` (the spin budget in microseconds).
+impl std::str::FromStr for WaitStrategy {
+    type Err = ProtocolError;
+
+    fn from_str(text: &str) -> Result<Self> {
+        let invalid = || ProtocolError::InvalidWaitStrategy { value: text.to_string() };
+        match text {
+            "spin" => Ok(Self::Spin),
+            "block" => Ok(Self::Block),
+            _ => {
+                let micros = text.strip_prefix("spin-then-block:").ok_or_else(invalid)?;
+                let micros: u64 = micros.parse().map_err(|_| invalid())?;
+                Ok(Self::SpinThenBlock { spin: Duration::from_micros(micros) })
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for WaitStrategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Spin => f.write_str("spin"),
+            Self::Block => f.write_str("block"),
+            Self::SpinThenBlock { spin } => write!(f, "spin-then-block:{}", spin.as_micros()),
+        }
+    }
+}
+
+/// A process's iceoryx2 node of a run (what [`create_node`] makes).
+pub type RunNode = Node<ipc::Service>;
+
 /// A node of the run: all its iceoryx2 files are named `<run file prefix>...`
 /// ([`RunId::file_prefix`]), so runs are apart even below the service names
 /// and a run's leftovers can be found by name.
-pub fn create_node(run_id: &RunId, node_name: &str) -> Result<Node<ipc::Service>> {
+pub fn create_node(run_id: &RunId, node_name: &str) -> Result<RunNode> {
     // iceoryx2's defaults, not a config file: every process of a run must
     // agree on the config, and a file present for one of them would split the run.
     let mut config = Config::default();
@@ -115,12 +146,25 @@ impl<T: Message> Sender<T> {
         self.stamp_and_send(sample.write_payload(*message))
     }
 
-    fn stamp_and_send(&mut self, mut sample: iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>) -> Result<MessageHeader> {
+    /// [`Sender::send`] without the wake-up: for readers that poll and read
+    /// in batches (latency samples), where a wake-up per message would only
+    /// cost the sender a system call on the hot path.
+    pub fn send_quietly(&mut self, message: &T) -> Result<MessageHeader> {
+        let sample = self.publisher.loan_uninit().map_err(|e| ProtocolError::iceoryx(&self.name, "loaning a sample", e))?;
+        self.stamp_and_publish(sample.write_payload(*message))
+    }
+
+    fn stamp_and_send(&mut self, sample: iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>) -> Result<MessageHeader> {
+        let header = self.stamp_and_publish(sample)?;
+        self.notifier.notify().map_err(|e| ProtocolError::iceoryx(&self.name, "waking the receivers", e))?;
+        Ok(header)
+    }
+
+    fn stamp_and_publish(&mut self, mut sample: iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>) -> Result<MessageHeader> {
         let header = MessageHeader { sequence: self.next_sequence, send_time_ns: monotonic_ns() };
         *sample.payload_mut().header_mut() = header;
         sample.send().map_err(|e| ProtocolError::iceoryx(&self.name, "sending", e))?;
         self.next_sequence += 1;
-        self.notifier.notify().map_err(|e| ProtocolError::iceoryx(&self.name, "waking the receivers", e))?;
         Ok(header)
     }
 
@@ -132,6 +176,24 @@ impl<T: Message> Sender<T> {
 
     pub fn service_name(&self) -> &str {
         &self.name
+    }
+}
+
+/// Publishes [`LatencySample`]s when profiling is on, and does nothing
+/// (not even open the channel) when it is off.
+pub struct LatencyLog(Option<Sender<LatencySample>>);
+
+impl LatencyLog {
+    pub fn new(node: &Node<ipc::Service>, run_id: &RunId, enabled: bool) -> Result<Self> {
+        Ok(Self(if enabled { Some(Sender::new(node, run_id)?) } else { None }))
+    }
+
+    /// Records that `hop` of message `sequence` began at `start_ns` and ended at `end_ns`.
+    pub fn record(&mut self, hop: Hop, sequence: u64, start_ns: u64, end_ns: u64) -> Result<()> {
+        match &mut self.0 {
+            Some(sender) => sender.send_quietly(&LatencySample::new(hop, sequence, start_ns, end_ns)).map(|_| ()),
+            None => Ok(()),
+        }
     }
 }
 

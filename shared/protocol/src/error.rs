@@ -35,6 +35,9 @@ pub enum ProtocolError {
     #[error("{service}: {operation} failed: {detail}")]
     Iceoryx { service: String, operation: &'static str, detail: String },
 
+    #[error("wait strategy {value:?}: expected spin, block or spin-then-block:<microseconds> (e.g. spin-then-block:50)")]
+    InvalidWaitStrategy { value: String },
+
     #[error("interrupted by a termination signal")]
     Interrupted,
 }

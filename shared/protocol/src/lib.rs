@@ -36,7 +36,7 @@ pub mod names;
 pub mod qos;
 pub mod version;
 
-pub use channel::{Received, Receiver, Sender, WaitStrategy, create_node};
+pub use channel::{LatencyLog, Received, Receiver, RunNode, Sender, WaitStrategy, create_node};
 pub use error::{ProtocolError, Result};
 pub use messages::{
     ActionBatch, DenoiseFrame, EpisodeResult, GeneratorId, Hop, LatencySample, MAX_ACT_DIM, MAX_BODIES, MAX_ENVS,
@@ -45,6 +45,17 @@ pub use messages::{
 };
 pub use names::{Channel, RunId};
 pub use version::{LAYOUT_REVISION, PROTOCOL_FINGERPRINT};
+
+/// The seed of episode `episode` of environment `env` in a run seeded with
+/// `seed`. The env process resets with it and the policy seeds its
+/// randomness with it, so an episode rerun after a restart replays exactly
+/// what an uninterrupted run plays (SplitMix64 finaliser over the three).
+pub fn episode_seed(seed: u64, env: usize, episode: u32) -> u64 {
+    let mut z = seed ^ (env as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ u64::from(episode).wrapping_mul(0xc2b2_ae3d_27d4_eb4f);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
 
 /// Nanoseconds on CLOCK_MONOTONIC: one clock for every process of the machine,
 /// so a send time stamped in one process is comparable with a receive time

@@ -114,15 +114,19 @@ pub struct ObservationBatch {
     episode_start: [u8; MAX_ENVS],
     /// Per env, 1 when the episode ended on the step that led here.
     done: [u8; MAX_ENVS],
+    /// Per env, the reward of the step that led here (0 on the first
+    /// observation of a run): a return-conditioned policy (Prompt-DT) needs
+    /// it for its returns-to-go.
+    reward: [f32; MAX_ENVS],
     /// `num_envs` rows of `obs_dim` values, packed.
     observations: [f32; MAX_ENVS * MAX_OBS_DIM],
 }
-zero_copy_message!(ObservationBatch { header, step, num_envs, obs_dim, episode, episode_start, done, observations });
+zero_copy_message!(ObservationBatch { header, step, num_envs, obs_dim, episode, episode_start, done, reward, observations });
 impl_message!(ObservationBatch, Channel::Observations);
 
 impl ObservationBatch {
     /// Sets the step and the observations (`obs_dim` values per env, packed);
-    /// the per-env flags are cleared to "not started, not done, episode 0".
+    /// the per-env flags are cleared to "not started, not done, episode 0, reward 0".
     pub fn write(&mut self, step: u64, obs_dim: usize, observations: &[f32]) -> Result<()> {
         let n = rows("observation batch", observations, obs_dim, MAX_OBS_DIM, MAX_ENVS)?;
         self.step = step;
@@ -132,6 +136,7 @@ impl ObservationBatch {
         self.episode = [0; MAX_ENVS];
         self.episode_start = [0; MAX_ENVS];
         self.done = [0; MAX_ENVS];
+        self.reward = [0.0; MAX_ENVS];
         Ok(())
     }
 
@@ -141,6 +146,13 @@ impl ObservationBatch {
         self.episode[env] = episode;
         self.episode_start[env] = episode_start as u8;
         self.done[env] = done as u8;
+        Ok(())
+    }
+
+    /// Sets the reward of the step that led to env `env`'s observation.
+    pub fn set_reward(&mut self, env: usize, reward: f32) -> Result<()> {
+        check_index("observation batch env", env, self.num_envs())?;
+        self.reward[env] = reward;
         Ok(())
     }
 
@@ -169,9 +181,18 @@ impl ObservationBatch {
     pub fn done(&self, env: usize) -> Option<bool> {
         (env < self.num_envs()).then(|| self.done[env] != 0)
     }
+    pub fn reward(&self, env: usize) -> Option<f32> {
+        (env < self.num_envs()).then(|| self.reward[env])
+    }
 }
 
 /// The policy's answer to the observation batch of `step`: policy → env process.
+///
+/// A batch of no environments is a policy's *hello* ([`ActionBatch::write_hello`]):
+/// it has subscribed to the observations and waits for the current ones. A
+/// policy repeats it until observations come (the env process may not be
+/// listening yet); a hello from an instance the env has not seen before, in
+/// the middle of a run, tells it that the policy was restarted.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActionBatch {
@@ -194,6 +215,16 @@ impl ActionBatch {
         self.act_dim = act_dim as u32;
         self.actions[..actions.len()].copy_from_slice(actions);
         Ok(())
+    }
+    /// Makes this a hello from policy instance `instance` (unique per process start).
+    pub fn write_hello(&mut self, instance: u64) {
+        self.step = instance;
+        self.num_envs = 0;
+        self.act_dim = 0;
+    }
+    /// The instance of the policy that sent this hello; `None` for actions.
+    pub fn hello_instance(&self) -> Option<u64> {
+        (self.num_envs == 0).then_some(self.step)
     }
     pub fn step(&self) -> u64 {
         self.step
@@ -499,9 +530,40 @@ pub enum Hop {
     Prompt = 3,
     /// Env process publishes observations → receives the actions that answer them.
     StepRoundTrip = 4,
+    /// Policy receives observations → publishes the actions (its compute time).
+    PolicyCompute = 5,
+    /// Env process starts stepping the batch → has the next observations.
+    EnvStep = 6,
+    /// Policy sends a prompt request → receives the prompt.
+    PromptRoundTrip = 7,
 }
 
 impl Hop {
+    pub const ALL: [Hop; 8] = [
+        Self::Observations,
+        Self::PolicyCompute,
+        Self::Actions,
+        Self::EnvStep,
+        Self::StepRoundTrip,
+        Self::PromptRequest,
+        Self::Prompt,
+        Self::PromptRoundTrip,
+    ];
+
+    /// A short name for reports.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::Observations => "env→policy transport",
+            Self::Actions => "policy→env transport",
+            Self::PromptRequest => "prompt request transport",
+            Self::Prompt => "prompt transport",
+            Self::StepRoundTrip => "step round trip",
+            Self::PolicyCompute => "policy compute",
+            Self::EnvStep => "env step",
+            Self::PromptRoundTrip => "prompt request round trip",
+        }
+    }
+
     pub fn from_u8(value: u8) -> Result<Self> {
         Ok(match value {
             0 => Self::Observations,
@@ -509,6 +571,9 @@ impl Hop {
             2 => Self::PromptRequest,
             3 => Self::Prompt,
             4 => Self::StepRoundTrip,
+            5 => Self::PolicyCompute,
+            6 => Self::EnvStep,
+            7 => Self::PromptRoundTrip,
             v => return Err(ProtocolError::UnknownValue { what: "hop id", value: v as u32 }),
         })
     }

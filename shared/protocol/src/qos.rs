@@ -98,6 +98,15 @@ pub const TELEMETRY_BORROWED: usize = 2;
 /// service), so one event id suffices.
 pub const WAKE_EVENT_ID_MAX: usize = 1;
 
+/// How long a service waits for a message before it looks for a termination
+/// request (SIGINT/SIGTERM) again: the bound on how late it notices one.
+pub const POLL_INTERVAL: std::time::Duration = std::time::Duration::from_millis(100);
+
+/// How often a policy with no observations repeats its hello (see
+/// [`crate::ActionBatch::write_hello`]) and a policy with no prompt repeats
+/// its request: a peer that starts (or restarts) later is served within this.
+pub const RETRY_INTERVAL: std::time::Duration = std::time::Duration::from_millis(200);
+
 const fn channel(buffer: usize, history: usize, borrowed: usize) -> PubSubQos {
     PubSubQos {
         subscriber_max_buffer_size: buffer,

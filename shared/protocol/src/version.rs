@@ -18,7 +18,7 @@ use crate::messages::{
 
 /// Bump when a field keeps its name, offset and type but changes meaning
 /// (units, normalisation, enum values): the one change the layout hash cannot see.
-pub const LAYOUT_REVISION: u64 = 1;
+pub const LAYOUT_REVISION: u64 = 2;
 
 /// The fingerprint of this build's protocol; part of every message's iceoryx2 type name.
 pub const PROTOCOL_FINGERPRINT: u64 = {

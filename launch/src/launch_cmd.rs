@@ -1,0 +1,120 @@
+//! `pd launch` and `pd profile`: run a launch file's processes, print what
+//! they did. The work is in the `pd_launch` library.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use pd_launch::{LatencyProfile, LaunchPlan, Outcome, RunReport};
+use pd_protocol::WaitStrategy;
+
+use crate::error::CliError;
+
+#[derive(Args)]
+pub struct LaunchArgs {
+    /// The launch file (TOML). Its fields: see the top of launch/demo.toml
+    /// or the README's "Multi-process runtime" section.
+    file: PathBuf,
+    /// Only read and check the file, start nothing.
+    #[arg(long)]
+    check: bool,
+    /// Print the run's report as JSON on stdout (events still go to stderr).
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+pub struct ProfileArgs {
+    /// The launch file (TOML) to run with latency samples on.
+    file: PathBuf,
+    /// The hot-path wait strategies to run it with, one run each
+    /// (spin, block, spin-then-block:<µs>); default: the file's, then block.
+    #[arg(long, value_delimiter = ',')]
+    wait: Vec<WaitStrategy>,
+    /// Print the profiles as JSON instead of tables.
+    #[arg(long)]
+    json: bool,
+}
+
+fn describe(plan: &LaunchPlan) -> String {
+    format!(
+        "run {}: {} tasks {:?}, {} environments × {} episodes, policy {}, prompts dataset ({}), {}, hot-path wait {}",
+        plan.run_id,
+        plan.suite,
+        plan.tasks,
+        plan.tasks.len(),
+        plan.episodes,
+        plan.policy_backend,
+        plan.prompt_quality,
+        plan.pacing,
+        plan.wait
+    )
+}
+
+fn check_outcome(report: &RunReport) -> Result<(), CliError> {
+    match &report.outcome {
+        Outcome::Completed if report.leftover_files.is_empty() => Ok(()),
+        Outcome::Completed => Err(CliError::RunFailed { what: format!("files of the run were left behind: {:?}", report.leftover_files) }),
+        Outcome::Interrupted => Err(CliError::RunFailed { what: "interrupted before every episode had ended".into() }),
+        Outcome::Failed(why) => Err(CliError::RunFailed { what: why.clone() }),
+    }
+}
+
+pub fn launch(args: &LaunchArgs) -> Result<(), CliError> {
+    let plan = LaunchPlan::load(&args.file)?;
+    if args.check {
+        println!("{}: valid; {}", args.file.display(), describe(&plan));
+        return Ok(());
+    }
+    eprintln!("pd launch: {}", describe(&plan));
+    let report = pd_launch::launch(&plan, &mut |line| eprintln!("{line}"))?;
+    let in_process = match (&report.outcome, plan.check_in_process) {
+        (Outcome::Completed, true) => Some(pd_launch::run_in_process(&plan)?),
+        _ => None,
+    };
+    let identical = in_process.as_ref().map(|reference| pd_launch::in_process::same_returns(&report.results, reference));
+    if args.json {
+        let json = serde_json::json!({ "report": &report, "in_process_identical": identical });
+        println!("{}", serde_json::to_string_pretty(&json).expect("a report serialises"));
+    } else {
+        print!("{}", pd_launch::supervise::summary(&plan, &report));
+        match identical {
+            Some(true) => println!("in-process run of the same plan: the same returns, bit for bit"),
+            Some(false) => println!("in-process run of the same plan: DIFFERENT returns: {:?}", in_process),
+            None => {}
+        }
+    }
+    check_outcome(&report)?;
+    if identical == Some(false) {
+        return Err(CliError::RunFailed { what: "the multi-process returns differ from the in-process run's".into() });
+    }
+    Ok(())
+}
+
+pub fn profile(args: &ProfileArgs) -> Result<(), CliError> {
+    let plan = LaunchPlan::load(&args.file)?;
+    let waits = if args.wait.is_empty() {
+        let mut waits = vec![plan.wait];
+        if plan.wait != WaitStrategy::Block {
+            waits.push(WaitStrategy::Block);
+        }
+        waits
+    } else {
+        args.wait.clone()
+    };
+    let mut profiles = Vec::new();
+    for (index, &wait) in waits.iter().enumerate() {
+        let plan = plan.profiled(index, wait);
+        eprintln!("pd profile: {}", describe(&plan));
+        let report = pd_launch::launch(&plan, &mut |line| eprintln!("{line}"))?;
+        check_outcome(&report)?;
+        let profile = LatencyProfile::new(wait.to_string(), plan.tasks.len(), &report.latency);
+        if !args.json {
+            println!("{}", profile.table());
+        }
+        profiles.push(profile);
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&profiles).expect("profiles serialise"));
+    }
+    Ok(())
+}

@@ -1,0 +1,403 @@
+//! Launch files: what `pd launch` runs, declared in TOML.
+//!
+//! ```toml
+//! suite = "cheetah-vel"        # cheetah-dir, cheetah-vel, ant-dir, ant-dir-ood, reach
+//! tasks = "test"               # test, train, all, or a list such as [2, 7, 15]
+//! envs_per_task = 1            # the batch: every task this many times (at most 64 in all)
+//! episodes = 1                 # per environment
+//! seed = 0                     # of the resets
+//! pacing = "lockstep"          # or "realtime:20" (steps per second; a late answer holds the last action)
+//! wait = "spin-then-block:50"  # how env and policy wait on the hot path: spin, block, spin-then-block:<µs>
+//! check_in_process = true      # run the same loop in one process too and compare the returns bit for bit
+//! timeout_s = 600              # the whole run
+//!
+//! [telemetry]                  # what goes onto the run's telemetry topics
+//! rollout = false              # a rollout frame per environment and step
+//! latency = false              # latency samples of every hop (pd profile turns this on)
+//!
+//! [env]                        # every process: restart = "never" | "on-failure",
+//! threads = 1                  #   max_restarts (3), backoff_ms (100, doubling per restart),
+//! restart = "on-failure"       #   program (default: pd-env/pd-policy/pd-prompt next to pd),
+//!                              #   args (extra arguments)
+//! [policy]
+//! backend = "expert"           # random, expert
+//! threads = 2
+//! seed = 0
+//!
+//! [prompt]
+//! backend = "dataset"
+//! quality = "expert"           # of the prompt episodes: expert, medium, random
+//! data = "../data/fewshot"     # relative paths are relative to the launch file
+//! ```
+//!
+//! [`LaunchPlan::load`] reads and checks a file; every error names the file,
+//! the field, the value and what was expected.
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Duration;
+
+use pd_data::Quality;
+use pd_env::{EnvConfig, Pacing};
+use pd_policy::BackendKind;
+use pd_protocol::{RunId, WaitStrategy, MAX_ENVS};
+use pd_sim::Suite;
+use serde::Deserialize;
+
+use crate::LaunchError;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LaunchFile {
+    suite: String,
+    #[serde(default)]
+    tasks: Option<TaskList>,
+    #[serde(default = "one")]
+    envs_per_task: usize,
+    #[serde(default = "one_u32")]
+    episodes: u32,
+    #[serde(default)]
+    seed: u64,
+    #[serde(default = "lockstep")]
+    pacing: String,
+    #[serde(default = "hot_path")]
+    wait: String,
+    #[serde(default)]
+    check_in_process: bool,
+    #[serde(default = "default_timeout")]
+    timeout_s: u64,
+    #[serde(default)]
+    telemetry: Telemetry,
+    #[serde(default)]
+    env: ProcessSection,
+    #[serde(default)]
+    policy: ProcessSection,
+    #[serde(default)]
+    prompt: ProcessSection,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+enum TaskList {
+    Named(String),
+    Indices(Vec<usize>),
+}
+
+/// What goes onto the run's telemetry topics.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Telemetry {
+    #[serde(default)]
+    pub rollout: bool,
+    #[serde(default)]
+    pub latency: bool,
+}
+
+/// One `[env]`, `[policy]` or `[prompt]` section: the fields of all three,
+/// so that unknown names are refused (serde cannot refuse them across a
+/// flattened struct); [`ProcessSection::refuse`] refuses the ones that belong
+/// to another section.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ProcessSection {
+    threads: Option<usize>,
+    backend: Option<String>,
+    seed: Option<u64>,
+    quality: Option<String>,
+    data: Option<PathBuf>,
+    #[serde(default)]
+    restart: Restart,
+    #[serde(default = "three")]
+    max_restarts: u32,
+    #[serde(default = "hundred")]
+    backoff_ms: u64,
+    program: Option<PathBuf>,
+    #[serde(default)]
+    args: Vec<String>,
+}
+
+impl ProcessSection {
+    fn refuse(&self, file: &Path, section: &'static str, fields: &[&'static str]) -> Result<(), LaunchError> {
+        let given = |name: &str| match name {
+            "threads" => self.threads.is_some(),
+            "backend" => self.backend.is_some(),
+            "seed" => self.seed.is_some(),
+            "quality" => self.quality.is_some(),
+            _ => self.data.is_some(),
+        };
+        match fields.iter().find(|f| given(f)) {
+            Some(name) => Err(LaunchError::Field {
+                path: file.to_path_buf(),
+                field: section,
+                value: (*name).to_string(),
+                expected: format!("no {name} in [{section}]: see `pd launch --help` for which section takes it"),
+            }),
+            None => Ok(()),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+enum Restart {
+    Never,
+    #[default]
+    OnFailure,
+}
+
+fn one() -> usize {
+    1
+}
+fn one_u32() -> u32 {
+    1
+}
+fn three() -> u32 {
+    3
+}
+fn hundred() -> u64 {
+    100
+}
+fn default_timeout() -> u64 {
+    600
+}
+fn lockstep() -> String {
+    "lockstep".into()
+}
+fn hot_path() -> String {
+    WaitStrategy::HOT_PATH.to_string()
+}
+
+/// What to do when a process dies before the run is over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RestartPolicy {
+    /// Stop the run and report the failure.
+    Never,
+    /// Start it again, at most `max_restarts` times, after `backoff` (doubling per restart).
+    OnFailure { max_restarts: u32, backoff: Duration },
+}
+
+/// One process of a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProcessPlan {
+    /// env, policy or prompt.
+    pub name: &'static str,
+    pub program: PathBuf,
+    /// Its arguments (the env's `--completed` is added at each start).
+    pub args: Vec<String>,
+    pub restart: RestartPolicy,
+}
+
+/// A checked launch file.
+#[derive(Debug, Clone)]
+pub struct LaunchPlan {
+    pub file: PathBuf,
+    pub run_id: RunId,
+    pub suite: Suite,
+    /// The task of each environment.
+    pub tasks: Vec<usize>,
+    pub episodes: u32,
+    pub seed: u64,
+    pub pacing: Pacing,
+    pub wait: WaitStrategy,
+    pub check_in_process: bool,
+    pub timeout: Duration,
+    pub telemetry: Telemetry,
+    pub env_threads: usize,
+    pub policy_backend: BackendKind,
+    pub policy_threads: usize,
+    pub policy_seed: u64,
+    pub prompt_quality: Quality,
+    pub prompt_data: PathBuf,
+    pub prompt_seed: u64,
+    /// In start order: prompt, policy, env.
+    pub processes: Vec<ProcessPlan>,
+}
+
+impl LaunchPlan {
+    /// Reads and checks `file`; the run id is the file's name and this process's id.
+    pub fn load(file: &Path) -> Result<LaunchPlan, LaunchError> {
+        let text = std::fs::read_to_string(file).map_err(|source| LaunchError::Read { path: file.to_path_buf(), source })?;
+        let parsed: LaunchFile = toml::from_str(&text).map_err(|e| LaunchError::Parse { path: file.to_path_buf(), message: e.to_string() })?;
+        LaunchPlan::from_file(file, parsed)
+    }
+
+    fn from_file(file: &Path, f: LaunchFile) -> Result<LaunchPlan, LaunchError> {
+        let field = |field: &'static str, value: &dyn std::fmt::Display, expected: String| LaunchError::Field {
+            path: file.to_path_buf(),
+            field,
+            value: value.to_string(),
+            expected,
+        };
+        let suite = Suite::from_str(&f.suite).map_err(|_| {
+            field("suite", &f.suite, format!("one of {}", Suite::ALL.map(Suite::name).join(", ")))
+        })?;
+        let task_list = match &f.tasks {
+            None => suite.test_tasks(),
+            Some(TaskList::Named(name)) => match name.as_str() {
+                "test" => suite.test_tasks(),
+                "train" => suite.train_tasks(),
+                "all" => (0..suite.info().num_tasks).collect(),
+                _ => return Err(field("tasks", name, "test, train, all or a list of task indices like [2, 7]".into())),
+            },
+            Some(TaskList::Indices(list)) => list.clone(),
+        };
+        let num_tasks = suite.info().num_tasks;
+        if task_list.is_empty() {
+            return Err(field("tasks", &"[]", "at least one task".into()));
+        }
+        if let Some(bad) = task_list.iter().find(|&&t| t >= num_tasks) {
+            return Err(field("tasks", bad, format!("a task index of {suite} (0 to {})", num_tasks - 1)));
+        }
+        let envs = task_list.len() * f.envs_per_task;
+        if f.envs_per_task == 0 || envs > MAX_ENVS {
+            return Err(field("envs_per_task", &f.envs_per_task, format!("1 to {} ({} tasks; at most {MAX_ENVS} environments in a batch)", MAX_ENVS / task_list.len().max(1), task_list.len())));
+        }
+        let tasks: Vec<usize> = task_list.iter().flat_map(|&t| std::iter::repeat_n(t, f.envs_per_task)).collect();
+        if f.episodes == 0 {
+            return Err(field("episodes", &0, "at least 1".into()));
+        }
+        let pacing = Pacing::from_str(&f.pacing).map_err(|_| field("pacing", &f.pacing, "lockstep or realtime:<steps per second>, e.g. realtime:20".into()))?;
+        let wait = WaitStrategy::from_str(&f.wait).map_err(|_| field("wait", &f.wait, "spin, block or spin-then-block:<µs>, e.g. spin-then-block:50".into()))?;
+        if f.timeout_s == 0 {
+            return Err(field("timeout_s", &0, "at least 1 (seconds)".into()));
+        }
+        f.env.refuse(file, "env", &["backend", "seed", "quality", "data"])?;
+        f.policy.refuse(file, "policy", &["quality", "data"])?;
+        f.prompt.refuse(file, "prompt", &["threads"])?;
+        let env_threads = f.env.threads.unwrap_or(1);
+        let policy_threads = f.policy.threads.unwrap_or(1);
+        for (name, threads) in [("env.threads", env_threads), ("policy.threads", policy_threads)] {
+            if threads == 0 {
+                return Err(field(name, &0, "at least 1".into()));
+            }
+        }
+        let backend = f.policy.backend.as_deref().unwrap_or("random");
+        let policy_backend = BackendKind::from_str(backend).map_err(|_| field("policy.backend", &backend, "random or expert".into()))?;
+        if policy_backend == BackendKind::Expert && matches!(suite, Suite::AntDir | Suite::AntDirOod) {
+            return Err(field("policy.backend", &backend, format!("random: {suite} has no expert yet")));
+        }
+        let prompt_backend = f.prompt.backend.as_deref().unwrap_or("dataset");
+        if prompt_backend != "dataset" {
+            return Err(field("prompt.backend", &prompt_backend, "dataset (the diffuser backend comes with the diffuser)".into()));
+        }
+        let quality = f.prompt.quality.as_deref().unwrap_or("expert");
+        let prompt_quality = Quality::from_str(quality).map_err(|_| field("prompt.quality", &quality, "expert, medium or random".into()))?;
+        let folder = file.parent().unwrap_or(Path::new("."));
+        let prompt_data = folder.join(f.prompt.data.clone().unwrap_or_else(|| PathBuf::from("../data/fewshot")));
+        if !prompt_data.join(suite.name()).is_dir() {
+            return Err(field("prompt.data", &prompt_data.display(), format!("a folder with a {suite} folder of few-shot datasets (relative paths start at the launch file's folder)")));
+        }
+        let run_id = run_id_for(file, None);
+        let mut plan = LaunchPlan {
+            file: file.to_path_buf(),
+            run_id,
+            suite,
+            tasks,
+            episodes: f.episodes,
+            seed: f.seed,
+            pacing,
+            wait,
+            check_in_process: f.check_in_process,
+            timeout: Duration::from_secs(f.timeout_s),
+            telemetry: f.telemetry,
+            env_threads,
+            policy_backend,
+            policy_threads,
+            policy_seed: f.policy.seed.unwrap_or(0),
+            prompt_quality,
+            prompt_data,
+            prompt_seed: f.prompt.seed.unwrap_or(0),
+            processes: Vec::new(),
+        };
+        plan.processes = vec![
+            process("prompt", &f.prompt, folder)?,
+            process("policy", &f.policy, folder)?,
+            process("env", &f.env, folder)?,
+        ];
+        Ok(plan)
+    }
+
+    /// The plan for the `index`-th of several runs of one file by one
+    /// launcher (`pd profile`), with its own run id, the wait strategy
+    /// `wait` and latency samples on.
+    pub fn profiled(&self, index: usize, wait: WaitStrategy) -> LaunchPlan {
+        LaunchPlan { run_id: run_id_for(&self.file, Some(index)), wait, telemetry: Telemetry { latency: true, ..self.telemetry }, ..self.clone() }
+    }
+
+    /// The environments' configuration, resuming after `completed` episodes per env.
+    pub fn env_config(&self, completed: Vec<u32>) -> EnvConfig {
+        EnvConfig { suite: self.suite, tasks: self.tasks.clone(), episodes: self.episodes, seed: self.seed, completed, threads: self.env_threads }
+    }
+
+    /// The command line of `process`, the env resuming after `completed` episodes per env.
+    pub fn arguments(&self, process: &ProcessPlan, completed: &[u32]) -> Vec<String> {
+        let list = |values: &mut dyn Iterator<Item = String>| values.collect::<Vec<_>>().join(",");
+        let mut args = vec!["--run".to_string(), self.run_id.to_string()];
+        let mut flag = |name: &str, value: String| {
+            args.push(format!("--{name}"));
+            args.push(value);
+        };
+        match process.name {
+            "env" => {
+                flag("suite", self.suite.to_string());
+                flag("tasks", list(&mut self.tasks.iter().map(usize::to_string)));
+                flag("episodes", self.episodes.to_string());
+                flag("seed", self.seed.to_string());
+                flag("pacing", self.pacing.to_string());
+                flag("wait", self.wait.to_string());
+                flag("threads", self.env_threads.to_string());
+                if completed.iter().any(|&c| c > 0) {
+                    flag("completed", list(&mut completed.iter().map(u32::to_string)));
+                }
+            }
+            "policy" => {
+                flag("suite", self.suite.to_string());
+                flag("tasks", list(&mut self.tasks.iter().map(usize::to_string)));
+                flag("backend", self.policy_backend.to_string());
+                flag("seed", self.policy_seed.to_string());
+                flag("threads", self.policy_threads.to_string());
+                flag("wait", self.wait.to_string());
+            }
+            _ => {
+                flag("data", self.prompt_data.display().to_string());
+                flag("quality", self.prompt_quality.to_string());
+                flag("seed", self.prompt_seed.to_string());
+            }
+        }
+        if self.telemetry.latency {
+            args.push("--latency".into());
+        }
+        if self.telemetry.rollout && process.name == "env" {
+            args.push("--rollout".into());
+        }
+        args.extend(process.args.iter().cloned());
+        args
+    }
+}
+
+/// `<file stem>-<pid>[-<index>]`, cut to the characters and length a run id
+/// allows, so two launches of one file at once get two runs.
+fn run_id_for(file: &Path, index: Option<usize>) -> RunId {
+    let stem = file.file_stem().and_then(|s| s.to_str()).unwrap_or("run");
+    let pid = std::process::id();
+    let clean: String = stem.to_lowercase().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '-' }).collect();
+    let suffix = match index {
+        Some(i) => format!("-{pid}-{i}"),
+        None => format!("-{pid}"),
+    };
+    let keep = pd_protocol::names::MAX_RUN_ID_LEN - suffix.len();
+    let head: String = clean.trim_start_matches(['-', '_']).chars().take(keep).collect();
+    RunId::new(&format!("{}{suffix}", if head.is_empty() { "run" } else { &head })).unwrap_or_else(|_| RunId::new(&format!("run{suffix}")).expect("run-<pid> is a valid run id"))
+}
+
+fn process(name: &'static str, s: &ProcessSection, folder: &Path) -> Result<ProcessPlan, LaunchError> {
+    let restart = match s.restart {
+        Restart::Never => RestartPolicy::Never,
+        Restart::OnFailure => RestartPolicy::OnFailure { max_restarts: s.max_restarts, backoff: Duration::from_millis(s.backoff_ms) },
+    };
+    let program = match &s.program {
+        Some(program) => folder.join(program),
+        None => crate::service_binary(&format!("pd-{name}"))?,
+    };
+    Ok(ProcessPlan { name, program, args: s.args.clone(), restart })
+}

@@ -1,0 +1,108 @@
+//! The prompt service: answers a [`PromptRequest`] with the K* tokens of a
+//! trajectory prompt for the requested task.
+//!
+//! A [`PromptBackend`] writes the answer in place and may hand each step of
+//! its work to the caller as it goes: the diffusion backend (once the
+//! diffuser exists) reports every x^k of its reverse chain as a
+//! [`DenoiseFrame`], which the `pd-prompt` process publishes on the
+//! telemetry topic. [`DatasetPrompts`] is Prompt-DT's own prompt: the tail
+//! of an episode from the task's few-shot dataset, of the quality asked for
+//! (expert prompts, or random ones as in the paper's Table 2).
+//!
+//! Prompts carry raw values: states and actions as collected, returns-to-go
+//! unscaled (the policy normalises with its own statistics).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use pd_data::{Dataset, DatasetKey, DataError, Quality, SegmentConfig, Segments, StateStats, HISTORY_LEN, PROMPT_LEN};
+use pd_env::suite_from_index;
+use pd_protocol::{DenoiseFrame, GeneratorId, Prompt, PromptRequest, ProtocolError};
+use pd_sim::Suite;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PromptError {
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Protocol(#[from] ProtocolError),
+    #[error("prompt request {request_id}: suite index {index} is not a suite (0 to {})", Suite::ALL.len() - 1)]
+    UnknownSuite { request_id: u64, index: u32 },
+    #[error("{key}: the dataset has no episodes to take a prompt from")]
+    NoEpisodes { key: DatasetKey },
+}
+
+/// Makes prompts.
+pub trait PromptBackend: Send {
+    fn name(&self) -> &'static str;
+    /// Writes the prompt answering `request` into `prompt`. A generative
+    /// backend passes each intermediate step to `on_frame` as it goes.
+    fn generate(
+        &mut self,
+        request: &PromptRequest,
+        on_frame: &mut dyn FnMut(&DenoiseFrame) -> Result<(), ProtocolError>,
+        prompt: &mut Prompt,
+    ) -> Result<(), PromptError>;
+}
+
+/// Prompts from the committed few-shot data: for each task, the tail of one
+/// episode of `{root}/{suite}/task{III}-{quality}.safetensors`, the episode
+/// drawn once per task from `seed` (so a restarted service answers alike).
+pub struct DatasetPrompts {
+    root: PathBuf,
+    quality: Quality,
+    seed: u64,
+    datasets: BTreeMap<(u32, u32), Dataset>,
+}
+
+impl DatasetPrompts {
+    pub fn new(root: &Path, quality: Quality, seed: u64) -> DatasetPrompts {
+        DatasetPrompts { root: root.to_path_buf(), quality, seed, datasets: BTreeMap::new() }
+    }
+
+    fn dataset(&mut self, request: &PromptRequest) -> Result<&Dataset, PromptError> {
+        let suite = suite_from_index(request.suite).ok_or(PromptError::UnknownSuite { request_id: request.request_id, index: request.suite })?;
+        let key = DatasetKey::new(suite, request.task as usize, self.quality);
+        if !self.datasets.contains_key(&(request.suite, request.task)) {
+            let dataset = Dataset::load(&pd_data::dataset_path(&self.root, key), Some(key))?;
+            self.datasets.insert((request.suite, request.task), dataset);
+        }
+        Ok(&self.datasets[&(request.suite, request.task)])
+    }
+}
+
+impl PromptBackend for DatasetPrompts {
+    fn name(&self) -> &'static str {
+        "dataset"
+    }
+
+    fn generate(
+        &mut self,
+        request: &PromptRequest,
+        _on_frame: &mut dyn FnMut(&DenoiseFrame) -> Result<(), ProtocolError>,
+        prompt: &mut Prompt,
+    ) -> Result<(), PromptError> {
+        let seed = pd_protocol::episode_seed(self.seed, request.suite as usize, request.task);
+        let dataset = self.dataset(request)?;
+        let key = dataset.key();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let episode = dataset.episode(rng.random_range(0..dataset.num_episodes().max(1))).ok_or(PromptError::NoEpisodes { key })?;
+        let (obs_dim, act_dim) = (episode.obs_dim(), episode.act_dim());
+        // The identity normalisation and scale 1: the raw values, cut and padded by pd-data's rule.
+        let raw = StateStats { suite: key.suite, mean: vec![0.0; obs_dim], std: vec![1.0; obs_dim] };
+        let config = SegmentConfig { history_len: HISTORY_LEN, prompt_len: PROMPT_LEN, rtg_scale: 1.0 };
+        let tokens = Segments::prompt(&episode, &raw, &config)?;
+        prompt.reset(request.request_id, request.suite, request.task, GeneratorId::Dataset, obs_dim, act_dim)?;
+        for t in (0..tokens.len).filter(|&t| tokens.mask[t] > 0.0) {
+            prompt.push_token(
+                tokens.returns_to_go[t],
+                &tokens.states[t * obs_dim..(t + 1) * obs_dim],
+                &tokens.actions[t * act_dim..(t + 1) * act_dim],
+                tokens.timesteps[t],
+            )?;
+        }
+        Ok(())
+    }
+}
