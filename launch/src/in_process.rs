@@ -10,26 +10,51 @@ use pd_protocol::{EpisodeResult, Message, ObservationBatch, Prompt};
 
 use crate::{LaunchError, LaunchPlan};
 
+/// The policy and prompt services of a plan, called directly: prompts are
+/// asked for (and cached) as the policy process asks for them.
+pub struct LocalPolicy {
+    core: PolicyCore,
+    prompts: DatasetPrompts,
+    prompt: Box<Prompt>,
+    request_id: u64,
+}
+
+impl LocalPolicy {
+    pub fn new(plan: &LaunchPlan) -> Result<LocalPolicy, LaunchError> {
+        let backend = plan.policy_backend.build(plan.suite, plan.policy_seed, plan.policy_threads);
+        Ok(LocalPolicy {
+            core: PolicyCore::new(plan.suite, plan.tasks.clone(), backend)?,
+            prompts: DatasetPrompts::new(&plan.prompt_data, plan.prompt_quality, plan.prompt_seed),
+            prompt: Box::new(Prompt::zeroed()),
+            request_id: 0,
+        })
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.core.act_dim()
+    }
+
+    /// The actions that answer `observations` (`act_dim` per environment).
+    pub fn answer(&mut self, observations: &ObservationBatch) -> Result<&[f32], LaunchError> {
+        for task in self.core.missing_prompts(observations) {
+            self.request_id += 1;
+            self.prompts.generate(&self.core.prompt_request(self.request_id, task), &mut |_| Ok(()), &mut self.prompt)?;
+            self.core.add_prompt(&self.prompt);
+        }
+        Ok(self.core.act(observations)?)
+    }
+}
+
 /// Every episode of `plan`, in the order they ended.
 pub fn run_in_process(plan: &LaunchPlan) -> Result<Vec<EpisodeResult>, LaunchError> {
     let mut env = EnvBatch::new(plan.env_config(Vec::new()))?;
-    let backend = plan.policy_backend.build(plan.suite, plan.policy_seed, plan.policy_threads);
-    let mut policy = PolicyCore::new(plan.suite, plan.tasks.clone(), backend)?;
-    let mut prompts = DatasetPrompts::new(&plan.prompt_data, plan.prompt_quality, plan.prompt_seed);
+    let mut policy = LocalPolicy::new(plan)?;
     let mut observations = Box::new(ObservationBatch::zeroed());
-    let mut prompt = Box::new(Prompt::zeroed());
     let mut results = Vec::new();
-    let mut request_id = 0;
     while !env.is_finished() {
         env.write_observations(&mut observations)?;
-        for task in policy.missing_prompts(&observations) {
-            request_id += 1;
-            prompts.generate(&policy.prompt_request(request_id, task), &mut |_| Ok(()), &mut prompt)?;
-            policy.add_prompt(&prompt);
-        }
         let act_dim = policy.act_dim();
-        let actions = policy.act(&observations)?;
-        env.step(actions, act_dim, &mut results)?;
+        env.step(policy.answer(&observations)?, act_dim, &mut results)?;
     }
     Ok(results)
 }

@@ -97,7 +97,7 @@ pub struct Telemetry {
 /// so that unknown names are refused (serde cannot refuse them across a
 /// flattened struct); [`ProcessSection::refuse`] refuses the ones that belong
 /// to another section.
-#[derive(Debug, Default, Deserialize)]
+#[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ProcessSection {
     threads: Option<usize>,
@@ -114,6 +114,13 @@ struct ProcessSection {
     program: Option<PathBuf>,
     #[serde(default)]
     args: Vec<String>,
+}
+
+/// A section the file leaves out: every field at its default.
+impl Default for ProcessSection {
+    fn default() -> Self {
+        toml::from_str("").expect("every field of a section has a default")
+    }
 }
 
 impl ProcessSection {

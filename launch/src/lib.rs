@@ -16,7 +16,7 @@ pub mod supervise;
 
 use std::path::{Path, PathBuf};
 
-pub use in_process::run_in_process;
+pub use in_process::{run_in_process, LocalPolicy};
 pub use launch_file::{LaunchPlan, ProcessPlan, RestartPolicy, Telemetry};
 pub use profile::{HopStats, LatencyProfile};
 pub use supervise::{launch, Outcome, RestartEvent, RunReport};
