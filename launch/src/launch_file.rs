@@ -37,7 +37,7 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
-use pd_data::Quality;
+use pd_data::{DatasetKey, Quality};
 use pd_env::{EnvConfig, Pacing};
 use pd_policy::BackendKind;
 use pd_protocol::{RunId, WaitStrategy, MAX_ENVS};
@@ -291,8 +291,17 @@ impl LaunchPlan {
         let prompt_quality = Quality::from_str(quality).map_err(|_| field("prompt.quality", &quality, "expert, medium or random".into()))?;
         let folder = file.parent().unwrap_or(Path::new("."));
         let prompt_data = folder.join(f.prompt.data.clone().unwrap_or_else(|| PathBuf::from("../data/fewshot")));
-        if !prompt_data.join(suite.name()).is_dir() {
-            return Err(field("prompt.data", &prompt_data.display(), format!("a folder with a {suite} folder of few-shot datasets (relative paths start at the launch file's folder)")));
+        if let Some(&task) = task_list.iter().find(|&&t| !pd_data::dataset_path(&prompt_data, DatasetKey::new(suite, t, prompt_quality)).is_file()) {
+            let key = DatasetKey::new(suite, task, prompt_quality);
+            return Err(field(
+                "prompt.data",
+                &prompt_data.display(),
+                format!(
+                    "a data root holding {} for the prompts of task {task} (relative paths start at the launch file's folder; make the file with `{} --out DIR`)",
+                    pd_data::dataset_path(Path::new(""), key).display(),
+                    key.collect_command()
+                ),
+            ));
         }
         let run_id = run_id_for(file, None);
         let mut plan = LaunchPlan {

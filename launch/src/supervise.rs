@@ -158,7 +158,8 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
         }
         if let Some(latency) = &latency {
             while let Some(sample) = latency.try_receive()? {
-                samples.entry(sample.hop().map_or(u8::MAX, |h| h as u8)).or_default().push(sample.latency_ns());
+                // The sample's own hop time, not `Received::latency_ns` (how late the launcher read it).
+                samples.entry(sample.hop().map_or(u8::MAX, |h| h as u8)).or_default().push(LatencySample::latency_ns(&sample));
             }
         }
         if results.len() >= expected {

@@ -116,23 +116,21 @@ fn run(args: Args) -> Result<(), EnvError> {
             },
             None => None,
         };
-        let step_started = match (&answer, deadline) {
+        if let Some(a) = &answer {
+            latency.record(Hop::Actions, a.header().sequence, a.header().send_time_ns, a.receive_ns)?;
+            latency.record(Hop::StepRoundTrip, sent.sequence, sent.send_time_ns, a.receive_ns)?;
+        }
+        let step_started = monotonic_ns();
+        match (&answer, deadline) {
             (Some(a), _) => {
-                latency.record(Hop::Actions, a.header().sequence, a.header().send_time_ns, a.receive_ns)?;
-                latency.record(Hop::StepRoundTrip, sent.sequence, sent.send_time_ns, a.receive_ns)?;
+                env.step(a.actions(), a.act_dim(), &mut finished)?;
                 held.copy_from_slice(a.actions());
-                monotonic_ns()
             }
             (None, Some(d)) if Instant::now() >= d => {
                 missed += 1;
-                monotonic_ns()
+                env.step(&held, env.act_dim(), &mut finished)?;
             }
             (None, _) => continue,
-        };
-        if let Some(a) = &answer {
-            env.step(a.actions(), a.act_dim(), &mut finished)?;
-        } else {
-            env.step(&held, env.act_dim(), &mut finished)?;
         }
         drop(answer);
         latency.record(Hop::EnvStep, sent.sequence, step_started, monotonic_ns())?;

@@ -44,8 +44,9 @@ pub struct PubSubQos {
 /// for a restarted process while the dead one's node is being reclaimed.
 pub const MAX_NODES: usize = 8;
 
-/// Publishers per channel: one process writes each channel; the second slot is
-/// for its restarted successor while the dead publisher is being reclaimed.
+/// Publishers per channel: one process writes each channel (but the latency
+/// channel, [`LATENCY_PUBLISHERS`]); the second slot is for its restarted
+/// successor while the dead publisher is being reclaimed.
 pub const MAX_PUBLISHERS: usize = 2;
 
 /// Subscribers per channel: the consumer, a recorder, a profiler, a second viewer.
@@ -91,6 +92,10 @@ pub const DENOISE_BUFFER: usize = 128;
 /// second's worth for a profiler that reads in batches.
 pub const LATENCY_BUFFER: usize = 4096;
 
+/// Latency samples are the one channel every service writes (env, policy,
+/// prompt), each with a slot for its restarted successor.
+pub const LATENCY_PUBLISHERS: usize = 6;
+
 /// Telemetry readers process a frame at a time.
 pub const TELEMETRY_BORROWED: usize = 2;
 
@@ -128,7 +133,7 @@ impl Channel {
             Self::Rollout => channel(ROLLOUT_BUFFER, 0, TELEMETRY_BORROWED),
             Self::Episodes => channel(EPISODES_BUFFER, EPISODES_HISTORY, TELEMETRY_BORROWED),
             Self::Denoise => channel(DENOISE_BUFFER, 0, TELEMETRY_BORROWED),
-            Self::Latency => channel(LATENCY_BUFFER, 0, TELEMETRY_BORROWED),
+            Self::Latency => PubSubQos { max_publishers: LATENCY_PUBLISHERS, ..channel(LATENCY_BUFFER, 0, TELEMETRY_BORROWED) },
         }
     }
 }
