@@ -2,8 +2,7 @@
 //! work (cheetah-vel, B environments, the random policy, dataset prompts):
 //!
 //! 1. **iceoryx2**: the real pd-env, pd-policy and pd-prompt processes
-//!    (`pd_launch::launch`), zero-copy shared memory, with the hot-path wait
-//!    strategy (spin-then-block) and with `block`;
+//!    (`pd_launch::launch`), zero-copy shared memory, with each of [`WAITS`];
 //! 2. **crossbeam**: the same library code on two threads of one process,
 //!    boxed messages over crossbeam channels;
 //! 3. **unix socket**: two processes (this bench runs itself as the policy
@@ -14,7 +13,7 @@
 //! actions received: two transports and the policy's compute) and its own
 //! step. It prints the medians and the ratios of the round trips within the
 //! same run. Run it with
-//! `cargo bench -p pd --bench closed_loop -- [--batches 1,8,32] [--steps 2000]`
+//! `cargo bench -p pd --bench closed_loop -- [--batches 1,8,32] [--steps 2000] [--repeats 3]`
 //! after `cargo build --release --workspace --bins`.
 
 use std::io::{Read, Write};
@@ -29,6 +28,15 @@ use pd_protocol::{ActionBatch, Hop, Message, ObservationBatch, WaitStrategy};
 
 const HORIZON: usize = 200;
 
+/// The iceoryx2 runs' hot-path wait strategies: the default (a 50 µs spin),
+/// a spin that outlasts a 32-environment env step (so the policy is still
+/// spinning when the observations come), and blocking only.
+const WAITS: [WaitStrategy; 3] = [
+    WaitStrategy::HOT_PATH,
+    WaitStrategy::SpinThenBlock { spin: std::time::Duration::from_millis(3) },
+    WaitStrategy::Block,
+];
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
@@ -39,29 +47,42 @@ fn main() {
     }
     let batches: Vec<usize> = value("--batches").unwrap_or_else(|| "1,8,32".into()).split(',').map(|b| b.parse().expect("--batches: numbers")).collect();
     let steps: usize = value("--steps").map_or(2000, |s| s.parse().expect("--steps: a number"));
+    let repeats: usize = value("--repeats").map_or(3, |s| s.parse().expect("--repeats: a number"));
     let dir = std::env::temp_dir().join(format!("pd-closed-loop-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    println!("closed loop env → policy → env, cheetah-vel, random policy, {steps} steps per measurement");
+    println!("closed loop env → policy → env, cheetah-vel, random policy, {steps} steps per measurement, median of {repeats} repeats");
     println!("medians in µs; round trip = observations sent → actions received (2 transports + policy compute)");
-    println!("{:>4}  {:<32} {:>12} {:>10}  {:>22}", "B", "transport", "round trip", "env step", "round trip / iceoryx2");
+    println!("{:>4}  {:<38} {:>12} {:>10}  {:>22}", "B", "transport", "round trip", "env step", "round trip / first row");
     for &envs in &batches {
         let file = launch_file(&dir, envs, steps);
         let plan = LaunchPlan::load(&file).expect("the bench's launch file");
-        let mut rows: Vec<(String, f64, f64)> = Vec::new();
-        for (index, wait) in [WaitStrategy::HOT_PATH, WaitStrategy::Block].into_iter().enumerate() {
-            let (rt, step) = iceoryx2(&plan.profiled(index, wait));
-            rows.push((format!("iceoryx2 processes, {wait}"), rt, step));
+        // Each transport once per repeat, in turn, so a change of the
+        // machine's load lands on all of them; then the median over repeats.
+        let mut runs: Vec<(String, Vec<f64>, Vec<f64>)> = Vec::new();
+        for repeat in 0..repeats {
+            let mut measured = Vec::new();
+            for (index, &wait) in WAITS.iter().enumerate() {
+                measured.push((format!("iceoryx2 processes, {wait}"), iceoryx2(&plan.profiled(repeat * WAITS.len() + index, wait))));
+            }
+            measured.push(("crossbeam, one process".into(), crossbeam(&plan)));
+            measured.push(("unix socket processes, serialised".into(), unix_socket(&file, &plan)));
+            if runs.is_empty() {
+                runs = measured.iter().map(|(name, _)| (name.clone(), Vec::new(), Vec::new())).collect();
+            }
+            for ((_, rts, steps), (_, (rt, step))) in runs.iter_mut().zip(measured) {
+                rts.push(rt);
+                steps.push(step);
+            }
         }
-        let (rt, step) = crossbeam(&plan);
-        rows.push(("crossbeam, one process".into(), rt, step));
-        let (rt, step) = unix_socket(&file, &plan);
-        rows.push(("unix socket processes, serialised".into(), rt, step));
+        let rows: Vec<(String, f64, f64)> = runs.into_iter().map(|(name, mut rts, mut steps)| (name, median(&mut rts), median(&mut steps))).collect();
         let ours = rows[0].1;
         for (name, rt, step) in &rows {
-            println!("{envs:>4}  {name:<32} {rt:>12.1} {step:>10.1}  {:>22.2}", rt / ours);
+            println!("{envs:>4}  {name:<38} {rt:>12.1} {step:>10.1}  {:>22.2}", rt / ours);
         }
-        let (block, socket) = (rows[1].1, rows[3].1);
-        println!("{envs:>4}  unix socket / iceoryx2: {:.2}× (hot-path wait), {:.2}× (both blocking); crossbeam / iceoryx2: {:.2}×", socket / ours, socket / block, rows[2].1 / ours);
+        let (crossbeam_rt, socket_rt) = (rows[WAITS.len()].1, rows[WAITS.len() + 1].1);
+        for (wait, (_, rt, _)) in WAITS.iter().zip(&rows) {
+            println!("{envs:>4}  iceoryx2 with {wait}: unix socket / iceoryx2 = {:.2}×, crossbeam / iceoryx2 = {:.2}×", socket_rt / rt, crossbeam_rt / rt);
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -89,3 +89,29 @@ fn monotonic_clock_moves_forward() {
     let b = monotonic_ns();
     assert!(a > 0 && b >= a);
 }
+
+#[test]
+fn hellos_rewards_wait_strategies_and_episode_seeds() {
+    let mut act = ActionBatch::zeroed();
+    act.write_hello(42);
+    assert_eq!(act.hello_instance(), Some(42));
+    act.write(3, 2, &[0.5, -0.5]).unwrap();
+    assert_eq!(act.hello_instance(), None);
+
+    let mut obs = ObservationBatch::zeroed();
+    obs.write(0, 1, &[1.0, 2.0]).unwrap();
+    obs.set_reward(1, -0.25).unwrap();
+    assert_eq!((obs.reward(0), obs.reward(1), obs.reward(2)), (Some(0.0), Some(-0.25), None));
+    assert!(matches!(obs.set_reward(2, 1.0), Err(ProtocolError::OutOfRange { .. })));
+
+    for text in ["spin", "block", "spin-then-block:50"] {
+        assert_eq!(text.parse::<WaitStrategy>().unwrap().to_string(), text);
+    }
+    assert_eq!("spin-then-block:50".parse::<WaitStrategy>(), Ok(WaitStrategy::HOT_PATH));
+    assert!(matches!("spin-then-block:soon".parse::<WaitStrategy>(), Err(ProtocolError::InvalidWaitStrategy { .. })));
+
+    assert_eq!(episode_seed(1, 2, 3), episode_seed(1, 2, 3));
+    assert_ne!(episode_seed(1, 2, 3), episode_seed(1, 3, 2));
+    assert_ne!(episode_seed(1, 2, 3), episode_seed(2, 2, 3));
+    assert!(Hop::ALL.iter().all(|&h| Hop::from_u8(h as u8) == Ok(h)));
+}

@@ -1,0 +1,60 @@
+//! PolicyCore and its backends without transport.
+
+use pd_env::{EnvBatch, EnvConfig};
+use pd_policy::{BackendKind, PolicyCore, PolicyError};
+use pd_protocol::{GeneratorId, Message, ObservationBatch, Prompt};
+use pd_sim::Suite;
+
+fn prompt_for(core: &PolicyCore, task: usize) -> Prompt {
+    let request = core.prompt_request(1, task);
+    let mut prompt = Prompt::zeroed();
+    prompt.reset(request.request_id, request.suite, request.task, GeneratorId::Dataset, 20, 6).unwrap();
+    prompt
+}
+
+fn first_observations(tasks: Vec<usize>) -> (EnvBatch, Box<ObservationBatch>) {
+    let env = EnvBatch::new(EnvConfig { suite: Suite::CheetahVel, tasks, episodes: 1, seed: 1, completed: Vec::new(), threads: 1 }).unwrap();
+    let mut obs = Box::new(ObservationBatch::zeroed());
+    env.write_observations(&mut obs).unwrap();
+    (env, obs)
+}
+
+#[test]
+fn prompts_are_asked_once_per_task_and_required_at_episode_start() {
+    let (_env, obs) = first_observations(vec![7, 2, 7]);
+    let mut core = PolicyCore::new(Suite::CheetahVel, vec![7, 2, 7], BackendKind::Random.build(Suite::CheetahVel, 0, 1)).unwrap();
+    assert_eq!(core.missing_prompts(&obs), vec![2, 7]);
+    assert!(matches!(core.act(&obs), Err(PolicyError::NoPrompt { .. })));
+    for task in [2, 7] {
+        let prompt = prompt_for(&core, task);
+        assert!(core.add_prompt(&prompt));
+    }
+    assert!(core.missing_prompts(&obs).is_empty());
+    let actions = core.act(&obs).unwrap();
+    assert_eq!(actions.len(), 18);
+    assert!(actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+}
+
+#[test]
+fn the_same_episode_gets_the_same_actions_from_a_fresh_policy() {
+    for kind in [BackendKind::Random, BackendKind::Expert] {
+        let (_env, obs) = first_observations(vec![2]);
+        let mut answers = Vec::new();
+        for _ in 0..2 {
+            let mut core = PolicyCore::new(Suite::CheetahVel, vec![2], kind.build(Suite::CheetahVel, 4, 2)).unwrap();
+            let prompt = prompt_for(&core, 2);
+            core.add_prompt(&prompt);
+            answers.push(core.act(&obs).unwrap().to_vec());
+        }
+        assert_eq!(answers[0], answers[1], "{kind}");
+    }
+}
+
+#[test]
+fn bad_batches_and_names_are_typed_errors() {
+    let (_env, obs) = first_observations(vec![2, 7]);
+    let mut core = PolicyCore::new(Suite::CheetahVel, vec![2], BackendKind::Random.build(Suite::CheetahVel, 0, 1)).unwrap();
+    assert!(matches!(core.act(&obs), Err(PolicyError::ObservationShape { got: 2, envs: 1, .. })));
+    assert!(matches!("oracle".parse::<BackendKind>(), Err(PolicyError::UnknownBackend { .. })));
+    assert!(matches!(PolicyCore::new(Suite::CheetahVel, vec![40], BackendKind::Random.build(Suite::CheetahVel, 0, 1)), Err(PolicyError::Sim(_))));
+}
