@@ -1,0 +1,45 @@
+//! Dataset prompts from the committed few-shot data.
+
+use std::path::{Path, PathBuf};
+
+use pd_data::{DataError, Quality};
+use pd_prompt::{DatasetPrompts, PromptBackend, PromptError};
+use pd_protocol::{GeneratorId, Message, Prompt, PromptRequest};
+
+fn fewshot() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/fewshot")
+}
+
+fn answer(backend: &mut DatasetPrompts, suite: u32, task: u32) -> Result<Prompt, PromptError> {
+    let mut prompt = Prompt::zeroed();
+    let mut frames = 0;
+    backend.generate(&PromptRequest::new(7, suite, task, 0.0, GeneratorId::Dataset), &mut |_| Ok(frames += 1), &mut prompt)?;
+    assert_eq!(frames, 0, "a dataset prompt has no denoising steps");
+    Ok(prompt)
+}
+
+#[test]
+fn a_prompt_is_the_tail_of_an_episode_with_raw_returns_to_go() {
+    let cheetah_vel = 1;
+    let mut backend = DatasetPrompts::new(&fewshot(), Quality::Expert, 0);
+    let prompt = answer(&mut backend, cheetah_vel, 2).unwrap();
+    assert_eq!((prompt.request_id, prompt.task, prompt.num_tokens(), prompt.obs_dim(), prompt.act_dim()), (7, 2, 5, 20, 6));
+    let tokens: Vec<_> = prompt.tokens().collect();
+    // The tail of a 200-step episode, its very last step left out (Prompt-DT's window).
+    assert_eq!(tokens.iter().map(|t| t.timestep).collect::<Vec<_>>(), vec![194, 195, 196, 197, 198]);
+    // Cheetah-vel rewards are negative: the return-to-go shrinks towards the end, unscaled.
+    assert!(tokens.windows(2).all(|w| w[0].rtg < w[1].rtg), "{tokens:?}");
+    assert!(tokens[0].rtg < -0.5 && tokens[0].rtg > -30.0, "{}", tokens[0].rtg);
+    let again = answer(&mut DatasetPrompts::new(&fewshot(), Quality::Expert, 0), cheetah_vel, 2).unwrap();
+    assert_eq!(prompt, again, "the same seed gives the same prompt, so a restarted service answers alike");
+}
+
+#[test]
+fn a_missing_dataset_or_suite_is_a_typed_error() {
+    let mut backend = DatasetPrompts::new(&fewshot(), Quality::Expert, 0);
+    match answer(&mut backend, 1, 3) {
+        Err(PromptError::Data(DataError::MissingFile { fix, .. })) => assert!(fix.contains("pd collect --suite cheetah-vel --tasks 3 --quality expert"), "{fix}"),
+        other => panic!("expected a missing file, got {other:?}"),
+    }
+    assert!(matches!(answer(&mut backend, 9, 0), Err(PromptError::UnknownSuite { index: 9, .. })));
+}
