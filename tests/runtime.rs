@@ -167,6 +167,9 @@ fn kill_and_recover(process: &str) {
     let (status, report, stderr) = launch.finish();
     assert!(status.success(), "pd launch failed after the restart:\n{stderr}");
     assert_eq!(report["report"]["deaths"].as_array().unwrap().len(), 1, "{report}");
+    // The env's and the policy's deaths interrupt episode 0 of env 0, which is rerun, not counted.
+    let rerun = if process == "prompt" { serde_json::json!([]) } else { serde_json::json!([[0, 0]]) };
+    assert_eq!(report["report"]["rerun"], rerun, "{report}");
     assert_eq!(keys_of_json(&report), reference, "returns after a restart differ from the uninterrupted run's\n{stderr}");
     assert!(leftovers(&report).is_empty(), "{:?}", leftovers(&report));
 }
