@@ -57,7 +57,7 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
             BehaviourPolicy::new(&env, quality, plan.seed)?;
         }
     }
-    crate::atomic::remove_stale_temp_files(&crate::layout::suite_dir(&plan.root, plan.suite));
+    pd_sim::atomic::remove_stale_temp_files(&crate::layout::suite_dir(&plan.root, plan.suite));
     let mut manifest = SuiteManifest::load(&plan.root, plan.suite).unwrap_or_else(|_| SuiteManifest::new(plan.suite));
     let mut jobs = Vec::new();
     for &task in &plan.tasks {
@@ -139,7 +139,7 @@ fn run_episode(model: &std::sync::Arc<RobotModel>, key: DatasetKey, seed: u64) -
     let mut episode = Episode { observations: Vec::new(), actions: Vec::new(), rewards: Vec::new(), terminated: false, truncated: false };
     let mut obs = env.reset(seed);
     loop {
-        let action = policy.act(&env, &obs);
+        let action = policy.act(&env, &obs)?;
         let step = env.step(&action)?;
         episode.observations.extend(obs.iter().map(|&v| v as f32));
         episode.actions.extend(action.iter().map(|&v| v as f32));

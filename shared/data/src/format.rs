@@ -13,7 +13,7 @@ use pd_sim::SuiteInfo;
 use safetensors::tensor::{Metadata, TensorInfo, TensorView};
 use safetensors::Dtype;
 
-use crate::atomic::write_atomically;
+use pd_sim::atomic::write_atomically;
 use crate::dataset::{first_non_finite, task_params_json, Dataset, DatasetMetadata, ReturnsSummary, FORMAT_VERSION};
 use crate::layout::{regenerate_advice, DatasetKey};
 use crate::DataError;
@@ -68,7 +68,7 @@ impl Dataset {
         let json = serde_json::to_string(&self.metadata).map_err(|e| encode_error(e.to_string()))?;
         let header_metadata = HashMap::from([(METADATA_KEY.to_string(), json)]);
         let bytes = safetensors::serialize(views, Some(header_metadata)).map_err(|e| encode_error(e.to_string()))?;
-        write_atomically(path, &bytes)
+        write_atomically(path, &bytes).map_err(|source| DataError::Write { path: path.to_path_buf(), source })
     }
 
     /// Loads and checks a dataset file. With `expected`, the file must hold

@@ -43,7 +43,6 @@
 //! print(meta["suite"], meta["task"], meta["quality"], meta["returns"]["mean"])
 //! ```
 
-mod atomic;
 mod collect;
 mod dataset;
 mod error;

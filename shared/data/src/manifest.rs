@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use pd_sim::Suite;
 use serde::{Deserialize, Serialize};
 
-use crate::atomic::write_atomically;
+use pd_sim::atomic::write_atomically;
 use crate::dataset::FORMAT_VERSION;
 use crate::layout::{dataset_file_name, manifest_path, Quality};
 use crate::{DataError, Dataset};
@@ -72,7 +72,7 @@ impl SuiteManifest {
         let path = manifest_path(root, self.suite);
         let mut json = serde_json::to_vec_pretty(self).map_err(|e| DataError::Encode { path: path.clone(), reason: e.to_string() })?;
         json.push(b'\n');
-        write_atomically(&path, &json)?;
+        write_atomically(&path, &json).map_err(|source| DataError::Write { path: path.clone(), source })?;
         Ok(path)
     }
 

@@ -216,6 +216,11 @@ impl Env {
         Ok(())
     }
 
+    /// Seconds of simulated time per environment step.
+    pub fn dt(&self) -> f64 {
+        self.physics.model.mj.opt().timestep * FRAME_SKIP as f64
+    }
+
     /// Names of the bodies (world excluded), matching `body_positions`.
     pub fn body_names(&self) -> &[String] {
         &self.physics.model.body_names

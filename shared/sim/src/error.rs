@@ -38,12 +38,21 @@ pub enum SimError {
     #[error("unknown dataset quality '{name}': expected expert, medium or random")]
     UnknownQuality { name: String },
 
-    #[error("{suite} has no expert policy yet: the ant needs the trained SAC expert, which is not built (issue 3)")]
-    NoExpert { suite: &'static str },
-
     #[error("invalid {what}: {value}; expected {expected}")]
     InvalidSetting { what: &'static str, value: String, expected: &'static str },
 
     #[error("batch has no environments: give at least one task")]
     EmptyBatch,
+
+    #[error("the expert policy of {suite}, {}, is missing: it is committed with the repository; to make it again run `pd expert train --suite {suite}`", path.display())]
+    MissingExpert { path: PathBuf, suite: &'static str },
+
+    #[error("{} is not a usable SAC file: {reason}", path.display())]
+    BadCheckpoint { path: PathBuf, reason: String },
+
+    #[error("could not write {}: {source}", path.display())]
+    Write { path: PathBuf, source: std::io::Error },
+
+    #[error("tensor computation failed: {reason}")]
+    Candle { reason: String },
 }

@@ -9,11 +9,13 @@
 //! The model files come from the pinned PyPI wheels via `scripts/setup.sh`.
 
 mod ant;
+pub mod atomic;
 mod assets;
 mod batch;
 mod bench;
 mod cheetah;
 mod env;
+mod mlp;
 mod mppi;
 mod policy;
 mod error;
@@ -21,6 +23,7 @@ mod expert;
 mod reach;
 mod replay;
 mod rollout;
+mod sac;
 mod suite;
 
 pub use assets::{assets_dir, RobotModel};
@@ -34,4 +37,5 @@ pub use bench::{bench_suite, BenchConfig, SuiteBench};
 pub use replay::{replay, ReplayStep};
 pub use rollout::{run_episodes, EpisodeResult, ScriptedPolicy};
 pub use mppi::{MppiConfig, MppiExpert};
-pub use policy::{medium_random_share, mppi_config, BehaviourPolicy, Quality};
+pub use sac::{goal_features, Sac, SacConfig, SacEvent, SacPolicy};
+pub use policy::{expert_policy_path, medium_random_share, mppi_config, BehaviourPolicy, Quality};

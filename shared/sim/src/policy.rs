@@ -7,6 +7,7 @@
 //! 43 % at goal 2.025), while the mixture lands near the middle everywhere.
 
 use std::fmt;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 use rand::{Rng, SeedableRng};
@@ -16,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::env::Env;
 use crate::expert::reach_expert_action;
 use crate::mppi::{MppiConfig, MppiExpert};
+use crate::sac::SacPolicy;
 use crate::suite::{Suite, TaskParams};
 use crate::SimError;
 
@@ -76,8 +78,20 @@ pub fn mppi_config(suite: Suite) -> MppiConfig {
     }
 }
 
+/// The file of the trained expert of `suite`'s robot, if its expert is a
+/// learned one: `data/experts/<robot>.safetensors` in the repository, or in
+/// the folder `PD_EXPERTS_DIR` names.
+pub fn expert_policy_path(suite: Suite) -> PathBuf {
+    let dir = match std::env::var_os("PD_EXPERTS_DIR") {
+        Some(dir) => PathBuf::from(dir),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/experts"),
+    };
+    dir.join(format!("{}.safetensors", suite.info().robot.name()))
+}
+
 enum Expert {
     Mppi(Box<MppiExpert>),
+    Sac(Box<SacPolicy>),
     Reach { goal: [f64; 3] },
 }
 
@@ -98,7 +112,7 @@ impl BehaviourPolicy {
             (Quality::Random, _) => None,
             (_, TaskParams::Goal { goal, .. }) => Some(Expert::Reach { goal }),
             (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }) => Some(Expert::Mppi(Box::new(MppiExpert::new(env, mppi_config(spec.suite), seed ^ 0x6d70_7069)?))),
-            (_, TaskParams::Angle { .. }) => return Err(SimError::NoExpert { suite: spec.suite.name() }),
+            (_, TaskParams::Angle { .. }) => Some(Expert::Sac(Box::new(SacPolicy::load(&expert_policy_path(spec.suite), spec.suite)?))),
         };
         let random_share = match quality {
             Quality::Expert => 0.0,
@@ -117,6 +131,7 @@ impl BehaviourPolicy {
         match &self.expert {
             None => "uniform-random",
             Some(Expert::Mppi(_)) => "mppi",
+            Some(Expert::Sac(_)) => "sac",
             Some(Expert::Reach { .. }) => "reach-scripted",
         }
     }
@@ -126,6 +141,7 @@ impl BehaviourPolicy {
         let expert = match &self.expert {
             None => serde_json::json!(null),
             Some(Expert::Mppi(mppi)) => serde_json::json!({ "mppi": mppi.config() }),
+            Some(Expert::Sac(sac)) => serde_json::json!({ "sac": { "training_steps": sac.steps(), "action": "the mean of the policy" } }),
             Some(Expert::Reach { .. }) => serde_json::json!("scripted reach expert: 5·(goal − hand), gripper 0"),
         };
         serde_json::json!({ "expert": expert, "random_action_share": self.random_share })
@@ -139,18 +155,19 @@ impl BehaviourPolicy {
     }
 
     /// The action for `env`'s current state; `obs` is its latest observation.
-    pub fn act(&mut self, env: &Env, obs: &[f64]) -> Vec<f64> {
+    pub fn act(&mut self, env: &Env, obs: &[f64]) -> Result<Vec<f64>, SimError> {
         // The planner runs on every step, so its plan stays warm through the
         // random steps of the medium policy.
         let expert = match &mut self.expert {
             None => None,
             Some(Expert::Mppi(mppi)) => Some(mppi.act(env)),
+            Some(Expert::Sac(sac)) => Some(sac.act(obs, &env.spec().params)?),
             Some(Expert::Reach { goal }) => Some(reach_expert_action([obs[0], obs[1], obs[2]], *goal).to_vec()),
         };
         let random_step = self.rng.random_bool(self.random_share);
-        match expert {
+        Ok(match expert {
             Some(action) if !random_step => action,
             _ => (0..self.act_dim).map(|_| self.rng.random_range(-1.0..1.0)).collect(),
-        }
+        })
     }
 }

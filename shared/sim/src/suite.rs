@@ -31,6 +31,16 @@ pub enum Robot {
     Sawyer,
 }
 
+impl Robot {
+    pub fn name(self) -> &'static str {
+        match self {
+            Robot::Cheetah => "cheetah",
+            Robot::Ant => "ant",
+            Robot::Sawyer => "sawyer",
+        }
+    }
+}
+
 /// What tells the tasks of a suite apart.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]

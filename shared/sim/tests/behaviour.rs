@@ -1,6 +1,6 @@
 //! The data-collection policies: the MPPI cheetah expert runs at the goal
 //! velocity and stays upright, the three qualities are ordered, and the
-//! ant (whose expert is not built yet) says so instead of acting.
+//! ant's expert is the committed SAC policy.
 
 use pd_sim::{BehaviourPolicy, Env, MppiConfig, MppiExpert, Quality, SimError, Suite};
 
@@ -10,7 +10,7 @@ fn episode_return(suite: Suite, task: usize, quality: Quality, steps: usize) -> 
     let mut obs = env.reset(3);
     let (mut total, mut min_cos_pitch) = (0.0, 1.0f64);
     for _ in 0..steps {
-        let step = env.step(&policy.act(&env, &obs)).unwrap();
+        let step = env.step(&policy.act(&env, &obs).unwrap()).unwrap();
         total += step.reward;
         min_cos_pitch = min_cos_pitch.min(env.state().qpos[2].cos());
         obs = step.obs;
@@ -38,12 +38,11 @@ fn reach_qualities_are_ordered() {
 }
 
 #[test]
-fn the_ant_has_no_expert_yet_and_says_so() {
+fn the_ant_expert_is_the_committed_sac_policy() {
     let env = Env::new(Suite::AntDir, 6).unwrap();
-    let err = BehaviourPolicy::new(&env, Quality::Expert, 0).err().expect("no ant expert");
-    assert!(matches!(err, SimError::NoExpert { suite: "ant-dir" }), "{err:?}");
-    assert!(err.to_string().contains("SAC"), "{err}");
-    assert!(BehaviourPolicy::new(&env, Quality::Random, 0).is_ok(), "random data needs no expert");
+    let policy = BehaviourPolicy::new(&env, Quality::Expert, 0).unwrap();
+    assert_eq!(policy.name(), "sac");
+    assert!(policy.settings()["expert"]["sac"]["training_steps"].as_u64().unwrap() > 0);
 }
 
 #[test]

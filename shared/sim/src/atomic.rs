@@ -8,8 +8,6 @@ use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use crate::DataError;
-
 /// Temporary names must not collide between threads of one process either.
 static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
 
@@ -18,20 +16,19 @@ static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
 const TEMP_NAME_STEM_MAX: usize = 128;
 
 /// Writes `bytes` to `path` atomically, creating the parent folders.
-pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
-    let error = |source: io::Error| DataError::Write { path: path.to_path_buf(), source };
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> io::Result<()> {
     let dir = match path.parent() {
         Some(dir) if !dir.as_os_str().is_empty() => dir,
         _ => Path::new("."),
     };
-    fs::create_dir_all(dir).map_err(error)?;
+    fs::create_dir_all(dir)?;
     let temp = temp_path(dir, path);
     let written = write_synced(&temp, bytes).and_then(|()| fs::rename(&temp, path));
     if let Err(source) = written {
         // The temporary file is ours alone; failing to remove it changes
         // nothing about the error to report.
         let _ = fs::remove_file(&temp);
-        return Err(error(source));
+        return Err(source);
     }
     // The new file is in place. Syncing the folder makes the rename survive
     // a power cut too; some file systems refuse to sync a folder, and the
@@ -58,7 +55,7 @@ fn write_synced(temp: &Path, bytes: &[u8]) -> io::Result<()> {
 
 /// Removes the temporary files that writers killed mid-write left in `dir`
 /// (those whose process is gone); returns how many. A missing folder has none.
-pub(crate) fn remove_stale_temp_files(dir: &Path) -> usize {
+pub fn remove_stale_temp_files(dir: &Path) -> usize {
     let Ok(entries) = fs::read_dir(dir) else { return 0 };
     let mut removed = 0;
     for entry in entries.flatten() {

@@ -1,0 +1,121 @@
+//! `pd expert ...`: train the ant's SAC expert and measure an expert policy.
+
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use pd_sim::{expert_policy_path, RobotModel, Sac, SacConfig, SacEvent, SacPolicy, Suite};
+
+use crate::error::CliError;
+
+#[derive(Subcommand)]
+pub enum ExpertCommand {
+    /// Train the goal-conditioned SAC expert of a suite across all its tasks
+    /// (the ant's expert; the cheetah's is MPPI, reach's is scripted).
+    /// Resumable: rerun the same command after a stop.
+    Train(TrainArgs),
+    /// Mean return of a trained policy on a suite's test tasks.
+    Eval(EvalArgs),
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Suite name (see `pd env list`).
+    #[arg(long, default_value = "ant-dir")]
+    suite: String,
+    /// Environment steps (one gradient step each).
+    #[arg(long, default_value_t = 600_000)]
+    steps: usize,
+    /// Folder of the run's checkpoint and policy (resumed if present).
+    #[arg(long, default_value = "experts-train/ant-dir")]
+    out: PathBuf,
+    /// Where the finished policy is copied (default: the file data
+    /// collection uses, data/experts/<robot>.safetensors).
+    #[arg(long)]
+    install: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    #[arg(long, default_value = "ant-dir")]
+    suite: String,
+    /// A policy file written by `pd expert train` (default: the one data
+    /// collection uses, data/experts/<robot>.safetensors).
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Episodes per test task.
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+}
+
+impl ExpertCommand {
+    pub fn run(self) -> Result<(), CliError> {
+        match self {
+            ExpertCommand::Train(args) => train(&args),
+            ExpertCommand::Eval(args) => eval(&args),
+        }
+    }
+}
+
+fn train(args: &TrainArgs) -> Result<(), CliError> {
+    let suite: Suite = args.suite.parse()?;
+    if args.steps == 0 {
+        return Err(CliError::Zero { what: "--steps" });
+    }
+    let config = SacConfig { total_steps: args.steps, seed: args.seed, ..SacConfig::new(suite) };
+    let bar = ProgressBar::new(args.steps as u64).with_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps, {elapsed} elapsed, ETA {eta} {msg}").expect("a valid progress template").progress_chars("=> "),
+    );
+    bar.set_prefix(format!("SAC {suite}"));
+    let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
+    let on_event = |event: SacEvent| match event {
+        SacEvent::Progress { step, steps_per_s, q_loss, actor_loss, alpha, episode_return, .. } => {
+            bar.set_position(step as u64);
+            let ret = episode_return.map_or("-".to_string(), |r| format!("{r:.1}"));
+            let line = format!("{steps_per_s:.0} steps/s, q loss {q_loss:.3}, actor loss {actor_loss:.2}, alpha {alpha:.4}, episode return {ret}");
+            if bar.is_hidden() && step % 10_000 == 0 {
+                println!("step {step}: {line}");
+            }
+            bar.set_message(line);
+        }
+        SacEvent::Eval { step, returns } => {
+            let mean = returns.iter().map(|r| r.1).sum::<f64>() / returns.len() as f64;
+            let each = returns.iter().map(|(task, r)| format!("task {task}: {r:.1}")).collect::<Vec<_>>().join(", ");
+            say(format!("step {step}: test return mean {mean:.1} ({each})"));
+        }
+        SacEvent::Checkpoint { step, path } => say(format!("step {step}: checkpoint {}", path.display())),
+        SacEvent::Resumed { step } => {
+            bar.set_position(step as u64);
+            say(format!("resumed at step {step}"));
+        }
+    };
+    let policy_path = Sac::train(config, &args.out, &on_event);
+    bar.finish_and_clear();
+    let policy_path = policy_path?;
+    let policy = SacPolicy::load(&policy_path, suite)?;
+    let install = args.install.clone().unwrap_or_else(|| expert_policy_path(suite));
+    policy.save(&install)?;
+    println!("policy after {} steps -> {}", policy.steps(), install.display());
+    Ok(())
+}
+
+fn eval(args: &EvalArgs) -> Result<(), CliError> {
+    let suite: Suite = args.suite.parse()?;
+    if args.episodes == 0 {
+        return Err(CliError::Zero { what: "--episodes" });
+    }
+    let policy = SacPolicy::load(&args.policy.clone().unwrap_or_else(|| expert_policy_path(suite)), suite)?;
+    let model = RobotModel::load(suite.info().robot)?;
+    let mut means = Vec::new();
+    for task in suite.test_tasks() {
+        let returns = (0..args.episodes as u64).map(|seed| policy.episode_return(&model, suite, task, seed)).collect::<Result<Vec<_>, _>>()?;
+        let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+        let min = returns.iter().copied().fold(f64::INFINITY, f64::min);
+        println!("{suite} task {task:>2}: mean return {mean:8.1} over {} episodes (min {min:.1})", returns.len());
+        means.push(mean);
+    }
+    println!("{suite}: mean over test tasks {:.1} ({} steps of training)", means.iter().sum::<f64>() / means.len() as f64, policy.steps());
+    Ok(())
+}
