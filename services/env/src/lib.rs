@@ -162,10 +162,6 @@ impl EnvBatch {
         Ok(env)
     }
 
-    pub fn config(&self) -> &EnvConfig {
-        &self.config
-    }
-
     pub fn len(&self) -> usize {
         self.config.tasks.len()
     }

@@ -143,6 +143,15 @@ impl PolicyCore {
         self.backend.name()
     }
 
+    /// Environments in the batch.
+    pub fn len(&self) -> usize {
+        self.tasks.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tasks.is_empty()
+    }
+
     pub fn act_dim(&self) -> usize {
         self.suite.info().act_dim
     }
@@ -289,7 +298,7 @@ impl Expert {
         if let Some(state) = state_from_observation(suite, &self.obs) {
             self.mirror.set_state(&state)?;
         }
-        let action = self.policy.act(&self.mirror, &self.obs);
+        let action = self.policy.act(&self.mirror, &self.obs)?;
         out.iter_mut().zip(action).for_each(|(o, a)| *o = a as f32);
         Ok(())
     }

@@ -104,6 +104,7 @@ fn run(args: Args) -> Result<(), PolicyError> {
     let run = RunId::new(&args.run)?;
     let backend = args.backend.build(args.suite, args.seed, args.threads);
     let mut core = PolicyCore::new(args.suite, args.tasks, backend)?;
+    eprintln!("pd-policy: {} backend, {} environments of {}", core.backend_name(), core.len(), args.suite);
     let node = create_node(&run, "policy")?;
     let observations = Receiver::<ObservationBatch>::new(&node, &run, args.wait)?;
     let mut actions = Sender::<ActionBatch>::new(&node, &run)?;

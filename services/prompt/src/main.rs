@@ -50,6 +50,7 @@ fn main() -> ExitCode {
 fn run(args: Args) -> Result<(), PromptError> {
     let run = RunId::new(&args.run)?;
     let mut backend = DatasetPrompts::new(&args.data, args.quality, args.seed);
+    eprintln!("pd-prompt: {} backend, {} prompts from {}", backend.name(), args.quality, args.data.display());
     let node = create_node(&run, "prompt")?;
     let requests = Receiver::<PromptRequest>::new(&node, &run, WaitStrategy::RARE)?;
     let mut prompts = Sender::<Prompt>::new(&node, &run)?;

@@ -13,7 +13,10 @@ fn fewshot() -> PathBuf {
 fn answer(backend: &mut DatasetPrompts, suite: u32, task: u32) -> Result<Prompt, PromptError> {
     let mut prompt = Prompt::zeroed();
     let mut frames = 0;
-    backend.generate(&PromptRequest::new(7, suite, task, 0.0, GeneratorId::Dataset), &mut |_| Ok(frames += 1), &mut prompt)?;
+    backend.generate(&PromptRequest::new(7, suite, task, 0.0, GeneratorId::Dataset), &mut |_| {
+        frames += 1;
+        Ok(())
+    }, &mut prompt)?;
     assert_eq!(frames, 0, "a dataset prompt has no denoising steps");
     Ok(prompt)
 }
