@@ -1,0 +1,279 @@
+//! The Prompt Decision Transformer (Xu et al. 2022): a GPT-2 decoder without
+//! positional embeddings over (return-to-go, state, action) tokens, the
+//! trajectory prompt's tokens placed before the history's. Read top to
+//! bottom like nanoGPT's `model.py`: the config, attention, MLP, block, model.
+//!
+//! The prompt enters as tensors ([`Tokens`]), not as dataset indices, so a
+//! soft prompt or a generated prompt can carry gradients through the frozen
+//! model. With no prompt the same network is MT-ORL. [`Adaptor`] is the seam
+//! for per-layer adaptor modules.
+//!
+//! candle's fused `LayerNorm` and `softmax_last_dim` drop gradients (DESIGN
+//! section 6): layer norm is written out here and softmax is `ops::softmax`.
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{embedding, linear, Embedding, Linear, VarBuilder};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// The model's hyper-parameters (DESIGN section 6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PromptDtConfig {
+    pub state_dim: usize,
+    pub act_dim: usize,
+    pub hidden: usize,
+    pub n_layer: usize,
+    pub n_head: usize,
+    pub n_inner: usize,
+    pub dropout: f64,
+    /// Size of the timestep embedding tables.
+    pub max_ep_len: usize,
+}
+
+impl PromptDtConfig {
+    pub fn new(state_dim: usize, act_dim: usize) -> PromptDtConfig {
+        PromptDtConfig { state_dim, act_dim, hidden: 128, n_layer: 3, n_head: 1, n_inner: 512, dropout: 0.1, max_ep_len: 1000 }
+    }
+}
+
+/// A batch of token sequences: `states [B, T, S]`, `actions [B, T, A]`,
+/// `returns_to_go [B, T, 1]`, `timesteps [B, T]` (u32), `mask [B, T]` (1 for
+/// real steps, 0 for left padding).
+#[derive(Debug, Clone)]
+pub struct Tokens {
+    pub states: Tensor,
+    pub actions: Tensor,
+    pub returns_to_go: Tensor,
+    pub timesteps: Tensor,
+    pub mask: Tensor,
+}
+
+/// Per-layer modules applied to each block's output (Adaptor baseline).
+pub trait Adaptor {
+    fn adapt(&self, layer: usize, hidden: &Tensor) -> Result<Tensor>;
+}
+
+/// Training draws dropout masks from a seeded generator; evaluation has none.
+pub enum Mode<'a> {
+    Train(&'a mut ChaCha8Rng),
+    Eval,
+}
+
+impl Mode<'_> {
+    fn dropout(&mut self, x: &Tensor, p: f64) -> Result<Tensor> {
+        match self {
+            Mode::Eval => Ok(x.clone()),
+            Mode::Train(_) if p == 0.0 => Ok(x.clone()),
+            Mode::Train(rng) => {
+                let keep = 1.0 - p;
+                let mask: Vec<f32> = (0..x.elem_count()).map(|_| if rng.random_bool(keep) { (1.0 / keep) as f32 } else { 0.0 }).collect();
+                x * Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?
+            }
+        }
+    }
+}
+
+/// Layer normalisation over the last dimension, written with differentiable
+/// operations.
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+const LAYER_NORM_EPS: f64 = 1e-5;
+
+impl LayerNorm {
+    fn new(size: usize, vb: VarBuilder) -> Result<LayerNorm> {
+        Ok(LayerNorm { weight: vb.get_with_hints(size, "weight", candle_nn::Init::Const(1.0))?, bias: vb.get_with_hints(size, "bias", candle_nn::Init::Const(0.0))? })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
+        let variance = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centred.broadcast_div(&(variance + LAYER_NORM_EPS)?.sqrt()?)?;
+        normed.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+struct CausalSelfAttention {
+    c_attn: Linear,
+    c_proj: Linear,
+    n_head: usize,
+    dropout: f64,
+}
+
+impl CausalSelfAttention {
+    fn new(config: &PromptDtConfig, vb: VarBuilder) -> Result<CausalSelfAttention> {
+        let h = config.hidden;
+        Ok(CausalSelfAttention { c_attn: linear(h, 3 * h, vb.pp("c_attn"))?, c_proj: linear(h, h, vb.pp("c_proj"))?, n_head: config.n_head, dropout: config.dropout })
+    }
+
+    /// `bias` is `[B, 1, L, L]`: 0 where a query may attend, −∞-like elsewhere.
+    fn forward(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let (b, l, h) = x.dims3()?;
+        let head = h / self.n_head;
+        let qkv = self.c_attn.forward(x)?;
+        let split = |i: usize| qkv.narrow(2, i * h, h)?.reshape((b, l, self.n_head, head))?.transpose(1, 2)?.contiguous();
+        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+        let scores = (q.matmul(&k.t()?)? / (head as f64).sqrt())?.broadcast_add(bias)?;
+        let weights = mode.dropout(&candle_nn::ops::softmax(&scores, D::Minus1)?, self.dropout)?;
+        let y = weights.matmul(&v)?.transpose(1, 2)?.reshape((b, l, h))?;
+        mode.dropout(&self.c_proj.forward(&y)?, self.dropout)
+    }
+}
+
+struct Mlp {
+    c_fc: Linear,
+    c_proj: Linear,
+    dropout: f64,
+}
+
+impl Mlp {
+    fn new(config: &PromptDtConfig, vb: VarBuilder) -> Result<Mlp> {
+        Ok(Mlp { c_fc: linear(config.hidden, config.n_inner, vb.pp("c_fc"))?, c_proj: linear(config.n_inner, config.hidden, vb.pp("c_proj"))?, dropout: config.dropout })
+    }
+
+    fn forward(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        mode.dropout(&self.c_proj.forward(&self.c_fc.forward(x)?.relu()?)?, self.dropout)
+    }
+}
+
+struct Block {
+    ln_1: LayerNorm,
+    attn: CausalSelfAttention,
+    ln_2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl Block {
+    fn new(config: &PromptDtConfig, vb: VarBuilder) -> Result<Block> {
+        Ok(Block { ln_1: LayerNorm::new(config.hidden, vb.pp("ln_1"))?, attn: CausalSelfAttention::new(config, vb.pp("attn"))?, ln_2: LayerNorm::new(config.hidden, vb.pp("ln_2"))?, mlp: Mlp::new(config, vb.pp("mlp"))? })
+    }
+
+    fn forward(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let x = (x + self.attn.forward(&self.ln_1.forward(x)?, bias, mode)?)?;
+        &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
+    }
+}
+
+/// The embeddings of one token stream (history or prompt).
+struct TokenEmbeddings {
+    timestep: Embedding,
+    ret: Linear,
+    state: Linear,
+    action: Linear,
+}
+
+impl TokenEmbeddings {
+    fn new(config: &PromptDtConfig, vb: VarBuilder) -> Result<TokenEmbeddings> {
+        let h = config.hidden;
+        Ok(TokenEmbeddings {
+            timestep: embedding(config.max_ep_len, h, vb.pp("timestep"))?,
+            ret: linear(1, h, vb.pp("return"))?,
+            state: linear(config.state_dim, h, vb.pp("state"))?,
+            action: linear(config.act_dim, h, vb.pp("action"))?,
+        })
+    }
+
+    /// `[B, 3T, H]` in the order (R_1, s_1, a_1, R_2, ...), and the mask `[B, 3T]`.
+    fn forward(&self, tokens: &Tokens) -> Result<(Tensor, Tensor)> {
+        let (b, t) = tokens.mask.dims2()?;
+        let time = self.timestep.forward(&tokens.timesteps)?;
+        let r = (self.ret.forward(&tokens.returns_to_go)? + &time)?;
+        let s = (self.state.forward(&tokens.states)? + &time)?;
+        let a = (self.action.forward(&tokens.actions)? + &time)?;
+        let h = r.dim(2)?;
+        let stacked = Tensor::stack(&[r, s, a], 2)?.reshape((b, 3 * t, h))?;
+        let mask = Tensor::stack(&[&tokens.mask, &tokens.mask, &tokens.mask], 2)?.reshape((b, 3 * t))?;
+        Ok((stacked, mask))
+    }
+}
+
+/// The model. Build it on a `VarBuilder` of a `VarMap` to train or load it.
+pub struct PromptDt {
+    config: PromptDtConfig,
+    history: TokenEmbeddings,
+    prompt: TokenEmbeddings,
+    embed_ln: LayerNorm,
+    blocks: Vec<Block>,
+    ln_f: LayerNorm,
+    predict_action: Linear,
+}
+
+/// What a masked-out key adds to an attention score.
+const MASKED: f32 = -1e9;
+
+impl PromptDt {
+    pub fn new(config: PromptDtConfig, vb: VarBuilder) -> Result<PromptDt> {
+        Ok(PromptDt {
+            history: TokenEmbeddings::new(&config, vb.pp("embed"))?,
+            prompt: TokenEmbeddings::new(&config, vb.pp("prompt_embed"))?,
+            embed_ln: LayerNorm::new(config.hidden, vb.pp("embed_ln"))?,
+            blocks: (0..config.n_layer).map(|i| Block::new(&config, vb.pp(format!("h.{i}")))).collect::<Result<_>>()?,
+            ln_f: LayerNorm::new(config.hidden, vb.pp("ln_f"))?,
+            predict_action: linear(config.hidden, config.act_dim, vb.pp("predict_action"))?,
+            config,
+        })
+    }
+
+    pub fn config(&self) -> &PromptDtConfig {
+        &self.config
+    }
+
+    /// The predicted action `[B, T, A]` at every history step.
+    pub fn forward(&self, history: &Tokens, prompt: Option<&Tokens>, adaptor: Option<&dyn Adaptor>, mode: &mut Mode) -> Result<Tensor> {
+        let (b, t) = history.mask.dims2()?;
+        let (stacked, mask) = self.history.forward(history)?;
+        let stacked = self.embed_ln.forward(&stacked)?;
+        let (x, mask, prompt_len) = match prompt {
+            Some(prompt) => {
+                let (p, p_mask) = self.prompt.forward(prompt)?;
+                let prompt_len = p.dim(1)?;
+                (Tensor::cat(&[&p, &stacked], 1)?, Tensor::cat(&[&p_mask, &mask], 1)?, prompt_len)
+            }
+            None => (stacked, mask, 0),
+        };
+        let bias = attention_bias(&mask)?;
+        let mut x = mode.dropout(&x, self.config.dropout)?;
+        for (layer, block) in self.blocks.iter().enumerate() {
+            x = block.forward(&x, &bias, mode)?;
+            if let Some(adaptor) = adaptor {
+                x = adaptor.adapt(layer, &x)?;
+            }
+        }
+        let x = self.ln_f.forward(&x)?;
+        let h = x.dim(2)?;
+        let state_tokens = x.narrow(1, prompt_len, 3 * t)?.reshape((b, t, 3, h))?.narrow(2, 1, 1)?.squeeze(2)?;
+        self.predict_action.forward(&state_tokens)?.tanh()
+    }
+
+    /// The action-prediction loss: mean squared error over unmasked steps.
+    pub fn action_loss(&self, history: &Tokens, prompt: Option<&Tokens>, adaptor: Option<&dyn Adaptor>, mode: &mut Mode) -> Result<Tensor> {
+        let predicted = self.forward(history, prompt, adaptor, mode)?;
+        let mask = history.mask.unsqueeze(2)?;
+        let squared = (predicted - &history.actions)?.sqr()?.broadcast_mul(&mask)?;
+        squared.sum_all()? / (mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? * self.config.act_dim as f64).max(1.0)
+    }
+}
+
+/// Causal attention that also skips padded keys: `[B, 1, L, L]`.
+fn attention_bias(mask: &Tensor) -> Result<Tensor> {
+    let (b, l) = mask.dims2()?;
+    let causal: Vec<f32> = (0..l * l).map(|i| if i % l <= i / l { 0.0 } else { MASKED }).collect();
+    let causal = Tensor::from_vec(causal, (1, 1, l, l), mask.device())?.to_dtype(mask.dtype())?;
+    let keys = mask.affine(-(MASKED as f64), MASKED as f64)?.reshape((b, 1, 1, l))?;
+    causal.broadcast_add(&keys)?.clamp(MASKED, 0.0)
+}
+
+/// Tokens from flat row-major vectors (as `pd_data::Segments` holds them).
+pub fn tokens_from_segments(segments: &pd_data::Segments, device: &Device) -> Result<Tokens> {
+    let (n, t) = (segments.count, segments.len);
+    Ok(Tokens {
+        states: Tensor::from_slice(&segments.states, (n, t, segments.obs_dim), device)?,
+        actions: Tensor::from_slice(&segments.actions, (n, t, segments.act_dim), device)?,
+        returns_to_go: Tensor::from_slice(&segments.returns_to_go, (n, t, 1), device)?,
+        timesteps: Tensor::from_slice(&segments.timesteps, (n, t), device)?,
+        mask: Tensor::from_slice(&segments.mask, (n, t), device)?.to_dtype(DType::F32)?,
+    })
+}

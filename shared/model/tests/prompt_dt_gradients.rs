@@ -1,0 +1,112 @@
+//! Gradient correctness of Prompt-DT: every parameter learns (candle's fused
+//! layer norm and softmax would silently stop gradients), the gradient
+//! matches finite differences, gradients reach the prompt tensors, and
+//! dropout is off in evaluation.
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use pd_model::{Mode, PromptDt, PromptDtConfig, Tokens};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn tiny_config() -> PromptDtConfig {
+    PromptDtConfig { hidden: 8, n_layer: 2, n_head: 2, n_inner: 16, dropout: 0.0, max_ep_len: 20, ..PromptDtConfig::new(3, 2) }
+}
+
+fn values(n: usize, phase: f64) -> Vec<f64> {
+    (0..n).map(|i| ((i as f64 + phase) * 0.73).sin()).collect()
+}
+
+/// `b` sequences of `t` steps, the first `pad` steps of sequence 0 padded.
+fn tokens(b: usize, t: usize, pad: usize, phase: f64, dtype: DType) -> Tokens {
+    let dev = Device::Cpu;
+    let mut mask = vec![1.0; b * t];
+    mask[..pad].iter_mut().for_each(|m| *m = 0.0);
+    let f = |v: Vec<f64>, shape: &[usize]| Tensor::from_vec(v, shape, &dev).unwrap().to_dtype(dtype).unwrap();
+    Tokens {
+        states: f(values(b * t * 3, phase), &[b, t, 3]),
+        actions: f(values(b * t * 2, phase + 1.0).iter().map(|v| v * 0.9).collect(), &[b, t, 2]),
+        returns_to_go: f(values(b * t, phase + 2.0), &[b, t, 1]),
+        timesteps: Tensor::from_vec((0..(b * t) as u32).map(|i| i % t as u32 + 3).collect(), (b, t), &dev).unwrap(),
+        mask: f(mask, &[b, t]),
+    }
+}
+
+fn model(config: PromptDtConfig, dtype: DType) -> (VarMap, PromptDt) {
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, dtype, &Device::Cpu);
+    let model = PromptDt::new(config, vb).unwrap();
+    (varmap, model)
+}
+
+#[test]
+fn every_parameter_gets_a_gradient() {
+    let (varmap, model) = model(tiny_config(), DType::F32);
+    let (history, prompt) = (tokens(2, 4, 1, 0.0, DType::F32), tokens(2, 2, 0, 5.0, DType::F32));
+    let loss = model.action_loss(&history, Some(&prompt), None, &mut Mode::Eval).unwrap();
+    let grads = loss.backward().unwrap();
+    let vars = varmap.data().lock().unwrap();
+    assert!(vars.len() > 30, "{} parameters", vars.len());
+    for (name, var) in vars.iter() {
+        let grad = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name} gets no gradient"));
+        let size = grad.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(size > 0.0, "{name}'s gradient is zero");
+    }
+}
+
+#[test]
+fn the_gradient_matches_finite_differences() {
+    let (varmap, model) = model(tiny_config(), DType::F64);
+    let (history, prompt) = (tokens(2, 3, 1, 0.0, DType::F64), tokens(2, 2, 0, 5.0, DType::F64));
+    let loss = |m: &PromptDt| m.action_loss(&history, Some(&prompt), None, &mut Mode::Eval).unwrap().to_scalar::<f64>().unwrap();
+    let grads = model.action_loss(&history, Some(&prompt), None, &mut Mode::Eval).unwrap().backward().unwrap();
+    let vars = varmap.data().lock().unwrap();
+    let eps = 1e-6;
+    let mut checked = 0;
+    for (name, var) in vars.iter() {
+        let analytic = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let original = var.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        for i in [0, original.len() / 2, original.len() - 1] {
+            let mut nudged = original.clone();
+            nudged[i] += eps;
+            var.set(&Tensor::from_vec(nudged.clone(), var.shape(), &Device::Cpu).unwrap()).unwrap();
+            let up = loss(&model);
+            nudged[i] -= 2.0 * eps;
+            var.set(&Tensor::from_vec(nudged, var.shape(), &Device::Cpu).unwrap()).unwrap();
+            let down = loss(&model);
+            var.set(&Tensor::from_vec(original.clone(), var.shape(), &Device::Cpu).unwrap()).unwrap();
+            let numeric = (up - down) / (2.0 * eps);
+            assert!((numeric - analytic[i]).abs() <= 1e-6 + 1e-4 * numeric.abs(), "{name}[{i}]: numeric {numeric}, analytic {}", analytic[i]);
+            checked += 1;
+        }
+    }
+    assert!(checked > 90, "{checked} values checked");
+}
+
+#[test]
+fn gradients_reach_the_prompt_tensors() {
+    let (_varmap, model) = model(tiny_config(), DType::F32);
+    let history = tokens(2, 4, 0, 0.0, DType::F32);
+    let prompt = tokens(2, 2, 0, 5.0, DType::F32);
+    let (states, actions, rtg) = (Var::from_tensor(&prompt.states).unwrap(), Var::from_tensor(&prompt.actions).unwrap(), Var::from_tensor(&prompt.returns_to_go).unwrap());
+    let prompt = Tokens { states: states.as_tensor().clone(), actions: actions.as_tensor().clone(), returns_to_go: rtg.as_tensor().clone(), ..prompt };
+    let grads = model.action_loss(&history, Some(&prompt), None, &mut Mode::Eval).unwrap().backward().unwrap();
+    for (name, var) in [("states", &states), ("actions", &actions), ("returns-to-go", &rtg)] {
+        let size = grads.get(var.as_tensor()).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(size > 0.0, "no gradient reaches the prompt's {name}");
+    }
+}
+
+#[test]
+fn dropout_acts_in_training_only_and_no_prompt_runs_too() {
+    let (_varmap, model) = model(PromptDtConfig { dropout: 0.1, ..tiny_config() }, DType::F32);
+    let (history, prompt) = (tokens(2, 4, 1, 0.0, DType::F32), tokens(2, 2, 0, 5.0, DType::F32));
+    let run = |mode: &mut Mode| model.forward(&history, Some(&prompt), None, mode).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(run(&mut Mode::Eval), run(&mut Mode::Eval));
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    assert_ne!(run(&mut Mode::Train(&mut rng)), run(&mut Mode::Train(&mut rng)));
+    assert_ne!(run(&mut Mode::Eval), run(&mut Mode::Train(&mut rng)));
+    let mt_orl = model.forward(&history, None, None, &mut Mode::Eval).unwrap();
+    assert_eq!(mt_orl.dims(), [2, 4, 2]);
+    assert!(mt_orl.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() <= 1.0, "tanh keeps actions in [-1, 1]");
+}
