@@ -280,8 +280,13 @@ impl LaunchPlan {
         }
         let backend = f.policy.backend.as_deref().unwrap_or("random");
         let policy_backend = BackendKind::from_str(backend).map_err(|_| field("policy.backend", &backend, "random or expert".into()))?;
-        if policy_backend == BackendKind::Expert && matches!(suite, Suite::AntDir | Suite::AntDirOod) {
-            return Err(field("policy.backend", &backend, format!("random: {suite} has no expert yet")));
+        let sac = pd_sim::expert_policy_path(suite);
+        if policy_backend == BackendKind::Expert && matches!(suite, Suite::AntDir | Suite::AntDirOod) && !sac.is_file() {
+            return Err(field(
+                "policy.backend",
+                &backend,
+                format!("random, or expert once the ant's trained expert is at {} (`pd expert train --suite {suite}` makes it)", sac.display()),
+            ));
         }
         let prompt_backend = f.prompt.backend.as_deref().unwrap_or("dataset");
         if prompt_backend != "dataset" {
