@@ -44,7 +44,7 @@ pub struct CollectArgs {
     threads: Option<usize>,
 }
 
-fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
+pub fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
     match list {
         "test" => Ok(suite.test_tasks()),
         "train" => Ok(suite.train_tasks()),

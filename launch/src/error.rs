@@ -11,6 +11,8 @@ pub enum CliError {
     Sim(#[from] SimError),
     #[error(transparent)]
     Data(#[from] DataError),
+    #[error(transparent)]
+    Model(#[from] pd_model::ModelError),
     #[error("--tasks: '{value}' is not a task index; expected indices like 2,7,15 or test, train, all")]
     TaskList { value: String },
     #[error("no dataset files under {}: make some with `pd collect`", path.display())]

@@ -75,7 +75,7 @@ fn train(args: &TrainArgs) -> Result<(), CliError> {
             bar.set_position(step as u64);
             let ret = episode_return.map_or("-".to_string(), |r| format!("{r:.1}"));
             let line = format!("{steps_per_s:.0} steps/s, q loss {q_loss:.3}, actor loss {actor_loss:.2}, alpha {alpha:.4}, episode return {ret}");
-            if bar.is_hidden() && step % 10_000 == 0 {
+            if bar.is_hidden() && step.is_multiple_of(10_000) {
                 println!("step {step}: {line}");
             }
             bar.set_message(line);

@@ -3,6 +3,7 @@
 mod data_cmd;
 mod env_cmd;
 mod expert_cmd;
+mod train_cmd;
 mod error;
 mod launch_cmd;
 
@@ -33,6 +34,9 @@ enum Command {
     /// behaviour policies, one safetensors file per (task, quality).
     /// Resumable: complete files are kept.
     Collect(CollectArgs),
+    /// Pre-train the models (Prompt-DT).
+    #[command(subcommand)]
+    Train(train_cmd::TrainCommand),
     /// Train and measure the learned experts of data collection.
     #[command(subcommand)]
     Expert(expert_cmd::ExpertCommand),
@@ -71,6 +75,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Demo(args) => demo(&args),
         Command::Collect(args) => data_cmd::collect(&args),
         Command::Expert(command) => command.run(),
+        Command::Train(command) => command.run(),
         Command::Data(DataCommand::Info { path }) => data_cmd::data_info(&path),
         Command::Launch(args) => launch_cmd::launch(&args),
         Command::Profile(args) => launch_cmd::profile(&args),

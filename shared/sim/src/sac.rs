@@ -341,7 +341,7 @@ impl Sac {
         let q_loss = q_loss.to_scalar::<f32>()? as f64;
 
         let mut actor_loss = None;
-        if self.step % self.config.policy_frequency == 0 {
+        if self.step.is_multiple_of(self.config.policy_frequency) {
             for _ in 0..self.config.policy_frequency {
                 let noise = Tensor::from_vec(normal(n * a, rng), (n, a), &Device::Cpu)?;
                 let (action, log_prob) = self.actor.sample(&batch.inputs, &noise, Grad::Track)?;
@@ -408,14 +408,14 @@ impl Sac {
                     let (q_loss, actor_loss) = self.update(&mut rng).map_err(candle_error)?;
                     meter.add(q_loss, actor_loss);
                 }
-                if self.step % 1000 == 0 {
+                if self.step.is_multiple_of(1000) {
                     on_event(meter.report(self.step, self.config.total_steps, self.alpha().map_err(candle_error)?));
                 }
-                if self.step % self.config.eval_every == 0 || self.step == self.config.total_steps {
+                if self.step.is_multiple_of(self.config.eval_every) || self.step == self.config.total_steps {
                     let returns = self.evaluate(&model, &suite.test_tasks(), self.config.seed)?;
                     on_event(SacEvent::Eval { step: self.step, returns });
                 }
-                if self.step % self.config.checkpoint_every == 0 || self.step == self.config.total_steps {
+                if self.step.is_multiple_of(self.config.checkpoint_every) || self.step == self.config.total_steps {
                     let path = dir.join(CHECKPOINT_FILE);
                     self.save_checkpoint(&path)?;
                     self.policy().save(&dir.join(POLICY_FILE))?;

@@ -1,0 +1,75 @@
+//! `pd train ...`: pre-train the models.
+
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use pd_model::{load_expert_data, train_dt, DtEvent, DtTrainConfig, Scale};
+use pd_sim::Suite;
+
+use crate::data_cmd::parse_tasks;
+use crate::error::CliError;
+
+#[derive(Subcommand)]
+pub enum TrainCommand {
+    /// Multi-task pre-training of Prompt-DT on the training tasks' expert
+    /// data, each history segment with a prompt from its own task.
+    Dt(TrainDtArgs),
+}
+
+#[derive(Args)]
+pub struct TrainDtArgs {
+    /// Suite name (see `pd env list`).
+    #[arg(long)]
+    suite: String,
+    /// smoke (seconds, for CI), cpu or paper.
+    #[arg(long, default_value = "cpu")]
+    scale: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Data root holding <suite>/task<III>-expert.safetensors (see `pd collect`).
+    #[arg(long, default_value = "datasets")]
+    data: PathBuf,
+    /// Training tasks: indices, or `train` (the suite's split), `test` or `all`.
+    #[arg(long, default_value = "train")]
+    tasks: String,
+    /// Checkpoint folder (model.safetensors and config.json).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl TrainCommand {
+    pub fn run(self) -> Result<(), CliError> {
+        match self {
+            TrainCommand::Dt(args) => dt(&args),
+        }
+    }
+}
+
+fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
+    let suite: Suite = args.suite.parse()?;
+    let scale: Scale = args.scale.parse()?;
+    let config = DtTrainConfig::new(suite, scale, args.seed);
+    let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
+    let bar = ProgressBar::new(config.steps as u64).with_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps, {elapsed} elapsed, ETA {eta} {msg}").expect("a valid progress template").progress_chars("=> "),
+    );
+    bar.set_prefix(format!("Prompt-DT {suite} ({})", args.scale));
+    let on_event = |event: DtEvent| match event {
+        DtEvent::Progress { step, steps, loss, grad_norm, lr, segments_per_s } => {
+            bar.set_position(step as u64);
+            let line = format!("loss {loss:.4}, grad norm {grad_norm:.3}, lr {lr:.1e}, {segments_per_s:.0} segments/s");
+            if bar.is_hidden() {
+                println!("step {step}/{steps}: {line}");
+            }
+            bar.set_message(line);
+        }
+        DtEvent::Saved { dir } => bar.println(format!("checkpoint -> {}", dir.display())),
+    };
+    let report_every = (config.steps / 100).max(1);
+    let checkpoint = train_dt(&config, &datasets, &args.data, &args.out, report_every, &on_event);
+    bar.finish_and_clear();
+    let checkpoint = checkpoint?;
+    println!("Prompt-DT on {} tasks of {suite}: final loss {:.4} -> {}", checkpoint.tasks.len(), checkpoint.final_loss, args.out.display());
+    Ok(())
+}

@@ -1,0 +1,215 @@
+//! Multi-task pre-training of Prompt-DT: history segments of the training
+//! tasks' expert data, each with a prompt from the same task, action MSE,
+//! AdamW with linear warm-up and a global gradient-norm clip (DESIGN
+//! section 6). A run writes `model.safetensors` and `config.json` into its
+//! folder; [`load_checkpoint`] refuses one of another suite or code version.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use pd_data::{dataset_path, Dataset, DatasetKey, Quality, SegmentConfig, SegmentSampler, StateStats};
+use pd_sim::Suite;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, PromptDtConfig};
+use crate::ModelError;
+
+/// How much training a run gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Scale {
+    /// Seconds: checks the mechanics (CI).
+    Smoke,
+    /// What finishes within an hour for one suite on a 2-core machine.
+    Cpu,
+    /// The paper's budget.
+    Paper,
+}
+
+impl std::str::FromStr for Scale {
+    type Err = ModelError;
+
+    fn from_str(name: &str) -> Result<Scale, ModelError> {
+        match name {
+            "smoke" => Ok(Scale::Smoke),
+            "cpu" => Ok(Scale::Cpu),
+            "paper" => Ok(Scale::Paper),
+            _ => Err(ModelError::UnknownScale { name: name.to_string() }),
+        }
+    }
+}
+
+/// The optimisation settings of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DtTrainConfig {
+    pub suite: Suite,
+    pub scale: Scale,
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub warmup_steps: usize,
+    pub clip_norm: f64,
+    pub seed: u64,
+}
+
+impl DtTrainConfig {
+    pub fn new(suite: Suite, scale: Scale, seed: u64) -> DtTrainConfig {
+        let (steps, batch_size, warmup_steps) = match scale {
+            Scale::Smoke => (20, 4, 5),
+            Scale::Cpu => (4_000, 16, 1_000),
+            Scale::Paper => (50_000, 16, 10_000),
+        };
+        DtTrainConfig { suite, scale, steps, batch_size, lr: 1e-4, weight_decay: 1e-4, warmup_steps, clip_norm: 0.25, seed }
+    }
+
+    /// The learning rate at `step` (counted from 0): linear warm-up, then flat.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        self.lr * ((step + 1) as f64 / self.warmup_steps.max(1) as f64).min(1.0)
+    }
+}
+
+/// What a checkpoint's `config.json` holds: enough to rebuild the model and
+/// feed it the way it was trained.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DtCheckpoint {
+    pub code_version: String,
+    pub suite: Suite,
+    pub model: PromptDtConfig,
+    pub training: DtTrainConfig,
+    pub segments: SegmentConfig,
+    pub state_stats: StateStats,
+    /// The training tasks and where their data came from.
+    pub tasks: Vec<usize>,
+    pub data_root: PathBuf,
+    pub final_loss: f64,
+}
+
+/// The version that must match between the code and a checkpoint.
+pub const CODE_VERSION: &str = concat!("pd-model ", env!("CARGO_PKG_VERSION"), " prompt-dt v1");
+
+#[derive(Debug, Clone)]
+pub enum DtEvent {
+    /// Every `report_every` steps: the mean loss since the last report.
+    Progress { step: usize, steps: usize, loss: f64, grad_norm: f64, lr: f64, segments_per_s: f64 },
+    Saved { dir: PathBuf },
+}
+
+/// The expert datasets of `tasks` under `root`.
+pub fn load_expert_data(root: &Path, suite: Suite, tasks: &[usize]) -> Result<Vec<Dataset>, ModelError> {
+    tasks
+        .iter()
+        .map(|&task| {
+            let key = DatasetKey::new(suite, task, Quality::Expert);
+            Ok(Dataset::load(&dataset_path(root, key), Some(key))?)
+        })
+        .collect()
+}
+
+/// Global L2 norm of all gradients, scaled down to `max_norm` if above; returns the norm before clipping.
+fn clip_grad_norm(varmap: &VarMap, grads: &mut candle_core::backprop::GradStore, max_norm: f64) -> candle_core::Result<f64> {
+    let vars = varmap.all_vars();
+    let mut total = 0.0f64;
+    for var in &vars {
+        if let Some(g) = grads.get(var) {
+            total += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        }
+    }
+    let norm = total.sqrt();
+    if norm > max_norm {
+        let scale = max_norm / (norm + 1e-6);
+        for var in &vars {
+            if let Some(g) = grads.get(var) {
+                let scaled = (g * scale)?;
+                grads.insert(var, scaled);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+/// Trains a Prompt-DT on `datasets` (the training tasks' expert data) and
+/// writes the checkpoint into `out`.
+pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, out: &Path, report_every: usize, on_event: &dyn Fn(DtEvent)) -> Result<DtCheckpoint, ModelError> {
+    let refs: Vec<&Dataset> = datasets.iter().collect();
+    let stats = StateStats::from_datasets(&refs)?;
+    let segments = SegmentConfig::for_suite(config.suite);
+    let sampler = SegmentSampler::new(segments, &stats, &refs, &refs)?;
+    let info = config.suite.info();
+    let model_config = PromptDtConfig::new(info.obs_dim, info.act_dim);
+    let varmap = VarMap::new();
+    let model = PromptDt::new(model_config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let (mut since, mut losses, mut norms) = (Instant::now(), Vec::new(), Vec::new());
+    for step in 0..config.steps {
+        let batch = sampler.sample(config.batch_size, &mut rng);
+        let history = tokens_from_segments(&batch.history, &Device::Cpu)?;
+        let prompt = tokens_from_segments(&batch.prompt, &Device::Cpu)?;
+        let loss = model.action_loss(&history, Some(&prompt), None, &mut Mode::Train(&mut rng))?;
+        let mut grads = loss.backward()?;
+        norms.push(clip_grad_norm(&varmap, &mut grads, config.clip_norm)?);
+        opt.set_learning_rate(config.lr_at(step));
+        opt.step(&grads)?;
+        losses.push(loss.to_scalar::<f32>()? as f64);
+        if (step + 1) % report_every.max(1) == 0 || step + 1 == config.steps {
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+            let segments_per_s = (losses.len() * config.batch_size) as f64 / since.elapsed().as_secs_f64();
+            on_event(DtEvent::Progress { step: step + 1, steps: config.steps, loss: mean(&losses), grad_norm: mean(&norms), lr: config.lr_at(step), segments_per_s });
+            if step + 1 < config.steps {
+                (since, losses, norms) = (Instant::now(), Vec::new(), Vec::new());
+            }
+        }
+    }
+    let final_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
+    let checkpoint = DtCheckpoint {
+        code_version: CODE_VERSION.to_string(),
+        suite: config.suite,
+        model: model_config,
+        training: config.clone(),
+        segments,
+        state_stats: stats.clone(),
+        tasks: sampler.tasks(),
+        data_root: data_root.to_path_buf(),
+        final_loss,
+    };
+    save_checkpoint(&varmap, &checkpoint, out)?;
+    on_event(DtEvent::Saved { dir: out.to_path_buf() });
+    Ok(checkpoint)
+}
+
+const WEIGHTS_FILE: &str = "model.safetensors";
+const CONFIG_FILE: &str = "config.json";
+
+fn save_checkpoint(varmap: &VarMap, checkpoint: &DtCheckpoint, out: &Path) -> Result<(), ModelError> {
+    let tensors: std::collections::HashMap<String, Tensor> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    let weights = out.join(WEIGHTS_FILE);
+    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() })?;
+    pd_sim::atomic::write_atomically(&weights, &bytes).map_err(|source| ModelError::Write { path: weights.clone(), source })?;
+    let config = out.join(CONFIG_FILE);
+    let mut json = serde_json::to_vec_pretty(checkpoint).expect("plain data serialises");
+    json.push(b'\n');
+    pd_sim::atomic::write_atomically(&config, &json).map_err(|source| ModelError::Write { path: config, source })
+}
+
+/// Loads a checkpoint written by [`train_dt`] for `suite`.
+pub fn load_checkpoint(dir: &Path, suite: Suite) -> Result<(DtCheckpoint, PromptDt), ModelError> {
+    let config_path = dir.join(CONFIG_FILE);
+    let text = std::fs::read_to_string(&config_path).map_err(|e| ModelError::Checkpoint { path: config_path.clone(), reason: format!("{e}: train one with `pd train dt --suite {suite}`") })?;
+    let checkpoint: DtCheckpoint = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint { path: config_path.clone(), reason: e.to_string() })?;
+    if checkpoint.code_version != CODE_VERSION {
+        return Err(ModelError::Checkpoint { path: config_path, reason: format!("made by {}, this is {CODE_VERSION}: retrain with `pd train dt --suite {suite}`", checkpoint.code_version) });
+    }
+    if checkpoint.suite != suite {
+        return Err(ModelError::Checkpoint { path: config_path, reason: format!("a {} model, not one for {suite}", checkpoint.suite) });
+    }
+    let weights = dir.join(WEIGHTS_FILE);
+    let mut varmap = VarMap::new();
+    let model = PromptDt::new(checkpoint.model.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    varmap.load(&weights).map_err(|e| ModelError::Checkpoint { path: weights, reason: e.to_string() })?;
+    Ok((checkpoint, model))
+}
