@@ -141,17 +141,24 @@ fn tiny_collect_then_data_info() {
         (vec!["collect", "--suite", "reach", "--tasks", "77", "--out", out], "reach has no task 77"),
         (vec!["collect", "--suite", "reach", "--tasks", "six", "--out", out], "--tasks: 'six' is not a task index"),
         (vec!["collect", "--suite", "reach", "--quality", "superb", "--out", out], "unknown dataset quality 'superb'"),
-        (vec!["collect", "--suite", "ant-dir", "--tasks", "6", "--quality", "expert", "--out", out], "ant-dir has no expert policy yet"),
         (vec!["data", "info", "/nonexistent-data"], "/nonexistent-data"),
     ] {
         let out = pd(&args);
         assert!(!out.status.success(), "{args:?} should fail");
         assert!(stderr(&out).contains(needle), "expected {needle:?} in {}", stderr(&out));
     }
+    let no_experts = common::tempdir("no-experts");
+    let ant = std::process::Command::new(common::binary("pd"))
+        .args(["collect", "--suite", "ant-dir", "--tasks", "6", "--quality", "expert", "--out", out])
+        .env("PD_EXPERTS_DIR", &no_experts)
+        .output()
+        .unwrap();
+    assert!(!ant.status.success() && stderr(&ant).contains("pd expert train --suite ant-dir"), "{}", stderr(&ant));
     let empty = tempdir("empty-data");
     assert!(stderr(&pd(&["data", "info", empty.to_str().unwrap()])).contains("no dataset files under"));
     std::fs::remove_dir_all(&dir).ok();
     std::fs::remove_dir_all(&empty).ok();
+    std::fs::remove_dir_all(&no_experts).ok();
 }
 
 /// Every file under `dir`, recursively.

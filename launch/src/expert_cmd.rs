@@ -110,10 +110,13 @@ fn eval(args: &EvalArgs) -> Result<(), CliError> {
     let model = RobotModel::load(suite.info().robot)?;
     let mut means = Vec::new();
     for task in suite.test_tasks() {
-        let returns = (0..args.episodes as u64).map(|seed| policy.episode_return(&model, suite, task, seed)).collect::<Result<Vec<_>, _>>()?;
+        let episodes = (0..args.episodes as u64).map(|seed| policy.rollout(&model, suite, task, seed)).collect::<Result<Vec<_>, _>>()?;
+        let returns: Vec<f64> = episodes.iter().map(|e| e.episode_return).collect();
         let mean = returns.iter().sum::<f64>() / returns.len() as f64;
         let min = returns.iter().copied().fold(f64::INFINITY, f64::min);
-        println!("{suite} task {task:>2}: mean return {mean:8.1} over {} episodes (min {min:.1})", returns.len());
+        let upright = episodes.iter().map(|e| e.upright_share).sum::<f64>() / episodes.len() as f64;
+        let fell = episodes.iter().filter(|e| e.terminated).count();
+        println!("{suite} task {task:>2}: mean return {mean:8.1} over {} episodes (min {min:.1}), upright {:.0} % of steps, {fell} ended early", returns.len(), 100.0 * upright);
         means.push(mean);
     }
     println!("{suite}: mean over test tasks {:.1} ({} steps of training)", means.iter().sum::<f64>() / means.len() as f64, policy.steps());

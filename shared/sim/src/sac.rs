@@ -445,7 +445,7 @@ impl Sac {
 
     fn evaluate(&self, model: &Arc<RobotModel>, tasks: &[usize], seed: u64) -> Result<Vec<(usize, f64)>, SimError> {
         let policy = self.policy();
-        tasks.iter().map(|&task| Ok((task, policy.episode_return(model, self.config.suite, task, seed)?))).collect()
+        tasks.iter().map(|&task| Ok((task, policy.rollout(model, self.config.suite, task, seed)?.episode_return))).collect()
     }
 
     /// The current deterministic policy, detached from training.
@@ -699,6 +699,16 @@ impl Meter {
     }
 }
 
+/// What one episode of a policy gave.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeStats {
+    pub episode_return: f64,
+    pub steps: usize,
+    /// The share of steps with the torso's top facing up (not on its back).
+    pub upright_share: f64,
+    pub terminated: bool,
+}
+
 /// A trained SAC policy acting deterministically (the mean action): the
 /// expert of data collection. Holds only the actor.
 #[derive(Debug, Clone)]
@@ -742,16 +752,22 @@ impl SacPolicy {
         Ok(forward().map_err(candle_error)?.into_iter().map(f64::from).collect())
     }
 
-    /// The undiscounted return of one episode of `task` from reset seed `seed`.
-    pub fn episode_return(&self, model: &Arc<RobotModel>, suite: Suite, task: usize, seed: u64) -> Result<f64, SimError> {
+    /// One episode of `task` from reset seed `seed`.
+    pub fn rollout(&self, model: &Arc<RobotModel>, suite: Suite, task: usize, seed: u64) -> Result<EpisodeStats, SimError> {
         let mut env = Env::with_model(model.clone(), suite, task)?;
         let mut obs = env.reset(seed);
-        let mut total = 0.0;
+        let (mut total, mut steps, mut upright) = (0.0, 0, 0);
         loop {
             let step = env.step(&self.act(&obs, &env.spec().params)?)?;
             total += step.reward;
+            steps += 1;
+            // The torso's z axis in the world: 1 − 2(x² + y²) of its quaternion (w, x, y, z).
+            let q = &env.state().qpos[3..7];
+            if 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]) > 0.0 {
+                upright += 1;
+            }
             if step.terminated || step.truncated {
-                return Ok(total);
+                return Ok(EpisodeStats { episode_return: total, steps, upright_share: upright as f64 / steps as f64, terminated: step.terminated });
             }
             obs = step.obs;
         }

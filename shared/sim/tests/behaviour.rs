@@ -1,6 +1,6 @@
 //! The data-collection policies: the MPPI cheetah expert runs at the goal
 //! velocity and stays upright, the three qualities are ordered, and the
-//! ant's expert is the committed SAC policy.
+//! MPPI settings are checked (the ant's SAC expert: tests/missing_expert.rs, tests/sac.rs).
 
 use pd_sim::{BehaviourPolicy, Env, MppiConfig, MppiExpert, Quality, SimError, Suite};
 
@@ -35,14 +35,6 @@ fn reach_qualities_are_ordered() {
     let (expert, _) = episode_return(Suite::Reach, 6, Quality::Expert, 150);
     let (random, _) = episode_return(Suite::Reach, 6, Quality::Random, 150);
     assert!(expert > random, "expert {expert} > random {random}");
-}
-
-#[test]
-fn the_ant_expert_is_the_committed_sac_policy() {
-    let env = Env::new(Suite::AntDir, 6).unwrap();
-    let policy = BehaviourPolicy::new(&env, Quality::Expert, 0).unwrap();
-    assert_eq!(policy.name(), "sac");
-    assert!(policy.settings()["expert"]["sac"]["training_steps"].as_u64().unwrap() > 0);
 }
 
 #[test]
