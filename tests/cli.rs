@@ -198,3 +198,27 @@ fn killed_collect_leaves_no_partial_file_and_resumes() {
     assert_eq!(files_under(&dir).iter().filter(|f| f.extension().is_some_and(|e| e == "safetensors")).count(), 4);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The README's training commands, at the smallest sizes: `pd train dt` at
+/// smoke scale on the committed few-shot data, and `pd expert train` then
+/// `pd expert eval` on a few steps.
+#[test]
+fn training_commands_write_checkpoints_that_load() {
+    let dir = tempdir("train");
+    let (dt, fewshot) = (dir.join("dt"), common::repo_root().join("data/fewshot"));
+    let out = pd(&["train", "dt", "--suite", "cheetah-vel", "--scale", "smoke", "--data", fewshot.to_str().unwrap(), "--tasks", "test", "--out", dt.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let config: Value = serde_json::from_slice(&std::fs::read(dt.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["suite"], "cheetah-vel");
+    assert_eq!(config["tasks"], serde_json::json!([2, 7, 15, 23, 26]));
+    let bad = pd(&["train", "dt", "--suite", "cheetah-vel", "--scale", "huge", "--out", dt.to_str().unwrap()]);
+    assert!(stderr(&bad).contains("unknown scale 'huge': expected smoke, cpu or paper"), "{}", stderr(&bad));
+
+    let (run, policy) = (dir.join("sac"), dir.join("ant.safetensors"));
+    let out = pd(&["expert", "train", "--suite", "ant-dir", "--steps", "300", "--out", run.to_str().unwrap(), "--install", policy.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let eval = pd(&["expert", "eval", "--suite", "ant-dir", "--policy", policy.to_str().unwrap(), "--episodes", "1"]);
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    assert!(String::from_utf8_lossy(&eval.stdout).contains("ant-dir: mean over test tasks"), "{}", String::from_utf8_lossy(&eval.stdout));
+    std::fs::remove_dir_all(&dir).ok();
+}
