@@ -7,7 +7,9 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 
 scripts/setup.sh --venv
-# The integration tests run the real binaries: build them first.
-cargo build --workspace --bins
-cargo test --workspace
+# The integration tests run the real binaries: build them first. Everything
+# is built once, in the release profile the demo uses too, so the
+# dependencies (candle, iceoryx2, MuJoCo's bindings) compile a single time.
+cargo build --release --workspace --bins
+cargo test --release --workspace
 scripts/demo.sh

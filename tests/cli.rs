@@ -214,6 +214,43 @@ fn training_commands_write_checkpoints_that_load() {
     let bad = pd(&["train", "dt", "--suite", "cheetah-vel", "--scale", "huge", "--out", dt.to_str().unwrap()]);
     assert!(stderr(&bad).contains("unknown scale 'huge': expected smoke, cpu or paper"), "{}", stderr(&bad));
 
+    // pd eval: every test task, its expert and random dataset returns, the normalised score.
+    let eval = pd(&["eval", "--suite", "cheetah-vel", "--checkpoint", dt.to_str().unwrap(), "--episodes", "1", "--data", fewshot.to_str().unwrap(), "--json"]);
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    let report: Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let tasks = report["tasks"].as_array().unwrap();
+    assert_eq!(tasks.iter().map(|t| t["task"].as_u64().unwrap()).collect::<Vec<_>>(), vec![2, 7, 15, 23, 26]);
+    for t in tasks {
+        let (r, e, n) = (t["mean"].as_f64().unwrap(), t["expert_return"].as_f64().unwrap(), t["normalised"].as_f64().unwrap());
+        let random = t["random_return"].as_f64().unwrap();
+        assert!((n - 100.0 * (r - random) / (e - random)).abs() < 1e-9, "{t}");
+    }
+    let wrong = pd(&["eval", "--suite", "cheetah-vel", "--checkpoint", dt.to_str().unwrap(), "--method", "mt-orl", "--data", fewshot.to_str().unwrap()]);
+    assert!(stderr(&wrong).contains("trained with prompts (Prompt-DT)") && stderr(&wrong).contains("--method mt-orl"), "{}", stderr(&wrong));
+
+    // The same checkpoint as the policy service of a launched run: the
+    // multi-process returns equal the in-process run's (pd launch checks
+    // that) and pd eval's, bit for bit.
+    let launch_file = dir.join("prompt-dt.toml");
+    let toml = format!(
+        "suite = \"cheetah-vel\"\ncheck_in_process = true\n[policy]\nbackend = \"prompt-dt\"\ncheckpoint = {:?}\n[prompt]\ndata = {:?}\n",
+        dt.display().to_string(),
+        fewshot.display().to_string()
+    );
+    std::fs::write(&launch_file, toml).unwrap();
+    let launched = pd(&["launch", launch_file.to_str().unwrap(), "--json"]);
+    assert!(launched.status.success(), "{}", stderr(&launched));
+    let launched: Value = serde_json::from_slice(&launched.stdout).unwrap();
+    assert_eq!(launched["in_process_identical"], true);
+    let bits = |task: u64| launched["report"]["results"].as_array().unwrap().iter().find(|r| r["task"] == task).unwrap()["episode_return"].as_f64().unwrap();
+    for t in tasks {
+        // Both are f32 returns: pd launch prints them as f32, pd eval as f64.
+        assert_eq!(bits(t["task"].as_u64().unwrap()) as f32, t["returns"][0].as_f64().unwrap() as f32, "task {}", t["task"]);
+    }
+    std::fs::write(&launch_file, "suite = \"cheetah-vel\"\n[policy]\nbackend = \"prompt-dt\"\n").unwrap();
+    let refused = pd(&["launch", launch_file.to_str().unwrap(), "--check"]);
+    assert!(stderr(&refused).contains("policy.checkpoint") && stderr(&refused).contains("pd train dt"), "{}", stderr(&refused));
+
     let (run, policy) = (dir.join("sac"), dir.join("ant.safetensors"));
     let out = pd(&["expert", "train", "--suite", "ant-dir", "--steps", "300", "--out", run.to_str().unwrap(), "--install", policy.to_str().unwrap()]);
     assert!(out.status.success(), "{}", stderr(&out));

@@ -29,10 +29,12 @@ pub struct TrainArgs {
     /// Folder of the run's checkpoint and policy (resumed if present).
     #[arg(long, default_value = "experts-train/ant-dir")]
     out: PathBuf,
-    /// Where the finished policy is copied (default: the file data
-    /// collection uses, data/experts/<robot>.safetensors).
-    #[arg(long)]
-    install: Option<PathBuf>,
+    /// Copy the finished policy to FILE (without FILE: to the file data
+    /// collection uses, data/experts/<robot>.safetensors). Without the flag
+    /// the policy stays in OUT/policy.safetensors: check it with `pd expert
+    /// eval --policy` first.
+    #[arg(long, value_name = "FILE", num_args = 0..=1)]
+    install: Option<Option<PathBuf>>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -95,9 +97,12 @@ fn train(args: &TrainArgs) -> Result<(), CliError> {
     bar.finish_and_clear();
     let policy_path = policy_path?;
     let policy = SacPolicy::load(&policy_path, suite)?;
-    let install = args.install.clone().unwrap_or_else(|| expert_policy_path(suite));
-    policy.save(&install)?;
-    println!("policy after {} steps -> {}", policy.steps(), install.display());
+    println!("policy after {} steps -> {}", policy.steps(), policy_path.display());
+    if let Some(install) = &args.install {
+        let install = install.clone().unwrap_or_else(|| expert_policy_path(suite));
+        policy.save(&install)?;
+        println!("installed -> {}", install.display());
+    }
     Ok(())
 }
 

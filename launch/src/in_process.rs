@@ -3,7 +3,7 @@
 //! it gives the multi-process run's episode results bit for bit (the
 //! integration tests and `check_in_process = true` compare them).
 
-use pd_env::EnvBatch;
+use pd_env::{EnvBatch, EnvConfig};
 use pd_policy::PolicyCore;
 use pd_prompt::{DatasetPrompts, PromptBackend};
 use pd_protocol::{EpisodeResult, Message, ObservationBatch, Prompt};
@@ -21,13 +21,13 @@ pub struct LocalPolicy {
 
 impl LocalPolicy {
     pub fn new(plan: &LaunchPlan) -> Result<LocalPolicy, LaunchError> {
-        let backend = plan.policy_backend.build(plan.suite, plan.policy_seed, plan.policy_threads);
-        Ok(LocalPolicy {
-            core: PolicyCore::new(plan.suite, plan.tasks.clone(), backend)?,
-            prompts: DatasetPrompts::new(&plan.prompt_data, plan.prompt_quality, plan.prompt_seed),
-            prompt: Box::new(Prompt::zeroed()),
-            request_id: 0,
-        })
+        let core = PolicyCore::new(plan.suite, plan.tasks.clone(), plan.policy.build(plan.suite)?)?;
+        Ok(LocalPolicy::from_parts(core, DatasetPrompts::new(&plan.prompt_data, plan.prompt_quality, plan.prompt_seed)))
+    }
+
+    /// A policy core answered by `prompts`.
+    pub fn from_parts(core: PolicyCore, prompts: DatasetPrompts) -> LocalPolicy {
+        LocalPolicy { core, prompts, prompt: Box::new(Prompt::zeroed()), request_id: 0 }
     }
 
     pub fn act_dim(&self) -> usize {
@@ -47,8 +47,12 @@ impl LocalPolicy {
 
 /// Every episode of `plan`, in the order they ended.
 pub fn run_in_process(plan: &LaunchPlan) -> Result<Vec<EpisodeResult>, LaunchError> {
-    let mut env = EnvBatch::new(plan.env_config(Vec::new()))?;
-    let mut policy = LocalPolicy::new(plan)?;
+    run_local(plan.env_config(Vec::new()), &mut LocalPolicy::new(plan)?)
+}
+
+/// Every episode of the environments of `env`, answered by `policy`, in the order they ended.
+pub fn run_local(env: EnvConfig, policy: &mut LocalPolicy) -> Result<Vec<EpisodeResult>, LaunchError> {
+    let mut env = EnvBatch::new(env)?;
     let mut observations = Box::new(ObservationBatch::zeroed());
     let mut results = Vec::new();
     while !env.is_finished() {

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use pd_launch::{LatencyProfile, LaunchPlan, Outcome, RunReport};
+use pd_launch::{CpuTimes, LatencyProfile, LaunchPlan, Outcome, RunReport};
 use pd_protocol::WaitStrategy;
 
 use crate::error::CliError;
@@ -43,7 +43,7 @@ fn describe(plan: &LaunchPlan) -> String {
         plan.tasks,
         plan.tasks.len(),
         plan.episodes,
-        plan.policy_backend,
+        plan.policy.kind,
         plan.prompt_quality,
         plan.pacing,
         plan.wait
@@ -105,9 +105,11 @@ pub fn profile(args: &ProfileArgs) -> Result<(), CliError> {
     for (index, &wait) in waits.iter().enumerate() {
         let plan = plan.profiled(index, wait);
         eprintln!("pd profile: {}", describe(&plan));
+        let before = CpuTimes::now();
         let report = pd_launch::launch(&plan, &mut |line| eprintln!("{line}"))?;
+        let steal = before.zip(CpuTimes::now()).and_then(|(before, after)| before.steal_share(after));
         check_outcome(&report)?;
-        let profile = LatencyProfile::new(wait.to_string(), plan.tasks.len(), &report.latency);
+        let profile = LatencyProfile::new(wait.to_string(), plan.tasks.len(), steal, &report.latency);
         if !args.json {
             println!("{}", profile.table());
         }

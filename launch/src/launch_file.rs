@@ -20,9 +20,10 @@
 //! restart = "on-failure"       #   program (default: pd-env/pd-policy/pd-prompt next to pd),
 //!                              #   args (extra arguments)
 //! [policy]
-//! backend = "expert"           # random, expert
+//! backend = "expert"           # random, expert, prompt-dt
 //! threads = 2
 //! seed = 0
+//! checkpoint = "../checkpoints/cheetah-vel/prompt-dt"  # prompt-dt: a `pd train dt` folder
 //!
 //! [prompt]
 //! backend = "dataset"
@@ -39,7 +40,7 @@ use std::time::Duration;
 
 use pd_data::{DatasetKey, Quality};
 use pd_env::{EnvConfig, Pacing};
-use pd_policy::BackendKind;
+use pd_policy::{BackendKind, BackendSpec};
 use pd_protocol::{RunId, WaitStrategy, MAX_ENVS};
 use pd_sim::Suite;
 use serde::Deserialize;
@@ -105,6 +106,7 @@ struct ProcessSection {
     seed: Option<u64>,
     quality: Option<String>,
     data: Option<PathBuf>,
+    checkpoint: Option<PathBuf>,
     #[serde(default)]
     restart: Restart,
     #[serde(default = "three")]
@@ -130,6 +132,7 @@ impl ProcessSection {
             "backend" => self.backend.is_some(),
             "seed" => self.seed.is_some(),
             "quality" => self.quality.is_some(),
+            "checkpoint" => self.checkpoint.is_some(),
             _ => self.data.is_some(),
         };
         match fields.iter().find(|f| given(f)) {
@@ -210,9 +213,7 @@ pub struct LaunchPlan {
     pub timeout: Duration,
     pub telemetry: Telemetry,
     pub env_threads: usize,
-    pub policy_backend: BackendKind,
-    pub policy_threads: usize,
-    pub policy_seed: u64,
+    pub policy: BackendSpec,
     pub prompt_quality: Quality,
     pub prompt_data: PathBuf,
     pub prompt_seed: u64,
@@ -268,9 +269,9 @@ impl LaunchPlan {
         if f.timeout_s == 0 {
             return Err(field("timeout_s", &0, "at least 1 (seconds)".into()));
         }
-        f.env.refuse(file, "env", &["backend", "seed", "quality", "data"])?;
+        f.env.refuse(file, "env", &["backend", "seed", "quality", "data", "checkpoint"])?;
         f.policy.refuse(file, "policy", &["quality", "data"])?;
-        f.prompt.refuse(file, "prompt", &["threads"])?;
+        f.prompt.refuse(file, "prompt", &["threads", "checkpoint"])?;
         let env_threads = f.env.threads.unwrap_or(1);
         let policy_threads = f.policy.threads.unwrap_or(1);
         for (name, threads) in [("env.threads", env_threads), ("policy.threads", policy_threads)] {
@@ -279,7 +280,7 @@ impl LaunchPlan {
             }
         }
         let backend = f.policy.backend.as_deref().unwrap_or("random");
-        let policy_backend = BackendKind::from_str(backend).map_err(|_| field("policy.backend", &backend, "random or expert".into()))?;
+        let policy_backend = BackendKind::from_str(backend).map_err(|_| field("policy.backend", &backend, "random, expert or prompt-dt".into()))?;
         let sac = pd_sim::expert_policy_path(suite);
         if policy_backend == BackendKind::Expert && matches!(suite, Suite::AntDir | Suite::AntDirOod) && !sac.is_file() {
             return Err(field(
@@ -288,13 +289,25 @@ impl LaunchPlan {
                 format!("random, or expert once the ant's trained expert is at {} (`pd expert train --suite {suite}` makes it)", sac.display()),
             ));
         }
+        let folder = file.parent().unwrap_or(Path::new("."));
+        let checkpoint = f.policy.checkpoint.as_ref().map(|c| folder.join(c));
+        match (&checkpoint, policy_backend) {
+            (None, BackendKind::PromptDt) => {
+                return Err(field("policy.checkpoint", &"(none)", "a checkpoint folder for the prompt-dt backend (one `pd train dt` wrote)".into()));
+            }
+            (Some(dir), BackendKind::PromptDt) => {
+                pd_model::load_checkpoint(dir, suite).map_err(|e| field("policy.checkpoint", &dir.display(), format!("a {suite} checkpoint folder: {e}")))?;
+            }
+            (Some(dir), _) => return Err(field("policy.checkpoint", &dir.display(), format!("no checkpoint for the {policy_backend} backend (only prompt-dt takes one)"))),
+            (None, _) => {}
+        }
+        let policy = BackendSpec { kind: policy_backend, seed: f.policy.seed.unwrap_or(0), threads: policy_threads, checkpoint };
         let prompt_backend = f.prompt.backend.as_deref().unwrap_or("dataset");
         if prompt_backend != "dataset" {
             return Err(field("prompt.backend", &prompt_backend, "dataset (the diffuser backend comes with the diffuser)".into()));
         }
         let quality = f.prompt.quality.as_deref().unwrap_or("expert");
         let prompt_quality = Quality::from_str(quality).map_err(|_| field("prompt.quality", &quality, "expert, medium or random".into()))?;
-        let folder = file.parent().unwrap_or(Path::new("."));
         let prompt_data = folder.join(f.prompt.data.clone().unwrap_or_else(|| PathBuf::from("../data/fewshot")));
         if let Some(&task) = task_list.iter().find(|&&t| !pd_data::dataset_path(&prompt_data, DatasetKey::new(suite, t, prompt_quality)).is_file()) {
             let key = DatasetKey::new(suite, task, prompt_quality);
@@ -322,9 +335,7 @@ impl LaunchPlan {
             timeout: Duration::from_secs(f.timeout_s),
             telemetry: f.telemetry,
             env_threads,
-            policy_backend,
-            policy_threads,
-            policy_seed: f.policy.seed.unwrap_or(0),
+            policy,
             prompt_quality,
             prompt_data,
             prompt_seed: f.prompt.seed.unwrap_or(0),
@@ -374,9 +385,12 @@ impl LaunchPlan {
             "policy" => {
                 flag("suite", self.suite.to_string());
                 flag("tasks", list(&mut self.tasks.iter().map(usize::to_string)));
-                flag("backend", self.policy_backend.to_string());
-                flag("seed", self.policy_seed.to_string());
-                flag("threads", self.policy_threads.to_string());
+                flag("backend", self.policy.kind.to_string());
+                flag("seed", self.policy.seed.to_string());
+                flag("threads", self.policy.threads.to_string());
+                if let Some(dir) = &self.policy.checkpoint {
+                    flag("checkpoint", dir.display().to_string());
+                }
                 flag("wait", self.wait.to_string());
             }
             _ => {

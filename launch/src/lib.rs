@@ -8,7 +8,9 @@
 //!   shared-memory files behind ([`launch`]).
 //! - [`in_process`]: the same services' library code in one process ([`run_in_process`]).
 //! - [`profile`]: per-hop latency statistics from the run's latency samples.
+//! - [`evaluate`]: a policy backend's returns and normalised scores on test tasks (`pd eval`).
 
+pub mod evaluate;
 pub mod in_process;
 pub mod launch_file;
 pub mod profile;
@@ -16,9 +18,10 @@ pub mod supervise;
 
 use std::path::{Path, PathBuf};
 
-pub use in_process::{run_in_process, LocalPolicy};
+pub use evaluate::{evaluate, EvalConfig, EvalReport, TaskResult};
+pub use in_process::{run_in_process, run_local, LocalPolicy};
 pub use launch_file::{LaunchPlan, ProcessPlan, RestartPolicy, Telemetry};
-pub use profile::{HopStats, LatencyProfile};
+pub use profile::{CpuTimes, HopStats, LatencyProfile};
 pub use supervise::{launch, Outcome, RestartEvent, RunReport};
 
 #[derive(Debug, thiserror::Error)]
@@ -41,6 +44,10 @@ pub enum LaunchError {
     Policy(#[from] pd_policy::PolicyError),
     #[error(transparent)]
     Prompt(#[from] pd_prompt::PromptError),
+    #[error(transparent)]
+    Data(#[from] pd_data::DataError),
+    #[error("evaluation: {reason}")]
+    Eval { reason: String },
 }
 
 /// The service binary `name`: in `$PD_BIN_DIR` if set, else next to the

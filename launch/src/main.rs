@@ -2,6 +2,7 @@
 
 mod data_cmd;
 mod env_cmd;
+mod eval_cmd;
 mod expert_cmd;
 mod train_cmd;
 mod error;
@@ -37,6 +38,9 @@ enum Command {
     /// Pre-train the models (Prompt-DT).
     #[command(subcommand)]
     Train(train_cmd::TrainCommand),
+    /// Evaluate a Prompt-DT or MT-ORL checkpoint on a suite's test tasks:
+    /// returns and normalised scores per task and overall.
+    Eval(eval_cmd::EvalArgs),
     /// Train and measure the learned experts of data collection.
     #[command(subcommand)]
     Expert(expert_cmd::ExpertCommand),
@@ -76,6 +80,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Collect(args) => data_cmd::collect(&args),
         Command::Expert(command) => command.run(),
         Command::Train(command) => command.run(),
+        Command::Eval(args) => eval_cmd::eval(&args),
         Command::Data(DataCommand::Info { path }) => data_cmd::data_info(&path),
         Command::Launch(args) => launch_cmd::launch(&args),
         Command::Profile(args) => launch_cmd::profile(&args),

@@ -36,6 +36,17 @@ pub struct TrainDtArgs {
     /// Checkpoint folder (model.safetensors and config.json).
     #[arg(long)]
     out: PathBuf,
+    /// What to train.
+    #[arg(long, value_enum, default_value_t = DtMethod::PromptDt)]
+    method: DtMethod,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DtMethod {
+    /// Prompt-DT: each history segment with a prompt of its task.
+    PromptDt,
+    /// MT-ORL: the same network trained without prompts.
+    MtOrl,
 }
 
 impl TrainCommand {
@@ -49,12 +60,13 @@ impl TrainCommand {
 fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
     let suite: Suite = args.suite.parse()?;
     let scale: Scale = args.scale.parse()?;
-    let config = DtTrainConfig::new(suite, scale, args.seed);
+    let config = DtTrainConfig::new(suite, scale, args.method == DtMethod::PromptDt, args.seed);
     let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
     let bar = ProgressBar::new(config.steps as u64).with_style(
         ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps, {elapsed} elapsed, ETA {eta} {msg}").expect("a valid progress template").progress_chars("=> "),
     );
-    bar.set_prefix(format!("Prompt-DT {suite} ({})", args.scale));
+    let name = if config.prompted { "Prompt-DT" } else { "MT-ORL" };
+    bar.set_prefix(format!("{name} {suite} ({})", args.scale));
     let on_event = |event: DtEvent| match event {
         DtEvent::Progress { step, steps, loss, grad_norm, lr, segments_per_s } => {
             bar.set_position(step as u64);

@@ -15,7 +15,7 @@ pub fn repo_root() -> PathBuf {
 pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test binary path");
     let path = exe.parent().and_then(Path::parent).expect("target/<profile>/deps/<test>").join(name);
-    assert!(path.is_file(), "{} is missing: build the binaries first with `cargo build --workspace --bins` (scripts/test.sh does)", path.display());
+    assert!(path.is_file(), "{} is missing: build the binaries first with `cargo build --release --workspace --bins` before `cargo test --release` (scripts/test.sh does both)", path.display());
     path
 }
 

@@ -8,15 +8,19 @@
 //! (Prompt-DT) needs. It knows no transport: the `pd-policy` process wires it
 //! to iceoryx2, the launcher's in-process runner calls it directly.
 //!
-//! Backends: [`RandomBackend`] (uniform actions) and [`ExpertBackend`] (the
-//! data-collection expert of `pd-sim`). Both draw their randomness per
-//! episode from [`pd_protocol::episode_seed`], so an episode rerun after a
-//! restart gets the same actions.
+//! Backends: [`RandomBackend`] (uniform actions), [`ExpertBackend`] (the
+//! data-collection expert of `pd-sim`) and [`PromptDtBackend`] (a
+//! pre-trained Prompt-DT or MT-ORL checkpoint, one forward pass per batch).
+//! The first two draw their randomness per episode from
+//! [`pd_protocol::episode_seed`], so an episode rerun after a restart gets
+//! the same actions; Prompt-DT is deterministic.
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 use pd_env::suite_index;
+use pd_model::{DtPolicy, ModelError, Observed, PromptStep};
 use pd_protocol::{GeneratorId, ObservationBatch, Prompt, PromptRequest, ProtocolError};
 use pd_sim::{BehaviourPolicy, Env, PhysicsState, Quality, Robot, SimError, Suite};
 use rand::{Rng, SeedableRng};
@@ -28,8 +32,12 @@ pub enum PolicyError {
     Sim(#[from] SimError),
     #[error(transparent)]
     Protocol(#[from] ProtocolError),
-    #[error("policy backend {value:?}: expected random or expert")]
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error("policy backend {value:?}: expected random, expert or prompt-dt")]
     UnknownBackend { value: String },
+    #[error("the prompt-dt backend needs a checkpoint (a folder from `pd train dt`): pass --checkpoint DIR, or set policy.checkpoint in the launch file")]
+    NoCheckpoint,
     #[error("observation batch of step {step}: {got} environments of {got_dim} values, expected {envs} of {obs_dim} ({suite})")]
     ObservationShape { step: u64, got: usize, got_dim: usize, envs: usize, obs_dim: usize, suite: &'static str },
     #[error("an environment of task {task} asks for an action before its episode started: the batch must begin with episode starts")]
@@ -69,6 +77,7 @@ pub trait PolicyBackend: Send {
 pub enum BackendKind {
     Random,
     Expert,
+    PromptDt,
 }
 
 impl BackendKind {
@@ -76,16 +85,36 @@ impl BackendKind {
         match self {
             BackendKind::Random => "random",
             BackendKind::Expert => "expert",
+            BackendKind::PromptDt => "prompt-dt",
         }
     }
+}
 
-    /// The backend for `suite`, its randomness drawn from `seed`; the expert
-    /// uses up to `threads` threads.
-    pub fn build(self, suite: Suite, seed: u64, threads: usize) -> Box<dyn PolicyBackend> {
-        match self {
-            BackendKind::Random => Box::new(RandomBackend::new(suite, seed)),
-            BackendKind::Expert => Box::new(ExpertBackend::new(suite, seed, threads)),
-        }
+/// Which backend, and what it is built from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BackendSpec {
+    pub kind: BackendKind,
+    /// Seed of the random and expert backends' randomness.
+    pub seed: u64,
+    /// Threads the expert may plan on.
+    pub threads: usize,
+    /// The Prompt-DT checkpoint folder (prompt-dt only).
+    pub checkpoint: Option<PathBuf>,
+}
+
+impl BackendSpec {
+    /// A backend without a checkpoint (random or expert).
+    pub fn new(kind: BackendKind, seed: u64, threads: usize) -> BackendSpec {
+        BackendSpec { kind, seed, threads, checkpoint: None }
+    }
+
+    /// The backend for `suite`.
+    pub fn build(&self, suite: Suite) -> Result<Box<dyn PolicyBackend>, PolicyError> {
+        Ok(match self.kind {
+            BackendKind::Random => Box::new(RandomBackend::new(suite, self.seed)),
+            BackendKind::Expert => Box::new(ExpertBackend::new(suite, self.seed, self.threads)),
+            BackendKind::PromptDt => Box::new(PromptDtBackend::load(self.checkpoint.as_deref().ok_or(PolicyError::NoCheckpoint)?, suite)?),
+        })
     }
 }
 
@@ -96,6 +125,7 @@ impl FromStr for BackendKind {
         match name {
             "random" => Ok(BackendKind::Random),
             "expert" => Ok(BackendKind::Expert),
+            "prompt-dt" => Ok(BackendKind::PromptDt),
             _ => Err(PolicyError::UnknownBackend { value: name.to_string() }),
         }
     }
@@ -344,5 +374,40 @@ impl PolicyBackend for ExpertBackend {
                 .collect();
             jobs.into_iter().try_for_each(|job| job.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
         })
+    }
+}
+
+/// A pre-trained Prompt-DT (or MT-ORL) checkpoint: every environment's
+/// context in one batch, one forward pass per step ([`DtPolicy`], which
+/// `pd eval` uses too).
+pub struct PromptDtBackend {
+    policy: DtPolicy,
+}
+
+impl PromptDtBackend {
+    /// The checkpoint in `dir`, which must be one for `suite`.
+    pub fn load(dir: &Path, suite: Suite) -> Result<PromptDtBackend, PolicyError> {
+        Ok(PromptDtBackend { policy: DtPolicy::load(dir, suite)? })
+    }
+}
+
+impl PolicyBackend for PromptDtBackend {
+    fn name(&self) -> &'static str {
+        if self.policy.prompted() { "prompt-dt" } else { "prompt-dt (mt-orl checkpoint, no prompts)" }
+    }
+
+    fn start_episode(&mut self, env: usize, context: &EnvContext) -> Result<(), PolicyError> {
+        let prompt = if self.policy.prompted() {
+            let steps: Vec<PromptStep> = context.prompt.tokens().map(|t| PromptStep { return_to_go: t.rtg, timestep: t.timestep, state: t.state, action: t.action }).collect();
+            Some(self.policy.prompt_segments(&steps)?)
+        } else {
+            None
+        };
+        Ok(self.policy.start_episode(env, prompt)?)
+    }
+
+    fn act(&mut self, contexts: &[EnvContext], actions: &mut [f32]) -> Result<(), PolicyError> {
+        let observed: Vec<Observed> = contexts.iter().map(|c| Observed { observation: &c.observation, reward: c.reward, episode_start: c.timestep == 0 }).collect();
+        Ok(self.policy.act(&observed, actions)?)
     }
 }

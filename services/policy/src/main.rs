@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use pd_policy::{BackendKind, PolicyCore, PolicyError};
+use pd_policy::{BackendKind, BackendSpec, PolicyCore, PolicyError};
 use pd_protocol::qos::{POLL_INTERVAL, RETRY_INTERVAL};
 use pd_protocol::{
     ActionBatch, Hop, LatencyLog, Message, MessageHeader, ObservationBatch, Prompt, PromptRequest, ProtocolError, Receiver,
@@ -30,9 +30,12 @@ struct Args {
     /// The task of each environment, comma-separated, as the env process has them.
     #[arg(long, value_delimiter = ',', required = true)]
     tasks: Vec<usize>,
-    /// random, or expert (pd-sim's data-collection expert).
+    /// random, expert (pd-sim's data-collection expert) or prompt-dt (a checkpoint of `pd train dt`).
     #[arg(long, default_value = "random")]
     backend: BackendKind,
+    /// The checkpoint folder of the prompt-dt backend.
+    #[arg(long)]
+    checkpoint: Option<std::path::PathBuf>,
     /// Seed of the policy's randomness.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -102,7 +105,7 @@ impl PromptClient {
 
 fn run(args: Args) -> Result<(), PolicyError> {
     let run = RunId::new(&args.run)?;
-    let backend = args.backend.build(args.suite, args.seed, args.threads);
+    let backend = BackendSpec { kind: args.backend, seed: args.seed, threads: args.threads, checkpoint: args.checkpoint.clone() }.build(args.suite)?;
     let mut core = PolicyCore::new(args.suite, args.tasks, backend)?;
     eprintln!("pd-policy: {} backend, {} environments of {}", core.backend_name(), core.len(), args.suite);
     let node = create_node(&run, "policy")?;

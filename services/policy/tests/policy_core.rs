@@ -1,7 +1,7 @@
 //! PolicyCore and its backends without transport.
 
 use pd_env::{EnvBatch, EnvConfig};
-use pd_policy::{BackendKind, PolicyCore, PolicyError};
+use pd_policy::{BackendKind, BackendSpec, PolicyCore, PolicyError};
 use pd_protocol::{GeneratorId, Message, ObservationBatch, Prompt};
 use pd_sim::Suite;
 
@@ -22,7 +22,7 @@ fn first_observations(tasks: Vec<usize>) -> (EnvBatch, Box<ObservationBatch>) {
 #[test]
 fn prompts_are_asked_once_per_task_and_required_at_episode_start() {
     let (_env, obs) = first_observations(vec![7, 2, 7]);
-    let mut core = PolicyCore::new(Suite::CheetahVel, vec![7, 2, 7], BackendKind::Random.build(Suite::CheetahVel, 0, 1)).unwrap();
+    let mut core = PolicyCore::new(Suite::CheetahVel, vec![7, 2, 7], BackendSpec::new(BackendKind::Random, 0, 1).build(Suite::CheetahVel).unwrap()).unwrap();
     assert_eq!(core.missing_prompts(&obs), vec![2, 7]);
     assert!(matches!(core.act(&obs), Err(PolicyError::NoPrompt { .. })));
     for task in [2, 7] {
@@ -41,7 +41,7 @@ fn the_same_episode_gets_the_same_actions_from_a_fresh_policy() {
         let (_env, obs) = first_observations(vec![2]);
         let mut answers = Vec::new();
         for _ in 0..2 {
-            let mut core = PolicyCore::new(Suite::CheetahVel, vec![2], kind.build(Suite::CheetahVel, 4, 2)).unwrap();
+            let mut core = PolicyCore::new(Suite::CheetahVel, vec![2], BackendSpec::new(kind, 4, 2).build(Suite::CheetahVel).unwrap()).unwrap();
             let prompt = prompt_for(&core, 2);
             core.add_prompt(&prompt);
             answers.push(core.act(&obs).unwrap().to_vec());
@@ -53,8 +53,8 @@ fn the_same_episode_gets_the_same_actions_from_a_fresh_policy() {
 #[test]
 fn bad_batches_and_names_are_typed_errors() {
     let (_env, obs) = first_observations(vec![2, 7]);
-    let mut core = PolicyCore::new(Suite::CheetahVel, vec![2], BackendKind::Random.build(Suite::CheetahVel, 0, 1)).unwrap();
+    let mut core = PolicyCore::new(Suite::CheetahVel, vec![2], BackendSpec::new(BackendKind::Random, 0, 1).build(Suite::CheetahVel).unwrap()).unwrap();
     assert!(matches!(core.act(&obs), Err(PolicyError::ObservationShape { got: 2, envs: 1, .. })));
     assert!(matches!("oracle".parse::<BackendKind>(), Err(PolicyError::UnknownBackend { .. })));
-    assert!(matches!(PolicyCore::new(Suite::CheetahVel, vec![40], BackendKind::Random.build(Suite::CheetahVel, 0, 1)), Err(PolicyError::Sim(_))));
+    assert!(matches!(PolicyCore::new(Suite::CheetahVel, vec![40], BackendSpec::new(BackendKind::Random, 0, 1).build(Suite::CheetahVel).unwrap()), Err(PolicyError::Sim(_))));
 }

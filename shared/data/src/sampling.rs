@@ -124,7 +124,9 @@ impl Segments {
         Ok(segments)
     }
 
-    fn padded(count: usize, len: usize, obs_dim: usize, act_dim: usize) -> Segments {
+    /// `count` rows of `len` padding steps: state 0, action [`PAD_ACTION`],
+    /// reward, return-to-go and timestep 0, mask 0.
+    pub fn padded(count: usize, len: usize, obs_dim: usize, act_dim: usize) -> Segments {
         let steps = count * len;
         Segments {
             count,
@@ -138,6 +140,22 @@ impl Segments {
             timesteps: vec![0; steps],
             mask: vec![0.0; steps],
         }
+    }
+
+    /// The rows of `parts` in order, as one set; all share `len` and the widths.
+    pub fn concat(parts: &[&Segments]) -> Segments {
+        let mut out = Segments::padded(0, parts.first().map_or(0, |p| p.len), parts.first().map_or(0, |p| p.obs_dim), parts.first().map_or(0, |p| p.act_dim));
+        for part in parts {
+            debug_assert_eq!((part.len, part.obs_dim, part.act_dim), (out.len, out.obs_dim, out.act_dim));
+            out.count += part.count;
+            out.states.extend_from_slice(&part.states);
+            out.actions.extend_from_slice(&part.actions);
+            out.rewards.extend_from_slice(&part.rewards);
+            out.returns_to_go.extend_from_slice(&part.returns_to_go);
+            out.timesteps.extend_from_slice(&part.timesteps);
+            out.mask.extend_from_slice(&part.mask);
+        }
+        out
     }
 
     /// Writes the steps `window` of `traj` right-aligned into segment `row`,

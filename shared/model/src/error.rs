@@ -12,6 +12,10 @@ pub enum ModelError {
     UnknownScale { name: String },
     #[error("checkpoint {}: {reason}", path.display())]
     Checkpoint { path: PathBuf, reason: String },
+    #[error("{what}: {found} values, expected {expected}")]
+    Width { what: &'static str, found: usize, expected: usize },
+    #[error("prompt: {reason}")]
+    Prompt { reason: String },
     #[error("could not write {}: {source}", path.display())]
     Write { path: PathBuf, source: std::io::Error },
 }

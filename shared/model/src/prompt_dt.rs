@@ -35,6 +35,22 @@ impl PromptDtConfig {
     pub fn new(state_dim: usize, act_dim: usize) -> PromptDtConfig {
         PromptDtConfig { state_dim, act_dim, hidden: 128, n_layer: 3, n_head: 1, n_inner: 512, dropout: 0.1, max_ep_len: 1000 }
     }
+
+    /// Floating-point operations (a multiply-add counts 2) of one forward
+    /// pass for one sequence of `history_len` steps and `prompt_len` prompt
+    /// steps: the token embeddings, every block's projections, attention
+    /// scores and weighted sums, and the action head. Element-wise work
+    /// (layer norms, softmax, activations) is left out.
+    pub fn forward_flops(&self, history_len: usize, prompt_len: usize) -> u64 {
+        let (h, inner) = (self.hidden as u64, self.n_inner as u64);
+        let steps = (history_len + prompt_len) as u64;
+        let tokens = 3 * steps;
+        let embed = 2 * steps * h * (1 + self.state_dim as u64 + self.act_dim as u64);
+        let projections = 2 * tokens * h * (3 * h + h + 2 * inner);
+        let attention = 2 * 2 * tokens * tokens * h;
+        let head = 2 * history_len as u64 * h * self.act_dim as u64;
+        embed + self.n_layer as u64 * (projections + attention) + head
+    }
 }
 
 /// A batch of token sequences: `states [B, T, S]`, `actions [B, T, A]`,

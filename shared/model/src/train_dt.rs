@@ -55,16 +55,18 @@ pub struct DtTrainConfig {
     pub warmup_steps: usize,
     pub clip_norm: f64,
     pub seed: u64,
+    /// Prompt-DT (true) or MT-ORL, the same network trained without prompts.
+    pub prompted: bool,
 }
 
 impl DtTrainConfig {
-    pub fn new(suite: Suite, scale: Scale, seed: u64) -> DtTrainConfig {
+    pub fn new(suite: Suite, scale: Scale, prompted: bool, seed: u64) -> DtTrainConfig {
         let (steps, batch_size, warmup_steps) = match scale {
             Scale::Smoke => (20, 4, 5),
             Scale::Cpu => (4_000, 16, 1_000),
             Scale::Paper => (50_000, 16, 10_000),
         };
-        DtTrainConfig { suite, scale, steps, batch_size, lr: 1e-4, weight_decay: 1e-4, warmup_steps, clip_norm: 0.25, seed }
+        DtTrainConfig { suite, scale, steps, batch_size, lr: 1e-4, weight_decay: 1e-4, warmup_steps, clip_norm: 0.25, seed, prompted }
     }
 
     /// The learning rate at `step` (counted from 0): linear warm-up, then flat.
@@ -86,7 +88,21 @@ pub struct DtCheckpoint {
     /// The training tasks and where their data came from.
     pub tasks: Vec<usize>,
     pub data_root: PathBuf,
+    /// The return an evaluation episode starts from ([`eval_target_return`]).
+    pub target_return: f64,
     pub final_loss: f64,
+}
+
+/// The return-to-go an evaluation episode starts from (DESIGN section 5):
+/// cheetah-dir 1500, cheetah-vel 0, the ant 500; for reach, the best expert
+/// episode of the training data.
+pub fn eval_target_return(suite: Suite, datasets: &[Dataset]) -> f64 {
+    match suite {
+        Suite::CheetahDir => 1500.0,
+        Suite::CheetahVel => 0.0,
+        Suite::AntDir | Suite::AntDirOod => 500.0,
+        Suite::Reach => datasets.iter().flat_map(|d| d.episodes().map(|e| e.episode_return())).fold(f64::NEG_INFINITY, f64::max),
+    }
 }
 
 /// The version that must match between the code and a checkpoint.
@@ -132,30 +148,59 @@ fn clip_grad_norm(varmap: &VarMap, grads: &mut candle_core::backprop::GradStore,
     Ok(norm)
 }
 
+/// One run's model, optimiser and batches: [`train_dt`] steps it to the
+/// end; the training benchmark times its steps.
+pub struct DtTrainer<'a> {
+    config: DtTrainConfig,
+    model_config: PromptDtConfig,
+    segments: SegmentConfig,
+    stats: StateStats,
+    sampler: SegmentSampler<'a>,
+    varmap: VarMap,
+    model: PromptDt,
+    opt: AdamW,
+    rng: ChaCha8Rng,
+}
+
+impl<'a> DtTrainer<'a> {
+    /// A fresh model for `config.suite`, the state statistics taken from `datasets`.
+    pub fn new(config: &DtTrainConfig, datasets: &'a [&'a Dataset], stats: &'a StateStats) -> Result<DtTrainer<'a>, ModelError> {
+        pd_sim::heap::keep_tensors_on_the_heap();
+        let segments = SegmentConfig::for_suite(config.suite);
+        let sampler = SegmentSampler::new(segments, stats, datasets, datasets)?;
+        let info = config.suite.info();
+        let model_config = PromptDtConfig::new(info.obs_dim, info.act_dim);
+        let varmap = VarMap::new();
+        let model = PromptDt::new(model_config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+        let opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
+        Ok(DtTrainer { config: config.clone(), model_config, segments, stats: stats.clone(), sampler, varmap, model, opt, rng: ChaCha8Rng::seed_from_u64(config.seed) })
+    }
+
+    /// Optimisation step `step` (from 0) on a fresh batch: the loss and the gradient norm before clipping.
+    pub fn step(&mut self, step: usize) -> Result<(f64, f64), ModelError> {
+        let batch = self.sampler.sample(self.config.batch_size, &mut self.rng);
+        let history = tokens_from_segments(&batch.history, &Device::Cpu)?;
+        let prompt = if self.config.prompted { Some(tokens_from_segments(&batch.prompt, &Device::Cpu)?) } else { None };
+        let loss = self.model.action_loss(&history, prompt.as_ref(), None, &mut Mode::Train(&mut self.rng))?;
+        let mut grads = loss.backward()?;
+        let norm = clip_grad_norm(&self.varmap, &mut grads, self.config.clip_norm)?;
+        self.opt.set_learning_rate(self.config.lr_at(step));
+        self.opt.step(&grads)?;
+        Ok((loss.to_scalar::<f32>()? as f64, norm))
+    }
+}
+
 /// Trains a Prompt-DT on `datasets` (the training tasks' expert data) and
 /// writes the checkpoint into `out`.
 pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, out: &Path, report_every: usize, on_event: &dyn Fn(DtEvent)) -> Result<DtCheckpoint, ModelError> {
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let stats = StateStats::from_datasets(&refs)?;
-    let segments = SegmentConfig::for_suite(config.suite);
-    let sampler = SegmentSampler::new(segments, &stats, &refs, &refs)?;
-    let info = config.suite.info();
-    let model_config = PromptDtConfig::new(info.obs_dim, info.act_dim);
-    let varmap = VarMap::new();
-    let model = PromptDt::new(model_config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-    let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let mut trainer = DtTrainer::new(config, &refs, &stats)?;
     let (mut since, mut losses, mut norms) = (Instant::now(), Vec::new(), Vec::new());
     for step in 0..config.steps {
-        let batch = sampler.sample(config.batch_size, &mut rng);
-        let history = tokens_from_segments(&batch.history, &Device::Cpu)?;
-        let prompt = tokens_from_segments(&batch.prompt, &Device::Cpu)?;
-        let loss = model.action_loss(&history, Some(&prompt), None, &mut Mode::Train(&mut rng))?;
-        let mut grads = loss.backward()?;
-        norms.push(clip_grad_norm(&varmap, &mut grads, config.clip_norm)?);
-        opt.set_learning_rate(config.lr_at(step));
-        opt.step(&grads)?;
-        losses.push(loss.to_scalar::<f32>()? as f64);
+        let (loss, norm) = trainer.step(step)?;
+        losses.push(loss);
+        norms.push(norm);
         if (step + 1) % report_every.max(1) == 0 || step + 1 == config.steps {
             let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
             let segments_per_s = (losses.len() * config.batch_size) as f64 / since.elapsed().as_secs_f64();
@@ -169,15 +214,16 @@ pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, 
     let checkpoint = DtCheckpoint {
         code_version: CODE_VERSION.to_string(),
         suite: config.suite,
-        model: model_config,
+        model: trainer.model_config.clone(),
         training: config.clone(),
-        segments,
-        state_stats: stats.clone(),
-        tasks: sampler.tasks(),
+        segments: trainer.segments,
+        state_stats: trainer.stats.clone(),
+        tasks: trainer.sampler.tasks(),
         data_root: data_root.to_path_buf(),
+        target_return: eval_target_return(config.suite, datasets),
         final_loss,
     };
-    save_checkpoint(&varmap, &checkpoint, out)?;
+    save_checkpoint(&trainer.varmap, &checkpoint, out)?;
     on_event(DtEvent::Saved { dir: out.to_path_buf() });
     Ok(checkpoint)
 }

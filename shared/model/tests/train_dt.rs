@@ -20,7 +20,7 @@ fn smoke_training_learns_saves_and_loads() {
     let out = std::env::temp_dir().join(format!("pd-dt-smoke-{}", std::process::id()));
     let suite = Suite::CheetahVel;
     let datasets = load_expert_data(&fewshot(), suite, &suite.test_tasks()).unwrap();
-    let config = DtTrainConfig { steps: 40, ..DtTrainConfig::new(suite, Scale::Smoke, 0) };
+    let config = DtTrainConfig { steps: 40, ..DtTrainConfig::new(suite, Scale::Smoke, true, 0) };
     let losses = std::sync::Mutex::new(Vec::new());
     let checkpoint = train_dt(&config, &datasets, &fewshot(), &out, 10, &|e| {
         if let pd_model::DtEvent::Progress { loss, .. } = e {

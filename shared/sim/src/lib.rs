@@ -20,6 +20,7 @@ mod mppi;
 mod policy;
 mod error;
 mod expert;
+pub mod heap;
 mod reach;
 mod replay;
 mod rollout;

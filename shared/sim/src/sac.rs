@@ -371,7 +371,7 @@ impl Sac {
     /// its checkpoint if there is one) and writing the policy to
     /// `dir/policy.safetensors` at every checkpoint.
     pub fn train(config: SacConfig, dir: &Path, on_event: &dyn Fn(SacEvent)) -> Result<PathBuf, SimError> {
-        keep_tensors_on_the_heap();
+        crate::heap::keep_tensors_on_the_heap();
         let checkpoint = dir.join(CHECKPOINT_FILE);
         let mut sac = if checkpoint.exists() {
             let sac = Sac::load_checkpoint(&checkpoint, config)?;
@@ -579,18 +579,6 @@ struct CheckpointState {
     step: usize,
     next_slot: usize,
     optimiser_steps: [i32; 3],
-}
-
-/// A batch's activations (a few hundred KB) lie above glibc's mmap
-/// threshold: each would be mapped, zero-filled page by page and unmapped
-/// again at every step, which took 15 % of a training step in a profile.
-fn keep_tensors_on_the_heap() {
-    // SAFETY: mallopt only changes allocator thresholds; it is called before
-    // the training allocates and is safe to call at any time.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-    }
 }
 
 fn q_vars(q: &[Mlp; 2]) -> Vec<&Var> {

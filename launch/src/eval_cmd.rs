@@ -1,0 +1,96 @@
+//! `pd eval`: a Prompt-DT or MT-ORL checkpoint's returns on a suite's test
+//! tasks, as text or JSON.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use pd_data::Quality;
+use pd_launch::{evaluate, EvalConfig};
+use pd_model::DtCheckpoint;
+use pd_policy::{BackendKind, BackendSpec};
+use pd_sim::Suite;
+
+use crate::data_cmd::parse_tasks;
+use crate::error::CliError;
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Suite name (see `pd env list`).
+    #[arg(long)]
+    suite: String,
+    /// A checkpoint folder of `pd train dt` (`--method mt-orl` for MT-ORL's).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// prompt-dt-expert or prompt-dt-random (Prompt-DT with a prompt from
+    /// the task's expert or random episodes), or mt-orl (no prompt).
+    #[arg(long, value_enum, default_value_t = EvalMethod::PromptDtExpert)]
+    method: EvalMethod,
+    /// Episodes per task and seed.
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Seeds, comma-separated: each draws its own prompts and resets.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    seeds: Vec<u64>,
+    /// Tasks: indices, or `test` (the suite's split), `train` or `all`.
+    #[arg(long, default_value = "test")]
+    tasks: String,
+    /// Data root of the prompts, and of the expert and random returns of the normalised score.
+    #[arg(long, default_value = "data/fewshot")]
+    data: PathBuf,
+    /// Threads that step the environments.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Print the report as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalMethod {
+    PromptDtExpert,
+    PromptDtRandom,
+    MtOrl,
+}
+
+pub fn eval(args: &EvalArgs) -> Result<(), CliError> {
+    let suite: Suite = args.suite.parse()?;
+    let (checkpoint, _) = pd_model::load_checkpoint(&args.checkpoint, suite)?;
+    check_method(&checkpoint, args)?;
+    let prompt_quality = if args.method == EvalMethod::PromptDtRandom { Quality::Random } else { Quality::Expert };
+    let config = EvalConfig {
+        suite,
+        tasks: parse_tasks(suite, &args.tasks)?,
+        policy: BackendSpec { checkpoint: Some(args.checkpoint.clone()), ..BackendSpec::new(BackendKind::PromptDt, 0, 1) },
+        prompt_quality,
+        data: args.data.clone(),
+        episodes: args.episodes,
+        seeds: args.seeds.clone(),
+        env_threads: args.threads.max(1),
+    };
+    let bar = ProgressBar::new(config.seeds.len() as u64)
+        .with_style(ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} seeds, {elapsed} elapsed, ETA {eta}").expect("a valid progress template").progress_chars("=> "));
+    bar.set_prefix(format!("eval {suite}"));
+    let report = evaluate(&config, &mut |done, _| bar.set_position(done as u64));
+    bar.finish_and_clear();
+    let report = report?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report).expect("the report serialises"));
+    } else {
+        print!("{}", report.table());
+    }
+    Ok(())
+}
+
+/// MT-ORL needs a checkpoint trained without prompts, Prompt-DT one trained with them.
+fn check_method(checkpoint: &DtCheckpoint, args: &EvalArgs) -> Result<(), CliError> {
+    let mt_orl = args.method == EvalMethod::MtOrl;
+    if checkpoint.training.prompted == mt_orl {
+        let (made, wanted) = if mt_orl { ("with prompts (Prompt-DT)", "--method mt-orl") } else { ("without prompts (MT-ORL)", "--method prompt-dt") };
+        return Err(CliError::Model(pd_model::ModelError::Checkpoint {
+            path: args.checkpoint.clone(),
+            reason: format!("trained {made}, which the chosen method cannot use: evaluate it with the other method, or train one with `pd train dt --suite {} {wanted}`", checkpoint.suite),
+        }));
+    }
+    Ok(())
+}

@@ -1,0 +1,94 @@
+//! Prompt-DT's speed on this machine: inference latency per action for a
+//! batch of 1 and of 32 environments (one forward pass over K = 20 history
+//! and K* = 5 prompt steps each), training throughput in segments per second
+//! at the `cpu` batch size of 128, the FLOPs of a forward pass and the
+//! GFLOP/s each reached, beside a plain 1024³ matrix product measured in the
+//! same run (the practical ceiling of candle's matmul here).
+//!
+//! ```sh
+//! cargo bench -p pd-model --bench prompt_dt                # all cores
+//! RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1 cargo bench -p pd-model --bench prompt_dt
+//! ```
+//!
+//! Training draws from the committed few-shot data (data/fewshot, the
+//! cheetah-vel test tasks): its speed does not depend on which data.
+
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use pd_data::{Dataset, StateStats, HISTORY_LEN, PROMPT_LEN};
+use pd_model::{load_expert_data, DtTrainConfig, DtTrainer, Mode, PromptDt, PromptDtConfig, Scale, Tokens};
+use pd_sim::Suite;
+
+/// The median of `repeats` timings of `f`, in seconds, after one warm-up call.
+fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut times: Vec<f64> = (0..repeats)
+        .map(|_| {
+            let start = Instant::now();
+            f();
+            start.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+fn random_tokens(batch: usize, steps: usize, config: &PromptDtConfig) -> candle_core::Result<Tokens> {
+    let dev = Device::Cpu;
+    Ok(Tokens {
+        states: Tensor::randn(0f32, 1.0, (batch, steps, config.state_dim), &dev)?,
+        actions: Tensor::rand(-1f32, 1.0, (batch, steps, config.act_dim), &dev)?,
+        returns_to_go: Tensor::randn(0f32, 1.0, (batch, steps, 1), &dev)?,
+        timesteps: Tensor::arange(0u32, steps as u32, &dev)?.unsqueeze(0)?.repeat((batch, 1))?,
+        mask: Tensor::ones((batch, steps), DType::F32, &dev)?,
+    })
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    pd_sim::heap::keep_tensors_on_the_heap();
+    let threads = candle_core::utils::get_num_threads();
+    println!("Prompt-DT speed, cheetah-vel shapes (state 20, action 6), candle's matmul on {threads} thread(s) (RAYON_NUM_THREADS); medians");
+
+    let n = 1024;
+    let a = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu)?;
+    let b = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu)?;
+    let matmul = median_seconds(9, || {
+        a.matmul(&b).expect("matmul");
+    });
+    let ceiling = 2.0 * (n as f64).powi(3) / matmul / 1e9;
+    println!("  matmul {n}x{n}x{n}: {:.2} ms, {ceiling:.1} GFLOP/s (the ceiling below)", matmul * 1e3);
+
+    let config = PromptDtConfig::new(20, 6);
+    let varmap = VarMap::new();
+    let model = PromptDt::new(config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    let flops = config.forward_flops(HISTORY_LEN, PROMPT_LEN);
+    println!("  one forward pass per action: {:.1} MFLOP per environment", flops as f64 / 1e6);
+    for batch in [1, 32] {
+        let (history, prompt) = (random_tokens(batch, HISTORY_LEN, &config)?, random_tokens(batch, PROMPT_LEN, &config)?);
+        let t = median_seconds(31, || {
+            model.forward(&history, Some(&prompt), None, &mut Mode::Eval).expect("forward");
+        });
+        let gflops = (flops * batch as u64) as f64 / t / 1e9;
+        println!("  inference, {batch:>2} environment(s): {:.2} ms per batch of actions, {gflops:.1} GFLOP/s = {:.0} % of the matmul ceiling", t * 1e3, 100.0 * gflops / ceiling);
+    }
+
+    let fewshot = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/fewshot");
+    let suite = Suite::CheetahVel;
+    let datasets = load_expert_data(&fewshot, suite, &suite.test_tasks())?;
+    let refs: Vec<&Dataset> = datasets.iter().collect();
+    let stats = StateStats::from_datasets(&refs)?;
+    let config = DtTrainConfig { batch_size: 128, ..DtTrainConfig::new(suite, Scale::Cpu, true, 0) };
+    let mut trainer = DtTrainer::new(&config, &refs, &stats)?;
+    let mut step = 0;
+    let t = median_seconds(9, || {
+        trainer.step(step).expect("a training step");
+        step += 1;
+    });
+    // Backward costs about twice the forward pass.
+    let train_gflops = 3.0 * (flops * 128) as f64 / t / 1e9;
+    println!("  training, batch 128: {:.0} ms per step, {:.0} segments/s, ~{train_gflops:.1} GFLOP/s (3× forward) = {:.0} % of the matmul ceiling", t * 1e3, 128.0 / t, 100.0 * train_gflops / ceiling);
+    Ok(())
+}
