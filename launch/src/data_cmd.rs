@@ -3,11 +3,11 @@
 use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 use pd_data::{CollectEvent, CollectPlan, Dataset, Quality};
 use pd_sim::Suite;
 
 use crate::error::CliError;
+use crate::progress::progress_bar;
 
 #[derive(Subcommand)]
 pub enum DataCommand {
@@ -76,10 +76,7 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
         threads: args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
     };
     let total = (plan.tasks.len() * plan.qualities.len() * plan.episodes) as u64;
-    let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ETA {eta} {msg}").expect("a valid progress template").progress_chars("=> "),
-    );
-    bar.set_prefix(format!("{suite}: {} tasks × {} qualities", plan.tasks.len(), plan.qualities.len()));
+    let bar = progress_bar(total, "episodes", format!("{suite}: {} tasks × {} qualities", plan.tasks.len(), plan.qualities.len()));
     // A hidden bar (no terminal) prints nothing, not even its println.
     let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
     let on_event = |event: CollectEvent| match event {

@@ -4,7 +4,6 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use pd_data::Quality;
 use pd_launch::{evaluate, EvalConfig};
 use pd_model::DtCheckpoint;
@@ -13,6 +12,7 @@ use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
 use crate::error::CliError;
+use crate::progress::progress_bar;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -68,9 +68,7 @@ pub fn eval(args: &EvalArgs) -> Result<(), CliError> {
         seeds: args.seeds.clone(),
         env_threads: args.threads.max(1),
     };
-    let bar = ProgressBar::new(config.seeds.len() as u64)
-        .with_style(ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} seeds, {elapsed} elapsed, ETA {eta}").expect("a valid progress template").progress_chars("=> "));
-    bar.set_prefix(format!("eval {suite}"));
+    let bar = progress_bar(config.seeds.len() as u64, "seeds", format!("eval {suite}"));
     let report = evaluate(&config, &mut |done, _| bar.set_position(done as u64));
     bar.finish_and_clear();
     let report = report?;

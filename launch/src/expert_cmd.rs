@@ -3,10 +3,10 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 use pd_sim::{expert_policy_path, RobotModel, Sac, SacConfig, SacEvent, SacPolicy, Suite};
 
 use crate::error::CliError;
+use crate::progress::progress_bar;
 
 #[derive(Subcommand)]
 pub enum ExpertCommand {
@@ -67,10 +67,7 @@ fn train(args: &TrainArgs) -> Result<(), CliError> {
         return Err(CliError::Zero { what: "--steps" });
     }
     let config = SacConfig { total_steps: args.steps, seed: args.seed, ..SacConfig::new(suite) };
-    let bar = ProgressBar::new(args.steps as u64).with_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps, {elapsed} elapsed, ETA {eta} {msg}").expect("a valid progress template").progress_chars("=> "),
-    );
-    bar.set_prefix(format!("SAC {suite}"));
+    let bar = progress_bar(args.steps as u64, "steps", format!("SAC {suite}"));
     let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
     let on_event = |event: SacEvent| match event {
         SacEvent::Progress { step, steps_per_s, q_loss, actor_loss, alpha, episode_return, .. } => {

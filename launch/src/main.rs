@@ -7,6 +7,7 @@ mod expert_cmd;
 mod train_cmd;
 mod error;
 mod launch_cmd;
+mod progress;
 
 use std::process::ExitCode;
 

@@ -3,12 +3,12 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 use pd_model::{load_expert_data, train_dt, DtEvent, DtTrainConfig, Scale};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
 use crate::error::CliError;
+use crate::progress::progress_bar;
 
 #[derive(Subcommand)]
 pub enum TrainCommand {
@@ -36,6 +36,9 @@ pub struct TrainDtArgs {
     /// Checkpoint folder (model.safetensors and config.json).
     #[arg(long)]
     out: PathBuf,
+    /// Optimisation steps instead of the scale's (its batch size and warm-up stay).
+    #[arg(long)]
+    steps: Option<usize>,
     /// What to train.
     #[arg(long, value_enum, default_value_t = DtMethod::PromptDt)]
     method: DtMethod,
@@ -60,13 +63,13 @@ impl TrainCommand {
 fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
     let suite: Suite = args.suite.parse()?;
     let scale: Scale = args.scale.parse()?;
-    let config = DtTrainConfig::new(suite, scale, args.method == DtMethod::PromptDt, args.seed);
+    let mut config = DtTrainConfig::new(suite, scale, args.method == DtMethod::PromptDt, args.seed);
+    if let Some(steps) = args.steps {
+        config.steps = steps.max(1);
+    }
     let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
-    let bar = ProgressBar::new(config.steps as u64).with_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps, {elapsed} elapsed, ETA {eta} {msg}").expect("a valid progress template").progress_chars("=> "),
-    );
     let name = if config.prompted { "Prompt-DT" } else { "MT-ORL" };
-    bar.set_prefix(format!("{name} {suite} ({})", args.scale));
+    let bar = progress_bar(config.steps as u64, "steps", format!("{name} {suite} ({})", args.scale));
     let on_event = |event: DtEvent| match event {
         DtEvent::Progress { step, steps, loss, grad_norm, lr, segments_per_s } => {
             bar.set_position(step as u64);

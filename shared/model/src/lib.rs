@@ -7,6 +7,7 @@
 
 pub mod dt_policy;
 mod error;
+pub mod fused;
 pub mod prompt_dt;
 pub mod train_dt;
 

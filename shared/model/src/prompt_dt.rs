@@ -9,13 +9,16 @@
 //! for per-layer adaptor modules.
 //!
 //! candle's fused `LayerNorm` and `softmax_last_dim` drop gradients (DESIGN
-//! section 6): layer norm is written out here and softmax is `ops::softmax`.
+//! section 6): linear and layer-norm layers are our own fused operations
+//! with hand-written gradients (`fused.rs`), softmax is `ops::softmax`.
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{embedding, linear, Embedding, Linear, VarBuilder};
+use candle_nn::{embedding, Embedding, VarBuilder};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+
+use crate::fused::{LayerNorm, Linear};
 
 /// The model's hyper-parameters (DESIGN section 6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -90,28 +93,6 @@ impl Mode<'_> {
     }
 }
 
-/// Layer normalisation over the last dimension, written with differentiable
-/// operations.
-pub struct LayerNorm {
-    weight: Tensor,
-    bias: Tensor,
-}
-
-const LAYER_NORM_EPS: f64 = 1e-5;
-
-impl LayerNorm {
-    fn new(size: usize, vb: VarBuilder) -> Result<LayerNorm> {
-        Ok(LayerNorm { weight: vb.get_with_hints(size, "weight", candle_nn::Init::Const(1.0))?, bias: vb.get_with_hints(size, "bias", candle_nn::Init::Const(0.0))? })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
-        let variance = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(variance + LAYER_NORM_EPS)?.sqrt()?)?;
-        normed.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
-    }
-}
-
 struct CausalSelfAttention {
     c_attn: Linear,
     c_proj: Linear,
@@ -122,7 +103,7 @@ struct CausalSelfAttention {
 impl CausalSelfAttention {
     fn new(config: &PromptDtConfig, vb: VarBuilder) -> Result<CausalSelfAttention> {
         let h = config.hidden;
-        Ok(CausalSelfAttention { c_attn: linear(h, 3 * h, vb.pp("c_attn"))?, c_proj: linear(h, h, vb.pp("c_proj"))?, n_head: config.n_head, dropout: config.dropout })
+        Ok(CausalSelfAttention { c_attn: Linear::new(h, 3 * h, vb.pp("c_attn"))?, c_proj: Linear::new(h, h, vb.pp("c_proj"))?, n_head: config.n_head, dropout: config.dropout })
     }
 
     /// `bias` is `[B, 1, L, L]`: 0 where a query may attend, −∞-like elsewhere.
@@ -147,7 +128,7 @@ struct Mlp {
 
 impl Mlp {
     fn new(config: &PromptDtConfig, vb: VarBuilder) -> Result<Mlp> {
-        Ok(Mlp { c_fc: linear(config.hidden, config.n_inner, vb.pp("c_fc"))?, c_proj: linear(config.n_inner, config.hidden, vb.pp("c_proj"))?, dropout: config.dropout })
+        Ok(Mlp { c_fc: Linear::new(config.hidden, config.n_inner, vb.pp("c_fc"))?, c_proj: Linear::new(config.n_inner, config.hidden, vb.pp("c_proj"))?, dropout: config.dropout })
     }
 
     fn forward(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
@@ -186,9 +167,9 @@ impl TokenEmbeddings {
         let h = config.hidden;
         Ok(TokenEmbeddings {
             timestep: embedding(config.max_ep_len, h, vb.pp("timestep"))?,
-            ret: linear(1, h, vb.pp("return"))?,
-            state: linear(config.state_dim, h, vb.pp("state"))?,
-            action: linear(config.act_dim, h, vb.pp("action"))?,
+            ret: Linear::new(1, h, vb.pp("return"))?,
+            state: Linear::new(config.state_dim, h, vb.pp("state"))?,
+            action: Linear::new(config.act_dim, h, vb.pp("action"))?,
         })
     }
 
@@ -228,7 +209,7 @@ impl PromptDt {
             embed_ln: LayerNorm::new(config.hidden, vb.pp("embed_ln"))?,
             blocks: (0..config.n_layer).map(|i| Block::new(&config, vb.pp(format!("h.{i}")))).collect::<Result<_>>()?,
             ln_f: LayerNorm::new(config.hidden, vb.pp("ln_f"))?,
-            predict_action: linear(config.hidden, config.act_dim, vb.pp("predict_action"))?,
+            predict_action: Linear::new(config.hidden, config.act_dim, vb.pp("predict_action"))?,
             config,
         })
     }

@@ -63,7 +63,8 @@ impl DtTrainConfig {
     pub fn new(suite: Suite, scale: Scale, prompted: bool, seed: u64) -> DtTrainConfig {
         let (steps, batch_size, warmup_steps) = match scale {
             Scale::Smoke => (20, 4, 5),
-            Scale::Cpu => (4_000, 16, 1_000),
+            // 2000 steps of ~1.8 s at batch 128 on one core (`cargo bench -p pd-model --bench prompt_dt`): an hour.
+            Scale::Cpu => (2_000, 128, 200),
             Scale::Paper => (50_000, 16, 10_000),
         };
         DtTrainConfig { suite, scale, steps, batch_size, lr: 1e-4, weight_decay: 1e-4, warmup_steps, clip_norm: 0.25, seed, prompted }

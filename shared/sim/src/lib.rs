@@ -21,6 +21,7 @@ mod policy;
 mod error;
 mod expert;
 pub mod heap;
+pub mod kernels;
 mod reach;
 mod replay;
 mod rollout;

@@ -9,7 +9,8 @@
 //! parameter vector `[w0, b0, w1, b1, w2, b2]` (row-major `w: [in, out]`).
 
 use candle_core::{CpuStorage, CustomOp2, Device, Layout, Shape, Tensor, Var};
-use gemm::Parallelism;
+
+use crate::kernels::{column_sums, contiguous_f32, matmul};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -105,20 +106,6 @@ struct MlpOp {
     dims: MlpDims,
 }
 
-/// `dst[m, n] = a · b` (or `+=` with `accumulate`), `a` being `[m, k]`, or
-/// stored as `[k, m]` with `a_t`, and `b` `[k, n]`, or stored `[n, k]` with `b_t`.
-#[allow(clippy::too_many_arguments)]
-fn matmul(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a_t: bool, b_t: bool, accumulate: bool) {
-    assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n, "matmul operands too short");
-    let (a_cs, a_rs) = if a_t { (m as isize, 1) } else { (1, k as isize) };
-    let (b_cs, b_rs) = if b_t { (k as isize, 1) } else { (1, n as isize) };
-    // SAFETY: the slices hold at least m·n, m·k and k·n values (checked
-    // above) and the strides address exactly those.
-    unsafe {
-        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, accumulate, a.as_ptr(), a_cs, a_rs, b.as_ptr(), b_cs, b_rs, 1.0, 1.0, false, false, false, Parallelism::None);
-    }
-}
-
 /// `x · w + b` for each of the `n` rows of `x`, then ReLU if `relu`.
 fn dense(x: &[f32], theta: &[f32], (w, b, i, o): (usize, usize, usize, usize), n: usize, relu: bool) -> Vec<f32> {
     let bias = &theta[b..b + o];
@@ -129,19 +116,6 @@ fn dense(x: &[f32], theta: &[f32], (w, b, i, o): (usize, usize, usize, usize), n
         out.iter_mut().for_each(|v| *v = v.max(0.0));
     }
     out
-}
-
-fn column_sums(g: &[f32], n: usize, width: usize, into: &mut [f32]) {
-    for row in g.chunks_exact(width).take(n) {
-        into.iter_mut().zip(row).for_each(|(s, v)| *s += v);
-    }
-}
-
-fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout) -> candle_core::Result<&'a [f32]> {
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&storage.as_slice::<f32>()?[start..end]),
-        None => candle_core::bail!("the MLP needs contiguous inputs"),
-    }
 }
 
 impl CustomOp2 for MlpOp {

@@ -1,0 +1,238 @@
+//! Prompt-DT's linear and layer-norm layers as single candle operations with
+//! hand-written backward passes.
+//!
+//! Built from candle's operations, a training step spent more time in the
+//! graph's bookkeeping than in matrix products: a bias or a layer-norm
+//! weight broadcast over batch and time gets its gradient through candle's
+//! strided reduction, and every intermediate tensor's gradient is allocated
+//! and summed (a profile of a batch-128 step: ~20 % reductions, ~24 %
+//! gradient sums, ~22 % matrix products). Here a linear layer is one `gemm`
+//! call forward and two backward, and a layer norm one pass over the rows
+//! each way.
+//!
+//! Only f32 takes the fused path; other dtypes (the f64 finite-difference
+//! test) run the same maths written out in candle operations, and the tests
+//! compare the two paths.
+
+use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Tensor, D};
+use candle_nn::VarBuilder;
+use pd_sim::kernels::{column_sums, contiguous_f32, matmul};
+
+/// `y = x · Wᵀ + b` over the last dimension, `W: [out, in]` (candle-nn's
+/// layout and parameter names, so checkpoints keep their tensor names).
+pub struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    pub fn new(inputs: usize, outputs: usize, vb: VarBuilder) -> Result<Linear> {
+        let made = candle_nn::linear(inputs, outputs, vb)?;
+        let bias = made.bias().cloned().ok_or_else(|| candle_core::Error::Msg("candle_nn::linear has a bias".into()))?;
+        Ok(Linear { weight: made.weight().clone(), bias })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (outputs, inputs) = self.weight.dims2()?;
+        let mut shape = x.dims().to_vec();
+        *shape.last_mut().ok_or_else(|| candle_core::Error::Msg("a linear layer needs at least one dimension".into()))? = outputs;
+        let flat = x.reshape((x.elem_count() / inputs, inputs))?;
+        let y = if x.dtype() == DType::F32 {
+            flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp)?
+        } else {
+            flat.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?
+        };
+        y.reshape(shape)
+    }
+}
+
+/// Layer normalisation over the last dimension.
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+const LAYER_NORM_EPS: f64 = 1e-5;
+
+impl LayerNorm {
+    pub fn new(size: usize, vb: VarBuilder) -> Result<LayerNorm> {
+        Ok(LayerNorm { weight: vb.get_with_hints(size, "weight", candle_nn::Init::Const(1.0))?, bias: vb.get_with_hints(size, "bias", candle_nn::Init::Const(0.0))? })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.dtype() != DType::F32 {
+            return layer_norm_reference(x, &self.weight, &self.bias);
+        }
+        let width = self.weight.dim(0)?;
+        let flat = x.reshape((x.elem_count() / width, width))?.contiguous()?;
+        flat.apply_op3(&self.weight, &self.bias, LayerNormOp)?.reshape(x.shape())
+    }
+}
+
+/// Layer norm written out in differentiable candle operations (candle's
+/// fused layer norm drops gradients, DESIGN section 6).
+pub fn layer_norm_reference(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
+    let variance = centred.sqr()?.mean_keepdim(D::Minus1)?;
+    let normed = centred.broadcast_div(&(variance + LAYER_NORM_EPS)?.sqrt()?)?;
+    normed.broadcast_mul(weight)?.broadcast_add(bias)
+}
+
+/// Whether the backward pass must produce a gradient for `t`.
+fn wanted(t: &Tensor) -> bool {
+    t.track_op() || t.is_variable()
+}
+
+fn values(t: &Tensor) -> Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1::<f32>()
+}
+
+struct LinearOp;
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "pd-linear"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?, contiguous_f32(s3, l3)?);
+        let (rows, inputs) = l1.shape().dims2()?;
+        let (outputs, w_inputs) = l2.shape().dims2()?;
+        if w_inputs != inputs || b.len() != outputs {
+            candle_core::bail!("linear layer [{outputs}, {w_inputs}] with bias {} given input [{rows}, {inputs}]", b.len());
+        }
+        let mut y = vec![0.0; rows * outputs];
+        y.chunks_exact_mut(outputs).for_each(|row| row.copy_from_slice(b));
+        matmul(&mut y, x, w, rows, inputs, outputs, false, true, true);
+        Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (rows, inputs) = x.dims2()?;
+        let outputs = w.dim(0)?;
+        let g = values(grad)?;
+        let gx = if wanted(x) {
+            let mut gx = vec![0.0; rows * inputs];
+            matmul(&mut gx, &g, &values(w)?, rows, outputs, inputs, false, false, false);
+            Some(Tensor::from_vec(gx, (rows, inputs), &Device::Cpu)?)
+        } else {
+            None
+        };
+        let gw = if wanted(w) {
+            let mut gw = vec![0.0; outputs * inputs];
+            matmul(&mut gw, &g, &values(x)?, outputs, rows, inputs, true, false, false);
+            Some(Tensor::from_vec(gw, (outputs, inputs), &Device::Cpu)?)
+        } else {
+            None
+        };
+        let gb = if wanted(b) {
+            let mut gb = vec![0.0; outputs];
+            column_sums(&g, rows, outputs, &mut gb);
+            Some(Tensor::from_vec(gb, outputs, &Device::Cpu)?)
+        } else {
+            None
+        };
+        Ok((gx, gw, gb))
+    }
+}
+
+struct LayerNormOp;
+
+/// The mean and 1/std of one row.
+fn row_moments(row: &[f32]) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / n;
+    let variance = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (variance + LAYER_NORM_EPS as f32).sqrt())
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "pd-layer-norm"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?, contiguous_f32(s3, l3)?);
+        let (rows, width) = l1.shape().dims2()?;
+        if w.len() != width || b.len() != width {
+            candle_core::bail!("layer norm of width {} given rows of {width}", w.len());
+        }
+        let mut y = vec![0.0; rows * width];
+        for (out, row) in y.chunks_exact_mut(width).zip(x.chunks_exact(width)) {
+            let (mean, inv_std) = row_moments(row);
+            for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(w).zip(b) {
+                *o = (v - mean) * inv_std * w + b;
+            }
+        }
+        Ok((CpuStorage::F32(y), Shape::from((rows, width))))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (rows, width) = x.dims2()?;
+        let (xs, ws, g) = (values(x)?, values(w)?, values(grad)?);
+        let (mut gx, mut gw, mut gb) = (vec![0.0; rows * width], vec![0.0; width], vec![0.0; width]);
+        let mut normed = vec![0.0; width];
+        let mut g_normed = vec![0.0; width];
+        for ((row, g_row), gx_row) in xs.chunks_exact(width).zip(g.chunks_exact(width)).zip(gx.chunks_exact_mut(width)) {
+            let (mean, inv_std) = row_moments(row);
+            for i in 0..width {
+                normed[i] = (row[i] - mean) * inv_std;
+                g_normed[i] = g_row[i] * ws[i];
+                gw[i] += g_row[i] * normed[i];
+                gb[i] += g_row[i];
+            }
+            // dx = (dx̂ − mean(dx̂) − x̂·mean(dx̂·x̂)) / std
+            let n = width as f32;
+            let mean_g = g_normed.iter().sum::<f32>() / n;
+            let mean_gx = g_normed.iter().zip(&normed).map(|(g, x)| g * x).sum::<f32>() / n;
+            for i in 0..width {
+                gx_row[i] = (g_normed[i] - mean_g - normed[i] * mean_gx) * inv_std;
+            }
+        }
+        let some = |wanted: bool, v: Vec<f32>, shape: &[usize]| -> Result<Option<Tensor>> { if wanted { Ok(Some(Tensor::from_vec(v, shape, &Device::Cpu)?)) } else { Ok(None) } };
+        Ok((some(wanted(x), gx, &[rows, width])?, some(wanted(w), gw, &[width])?, some(wanted(b), gb, &[width])?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    fn data(n: usize, phase: f32) -> Vec<f32> {
+        (0..n).map(|i| ((i as f32 + phase) * 0.61).sin()).collect()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// The fused layers against candle's own operations: outputs and the
+    /// gradients of input, weight and bias, on a [2, 3, width] input.
+    #[test]
+    fn fused_layers_match_candles_operations() {
+        let dev = Device::Cpu;
+        let x = Var::from_vec(data(2 * 3 * 8, 0.0), (2, 3, 8), &dev).unwrap();
+        let upstream = Tensor::from_vec(data(2 * 3 * 5, 3.0), (2, 3, 5), &dev).unwrap();
+        let (w, b) = (Var::from_vec(data(5 * 8, 1.0), (5, 8), &dev).unwrap(), Var::from_vec(data(5, 2.0), 5, &dev).unwrap());
+        let linear = Linear { weight: w.as_tensor().clone(), bias: b.as_tensor().clone() };
+        let fused = linear.forward(&x).unwrap();
+        let reference = x.broadcast_matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
+        assert!(max_diff(&fused, &reference) < 1e-5);
+        let (gf, gr) = ((fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap(), (reference * &upstream).unwrap().sum_all().unwrap().backward().unwrap());
+        for t in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
+            assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-5, "linear gradient of {:?}", t.shape());
+        }
+
+        let (lw, lb) = (Var::from_vec(data(8, 4.0), 8, &dev).unwrap(), Var::from_vec(data(8, 5.0), 8, &dev).unwrap());
+        let norm = LayerNorm { weight: lw.as_tensor().clone(), bias: lb.as_tensor().clone() };
+        let upstream = Tensor::from_vec(data(2 * 3 * 8, 6.0), (2, 3, 8), &dev).unwrap();
+        let fused = norm.forward(&x).unwrap();
+        let reference = layer_norm_reference(&x, &lw, &lb).unwrap();
+        assert!(max_diff(&fused, &reference) < 1e-5);
+        let (gf, gr) = ((fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap(), (reference * &upstream).unwrap().sum_all().unwrap().backward().unwrap());
+        for t in [x.as_tensor(), lw.as_tensor(), lb.as_tensor()] {
+            assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-4, "layer norm gradient of {:?}", t.shape());
+        }
+    }
+}
