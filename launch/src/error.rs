@@ -23,8 +23,15 @@ pub enum CliError {
     Json { path: PathBuf, expected: &'static str, source: serde_json::Error },
     #[error("{what} must be at least 1, got 0")]
     Zero { what: &'static str },
+    /// Boxed: a launch error carries the errors of every service.
     #[error(transparent)]
-    Launch(#[from] pd_launch::LaunchError),
+    Launch(Box<pd_launch::LaunchError>),
     #[error("the run failed: {what}")]
     RunFailed { what: String },
+}
+
+impl From<pd_launch::LaunchError> for CliError {
+    fn from(e: pd_launch::LaunchError) -> CliError {
+        CliError::Launch(Box::new(e))
+    }
 }
