@@ -38,6 +38,9 @@ pub struct EvalArgs {
     /// Data root of the prompts, and of the expert and random returns of the normalised score.
     #[arg(long, default_value = "data/fewshot")]
     data: PathBuf,
+    /// The return-to-go episodes start from (default: the checkpoint's, DESIGN section 5's target).
+    #[arg(long, allow_negative_numbers = true)]
+    target_return: Option<f64>,
     /// Threads that step the environments.
     #[arg(long, default_value_t = 1)]
     threads: usize,
@@ -61,7 +64,7 @@ pub fn eval(args: &EvalArgs) -> Result<(), CliError> {
     let config = EvalConfig {
         suite,
         tasks: parse_tasks(suite, &args.tasks)?,
-        policy: BackendSpec { checkpoint: Some(args.checkpoint.clone()), ..BackendSpec::new(BackendKind::PromptDt, 0, 1) },
+        policy: BackendSpec { checkpoint: Some(args.checkpoint.clone()), target_return: args.target_return, ..BackendSpec::new(BackendKind::PromptDt, 0, 1) },
         prompt_quality,
         data: args.data.clone(),
         episodes: args.episodes,

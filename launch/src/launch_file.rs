@@ -301,7 +301,7 @@ impl LaunchPlan {
             (Some(dir), _) => return Err(field("policy.checkpoint", &dir.display(), format!("no checkpoint for the {policy_backend} backend (only prompt-dt takes one)"))),
             (None, _) => {}
         }
-        let policy = BackendSpec { kind: policy_backend, seed: f.policy.seed.unwrap_or(0), threads: policy_threads, checkpoint };
+        let policy = BackendSpec { checkpoint, ..BackendSpec::new(policy_backend, f.policy.seed.unwrap_or(0), policy_threads) };
         let prompt_backend = f.prompt.backend.as_deref().unwrap_or("dataset");
         if prompt_backend != "dataset" {
             return Err(field("prompt.backend", &prompt_backend, "dataset (the diffuser backend comes with the diffuser)".into()));

@@ -91,7 +91,7 @@ impl BackendKind {
 }
 
 /// Which backend, and what it is built from.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct BackendSpec {
     pub kind: BackendKind,
     /// Seed of the random and expert backends' randomness.
@@ -100,12 +100,14 @@ pub struct BackendSpec {
     pub threads: usize,
     /// The Prompt-DT checkpoint folder (prompt-dt only).
     pub checkpoint: Option<PathBuf>,
+    /// The return-to-go Prompt-DT episodes start from, instead of the checkpoint's.
+    pub target_return: Option<f64>,
 }
 
 impl BackendSpec {
     /// A backend without a checkpoint (random or expert).
     pub fn new(kind: BackendKind, seed: u64, threads: usize) -> BackendSpec {
-        BackendSpec { kind, seed, threads, checkpoint: None }
+        BackendSpec { kind, seed, threads, checkpoint: None, target_return: None }
     }
 
     /// The backend for `suite`.
@@ -113,7 +115,13 @@ impl BackendSpec {
         Ok(match self.kind {
             BackendKind::Random => Box::new(RandomBackend::new(suite, self.seed)),
             BackendKind::Expert => Box::new(ExpertBackend::new(suite, self.seed, self.threads)),
-            BackendKind::PromptDt => Box::new(PromptDtBackend::load(self.checkpoint.as_deref().ok_or(PolicyError::NoCheckpoint)?, suite)?),
+            BackendKind::PromptDt => {
+                let mut backend = PromptDtBackend::load(self.checkpoint.as_deref().ok_or(PolicyError::NoCheckpoint)?, suite)?;
+                if let Some(target) = self.target_return {
+                    backend.policy.set_target_return(target);
+                }
+                Box::new(backend)
+            }
         })
     }
 }

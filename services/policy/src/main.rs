@@ -105,7 +105,7 @@ impl PromptClient {
 
 fn run(args: Args) -> Result<(), PolicyError> {
     let run = RunId::new(&args.run)?;
-    let backend = BackendSpec { kind: args.backend, seed: args.seed, threads: args.threads, checkpoint: args.checkpoint.clone() }.build(args.suite)?;
+    let backend = BackendSpec { kind: args.backend, seed: args.seed, threads: args.threads, checkpoint: args.checkpoint.clone(), target_return: None }.build(args.suite)?;
     let mut core = PolicyCore::new(args.suite, args.tasks, backend)?;
     eprintln!("pd-policy: {} backend, {} environments of {}", core.backend_name(), core.len(), args.suite);
     let node = create_node(&run, "policy")?;

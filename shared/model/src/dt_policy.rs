@@ -73,6 +73,11 @@ impl DtPolicy {
         &self.checkpoint
     }
 
+    /// Starts later episodes from `target` instead of the checkpoint's target return.
+    pub fn set_target_return(&mut self, target: f64) {
+        self.checkpoint.target_return = target;
+    }
+
     /// Whether the model was trained with prompts (Prompt-DT) or without (MT-ORL).
     pub fn prompted(&self) -> bool {
         self.checkpoint.training.prompted
