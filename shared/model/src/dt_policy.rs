@@ -100,7 +100,7 @@ impl DtPolicy {
             self.checkpoint.state_stats.normalise_into(step.state, &mut segments.states[k * obs_dim..(k + 1) * obs_dim])?;
             segments.actions[k * act_dim..(k + 1) * act_dim].copy_from_slice(step.action);
             segments.returns_to_go[k] = step.return_to_go / self.checkpoint.segments.rtg_scale;
-            segments.timesteps[k] = self.checked_timestep(step.timestep)?;
+            segments.timesteps[k] = checked_timestep("prompt timestep (timestep table)", step.timestep, self.checkpoint.model.max_ep_len)?;
             segments.mask[k] = 1.0;
         }
         Ok(segments)
@@ -145,9 +145,7 @@ impl DtPolicy {
             } else {
                 context.returns_to_go.last().copied().unwrap_or(target) - seen.reward / scale
             };
-            if context.steps as usize >= max_ep_len {
-                return Err(ModelError::Width { what: "episode step (timestep table)", found: context.steps as usize, expected: max_ep_len });
-            }
+            checked_timestep("episode step (timestep table)", context.steps, max_ep_len)?;
             let mut state = vec![0.0; obs_dim];
             self.checkpoint.state_stats.normalise_into(seen.observation, &mut state)?;
             context.states.extend_from_slice(&state);
@@ -171,7 +169,11 @@ impl DtPolicy {
         }
         let history = tokens_from_segments(&history, &Device::Cpu)?;
         let prompt = if self.prompted() {
-            let rows: Vec<&Segments> = self.contexts[..observed.len()].iter().map(|c| c.prompt.as_ref().expect("start_episode checked")).collect();
+            let rows = self.contexts[..observed.len()]
+                .iter()
+                .enumerate()
+                .map(|(env, c)| c.prompt.as_ref().ok_or_else(|| ModelError::Prompt { reason: format!("environment {env} acts before its episode started with a prompt") }))
+                .collect::<Result<Vec<&Segments>, ModelError>>()?;
             Some(tokens_from_segments(&Segments::concat(&rows), &Device::Cpu)?)
         } else {
             None
@@ -186,12 +188,12 @@ impl DtPolicy {
         }
         Ok(())
     }
+}
 
-    fn checked_timestep(&self, timestep: u32) -> Result<u32, ModelError> {
-        let max_ep_len = self.checkpoint.model.max_ep_len;
-        if timestep as usize >= max_ep_len {
-            return Err(ModelError::Width { what: "prompt timestep (timestep table)", found: timestep as usize, expected: max_ep_len });
-        }
-        Ok(timestep)
+/// `timestep` if the model's timestep table has a row for it.
+fn checked_timestep(what: &'static str, timestep: u32, max_ep_len: usize) -> Result<u32, ModelError> {
+    if timestep as usize >= max_ep_len {
+        return Err(ModelError::Width { what, found: timestep as usize, expected: max_ep_len });
     }
+    Ok(timestep)
 }

@@ -16,7 +16,7 @@
 
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Tensor, D};
 use candle_nn::VarBuilder;
-use pd_sim::kernels::{column_sums, contiguous_f32, matmul};
+use pd_sim::kernels::{column_sums, contiguous_f32, matmul, needs_grad};
 
 /// `y = x · Wᵀ + b` over the last dimension, `W: [out, in]` (candle-nn's
 /// layout and parameter names, so checkpoints keep their tensor names).
@@ -78,13 +78,16 @@ pub fn layer_norm_reference(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Resul
     normed.broadcast_mul(weight)?.broadcast_add(bias)
 }
 
-/// Whether the backward pass must produce a gradient for `t`.
-fn wanted(t: &Tensor) -> bool {
-    t.track_op() || t.is_variable()
-}
-
 fn values(t: &Tensor) -> Result<Vec<f32>> {
     t.flatten_all()?.to_vec1::<f32>()
+}
+
+/// The gradient of `t` (shaped like it) from `compute`, if the graph wants one.
+fn gradient(t: &Tensor, compute: impl FnOnce() -> Result<Vec<f32>>) -> Result<Option<Tensor>> {
+    if !needs_grad(t) {
+        return Ok(None);
+    }
+    Ok(Some(Tensor::from_vec(compute()?, t.shape(), &Device::Cpu)?))
 }
 
 struct LinearOp;
@@ -111,27 +114,21 @@ impl CustomOp3 for LinearOp {
         let (rows, inputs) = x.dims2()?;
         let outputs = w.dim(0)?;
         let g = values(grad)?;
-        let gx = if wanted(x) {
+        let gx = gradient(x, || {
             let mut gx = vec![0.0; rows * inputs];
             matmul(&mut gx, &g, &values(w)?, rows, outputs, inputs, false, false, false);
-            Some(Tensor::from_vec(gx, (rows, inputs), &Device::Cpu)?)
-        } else {
-            None
-        };
-        let gw = if wanted(w) {
+            Ok(gx)
+        })?;
+        let gw = gradient(w, || {
             let mut gw = vec![0.0; outputs * inputs];
             matmul(&mut gw, &g, &values(x)?, outputs, rows, inputs, true, false, false);
-            Some(Tensor::from_vec(gw, (outputs, inputs), &Device::Cpu)?)
-        } else {
-            None
-        };
-        let gb = if wanted(b) {
+            Ok(gw)
+        })?;
+        let gb = gradient(b, || {
             let mut gb = vec![0.0; outputs];
             column_sums(&g, rows, outputs, &mut gb);
-            Some(Tensor::from_vec(gb, outputs, &Device::Cpu)?)
-        } else {
-            None
-        };
+            Ok(gb)
+        })?;
         Ok((gx, gw, gb))
     }
 }
@@ -189,8 +186,7 @@ impl CustomOp3 for LayerNormOp {
                 gx_row[i] = (g_normed[i] - mean_g - normed[i] * mean_gx) * inv_std;
             }
         }
-        let some = |wanted: bool, v: Vec<f32>, shape: &[usize]| -> Result<Option<Tensor>> { if wanted { Ok(Some(Tensor::from_vec(v, shape, &Device::Cpu)?)) } else { Ok(None) } };
-        Ok((some(wanted(x), gx, &[rows, width])?, some(wanted(w), gw, &[width])?, some(wanted(b), gb, &[width])?))
+        Ok((gradient(x, || Ok(gx))?, gradient(w, || Ok(gw))?, gradient(b, || Ok(gb))?))
     }
 }
 

@@ -154,8 +154,7 @@ fn clip_grad_norm(varmap: &VarMap, grads: &mut candle_core::backprop::GradStore,
 pub struct DtTrainer<'a> {
     config: DtTrainConfig,
     model_config: PromptDtConfig,
-    segments: SegmentConfig,
-    stats: StateStats,
+    stats: &'a StateStats,
     sampler: SegmentSampler<'a>,
     varmap: VarMap,
     model: PromptDt,
@@ -174,7 +173,7 @@ impl<'a> DtTrainer<'a> {
         let varmap = VarMap::new();
         let model = PromptDt::new(model_config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
         let opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
-        Ok(DtTrainer { config: config.clone(), model_config, segments, stats: stats.clone(), sampler, varmap, model, opt, rng: ChaCha8Rng::seed_from_u64(config.seed) })
+        Ok(DtTrainer { config: config.clone(), model_config, stats, sampler, varmap, model, opt, rng: ChaCha8Rng::seed_from_u64(config.seed) })
     }
 
     /// Optimisation step `step` (from 0) on a fresh batch: the loss and the gradient norm before clipping.
@@ -217,7 +216,7 @@ pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, 
         suite: config.suite,
         model: trainer.model_config.clone(),
         training: config.clone(),
-        segments: trainer.segments,
+        segments: *trainer.sampler.config(),
         state_stats: trainer.stats.clone(),
         tasks: trainer.sampler.tasks(),
         data_root: data_root.to_path_buf(),

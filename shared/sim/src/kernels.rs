@@ -26,6 +26,11 @@ pub fn column_sums(g: &[f32], n: usize, width: usize, into: &mut [f32]) {
     }
 }
 
+/// Whether a custom operation's backward pass must produce a gradient for `t`.
+pub fn needs_grad(t: &candle_core::Tensor) -> bool {
+    t.track_op() || t.is_variable()
+}
+
 /// The f32 values of a contiguous tensor's storage.
 pub fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout) -> candle_core::Result<&'a [f32]> {
     match layout.contiguous_offsets() {

@@ -10,7 +10,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, Device, Layout, Shape, Tensor, Var};
 
-use crate::kernels::{column_sums, contiguous_f32, matmul};
+use crate::kernels::{column_sums, contiguous_f32, matmul, needs_grad};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -137,8 +137,7 @@ impl CustomOp2 for MlpOp {
     }
 
     fn bwd(&self, x: &Tensor, theta: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let want_x = x.track_op() || x.is_variable();
-        let want_theta = theta.track_op() || theta.is_variable();
+        let (want_x, want_theta) = (needs_grad(x), needs_grad(theta));
         let (n, _) = x.dims2()?;
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
         let ps = theta.to_vec1::<f32>()?;
