@@ -1,6 +1,7 @@
 //! `pd`: the Prompt Diffuser command line.
 
 mod data_cmd;
+mod diffuser_cmd;
 mod env_cmd;
 mod eval_cmd;
 mod expert_cmd;
@@ -36,9 +37,12 @@ enum Command {
     /// behaviour policies, one safetensors file per (task, quality).
     /// Resumable: complete files are kept.
     Collect(CollectArgs),
-    /// Pre-train the models (Prompt-DT).
+    /// Pre-train the models (Prompt-DT, MT-ORL, the prompt diffuser).
     #[command(subcommand)]
     Train(train_cmd::TrainCommand),
+    /// Fine-tune a pre-trained model on one test task's few-shot data.
+    #[command(subcommand)]
+    Tune(TuneCommand),
     /// Evaluate a Prompt-DT or MT-ORL checkpoint on a suite's test tasks:
     /// returns and normalised scores per task and overall.
     Eval(eval_cmd::EvalArgs),
@@ -55,6 +59,15 @@ enum Command {
     /// Run a launch file with latency samples on and print count, p50, p90,
     /// p99 and max of every hop, once per hot-path wait strategy.
     Profile(launch_cmd::ProfileArgs),
+}
+
+#[derive(Subcommand)]
+enum TuneCommand {
+    /// Fine-tune a pre-trained prompt diffuser on a test task's few-shot
+    /// data with the frozen Prompt-DT's guidance (the paper's settings at
+    /// `--scale paper`: 20 epochs × 100 steps, batch 32, lr 1e-4, betas
+    /// (0.9, 0.95), clip 0.25, wd 1e-4).
+    Diffuser(diffuser_cmd::TuneDiffuserArgs),
 }
 
 #[derive(Args)]
@@ -81,6 +94,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Collect(args) => data_cmd::collect(&args),
         Command::Expert(command) => command.run(),
         Command::Train(command) => command.run(),
+        Command::Tune(TuneCommand::Diffuser(args)) => diffuser_cmd::tune_diffuser(&args),
         Command::Eval(args) => eval_cmd::eval(&args),
         Command::Data(DataCommand::Info { path }) => data_cmd::data_info(&path),
         Command::Launch(args) => launch_cmd::launch(&args),

@@ -15,6 +15,11 @@ pub enum TrainCommand {
     /// Multi-task pre-training of Prompt-DT on the training tasks' expert
     /// data, each history segment with a prompt from its own task.
     Dt(TrainDtArgs),
+    /// Pre-train the prompt diffuser on the training tasks' prompts (the
+    /// tails of their expert episodes), for a frozen Prompt-DT. By default
+    /// with the diffusion loss alone (`--guidance dm`); `pd tune diffuser`
+    /// then adds the PLM's guidance on a test task.
+    Diffuser(crate::diffuser_cmd::TrainDiffuserArgs),
 }
 
 #[derive(Args)]
@@ -56,6 +61,7 @@ impl TrainCommand {
     pub fn run(self) -> Result<(), CliError> {
         match self {
             TrainCommand::Dt(args) => dt(&args),
+            TrainCommand::Diffuser(args) => crate::diffuser_cmd::train_diffuser(&args),
         }
     }
 }

@@ -319,6 +319,24 @@ impl Dataset {
         (0..self.num_episodes()).map(|index| self.episode(index).expect("index is below the episode count"))
     }
 
+    /// The same dataset cut to its first `n` episodes (fewer shots of
+    /// few-shot data); all of them if it has no more than `n`.
+    pub fn first_episodes(&self, n: usize) -> Result<Dataset, DataError> {
+        let episodes: Vec<Episode> = self
+            .episodes()
+            .take(n)
+            .zip(&self.episode_ends)
+            .map(|(t, &end)| Episode {
+                observations: t.observations().to_vec(),
+                actions: t.actions().to_vec(),
+                rewards: t.rewards().to_vec(),
+                terminated: self.terminals[end - 1] != 0,
+                truncated: self.timeouts[end - 1] != 0,
+            })
+            .collect();
+        Dataset::from_episodes(self.key(), self.metadata.generator.clone(), self.metadata.seed, &episodes)
+    }
+
     /// The returns summary the rewards give; `None` without episodes.
     pub(crate) fn returns_from_rewards(&self) -> Option<ReturnsSummary> {
         ReturnsSummary::of(self.episodes().map(|e| e.episode_return()).collect())

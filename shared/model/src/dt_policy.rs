@@ -18,7 +18,7 @@ use pd_data::Segments;
 use pd_sim::Suite;
 
 use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt};
-use crate::train_dt::{load_checkpoint, DtCheckpoint};
+use crate::train_dt::{load_frozen, DtCheckpoint};
 use crate::ModelError;
 
 /// One token of a prompt as the prompt service sends it: raw state, the
@@ -65,7 +65,7 @@ impl DtPolicy {
     /// The checkpoint in `dir`, which must be one for `suite`.
     pub fn load(dir: &Path, suite: Suite) -> Result<DtPolicy, ModelError> {
         pd_sim::heap::keep_tensors_on_the_heap();
-        let (checkpoint, model) = load_checkpoint(dir, suite)?;
+        let (checkpoint, model) = load_frozen(dir, suite)?;
         Ok(DtPolicy { model, checkpoint, contexts: Vec::new() })
     }
 

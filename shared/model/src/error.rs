@@ -10,6 +10,8 @@ pub enum ModelError {
     Candle(Box<candle_core::Error>),
     #[error("unknown scale '{name}': expected smoke, cpu or paper")]
     UnknownScale { name: String },
+    #[error("unknown guidance '{name}': expected dm, dt, sum or projected")]
+    UnknownGuidance { name: String },
     #[error("checkpoint {}: {reason}", path.display())]
     Checkpoint { path: PathBuf, reason: String },
     #[error("{what}: {found} values, expected {expected}")]

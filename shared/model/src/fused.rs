@@ -1,5 +1,5 @@
-//! Prompt-DT's linear and layer-norm layers as single candle operations with
-//! hand-written backward passes.
+//! Prompt-DT's linear and layer-norm layers and the diffuser's Mish as single
+//! candle operations with hand-written backward passes.
 //!
 //! Built from candle's operations, a training step spent more time in the
 //! graph's bookkeeping than in matrix products: a bias or a layer-norm
@@ -14,7 +14,7 @@
 //! test) run the same maths written out in candle operations, and the tests
 //! compare the two paths.
 
-use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Result, Shape, Tensor, D};
 use candle_nn::VarBuilder;
 use pd_sim::kernels::{column_sums, contiguous_f32, matmul, needs_grad};
 
@@ -76,6 +76,49 @@ pub fn layer_norm_reference(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Resul
     let variance = centred.sqr()?.mean_keepdim(D::Minus1)?;
     let normed = centred.broadcast_div(&(variance + LAYER_NORM_EPS)?.sqrt()?)?;
     normed.broadcast_mul(weight)?.broadcast_add(bias)
+}
+
+/// Mish, x·tanh(softplus(x)), element-wise. candle's own `ops::mish` returns
+/// NaN gradients above x ≈ 88 (DESIGN section 6); softplus here is the
+/// overflow-free max(x, 0) + ln(1 + e^−|x|).
+pub fn mish(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() != DType::F32 {
+        let softplus = (x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+        return x * softplus.tanh()?;
+    }
+    x.contiguous()?.apply_op1(MishOp)
+}
+
+struct MishOp;
+
+fn softplus(x: f32) -> f32 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+impl CustomOp1 for MishOp {
+    fn name(&self) -> &'static str {
+        "pd-mish"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(storage, layout)?;
+        Ok((CpuStorage::F32(x.iter().map(|&v| v * softplus(v).tanh()).collect()), layout.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        gradient(x, || {
+            // d/dx x·tanh(sp(x)) = tanh(sp) + x·(1 − tanh²(sp))·σ(x)
+            Ok(values(x)?
+                .iter()
+                .zip(values(grad)?)
+                .map(|(&v, g)| {
+                    let t = softplus(v).tanh();
+                    let sigmoid = 1.0 / (1.0 + (-v).exp());
+                    g * (t + v * (1.0 - t * t) * sigmoid)
+                })
+                .collect())
+        })
+    }
 }
 
 fn values(t: &Tensor) -> Result<Vec<f32>> {
@@ -230,5 +273,24 @@ mod tests {
         for t in [x.as_tensor(), lw.as_tensor(), lb.as_tensor()] {
             assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-4, "layer norm gradient of {:?}", t.shape());
         }
+    }
+
+    /// Mish against its written-out f64 form, including inputs far past
+    /// where candle's own Mish gradient turns NaN.
+    #[test]
+    fn mish_matches_its_formula_and_stays_finite() {
+        let values: Vec<f32> = vec![-120.0, -20.0, -3.0, -0.5, 0.0, 0.7, 4.0, 30.0, 95.0, 300.0];
+        let x32 = Var::from_vec(values.clone(), values.len(), &Device::Cpu).unwrap();
+        let x64 = Var::from_vec(values.iter().map(|&v| f64::from(v)).collect::<Vec<_>>(), values.len(), &Device::Cpu).unwrap();
+        let (y32, y64) = (mish(&x32).unwrap(), mish(&x64).unwrap());
+        let (g32, g64) = (y32.sum_all().unwrap().backward().unwrap(), y64.sum_all().unwrap().backward().unwrap());
+        let grad32 = g32.get(&x32).unwrap().to_vec1::<f32>().unwrap();
+        let grad64 = g64.get(&x64).unwrap().to_vec1::<f64>().unwrap();
+        for (i, (a, b)) in y32.to_vec1::<f32>().unwrap().iter().zip(y64.to_vec1::<f64>().unwrap()).enumerate() {
+            assert!((f64::from(*a) - b).abs() <= 1e-5 * b.abs().max(1.0), "mish({}) = {a}, expected {b}", values[i]);
+            assert!(grad32[i].is_finite() && (f64::from(grad32[i]) - grad64[i]).abs() < 1e-4, "mish'({}) = {}, expected {}", values[i], grad32[i], grad64[i]);
+        }
+        // mish(0) = 0, mish'(0) = tanh(ln 2) = 0.6; large x: mish(x) = x, mish'(x) = 1.
+        assert!((grad32[4] - 0.6).abs() < 1e-6 && (grad32[9] - 1.0).abs() < 1e-6 && y32.to_vec1::<f32>().unwrap()[9] == 300.0);
     }
 }

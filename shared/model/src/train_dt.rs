@@ -228,10 +228,11 @@ pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, 
     Ok(checkpoint)
 }
 
-const WEIGHTS_FILE: &str = "model.safetensors";
-const CONFIG_FILE: &str = "config.json";
+pub(crate) const WEIGHTS_FILE: &str = "model.safetensors";
+pub(crate) const CONFIG_FILE: &str = "config.json";
 
-fn save_checkpoint(varmap: &VarMap, checkpoint: &DtCheckpoint, out: &Path) -> Result<(), ModelError> {
+/// Writes `varmap`'s tensors and `checkpoint` into `out`, each file whole or not at all.
+pub(crate) fn save_checkpoint(varmap: &VarMap, checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelError> {
     let tensors: std::collections::HashMap<String, Tensor> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
     let weights = out.join(WEIGHTS_FILE);
     let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() })?;
@@ -242,20 +243,42 @@ fn save_checkpoint(varmap: &VarMap, checkpoint: &DtCheckpoint, out: &Path) -> Re
     pd_sim::atomic::write_atomically(&config, &json).map_err(|source| ModelError::Write { path: config, source })
 }
 
-/// Loads a checkpoint written by [`train_dt`] for `suite`.
-pub fn load_checkpoint(dir: &Path, suite: Suite) -> Result<(DtCheckpoint, PromptDt), ModelError> {
+/// The JSON at `path`; `hint` says what to run when it is missing.
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path, hint: &str) -> Result<T, ModelError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ModelError::Checkpoint { path: path.to_path_buf(), reason: format!("{e}: {hint}") })?;
+    serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() })
+}
+
+/// `dir`'s `config.json`, checked against the code's version and `suite`.
+fn read_dt_config(dir: &Path, suite: Suite) -> Result<DtCheckpoint, ModelError> {
     let config_path = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&config_path).map_err(|e| ModelError::Checkpoint { path: config_path.clone(), reason: format!("{e}: train one with `pd train dt --suite {suite}`") })?;
-    let checkpoint: DtCheckpoint = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint { path: config_path.clone(), reason: e.to_string() })?;
+    let checkpoint: DtCheckpoint = read_json(&config_path, &format!("train one with `pd train dt --suite {suite}`"))?;
     if checkpoint.code_version != CODE_VERSION {
         return Err(ModelError::Checkpoint { path: config_path, reason: format!("made by {}, this is {CODE_VERSION}: retrain with `pd train dt --suite {suite}`", checkpoint.code_version) });
     }
     if checkpoint.suite != suite {
         return Err(ModelError::Checkpoint { path: config_path, reason: format!("a {} model, not one for {suite}", checkpoint.suite) });
     }
+    Ok(checkpoint)
+}
+
+/// Loads a checkpoint written by [`train_dt`] for `suite`, its weights as
+/// trainable variables of the returned model.
+pub fn load_checkpoint(dir: &Path, suite: Suite) -> Result<(DtCheckpoint, PromptDt), ModelError> {
+    let checkpoint = read_dt_config(dir, suite)?;
     let weights = dir.join(WEIGHTS_FILE);
     let mut varmap = VarMap::new();
     let model = PromptDt::new(checkpoint.model.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
     varmap.load(&weights).map_err(|e| ModelError::Checkpoint { path: weights, reason: e.to_string() })?;
+    Ok((checkpoint, model))
+}
+
+/// Loads a checkpoint with its weights as plain tensors: no gradient is
+/// ever computed for them (inference, and the frozen PLM of the diffuser).
+pub fn load_frozen(dir: &Path, suite: Suite) -> Result<(DtCheckpoint, PromptDt), ModelError> {
+    let checkpoint = read_dt_config(dir, suite)?;
+    let weights = dir.join(WEIGHTS_FILE);
+    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() })?;
+    let model = PromptDt::new(checkpoint.model.clone(), VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu)).map_err(|e| ModelError::Checkpoint { path: weights, reason: e.to_string() })?;
     Ok((checkpoint, model))
 }

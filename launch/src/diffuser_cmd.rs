@@ -1,0 +1,138 @@
+//! `pd train diffuser` and `pd tune diffuser`: the prompt diffuser's
+//! pre-training on the training tasks' prompts and its fine-tuning on one
+//! test task's few-shot data, against a frozen Prompt-DT.
+
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
+use pd_model::{load_expert_data, run_diffuser_training, DiffuserProgress, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Guidance, Scale, Stage};
+use pd_sim::Suite;
+
+use crate::data_cmd::parse_tasks;
+use crate::error::CliError;
+use crate::progress::progress_bar;
+
+/// What both commands share.
+#[derive(Args)]
+pub struct DiffuserRunArgs {
+    /// Suite name (see `pd env list`).
+    #[arg(long)]
+    suite: String,
+    /// The frozen Prompt-DT checkpoint the prompts are for (`pd train dt`).
+    #[arg(long)]
+    plm: PathBuf,
+    /// smoke (seconds, for CI), cpu or paper.
+    #[arg(long, default_value = "cpu")]
+    scale: String,
+    /// How the diffusion and the PLM gradients are merged: dm, dt, sum or projected.
+    #[arg(long)]
+    guidance: Option<String>,
+    /// λ, the weight of the PLM's gradient.
+    #[arg(long, default_value_t = 1.0)]
+    lambda: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Optimisation steps instead of the scale's.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Checkpoint folder to write (model.safetensors and config.json).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+pub struct TrainDiffuserArgs {
+    #[command(flatten)]
+    run: DiffuserRunArgs,
+    /// Data root holding <suite>/task<III>-expert.safetensors (see `pd collect`).
+    #[arg(long, default_value = "datasets")]
+    data: PathBuf,
+    /// Training tasks: indices, or `train` (the suite's split), `test` or `all`.
+    #[arg(long, default_value = "train")]
+    tasks: String,
+}
+
+#[derive(Args)]
+pub struct TuneDiffuserArgs {
+    #[command(flatten)]
+    run: DiffuserRunArgs,
+    /// The pre-trained diffuser to start from (`pd train diffuser`).
+    #[arg(long)]
+    diffuser: PathBuf,
+    /// The test task to tune for.
+    #[arg(long)]
+    task: usize,
+    /// Few-shot episodes to tune on (default: all of the task's file).
+    #[arg(long)]
+    shots: Option<usize>,
+    /// Data root of the few-shot data, <suite>/task<III>-<quality>.safetensors.
+    #[arg(long, default_value = "data/fewshot")]
+    data: PathBuf,
+    /// Quality of the few-shot data: expert, medium or random.
+    #[arg(long, default_value = "expert")]
+    quality: Quality,
+}
+
+/// The run's settings from the shared arguments, `default_guidance` where none is given.
+fn run_config(args: &DiffuserRunArgs, stage: Stage, default_guidance: Guidance) -> Result<(Suite, DiffuserTrainConfig), CliError> {
+    let suite: Suite = args.suite.parse()?;
+    let scale: Scale = args.scale.parse()?;
+    let guidance = args.guidance.as_deref().map_or(Ok(default_guidance), str::parse)?;
+    if !(0.0..=5.0).contains(&args.lambda) {
+        return Err(CliError::Lambda { value: args.lambda });
+    }
+    let mut config = DiffuserTrainConfig::new(suite, stage, scale, guidance, args.lambda, args.seed);
+    if let Some(steps) = args.steps {
+        config.steps = steps.max(1);
+    }
+    Ok((suite, config))
+}
+
+/// Steps the trainer with a progress bar and saves it.
+fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &DiffuserRunArgs, data: &Path, title: String) -> Result<(), CliError> {
+    let bar = progress_bar(config.steps as u64, "steps", title);
+    let mut on_progress = |p: &DiffuserProgress| {
+        bar.set_position(p.step as u64);
+        let loss = |name: &str, v: Option<f64>| v.map_or(String::new(), |v| format!("{name} {v:.4}, "));
+        let g = &p.guidance;
+        let guidance = if config.guidance.uses_dt() && config.guidance.uses_dm() { format!("|g_DM| {:.3}, |g_DT| {:.3}, cos {:+.3}, projected {:.0}%, ", g.dm_norm, g.dt_norm, g.cosine, 100.0 * p.projected_share) } else { String::new() };
+        let line = format!("{}{}{guidance}{:.1} steps/s", loss("L_DM", p.dm_loss), loss("L_DT", p.dt_loss), p.steps_per_s);
+        if bar.is_hidden() {
+            println!("step {}/{}: {line}", p.step, p.steps);
+        }
+        bar.set_message(line);
+    };
+    let report_every = (config.steps / 100).max(1);
+    let checkpoint = run_diffuser_training(trainer, &args.plm, data, &args.out, report_every, &mut on_progress);
+    bar.finish_and_clear();
+    let checkpoint = checkpoint?;
+    let loss = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
+    println!("prompt diffuser ({}, {} guidance) on tasks {:?}: final L_DM {}, L_DT {} -> {}", config.suite, config.guidance, checkpoint.tasks, loss(checkpoint.final_dm_loss), loss(checkpoint.final_dt_loss), args.out.display());
+    Ok(())
+}
+
+pub fn train_diffuser(args: &TrainDiffuserArgs) -> Result<(), CliError> {
+    let (suite, config) = run_config(&args.run, Stage::Pretrain, Guidance::Dm)?;
+    let plm = FrozenPlm::load(&args.run.plm, suite)?;
+    let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
+    let refs: Vec<&Dataset> = datasets.iter().collect();
+    let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, None)?;
+    train(&mut trainer, &config, &args.run, &args.data, format!("diffuser {suite} ({})", args.run.scale))
+}
+
+pub fn tune_diffuser(args: &TuneDiffuserArgs) -> Result<(), CliError> {
+    let (suite, config) = run_config(&args.run, Stage::Tune, Guidance::Projected)?;
+    let plm = FrozenPlm::load(&args.run.plm, suite)?;
+    suite.task(args.task)?;
+    let key = DatasetKey::new(suite, args.task, args.quality);
+    let full = Dataset::load(&dataset_path(&args.data, key), Some(key))?;
+    let dataset = match args.shots {
+        Some(0) => return Err(CliError::Zero { what: "--shots" }),
+        Some(n) => full.first_episodes(n)?,
+        None => full,
+    };
+    let refs = [&dataset];
+    let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, Some(args.task), Some(&args.diffuser))?;
+    train(&mut trainer, &config, &args.run, &args.data, format!("tune {suite} task {} ({}, {})", args.task, config.guidance, args.run.scale))
+}

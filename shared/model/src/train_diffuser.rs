@@ -1,0 +1,318 @@
+//! Training the prompt diffuser against a frozen Prompt-DT: pre-training on
+//! the training tasks' prompts ([`train_diffuser`]) and fine-tuning on one
+//! test task's few-shot data ([`tune_diffuser`]), both one loop of
+//! [`DiffuserTrainer::step`].
+//!
+//! A step draws B (history segment, prompt) pairs as Prompt-DT's training
+//! does (the prompt the tail of an episode of the same task). L_DM is the
+//! noise-prediction loss on the prompts; L_DT samples B prompts through the
+//! whole reverse chain with gradients kept, conditioned on the drawn
+//! prompts' returns-to-go and timesteps, hands them to the frozen PLM with
+//! the history segments and takes its action MSE. [`GuidedUpdate`] merges
+//! the two gradients. The PLM is loaded as plain tensors: nothing can
+//! update it.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{ParamsAdamW, VarBuilder, VarMap};
+use pd_data::{Dataset, SegmentConfig, SegmentSampler, Segments};
+use pd_sim::Suite;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::guided_update::{Guidance, GuidanceStats, GuidedUpdate};
+use crate::prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling};
+use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, Tokens};
+use crate::train_dt::{load_frozen, read_json, save_checkpoint, DtCheckpoint, Scale, CONFIG_FILE, WEIGHTS_FILE};
+use crate::ModelError;
+
+/// The version that must match between the code and a diffuser checkpoint.
+pub const DIFFUSER_VERSION: &str = concat!("pd-model ", env!("CARGO_PKG_VERSION"), " prompt-diffuser v1");
+
+/// Pre-training (all training tasks) or fine-tuning (one test task).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    Pretrain,
+    Tune,
+}
+
+/// The optimisation settings of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DiffuserTrainConfig {
+    pub suite: Suite,
+    pub stage: Stage,
+    pub scale: Scale,
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub betas: (f64, f64),
+    pub weight_decay: f64,
+    pub clip_norm: f64,
+    pub guidance: Guidance,
+    /// λ, the weight of g_DT.
+    pub lambda: f64,
+    /// β of the reverse chains L_DT samples through.
+    pub temperature: f64,
+    pub seed: u64,
+}
+
+impl DiffuserTrainConfig {
+    /// The paper's fine-tuning settings (20 epochs × 100 steps, batch 32,
+    /// lr 1e-4, betas (0.9, 0.95), clip 0.25, wd 1e-4) at `paper` scale;
+    /// `cpu` tunes for 2 epochs and pre-trains L_DM alone for 20 000 steps.
+    pub fn new(suite: Suite, stage: Stage, scale: Scale, guidance: Guidance, lambda: f64, seed: u64) -> DiffuserTrainConfig {
+        let steps = match (stage, scale) {
+            (_, Scale::Smoke) => 4,
+            (Stage::Tune, Scale::Cpu) => 200,
+            (Stage::Tune, Scale::Paper) => 2_000,
+            (Stage::Pretrain, Scale::Cpu) => 20_000,
+            (Stage::Pretrain, Scale::Paper) => 100_000,
+        };
+        let batch_size = if scale == Scale::Smoke { 4 } else { 32 };
+        DiffuserTrainConfig { suite, stage, scale, steps, batch_size, lr: 1e-4, betas: (0.9, 0.95), weight_decay: 1e-4, clip_norm: 0.25, guidance, lambda, temperature: 0.5, seed }
+    }
+}
+
+/// What a diffuser checkpoint's `config.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DiffuserCheckpoint {
+    pub code_version: String,
+    pub suite: Suite,
+    pub model: DiffuserConfig,
+    pub scaling: PromptScaling,
+    /// The frozen Prompt-DT it writes prompts for.
+    pub plm: PathBuf,
+    pub training: DiffuserTrainConfig,
+    /// The tasks trained on: the training tasks, or the one tuned task.
+    pub tasks: Vec<usize>,
+    pub data_root: PathBuf,
+    /// β for generation.
+    pub temperature: f64,
+    /// The mean losses of the run's last report.
+    pub final_dm_loss: Option<f64>,
+    pub final_dt_loss: Option<f64>,
+}
+
+/// One optimisation step's numbers.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StepLog {
+    pub dm_loss: Option<f64>,
+    pub dt_loss: Option<f64>,
+    pub guidance: GuidanceStats,
+}
+
+/// A frozen Prompt-DT and its checkpoint.
+pub struct FrozenPlm {
+    pub checkpoint: DtCheckpoint,
+    pub model: PromptDt,
+}
+
+impl FrozenPlm {
+    pub fn load(dir: &Path, suite: Suite) -> Result<FrozenPlm, ModelError> {
+        let (checkpoint, model) = load_frozen(dir, suite)?;
+        if !checkpoint.training.prompted {
+            return Err(ModelError::Checkpoint { path: dir.join(CONFIG_FILE), reason: "an MT-ORL model takes no prompt: give a Prompt-DT checkpoint".into() });
+        }
+        Ok(FrozenPlm { checkpoint, model })
+    }
+
+    /// The raw prompts of a sampled batch (the sampler normalises states
+    /// with the PLM's statistics and scales returns-to-go; this undoes it).
+    pub fn raw_prompts(&self, prompt: &Segments) -> Result<PromptBatch, ModelError> {
+        let (obs_dim, act_dim) = (prompt.obs_dim, prompt.act_dim);
+        let stats = &self.checkpoint.state_stats;
+        let scale = self.checkpoint.segments.rtg_scale;
+        let steps = prompt.count * prompt.len;
+        let mut x = Vec::with_capacity(steps * (obs_dim + act_dim + 1));
+        let mut y = Vec::with_capacity(steps * DiffuserConfig::CONDITION_DIM);
+        for k in 0..steps {
+            x.extend(prompt.states[k * obs_dim..(k + 1) * obs_dim].iter().zip(stats.mean.iter().zip(&stats.std)).map(|(s, (m, d))| s * d + m));
+            x.extend_from_slice(&prompt.actions[k * act_dim..(k + 1) * act_dim]);
+            x.push(prompt.rewards[k]);
+            y.extend([prompt.returns_to_go[k] * scale, prompt.timesteps[k] as f32]);
+        }
+        let dims = |width: usize| (prompt.count, prompt.len, width);
+        Ok(PromptBatch { x0: Tensor::from_vec(x, dims(obs_dim + act_dim + 1), &Device::Cpu)?, y: Tensor::from_vec(y, dims(DiffuserConfig::CONDITION_DIM), &Device::Cpu)? })
+    }
+
+    /// The PLM's prompt tokens for generated raw prompts `x0 [B, K*, D]`
+    /// (gradients flow through their states and actions) with the returns-to-go,
+    /// timesteps and mask of `like` (the prompts the condition came from).
+    pub fn prompt_tokens(&self, x0: &Tensor, like: &Tokens) -> Result<Tokens, ModelError> {
+        let stats = &self.checkpoint.state_stats;
+        let obs_dim = stats.mean.len();
+        let act_dim = self.checkpoint.model.act_dim;
+        let mean = Tensor::from_slice(&stats.mean, (1, 1, obs_dim), &Device::Cpu)?;
+        let std = Tensor::from_slice(&stats.std, (1, 1, obs_dim), &Device::Cpu)?;
+        Ok(Tokens {
+            states: x0.narrow(2, 0, obs_dim)?.broadcast_sub(&mean)?.broadcast_div(&std)?,
+            actions: x0.narrow(2, obs_dim, act_dim)?,
+            returns_to_go: like.returns_to_go.clone(),
+            timesteps: like.timesteps.clone(),
+            mask: like.mask.clone(),
+        })
+    }
+}
+
+/// The per-feature ranges of every episode tail (the prompts Prompt-DT
+/// sees) in `datasets`.
+pub fn fit_scaling(plm: &FrozenPlm, datasets: &[&Dataset]) -> Result<PromptScaling, ModelError> {
+    let config = plm.checkpoint.segments;
+    let tails: Vec<Segments> = datasets.iter().flat_map(|d| d.episodes()).map(|e| Segments::prompt(&e, &plm.checkpoint.state_stats, &config)).collect::<Result<_, _>>()?;
+    let batch = plm.raw_prompts(&Segments::concat(&tails.iter().collect::<Vec<_>>()))?;
+    let rows = |t: &Tensor| -> Result<(Vec<f32>, usize), ModelError> { Ok((t.flatten_all()?.to_vec1()?, t.dim(2)?)) };
+    let ((x, x_width), (y, y_width)) = (rows(&batch.x0)?, rows(&batch.y)?);
+    Ok(PromptScaling { x: MinMax::fit(&x, x_width), y: MinMax::fit(&y, y_width) })
+}
+
+/// A run's diffuser, optimiser, frozen PLM and batches.
+pub struct DiffuserTrainer<'a> {
+    config: DiffuserTrainConfig,
+    plm: &'a FrozenPlm,
+    sampler: SegmentSampler<'a>,
+    task: Option<usize>,
+    diffuser: PromptDiffuser,
+    varmap: VarMap,
+    scaling: PromptScaling,
+    update: GuidedUpdate,
+    rng: ChaCha8Rng,
+}
+
+impl<'a> DiffuserTrainer<'a> {
+    /// A trainer on `datasets` (history and prompts), fine-tuning one `task`
+    /// or pre-training on all; `start` is a checkpoint to continue from
+    /// (its weights and scaling), or a fresh model scaled to the data.
+    pub fn new(config: &DiffuserTrainConfig, plm: &'a FrozenPlm, datasets: &'a [&'a Dataset], task: Option<usize>, start: Option<&Path>) -> Result<DiffuserTrainer<'a>, ModelError> {
+        pd_sim::heap::keep_tensors_on_the_heap();
+        let segments: SegmentConfig = plm.checkpoint.segments;
+        let sampler = SegmentSampler::new(segments, &plm.checkpoint.state_stats, datasets, datasets)?;
+        let info = config.suite.info();
+        let mut varmap = VarMap::new();
+        let model_config = DiffuserConfig { prompt_len: segments.prompt_len, ..DiffuserConfig::new(info.obs_dim, info.act_dim) };
+        let (diffuser, scaling) = match start {
+            Some(dir) => {
+                let checkpoint = read_diffuser_config(dir, config.suite)?;
+                let diffuser = PromptDiffuser::new(checkpoint.model.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+                let weights = dir.join(WEIGHTS_FILE);
+                varmap.load(&weights).map_err(|e| ModelError::Checkpoint { path: weights, reason: e.to_string() })?;
+                (diffuser, checkpoint.scaling)
+            }
+            None => (PromptDiffuser::new(model_config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?, fit_scaling(plm, datasets)?),
+        };
+        let params = ParamsAdamW { lr: config.lr, beta1: config.betas.0, beta2: config.betas.1, weight_decay: config.weight_decay, ..Default::default() };
+        let update = GuidedUpdate::new(varmap.all_vars(), params, config.guidance, config.lambda, config.clip_norm)?;
+        Ok(DiffuserTrainer { config: config.clone(), plm, sampler, task, diffuser, varmap, scaling, update, rng: ChaCha8Rng::seed_from_u64(config.seed) })
+    }
+
+    pub fn diffuser(&self) -> &PromptDiffuser {
+        &self.diffuser
+    }
+
+    /// One guided update on a fresh batch.
+    pub fn step(&mut self) -> Result<StepLog, ModelError> {
+        let batch = match self.task {
+            Some(task) => self.sampler.sample_task(task, self.config.batch_size, &mut self.rng)?,
+            None => self.sampler.sample(self.config.batch_size, &mut self.rng),
+        };
+        let prompts = self.plm.raw_prompts(&batch.prompt)?;
+        let y = self.scaling.y.normalise(&prompts.y)?;
+        let guidance = self.config.guidance;
+        let dm = if guidance.uses_dm() { Some(self.diffuser.dm_loss(&self.scaling.x.normalise(&prompts.x0)?, &y, &mut self.rng)?) } else { None };
+        let dt = if guidance.uses_dt() { Some(self.dt_loss(&batch.history, &batch.prompt, &y)?) } else { None };
+        let dm_grads = dm.as_ref().map(|l| l.backward()).transpose()?;
+        let dt_grads = dt.as_ref().map(|l| l.backward()).transpose()?;
+        let stats = self.update.step(dm_grads.as_ref(), dt_grads.as_ref())?;
+        let scalar = |l: Option<Tensor>| l.map(|l| l.to_scalar::<f32>().map(f64::from)).transpose();
+        Ok(StepLog { dm_loss: scalar(dm)?, dt_loss: scalar(dt)?, guidance: stats })
+    }
+
+    /// L_DT: the frozen PLM's action MSE on `history` with prompts sampled
+    /// through the reverse chain (gradients kept) from the condition `y`.
+    fn dt_loss(&mut self, history: &Segments, drawn: &Segments, y: &Tensor) -> Result<Tensor, ModelError> {
+        let x0 = self.diffuser.sample(y, self.config.temperature, &mut self.rng, &mut |_, _| Ok(()))?;
+        let like = tokens_from_segments(drawn, &Device::Cpu)?;
+        let prompt = self.plm.prompt_tokens(&self.scaling.x.denormalise(&x0)?, &like)?;
+        let history = tokens_from_segments(history, &Device::Cpu)?;
+        Ok(self.plm.model.action_loss(&history, Some(&prompt), None, &mut Mode::Eval)?)
+    }
+
+    /// Writes the checkpoint of the current weights into `out`.
+    pub fn save(&self, plm_dir: &Path, data_root: &Path, out: &Path, final_dm_loss: Option<f64>, final_dt_loss: Option<f64>) -> Result<DiffuserCheckpoint, ModelError> {
+        let checkpoint = DiffuserCheckpoint {
+            code_version: DIFFUSER_VERSION.to_string(),
+            suite: self.config.suite,
+            model: self.diffuser.config().clone(),
+            scaling: self.scaling.clone(),
+            plm: plm_dir.to_path_buf(),
+            training: self.config.clone(),
+            tasks: self.task.map_or_else(|| self.sampler.tasks(), |t| vec![t]),
+            data_root: data_root.to_path_buf(),
+            temperature: self.config.temperature,
+            final_dm_loss,
+            final_dt_loss,
+        };
+        save_checkpoint(&self.varmap, &checkpoint, out)?;
+        Ok(checkpoint)
+    }
+}
+
+/// Progress of a training run, every `report_every` steps: the mean losses since the last report and the last step's guidance numbers.
+#[derive(Debug, Clone)]
+pub struct DiffuserProgress {
+    pub step: usize,
+    pub steps: usize,
+    pub dm_loss: Option<f64>,
+    pub dt_loss: Option<f64>,
+    pub guidance: GuidanceStats,
+    /// Share of the steps since the last report where the projection fired.
+    pub projected_share: f64,
+    pub steps_per_s: f64,
+}
+
+/// Runs `config.steps` steps of `trainer` and saves it into `out`.
+pub fn run_diffuser_training(trainer: &mut DiffuserTrainer, plm_dir: &Path, data_root: &Path, out: &Path, report_every: usize, on_progress: &mut dyn FnMut(&DiffuserProgress)) -> Result<DiffuserCheckpoint, ModelError> {
+    let steps = trainer.config.steps;
+    let mean = |v: &[f64]| if v.is_empty() { None } else { Some(v.iter().sum::<f64>() / v.len() as f64) };
+    let (mut dm, mut dt, mut fired, mut since) = (Vec::new(), Vec::new(), 0usize, std::time::Instant::now());
+    let mut last = None;
+    for step in 1..=steps {
+        let log = trainer.step()?;
+        dm.extend(log.dm_loss);
+        dt.extend(log.dt_loss);
+        fired += usize::from(log.guidance.projected);
+        if step % report_every.max(1) == 0 || step == steps {
+            let done = dm.len().max(dt.len()).max(1);
+            let progress = DiffuserProgress { step, steps, dm_loss: mean(&dm), dt_loss: mean(&dt), guidance: log.guidance, projected_share: fired as f64 / done as f64, steps_per_s: done as f64 / since.elapsed().as_secs_f64() };
+            on_progress(&progress);
+            last = Some(progress);
+            (dm, dt, fired, since) = (Vec::new(), Vec::new(), 0, std::time::Instant::now());
+        }
+    }
+    let (dm_loss, dt_loss) = last.map_or((None, None), |p| (p.dm_loss, p.dt_loss));
+    trainer.save(plm_dir, data_root, out, dm_loss, dt_loss)
+}
+
+/// `dir`'s `config.json`, checked against the code's version and `suite`.
+pub fn read_diffuser_config(dir: &Path, suite: Suite) -> Result<DiffuserCheckpoint, ModelError> {
+    let path = dir.join(CONFIG_FILE);
+    let checkpoint: DiffuserCheckpoint = read_json(&path, &format!("train one with `pd train diffuser --suite {suite}`"))?;
+    if checkpoint.code_version != DIFFUSER_VERSION {
+        return Err(ModelError::Checkpoint { path, reason: format!("made by {}, this is {DIFFUSER_VERSION}: retrain with `pd train diffuser --suite {suite}`", checkpoint.code_version) });
+    }
+    if checkpoint.suite != suite {
+        return Err(ModelError::Checkpoint { path, reason: format!("a {} diffuser, not one for {suite}", checkpoint.suite) });
+    }
+    Ok(checkpoint)
+}
+
+/// A diffuser checkpoint for generation (plain tensors, no gradients).
+pub fn load_diffuser(dir: &Path, suite: Suite) -> Result<(DiffuserCheckpoint, PromptDiffuser), ModelError> {
+    let checkpoint = read_diffuser_config(dir, suite)?;
+    let weights = dir.join(WEIGHTS_FILE);
+    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() })?;
+    let diffuser = PromptDiffuser::new(checkpoint.model.clone(), VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu)).map_err(|e| ModelError::Checkpoint { path: weights, reason: e.to_string() })?;
+    Ok((checkpoint, diffuser))
+}
