@@ -259,3 +259,59 @@ fn training_commands_write_checkpoints_that_load() {
     assert!(String::from_utf8_lossy(&eval.stdout).contains("ant-dir: mean over test tasks"), "{}", String::from_utf8_lossy(&eval.stdout));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The README's diffuser commands at smoke scale on the committed
+/// Prompt-DT and few-shot data: `pd train diffuser`, `pd tune diffuser` for
+/// two tasks into a folder of per-task checkpoints, `pd eval --method
+/// prompt-diffuser` on them, and a launched run with the diffuser backend
+/// whose multi-process returns equal pd eval's bit for bit.
+#[test]
+fn diffuser_commands_train_tune_and_serve_prompts() {
+    let dir = tempdir("diffuser");
+    let root = common::repo_root();
+    let (plm, fewshot) = (root.join("data/checkpoints/cheetah-vel/prompt-dt"), root.join("data/fewshot"));
+    let (pre, tuned) = (dir.join("diffuser"), dir.join("tuned"));
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let out = pd(&["train", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--scale", "smoke", "--data", &s(&fewshot), "--tasks", "test", "--out", &s(&pre)]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let config: Value = serde_json::from_slice(&std::fs::read(pre.join("config.json")).unwrap()).unwrap();
+    assert_eq!((config["suite"].as_str(), config["training"]["guidance"].as_str(), config["model"]["steps"].as_u64()), (Some("cheetah-vel"), Some("dm"), Some(100)));
+    for task in ["2", "7"] {
+        let out = pd(&["tune", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--diffuser", &s(&pre), "--task", task, "--shots", "2", "--scale", "smoke", "--data", &s(&fewshot), "--out", &s(&tuned.join(format!("task{task:0>3}")))]);
+        assert!(out.status.success(), "{}", stderr(&out));
+        assert!(stdout(&out).contains("projected guidance") && stdout(&out).contains(&format!("on tasks [{task}]")), "{}", stdout(&out));
+    }
+    let bad = pd(&["tune", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--diffuser", &s(&pre), "--task", "2", "--guidance", "sideways", "--out", &s(&dir.join("x"))]);
+    assert!(stderr(&bad).contains("unknown guidance 'sideways': expected dm, dt, sum or projected"), "{}", stderr(&bad));
+    let bad = pd(&["tune", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--diffuser", &s(&dir.join("missing")), "--task", "2", "--data", &s(&fewshot), "--out", &s(&dir.join("x"))]);
+    assert!(stderr(&bad).contains("missing/config.json") && stderr(&bad).contains("pd train diffuser"), "{}", stderr(&bad));
+    assert!(!dir.join("x").exists(), "a refused run writes nothing");
+
+    let eval = pd(&["eval", "--suite", "cheetah-vel", "--checkpoint", &s(&plm), "--method", "prompt-diffuser", "--diffuser", &s(&tuned), "--tasks", "2,7", "--episodes", "1", "--data", &s(&fewshot), "--json"]);
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    let report: Value = serde_json::from_slice(&eval.stdout).unwrap();
+    assert!(report["prompts"].as_str().unwrap().starts_with("diffuser"), "{report}");
+    let untuned = pd(&["eval", "--suite", "cheetah-vel", "--checkpoint", &s(&plm), "--method", "prompt-diffuser", "--diffuser", &s(&tuned), "--tasks", "15", "--episodes", "1", "--data", &s(&fewshot)]);
+    assert!(stderr(&untuned).contains("task015") && stderr(&untuned).contains("pd tune diffuser --task 15"), "{}", stderr(&untuned));
+
+    let launch_file = dir.join("diffuser.toml");
+    let toml = format!(
+        "suite = \"cheetah-vel\"\ntasks = [2, 7]\ncheck_in_process = true\n[policy]\nbackend = \"prompt-dt\"\ncheckpoint = {:?}\n[prompt]\nbackend = \"diffuser\"\ncheckpoint = {:?}\ndata = {:?}\n",
+        s(&plm),
+        s(&tuned),
+        s(&fewshot)
+    );
+    std::fs::write(&launch_file, toml).unwrap();
+    let launched = pd(&["launch", launch_file.to_str().unwrap(), "--json"]);
+    assert!(launched.status.success(), "{}", stderr(&launched));
+    let launched: Value = serde_json::from_slice(&launched.stdout).unwrap();
+    assert_eq!(launched["in_process_identical"], true);
+    let bits = |task: u64| launched["report"]["results"].as_array().unwrap().iter().find(|r| r["task"] == task).unwrap()["episode_return"].as_f64().unwrap();
+    for t in report["tasks"].as_array().unwrap() {
+        assert_eq!(bits(t["task"].as_u64().unwrap()) as f32, t["returns"][0].as_f64().unwrap() as f32, "task {}", t["task"]);
+    }
+    std::fs::write(&launch_file, format!("suite = \"cheetah-vel\"\ntasks = [15]\n[prompt]\nbackend = \"diffuser\"\ncheckpoint = {:?}\ndata = {:?}\n", s(&tuned), s(&fewshot))).unwrap();
+    let refused = pd(&["launch", launch_file.to_str().unwrap(), "--check"]);
+    assert!(stderr(&refused).contains("prompt.checkpoint") && stderr(&refused).contains("task 15"), "{}", stderr(&refused));
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -21,6 +21,8 @@ pub enum CliError {
     Read { path: PathBuf, source: std::io::Error },
     #[error("{} is not valid {expected}: {source}", path.display())]
     Json { path: PathBuf, expected: &'static str, source: serde_json::Error },
+    #[error("{0}")]
+    Usage(String),
     #[error("--lambda {value}: expected 0 to 5 (DESIGN section 6)")]
     Lambda { value: f64 },
     #[error("{what} must be at least 1, got 0")]

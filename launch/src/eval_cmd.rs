@@ -8,6 +8,7 @@ use pd_data::Quality;
 use pd_launch::{evaluate, EvalConfig};
 use pd_model::DtCheckpoint;
 use pd_policy::{BackendKind, BackendSpec};
+use pd_prompt::{Condition, PromptSource, PromptSpec};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
@@ -23,9 +24,18 @@ pub struct EvalArgs {
     #[arg(long)]
     checkpoint: PathBuf,
     /// prompt-dt-expert or prompt-dt-random (Prompt-DT with a prompt from
-    /// the task's expert or random episodes), or mt-orl (no prompt).
+    /// the task's expert or random episodes), prompt-diffuser (Prompt-DT
+    /// with the prompt the `--diffuser` generates), or mt-orl (no prompt).
     #[arg(long, value_enum, default_value_t = EvalMethod::PromptDtExpert)]
     method: EvalMethod,
+    /// prompt-diffuser: a `pd train diffuser` checkpoint, or a folder of
+    /// task<III> checkpoints (`pd tune diffuser`).
+    #[arg(long, required_if_eq("method", "prompt-diffuser"))]
+    diffuser: Option<PathBuf>,
+    /// prompt-diffuser: few-shot (y from a few-shot expert episode) or
+    /// target-return (zero-shot: y from the target return alone).
+    #[arg(long, default_value = "few-shot")]
+    condition: Condition,
     /// Episodes per task and seed.
     #[arg(long, default_value_t = 10)]
     episodes: usize,
@@ -53,6 +63,7 @@ pub struct EvalArgs {
 pub enum EvalMethod {
     PromptDtExpert,
     PromptDtRandom,
+    PromptDiffuser,
     MtOrl,
 }
 
@@ -60,12 +71,17 @@ pub fn eval(args: &EvalArgs) -> Result<(), CliError> {
     let suite: Suite = args.suite.parse()?;
     let (checkpoint, _) = pd_model::load_checkpoint(&args.checkpoint, suite)?;
     check_method(&checkpoint, args)?;
-    let prompt_quality = if args.method == EvalMethod::PromptDtRandom { Quality::Random } else { Quality::Expert };
+    let quality = if args.method == EvalMethod::PromptDtRandom { Quality::Random } else { Quality::Expert };
+    let source = match (&args.diffuser, args.method) {
+        (Some(dir), EvalMethod::PromptDiffuser) => PromptSource::Diffuser { checkpoint: dir.clone(), condition: args.condition },
+        (Some(_), _) => return Err(CliError::Usage("--diffuser is for --method prompt-diffuser".into())),
+        _ => PromptSource::Dataset,
+    };
     let config = EvalConfig {
         suite,
         tasks: parse_tasks(suite, &args.tasks)?,
         policy: BackendSpec { checkpoint: Some(args.checkpoint.clone()), target_return: args.target_return, ..BackendSpec::new(BackendKind::PromptDt, 0, 1) },
-        prompt_quality,
+        prompts: PromptSpec { source, data: args.data.clone(), quality, seed: 0 },
         data: args.data.clone(),
         episodes: args.episodes,
         seeds: args.seeds.clone(),

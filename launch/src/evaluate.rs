@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
 use pd_env::EnvConfig;
 use pd_policy::{BackendSpec, PolicyCore};
-use pd_prompt::DatasetPrompts;
+use pd_prompt::PromptSpec;
 use pd_protocol::MAX_ENVS;
 use pd_sim::Suite;
 use serde::Serialize;
@@ -26,8 +26,9 @@ pub struct EvalConfig {
     pub suite: Suite,
     pub tasks: Vec<usize>,
     pub policy: BackendSpec,
-    pub prompt_quality: Quality,
-    /// Data root of the prompts and of the expert and random returns the score uses.
+    /// Where the prompts come from; its seed is replaced by each run's.
+    pub prompts: PromptSpec,
+    /// Data root of the expert and random returns the score uses.
     pub data: PathBuf,
     /// Episodes per task and seed.
     pub episodes: usize,
@@ -55,7 +56,8 @@ pub struct TaskResult {
 pub struct EvalReport {
     pub suite: Suite,
     pub backend: String,
-    pub prompt_quality: Quality,
+    /// "dataset (expert)", "diffuser DIR (few-shot)", ...
+    pub prompts: String,
     pub seeds: Vec<u64>,
     pub episodes: usize,
     pub tasks: Vec<TaskResult>,
@@ -102,7 +104,7 @@ pub fn evaluate(config: &EvalConfig, on_seed: &mut dyn FnMut(usize, usize)) -> R
     for (done, &seed) in config.seeds.iter().enumerate() {
         let env = EnvConfig { suite: config.suite, tasks: batch.clone(), episodes: rounds, seed, completed: Vec::new(), threads: config.env_threads };
         let core = PolicyCore::new(config.suite, batch.clone(), config.policy.build(config.suite)?)?;
-        let mut policy = LocalPolicy::from_parts(core, DatasetPrompts::new(&config.data, config.prompt_quality, seed));
+        let mut policy = LocalPolicy::from_parts(core, PromptSpec { seed, ..config.prompts.clone() }.build());
         let mut results = run_local(env, &mut policy)?;
         // The first `episodes` episodes of each task, in (episode, env) order.
         results.sort_by_key(|r| (r.episode, r.env));
@@ -128,7 +130,7 @@ pub fn evaluate(config: &EvalConfig, on_seed: &mut dyn FnMut(usize, usize)) -> R
     Ok(EvalReport {
         suite: config.suite,
         backend: config.policy.kind.to_string(),
-        prompt_quality: config.prompt_quality,
+        prompts: config.prompts.describe(),
         seeds: config.seeds.clone(),
         episodes: config.episodes,
         tasks,
@@ -143,7 +145,7 @@ impl EvalReport {
     /// One line per task and the average, as text.
     pub fn table(&self) -> String {
         use std::fmt::Write;
-        let mut out = format!("{} on {}, {} episodes per task and seed, seeds {:?}\n", self.backend, self.suite, self.episodes, self.seeds);
+        let mut out = format!("{} with {} prompts on {}, {} episodes per task and seed, seeds {:?}\n", self.backend, self.prompts, self.suite, self.episodes, self.seeds);
         let _ = writeln!(out, "  {:<6} {:>20} {:>10} {:>10} {:>11}", "task", "return (mean ± std)", "expert", "random", "normalised");
         let opt = |v: Option<f64>, digits: usize| v.map_or("-".to_string(), |v| format!("{v:.digits$}"));
         for t in &self.tasks {

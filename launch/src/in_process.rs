@@ -5,7 +5,7 @@
 
 use pd_env::{EnvBatch, EnvConfig};
 use pd_policy::PolicyCore;
-use pd_prompt::{DatasetPrompts, PromptBackend};
+use pd_prompt::PromptBackend;
 use pd_protocol::{EpisodeResult, Message, ObservationBatch, Prompt};
 
 use crate::{LaunchError, LaunchPlan};
@@ -14,7 +14,7 @@ use crate::{LaunchError, LaunchPlan};
 /// asked for (and cached) as the policy process asks for them.
 pub struct LocalPolicy {
     core: PolicyCore,
-    prompts: DatasetPrompts,
+    prompts: Box<dyn PromptBackend>,
     prompt: Box<Prompt>,
     request_id: u64,
 }
@@ -22,11 +22,11 @@ pub struct LocalPolicy {
 impl LocalPolicy {
     pub fn new(plan: &LaunchPlan) -> Result<LocalPolicy, LaunchError> {
         let core = PolicyCore::new(plan.suite, plan.tasks.clone(), plan.policy.build(plan.suite)?)?;
-        Ok(LocalPolicy::from_parts(core, DatasetPrompts::new(&plan.prompt_data, plan.prompt_quality, plan.prompt_seed)))
+        Ok(LocalPolicy::from_parts(core, plan.prompt.build()))
     }
 
     /// A policy core answered by `prompts`.
-    pub fn from_parts(core: PolicyCore, prompts: DatasetPrompts) -> LocalPolicy {
+    pub fn from_parts(core: PolicyCore, prompts: Box<dyn PromptBackend>) -> LocalPolicy {
         LocalPolicy { core, prompts, prompt: Box::new(Prompt::zeroed()), request_id: 0 }
     }
 

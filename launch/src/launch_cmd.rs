@@ -37,14 +37,14 @@ pub struct ProfileArgs {
 
 fn describe(plan: &LaunchPlan) -> String {
     format!(
-        "run {}: {} tasks {:?}, {} environments × {} episodes, policy {}, prompts dataset ({}), {}, hot-path wait {}",
+        "run {}: {} tasks {:?}, {} environments × {} episodes, policy {}, prompts {}, {}, hot-path wait {}",
         plan.run_id,
         plan.suite,
         plan.tasks,
         plan.tasks.len(),
         plan.episodes,
         plan.policy.kind,
-        plan.prompt_quality,
+        plan.prompt.describe(),
         plan.pacing,
         plan.wait
     )

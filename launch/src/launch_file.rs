@@ -26,9 +26,12 @@
 //! checkpoint = "../checkpoints/cheetah-vel/prompt-dt"  # prompt-dt: a `pd train dt` folder
 //!
 //! [prompt]
-//! backend = "dataset"
-//! quality = "expert"           # of the prompt episodes: expert, medium, random
+//! backend = "dataset"          # or "diffuser"
+//! quality = "expert"           # dataset: of the prompt episodes: expert, medium, random
 //! data = "../data/fewshot"     # relative paths are relative to the launch file
+//! checkpoint = "../data/checkpoints/cheetah-vel/diffuser-tuned"  # diffuser: a `pd train
+//!                              #   diffuser` folder, or one of task<III> folders (`pd tune diffuser`)
+//! condition = "few-shot"       # diffuser: few-shot (y from a few-shot episode) or target-return
 //! ```
 //!
 //! [`LaunchPlan::load`] reads and checks a file; every error names the file,
@@ -41,6 +44,7 @@ use std::time::Duration;
 use pd_data::{DatasetKey, Quality};
 use pd_env::{EnvConfig, Pacing};
 use pd_policy::{BackendKind, BackendSpec};
+use pd_prompt::{diffuser_dir, Condition, PromptSource, PromptSpec};
 use pd_protocol::{RunId, WaitStrategy, MAX_ENVS};
 use pd_sim::Suite;
 use serde::Deserialize;
@@ -107,6 +111,7 @@ struct ProcessSection {
     quality: Option<String>,
     data: Option<PathBuf>,
     checkpoint: Option<PathBuf>,
+    condition: Option<String>,
     #[serde(default)]
     restart: Restart,
     #[serde(default = "three")]
@@ -133,6 +138,7 @@ impl ProcessSection {
             "seed" => self.seed.is_some(),
             "quality" => self.quality.is_some(),
             "checkpoint" => self.checkpoint.is_some(),
+            "condition" => self.condition.is_some(),
             _ => self.data.is_some(),
         };
         match fields.iter().find(|f| given(f)) {
@@ -214,9 +220,7 @@ pub struct LaunchPlan {
     pub telemetry: Telemetry,
     pub env_threads: usize,
     pub policy: BackendSpec,
-    pub prompt_quality: Quality,
-    pub prompt_data: PathBuf,
-    pub prompt_seed: u64,
+    pub prompt: PromptSpec,
     /// In start order: prompt, policy, env.
     pub processes: Vec<ProcessPlan>,
 }
@@ -269,9 +273,9 @@ impl LaunchPlan {
         if f.timeout_s == 0 {
             return Err(field("timeout_s", &0, "at least 1 (seconds)".into()));
         }
-        f.env.refuse(file, "env", &["backend", "seed", "quality", "data", "checkpoint"])?;
-        f.policy.refuse(file, "policy", &["quality", "data"])?;
-        f.prompt.refuse(file, "prompt", &["threads", "checkpoint"])?;
+        f.env.refuse(file, "env", &["backend", "seed", "quality", "data", "checkpoint", "condition"])?;
+        f.policy.refuse(file, "policy", &["quality", "data", "condition"])?;
+        f.prompt.refuse(file, "prompt", &["threads"])?;
         let env_threads = f.env.threads.unwrap_or(1);
         let policy_threads = f.policy.threads.unwrap_or(1);
         for (name, threads) in [("env.threads", env_threads), ("policy.threads", policy_threads)] {
@@ -302,25 +306,7 @@ impl LaunchPlan {
             (None, _) => {}
         }
         let policy = BackendSpec { checkpoint, ..BackendSpec::new(policy_backend, f.policy.seed.unwrap_or(0), policy_threads) };
-        let prompt_backend = f.prompt.backend.as_deref().unwrap_or("dataset");
-        if prompt_backend != "dataset" {
-            return Err(field("prompt.backend", &prompt_backend, "dataset (the diffuser backend comes with the diffuser)".into()));
-        }
-        let quality = f.prompt.quality.as_deref().unwrap_or("expert");
-        let prompt_quality = Quality::from_str(quality).map_err(|_| field("prompt.quality", &quality, "expert, medium or random".into()))?;
-        let prompt_data = folder.join(f.prompt.data.clone().unwrap_or_else(|| PathBuf::from("../data/fewshot")));
-        if let Some(&task) = task_list.iter().find(|&&t| !pd_data::dataset_path(&prompt_data, DatasetKey::new(suite, t, prompt_quality)).is_file()) {
-            let key = DatasetKey::new(suite, task, prompt_quality);
-            return Err(field(
-                "prompt.data",
-                &prompt_data.display(),
-                format!(
-                    "a data root holding {} for the prompts of task {task} (relative paths start at the launch file's folder; make the file with `{} --out DIR`)",
-                    pd_data::dataset_path(Path::new(""), key).display(),
-                    key.collect_command()
-                ),
-            ));
-        }
+        let prompt = prompt_spec(file, &f.prompt, folder, suite, &task_list)?;
         let run_id = run_id_for(file, None);
         let mut plan = LaunchPlan {
             file: file.to_path_buf(),
@@ -336,9 +322,7 @@ impl LaunchPlan {
             telemetry: f.telemetry,
             env_threads,
             policy,
-            prompt_quality,
-            prompt_data,
-            prompt_seed: f.prompt.seed.unwrap_or(0),
+            prompt,
             processes: Vec::new(),
         };
         plan.processes = vec![
@@ -394,9 +378,16 @@ impl LaunchPlan {
                 flag("wait", self.wait.to_string());
             }
             _ => {
-                flag("data", self.prompt_data.display().to_string());
-                flag("quality", self.prompt_quality.to_string());
-                flag("seed", self.prompt_seed.to_string());
+                flag("data", self.prompt.data.display().to_string());
+                flag("seed", self.prompt.seed.to_string());
+                match &self.prompt.source {
+                    PromptSource::Dataset => flag("quality", self.prompt.quality.to_string()),
+                    PromptSource::Diffuser { checkpoint, condition } => {
+                        flag("backend", "diffuser".into());
+                        flag("checkpoint", checkpoint.display().to_string());
+                        flag("condition", condition.to_string());
+                    }
+                }
             }
         }
         if self.telemetry.latency {
@@ -408,6 +399,51 @@ impl LaunchPlan {
         args.extend(process.args.iter().cloned());
         args
     }
+}
+
+/// The `[prompt]` section, checked: the data files the prompts (or the
+/// diffuser's conditions) come from exist for every task, and a diffuser
+/// checkpoint loads for each.
+fn prompt_spec(file: &Path, section: &ProcessSection, folder: &Path, suite: Suite, tasks: &[usize]) -> Result<PromptSpec, LaunchError> {
+    let field = |name: &'static str, value: &dyn std::fmt::Display, expected: String| LaunchError::Field { path: file.to_path_buf(), field: name, value: value.to_string(), expected };
+    let backend = section.backend.as_deref().unwrap_or("dataset");
+    let data = folder.join(section.data.clone().unwrap_or_else(|| PathBuf::from("../data/fewshot")));
+    let seed = section.seed.unwrap_or(0);
+    let (source, quality) = match backend {
+        "dataset" => {
+            if section.checkpoint.is_some() || section.condition.is_some() {
+                return Err(field("prompt.backend", &backend, "diffuser, to take a checkpoint or a condition".into()));
+            }
+            let quality = section.quality.as_deref().unwrap_or("expert");
+            (PromptSource::Dataset, Quality::from_str(quality).map_err(|_| field("prompt.quality", &quality, "expert, medium or random".into()))?)
+        }
+        "diffuser" => {
+            if section.quality.is_some() {
+                return Err(field("prompt.quality", &section.quality.as_deref().unwrap_or_default(), "none for the diffuser: its conditions come from the expert few-shot data".into()));
+            }
+            let dir = folder.join(section.checkpoint.clone().ok_or_else(|| field("prompt.checkpoint", &"(none)", "a diffuser checkpoint folder (`pd train diffuser` or `pd tune diffuser` wrote it)".into()))?);
+            for &task in tasks {
+                let task_dir = diffuser_dir(&dir, task);
+                pd_model::read_diffuser_config(&task_dir, suite).map_err(|e| field("prompt.checkpoint", &dir.display(), format!("a diffuser for task {task} at {}: {e}", task_dir.display())))?;
+            }
+            let condition = section.condition.as_deref().unwrap_or("few-shot");
+            (PromptSource::Diffuser { checkpoint: dir, condition: Condition::from_str(condition).map_err(|e| field("prompt.condition", &condition, e))? }, Quality::Expert)
+        }
+        _ => return Err(field("prompt.backend", &backend, "dataset or diffuser".into())),
+    };
+    if let Some(&task) = tasks.iter().find(|&&t| !pd_data::dataset_path(&data, DatasetKey::new(suite, t, quality)).is_file()) {
+        let key = DatasetKey::new(suite, task, quality);
+        return Err(field(
+            "prompt.data",
+            &data.display(),
+            format!(
+                "a data root holding {} for the prompts of task {task} (relative paths start at the launch file's folder; make the file with `{} --out DIR`)",
+                pd_data::dataset_path(Path::new(""), key).display(),
+                key.collect_command()
+            ),
+        ));
+    }
+    Ok(PromptSpec { source, data, quality, seed })
 }
 
 /// `<file stem>-<pid>[-<index>]`, cut to the characters and length a run id

@@ -2,12 +2,12 @@
 //! trajectory prompt for the requested task.
 //!
 //! A [`PromptBackend`] writes the answer in place and may hand each step of
-//! its work to the caller as it goes: the diffusion backend (once the
-//! diffuser exists) reports every x^k of its reverse chain as a
-//! [`DenoiseFrame`], which the `pd-prompt` process publishes on the
-//! telemetry topic. [`DatasetPrompts`] is Prompt-DT's own prompt: the tail
-//! of an episode from the task's few-shot dataset, of the quality asked for
-//! (expert prompts, or random ones as in the paper's Table 2).
+//! its work to the caller as it goes: [`DiffuserPrompts`] reports every x^k
+//! of its reverse chain as a [`DenoiseFrame`], which the `pd-prompt` process
+//! publishes on the telemetry topic. [`DatasetPrompts`] is Prompt-DT's own
+//! prompt: the tail of an episode from the task's few-shot dataset, of the
+//! quality asked for (expert prompts, or random ones as in the paper's
+//! Table 2). [`PromptSpec`] names either and builds it.
 //!
 //! Prompts carry raw values: states and actions as collected, returns-to-go
 //! unscaled (the policy normalises with its own statistics).
@@ -22,6 +22,9 @@ use pd_sim::Suite;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+mod diffuser;
+pub use diffuser::{diffuser_dir, Condition, DiffuserPrompts};
+
 #[derive(Debug, thiserror::Error)]
 pub enum PromptError {
     #[error(transparent)]
@@ -30,6 +33,10 @@ pub enum PromptError {
     Protocol(#[from] ProtocolError),
     #[error("prompt request {request_id}: suite index {index} is not a suite (0 to {})", Suite::ALL.len() - 1)]
     UnknownSuite { request_id: u64, index: u32 },
+    #[error(transparent)]
+    Model(#[from] pd_model::ModelError),
+    #[error("the diffuser for task {task} ({}): {source}; tune one with `pd tune diffuser --task {task} --out {}`", dir.display(), dir.display())]
+    Diffuser { dir: PathBuf, task: u32, source: pd_model::ModelError },
     #[error("{key}: the dataset has no episodes to take a prompt from")]
     NoEpisodes { key: DatasetKey },
 }
@@ -45,6 +52,45 @@ pub trait PromptBackend: Send {
         on_frame: &mut dyn FnMut(&DenoiseFrame) -> Result<(), ProtocolError>,
         prompt: &mut Prompt,
     ) -> Result<(), PromptError>;
+}
+
+/// Which backend answers, with its settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PromptSpec {
+    pub source: PromptSource,
+    /// The few-shot data root: the dataset prompts, or the diffuser's conditions.
+    pub data: PathBuf,
+    /// The dataset prompts' quality (the diffuser's conditions are always expert).
+    pub quality: Quality,
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum PromptSource {
+    Dataset,
+    /// A diffuser checkpoint folder, or a folder of `task{III}` checkpoints.
+    Diffuser { checkpoint: PathBuf, condition: Condition },
+}
+
+impl PromptSpec {
+    pub fn dataset(data: &Path, quality: Quality, seed: u64) -> PromptSpec {
+        PromptSpec { source: PromptSource::Dataset, data: data.to_path_buf(), quality, seed }
+    }
+
+    pub fn build(&self) -> Box<dyn PromptBackend> {
+        match &self.source {
+            PromptSource::Dataset => Box::new(DatasetPrompts::new(&self.data, self.quality, self.seed)),
+            PromptSource::Diffuser { checkpoint, condition } => Box::new(DiffuserPrompts::new(checkpoint, &self.data, *condition, self.seed)),
+        }
+    }
+
+    /// A few words for logs: "dataset (expert)", "diffuser (few-shot)".
+    pub fn describe(&self) -> String {
+        match &self.source {
+            PromptSource::Dataset => format!("dataset ({})", self.quality),
+            PromptSource::Diffuser { checkpoint, condition } => format!("diffuser {} ({condition})", checkpoint.display()),
+        }
+    }
 }
 
 /// Prompts from the committed few-shot data: for each task, the tail of one

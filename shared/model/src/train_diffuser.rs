@@ -62,14 +62,14 @@ pub struct DiffuserTrainConfig {
 impl DiffuserTrainConfig {
     /// The paper's fine-tuning settings (20 epochs × 100 steps, batch 32,
     /// lr 1e-4, betas (0.9, 0.95), clip 0.25, wd 1e-4) at `paper` scale;
-    /// `cpu` tunes for 2 epochs and pre-trains L_DM alone for 20 000 steps.
+    /// `cpu` tunes for 2 epochs. Pre-training is 100 000 steps at both
+    /// (~6 min of L_DM alone on one core here; the paper gives no budget).
     pub fn new(suite: Suite, stage: Stage, scale: Scale, guidance: Guidance, lambda: f64, seed: u64) -> DiffuserTrainConfig {
         let steps = match (stage, scale) {
             (_, Scale::Smoke) => 4,
             (Stage::Tune, Scale::Cpu) => 200,
             (Stage::Tune, Scale::Paper) => 2_000,
-            (Stage::Pretrain, Scale::Cpu) => 20_000,
-            (Stage::Pretrain, Scale::Paper) => 100_000,
+            (Stage::Pretrain, Scale::Cpu | Scale::Paper) => 100_000,
         };
         let batch_size = if scale == Scale::Smoke { 4 } else { 32 };
         DiffuserTrainConfig { suite, stage, scale, steps, batch_size, lr: 1e-4, betas: (0.9, 0.95), weight_decay: 1e-4, clip_norm: 0.25, guidance, lambda, temperature: 0.5, seed }

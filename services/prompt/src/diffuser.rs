@@ -1,0 +1,157 @@
+//! The diffusion backend: a prompt generated from noise by a tuned prompt
+//! diffuser, every step of its reverse chain published as a
+//! [`DenoiseFrame`].
+//!
+//! The condition y (each token's return-to-go and timestep) comes from the
+//! tail of a few-shot expert episode of the task, the episode chosen by the
+//! seed as [`DatasetPrompts`] chooses it, so the generated prompt replaces
+//! exactly the dataset prompt Prompt-DT would have had; or, zero-shot, from
+//! the request's target return alone (spread evenly over the horizon).
+//! The prompt's states and actions are the generated x⁰.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use pd_data::Quality;
+use pd_env::suite_from_index;
+use pd_model::{load_diffuser, DiffuserCheckpoint, PromptDiffuser};
+use pd_protocol::{DenoiseFrame, GeneratorId, Message, Prompt, PromptRequest, ProtocolError};
+use pd_sim::Suite;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::{DatasetPrompts, PromptBackend, PromptError};
+
+/// Where the condition y comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Condition {
+    /// The returns-to-go and timesteps of a few-shot expert episode's tail.
+    FewShot,
+    /// The request's target return alone.
+    TargetReturn,
+}
+
+impl std::fmt::Display for Condition {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Condition::FewShot => "few-shot",
+            Condition::TargetReturn => "target-return",
+        })
+    }
+}
+
+impl std::str::FromStr for Condition {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Condition, String> {
+        match name {
+            "few-shot" => Ok(Condition::FewShot),
+            "target-return" => Ok(Condition::TargetReturn),
+            _ => Err(format!("unknown condition '{name}': expected few-shot or target-return")),
+        }
+    }
+}
+
+/// The checkpoint folder for `task` under `dir`: `dir` itself if it is one
+/// (one diffuser for every task), else `dir/task{III}` (one tuned per task).
+pub fn diffuser_dir(dir: &Path, task: usize) -> PathBuf {
+    if dir.join("config.json").is_file() { dir.to_path_buf() } else { dir.join(format!("task{task:03}")) }
+}
+
+/// Prompts by the diffusers under one folder.
+pub struct DiffuserPrompts {
+    dir: PathBuf,
+    condition: Condition,
+    seed: u64,
+    /// The few-shot prompts whose conditions the diffuser gets.
+    few_shot: DatasetPrompts,
+    models: BTreeMap<(u32, u32), (DiffuserCheckpoint, PromptDiffuser)>,
+    frame: Box<DenoiseFrame>,
+}
+
+impl DiffuserPrompts {
+    /// Diffusers from `dir` (see [`diffuser_dir`]), conditions from the expert
+    /// few-shot data under `data`.
+    pub fn new(dir: &Path, data: &Path, condition: Condition, seed: u64) -> DiffuserPrompts {
+        pd_sim::heap::keep_tensors_on_the_heap();
+        DiffuserPrompts { dir: dir.to_path_buf(), condition, seed, few_shot: DatasetPrompts::new(data, Quality::Expert, seed), models: BTreeMap::new(), frame: Box::new(DenoiseFrame::zeroed()) }
+    }
+
+    fn suite(request: &PromptRequest) -> Result<Suite, PromptError> {
+        suite_from_index(request.suite).ok_or(PromptError::UnknownSuite { request_id: request.request_id, index: request.suite })
+    }
+
+    /// Loads (once) the diffuser of the request's task.
+    fn load(&mut self, request: &PromptRequest) -> Result<(), PromptError> {
+        let suite = Self::suite(request)?;
+        if !self.models.contains_key(&(request.suite, request.task)) {
+            let dir = diffuser_dir(&self.dir, request.task as usize);
+            let loaded = load_diffuser(&dir, suite).map_err(|source| PromptError::Diffuser { dir: dir.clone(), task: request.task, source })?;
+            self.models.insert((request.suite, request.task), loaded);
+        }
+        Ok(())
+    }
+
+    /// y, raw: K* × (return-to-go, timestep).
+    fn condition(&mut self, request: &PromptRequest, prompt: &mut Prompt, prompt_len: usize) -> Result<Vec<f32>, PromptError> {
+        match self.condition {
+            Condition::FewShot => {
+                self.few_shot.generate(request, &mut |_| Ok(()), prompt)?;
+                Ok(prompt.tokens().flat_map(|t| [t.rtg, t.timestep as f32]).collect())
+            }
+            Condition::TargetReturn => {
+                let horizon = Self::suite(request)?.info().horizon;
+                let per_step = request.target_return / horizon as f32;
+                Ok((horizon - prompt_len..horizon).flat_map(|t| [per_step * (horizon - t) as f32, t as f32]).collect())
+            }
+        }
+    }
+}
+
+impl PromptBackend for DiffuserPrompts {
+    fn name(&self) -> &'static str {
+        "diffuser"
+    }
+
+    fn generate(&mut self, request: &PromptRequest, on_frame: &mut dyn FnMut(&DenoiseFrame) -> Result<(), ProtocolError>, prompt: &mut Prompt) -> Result<(), PromptError> {
+        self.load(request)?;
+        let prompt_len = self.models[&(request.suite, request.task)].1.config().prompt_len;
+        let y = self.condition(request, prompt, prompt_len)?;
+        let (checkpoint, diffuser) = &self.models[&(request.suite, request.task)];
+        let config = diffuser.config();
+        let (obs_dim, act_dim, tokens) = (config.obs_dim, config.act_dim, y.len() / 2);
+        let scaling = &checkpoint.scaling;
+        let y_raw = Tensor::from_vec(y.clone(), (1, tokens, 2), &Device::Cpu).map_err(pd_model::ModelError::from)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(pd_protocol::episode_seed(self.seed ^ 0xd1ff, request.suite as usize, request.task));
+        let frame = &mut self.frame;
+        // A frame that cannot be published stops the answer, but after the chain: candle's callback carries candle errors only.
+        let mut frame_error: Option<ProtocolError> = None;
+        let mut publish = |k: usize, x: &Tensor| -> candle_core::Result<()> {
+            let values: Vec<f32> = scaling.x.denormalise(x)?.flatten_all()?.to_vec1()?;
+            frame.request_id = request.request_id;
+            frame.task = request.task;
+            frame.k = k as u32;
+            frame.total_steps = config.steps as u32;
+            if frame_error.is_none() {
+                frame_error = frame.write(obs_dim, act_dim, &values).and_then(|()| on_frame(frame)).err();
+            }
+            Ok(())
+        };
+        let x0 = scaling
+            .y
+            .normalise(&y_raw)
+            .and_then(|y| diffuser.sample(&y, checkpoint.temperature, &mut rng, &mut publish))
+            .and_then(|x0| scaling.x.denormalise(&x0)?.flatten_all()?.to_vec1::<f32>())
+            .map_err(pd_model::ModelError::from)?;
+        if let Some(e) = frame_error {
+            return Err(e.into());
+        }
+        prompt.reset(request.request_id, request.suite, request.task, GeneratorId::Diffuser, obs_dim, act_dim)?;
+        let width = obs_dim + act_dim + 1;
+        for (token, c) in x0.chunks_exact(width).zip(y.chunks_exact(2)) {
+            prompt.push_token(c[0], &token[..obs_dim], &token[obs_dim..obs_dim + act_dim], c[1] as u32)?;
+        }
+        Ok(())
+    }
+}
