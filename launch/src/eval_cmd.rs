@@ -111,3 +111,47 @@ fn check_method(checkpoint: &DtCheckpoint, args: &EvalArgs) -> Result<(), CliErr
     }
     Ok(())
 }
+
+#[derive(Args)]
+pub struct ProbeArgs {
+    /// Suite name (see `pd env list`).
+    #[arg(long)]
+    suite: String,
+    /// A Prompt-DT checkpoint folder of `pd train dt`.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Data root of the tasks' expert files (history segments and prompts).
+    #[arg(long, default_value = "data/fewshot")]
+    data: PathBuf,
+    /// Tasks: indices, or `test` (the suite's split), `train` or `all`.
+    #[arg(long, default_value = "test")]
+    tasks: String,
+    /// History segments per task.
+    #[arg(long, default_value_t = 256)]
+    segments: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print the probe as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn probe(args: &ProbeArgs) -> Result<(), CliError> {
+    let suite: Suite = args.suite.parse()?;
+    if args.segments == 0 {
+        return Err(CliError::Zero { what: "--segments" });
+    }
+    let (checkpoint, model) = pd_model::load_frozen(&args.checkpoint, suite)?;
+    if !checkpoint.training.prompted {
+        return Err(CliError::Usage(format!("{}: an MT-ORL checkpoint has no prompt to probe", args.checkpoint.display())));
+    }
+    let datasets = pd_model::load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
+    let refs: Vec<&pd_data::Dataset> = datasets.iter().collect();
+    let probe = pd_model::probe_prompts(&model, &checkpoint, &refs, args.segments, args.seed)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&probe).expect("the probe serialises"));
+    } else {
+        print!("{}", probe.table());
+    }
+    Ok(())
+}

@@ -46,6 +46,10 @@ enum Command {
     /// Evaluate a Prompt-DT or MT-ORL checkpoint on a suite's test tasks:
     /// returns and normalised scores per task and overall.
     Eval(eval_cmd::EvalArgs),
+    /// Whether a Prompt-DT checkpoint reads its prompt: the offline action
+    /// loss of each task's history segments with every task's prompts, and
+    /// with their returns-to-go zeroed.
+    Probe(eval_cmd::ProbeArgs),
     /// Train and measure the learned experts of data collection.
     #[command(subcommand)]
     Expert(expert_cmd::ExpertCommand),
@@ -96,6 +100,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Train(command) => command.run(),
         Command::Tune(TuneCommand::Diffuser(args)) => diffuser_cmd::tune_diffuser(&args),
         Command::Eval(args) => eval_cmd::eval(&args),
+        Command::Probe(args) => eval_cmd::probe(&args),
         Command::Data(DataCommand::Info { path }) => data_cmd::data_info(&path),
         Command::Launch(args) => launch_cmd::launch(&args),
         Command::Profile(args) => launch_cmd::profile(&args),

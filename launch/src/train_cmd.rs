@@ -44,6 +44,9 @@ pub struct TrainDtArgs {
     /// Optimisation steps instead of the scale's (its batch size and warm-up stay).
     #[arg(long)]
     steps: Option<usize>,
+    /// Peak learning rate instead of the scale's (AdamW, after the linear warm-up).
+    #[arg(long)]
+    lr: Option<f64>,
     /// What to train.
     #[arg(long, value_enum, default_value_t = DtMethod::PromptDt)]
     method: DtMethod,
@@ -72,6 +75,12 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
     let mut config = DtTrainConfig::new(suite, scale, args.method == DtMethod::PromptDt, args.seed);
     if let Some(steps) = args.steps {
         config.steps = steps.max(1);
+    }
+    if let Some(lr) = args.lr {
+        if !(lr.is_finite() && lr > 0.0) {
+            return Err(CliError::Usage(format!("--lr {lr}: expected a positive learning rate such as 1e-4")));
+        }
+        config.lr = lr;
     }
     let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
     let name = if config.prompted { "Prompt-DT" } else { "MT-ORL" };

@@ -79,6 +79,9 @@ fn dot(a: &[Tensor], b: &[Tensor]) -> Result<f64> {
 /// The merged gradient, one tensor per parameter, from `dm` and `dt` (either
 /// may be absent where the variant does not use it: it counts as zero).
 pub fn merge(dm: &[Tensor], dt: &[Tensor], guidance: Guidance, lambda: f64) -> Result<(Vec<Tensor>, GuidanceStats)> {
+    if matches!(guidance, Guidance::Sum | Guidance::Projected) && dm.len() != dt.len() {
+        candle_core::bail!("{guidance} guidance needs both gradients: {} and {} parameter tensors", dm.len(), dt.len());
+    }
     let (dm_sq, dt_sq) = (dot(dm, dm)?, dot(dt, dt)?);
     let cross = if dm.is_empty() || dt.is_empty() { 0.0 } else { dot(dm, dt)? };
     let mut stats = GuidanceStats { dm_norm: dm_sq.sqrt(), dt_norm: dt_sq.sqrt(), cosine: cross / (dm_sq.sqrt() * dt_sq.sqrt()).max(f64::MIN_POSITIVE), ..Default::default() };

@@ -4,6 +4,7 @@
 //!   policy whose prompts the diffuser learns to write.
 //! - [`train_dt`]: its multi-task pre-training and checkpoints.
 //! - [`dt_policy`]: a checkpoint acting for a batch of environments.
+//! - [`probe`]: whether a checkpoint reads its prompt and return-to-go.
 //! - [`prompt_diffuser`]: the conditional diffusion model that writes prompts.
 //! - [`guided_update`]: its update from the diffusion and the PLM's gradients.
 //! - [`train_diffuser`]: its pre-training and fine-tuning against a frozen PLM.
@@ -12,12 +13,14 @@ pub mod dt_policy;
 mod error;
 pub mod fused;
 pub mod guided_update;
+pub mod probe;
 pub mod prompt_diffuser;
 pub mod prompt_dt;
 pub mod train_diffuser;
 pub mod train_dt;
 
 pub use error::ModelError;
+pub use probe::{probe_prompts, PromptProbe};
 pub use prompt_dt::{tokens_from_segments, Adaptor, Mode, PromptDt, PromptDtConfig, Tokens};
 pub use dt_policy::{DtPolicy, Observed, PromptStep};
 pub use train_dt::{eval_target_return, load_checkpoint, load_expert_data, load_frozen, train_dt, DtCheckpoint, DtEvent, DtTrainConfig, DtTrainer, Scale, CODE_VERSION};

@@ -205,6 +205,10 @@ pub struct PromptDiffuser {
 }
 
 /// Each reverse step's x̂⁰ is clipped to the data's range, as DDPM does.
+/// The clip passes its gradient straight through: a plain clamp has none
+/// where it clips, which at the first, noisiest steps is nearly everywhere
+/// (a fresh model at N = 100: 1 of 4320 values of ε at k = 100 got any
+/// L_DT gradient), so the guidance would not reach those ε_θ calls.
 const CLIP_X0: f64 = 1.0;
 
 impl PromptDiffuser {
@@ -280,7 +284,8 @@ impl PromptDiffuser {
     /// `temperature`) unless k = 1.
     pub fn denoise_step(&self, x: &Tensor, epsilon: &Tensor, k: usize, temperature: f64, rng: &mut impl Rng) -> Result<Tensor> {
         let bar = self.schedule.alpha_bar(k);
-        let x0 = ((x * (1.0 / bar).sqrt())? - (epsilon * (1.0 / bar - 1.0).sqrt())?)?.clamp(-CLIP_X0, CLIP_X0)?;
+        let raw = ((x * (1.0 / bar).sqrt())? - (epsilon * (1.0 / bar - 1.0).sqrt())?)?;
+        let x0 = (&raw + (raw.clamp(-CLIP_X0, CLIP_X0)? - &raw)?.detach())?;
         let (c0, ck, variance) = self.schedule.posterior(k);
         let mean = ((x0 * c0)? + (x * ck)?)?;
         if k == 1 || temperature == 0.0 {

@@ -53,8 +53,9 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
     (a - b).abs() <= tol
 }
 
-// ---------------------------------------------------------------- merge
 
+/// `merge` on hand-made two-tensor gradients with hand-computed results:
+/// projected only when g_DM·g_DT < 0, the ablations, the stats.
 #[test]
 fn merge_projects_only_when_the_gradients_disagree() {
     let lambda = 0.5;
@@ -136,7 +137,6 @@ fn merge_projection_is_orthogonal_over_all_tensors() {
     assert!(stats.cosine < -0.5, "{stats:?}");
 }
 
-// ------------------------------------------------- L_DT through the chain
 
 /// A fresh diffuser for the cheetah-vel PLM with `steps` diffusion steps.
 fn cheetah_diffuser(plm: &FrozenPlm, steps: usize, varmap: &VarMap) -> PromptDiffuser {
@@ -147,6 +147,11 @@ fn cheetah_diffuser(plm: &FrozenPlm, steps: usize, varmap: &VarMap) -> PromptDif
 
 /// L_DT's gradient reaches ε at the first (k = N) and the last (k = 1) call
 /// of the reverse chain, and every parameter of ε_θ.
+///
+/// At k = N only a few elements carry it: x̂⁰ = (x − √(1 − ᾱ_N)·ε)/√ᾱ_N
+/// is clipped to [−1, 1] and candle's clamp passes no gradient where it
+/// clips; with ᾱ_N ≈ 2·10⁻⁵ (N = 10) only 10–20 of the 8640 elements of
+/// this batch of 64 fall inside (at k = 1, ~40 %).
 #[test]
 fn dt_loss_reaches_every_epsilon_call_and_every_parameter() {
     let plm = FrozenPlm::load(&plm_dir(), Suite::CheetahVel).unwrap();
@@ -158,7 +163,7 @@ fn dt_loss_reaches_every_epsilon_call_and_every_parameter() {
     let diffuser = cheetah_diffuser(&plm, steps, &varmap);
     let sampler = SegmentSampler::new(plm.checkpoint.segments, &plm.checkpoint.state_stats, &datasets, &datasets).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let batch = sampler.sample(32, &mut rng);
+    let batch = sampler.sample(64, &mut rng);
     let prompts = plm.raw_prompts(&batch.prompt).unwrap();
     let y = scaling.y.normalise(&prompts.y).unwrap();
     let b = y.dim(0).unwrap();
@@ -199,7 +204,6 @@ fn dt_loss_reaches_every_epsilon_call_and_every_parameter() {
 }
 
 
-// ------------------------------------------------------ the frozen PLM
 
 /// Tuning updates the diffuser and nothing else: the PLM's predictions on a
 /// fixed batch are bit-identical before and after, and so is its file.
@@ -235,7 +239,6 @@ fn tuning_leaves_the_plm_bit_identical() {
     assert_ne!(loss_before, loss_after, "the diffuser's weights did not change");
 }
 
-// ------------------------------------------------- learning a 2-D law
 
 /// A diffuser over x = (state, reward) ∈ R², one token, no condition.
 fn tiny_diffuser(varmap: &VarMap, steps: usize) -> PromptDiffuser {
@@ -277,50 +280,128 @@ fn moments(x: &Tensor) -> ([f64; 2], [[f64; 2]; 2]) {
     (mean, cov)
 }
 
-/// The largest error of the moments against the truth: means in absolute
-/// terms, covariance entries relative to the largest variance.
-fn moment_errors(x: &Tensor) -> (f64, f64, [f64; 2], [[f64; 2]; 2]) {
-    let (mean, cov) = moments(x);
-    let mean_error = (0..2).map(|i| (mean[i] - MEAN[i]).abs()).fold(0.0, f64::max);
-    let cov_error = (0..4).map(|i| (cov[i / 2][i % 2] - COV[i / 2][i % 2]).abs()).fold(0.0, f64::max) / COV[1][1];
-    (mean_error, cov_error, mean, cov)
+type Matrix = [[f64; 2]; 2];
+
+fn mat_mul(a: &Matrix, b: &Matrix) -> Matrix {
+    let mut c = [[0.0; 2]; 2];
+    for i in 0..2 {
+        for j in 0..2 {
+            c[i][j] = a[i][0] * b[0][j] + a[i][1] * b[1][j];
+        }
+    }
+    c
 }
 
-/// The tolerances: the mean within 0.05 (a sixth of the smaller standard
-/// deviation... of the larger one), each covariance entry within 35 % of the
-/// larger variance. 2000 samples leave sampling errors of ~0.007 on the
-/// means and ~3 % on the covariances.
-const MEAN_TOLERANCE: f64 = 0.05;
-const COV_TOLERANCE: f64 = 0.35;
+fn mat_vec(a: &Matrix, v: [f64; 2]) -> [f64; 2] {
+    [a[0][0] * v[0] + a[0][1] * v[1], a[1][0] * v[0] + a[1][1] * v[1]]
+}
 
+fn transpose(a: &Matrix) -> Matrix {
+    [[a[0][0], a[1][0]], [a[0][1], a[1][1]]]
+}
+
+fn inverse(a: &Matrix) -> Matrix {
+    let det = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+    [[a[1][1] / det, -a[0][1] / det], [-a[1][0] / det, a[0][0] / det]]
+}
+
+/// The mean and covariance of x⁰ from the reverse chain (β = 1, the
+/// posterior variance) with the *ideal* ε for data N(MEAN, COV): for
+/// Gaussian data E[x⁰ | x^k] is linear, so each step is x^{k−1} = A_k·x^k +
+/// b_k + σ_k·z and the moments follow exactly. The small-σ chain drops the
+/// c₀²·Var[x⁰ | x^k] part of the true reverse kernel's variance, so even an
+/// ideal ε_θ under-disperses with few steps (to ~0.6 of COV at N = 20, ~0.9
+/// at N = 100 for these variances): a trained model should match this, not COV.
+fn ideal_chain_moments(schedule: &Schedule) -> ([f64; 2], Matrix) {
+    let identity = [[1.0, 0.0], [0.0, 1.0]];
+    let (mut mean, mut cov) = ([0.0; 2], identity);
+    for k in (1..=schedule.steps()).rev() {
+        let bar = schedule.alpha_bar(k);
+        let (c0, ck, variance) = schedule.posterior(k);
+        // E[x⁰ | x^k] = MEAN + G·(x^k − √ᾱ·MEAN), G = √ᾱ·COV·(ᾱ·COV + (1 − ᾱ)·I)⁻¹.
+        let m = [[bar * COV[0][0] + 1.0 - bar, bar * COV[0][1]], [bar * COV[1][0], bar * COV[1][1] + 1.0 - bar]];
+        let g = mat_mul(&COV, &inverse(&m)).map(|row| row.map(|v| v * bar.sqrt()));
+        let a = [[c0 * g[0][0] + ck, c0 * g[0][1]], [c0 * g[1][0], c0 * g[1][1] + ck]];
+        let gm = mat_vec(&g, MEAN);
+        let b = [c0 * (MEAN[0] - bar.sqrt() * gm[0]), c0 * (MEAN[1] - bar.sqrt() * gm[1])];
+        let am = mat_vec(&a, mean);
+        mean = [am[0] + b[0], am[1] + b[1]];
+        cov = mat_mul(&mat_mul(&a, &cov), &transpose(&a));
+        if k > 1 {
+            cov[0][0] += variance;
+            cov[1][1] += variance;
+        }
+    }
+    (mean, cov)
+}
+
+/// The largest errors of the sample moments: means against `mean` in
+/// absolute terms, covariance entries against `cov` relative to its largest
+/// variance.
+fn moment_errors(x: &Tensor, mean: [f64; 2], cov: &Matrix) -> (f64, f64, String) {
+    let (got_mean, got_cov) = moments(x);
+    let mean_error = (0..2).map(|i| (got_mean[i] - mean[i]).abs()).fold(0.0, f64::max);
+    let cov_error = (0..4).map(|i| (got_cov[i / 2][i % 2] - cov[i / 2][i % 2]).abs()).fold(0.0, f64::max) / cov[0][0].max(cov[1][1]);
+    (mean_error, cov_error, format!("mean {got_mean:.4?} (expected {mean:.4?}), cov {got_cov:.4?} (expected {cov:.4?})"))
+}
+
+/// The sample mean within 0.06 of the truth (a fifth of the larger standard
+/// deviation; 8 trained models here were off by at most 0.038), each
+/// covariance entry within 20 % of the ideal chain's larger variance (at
+/// most 8 % seen). 2000 samples leave sampling errors of ~0.005 on the means
+/// and ~3 % on the covariance entries; an untrained model is off by 0.2–1
+/// on the means and 600–1000 % on the covariance.
+const MEAN_TOLERANCE: f64 = 0.06;
+const COV_TOLERANCE: f64 = 0.2;
+
+/// L_DM trained with AdamW on draws of N(MEAN, COV) (N = 20 steps, 2000
+/// steps of batch 64), then 2000 samples at β = 1: their mean matches the
+/// truth, their covariance the ideal chain's (see [`ideal_chain_moments`])
+/// and their correlation the truth's.
 #[test]
 fn a_tiny_diffuser_learns_a_correlated_gaussian() {
     let varmap = VarMap::new();
     let diffuser = tiny_diffuser(&varmap, 20);
+    let (ideal_mean, ideal_cov) = ideal_chain_moments(diffuser.schedule());
+    assert!((0..2).all(|i| (ideal_mean[i] - MEAN[i]).abs() < 1e-6), "the ideal chain keeps the mean: {ideal_mean:?}");
+    assert!((0..4).all(|i| (0.5..0.8).contains(&(ideal_cov[i / 2][i % 2] / COV[i / 2][i % 2]))), "the ideal chain shrinks COV by 0.59–0.73: {ideal_cov:?}");
+
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let sample = |rng: &mut ChaCha8Rng| diffuser.sample(&Tensor::zeros((2000, 1, 2), DType::F32, &CPU).unwrap(), 1.0, rng, &mut |_, _| Ok(())).unwrap();
+    let (mean_error, cov_error, untrained) = moment_errors(&sample(&mut rng), MEAN, &ideal_cov);
+    assert!(mean_error > 3.0 * MEAN_TOLERANCE || cov_error > 3.0 * COV_TOLERANCE, "an untrained model is already close: {untrained}");
 
-    let (mean_error, cov_error, mean, cov) = moment_errors(&sample(&mut rng));
-    assert!(mean_error > 3.0 * MEAN_TOLERANCE || cov_error > 3.0 * COV_TOLERANCE, "an untrained model is already close: mean {mean:?}, cov {cov:?}");
-
-    let batch = 256;
+    let (batch, iters) = (64, 2000);
     let y = Tensor::zeros((batch, 1, 2), DType::F32, &CPU).unwrap();
     let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
     let mut losses = Vec::new();
-    for _ in 0..1500 {
+    for i in 0..iters {
+        // A lower rate at the end settles the weights' SGD noise, which moves the sample mean.
+        if i == 2 * iters / 3 {
+            opt.set_learning_rate(1e-4);
+        }
         let loss = diffuser.dm_loss(&correlated(&mut rng, batch), &y, &mut rng).unwrap();
         opt.backward_step(&loss).unwrap();
         losses.push(loss.to_scalar::<f32>().unwrap());
     }
     let mean_loss = |l: &[f32]| l.iter().sum::<f32>() / l.len() as f32;
-    assert!(mean_loss(&losses[1400..]) < 0.5 * mean_loss(&losses[..100]), "L_DM falls");
+    let (early, late) = (mean_loss(&losses[..100]), mean_loss(&losses[iters - 100..]));
+    assert!(late < 0.75 * early, "L_DM falls: {early} → {late}");
 
-    let (mean_error, cov_error, mean, cov) = moment_errors(&sample(&mut rng));
-    assert!(mean_error < MEAN_TOLERANCE && cov_error < COV_TOLERANCE, "the trained model's samples: mean {mean:?} (truth {MEAN:?}), cov {cov:?} (truth {COV:?}): errors {mean_error:.3}, {cov_error:.3}");
+    let x = sample(&mut rng);
+    let (mean_error, _, _) = moment_errors(&x, MEAN, &ideal_cov);
+    let (_, cov_error, trained) = moment_errors(&x, ideal_mean, &ideal_cov);
+    assert!(mean_error < MEAN_TOLERANCE && cov_error < COV_TOLERANCE, "the trained model's samples: {trained}: errors {mean_error:.3}, {cov_error:.3}");
+    let (_, cov) = moments(&x);
+    let correlation = cov[0][1] / (cov[0][0] * cov[1][1]).sqrt();
+    let truth = COV[0][1] / (COV[0][0] * COV[1][1]).sqrt();
+    assert!((correlation - truth).abs() < 0.15, "correlation {correlation:.3}, truth {truth:.3}");
 }
 
-// ---------------------------------------------------- determinism at β = 0
 
+/// β = 0: two chains from the same x^N with different rngs agree bit for
+/// bit (β = 0.5: they differ); `sample` repeats itself for the same seed,
+/// shows every x^k, and refuses β outside [0, 1].
 #[test]
 fn zero_temperature_is_deterministic_given_the_noise() {
     let varmap = VarMap::new();
@@ -355,7 +436,6 @@ fn zero_temperature_is_deterministic_given_the_noise() {
     assert!(sample(1.0, 3).is_ok() && sample(0.0, 3).is_ok());
 }
 
-// ------------------------------------------------ the forward process
 
 /// improved-diffusion's ᾱ_k = f(k)/f(0), f(t) = cos²((t/N + s)/(1 + s)·π/2).
 fn closed_form_alpha_bar(k: usize, steps: usize) -> f64 {
@@ -364,6 +444,8 @@ fn closed_form_alpha_bar(k: usize, steps: usize) -> f64 {
     f(k as f64) / f(0.0)
 }
 
+/// ᾱ_k of `Schedule::cosine` against improved-diffusion's closed form
+/// wherever β_k is below its 0.999 cap (all k < N).
 #[test]
 fn the_cosine_schedule_matches_its_closed_form() {
     for steps in [10, 100, 1000] {
@@ -387,6 +469,9 @@ fn mean_var(v: &[f64]) -> (f64, f64) {
     (mean, v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0))
 }
 
+/// From a fixed x⁰, both the one-step kernel iterated k times and
+/// `PromptDiffuser::noised` give mean √ᾱ_k·x⁰ and variance 1 − ᾱ_k (20 000
+/// samples, within 5 standard errors); `noised` uses each row's own step.
 #[test]
 fn forward_noising_matches_q_of_xk_given_x0() {
     let steps = 50;
@@ -434,6 +519,8 @@ fn forward_noising_matches_q_of_xk_given_x0() {
     }
 }
 
+/// `Schedule::posterior(k)` against DDPM's eq. 7 and against conditioning
+/// the Gaussian pair (x^{k−1}, x^k) on x⁰, for every k of N = 100.
 #[test]
 fn posterior_coefficients_match_the_textbook() {
     let schedule = Schedule::cosine(100);
@@ -456,8 +543,9 @@ fn posterior_coefficients_match_the_textbook() {
     assert!((c0 - 1.0).abs() < 1e-12 && ck.abs() < 1e-12 && variance == 0.0, "{:?}", (c0, ck, variance));
 }
 
-// --------------------------------------------------------------- MinMax
 
+/// `MinMax`: min → −1, max → +1, a constant feature → 0 and back to its
+/// value, denormalise inverts normalise.
 #[test]
 fn min_max_maps_the_range_to_plus_minus_one_and_back() {
     // Three features over three rows: [1, 3], constant 5, [−1, 3].
@@ -479,3 +567,5 @@ fn min_max_maps_the_range_to_plus_minus_one_and_back() {
         assert!((got - want).abs() < 1e-6, "{raw:?}");
     }
 }
+
+

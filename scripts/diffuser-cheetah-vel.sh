@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Prompt Diffuser on cheetah-vel, end to end from the committed Prompt-DT:
+# pre-train the diffuser on the training tasks' prompts, tune it on each
+# test task's few-shot data with projected guidance and with the diffusion
+# loss alone (dm), and evaluate both beside Prompt-DT with expert prompts
+# (10 episodes per task, seeds 0, 1, 2). Writes the checkpoints under
+# runs/cheetah-vel/ and the evaluation reports as JSON under
+# results/cheetah-vel/. Needs the training tasks' expert data:
+#   pd collect --suite cheetah-vel --tasks train --quality expert --out datasets-full
+# Usage: scripts/diffuser-cheetah-vel.sh [--scale cpu|smoke] [--lambda L]
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+scale=cpu lambda=1
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --scale) scale="$2"; shift 2 ;;
+    --lambda) lambda="$2"; shift 2 ;;
+    *) echo "unknown argument $1 (expected --scale or --lambda)" >&2; exit 2 ;;
+  esac
+done
+# Small products are fastest on one thread here (DESIGN section 6).
+export RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1
+cargo build --release --quiet -p pd
+pd=target/release/pd
+plm=data/checkpoints/cheetah-vel/prompt-dt
+runs="runs/cheetah-vel" results="results/cheetah-vel"
+mkdir -p "$runs" "$results"
+[ -f "$runs/diffuser/config.json" ] || $pd train diffuser --suite cheetah-vel --plm $plm --scale "$scale" --data datasets-full --out "$runs/diffuser"
+evaluate() { # name, then pd eval's method arguments
+  local name="$1"; shift
+  $pd eval --suite cheetah-vel --checkpoint $plm --episodes 10 --seeds 0,1,2 --json "$@" > "$results/$name.json.tmp"
+  mv "$results/$name.json.tmp" "$results/$name.json"
+  python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); print("%34s: return %.1f ± %.1f, normalised %.1f" % (sys.argv[2], r["mean"], r["std"], r["normalised"]))' "$results/$name.json" "$name"
+}
+[ -f "$results/prompt-dt-expert.json" ] || evaluate prompt-dt-expert --method prompt-dt-expert
+for guidance in projected dm; do
+  tuned="$runs/tuned-$guidance-lambda$lambda"
+  for task in 2 7 15 23 26; do
+    out="$tuned/$(printf 'task%03d' $task)"
+    [ -f "$out/config.json" ] || $pd tune diffuser --suite cheetah-vel --plm $plm --diffuser "$runs/diffuser" --task $task --guidance $guidance --lambda "$lambda" --scale "$scale" --out "$out"
+  done
+  evaluate "prompt-diffuser-$guidance-lambda$lambda" --method prompt-diffuser --diffuser "$tuned"
+done

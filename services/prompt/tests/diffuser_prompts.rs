@@ -1,0 +1,73 @@
+//! Diffuser prompts from the committed tuned checkpoints.
+
+use std::path::{Path, PathBuf};
+
+use pd_data::Quality;
+use pd_prompt::{Condition, DatasetPrompts, DiffuserPrompts, PromptBackend, PromptError};
+use pd_protocol::{DenoiseFrame, GeneratorId, Message, Prompt, PromptRequest};
+
+fn data(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data").join(path)
+}
+
+const CHEETAH_VEL: u32 = 1;
+
+fn answer(backend: &mut dyn PromptBackend, task: u32) -> Result<(Prompt, Vec<DenoiseFrame>), PromptError> {
+    let mut prompt = Prompt::zeroed();
+    let mut frames = Vec::new();
+    backend.generate(&PromptRequest::new(11, CHEETAH_VEL, task, 0.0, GeneratorId::Diffuser), &mut |f| {
+        frames.push(*f);
+        Ok(())
+    }, &mut prompt)?;
+    Ok((prompt, frames))
+}
+
+#[test]
+fn every_reverse_step_is_a_frame_and_the_last_is_the_prompt() {
+    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Condition::FewShot, 0);
+    let (prompt, frames) = answer(&mut backend, 2).unwrap();
+    assert_eq!(prompt.generator().unwrap(), GeneratorId::Diffuser);
+    assert_eq!((prompt.request_id, prompt.task, prompt.num_tokens(), prompt.obs_dim(), prompt.act_dim()), (11, 2, 5, 20, 6));
+    // x^100 (noise) first, x^0 last, one frame per step.
+    assert_eq!(frames.iter().map(|f| f.k).collect::<Vec<_>>(), (0..=100).rev().collect::<Vec<u32>>());
+    assert!(frames.iter().all(|f| (f.request_id, f.task, f.total_steps, f.num_tokens()) == (11, 2, 100, 5)));
+    let last = frames.last().unwrap().values();
+    for (i, token) in prompt.tokens().enumerate() {
+        let row = &last[i * 27..(i + 1) * 27];
+        assert_eq!((&row[..20], &row[20..26]), (token.state, token.action), "token {i}");
+    }
+    // The condition is the expert prompt's returns-to-go and timesteps; the states are generated.
+    let mut dataset = Prompt::zeroed();
+    DatasetPrompts::new(&data("fewshot"), Quality::Expert, 0).generate(&PromptRequest::new(11, CHEETAH_VEL, 2, 0.0, GeneratorId::Dataset), &mut |_| Ok(()), &mut dataset).unwrap();
+    for (generated, expert) in prompt.tokens().zip(dataset.tokens()) {
+        assert_eq!((generated.rtg, generated.timestep), (expert.rtg, expert.timestep));
+        assert_ne!(generated.state, expert.state);
+    }
+    // Noise at k = 100 is far from the prompt; the chain ends near the data's range.
+    let spread = |v: &[f32]| v.iter().map(|x| x.abs()).fold(0.0f32, f32::max);
+    assert!(spread(frames[0].values()) > spread(last), "x^100 {} vs x^0 {}", spread(frames[0].values()), spread(last));
+    let (again, _) = answer(&mut DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Condition::FewShot, 0), 2).unwrap();
+    assert_eq!(prompt, again, "the same seed gives the same prompt, so a restarted service answers alike");
+    let (other, _) = answer(&mut DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Condition::FewShot, 1), 2).unwrap();
+    assert_ne!(prompt, other, "another seed, another draw");
+}
+
+#[test]
+fn zero_shot_prompts_are_conditioned_on_the_target_return_alone() {
+    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser"), &data("fewshot"), Condition::TargetReturn, 0);
+    let mut prompt = Prompt::zeroed();
+    backend.generate(&PromptRequest::new(3, CHEETAH_VEL, 7, -50.0, GeneratorId::Diffuser), &mut |_| Ok(()), &mut prompt).unwrap();
+    // −50 over the 200-step horizon: −0.25 per step, the last five steps' returns-to-go.
+    let tokens: Vec<_> = prompt.tokens().collect();
+    assert_eq!(tokens.iter().map(|t| t.timestep).collect::<Vec<_>>(), vec![195, 196, 197, 198, 199]);
+    assert_eq!(tokens.iter().map(|t| t.rtg).collect::<Vec<_>>(), vec![-1.25, -1.0, -0.75, -0.5, -0.25]);
+}
+
+#[test]
+fn a_task_without_a_tuned_diffuser_is_named_with_the_command_that_makes_one() {
+    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Condition::FewShot, 0);
+    match answer(&mut backend, 3) {
+        Err(e @ PromptError::Diffuser { task: 3, .. }) => assert!(e.to_string().contains("pd tune diffuser --task 3 --out") && e.to_string().contains("task003"), "{e}"),
+        other => panic!("expected a missing diffuser, got {other:?}"),
+    }
+}
