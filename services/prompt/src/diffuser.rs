@@ -87,7 +87,7 @@ impl DiffuserPrompts {
         let suite = Self::suite(request)?;
         if !self.models.contains_key(&(request.suite, request.task)) {
             let dir = diffuser_dir(&self.dir, request.task as usize);
-            let loaded = load_diffuser(&dir, suite).map_err(|source| PromptError::Diffuser { dir: dir.clone(), task: request.task, source })?;
+            let loaded = load_diffuser(&dir, suite).map_err(|source| PromptError::Diffuser { dir: dir.clone(), task: request.task, source: Box::new(source) })?;
             self.models.insert((request.suite, request.task), loaded);
         }
         Ok(())

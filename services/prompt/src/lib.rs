@@ -33,12 +33,19 @@ pub enum PromptError {
     Protocol(#[from] ProtocolError),
     #[error("prompt request {request_id}: suite index {index} is not a suite (0 to {})", Suite::ALL.len() - 1)]
     UnknownSuite { request_id: u64, index: u32 },
+    /// Boxed: a model error carries a data error.
     #[error(transparent)]
-    Model(#[from] pd_model::ModelError),
+    Model(Box<pd_model::ModelError>),
     #[error("the diffuser for task {task} ({}): {source}; tune one with `pd tune diffuser --task {task} --out {}`", dir.display(), dir.display())]
-    Diffuser { dir: PathBuf, task: u32, source: pd_model::ModelError },
+    Diffuser { dir: PathBuf, task: u32, source: Box<pd_model::ModelError> },
     #[error("{key}: the dataset has no episodes to take a prompt from")]
     NoEpisodes { key: DatasetKey },
+}
+
+impl From<pd_model::ModelError> for PromptError {
+    fn from(e: pd_model::ModelError) -> PromptError {
+        PromptError::Model(Box::new(e))
+    }
 }
 
 /// Makes prompts.

@@ -426,7 +426,10 @@ fn zero_temperature_is_deterministic_given_the_noise() {
     assert_eq!(values(&a).iter().map(|v| v.to_bits()).collect::<Vec<_>>(), values(&b).iter().map(|v| v.to_bits()).collect::<Vec<_>>());
     assert_ne!(values(&a), values(&sample(0.5, 4).unwrap()));
     let mut seen = Vec::new();
-    diffuser.sample(&y, 0.0, &mut ChaCha8Rng::seed_from_u64(3), &mut |k, x| Ok(seen.push((k, x.dims().to_vec())))).unwrap();
+    diffuser.sample(&y, 0.0, &mut ChaCha8Rng::seed_from_u64(3), &mut |k, x| {
+        seen.push((k, x.dims().to_vec()));
+        Ok(())
+    }).unwrap();
     assert_eq!(seen.iter().map(|s| s.0).collect::<Vec<_>>(), (0..=20).rev().collect::<Vec<_>>(), "on_step sees x^N first and x⁰ last");
     assert!(seen.iter().all(|s| s.1 == [16, 1, 2]));
     for bad in [-0.1, 1.5, f64::NAN] {
@@ -491,10 +494,10 @@ fn forward_noising_matches_q_of_xk_given_x0() {
     };
     for k in [1, 5, 25, 49, 50] {
         // x^j = √(1 − β_j)·x^{j−1} + √β_j·z, j = 1..k.
-        for feature in 0..2 {
+        for (feature, &start) in x0.iter().enumerate() {
             let iterated: Vec<f64> = (0..n)
                 .map(|_| {
-                    schedule.betas[..k].iter().fold(x0[feature], |x, beta| {
+                    schedule.betas[..k].iter().fold(start, |x, beta| {
                         let z: f64 = StandardNormal.sample(&mut rng);
                         (1.0 - beta).sqrt() * x + beta.sqrt() * z
                     })
