@@ -25,7 +25,8 @@ pub struct DiffuserRunArgs {
     /// smoke (seconds, for CI), cpu or paper.
     #[arg(long, default_value = "cpu")]
     scale: String,
-    /// How the diffusion and the PLM gradients are merged: dm, dt, sum or projected.
+    /// How the diffusion and the PLM gradients are merged: dm, dt, sum or
+    /// projected (default: dm to pre-train, projected to tune).
     #[arg(long)]
     guidance: Option<String>,
     /// λ, the weight of the PLM's gradient.

@@ -47,6 +47,10 @@ pub struct TrainDtArgs {
     /// Peak learning rate instead of the scale's (AdamW, after the linear warm-up).
     #[arg(long)]
     lr: Option<f64>,
+    /// The share (0 to 1) of history segments drawn from episodes' first
+    /// K steps, where only the prompt tells the task (0: Prompt-DT's sampler).
+    #[arg(long, default_value_t = 0.0)]
+    episode_start_share: f64,
     /// What to train.
     #[arg(long, value_enum, default_value_t = DtMethod::PromptDt)]
     method: DtMethod,
@@ -82,6 +86,7 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
         }
         config.lr = lr;
     }
+    config.episode_start_share = args.episode_start_share;
     let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
     let name = if config.prompted { "Prompt-DT" } else { "MT-ORL" };
     let bar = progress_bar(config.steps as u64, "steps", format!("{name} {suite} ({})", args.scale));

@@ -117,6 +117,8 @@ pub enum DataError {
     #[error("segment sampling needs at least one history dataset")]
     NoHistoryDatasets,
 
+    #[error("episode start share {found}: expected 0 to 1")]
+    BadEpisodeStartShare { found: f64 },
     #[error("rtg_scale is {found}, expected a finite number above 0")]
     BadRtgScale { found: f32 },
 

@@ -222,6 +222,8 @@ pub struct SegmentSampler<'a> {
     stats: &'a StateStats,
     /// Sorted by task.
     tasks: Vec<TaskEpisodes<'a>>,
+    /// The share of history segments that start at an episode's first step.
+    episode_start_share: f64,
 }
 
 impl<'a> SegmentSampler<'a> {
@@ -259,7 +261,18 @@ impl<'a> SegmentSampler<'a> {
         if let Some(entry) = by_task.values().find(|e| e.prompts.is_empty()) {
             return Err(DataError::NoPromptEpisodes { suite, task: entry.task });
         }
-        Ok(SegmentSampler { suite, config, stats, tasks: by_task.into_values().collect() })
+        Ok(SegmentSampler { suite, config, stats, tasks: by_task.into_values().collect(), episode_start_share: 0.0 })
+    }
+
+    /// Draws this share (0 to 1) of the history segments from the first K
+    /// steps of an episode (the episode drawn as before), where only the
+    /// prompt and the return-to-go say which task it is; the rest as
+    /// Prompt-DT draws them. 0 is Prompt-DT's sampler.
+    pub fn with_episode_starts(self, share: f64) -> Result<SegmentSampler<'a>, DataError> {
+        if !(0.0..=1.0).contains(&share) {
+            return Err(DataError::BadEpisodeStartShare { found: share });
+        }
+        Ok(SegmentSampler { episode_start_share: share, ..self })
     }
 
     pub fn suite(&self) -> Suite {
@@ -308,7 +321,7 @@ impl<'a> SegmentSampler<'a> {
             let episode = task.history_ends.partition_point(|&end| end <= step);
             let traj = &task.history[episode];
             // The step's offset in its episode, which starts at end − len.
-            let start = step + traj.len() - task.history_ends[episode];
+            let start = if self.episode_start_share > 0.0 && rng.random_bool(self.episode_start_share) { 0 } else { step + traj.len() - task.history_ends[episode] };
             batch.history.fill(row, traj, history_window(traj.len(), start, self.config.history_len), self.stats, self.config.rtg_scale);
             let prompt = &task.prompts[rng.random_range(0..task.prompts.len())];
             batch.prompt.fill(row, prompt, prompt_window(prompt.len(), self.config.prompt_len), self.stats, self.config.rtg_scale);

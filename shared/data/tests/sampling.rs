@@ -261,6 +261,29 @@ fn episodes_are_drawn_by_length_and_starts_uniformly() {
     assert!(starts[..199].iter().all(|&n| n > 0), "some start never came up: {starts:?}");
 }
 
+/// With an episode-start share, that share of the segments begins at step 0
+/// (the rest as before); share 0 is the plain sampler, draw for draw.
+#[test]
+fn an_episode_start_share_draws_that_share_from_step_zero() {
+    let data = dataset(0, Quality::Expert, 0.0, &[200]);
+    let stats = identity_stats();
+    let plain = || SegmentSampler::new(SegmentConfig::for_suite(SUITE), &stats, &[&data], &[&data]).unwrap();
+    let first_steps = |sampler: &SegmentSampler| {
+        let batch = sampler.sample(2000, &mut ChaCha8Rng::seed_from_u64(5));
+        (0..2000).filter(|row| batch.history.mask[row * 20] == 1.0 && batch.history.timesteps[row * 20] == 0).count()
+    };
+    // Uniform starts over 200 steps put ~10 of 2000 at step 0; a share of 0.5 about 1000 more.
+    let (none, half, all) = (first_steps(&plain()), first_steps(&plain().with_episode_starts(0.5).unwrap()), first_steps(&plain().with_episode_starts(1.0).unwrap()));
+    assert!(none < 40, "{none}");
+    assert!((900..1100).contains(&half), "{half}");
+    assert_eq!(all, 2000);
+    let draw = |sampler: SegmentSampler| sampler.sample(16, &mut ChaCha8Rng::seed_from_u64(9));
+    assert_eq!(draw(plain().with_episode_starts(0.0).unwrap()), draw(plain()));
+    for bad in [-0.1, 1.5, f64::NAN] {
+        assert!(matches!(plain().with_episode_starts(bad), Err(DataError::BadEpisodeStartShare { .. })), "{bad}");
+    }
+}
+
 #[test]
 fn sampling_is_deterministic_for_a_seed() {
     let data = [dataset(0, Quality::Expert, 0.0, &[200, 50]), dataset(1, Quality::Expert, 100.0, &[80])];

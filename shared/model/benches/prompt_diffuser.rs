@@ -46,40 +46,6 @@ fn micros(inner: usize, mut f: impl FnMut()) -> f64 {
     median_seconds(21, || (0..inner).for_each(|_| f())) / inner as f64 * 1e6
 }
 
-/// Mish as `fused::mish` computes it per element (softplus, then tanh).
-fn mish_two_pass(x: f32) -> f32 {
-    x * (x.max(0.0) + (-x.abs()).exp().ln_1p()).tanh()
-}
-
-/// The same function from one exponential: tanh(ln(1 + e^x)) = n / (n + 2)
-/// with n = e^x·(e^x + 2); above 20 it is x to f32 precision.
-fn mish_one_exp(x: f32) -> f32 {
-    if x > 20.0 {
-        return x;
-    }
-    let e = x.exp();
-    let n = e * (e + 2.0);
-    x * n / (n + 2.0)
-}
-
-/// Mish's derivative as `fused::mish`'s backward computes it.
-fn mish_grad_two_pass(x: f32) -> f32 {
-    let t = (x.max(0.0) + (-x.abs()).exp().ln_1p()).tanh();
-    let sigmoid = 1.0 / (1.0 + (-x).exp());
-    t + x * (1.0 - t * t) * sigmoid
-}
-
-/// The same from one exponential: with e = eˣ, n = e(e + 2), tanh(sp) =
-/// n/(n + 2), σ·(1 − tanh²(sp)) = 4e(1 + e)/(n + 2)²; above 20 it is 1.
-fn mish_grad_one_exp(x: f32) -> f32 {
-    if x > 20.0 {
-        return 1.0;
-    }
-    let e = x.exp();
-    let (n, d) = (e * (e + 2.0), e * (e + 2.0) + 2.0);
-    n / d + 4.0 * x * e * (1.0 + e) / (d * d)
-}
-
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     pd_sim::heap::keep_tensors_on_the_heap();
     let threads = candle_core::utils::get_num_threads();
@@ -147,19 +113,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             (t_epsilon + t_step) * steps as f64 / 1e3
         );
     }
-    let inputs: Vec<f32> = (0..32 * 256).map(|i| ((i as f32) * 0.37).sin() * 4.0).collect();
-    let mut out = vec![0f32; inputs.len()];
-    let per_element = |f: fn(f32) -> f32, out: &mut Vec<f32>| micros(20, || out.iter_mut().zip(&inputs).for_each(|(o, &x)| *o = f(std::hint::black_box(x)))) * 1e3 / inputs.len() as f64;
-    let (two_pass, one_exp) = (per_element(mish_two_pass, &mut out), per_element(mish_one_exp, &mut out));
-    let (grad_two_pass, grad_one_exp) = (per_element(mish_grad_two_pass, &mut out), per_element(mish_grad_one_exp, &mut out));
-    let differs = |f: fn(f32) -> f32, g: fn(f32) -> f32| inputs.iter().chain(&[-100.0, -30.0, 19.9, 20.1, 90.0]).map(|&x| (f(x) - g(x)).abs()).fold(0f32, f32::max);
-    println!(
-        "  Mish per element, on [-4, 4]: forward exp + ln_1p + tanh (fused.rs) {two_pass:.1} ns, one exp (n = eˣ(eˣ+2), x·n/(n+2)) {one_exp:.1} ns ({:.1}× faster, max difference {:.1e}); backward {grad_two_pass:.1} ns, one exp {grad_one_exp:.1} ns ({:.1}×, max difference {:.1e})",
-        two_pass / one_exp,
-        differs(mish_two_pass, mish_one_exp),
-        grad_two_pass / grad_one_exp,
-        differs(mish_grad_two_pass, mish_grad_one_exp)
-    );
 
     // (b) One guided tuning step against the committed Prompt-DT.
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");

@@ -63,7 +63,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     let config = PromptDtConfig::new(20, 6);
     let varmap = VarMap::new();
-    let model = PromptDt::new(config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    PromptDt::new(config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    // Inference runs on plain tensors, as `DtPolicy` loads a checkpoint (`load_frozen`).
+    let weights: std::collections::HashMap<String, Tensor> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+    let model = PromptDt::new(config.clone(), VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu))?;
     let flops = config.forward_flops(HISTORY_LEN, PROMPT_LEN);
     println!("  one forward pass per action: {:.1} MFLOP per environment", flops as f64 / 1e6);
     for batch in [1, 32] {

@@ -57,6 +57,10 @@ pub struct DtTrainConfig {
     pub seed: u64,
     /// Prompt-DT (true) or MT-ORL, the same network trained without prompts.
     pub prompted: bool,
+    /// The share of history segments drawn from episodes' first steps (0:
+    /// Prompt-DT's sampler; see `SegmentSampler::with_episode_starts`).
+    #[serde(default)]
+    pub episode_start_share: f64,
 }
 
 impl DtTrainConfig {
@@ -67,7 +71,7 @@ impl DtTrainConfig {
             Scale::Cpu => (2_000, 128, 200),
             Scale::Paper => (50_000, 16, 10_000),
         };
-        DtTrainConfig { suite, scale, steps, batch_size, lr: 1e-4, weight_decay: 1e-4, warmup_steps, clip_norm: 0.25, seed, prompted }
+        DtTrainConfig { suite, scale, steps, batch_size, lr: 1e-4, weight_decay: 1e-4, warmup_steps, clip_norm: 0.25, seed, prompted, episode_start_share: 0.0 }
     }
 
     /// The learning rate at `step` (counted from 0): linear warm-up, then flat.
@@ -167,7 +171,7 @@ impl<'a> DtTrainer<'a> {
     pub fn new(config: &DtTrainConfig, datasets: &'a [&'a Dataset], stats: &'a StateStats) -> Result<DtTrainer<'a>, ModelError> {
         pd_sim::heap::keep_tensors_on_the_heap();
         let segments = SegmentConfig::for_suite(config.suite);
-        let sampler = SegmentSampler::new(segments, stats, datasets, datasets)?;
+        let sampler = SegmentSampler::new(segments, stats, datasets, datasets)?.with_episode_starts(config.episode_start_share)?;
         let info = config.suite.info();
         let model_config = PromptDtConfig::new(info.obs_dim, info.act_dim);
         let varmap = VarMap::new();
