@@ -12,7 +12,7 @@ fn committed_few_shot_data_is_complete_and_valid() {
     let root = common::repo_root().join("data/fewshot");
     let wanted: [(Suite, &[Quality]); 3] = [
         (Suite::CheetahVel, &[Quality::Expert, Quality::Medium, Quality::Random]),
-        (Suite::CheetahDir, &[Quality::Expert]),
+        (Suite::CheetahDir, &[Quality::Expert, Quality::Random]),
         (Suite::Reach, &[Quality::Expert]),
     ];
     for (suite, qualities) in wanted {
@@ -24,9 +24,12 @@ fn committed_few_shot_data_is_complete_and_valid() {
                 assert_eq!(dataset.num_episodes(), 5, "{key}");
                 assert!(manifest.entry(task, quality).is_some(), "{key} is in the manifest");
             }
+            let mean = |q| Dataset::load(&dataset_path(&root, DatasetKey::new(suite, task, q)), None).unwrap().metadata().returns.mean;
             if suite == Suite::CheetahVel {
-                let mean = |q| Dataset::load(&dataset_path(&root, DatasetKey::new(suite, task, q)), None).unwrap().metadata().returns.mean;
                 assert!(mean(Quality::Expert) > mean(Quality::Medium) && mean(Quality::Medium) > mean(Quality::Random), "task {task}");
+            }
+            if suite == Suite::CheetahDir {
+                assert!(mean(Quality::Expert) > mean(Quality::Random), "task {task}");
             }
         }
     }
@@ -37,7 +40,7 @@ fn committed_few_shot_data_is_complete_and_valid() {
 #[test]
 fn readme_collect_commands_reproduce_the_committed_files() {
     let out = common::tempdir("fewshot");
-    for (suite, quality, task) in [("reach", "expert", "6"), ("cheetah-vel", "random", "23")] {
+    for (suite, quality, task) in [("reach", "expert", "6"), ("cheetah-vel", "random", "23"), ("cheetah-dir", "random", "1")] {
         let run = common::pd(&["collect", "--suite", suite, "--tasks", task, "--episodes", "5", "--quality", quality, "--out", out.to_str().unwrap()]);
         assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
         let name = format!("{suite}/task{:03}-{quality}.safetensors", task.parse::<usize>().unwrap());
