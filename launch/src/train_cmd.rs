@@ -105,6 +105,6 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
     let checkpoint = train_dt(&config, &datasets, &args.data, &args.out, report_every, &on_event);
     bar.finish_and_clear();
     let checkpoint = checkpoint?;
-    println!("Prompt-DT on {} tasks of {suite}: final loss {:.4} -> {}", checkpoint.tasks.len(), checkpoint.final_loss, args.out.display());
+    println!("{name} on {} tasks of {suite}: final loss {:.4} -> {}", checkpoint.tasks.len(), checkpoint.final_loss, args.out.display());
     Ok(())
 }
