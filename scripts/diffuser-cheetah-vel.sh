@@ -8,28 +8,40 @@
 # results/cheetah-vel/. Needs the training tasks' expert data:
 #   pd collect --suite cheetah-vel --tasks train --quality expert --out datasets-full
 # Usage: scripts/diffuser-cheetah-vel.sh [--scale cpu|smoke] [--lambda L]
+#   [--data DIR] [--tasks LIST] [--episodes N] [--runs DIR] [--results DIR]
+# (--data and --tasks: the pre-training data, default datasets-full and the
+# training tasks; the tests run it at smoke scale on data/fewshot.)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
-scale=cpu lambda=1
+scale=cpu lambda=1 data=datasets-full tasks=train episodes=10
+runs="runs/cheetah-vel" results="results/cheetah-vel"
 while [ $# -gt 0 ]; do
   case "$1" in
     --scale) scale="$2"; shift 2 ;;
     --lambda) lambda="$2"; shift 2 ;;
-    *) echo "unknown argument $1 (expected --scale or --lambda)" >&2; exit 2 ;;
+    --data) data="$2"; shift 2 ;;
+    --tasks) tasks="$2"; shift 2 ;;
+    --episodes) episodes="$2"; shift 2 ;;
+    --runs) runs="$2"; shift 2 ;;
+    --results) results="$2"; shift 2 ;;
+    *) echo "unknown argument $1 (expected --scale, --lambda, --data, --tasks, --episodes, --runs or --results)" >&2; exit 2 ;;
   esac
 done
 # Small products are fastest on one thread here (DESIGN section 6).
 export RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1
-cargo build --release --quiet -p pd
-pd=target/release/pd
+# $PD: a pd binary to use instead of building one (the tests set it).
+pd="${PD:-}"
+if [ -z "$pd" ]; then
+  cargo build --release --quiet -p pd
+  pd=target/release/pd
+fi
 plm=data/checkpoints/cheetah-vel/prompt-dt
-runs="runs/cheetah-vel" results="results/cheetah-vel"
 mkdir -p "$runs" "$results"
-[ -f "$runs/diffuser/config.json" ] || $pd train diffuser --suite cheetah-vel --plm $plm --scale "$scale" --data datasets-full --out "$runs/diffuser"
+[ -f "$runs/diffuser/config.json" ] || $pd train diffuser --suite cheetah-vel --plm $plm --scale "$scale" --data "$data" --tasks "$tasks" --out "$runs/diffuser"
 evaluate() { # name, then pd eval's method arguments
   local name="$1"; shift
-  $pd eval --suite cheetah-vel --checkpoint $plm --episodes 10 --seeds 0,1,2 --json "$@" > "$results/$name.json.tmp"
+  $pd eval --suite cheetah-vel --checkpoint $plm --episodes "$episodes" --seeds 0,1,2 --json "$@" > "$results/$name.json.tmp"
   mv "$results/$name.json.tmp" "$results/$name.json"
   python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); print("%34s: return %.1f ± %.1f, normalised %.1f" % (sys.argv[2], r["mean"], r["std"], r["normalised"]))' "$results/$name.json" "$name"
 }

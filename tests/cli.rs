@@ -315,3 +315,44 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
     assert!(stderr(&refused).contains("prompt.checkpoint") && stderr(&refused).contains("task 15"), "{}", stderr(&refused));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `pd probe` on the committed Prompt-DT: a loss for every (history task,
+/// prompt task) pair and one with returns-to-go zeroed; bad input refused.
+#[test]
+fn probe_reports_a_loss_per_history_and_prompt_task() {
+    let root = common::repo_root();
+    let plm = root.join("data/checkpoints/cheetah-vel/prompt-dt");
+    let fewshot = root.join("data/fewshot");
+    let out = pd(&["probe", "--suite", "cheetah-vel", "--checkpoint", plm.to_str().unwrap(), "--data", fewshot.to_str().unwrap(), "--segments", "8", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let probe: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(probe["tasks"], serde_json::json!([2, 7, 15, 23, 26]));
+    let rows = probe["loss"].as_array().unwrap();
+    assert!(rows.len() == 5 && rows.iter().all(|r| r.as_array().unwrap().iter().all(|l| l.as_f64().unwrap() > 0.0)), "{probe}");
+    assert_eq!(probe["rtg_zeroed"].as_array().unwrap().len(), 5);
+    let zero = pd(&["probe", "--suite", "cheetah-vel", "--checkpoint", plm.to_str().unwrap(), "--segments", "0"]);
+    assert!(stderr(&zero).contains("--segments must be at least 1"), "{}", stderr(&zero));
+}
+
+/// `scripts/diffuser-cheetah-vel.sh`, the README's diffuser experiment, at
+/// smoke scale on the committed few-shot data: every report written.
+#[test]
+fn the_diffuser_experiment_script_runs_at_smoke_scale() {
+    let dir = tempdir("experiment");
+    let root = common::repo_root();
+    let (runs, results) = (dir.join("runs"), dir.join("results"));
+    let out = std::process::Command::new("bash")
+        .arg(root.join("scripts/diffuser-cheetah-vel.sh"))
+        .args(["--scale", "smoke", "--data", "data/fewshot", "--tasks", "test", "--episodes", "1", "--runs", runs.to_str().unwrap(), "--results", results.to_str().unwrap()])
+        .env("PD", common::binary("pd"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}{}", stdout(&out), stderr(&out));
+    for name in ["prompt-dt-expert", "prompt-diffuser-projected-lambda1", "prompt-diffuser-dm-lambda1"] {
+        let report: Value = serde_json::from_slice(&std::fs::read(results.join(format!("{name}.json"))).unwrap()).unwrap();
+        assert_eq!((report["seeds"].as_array().unwrap().len(), report["tasks"].as_array().unwrap().len()), (3, 5), "{name}");
+        assert!(stdout(&out).contains(name), "{}", stdout(&out));
+    }
+    assert!(runs.join("tuned-projected-lambda1/task026/config.json").is_file());
+    std::fs::remove_dir_all(&dir).ok();
+}

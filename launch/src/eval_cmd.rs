@@ -1,5 +1,6 @@
 //! `pd eval`: a Prompt-DT or MT-ORL checkpoint's returns on a suite's test
-//! tasks, as text or JSON.
+//! tasks, with dataset or diffuser prompts, as text or JSON; and `pd
+//! probe`: whether a Prompt-DT reads its prompt at all.
 
 use std::path::PathBuf;
 

@@ -43,8 +43,9 @@ enum Command {
     /// Fine-tune a pre-trained model on one test task's few-shot data.
     #[command(subcommand)]
     Tune(TuneCommand),
-    /// Evaluate a Prompt-DT or MT-ORL checkpoint on a suite's test tasks:
-    /// returns and normalised scores per task and overall.
+    /// Evaluate a Prompt-DT (with expert, random or diffuser-generated
+    /// prompts) or MT-ORL checkpoint on a suite's test tasks: returns and
+    /// normalised scores per task and overall.
     Eval(eval_cmd::EvalArgs),
     /// Whether a Prompt-DT checkpoint reads its prompt: the offline action
     /// loss of each task's history segments with every task's prompts, and
