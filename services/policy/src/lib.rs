@@ -70,6 +70,11 @@ pub trait PolicyBackend: Send {
     fn start_episode(&mut self, env: usize, context: &EnvContext) -> Result<(), PolicyError>;
     /// Writes `contexts.len()` rows of `act_dim` actions into `actions`.
     fn act(&mut self, contexts: &[EnvContext], actions: &mut [f32]) -> Result<(), PolicyError>;
+    /// The return an episode is meant to reach, if the backend has one: prompt
+    /// requests carry it (a zero-shot diffuser is conditioned on it alone).
+    fn target_return(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// The backends there are.
@@ -207,9 +212,10 @@ impl PolicyCore {
         tasks
     }
 
-    /// The request for `task`'s prompt.
+    /// The request for `task`'s prompt, with the backend's target return (0 without one).
     pub fn prompt_request(&self, request_id: u64, task: usize) -> PromptRequest {
-        PromptRequest::new(request_id, suite_index(self.suite), task as u32, 0.0, GeneratorId::Dataset)
+        let target = self.backend.target_return().unwrap_or(0.0) as f32;
+        PromptRequest::new(request_id, suite_index(self.suite), task as u32, target, GeneratorId::Dataset)
     }
 
     /// Caches a prompt; returns whether it was one this policy asked for (its suite).
@@ -417,5 +423,9 @@ impl PolicyBackend for PromptDtBackend {
     fn act(&mut self, contexts: &[EnvContext], actions: &mut [f32]) -> Result<(), PolicyError> {
         let observed: Vec<Observed> = contexts.iter().map(|c| Observed { observation: &c.observation, reward: c.reward, episode_start: c.timestep == 0 }).collect();
         Ok(self.policy.act(&observed, actions)?)
+    }
+
+    fn target_return(&self) -> Option<f64> {
+        Some(self.policy.checkpoint().target_return)
     }
 }

@@ -30,6 +30,7 @@ fn prompts_are_asked_once_per_task_and_required_at_episode_start() {
         assert!(core.add_prompt(&prompt));
     }
     assert!(core.missing_prompts(&obs).is_empty());
+    assert_eq!(core.prompt_request(3, 2).target_return, 0.0, "a backend without a target asks with 0");
     let actions = core.act(&obs).unwrap();
     assert_eq!(actions.len(), 18);
     assert!(actions.iter().all(|a| (-1.0..=1.0).contains(a)));
@@ -57,4 +58,14 @@ fn bad_batches_and_names_are_typed_errors() {
     assert!(matches!(core.act(&obs), Err(PolicyError::ObservationShape { got: 2, envs: 1, .. })));
     assert!(matches!("oracle".parse::<BackendKind>(), Err(PolicyError::UnknownBackend { .. })));
     assert!(matches!(PolicyCore::new(Suite::CheetahVel, vec![40], BackendSpec::new(BackendKind::Random, 0, 1).build(Suite::CheetahVel).unwrap()), Err(PolicyError::Sim(_))));
+}
+
+/// A Prompt-DT policy asks for prompts with its target return (what a
+/// zero-shot diffuser is conditioned on).
+#[test]
+fn prompt_requests_carry_the_prompt_dt_target_return() {
+    let checkpoint = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/checkpoints/cheetah-vel/prompt-dt");
+    let spec = BackendSpec { checkpoint: Some(checkpoint), target_return: Some(-40.0), ..BackendSpec::new(BackendKind::PromptDt, 0, 1) };
+    let core = PolicyCore::new(Suite::CheetahVel, vec![2], spec.build(Suite::CheetahVel).unwrap()).unwrap();
+    assert_eq!(core.prompt_request(1, 2).target_return, -40.0);
 }
