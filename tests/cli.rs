@@ -199,6 +199,21 @@ fn killed_collect_leaves_no_partial_file_and_resumes() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `pd launch FILE --json` completes, its multi-process returns equal its
+/// in-process run's, and each task's first return equals `pd eval`'s
+/// (`tasks`: the eval report's tasks), bit for bit.
+fn assert_launch_equals_eval(launch_file: &std::path::Path, tasks: &[Value]) {
+    let launched = pd(&["launch", launch_file.to_str().unwrap(), "--json"]);
+    assert!(launched.status.success(), "{}", stderr(&launched));
+    let launched: Value = serde_json::from_slice(&launched.stdout).unwrap();
+    assert_eq!(launched["in_process_identical"], true);
+    let bits = |task: u64| launched["report"]["results"].as_array().unwrap().iter().find(|r| r["task"] == task).unwrap()["episode_return"].as_f64().unwrap();
+    for t in tasks {
+        // Both are f32 returns: pd launch prints them as f32, pd eval as f64.
+        assert_eq!(bits(t["task"].as_u64().unwrap()) as f32, t["returns"][0].as_f64().unwrap() as f32, "task {}", t["task"]);
+    }
+}
+
 /// The README's training commands, at the smallest sizes: `pd train dt` at
 /// smoke scale on the committed few-shot data, and `pd expert train` then
 /// `pd expert eval` on a few steps.
@@ -238,15 +253,7 @@ fn training_commands_write_checkpoints_that_load() {
         fewshot.display().to_string()
     );
     std::fs::write(&launch_file, toml).unwrap();
-    let launched = pd(&["launch", launch_file.to_str().unwrap(), "--json"]);
-    assert!(launched.status.success(), "{}", stderr(&launched));
-    let launched: Value = serde_json::from_slice(&launched.stdout).unwrap();
-    assert_eq!(launched["in_process_identical"], true);
-    let bits = |task: u64| launched["report"]["results"].as_array().unwrap().iter().find(|r| r["task"] == task).unwrap()["episode_return"].as_f64().unwrap();
-    for t in tasks {
-        // Both are f32 returns: pd launch prints them as f32, pd eval as f64.
-        assert_eq!(bits(t["task"].as_u64().unwrap()) as f32, t["returns"][0].as_f64().unwrap() as f32, "task {}", t["task"]);
-    }
+    assert_launch_equals_eval(&launch_file, tasks);
     std::fs::write(&launch_file, "suite = \"cheetah-vel\"\n[policy]\nbackend = \"prompt-dt\"\n").unwrap();
     let refused = pd(&["launch", launch_file.to_str().unwrap(), "--check"]);
     assert!(stderr(&refused).contains("policy.checkpoint") && stderr(&refused).contains("pd train dt"), "{}", stderr(&refused));
@@ -302,14 +309,7 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
         s(&fewshot)
     );
     std::fs::write(&launch_file, toml).unwrap();
-    let launched = pd(&["launch", launch_file.to_str().unwrap(), "--json"]);
-    assert!(launched.status.success(), "{}", stderr(&launched));
-    let launched: Value = serde_json::from_slice(&launched.stdout).unwrap();
-    assert_eq!(launched["in_process_identical"], true);
-    let bits = |task: u64| launched["report"]["results"].as_array().unwrap().iter().find(|r| r["task"] == task).unwrap()["episode_return"].as_f64().unwrap();
-    for t in report["tasks"].as_array().unwrap() {
-        assert_eq!(bits(t["task"].as_u64().unwrap()) as f32, t["returns"][0].as_f64().unwrap() as f32, "task {}", t["task"]);
-    }
+    assert_launch_equals_eval(&launch_file, report["tasks"].as_array().unwrap());
     std::fs::write(&launch_file, format!("suite = \"cheetah-vel\"\ntasks = [15]\n[prompt]\nbackend = \"diffuser\"\ncheckpoint = {:?}\ndata = {:?}\n", s(&tuned), s(&fewshot))).unwrap();
     let refused = pd(&["launch", launch_file.to_str().unwrap(), "--check"]);
     assert!(stderr(&refused).contains("prompt.checkpoint") && stderr(&refused).contains("task 15"), "{}", stderr(&refused));

@@ -141,7 +141,7 @@ impl PromptBackend for DiffuserPrompts {
         let x0 = scaling
             .y
             .normalise(&y_raw)
-            .and_then(|y| diffuser.sample(&y, checkpoint.temperature, &mut rng, &mut publish))
+            .and_then(|y| diffuser.sample(&y, checkpoint.training.temperature, &mut rng, &mut publish))
             .and_then(|x0| scaling.x.denormalise(&x0)?.flatten_all()?.to_vec1::<f32>())
             .map_err(pd_model::ModelError::from)?;
         if let Some(e) = frame_error {

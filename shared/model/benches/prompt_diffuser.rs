@@ -14,9 +14,12 @@
 //! prompt-dt) and few-shot data (data/fewshot, task 2); generation uses a
 //! fresh diffuser: its speed does not depend on the weights.
 
+mod common;
+
+use common::median_seconds;
+
 use std::collections::HashMap;
 use std::path::Path;
-use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -26,20 +29,6 @@ use pd_model::{DiffuserConfig, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, 
 use pd_sim::Suite;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-
-/// The median of `repeats` timings of `f`, in seconds, after one warm-up call.
-fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut times: Vec<f64> = (0..repeats)
-        .map(|_| {
-            let start = Instant::now();
-            f();
-            start.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
-}
 
 /// The median time of one call of `f` in µs, timed over `inner` calls at a time.
 fn micros(inner: usize, mut f: impl FnMut()) -> f64 {

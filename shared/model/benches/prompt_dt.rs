@@ -13,28 +13,17 @@
 //! Training draws from the committed few-shot data (data/fewshot, the
 //! cheetah-vel test tasks): its speed does not depend on which data.
 
+mod common;
+
+use common::median_seconds;
+
 use std::path::Path;
-use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use pd_data::{Dataset, StateStats, HISTORY_LEN, PROMPT_LEN};
 use pd_model::{load_expert_data, DtTrainConfig, DtTrainer, Mode, PromptDt, PromptDtConfig, Scale, Tokens};
 use pd_sim::Suite;
-
-/// The median of `repeats` timings of `f`, in seconds, after one warm-up call.
-fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut times: Vec<f64> = (0..repeats)
-        .map(|_| {
-            let start = Instant::now();
-            f();
-            start.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
-}
 
 fn random_tokens(batch: usize, steps: usize, config: &PromptDtConfig) -> candle_core::Result<Tokens> {
     let dev = Device::Cpu;

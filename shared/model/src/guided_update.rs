@@ -119,14 +119,6 @@ impl GuidedUpdate {
         Ok(GuidedUpdate { opt: AdamW::new(vars.clone(), params)?, vars, guidance, lambda, clip_norm })
     }
 
-    pub fn vars(&self) -> &[Var] {
-        &self.vars
-    }
-
-    pub fn set_learning_rate(&mut self, lr: f64) {
-        self.opt.set_learning_rate(lr);
-    }
-
     /// One step from the losses' gradient stores (`None` for a loss the variant does not use).
     pub fn step(&mut self, dm: Option<&GradStore>, dt: Option<&GradStore>) -> Result<GuidanceStats> {
         let dm = dm.map(|g| gradients(&self.vars, g)).transpose()?.unwrap_or_default();

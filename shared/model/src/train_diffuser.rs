@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use crate::guided_update::{Guidance, GuidanceStats, GuidedUpdate};
 use crate::prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling};
 use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, Tokens};
-use crate::train_dt::{load_frozen, read_json, save_checkpoint, DtCheckpoint, Scale, CONFIG_FILE, WEIGHTS_FILE};
+use crate::train_dt::{build_on_weights, load_frozen, read_json, save_checkpoint, DtCheckpoint, Scale, CONFIG_FILE};
 use crate::ModelError;
 
 /// The version that must match between the code and a diffuser checkpoint.
@@ -54,7 +54,7 @@ pub struct DiffuserTrainConfig {
     pub guidance: Guidance,
     /// λ, the weight of g_DT.
     pub lambda: f64,
-    /// β of the reverse chains L_DT samples through.
+    /// β of the reverse chains L_DT samples through, and of generation.
     pub temperature: f64,
     pub seed: u64,
 }
@@ -89,8 +89,6 @@ pub struct DiffuserCheckpoint {
     /// The tasks trained on: the training tasks, or the one tuned task.
     pub tasks: Vec<usize>,
     pub data_root: PathBuf,
-    /// β for generation.
-    pub temperature: f64,
     /// The mean losses of the run's last report.
     pub final_dm_loss: Option<f64>,
     pub final_dt_loss: Option<f64>,
@@ -195,10 +193,7 @@ impl<'a> DiffuserTrainer<'a> {
         let (diffuser, scaling) = match start {
             Some(dir) => {
                 let checkpoint = read_diffuser_config(dir, config.suite)?;
-                let diffuser = PromptDiffuser::new(checkpoint.model.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-                let weights = dir.join(WEIGHTS_FILE);
-                varmap.load(&weights).map_err(|e| ModelError::Checkpoint { path: weights, reason: e.to_string() })?;
-                (diffuser, checkpoint.scaling)
+                (build_on_weights(dir, Some(&mut varmap), |vb| PromptDiffuser::new(checkpoint.model.clone(), vb))?, checkpoint.scaling)
             }
             None => (PromptDiffuser::new(model_config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?, fit_scaling(plm, datasets)?),
         };
@@ -250,7 +245,6 @@ impl<'a> DiffuserTrainer<'a> {
             training: self.config.clone(),
             tasks: self.task.map_or_else(|| self.sampler.tasks(), |t| vec![t]),
             data_root: data_root.to_path_buf(),
-            temperature: self.config.temperature,
             final_dm_loss,
             final_dt_loss,
         };
@@ -311,8 +305,6 @@ pub fn read_diffuser_config(dir: &Path, suite: Suite) -> Result<DiffuserCheckpoi
 /// A diffuser checkpoint for generation (plain tensors, no gradients).
 pub fn load_diffuser(dir: &Path, suite: Suite) -> Result<(DiffuserCheckpoint, PromptDiffuser), ModelError> {
     let checkpoint = read_diffuser_config(dir, suite)?;
-    let weights = dir.join(WEIGHTS_FILE);
-    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() })?;
-    let diffuser = PromptDiffuser::new(checkpoint.model.clone(), VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu)).map_err(|e| ModelError::Checkpoint { path: weights, reason: e.to_string() })?;
+    let diffuser = build_on_weights(dir, None, |vb| PromptDiffuser::new(checkpoint.model.clone(), vb))?;
     Ok((checkpoint, diffuser))
 }

@@ -266,14 +266,30 @@ fn read_dt_config(dir: &Path, suite: Suite) -> Result<DtCheckpoint, ModelError> 
     Ok(checkpoint)
 }
 
+/// A model built by `build` on the weights in `dir`: as variables of
+/// `varmap` (trainable), or with no var map as plain tensors (frozen: no
+/// gradient is ever computed for them).
+pub(crate) fn build_on_weights<M>(dir: &Path, varmap: Option<&mut VarMap>, build: impl FnOnce(VarBuilder) -> candle_core::Result<M>) -> Result<M, ModelError> {
+    let weights = dir.join(WEIGHTS_FILE);
+    let bad = |e: candle_core::Error| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() };
+    match varmap {
+        Some(varmap) => {
+            let model = build(VarBuilder::from_varmap(varmap, DType::F32, &Device::Cpu))?;
+            varmap.load(&weights).map_err(bad)?;
+            Ok(model)
+        }
+        None => {
+            let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(bad)?;
+            build(VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu)).map_err(bad)
+        }
+    }
+}
+
 /// Loads a checkpoint written by [`train_dt`] for `suite`, its weights as
 /// trainable variables of the returned model.
 pub fn load_checkpoint(dir: &Path, suite: Suite) -> Result<(DtCheckpoint, PromptDt), ModelError> {
     let checkpoint = read_dt_config(dir, suite)?;
-    let weights = dir.join(WEIGHTS_FILE);
-    let mut varmap = VarMap::new();
-    let model = PromptDt::new(checkpoint.model.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-    varmap.load(&weights).map_err(|e| ModelError::Checkpoint { path: weights, reason: e.to_string() })?;
+    let model = build_on_weights(dir, Some(&mut VarMap::new()), |vb| PromptDt::new(checkpoint.model.clone(), vb))?;
     Ok((checkpoint, model))
 }
 
@@ -281,8 +297,6 @@ pub fn load_checkpoint(dir: &Path, suite: Suite) -> Result<(DtCheckpoint, Prompt
 /// ever computed for them (inference, and the frozen PLM of the diffuser).
 pub fn load_frozen(dir: &Path, suite: Suite) -> Result<(DtCheckpoint, PromptDt), ModelError> {
     let checkpoint = read_dt_config(dir, suite)?;
-    let weights = dir.join(WEIGHTS_FILE);
-    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() })?;
-    let model = PromptDt::new(checkpoint.model.clone(), VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu)).map_err(|e| ModelError::Checkpoint { path: weights, reason: e.to_string() })?;
+    let model = build_on_weights(dir, None, |vb| PromptDt::new(checkpoint.model.clone(), vb))?;
     Ok((checkpoint, model))
 }
