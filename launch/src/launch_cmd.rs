@@ -20,6 +20,44 @@ pub struct LaunchArgs {
     /// Print the run's report as JSON on stdout (events still go to stderr).
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    viewer: ViewerArgs,
+}
+
+/// Where the run's viewer records, over the launch file's `[viewer]`.
+#[derive(Args)]
+#[group(multiple = false)]
+pub struct ViewerArgs {
+    /// Run without the launch file's viewer.
+    #[arg(long)]
+    no_viewer: bool,
+    /// Record the run to this .rrd file.
+    #[arg(long, value_name = "FILE.rrd")]
+    viewer_save: Option<PathBuf>,
+    /// Watch the run in a new native viewer (`rerun` on PATH: `pip install rerun-sdk==0.36.3`).
+    #[arg(long)]
+    viewer_spawn: bool,
+    /// Stream the run to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+    #[arg(long, value_name = "URL")]
+    viewer_connect: Option<String>,
+    /// Watch the run in the web viewer on http://127.0.0.1:9090 (`rerun` on PATH).
+    #[arg(long)]
+    viewer_serve_web: bool,
+}
+
+impl ViewerArgs {
+    /// The plan with the viewer these flags ask for (the file's when none).
+    fn apply(&self, plan: LaunchPlan) -> Result<LaunchPlan, CliError> {
+        let output = match (self.no_viewer, &self.viewer_save, self.viewer_spawn, &self.viewer_connect, self.viewer_serve_web) {
+            (true, ..) => None,
+            (_, Some(file), ..) => Some(vec!["--save".into(), file.display().to_string()]),
+            (_, _, true, ..) => Some(vec!["--spawn".into()]),
+            (_, _, _, Some(url), _) => Some(vec!["--connect".into(), url.clone()]),
+            (.., true) => Some(vec!["--serve-web".into()]),
+            _ => return Ok(plan),
+        };
+        Ok(plan.with_viewer(output)?)
+    }
 }
 
 #[derive(Args)]
@@ -33,11 +71,13 @@ pub struct ProfileArgs {
     /// Print the profiles as JSON instead of tables.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    viewer: ViewerArgs,
 }
 
 fn describe(plan: &LaunchPlan) -> String {
     format!(
-        "run {}: {} tasks {:?}, {} environments × {} episodes, policy {}, prompts {}, {}, hot-path wait {}",
+        "run {}: {} tasks {:?}, {} environments × {} episodes, policy {}, prompts {}, {}, hot-path wait {}, viewer {}",
         plan.run_id,
         plan.suite,
         plan.tasks,
@@ -46,7 +86,8 @@ fn describe(plan: &LaunchPlan) -> String {
         plan.policy.kind,
         plan.prompt.describe(),
         plan.pacing,
-        plan.wait
+        plan.wait,
+        plan.viewer.as_ref().map_or("none".to_string(), |flags| flags.join(" "))
     )
 }
 
@@ -60,7 +101,7 @@ fn check_outcome(report: &RunReport) -> Result<(), CliError> {
 }
 
 pub fn launch(args: &LaunchArgs) -> Result<(), CliError> {
-    let plan = LaunchPlan::load(&args.file)?;
+    let plan = args.viewer.apply(LaunchPlan::load(&args.file)?)?;
     if args.check {
         println!("{}: valid; {}", args.file.display(), describe(&plan));
         return Ok(());
@@ -73,7 +114,8 @@ pub fn launch(args: &LaunchArgs) -> Result<(), CliError> {
     };
     let identical = in_process.as_ref().map(|reference| pd_launch::in_process::same_returns(&report.results, reference));
     if args.json {
-        let json = serde_json::json!({ "report": &report, "in_process_identical": identical });
+        let latency = plan.telemetry.latency.then(|| LatencyProfile::new(plan.wait.to_string(), plan.tasks.len(), None, &report.latency));
+        let json = serde_json::json!({ "report": &report, "in_process_identical": identical, "latency": latency });
         println!("{}", serde_json::to_string_pretty(&json).expect("a report serialises"));
     } else {
         print!("{}", pd_launch::supervise::summary(&plan, &report));
@@ -91,7 +133,7 @@ pub fn launch(args: &LaunchArgs) -> Result<(), CliError> {
 }
 
 pub fn profile(args: &ProfileArgs) -> Result<(), CliError> {
-    let plan = LaunchPlan::load(&args.file)?;
+    let plan = args.viewer.apply(LaunchPlan::load(&args.file)?)?;
     let waits = if args.wait.is_empty() {
         let mut waits = vec![plan.wait];
         if plan.wait != WaitStrategy::Block {

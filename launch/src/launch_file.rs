@@ -32,7 +32,16 @@
 //! checkpoint = "../data/checkpoints/cheetah-vel/diffuser-tuned"  # diffuser: a `pd train
 //!                              #   diffuser` folder, or one of task<III> folders (`pd tune diffuser`)
 //! condition = "few-shot"       # diffuser: few-shot (y from a few-shot episode) or target-return
+//!
+//! [viewer]                     # optional: a pd-viewer process logs the telemetry to Rerun
+//! save = "../recordings/demo.rrd"  # one of: save (an .rrd file, relative to the launch file),
+//!                              #   spawn = true (a native viewer), connect = "rerun+http://…/proxy",
+//!                              #   serve_web = true (the web viewer on 127.0.0.1:9090)
 //! ```
+//!
+//! A viewer turns `telemetry.rollout` on. It is started first, and the run
+//! waits (at most [`crate::supervise::VIEWER_READY`]) until it listens; its
+//! death never stops the run (`restart` defaults to "never" there).
 //!
 //! [`LaunchPlan::load`] reads and checks a file; every error names the file,
 //! the field, the value and what was expected.
@@ -79,6 +88,29 @@ struct LaunchFile {
     policy: ProcessSection,
     #[serde(default)]
     prompt: ProcessSection,
+    #[serde(default)]
+    viewer: Option<ViewerSection>,
+}
+
+/// The `[viewer]` section.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ViewerSection {
+    save: Option<PathBuf>,
+    #[serde(default)]
+    spawn: bool,
+    connect: Option<String>,
+    #[serde(default)]
+    serve_web: bool,
+    #[serde(default = "never")]
+    restart: Restart,
+    #[serde(default = "three")]
+    max_restarts: u32,
+    #[serde(default = "hundred")]
+    backoff_ms: u64,
+    program: Option<PathBuf>,
+    #[serde(default)]
+    args: Vec<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -161,6 +193,9 @@ enum Restart {
     OnFailure,
 }
 
+fn never() -> Restart {
+    Restart::Never
+}
 fn one() -> usize {
     1
 }
@@ -201,6 +236,8 @@ pub struct ProcessPlan {
     /// Its arguments (the env's `--completed` is added at each start).
     pub args: Vec<String>,
     pub restart: RestartPolicy,
+    /// Whether the run stops when it dies for good (all but the viewer).
+    pub essential: bool,
 }
 
 /// A checked launch file.
@@ -221,7 +258,10 @@ pub struct LaunchPlan {
     pub env_threads: usize,
     pub policy: BackendSpec,
     pub prompt: PromptSpec,
-    /// In start order: prompt, policy, env.
+    /// The viewer's output flags (`--save FILE`, `--spawn`, `--connect URL`
+    /// or `--serve-web`), when the run has a viewer.
+    pub viewer: Option<Vec<String>>,
+    /// In start order: the viewer (if any), prompt, policy, env.
     pub processes: Vec<ProcessPlan>,
 }
 
@@ -307,6 +347,10 @@ impl LaunchPlan {
         }
         let policy = BackendSpec { checkpoint, ..BackendSpec::new(policy_backend, f.policy.seed.unwrap_or(0), policy_threads) };
         let prompt = prompt_spec(file, &f.prompt, folder, suite, &task_list)?;
+        let viewer = match &f.viewer {
+            Some(v) => Some(viewer_output(file, v, folder)?),
+            None => None,
+        };
         let run_id = run_id_for(file, None);
         let mut plan = LaunchPlan {
             file: file.to_path_buf(),
@@ -323,13 +367,31 @@ impl LaunchPlan {
             env_threads,
             policy,
             prompt,
+            viewer,
             processes: Vec::new(),
         };
-        plan.processes = vec![
-            process("prompt", &f.prompt, folder)?,
-            process("policy", &f.policy, folder)?,
-            process("env", &f.env, folder)?,
-        ];
+        if let Some(v) = &f.viewer {
+            let section = ProcessSection { restart: v.restart, max_restarts: v.max_restarts, backoff_ms: v.backoff_ms, program: v.program.clone(), args: v.args.clone(), ..ProcessSection::default() };
+            plan.processes.push(ProcessPlan { essential: false, ..process("viewer", &section, folder)? });
+        }
+        plan.processes.extend([process("prompt", &f.prompt, folder)?, process("policy", &f.policy, folder)?, process("env", &f.env, folder)?]);
+        Ok(plan)
+    }
+
+    /// The same plan with its viewer recording to `output` (pd-viewer's
+    /// output flags, e.g. `["--save", "run.rrd"]`), or with no viewer (`None`).
+    pub fn with_viewer(&self, output: Option<Vec<String>>) -> Result<LaunchPlan, LaunchError> {
+        let mut plan = self.clone();
+        plan.processes.retain(|p| p.name != "viewer");
+        if output.is_some() {
+            let existing = self.processes.iter().find(|p| p.name == "viewer").cloned();
+            let viewer = match existing {
+                Some(v) => v,
+                None => ProcessPlan { essential: false, restart: RestartPolicy::Never, ..process("viewer", &ProcessSection::default(), Path::new("."))? },
+            };
+            plan.processes.insert(0, viewer);
+        }
+        plan.viewer = output;
         Ok(plan)
     }
 
@@ -348,12 +410,19 @@ impl LaunchPlan {
     /// The command line of `process`, the env resuming after `completed` episodes per env.
     pub fn arguments(&self, process: &ProcessPlan, completed: &[u32]) -> Vec<String> {
         let list = |values: &mut dyn Iterator<Item = String>| values.collect::<Vec<_>>().join(",");
-        let mut args = vec!["--run".to_string(), self.run_id.to_string()];
+        // pd-viewer's recording is its `record` subcommand.
+        let mut args = if process.name == "viewer" { vec!["record".to_string()] } else { Vec::new() };
+        args.extend(["--run".to_string(), self.run_id.to_string()]);
         let mut flag = |name: &str, value: String| {
             args.push(format!("--{name}"));
             args.push(value);
         };
         match process.name {
+            "viewer" => {
+                flag("suite", self.suite.to_string());
+                flag("tasks", list(&mut self.tasks.iter().map(usize::to_string)));
+                args.extend(self.viewer.iter().flatten().cloned());
+            }
             "env" => {
                 flag("suite", self.suite.to_string());
                 flag("tasks", list(&mut self.tasks.iter().map(usize::to_string)));
@@ -390,10 +459,10 @@ impl LaunchPlan {
                 }
             }
         }
-        if self.telemetry.latency {
+        if self.telemetry.latency && process.name != "viewer" {
             args.push("--latency".into());
         }
-        if self.telemetry.rollout && process.name == "env" {
+        if (self.telemetry.rollout || self.viewer.is_some()) && process.name == "env" {
             args.push("--rollout".into());
         }
         args.extend(process.args.iter().cloned());
@@ -470,5 +539,35 @@ fn process(name: &'static str, s: &ProcessSection, folder: &Path) -> Result<Proc
         Some(program) => folder.join(program),
         None => crate::service_binary(&format!("pd-{name}"))?,
     };
-    Ok(ProcessPlan { name, program, args: s.args.clone(), restart })
+    Ok(ProcessPlan { name, program, args: s.args.clone(), restart, essential: true })
+}
+
+/// The `[viewer]` section's output as pd-viewer's flags: exactly one of
+/// save, spawn, connect and serve_web.
+fn viewer_output(file: &Path, v: &ViewerSection, folder: &Path) -> Result<Vec<String>, LaunchError> {
+    let mut outputs = Vec::new();
+    if let Some(save) = &v.save {
+        if save.extension().is_none_or(|e| e != "rrd") {
+            return Err(LaunchError::Field { path: file.to_path_buf(), field: "viewer.save", value: save.display().to_string(), expected: "a file name ending in .rrd".into() });
+        }
+        outputs.push(vec!["--save".to_string(), folder.join(save).display().to_string()]);
+    }
+    if v.spawn {
+        outputs.push(vec!["--spawn".to_string()]);
+    }
+    if let Some(url) = &v.connect {
+        outputs.push(vec!["--connect".to_string(), url.clone()]);
+    }
+    if v.serve_web {
+        outputs.push(vec!["--serve-web".to_string()]);
+    }
+    match outputs.len() {
+        1 => Ok(outputs.remove(0)),
+        n => Err(LaunchError::Field {
+            path: file.to_path_buf(),
+            field: "viewer",
+            value: format!("{n} outputs"),
+            expected: "exactly one of save = \"FILE.rrd\", spawn = true, connect = \"URL\", serve_web = true".into(),
+        }),
+    }
 }

@@ -16,6 +16,11 @@
 //!   left and reaps every child (no zombies); then the run's files are removed
 //!   from /dev/shm ([`pd_protocol::cleanup::remove_run_files`]).
 //! - Children get SIGTERM if the launcher itself dies (`PR_SET_PDEATHSIG`).
+//! - A viewer starts first; the others wait until it listens on the denoise
+//!   channel (at most [`VIEWER_READY`]), so it sees the run from its first
+//!   frame. At the end it is stopped first, while every sender is still
+//!   there, and gets [`VIEWER_GRACE`] to record what it has read and close
+//!   the recording. Its death never stops the run.
 
 use std::collections::BTreeMap;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
@@ -23,7 +28,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use pd_protocol::{EpisodeResult, LatencySample, Receiver, RunId, WaitStrategy, cleanup, create_node};
+use pd_protocol::{DenoiseFrame, EpisodeResult, LatencySample, Receiver, RunId, WaitStrategy, cleanup, create_node, subscriber_count};
 use serde::Serialize;
 
 use crate::{LaunchError, LaunchPlan, ProcessPlan, RestartPolicy};
@@ -32,6 +37,10 @@ use crate::{LaunchError, LaunchPlan, ProcessPlan, RestartPolicy};
 pub const WATCH_INTERVAL: Duration = Duration::from_millis(5);
 /// How long children get to exit after SIGTERM before they are killed.
 pub const STOP_GRACE: Duration = Duration::from_millis(1500);
+/// How long the other processes wait for a starting viewer to listen.
+pub const VIEWER_READY: Duration = Duration::from_secs(30);
+/// How long a viewer gets after SIGTERM to finish its recording.
+pub const VIEWER_GRACE: Duration = Duration::from_secs(120);
 
 /// How a run ended.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -147,6 +156,7 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
         (0..envs as u32).map(|env| results.range((env, 0)..(env + 1, 0)).count() as u32).collect()
     };
     let mut children: Vec<Supervised> = plan.processes.iter().map(|p| Supervised { plan: p, child: None, restarts: 0, start_at: Some(started) }).collect();
+    let mut viewer_waited = !plan.processes.iter().any(|p| p.name == "viewer");
 
     let outcome = 'watch: loop {
         if node.wait(WATCH_INTERVAL).is_err() {
@@ -168,8 +178,18 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
         if started.elapsed() > plan.timeout {
             break Outcome::Failed(format!("the run took longer than timeout_s = {} s", plan.timeout.as_secs()));
         }
+        if !viewer_waited {
+            let viewer = children.iter().find(|s| s.plan.name == "viewer").expect("a viewer is planned");
+            if subscriber_count::<DenoiseFrame>(&node, run)? > 0 {
+                viewer_waited = true;
+            } else if (viewer.child.is_none() && viewer.start_at.is_none()) || started.elapsed() > VIEWER_READY {
+                log(&format!("pd launch: the viewer is not listening after {:.1} s; the run starts without waiting for it", started.elapsed().as_secs_f64()));
+                viewer_waited = true;
+            }
+        }
         for s in &mut children {
-            if s.start_at.is_some_and(|at| Instant::now() >= at) {
+            let waits_for_viewer = !viewer_waited && s.plan.name != "viewer";
+            if s.start_at.is_some_and(|at| Instant::now() >= at) && !waits_for_viewer {
                 let child = spawn(plan, s.plan, &completed(&results))?;
                 if s.restarts > 0 {
                     log(&format!("pd launch: restarted {} (restart {} of {}) as pid {}", s.plan.name, s.restarts, max_restarts(s.plan), child.id()));
@@ -195,6 +215,10 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
             };
             deaths.push(RestartEvent { process: s.plan.name, pid, status: describe(status), at_s, restarted: restart.is_some() });
             let Some(delay) = restart else {
+                if !s.plan.essential {
+                    log(&format!("pd launch: {what} at {at_s:.3} s; the run goes on without it"));
+                    continue;
+                }
                 let why = match s.plan.restart {
                     RestartPolicy::Never => "its restart policy is never".to_string(),
                     RestartPolicy::OnFailure { max_restarts, .. } => format!("it was restarted max_restarts = {max_restarts} times already"),
@@ -202,7 +226,7 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
                 log(&format!("pd launch: {what} at {at_s:.3} s; {why}: stopping the run"));
                 break 'watch Outcome::Failed(format!("{what}; {why}"));
             };
-            if s.plan.name != "prompt" {
+            if matches!(s.plan.name, "env" | "policy") {
                 let done = completed(&results);
                 for (env, &count) in done.iter().enumerate() {
                     if count < plan.episodes && !rerun.contains(&(env, count)) {
@@ -239,13 +263,21 @@ fn max_restarts(plan: &ProcessPlan) -> u32 {
     }
 }
 
-/// SIGTERM to every child, SIGKILL to any still there after [`STOP_GRACE`], and every one reaped.
+/// Stops the viewer (within [`VIEWER_GRACE`]) while the senders it reads
+/// are still there, then the others (within [`STOP_GRACE`]).
 fn stop(children: &mut [Supervised], log: &mut dyn FnMut(&str)) {
+    let (observers, workers): (Vec<&mut Supervised>, Vec<&mut Supervised>) = children.iter_mut().partition(|s| !s.plan.essential);
+    stop_all(observers, VIEWER_GRACE, log);
+    stop_all(workers, STOP_GRACE, log);
+}
+
+/// SIGTERM to each child, SIGKILL to any still there after `grace`, and every one reaped.
+fn stop_all(mut children: Vec<&mut Supervised>, grace: Duration, log: &mut dyn FnMut(&str)) {
     for child in children.iter().filter_map(|s| s.child.as_ref()) {
         // SAFETY: kill(2) on our own child's pid, which is not reaped yet, so not reused.
         unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
     }
-    let deadline = Instant::now() + STOP_GRACE;
+    let deadline = Instant::now() + grace;
     for s in children.iter_mut() {
         let Some(mut child) = s.child.take() else { continue };
         loop {
@@ -253,7 +285,7 @@ fn stop(children: &mut [Supervised], log: &mut dyn FnMut(&str)) {
                 Ok(Some(_)) | Err(_) => break,
                 Ok(None) if Instant::now() < deadline => std::thread::sleep(WATCH_INTERVAL),
                 Ok(None) => {
-                    log(&format!("pd launch: {} (pid {}) did not stop within {} ms of SIGTERM; killing it", s.plan.name, child.id(), STOP_GRACE.as_millis()));
+                    log(&format!("pd launch: {} (pid {}) did not stop within {} ms of SIGTERM; killing it", s.plan.name, child.id(), grace.as_millis()));
                     let _ = child.kill();
                     let _ = child.wait();
                     break;

@@ -122,6 +122,9 @@ pub struct EnvBatch {
     rewards: Vec<f32>,
     starts: Vec<bool>,
     dones: Vec<bool>,
+    /// With [`EnvBatch::record_rollout`]: the last step's rollout frame of
+    /// each environment that played a counted episode in it.
+    frames: Option<Vec<RolloutFrame>>,
 }
 
 impl EnvBatch {
@@ -156,6 +159,7 @@ impl EnvBatch {
             rewards: vec![0.0; envs],
             starts: vec![true; envs],
             dones: vec![false; envs],
+            frames: None,
             config,
         };
         env.restart_episodes();
@@ -242,6 +246,9 @@ impl EnvBatch {
         self.actions.iter_mut().zip(actions).for_each(|(a, &x)| *a = f64::from(x));
         let outcomes = self.batch.step(&self.actions, &mut self.obs)?;
         self.step += 1;
+        if let Some(frames) = &mut self.frames {
+            frames.clear();
+        }
         for (i, outcome) in outcomes.iter().enumerate() {
             self.returns[i] += outcome.reward;
             self.lengths[i] += 1;
@@ -251,6 +258,11 @@ impl EnvBatch {
                 self.success[i] = true;
             }
             self.dones[i] = outcome.terminated || outcome.truncated;
+            // Before a reset moves the environment into its next episode.
+            if self.frames.is_some() && self.episode[i] < self.config.episodes {
+                let frame = self.rollout_frame(i, &actions[i * act_dim..(i + 1) * act_dim])?;
+                self.frames.get_or_insert_default().push(frame);
+            }
             if !self.dones[i] {
                 continue;
             }
@@ -279,8 +291,20 @@ impl EnvBatch {
         result
     }
 
-    /// The rollout frame of env `i` after its last step, which took `action`.
-    pub fn write_rollout_frame(&self, i: usize, action: &[f32], frame: &mut RolloutFrame) -> Result<(), ProtocolError> {
+    /// From now on, each step keeps a rollout frame per environment (see [`EnvBatch::rollout_frames`]).
+    pub fn record_rollout(&mut self) {
+        self.frames = Some(Vec::with_capacity(self.len()));
+    }
+
+    /// The last step's rollout frames, one per environment that played a
+    /// counted episode in it (none without [`EnvBatch::record_rollout`]).
+    pub fn rollout_frames(&self) -> &[RolloutFrame] {
+        self.frames.as_deref().unwrap_or_default()
+    }
+
+    /// The rollout frame of env `i` right after its step with `action`.
+    fn rollout_frame(&self, i: usize, action: &[f32]) -> Result<RolloutFrame, ProtocolError> {
+        let mut frame = RolloutFrame::zeroed();
         frame.env = i as u32;
         frame.suite = suite_index(self.config.suite);
         frame.task = self.config.tasks[i] as u32;
@@ -290,6 +314,7 @@ impl EnvBatch {
         frame.return_so_far = self.returns[i] as f32;
         frame.set_action(action)?;
         let positions: Vec<f32> = self.batch.with_env(i, |env| env.body_positions().iter().flatten().map(|&x| x as f32).collect());
-        frame.set_body_positions(&positions)
+        frame.set_body_positions(&positions)?;
+        Ok(frame)
     }
 }

@@ -78,6 +78,9 @@ fn run(args: Args) -> Result<(), EnvError> {
         threads: args.threads,
     };
     let mut env = EnvBatch::new(config)?;
+    if args.rollout {
+        env.record_rollout();
+    }
     let node = create_node(&run, "env")?;
     let mut observations = Sender::<ObservationBatch>::new(&node, &run)?;
     let actions = Receiver::<ActionBatch>::new(&node, &run, args.wait)?;
@@ -135,8 +138,8 @@ fn run(args: Args) -> Result<(), EnvError> {
         drop(answer);
         latency.record(Hop::EnvStep, sent.sequence, step_started, monotonic_ns())?;
         if let Some(frames) = &mut rollout {
-            for i in 0..env.len() {
-                frames.send_with(|f| env.write_rollout_frame(i, &held[i * env.act_dim()..(i + 1) * env.act_dim()], f))?;
+            for frame in env.rollout_frames() {
+                frames.send(frame)?;
             }
         }
         for result in finished.drain(..) {

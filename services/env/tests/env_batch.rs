@@ -66,3 +66,25 @@ fn bad_input_is_a_typed_error() {
     assert!(matches!("realtime:-1".parse::<Pacing>(), Err(EnvError::Pacing { .. })));
     assert!(matches!("fast".parse::<Pacing>(), Err(EnvError::Pacing { .. })));
 }
+
+#[test]
+fn rollout_frames_cover_every_step_of_every_counted_episode_the_last_one_included() {
+    let mut env = EnvBatch::new(config(vec![2, 7], 2)).unwrap();
+    assert!(env.rollout_frames().is_empty(), "no frames unless asked for");
+    env.record_rollout();
+    let actions: Vec<f32> = (0..12).map(|j| 0.1 * j as f32 - 0.5).collect();
+    let (mut results, mut frames) = (Vec::new(), Vec::new());
+    while !env.is_finished() {
+        env.step(&actions, 6, &mut results).unwrap();
+        frames.extend(env.rollout_frames().iter().copied());
+    }
+    assert_eq!(frames.len(), 2 * 2 * 200, "a frame per env, episode and step");
+    for result in &results {
+        let mine: Vec<_> = frames.iter().filter(|f| (f.env, f.episode) == (result.env, result.episode)).collect();
+        assert_eq!(mine.iter().map(|f| f.step).collect::<Vec<_>>(), (1..=200).collect::<Vec<_>>(), "env {} episode {}", result.env, result.episode);
+        let last = mine.last().unwrap();
+        assert_eq!(last.return_so_far, result.episode_return, "the last frame carries the episode's return");
+        assert_eq!(last.action(), &actions[result.env as usize * 6..(result.env as usize + 1) * 6]);
+        assert_eq!((last.task, last.num_bodies()), (result.task, 7));
+    }
+}

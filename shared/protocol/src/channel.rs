@@ -179,6 +179,12 @@ impl<T: Message> Sender<T> {
     }
 }
 
+/// Subscribers connected to `T`'s channel of the run now, seen from a
+/// process that has no port on it (the launcher waits with it for the viewer).
+pub fn subscriber_count<T: Message>(node: &Node<ipc::Service>, run_id: &RunId) -> Result<usize> {
+    Ok(qos::open_or_create::<T>(node, run_id)?.dynamic_config().number_of_subscribers())
+}
+
 /// Publishes [`LatencySample`]s when profiling is on, and does nothing
 /// (not even open the channel) when it is off.
 pub struct LatencyLog(Option<Sender<LatencySample>>);

@@ -484,14 +484,14 @@ pub struct DenoiseFrame {
     obs_dim: u32,
     act_dim: u32,
     num_tokens: u32,
-    /// `num_tokens` rows of (state, action, return-to-go), each `obs_dim + act_dim + 1` values, packed.
+    /// `num_tokens` rows of (state, action, reward), each `obs_dim + act_dim + 1` values, packed.
     values: [f32; PROMPT_TOKENS * DENOISE_TOKEN_CAPACITY],
 }
 zero_copy_message!(DenoiseFrame { header, request_id, task, k, total_steps, obs_dim, act_dim, num_tokens, values });
 impl_message!(DenoiseFrame, Channel::Denoise);
 
 impl DenoiseFrame {
-    /// Sets x^k: `values` holds tokens of (state, action, rtg), `obs_dim + act_dim + 1` values each.
+    /// Sets x^k: `values` holds tokens of (state, action, reward), `obs_dim + act_dim + 1` values each.
     pub fn write(&mut self, obs_dim: usize, act_dim: usize, values: &[f32]) -> Result<()> {
         check_capacity("denoise frame obs_dim", obs_dim, MAX_OBS_DIM)?;
         check_capacity("denoise frame act_dim", act_dim, MAX_ACT_DIM)?;

@@ -84,9 +84,10 @@ pub const ROLLOUT_BUFFER: usize = 4 * MAX_ENVS;
 pub const EPISODES_BUFFER: usize = 2 * MAX_ENVS;
 pub const EPISODES_HISTORY: usize = MAX_ENVS;
 
-/// Denoise frames: one per reverse step k; 128 holds a whole chain of up to
-/// 128 steps for a viewer that reads a chain at a time.
-pub const DENOISE_BUFFER: usize = 128;
+/// Denoise frames: one per reverse step k, a chain of N + 1 in a few
+/// milliseconds, and the prompt service answers a batch's requests back to
+/// back: eight whole chains of up to 128 steps for a viewer that is late.
+pub const DENOISE_BUFFER: usize = 8 * 128;
 
 /// Latency samples: a few hops per step at a thousand steps a second; a
 /// second's worth for a profiler that reads in batches.

@@ -16,6 +16,17 @@ pub(crate) fn observe(p: &Physics, obs: &mut [f64]) {
     velocities.copy_from_slice(p.data.qvel());
 }
 
+/// The state `observe` read `obs` from, the torso's x and y (which the
+/// observation leaves out) at the origin.
+pub(crate) fn set_from_observation(p: &mut Physics, obs: &[f64]) {
+    let nq = p.data.qpos().len();
+    let (positions, velocities) = obs.split_at(nq - 2);
+    let qpos = p.data.qpos_mut();
+    qpos[..2].fill(0.0);
+    qpos[2..].copy_from_slice(positions);
+    p.data.qvel_mut().copy_from_slice(velocities);
+}
+
 /// Steps with `action` towards heading `theta`; returns the reward terms and
 /// whether the ant left the healthy states.
 pub(crate) fn step(p: &mut Physics, action: &[f64], theta: f64) -> (RewardTerms, bool) {

@@ -16,6 +16,21 @@ pub(crate) fn observe(p: &Physics, obs: &mut [f64]) {
     torso.copy_from_slice(&p.data.xpos()[p.model.main_body]);
 }
 
+/// The state `observe` read `obs` from: the joints and velocities, and the
+/// root's x from the torso's world x (the slide joint moves the torso
+/// alone). That x is MuJoCo's from before the step's last integration, so
+/// the rebuilt root is off by the torso's motion in one substep.
+pub(crate) fn set_from_observation(p: &mut Physics, obs: &[f64]) {
+    let nq = p.data.qpos().len();
+    let (positions, rest) = obs.split_at(nq - 1);
+    let (velocities, torso) = rest.split_at(p.data.qvel().len());
+    let root_x = torso[0] - p.model.mj.body_pos()[p.model.main_body][0];
+    let qpos = p.data.qpos_mut();
+    qpos[0] = root_x;
+    qpos[1..].copy_from_slice(positions);
+    p.data.qvel_mut().copy_from_slice(velocities);
+}
+
 pub(crate) fn step(p: &mut Physics, action: &[f64]) -> RewardTerms {
     let x_before = p.data.qpos()[0];
     p.data.ctrl_mut().copy_from_slice(action);

@@ -44,6 +44,14 @@ pub enum RewardTerms {
     Reach { distance: f64, in_place: f64, success: bool },
 }
 
+/// Points to draw a robot with, and the (from, to) index pairs of the
+/// segments between them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pose {
+    pub points: Vec<[f64; 3]>,
+    pub limbs: Vec<[usize; 2]>,
+}
+
 /// What one step returns besides the observation.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Outcome {
@@ -229,6 +237,38 @@ impl Env {
     /// World positions (MuJoCo `xpos`) of the bodies, world excluded.
     pub fn body_positions(&self) -> &[[f64; 3]] {
         &self.physics.data.xpos()[1..]
+    }
+
+    /// The limbs to draw between `body_positions`: (parent, child) index
+    /// pairs into `body_names`, the bodies hung on the world left out.
+    pub fn limbs(&self) -> Vec<[usize; 2]> {
+        let parents = self.physics.model.mj.body_parentid();
+        (2..parents.len()).filter(|&id| parents[id] > 0).map(|id| [parents[id] as usize - 1, id - 1]).collect()
+    }
+
+    /// What an observation shows of the robot, for drawing a state that
+    /// exists only as an observation (a prompt token, a denoising step).
+    /// The cheetah's and the ant's observations hold their joint state: the
+    /// environment takes that state (the ant's torso at x = y = 0, which its
+    /// observation leaves out) and the pose is every body, by forward
+    /// kinematics. The Sawyer's holds positions only: the pose is the hand
+    /// and the object, unconnected. The episode under way is lost: reset
+    /// before stepping again.
+    pub fn observed_pose(&mut self, obs: &[f64]) -> Result<Pose, SimError> {
+        check_vector(self.info.name, "observation", obs, self.spec.obs_dim)?;
+        match self.info.robot {
+            Robot::Cheetah | Robot::Ant => {
+                if self.info.robot == Robot::Cheetah {
+                    cheetah::set_from_observation(&mut self.physics, obs);
+                } else {
+                    ant::set_from_observation(&mut self.physics, obs);
+                }
+                self.physics.data.kinematics();
+                self.done = true;
+                Ok(Pose { points: self.body_positions().to_vec(), limbs: self.limbs() })
+            }
+            Robot::Sawyer => Ok(Pose { points: vec![[obs[0], obs[1], obs[2]], [obs[4], obs[5], obs[6]]], limbs: Vec::new() }),
+        }
     }
 
     /// Whether the episode has ended (terminated or truncated).

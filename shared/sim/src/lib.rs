@@ -30,7 +30,7 @@ mod suite;
 
 pub use assets::{assets_dir, RobotModel};
 pub use batch::BatchEnv;
-pub use env::{reward, Env, EnvSpec, Outcome, PhysicsState, RewardTerms, Step, FRAME_SKIP};
+pub use env::{reward, Env, EnvSpec, Outcome, PhysicsState, Pose, RewardTerms, Step, FRAME_SKIP};
 pub use error::SimError;
 pub use expert::reach_expert_action;
 pub use reach::{long_tail_tolerance, tcp_center_of, HAND_INIT, TARGET_RADIUS};

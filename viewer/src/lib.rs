@@ -1,0 +1,97 @@
+//! `pd-viewer`: a run's telemetry, logged to Rerun (DESIGN sections 3 and 7).
+//!
+//! - [`tap`]: the iceoryx2 side. Subscribes to the run's rollout, episode,
+//!   denoise and latency channels and copies every message into a bounded
+//!   queue; a message that does not fit is dropped and counted, and so is a
+//!   gap in a sender's sequence, so a slow viewer loses frames and never
+//!   holds up the hot path (every telemetry channel has safe overflow on).
+//! - [`record`]: the Rerun side. Turns each message into entities on the
+//!   `step`, `episode`, `denoise_step` and `time` timelines.
+//! - [`blueprint`]: the default layout a viewer opens with.
+//! - [`output`]: where the recording goes: an `.rrd` file, a spawned viewer,
+//!   a running viewer, or the web viewer.
+//! - [`recording`]: reading an `.rrd` file back (`pd-viewer inspect`, the tests).
+//!
+//! [`run`] wires the three together the way the `pd-viewer` process runs them.
+
+pub mod blueprint;
+mod error;
+pub mod output;
+pub mod record;
+pub mod recording;
+pub mod tap;
+
+pub use error::{Result, ViewerError};
+pub use output::Output;
+pub use record::Recorder;
+pub use recording::Recording;
+pub use tap::{Tap, TapCounts, Telemetry};
+
+use std::time::Duration;
+
+use pd_protocol::{RunId, create_node};
+use pd_sim::Suite;
+
+/// Messages the queue between the tap and the recorder holds: a few seconds
+/// of rollout frames of a full batch, and every denoise frame of a batch's prompts.
+pub const QUEUE_CAPACITY: usize = 1 << 16;
+
+/// How long the tap sleeps when every channel is empty: well inside the
+/// slack of the smallest telemetry buffer at the runtime's step rates.
+pub const IDLE_POLL: Duration = Duration::from_millis(1);
+
+/// What one viewer process records.
+#[derive(Debug, Clone)]
+pub struct ViewerConfig {
+    pub run: RunId,
+    pub suite: Suite,
+    /// The task of each environment of the batch.
+    pub tasks: Vec<usize>,
+    pub output: Output,
+}
+
+/// What a viewer saw and recorded.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ViewerReport {
+    pub counts: TapCounts,
+    /// Where the recording went, as the user would open it.
+    pub destination: String,
+}
+
+/// Records the run until SIGINT or SIGTERM: the tap on this thread, the
+/// recorder on another. On the signal, what is already on the channels is
+/// still read and recorded, then the recording is closed (an `.rrd` file
+/// appears under its name only then).
+pub fn run(config: &ViewerConfig) -> Result<ViewerReport> {
+    let node = create_node(&config.run, "viewer")?;
+    let mut tap = Tap::new(&node, &config.run)?;
+    let opened = config.output.open(&config.run)?;
+    let destination = opened.destination();
+    let mut recorder = Recorder::new(opened.stream().clone(), config.suite, &config.tasks)?;
+    let (queue, received) = crossbeam::channel::bounded::<Telemetry>(QUEUE_CAPACITY);
+    let recording = std::thread::Builder::new()
+        .name("pd-viewer-record".into())
+        .spawn(move || -> Result<()> {
+            for message in received {
+                recorder.record(&message)?;
+            }
+            recorder.finish()
+        })
+        .map_err(ViewerError::Thread)?;
+    let tapped = loop {
+        let interrupted = node.wait(Duration::ZERO).is_err();
+        match tap.drain(&queue) {
+            Ok(0) if !interrupted => std::thread::sleep(IDLE_POLL),
+            Ok(_) if !interrupted => {}
+            Ok(_) => break Ok(()),
+            Err(e) => break Err(e),
+        }
+    };
+    drop(queue);
+    let recorded = recording.join().map_err(|_| ViewerError::RecorderPanicked)?;
+    // A recorder that failed stops the tap too: its error is the one to tell.
+    recorded?;
+    tapped?;
+    opened.close()?;
+    Ok(ViewerReport { counts: tap.counts(), destination })
+}

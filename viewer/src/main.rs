@@ -1,0 +1,111 @@
+//! `pd-viewer`: logs a run's telemetry to Rerun (`record`, normally started
+//! by `pd launch`), or reads a recording back (`inspect`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args as ClapArgs, Parser, Subcommand};
+use pd_protocol::RunId;
+use pd_sim::Suite;
+use pd_viewer::{Output, Recording, ViewerConfig, ViewerError};
+
+#[derive(Parser)]
+#[command(name = "pd-viewer", version, about = "Logs a Prompt Diffuser run's telemetry to Rerun, or reads a recording back")]
+struct Args {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Subscribes to a run's rollout, episode, denoise and latency channels
+    /// and logs them to Rerun until SIGINT or SIGTERM. Frames it cannot keep
+    /// up with are dropped and counted; the run never waits for it.
+    Record(Record),
+    /// Prints what an .rrd recording holds: every entity with its rows,
+    /// timelines and components (as JSON with --json).
+    Inspect {
+        file: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(ClapArgs)]
+#[group(skip)]
+#[command(group(clap::ArgGroup::new("output").required(true).multiple(false)))]
+struct Record {
+    /// The run id: every channel of the run is named after it.
+    #[arg(long)]
+    run: String,
+    #[arg(long)]
+    suite: Suite,
+    /// The task of each environment of the batch, e.g. 2,7,15.
+    #[arg(long, value_delimiter = ',', required = true)]
+    tasks: Vec<usize>,
+    /// Write the recording to this .rrd file (it appears when the run ends; open it with `rerun FILE`).
+    #[arg(long, group = "output")]
+    save: Option<PathBuf>,
+    /// Open a new native viewer (needs `rerun` on PATH: `pip install rerun-sdk==0.36.3`).
+    #[arg(long, group = "output")]
+    spawn: bool,
+    /// Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+    #[arg(long, group = "output")]
+    connect: Option<String>,
+    /// Serve the web viewer on loopback (starts `rerun --serve-web`, which keeps serving after the run).
+    #[arg(long, group = "output")]
+    serve_web: bool,
+    /// --serve-web: the gRPC port the data goes to.
+    #[arg(long, default_value_t = 9876)]
+    grpc_port: u16,
+    /// --serve-web: the port of the web page.
+    #[arg(long, default_value_t = 9090)]
+    web_port: u16,
+}
+
+fn main() -> ExitCode {
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("pd-viewer: error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: Args) -> Result<(), ViewerError> {
+    match args.command {
+        Command::Inspect { file, json } => {
+            let recording = Recording::read(&file)?;
+            if json {
+                println!("{}", serde_json::to_string(&recording).expect("a recording serialises"));
+            } else {
+                print!("{}", recording.summary());
+            }
+            Ok(())
+        }
+        Command::Record(r) => {
+            let output = match (r.save, r.spawn, r.connect, r.serve_web) {
+                (Some(file), ..) => Output::Save(file),
+                (_, true, ..) => Output::Spawn,
+                (_, _, Some(url), _) => Output::Connect(url),
+                _ => Output::ServeWeb { grpc_port: r.grpc_port, web_port: r.web_port },
+            };
+            let config = ViewerConfig { run: RunId::new(&r.run)?, suite: r.suite, tasks: r.tasks, output };
+            let report = pd_viewer::run(&config)?;
+            let c = report.counts;
+            eprintln!(
+                "pd-viewer: recorded {} rollout frames, {} episode results, {} denoise frames, {} latency samples to {}; lost {} ({} in the channels, {} at the queue)",
+                c.rollout,
+                c.episodes,
+                c.denoise,
+                c.latency,
+                report.destination,
+                c.lost(),
+                c.lost_in_channel,
+                c.lost_at_queue
+            );
+            Ok(())
+        }
+    }
+}
