@@ -208,3 +208,51 @@ fn killing_the_viewer_mid_run_changes_neither_the_returns_nor_the_latency_sample
     eprintln!("p50 µs without a viewer: {:?}\np50 µs with the viewer killed: {:?}", p50(&without), p50(&with));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn training_curves_reach_the_recording_as_the_progress_lines_show_them() {
+    let dir = tempdir("viewer-curves");
+    let rrd = dir.join("train.rrd");
+    let data = repo_root().join("data/fewshot");
+    let out = Command::new(binary("pd"))
+        .args(["train", "dt", "--suite", "cheetah-vel", "--scale", "smoke", "--tasks", "test", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.join("dt"))
+        .arg("--viewer-save")
+        .arg(&rrd)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // Without a terminal the progress bar prints "step S/N: loss L, grad norm G, ..." lines.
+    let printed: Vec<(i64, f64)> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| {
+            let (step, rest) = l.strip_prefix("step ")?.split_once('/')?;
+            let loss = rest.split_once(": loss ")?.1.split_once(',')?.0;
+            Some((step.parse().ok()?, loss.parse().ok()?))
+        })
+        .collect();
+    assert!(!printed.is_empty(), "no progress lines in\n{}", String::from_utf8_lossy(&out.stdout));
+    let recording = Recording::read(&rrd).unwrap();
+    let losses = recording.entity("train/loss").unwrap_or_else(|| panic!("{}", recording.summary())).scalars_on("train_step");
+    assert_eq!(losses.len(), printed.len(), "one point per progress line");
+    for ((step, loss), (printed_step, printed_loss)) in losses.iter().zip(&printed) {
+        assert_eq!(step, printed_step);
+        assert!((loss[0] - printed_loss).abs() <= 5e-5, "step {step}: recorded loss {} printed {printed_loss}", loss[0]);
+    }
+    for series in ["train/grad_norm", "train/lr"] {
+        assert_eq!(recording.entity(series).map(|e| e.rows.len()), Some(printed.len()), "{series}");
+    }
+
+    // A malformed line is refused by number, and no file is left behind.
+    let bad = dir.join("bad.rrd");
+    let mut viewer = Command::new(binary("pd-viewer")).args(["curves", "--save"]).arg(&bad).stdin(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    use std::io::Write;
+    viewer.stdin.take().unwrap().write_all(b"{\"step\": 1, \"values\": {\"a\": 1.0}}\n{\"step\": 2}\n").unwrap();
+    let out = viewer.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("curves, line 2: '{\"step\": 2}': missing field `values`"), "{stderr}");
+    assert!(!bad.exists() && !pd_viewer::Output::partial_path(&bad).exists(), "a refused recording leaves no file");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -12,6 +12,7 @@ use pd_sim::Suite;
 use crate::data_cmd::parse_tasks;
 use crate::error::CliError;
 use crate::progress::progress_bar;
+use crate::viewer_args::{CurveLog, ViewerOutputArgs};
 
 /// What both commands share.
 #[derive(Args)]
@@ -40,6 +41,10 @@ pub struct DiffuserRunArgs {
     /// Checkpoint folder to write (model.safetensors and config.json).
     #[arg(long)]
     out: PathBuf,
+    /// Log the training curves (L_DM, L_DT, |g_DM|, |g_DT|, their cosine,
+    /// the share of projected steps) to Rerun.
+    #[command(flatten)]
+    viewer: ViewerOutputArgs,
 }
 
 #[derive(Args)]
@@ -92,9 +97,15 @@ fn run_config(args: &DiffuserRunArgs, stage: Stage, default_guidance: Guidance) 
 
 /// Steps the trainer with a progress bar and saves it.
 fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &DiffuserRunArgs, data: &Path, title: String) -> Result<(), CliError> {
-    let bar = progress_bar(config.steps as u64, "steps", title);
+    let bar = progress_bar(config.steps as u64, "steps", title.clone());
+    let mut curves = CurveLog::start(&title, &args.viewer)?;
     let mut on_progress = |p: &DiffuserProgress| {
         bar.set_position(p.step as u64);
+        let g = &p.guidance;
+        let mut values = vec![("g_dm_norm", g.dm_norm), ("g_dt_norm", g.dt_norm), ("cosine", g.cosine), ("projected_share", p.projected_share), ("steps_per_s", p.steps_per_s)];
+        values.extend(p.dm_loss.map(|v| ("l_dm", v)));
+        values.extend(p.dt_loss.map(|v| ("l_dt", v)));
+        curves.log(p.step, &values);
         let loss = |name: &str, v: Option<f64>| v.map_or(String::new(), |v| format!("{name} {v:.4}, "));
         let g = &p.guidance;
         let guidance = if config.guidance.uses_dt() && config.guidance.uses_dm() { format!("|g_DM| {:.3}, |g_DT| {:.3}, cos {:+.3}, projected {:.0}%, ", g.dm_norm, g.dt_norm, g.cosine, 100.0 * p.projected_share) } else { String::new() };
@@ -107,6 +118,7 @@ fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &Dif
     let report_every = (config.steps / 100).max(1);
     let checkpoint = run_diffuser_training(trainer, &args.plm, data, &args.out, report_every, &mut on_progress);
     bar.finish_and_clear();
+    curves.finish()?;
     let checkpoint = checkpoint?;
     let loss = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
     println!("prompt diffuser ({}, {} guidance) on tasks {:?}: final L_DM {}, L_DT {} -> {}", config.suite, config.guidance, checkpoint.tasks, loss(checkpoint.final_dm_loss), loss(checkpoint.final_dt_loss), args.out.display());

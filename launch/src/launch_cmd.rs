@@ -8,6 +8,7 @@ use pd_launch::{CpuTimes, LatencyProfile, LaunchPlan, Outcome, RunReport};
 use pd_protocol::WaitStrategy;
 
 use crate::error::CliError;
+use crate::viewer_args::ViewerOutputArgs;
 
 #[derive(Args)]
 pub struct LaunchArgs {
@@ -26,37 +27,22 @@ pub struct LaunchArgs {
 
 /// Where the run's viewer records, over the launch file's `[viewer]`.
 #[derive(Args)]
-#[group(multiple = false)]
 pub struct ViewerArgs {
     /// Run without the launch file's viewer.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "viewer")]
     no_viewer: bool,
-    /// Record the run to this .rrd file.
-    #[arg(long, value_name = "FILE.rrd")]
-    viewer_save: Option<PathBuf>,
-    /// Watch the run in a new native viewer (`rerun` on PATH: `pip install rerun-sdk==0.36.3`).
-    #[arg(long)]
-    viewer_spawn: bool,
-    /// Stream the run to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
-    #[arg(long, value_name = "URL")]
-    viewer_connect: Option<String>,
-    /// Watch the run in the web viewer on http://127.0.0.1:9090 (`rerun` on PATH).
-    #[arg(long)]
-    viewer_serve_web: bool,
+    #[command(flatten)]
+    output: ViewerOutputArgs,
 }
 
 impl ViewerArgs {
     /// The plan with the viewer these flags ask for (the file's when none).
     fn apply(&self, plan: LaunchPlan) -> Result<LaunchPlan, CliError> {
-        let output = match (self.no_viewer, &self.viewer_save, self.viewer_spawn, &self.viewer_connect, self.viewer_serve_web) {
-            (true, ..) => None,
-            (_, Some(file), ..) => Some(vec!["--save".into(), file.display().to_string()]),
-            (_, _, true, ..) => Some(vec!["--spawn".into()]),
-            (_, _, _, Some(url), _) => Some(vec!["--connect".into(), url.clone()]),
-            (.., true) => Some(vec!["--serve-web".into()]),
-            _ => return Ok(plan),
-        };
-        Ok(plan.with_viewer(output)?)
+        match (self.no_viewer, self.output.flags()) {
+            (true, _) => Ok(plan.with_viewer(None)?),
+            (false, Some(flags)) => Ok(plan.with_viewer(Some(flags))?),
+            (false, None) => Ok(plan),
+        }
     }
 }
 

@@ -9,6 +9,7 @@ mod train_cmd;
 mod error;
 mod launch_cmd;
 mod progress;
+mod viewer_args;
 
 use std::process::ExitCode;
 

@@ -9,6 +9,7 @@ use pd_sim::Suite;
 use crate::data_cmd::parse_tasks;
 use crate::error::CliError;
 use crate::progress::progress_bar;
+use crate::viewer_args::{CurveLog, ViewerOutputArgs};
 
 #[derive(Subcommand)]
 pub enum TrainCommand {
@@ -24,6 +25,9 @@ pub enum TrainCommand {
 
 #[derive(Args)]
 pub struct TrainDtArgs {
+    /// Log the training curves (loss, gradient norm, learning rate) to Rerun.
+    #[command(flatten)]
+    viewer: ViewerOutputArgs,
     /// Suite name (see `pd env list`).
     #[arg(long)]
     suite: String,
@@ -90,9 +94,11 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
     let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
     let name = if config.prompted { "Prompt-DT" } else { "MT-ORL" };
     let bar = progress_bar(config.steps as u64, "steps", format!("{name} {suite} ({})", args.scale));
+    let curves = std::cell::RefCell::new(CurveLog::start(&format!("{name} {suite}"), &args.viewer)?);
     let on_event = |event: DtEvent| match event {
         DtEvent::Progress { step, steps, loss, grad_norm, lr, segments_per_s } => {
             bar.set_position(step as u64);
+            curves.borrow_mut().log(step, &[("loss", loss), ("grad_norm", grad_norm), ("lr", lr), ("segments_per_s", segments_per_s)]);
             let line = format!("loss {loss:.4}, grad norm {grad_norm:.3}, lr {lr:.1e}, {segments_per_s:.0} segments/s");
             if bar.is_hidden() {
                 println!("step {step}/{steps}: {line}");
@@ -104,6 +110,7 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
     let report_every = (config.steps / 100).max(1);
     let checkpoint = train_dt(&config, &datasets, &args.data, &args.out, report_every, &on_event);
     bar.finish_and_clear();
+    curves.into_inner().finish()?;
     let checkpoint = checkpoint?;
     println!("{name} on {} tasks of {suite}: final loss {:.4} -> {}", checkpoint.tasks.len(), checkpoint.final_loss, args.out.display());
     Ok(())

@@ -25,6 +25,8 @@ pub enum ViewerError {
     RerunMissing { detail: String },
     #[error("the web viewer (`rerun --serve-web`, pid {pid}) did not accept connections on 127.0.0.1:{port} within {waited_s} s")]
     ServeWebTimeout { pid: u32, port: u16, waited_s: u64 },
+    #[error("curves, line {line}: '{text}': {detail} (expected {{\"step\": N, \"values\": {{\"NAME\": VALUE}}}})")]
+    CurveLine { line: usize, text: String, detail: String },
     #[error("could not start the recorder thread: {0}")]
     Thread(std::io::Error),
     #[error("the recorder thread stopped before the run ended")]

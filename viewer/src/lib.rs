@@ -11,10 +11,12 @@
 //! - [`output`]: where the recording goes: an `.rrd` file, a spawned viewer,
 //!   a running viewer, or the web viewer.
 //! - [`recording`]: reading an `.rrd` file back (`pd-viewer inspect`, the tests).
+//! - [`curves`]: training curves from a pipe (`pd train`, `pd tune`).
 //!
 //! [`run`] wires the three together the way the `pd-viewer` process runs them.
 
 pub mod blueprint;
+pub mod curves;
 mod error;
 pub mod output;
 pub mod record;
@@ -65,7 +67,7 @@ pub struct ViewerReport {
 pub fn run(config: &ViewerConfig) -> Result<ViewerReport> {
     let node = create_node(&config.run, "viewer")?;
     let mut tap = Tap::new(&node, &config.run)?;
-    let opened = config.output.open(&config.run)?;
+    let opened = config.output.open(config.run.as_str(), Some(blueprint::default_blueprint()))?;
     let destination = opened.destination();
     let mut recorder = Recorder::new(opened.stream().clone(), config.suite, &config.tasks)?;
     let (queue, received) = crossbeam::channel::bounded::<Telemetry>(QUEUE_CAPACITY);

@@ -1,5 +1,6 @@
 //! `pd-viewer`: logs a run's telemetry to Rerun (`record`, normally started
-//! by `pd launch`), or reads a recording back (`inspect`).
+//! by `pd launch`), training curves from stdin (`curves`, started by `pd
+//! train` and `pd tune`), or reads a recording back (`inspect`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -22,6 +23,15 @@ enum Command {
     /// and logs them to Rerun until SIGINT or SIGTERM. Frames it cannot keep
     /// up with are dropped and counted; the run never waits for it.
     Record(Record),
+    /// Logs training curves, JSON lines `{"step": N, "values": {"NAME": VALUE}}`
+    /// on stdin, as the series train/NAME until stdin closes.
+    Curves {
+        /// The recording's name.
+        #[arg(long, default_value = "training")]
+        name: String,
+        #[command(flatten)]
+        output: OutputArgs,
+    },
     /// Prints what an .rrd recording holds: every entity with its rows,
     /// timelines and components (as JSON with --json).
     Inspect {
@@ -32,8 +42,6 @@ enum Command {
 }
 
 #[derive(ClapArgs)]
-#[group(skip)]
-#[command(group(clap::ArgGroup::new("output").required(true).multiple(false)))]
 struct Record {
     /// The run id: every channel of the run is named after it.
     #[arg(long)]
@@ -43,7 +51,16 @@ struct Record {
     /// The task of each environment of the batch, e.g. 2,7,15.
     #[arg(long, value_delimiter = ',', required = true)]
     tasks: Vec<usize>,
-    /// Write the recording to this .rrd file (it appears when the run ends; open it with `rerun FILE`).
+    #[command(flatten)]
+    output: OutputArgs,
+}
+
+/// Where the recording goes: exactly one of these.
+#[derive(ClapArgs)]
+#[group(skip)]
+#[command(group(clap::ArgGroup::new("output").required(true).multiple(false)))]
+struct OutputArgs {
+    /// Write the recording to this .rrd file (it appears when the recording ends; open it with `rerun FILE`).
     #[arg(long, group = "output")]
     save: Option<PathBuf>,
     /// Open a new native viewer (needs `rerun` on PATH: `pip install rerun-sdk==0.36.3`).
@@ -52,7 +69,7 @@ struct Record {
     /// Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
     #[arg(long, group = "output")]
     connect: Option<String>,
-    /// Serve the web viewer on loopback (starts `rerun --serve-web`, which keeps serving after the run).
+    /// Serve the web viewer on loopback (starts `rerun --serve-web`, which keeps serving afterwards).
     #[arg(long, group = "output")]
     serve_web: bool,
     /// --serve-web: the gRPC port the data goes to.
@@ -61,6 +78,17 @@ struct Record {
     /// --serve-web: the port of the web page.
     #[arg(long, default_value_t = 9090)]
     web_port: u16,
+}
+
+impl OutputArgs {
+    fn output(self) -> Output {
+        match (self.save, self.spawn, self.connect) {
+            (Some(file), ..) => Output::Save(file),
+            (_, true, _) => Output::Spawn,
+            (_, _, Some(url)) => Output::Connect(url),
+            _ => Output::ServeWeb { grpc_port: self.grpc_port, web_port: self.web_port },
+        }
+    }
 }
 
 fn main() -> ExitCode {
@@ -84,14 +112,16 @@ fn run(args: Args) -> Result<(), ViewerError> {
             }
             Ok(())
         }
+        Command::Curves { name, output } => {
+            let opened = output.output().open(&name, None)?;
+            let destination = opened.destination();
+            let points = pd_viewer::curves::record_curves(opened.stream(), std::io::stdin().lock())?;
+            opened.close()?;
+            eprintln!("pd-viewer: recorded {points} training points to {destination}");
+            Ok(())
+        }
         Command::Record(r) => {
-            let output = match (r.save, r.spawn, r.connect, r.serve_web) {
-                (Some(file), ..) => Output::Save(file),
-                (_, true, ..) => Output::Spawn,
-                (_, _, Some(url), _) => Output::Connect(url),
-                _ => Output::ServeWeb { grpc_port: r.grpc_port, web_port: r.web_port },
-            };
-            let config = ViewerConfig { run: RunId::new(&r.run)?, suite: r.suite, tasks: r.tasks, output };
+            let config = ViewerConfig { run: RunId::new(&r.run)?, suite: r.suite, tasks: r.tasks, output: r.output.output() };
             let report = pd_viewer::run(&config)?;
             let c = report.counts;
             eprintln!(

@@ -5,10 +5,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use pd_protocol::RunId;
+use rerun::blueprint::Blueprint;
 use rerun::{RecordingStream, RecordingStreamBuilder};
 
-use crate::{Result, ViewerError, blueprint};
+use crate::{Result, ViewerError};
 
 /// The application id the recordings carry (the viewer groups by it).
 pub const APPLICATION_ID: &str = "prompt-diffuser";
@@ -44,9 +44,14 @@ impl Output {
         file.with_file_name(name)
     }
 
-    /// Opens the recording stream of `run` on this output and sends the default blueprint.
-    pub fn open(&self, run: &RunId) -> Result<Opened> {
-        let builder = RecordingStreamBuilder::new(APPLICATION_ID).recording_name(run.as_str()).with_blueprint(blueprint::default_blueprint());
+    /// Opens a recording named `name` on this output, laid out by `blueprint`
+    /// (the viewer's own heuristics where none).
+    pub fn open(&self, name: &str, blueprint: Option<Blueprint>) -> Result<Opened> {
+        let builder = RecordingStreamBuilder::new(APPLICATION_ID).recording_name(name);
+        let builder = match blueprint {
+            Some(b) => builder.with_blueprint(b),
+            None => builder,
+        };
         let (stream, file, web) = match self {
             Output::Save(file) => {
                 if let Some(parent) = file.parent().filter(|p| !p.as_os_str().is_empty()) {
@@ -66,13 +71,15 @@ impl Output {
                 (stream, None, Some((pid, *web_port, *grpc_port)))
             }
         };
-        Ok(Opened { stream, file, web })
+        Ok(Opened { stream: Some(stream), file, web })
     }
 }
 
-/// An open recording stream and what closing it must do.
+/// An open recording stream and what closing it must do. One dropped
+/// without [`Opened::close`] (on an error) removes its unfinished file.
 pub struct Opened {
-    stream: RecordingStream,
+    /// `Some` until closed.
+    stream: Option<RecordingStream>,
     /// Save: (the file being written, the name it gets when whole).
     file: Option<(PathBuf, PathBuf)>,
     /// ServeWeb: (the server's pid, the page's port, its gRPC port).
@@ -81,7 +88,7 @@ pub struct Opened {
 
 impl Opened {
     pub fn stream(&self) -> &RecordingStream {
-        &self.stream
+        self.stream.as_ref().expect("an open recording has its stream")
     }
 
     /// Where the recording goes, as a user opens it.
@@ -96,13 +103,25 @@ impl Opened {
     }
 
     /// Writes out everything buffered and, for a file, gives it its name.
-    pub fn close(self) -> Result<()> {
-        self.stream.flush_with_timeout(FLUSH_TIMEOUT)?;
-        drop(self.stream);
-        if let Some((partial, file)) = self.file {
+    /// Every other handle on the stream must be gone: the file is complete
+    /// once the last one is dropped.
+    pub fn close(mut self) -> Result<()> {
+        if let Some(stream) = self.stream.take() {
+            stream.flush_with_timeout(FLUSH_TIMEOUT)?;
+        }
+        if let Some((partial, file)) = self.file.take() {
             std::fs::rename(&partial, &file).map_err(|source| ViewerError::File { path: file, action: "naming the finished recording", source })?;
         }
         Ok(())
+    }
+}
+
+impl Drop for Opened {
+    fn drop(&mut self) {
+        drop(self.stream.take());
+        if let Some((partial, _)) = self.file.take() {
+            let _ = std::fs::remove_file(partial);
+        }
     }
 }
 
