@@ -22,11 +22,10 @@ await page.screenshot({ path: out });
 if (denoisingOut) {
   // The viewer draws its UI on the canvas (egui): click by position.
   const click = async (x, y) => { await page.mouse.click(x, y); await page.waitForTimeout(3000); };
-  const [tabX, tabY, timelineX, timelineY] = (process.env.SCREENSHOT_CLICKS ?? "133,40,130,865").split(",").map(Number);
-  await click(tabX, tabY);
-  await click(timelineX, timelineY);
-  await page.screenshot({ path: denoisingOut.replace(/\.png$/, "-menu.png") });
-  await page.keyboard.press("Escape");
+  // The Denoising tab, the timeline menu, its denoise_step entry (at 1600 × 1000).
+  const clicks = (process.env.SCREENSHOT_CLICKS ?? "133,40,130,865,167,892").split(",").map(Number);
+  for (let i = 0; i < clicks.length; i += 2) await click(clicks[i], clicks[i + 1]);
+  await page.waitForTimeout(5000);
   await page.screenshot({ path: denoisingOut });
 }
 await browser.close();

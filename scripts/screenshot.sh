@@ -28,5 +28,5 @@ setsid "$venv/bin/rerun" --serve-web --bind 127.0.0.1 --port "$grpc_port" --web-
 server=$!
 trap 'kill -- "-$server" 2>/dev/null || true' EXIT
 url="http://127.0.0.1:${web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A${grpc_port}%2Fproxy"
-NODE_PATH=.cache/screenshot/node_modules node scripts/screenshot.mjs "$url" "$out"
+NODE_PATH=.cache/screenshot/node_modules node scripts/screenshot.mjs "$url" "$out" "${3:-}"
 echo "wrote $out"

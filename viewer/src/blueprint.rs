@@ -7,11 +7,18 @@ use rerun::blueprint::{
     TimeSeriesView, Vertical,
 };
 
-/// Rollouts (bodies in 3D beside rewards, returns and the episode log),
+/// For a run whose environments run `tasks`: Rollouts (bodies in 3D beside
+/// rewards, returns and the episode log),
 /// Denoising (the prompt poses in 3D beside the token series and the
 /// prompt tensor), Latency (per-hop series beside their histograms); the
 /// side panels folded away and the `step` timeline selected.
-pub fn default_blueprint() -> Blueprint {
+pub fn default_blueprint(tasks: &[usize]) -> Blueprint {
+    let mut distinct = tasks.to_vec();
+    distinct.sort_unstable();
+    distinct.dedup();
+    // A tensor view shows one tensor: one tab per task.
+    let tensors: Vec<ContainerLike> =
+        distinct.iter().map(|t| TensorView::new(format!("Prompt tensor x^k, task {t}")).with_origin(format!("/denoise_tokens/task{t:03}")).into()).collect();
     let rollouts: ContainerLike = Horizontal::new([
         Spatial3DView::new("Rollouts").with_origin("/rollout").into(),
         Vertical::new([
@@ -29,7 +36,7 @@ pub fn default_blueprint() -> Blueprint {
         Vertical::new([
             TimeSeriesView::new("Reward tokens over the chain").with_origin("/denoise_reward").into(),
             TimeSeriesView::new("Action tokens over the chain").with_origin("/denoise_action").into(),
-            TensorView::new("Prompt tensor x^k").with_origin("/denoise_tokens").into(),
+            Tabs::new(tensors).into(),
         ])
         .into(),
     ])

@@ -64,10 +64,16 @@ pub struct ViewerReport {
 /// recorder on another. On the signal, what is already on the channels is
 /// still read and recorded, then the recording is closed (an `.rrd` file
 /// appears under its name only then).
+///
+/// The calling thread, and every thread it starts (the recorder's, rerun's),
+/// runs under SCHED_IDLE: only on a core nothing else wants, so on a
+/// machine as small as the run's processes (two spinning on two cores) the
+/// viewer falls behind and drops frames instead of taking time from them.
 pub fn run(config: &ViewerConfig) -> Result<ViewerReport> {
+    run_when_idle();
     let node = create_node(&config.run, "viewer")?;
     let mut tap = Tap::new(&node, &config.run)?;
-    let opened = config.output.open(config.run.as_str(), Some(blueprint::default_blueprint()))?;
+    let opened = config.output.open(config.run.as_str(), Some(blueprint::default_blueprint(&config.tasks)))?;
     let destination = opened.destination();
     let mut recorder = Recorder::new(opened.stream().clone(), config.suite, &config.tasks)?;
     let (queue, received) = crossbeam::channel::bounded::<Telemetry>(QUEUE_CAPACITY);
@@ -96,4 +102,15 @@ pub fn run(config: &ViewerConfig) -> Result<ViewerReport> {
     tapped?;
     opened.close()?;
     Ok(ViewerReport { counts: tap.counts(), destination })
+}
+
+/// Moves the calling thread to SCHED_IDLE (threads it starts inherit it).
+/// Unprivileged processes may always lower their own policy; where the
+/// kernel refuses anyway, the viewer runs at its normal priority and says so.
+fn run_when_idle() {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: sched_setscheduler(2) on this thread (0) with a valid sched_param.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } != 0 {
+        eprintln!("pd-viewer: could not lower its priority to SCHED_IDLE ({}); it competes with the run for CPU", std::io::Error::last_os_error());
+    }
 }

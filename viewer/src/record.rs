@@ -6,8 +6,9 @@
 //! | `rollout/env<EE>/goal` | the reach goal (reach only) | — |
 //! | `rollout/env<EE>/episode<NNN>/bodies`, `…/limbs` | the bodies' world positions, the limbs between them | `step` |
 //! | `rollout_reward/env<EE>/episode<NNN>`, `rollout_return/…`, `rollout_action/…` | per step (the action: one series per dimension) | `step` |
-//! | `episodes/log` | one line per finished episode | `episode` |
-//! | `episodes/returns/task<III>/env<EE>` | each episode's return | `episode` |
+//! | `episodes/log` | one line per finished episode | `episode`, and `step` (its length) |
+//! | `episodes/returns/task<III>/env<EE>` | each episode's return | `episode`, and `step` (its length) |
+//! | `denoise/task<III>` | where the task's prompts are drawn (a static offset along x) | — |
 //! | `denoise/task<III>/request<R>/poses/bodies`, `…/limbs` | the K* prompt states drawn as robots side by side | `denoise_step` |
 //! | `denoise_tokens/task<III>/request<R>` | x^k, a K* × (state, action, reward) tensor | `denoise_step` |
 //! | `denoise_state/…`, `denoise_action/…`, `denoise_reward/…` | each token kind, one series per value | `denoise_step` |
@@ -31,6 +32,9 @@ use crate::{Result, Telemetry};
 
 /// How far apart along y the environments, and a prompt's token poses, are drawn (m).
 pub const ROW_SPACING: f32 = 1.5;
+
+/// How far apart along x the prompts of different tasks are drawn (m).
+pub const TASK_SPACING: f32 = 4.0;
 
 /// Histogram bins per decade of µs, from 1 µs to 1 s.
 const BINS_PER_DECADE: usize = 5;
@@ -90,6 +94,12 @@ impl Recorder {
                 stream.log_static(format!("{}/goal", env_path(env as u32)), &Points3D::new([goal]).with_radii([0.02]).with_colors([[230, 60, 60]]))?;
             }
         }
+        let mut distinct: Vec<usize> = tasks.to_vec();
+        distinct.sort_unstable();
+        distinct.dedup();
+        for (i, task) in distinct.iter().enumerate() {
+            stream.log_static(format!("denoise/task{task:03}"), &Transform3D::from_translation([TASK_SPACING * i as f32, 0.0, 0.0]))?;
+        }
         let drawer = Env::new(suite, tasks.first().copied().unwrap_or(0))?;
         let limbs = drawer.limbs();
         Ok(Recorder { stream, suite, drawer, limbs, first_latency_ns: None, histograms: BTreeMap::new() })
@@ -131,6 +141,9 @@ impl Recorder {
     fn episode(&mut self, result: &EpisodeResult) -> Result<()> {
         let s = &self.stream;
         s.set_time_sequence("episode", i64::from(result.episode));
+        // Also where the episode ends on the step timeline, so the log and
+        // the returns show beside the rollout that made them.
+        s.set_time_sequence("step", i64::from(result.length));
         let line = format!(
             "task {} env {} episode {}: return {:.3} in {} steps{}",
             result.task,

@@ -75,9 +75,10 @@ pub const PROMPT_BUFFER: usize = MAX_ENVS;
 /// Prompt channels: the policy subscribes before it asks, so no history.
 pub const PROMPT_HISTORY: usize = 0;
 
-/// Rollout frames: one per env per step; four full batches of slack for a
-/// viewer that is busy drawing.
-pub const ROLLOUT_BUFFER: usize = 4 * MAX_ENVS;
+/// Rollout frames: one per env per step; sixteen full batches of slack
+/// (a 32-environment cheetah batch steps in ~1.6 ms here: ~50 ms) for a
+/// viewer that gets a core only when the run leaves one idle.
+pub const ROLLOUT_BUFFER: usize = 16 * MAX_ENVS;
 
 /// Episode results: rare (one per env per episode) but each one counts, so a
 /// viewer that attaches late sees the last batch of them.
