@@ -16,9 +16,10 @@
 //!   left and reaps every child (no zombies); then the run's files are removed
 //!   from /dev/shm ([`pd_protocol::cleanup::remove_run_files`]).
 //! - Children get SIGTERM if the launcher itself dies (`PR_SET_PDEATHSIG`).
-//! - A viewer starts first; the others wait until it listens on the denoise
-//!   channel (at most [`VIEWER_READY`]), so it sees the run from its first
-//!   frame. At the end it is stopped first, while every sender is still
+//! - A viewer starts first; the others wait until its reader of the denoise
+//!   channel (the last it makes) is wholly set up (at most [`VIEWER_READY`]),
+//!   so it sees the run from its first frame, and a viewer killed later
+//!   cannot leave a service half-made for the others. At the end it is stopped first, while every sender is still
 //!   there, and gets [`VIEWER_GRACE`] to record what it has read and close
 //!   the recording. Its death never stops the run.
 
@@ -28,7 +29,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use pd_protocol::{DenoiseFrame, EpisodeResult, LatencySample, Receiver, RunId, WaitStrategy, cleanup, create_node, subscriber_count};
+use pd_protocol::{DenoiseFrame, EpisodeResult, LatencySample, Receiver, RunId, WaitStrategy, cleanup, create_node, reader_ready};
 use serde::Serialize;
 
 use crate::{LaunchError, LaunchPlan, ProcessPlan, RestartPolicy};
@@ -180,7 +181,7 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
         }
         if !viewer_waited {
             let viewer = children.iter().find(|s| s.plan.name == "viewer").expect("a viewer is planned");
-            if subscriber_count::<DenoiseFrame>(&node, run)? > 0 {
+            if reader_ready::<DenoiseFrame>(&node, run) {
                 viewer_waited = true;
             } else if (viewer.child.is_none() && viewer.start_at.is_none()) || started.elapsed() > VIEWER_READY {
                 log(&format!("pd launch: the viewer is not listening after {:.1} s; the run starts without waiting for it", started.elapsed().as_secs_f64()));

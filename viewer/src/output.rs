@@ -82,7 +82,7 @@ pub struct Opened {
     stream: Option<RecordingStream>,
     /// Save: (the file being written, the name it gets when whole).
     file: Option<(PathBuf, PathBuf)>,
-    /// ServeWeb: (the server's pid, the page's port, its gRPC port).
+    /// ServeWeb: (the server's pid, which is its process group's id, the page's port, its gRPC port).
     web: Option<(u32, u16, u16)>,
 }
 
@@ -96,7 +96,7 @@ impl Opened {
         match (&self.file, &self.web) {
             (Some((_, file)), _) => format!("{} (open it with `rerun {}`)", file.display(), file.display()),
             (_, Some((pid, web_port, grpc_port))) => format!(
-                "http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy (the web viewer, pid {pid}, keeps serving after the run: `kill {pid}` stops it)"
+                "http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy (the web viewer keeps serving after the run: `kill -- -{pid}` stops it and its process group)"
             ),
             _ => "the Rerun viewer".to_string(),
         }
@@ -142,8 +142,11 @@ fn serve_web(grpc_port: u16, web_port: u16) -> Result<u32> {
     let mut command = Command::new("rerun");
     command
         .args(["--serve-web", "--bind", "127.0.0.1", "--port", &grpc_port.to_string(), "--web-viewer-port", &web_port.to_string()])
+        // Detached from this process's output too: it outlives the run, and a
+        // pipe it held open would keep a reader of the run's output waiting.
         .stdin(Stdio::null())
-        .stdout(Stdio::null());
+        .stdout(Stdio::null())
+        .stderr(Stdio::null());
     // SAFETY: setsid(2) is async-signal-safe; nothing else runs between fork
     // and exec. Failing (already a session leader) is harmless.
     unsafe {

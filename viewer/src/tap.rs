@@ -73,7 +73,7 @@ pub struct Tap {
 
 impl Tap {
     /// Subscribes to the four telemetry channels of `run` (the denoise
-    /// channel last: the launcher takes a subscriber there as the sign that
+    /// channel last: the launcher takes its reader there as the sign that
     /// the viewer is listening).
     pub fn new(node: &RunNode, run: &RunId) -> Result<Tap> {
         Ok(Tap {

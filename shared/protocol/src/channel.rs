@@ -179,10 +179,13 @@ impl<T: Message> Sender<T> {
     }
 }
 
-/// Subscribers connected to `T`'s channel of the run now, seen from a
-/// process that has no port on it (the launcher waits with it for the viewer).
-pub fn subscriber_count<T: Message>(node: &Node<ipc::Service>, run_id: &RunId) -> Result<usize> {
-    Ok(qos::open_or_create::<T>(node, run_id)?.dynamic_config().number_of_subscribers())
+/// Whether a [`Receiver`] of `T`'s channel of the run is wholly set up (its
+/// subscriber and its wake-up listener, which it makes last), seen from a
+/// process with no port on the channel: the launcher waits with it for the
+/// viewer. A service another process is still creating reads as not ready.
+pub fn reader_ready<T: Message>(node: &Node<ipc::Service>, run_id: &RunId) -> bool {
+    let subscribed = qos::open_or_create::<T>(node, run_id).is_ok_and(|s| s.dynamic_config().number_of_subscribers() > 0);
+    subscribed && qos::open_or_create_wake_event(node, run_id, T::CHANNEL).is_ok_and(|e| e.dynamic_config().number_of_listeners() > 0)
 }
 
 /// Publishes [`LatencySample`]s when profiling is on, and does nothing

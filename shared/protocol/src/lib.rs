@@ -36,7 +36,7 @@ pub mod names;
 pub mod qos;
 pub mod version;
 
-pub use channel::{LatencyLog, Received, Receiver, RunNode, Sender, WaitStrategy, create_node, subscriber_count};
+pub use channel::{LatencyLog, Received, Receiver, RunNode, Sender, WaitStrategy, create_node, reader_ready};
 pub use error::{ProtocolError, Result};
 pub use messages::{
     ActionBatch, DenoiseFrame, EpisodeResult, GeneratorId, Hop, LatencySample, MAX_ACT_DIM, MAX_BODIES, MAX_ENVS,
