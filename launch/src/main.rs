@@ -59,8 +59,9 @@ enum Command {
     #[command(subcommand)]
     Data(DataCommand),
     /// Run a launch file: the env, policy and prompt processes over
-    /// shared memory, watched and restarted per the file; prints the returns
-    /// per task and exits non-zero if the run did not complete.
+    /// shared memory (and pd-viewer recording them to Rerun, where the file
+    /// or a --viewer-* flag asks), watched and restarted per the file; prints
+    /// the returns per task and exits non-zero if the run did not complete.
     Launch(launch_cmd::LaunchArgs),
     /// Run a launch file with latency samples on and print count, p50, p90,
     /// p99 and max of every hop, once per hot-path wait strategy.

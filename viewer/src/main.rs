@@ -46,6 +46,7 @@ struct Record {
     /// The run id: every channel of the run is named after it.
     #[arg(long)]
     run: String,
+    /// The run's suite (see `pd env list`): how prompt states are drawn.
     #[arg(long)]
     suite: Suite,
     /// The task of each environment of the batch, e.g. 2,7,15.
