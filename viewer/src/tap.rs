@@ -30,9 +30,10 @@ pub struct TapCounts {
     pub episodes: u64,
     pub denoise: u64,
     pub latency: u64,
-    /// Gaps in the rollout, episode and denoise senders' sequences: lost in
-    /// the channel. (The latency channel has several senders; its losses
-    /// show only at the queue.)
+    /// Gaps in the rollout, episode and denoise senders' sequences, counted
+    /// from 0: lost in the channel. (The latency channel has several
+    /// senders; its losses show only at the queue.) Frames a sender sent
+    /// after the last one the viewer read are not counted.
     pub lost_in_channel: u64,
     /// Dropped because the recorder's queue was full.
     pub lost_at_queue: u64,
@@ -44,19 +45,19 @@ impl TapCounts {
     }
 }
 
-/// The next sequence number each single-sender channel should bring.
+/// The next sequence number a single-sender channel should bring. It starts
+/// at 0: `pd launch` starts the viewer before any sender, so a viewer that
+/// first sees message 40 has lost 0 to 39 (and one started by hand after the
+/// run began counts what it never saw).
 #[derive(Debug, Default)]
-struct Gaps(Option<u64>);
+struct Gaps(u64);
 
 impl Gaps {
     /// Messages lost before one numbered `sequence`. A number lower than
     /// expected is a restarted sender counting from 0 again: nothing lost.
     fn before(&mut self, sequence: u64) -> u64 {
-        let lost = match self.0 {
-            Some(next) if sequence > next => sequence - next,
-            _ => 0,
-        };
-        self.0 = Some(sequence + 1);
+        let lost = sequence.saturating_sub(self.0);
+        self.0 = sequence + 1;
         lost
     }
 }
@@ -153,9 +154,9 @@ mod tests {
     }
 
     #[test]
-    fn a_viewer_that_attaches_late_has_lost_nothing_yet() {
+    fn the_messages_before_the_first_one_seen_are_lost() {
         let mut gaps = Gaps::default();
-        assert_eq!(gaps.before(40), 0, "the first message seen sets where counting starts");
+        assert_eq!(gaps.before(40), 40, "0 to 39 were overwritten before the viewer read");
         assert_eq!(gaps.before(41), 0);
     }
 }
