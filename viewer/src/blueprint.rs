@@ -13,12 +13,9 @@ use rerun::blueprint::{
 /// prompt tensor), Latency (per-hop series beside their histograms); the
 /// side panels folded away and the `step` timeline selected.
 pub fn default_blueprint(tasks: &[usize]) -> Blueprint {
-    let mut distinct = tasks.to_vec();
-    distinct.sort_unstable();
-    distinct.dedup();
     // A tensor view shows one tensor: one tab per task.
     let tensors: Vec<ContainerLike> =
-        distinct.iter().map(|t| TensorView::new(format!("Prompt tensor x^k, task {t}")).with_origin(format!("/denoise_tokens/task{t:03}")).into()).collect();
+        crate::record::distinct_tasks(tasks).iter().map(|t| TensorView::new(format!("Prompt tensor x^k, task {t}")).with_origin(format!("/denoise_tokens/task{t:03}")).into()).collect();
     let rollouts: ContainerLike = Horizontal::new([
         Spatial3DView::new("Rollouts").with_origin("/rollout").into(),
         Vertical::new([

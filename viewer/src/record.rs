@@ -60,6 +60,14 @@ pub fn denoise_path(root: &str, task: u32, request_id: u64) -> String {
     format!("{root}/task{task:03}/request{request_id}")
 }
 
+/// The run's tasks, each once, in order: how prompts are laid out.
+pub fn distinct_tasks(tasks: &[usize]) -> Vec<usize> {
+    let mut distinct = tasks.to_vec();
+    distinct.sort_unstable();
+    distinct.dedup();
+    distinct
+}
+
 /// The entity name of a hop: its report name with spaces and arrows as dashes.
 pub fn hop_slug(hop: Hop) -> String {
     hop.name().replace('→', "-to-").replace(' ', "-")
@@ -94,10 +102,7 @@ impl Recorder {
                 stream.log_static(format!("{}/goal", env_path(env as u32)), &Points3D::new([goal]).with_radii([0.02]).with_colors([[230, 60, 60]]))?;
             }
         }
-        let mut distinct: Vec<usize> = tasks.to_vec();
-        distinct.sort_unstable();
-        distinct.dedup();
-        for (i, task) in distinct.iter().enumerate() {
+        for (i, task) in distinct_tasks(tasks).iter().enumerate() {
             stream.log_static(format!("denoise/task{task:03}"), &Transform3D::from_translation([TASK_SPACING * i as f32, 0.0, 0.0]))?;
         }
         let drawer = Env::new(suite, tasks.first().copied().unwrap_or(0))?;

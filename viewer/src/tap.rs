@@ -93,30 +93,13 @@ impl Tap {
     pub fn drain(&mut self, queue: &QueueSender<Telemetry>) -> Result<usize> {
         let mut read = 0;
         loop {
+            let c = &mut self.counts;
+            let [rollout, episodes, denoise] = &mut self.gaps;
             let before = read;
-            while let Some(frame) = self.rollout.try_receive()? {
-                self.counts.rollout += 1;
-                self.counts.lost_in_channel += self.gaps[0].before(frame.header().sequence);
-                push(queue, Telemetry::Rollout(Box::new(*frame)), &mut self.counts)?;
-                read += 1;
-            }
-            while let Some(result) = self.episodes.try_receive()? {
-                self.counts.episodes += 1;
-                self.counts.lost_in_channel += self.gaps[1].before(result.header().sequence);
-                push(queue, Telemetry::Episode(*result), &mut self.counts)?;
-                read += 1;
-            }
-            while let Some(frame) = self.denoise.try_receive()? {
-                self.counts.denoise += 1;
-                self.counts.lost_in_channel += self.gaps[2].before(frame.header().sequence);
-                push(queue, Telemetry::Denoise(Box::new(*frame)), &mut self.counts)?;
-                read += 1;
-            }
-            while let Some(sample) = self.latency.try_receive()? {
-                self.counts.latency += 1;
-                push(queue, Telemetry::Latency(*sample), &mut self.counts)?;
-                read += 1;
-            }
+            read += take(&self.rollout, Some(rollout), &mut c.rollout, |m| Telemetry::Rollout(Box::new(m)), queue, &mut c.lost_in_channel, &mut c.lost_at_queue)?;
+            read += take(&self.episodes, Some(episodes), &mut c.episodes, Telemetry::Episode, queue, &mut c.lost_in_channel, &mut c.lost_at_queue)?;
+            read += take(&self.denoise, Some(denoise), &mut c.denoise, |m| Telemetry::Denoise(Box::new(m)), queue, &mut c.lost_in_channel, &mut c.lost_at_queue)?;
+            read += take(&self.latency, None, &mut c.latency, Telemetry::Latency, queue, &mut c.lost_in_channel, &mut c.lost_at_queue)?;
             if read == before {
                 return Ok(read);
             }
@@ -128,15 +111,32 @@ impl Tap {
     }
 }
 
-fn push(queue: &QueueSender<Telemetry>, message: Telemetry, counts: &mut TapCounts) -> Result<()> {
-    match queue.try_send(message) {
-        Ok(()) => Ok(()),
-        Err(TrySendError::Full(_)) => {
-            counts.lost_at_queue += 1;
-            Ok(())
+/// Moves every message waiting on `receiver` onto `queue`, counting it in
+/// `received`, the gaps before it (where the channel has one sender) in
+/// `lost_in_channel` and a full queue in `lost_at_queue`; returns how many.
+fn take<T: Message>(
+    receiver: &Receiver<T>,
+    mut gaps: Option<&mut Gaps>,
+    received: &mut u64,
+    wrap: impl Fn(T) -> Telemetry,
+    queue: &QueueSender<Telemetry>,
+    lost_in_channel: &mut u64,
+    lost_at_queue: &mut u64,
+) -> Result<usize> {
+    let mut read = 0;
+    while let Some(message) = receiver.try_receive()? {
+        *received += 1;
+        if let Some(gaps) = gaps.as_deref_mut() {
+            *lost_in_channel += gaps.before(message.header().sequence);
         }
-        Err(TrySendError::Disconnected(_)) => Err(ViewerError::RecorderStopped),
+        match queue.try_send(wrap(*message)) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => *lost_at_queue += 1,
+            Err(TrySendError::Disconnected(_)) => return Err(ViewerError::RecorderStopped),
+        }
+        read += 1;
     }
+    Ok(read)
 }
 
 #[cfg(test)]
