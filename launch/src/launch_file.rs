@@ -456,6 +456,10 @@ impl LaunchPlan {
                         flag("checkpoint", checkpoint.display().to_string());
                         flag("condition", condition.to_string());
                     }
+                    PromptSource::Tuned { dir } => {
+                        flag("backend", "tuned".into());
+                        flag("checkpoint", dir.display().to_string());
+                    }
                 }
             }
         }
@@ -498,7 +502,15 @@ fn prompt_spec(file: &Path, section: &ProcessSection, folder: &Path, suite: Suit
             let condition = section.condition.as_deref().unwrap_or("few-shot");
             (PromptSource::Diffuser { checkpoint: dir, condition: Condition::from_str(condition).map_err(|e| field("prompt.condition", &condition, e))? }, Quality::Expert)
         }
-        _ => return Err(field("prompt.backend", &backend, "dataset or diffuser".into())),
+        "tuned" => {
+            let dir = folder.join(section.checkpoint.clone().ok_or_else(|| field("prompt.checkpoint", &"(none)", "a folder of tuned prompts (`pd experiment` wrote them)".into()))?);
+            for &task in tasks {
+                let task_dir = pd_prompt::task_dir(&dir, task, pd_model::baselines::PROMPT_FILE);
+                pd_model::baselines::TunedPrompt::load(&task_dir, suite, task).map_err(|e| field("prompt.checkpoint", &dir.display(), format!("a tuned prompt for task {task} at {}: {e}", task_dir.display())))?;
+            }
+            (PromptSource::Tuned { dir }, Quality::Expert)
+        }
+        _ => return Err(field("prompt.backend", &backend, "dataset, diffuser or tuned".into())),
     };
     if let Some(&task) = tasks.iter().find(|&&t| !pd_data::dataset_path(&data, DatasetKey::new(suite, t, quality)).is_file()) {
         let key = DatasetKey::new(suite, task, quality);

@@ -9,11 +9,15 @@
 //! - [`in_process`]: the same services' library code in one process ([`run_in_process`]).
 //! - [`profile`]: per-hop latency statistics from the run's latency samples.
 //! - [`evaluate`]: a policy backend's returns and normalised scores on test tasks (`pd eval`).
+//! - [`experiment`]: the paper's experiments as resumable grids of cells (`pd experiment`).
+//! - [`report`]: their tables beside the paper's, the claims that held, the plots (`pd report`).
 
 pub mod evaluate;
+pub mod experiment;
 pub mod in_process;
 pub mod launch_file;
 pub mod profile;
+pub mod report;
 pub mod supervise;
 
 use std::path::{Path, PathBuf};
@@ -48,6 +52,10 @@ pub enum LaunchError {
     Data(#[from] pd_data::DataError),
     #[error("evaluation: {reason}")]
     Eval { reason: String },
+    #[error("experiment: {reason}")]
+    Experiment { reason: String },
+    #[error("could not write {}: {source}", path.display())]
+    Write { path: PathBuf, source: std::io::Error },
 }
 
 /// The service binary `name`: in `$PD_BIN_DIR` if set, else next to the

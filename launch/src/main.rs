@@ -4,6 +4,7 @@ mod data_cmd;
 mod diffuser_cmd;
 mod env_cmd;
 mod eval_cmd;
+mod experiment_cmd;
 mod expert_cmd;
 mod train_cmd;
 mod error;
@@ -52,6 +53,14 @@ enum Command {
     /// loss of each task's history segments with every task's prompts, and
     /// with their returns-to-go zeroed.
     Probe(eval_cmd::ProbeArgs),
+    /// Run one of the paper's experiments (table1, table2, guidance, ood,
+    /// lambda): every method, task and seed of it as one cell, tuned on the
+    /// task's few-shot data and rolled out; each cell's raw result is kept
+    /// as JSON, and a finished cell is not run again.
+    Experiment(experiment_cmd::ExperimentArgs),
+    /// Write <results>/REPORT.md from `pd experiment`'s cell results: each
+    /// table beside the paper's numbers, which claims held, and PNG plots.
+    Report(experiment_cmd::ReportArgs),
     /// Train and measure the learned experts of data collection.
     #[command(subcommand)]
     Expert(expert_cmd::ExpertCommand),
@@ -100,6 +109,8 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Demo(args) => demo(&args),
         Command::Collect(args) => data_cmd::collect(&args),
         Command::Expert(command) => command.run(),
+        Command::Experiment(args) => experiment_cmd::experiment(&args),
+        Command::Report(args) => experiment_cmd::report(&args),
         Command::Train(command) => command.run(),
         Command::Tune(TuneCommand::Diffuser(args)) => diffuser_cmd::tune_diffuser(&args),
         Command::Eval(args) => eval_cmd::eval(&args),

@@ -56,7 +56,12 @@ impl std::str::FromStr for Condition {
 /// The checkpoint folder for `task` under `dir`: `dir` itself if it is one
 /// (one diffuser for every task), else `dir/task{III}` (one tuned per task).
 pub fn diffuser_dir(dir: &Path, task: usize) -> PathBuf {
-    if dir.join("config.json").is_file() { dir.to_path_buf() } else { dir.join(format!("task{task:03}")) }
+    task_dir(dir, task, "config.json")
+}
+
+/// `dir` itself if it holds `file` (one for every task), else `dir/task{III}`.
+pub fn task_dir(dir: &Path, task: usize, file: &str) -> PathBuf {
+    if dir.join(file).is_file() { dir.to_path_buf() } else { dir.join(format!("task{task:03}")) }
 }
 
 /// Prompts by the diffusers under one folder.
@@ -71,11 +76,12 @@ pub struct DiffuserPrompts {
 }
 
 impl DiffuserPrompts {
-    /// Diffusers from `dir` (see [`diffuser_dir`]), conditions from the expert
-    /// few-shot data under `data`.
-    pub fn new(dir: &Path, data: &Path, condition: Condition, seed: u64) -> DiffuserPrompts {
+    /// Diffusers from `dir` (see [`diffuser_dir`]), few-shot conditions from
+    /// the `quality` data under `data` (expert, except in the paper's
+    /// Table 2 ablation).
+    pub fn new(dir: &Path, data: &Path, quality: Quality, condition: Condition, seed: u64) -> DiffuserPrompts {
         pd_sim::heap::keep_tensors_on_the_heap();
-        DiffuserPrompts { dir: dir.to_path_buf(), condition, seed, few_shot: DatasetPrompts::new(data, Quality::Expert, seed), models: BTreeMap::new(), frame: Box::new(DenoiseFrame::zeroed()) }
+        DiffuserPrompts { dir: dir.to_path_buf(), condition, seed, few_shot: DatasetPrompts::new(data, quality, seed), models: BTreeMap::new(), frame: Box::new(DenoiseFrame::zeroed()) }
     }
 
     fn suite(request: &PromptRequest) -> Result<Suite, PromptError> {

@@ -23,7 +23,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 mod diffuser;
-pub use diffuser::{diffuser_dir, Condition, DiffuserPrompts};
+mod tuned;
+pub use diffuser::{diffuser_dir, task_dir, Condition, DiffuserPrompts};
+pub use tuned::TunedPrompts;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PromptError {
@@ -38,6 +40,8 @@ pub enum PromptError {
     Model(Box<pd_model::ModelError>),
     #[error("the diffuser for task {task} ({}): {source}; tune one with `pd tune diffuser --task {task} --out {}`", dir.display(), dir.display())]
     Diffuser { dir: PathBuf, task: u32, source: Box<pd_model::ModelError> },
+    #[error("the tuned prompt for task {task} ({}): {source}", dir.display())]
+    Tuned { dir: PathBuf, task: u32, source: Box<pd_model::ModelError> },
     #[error("{key}: the dataset has no episodes to take a prompt from")]
     NoEpisodes { key: DatasetKey },
 }
@@ -67,7 +71,7 @@ pub struct PromptSpec {
     pub source: PromptSource,
     /// The few-shot data root: the dataset prompts, or the diffuser's conditions.
     pub data: PathBuf,
-    /// The dataset prompts' quality (the diffuser's conditions are always expert).
+    /// The quality of the dataset prompts, or of the episodes the diffuser's few-shot conditions come from.
     pub quality: Quality,
     pub seed: u64,
 }
@@ -77,6 +81,8 @@ pub enum PromptSource {
     Dataset,
     /// A diffuser checkpoint folder, or a folder of `task{III}` checkpoints.
     Diffuser { checkpoint: PathBuf, condition: Condition },
+    /// A folder holding a baseline's tuned `prompt.json`, or a folder of `task{III}` ones.
+    Tuned { dir: PathBuf },
 }
 
 impl PromptSpec {
@@ -87,7 +93,8 @@ impl PromptSpec {
     pub fn build(&self) -> Box<dyn PromptBackend> {
         match &self.source {
             PromptSource::Dataset => Box::new(DatasetPrompts::new(&self.data, self.quality, self.seed)),
-            PromptSource::Diffuser { checkpoint, condition } => Box::new(DiffuserPrompts::new(checkpoint, &self.data, *condition, self.seed)),
+            PromptSource::Diffuser { checkpoint, condition } => Box::new(DiffuserPrompts::new(checkpoint, &self.data, self.quality, *condition, self.seed)),
+            PromptSource::Tuned { dir } => Box::new(TunedPrompts::new(dir)),
         }
     }
 
@@ -95,7 +102,8 @@ impl PromptSpec {
     pub fn describe(&self) -> String {
         match &self.source {
             PromptSource::Dataset => format!("dataset ({})", self.quality),
-            PromptSource::Diffuser { checkpoint, condition } => format!("diffuser {} ({condition})", checkpoint.display()),
+            PromptSource::Diffuser { checkpoint, condition } => format!("diffuser {} ({condition}, {})", checkpoint.display(), self.quality),
+            PromptSource::Tuned { dir } => format!("tuned {}", dir.display()),
         }
     }
 }

@@ -24,7 +24,7 @@ fn answer(backend: &mut dyn PromptBackend, task: u32) -> Result<(Prompt, Vec<Den
 
 #[test]
 fn every_reverse_step_is_a_frame_and_the_last_is_the_prompt() {
-    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Condition::FewShot, 0);
+    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Quality::Expert, Condition::FewShot, 0);
     let (prompt, frames) = answer(&mut backend, 2).unwrap();
     assert_eq!(prompt.generator().unwrap(), GeneratorId::Diffuser);
     assert_eq!((prompt.request_id, prompt.task, prompt.num_tokens(), prompt.obs_dim(), prompt.act_dim()), (11, 2, 5, 20, 6));
@@ -46,15 +46,15 @@ fn every_reverse_step_is_a_frame_and_the_last_is_the_prompt() {
     // Noise at k = 100 is far from the prompt; the chain ends near the data's range.
     let spread = |v: &[f32]| v.iter().map(|x| x.abs()).fold(0.0f32, f32::max);
     assert!(spread(frames[0].values()) > spread(last), "x^100 {} vs x^0 {}", spread(frames[0].values()), spread(last));
-    let (again, _) = answer(&mut DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Condition::FewShot, 0), 2).unwrap();
+    let (again, _) = answer(&mut DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Quality::Expert, Condition::FewShot, 0), 2).unwrap();
     assert_eq!(prompt, again, "the same seed gives the same prompt, so a restarted service answers alike");
-    let (other, _) = answer(&mut DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Condition::FewShot, 1), 2).unwrap();
+    let (other, _) = answer(&mut DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Quality::Expert, Condition::FewShot, 1), 2).unwrap();
     assert_ne!(prompt, other, "another seed, another draw");
 }
 
 #[test]
 fn zero_shot_prompts_are_conditioned_on_the_target_return_alone() {
-    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser"), &data("fewshot"), Condition::TargetReturn, 0);
+    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser"), &data("fewshot"), Quality::Expert, Condition::TargetReturn, 0);
     let mut prompt = Prompt::zeroed();
     backend.generate(&PromptRequest::new(3, CHEETAH_VEL, 7, -50.0, GeneratorId::Diffuser), &mut |_| Ok(()), &mut prompt).unwrap();
     // −50 over the 200-step horizon: −0.25 per step, the last five steps' returns-to-go.
@@ -65,7 +65,7 @@ fn zero_shot_prompts_are_conditioned_on_the_target_return_alone() {
 
 #[test]
 fn a_task_without_a_tuned_diffuser_is_named_with_the_command_that_makes_one() {
-    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Condition::FewShot, 0);
+    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Quality::Expert, Condition::FewShot, 0);
     match answer(&mut backend, 3) {
         Err(e @ PromptError::Diffuser { task: 3, .. }) => assert!(e.to_string().contains("pd tune diffuser --task 3 --out") && e.to_string().contains("task003"), "{e}"),
         other => panic!("expected a missing diffuser, got {other:?}"),

@@ -17,7 +17,8 @@ use candle_core::{Device, IndexOp};
 use pd_data::Segments;
 use pd_sim::Suite;
 
-use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt};
+use crate::baselines::adaptor::{load_adaptors, FilmAdaptors};
+use crate::prompt_dt::{tokens_from_segments, Adaptor, Mode, PromptDt};
 use crate::train_dt::{load_frozen, DtCheckpoint};
 use crate::ModelError;
 
@@ -57,6 +58,8 @@ struct Context {
 /// A loaded Prompt-DT checkpoint and the contexts of a batch of environments.
 pub struct DtPolicy {
     model: PromptDt,
+    /// The Adaptor baseline's modules, where the checkpoint has them.
+    adaptors: Option<FilmAdaptors>,
     checkpoint: DtCheckpoint,
     contexts: Vec<Context>,
 }
@@ -66,7 +69,8 @@ impl DtPolicy {
     pub fn load(dir: &Path, suite: Suite) -> Result<DtPolicy, ModelError> {
         pd_sim::heap::keep_tensors_on_the_heap();
         let (checkpoint, model) = load_frozen(dir, suite)?;
-        Ok(DtPolicy { model, checkpoint, contexts: Vec::new() })
+        let adaptors = load_adaptors(dir, &checkpoint)?;
+        Ok(DtPolicy { model, adaptors, checkpoint, contexts: Vec::new() })
     }
 
     pub fn checkpoint(&self) -> &DtCheckpoint {
@@ -178,7 +182,8 @@ impl DtPolicy {
         } else {
             None
         };
-        let predicted = self.model.forward(&history, prompt.as_ref(), None, &mut Mode::Eval)?;
+        let adaptors = self.adaptors.as_ref().map(|a| a as &dyn Adaptor);
+        let predicted = self.model.forward(&history, prompt.as_ref(), adaptors, &mut Mode::Eval)?;
         let last: Vec<f32> = predicted.i((.., k_len - 1, ..))?.flatten_all()?.to_vec1()?;
         actions.copy_from_slice(&last);
         for (env, action) in last.chunks_exact(act_dim).enumerate() {

@@ -32,6 +32,12 @@ impl Linear {
         Ok(Linear { weight: made.weight().clone(), bias })
     }
 
+    /// A layer whose fresh weights and bias are zero (it starts as the zero map).
+    pub fn zeros(inputs: usize, outputs: usize, vb: VarBuilder) -> Result<Linear> {
+        let zero = candle_nn::Init::Const(0.0);
+        Ok(Linear { weight: vb.get_with_hints((outputs, inputs), "weight", zero)?, bias: vb.get_with_hints(outputs, "bias", zero)? })
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (outputs, inputs) = self.weight.dims2()?;
         let mut shape = x.dims().to_vec();

@@ -8,7 +8,9 @@
 //! - [`prompt_diffuser`]: the conditional diffusion model that writes prompts.
 //! - [`guided_update`]: its update from the diffusion and the PLM's gradients.
 //! - [`train_diffuser`]: its pre-training and fine-tuning against a frozen PLM.
+//! - [`baselines`]: the paper's other tuning methods on the same frozen PLM.
 
+pub mod baselines;
 pub mod dt_policy;
 mod error;
 pub mod fused;
@@ -23,7 +25,7 @@ pub use error::ModelError;
 pub use probe::{probe_prompts, PromptProbe};
 pub use prompt_dt::{tokens_from_segments, Adaptor, Mode, PromptDt, PromptDtConfig, Tokens};
 pub use dt_policy::{DtPolicy, Observed, PromptStep};
-pub use train_dt::{eval_target_return, load_checkpoint, load_expert_data, load_frozen, train_dt, DtCheckpoint, DtEvent, DtTrainConfig, DtTrainer, Scale, CODE_VERSION};
+pub use train_dt::{eval_target_return, load_checkpoint, load_expert_data, load_frozen, read_dt_config, train_dt, DtCheckpoint, DtEvent, DtTrainConfig, DtTrainer, Scale, CODE_VERSION};
 pub use guided_update::{merge, Guidance, GuidanceStats, GuidedUpdate};
 pub use prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling, Schedule};
 pub use train_diffuser::{load_diffuser, read_diffuser_config, run_diffuser_training, DiffuserCheckpoint, DiffuserProgress, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Stage, StepLog, DIFFUSER_VERSION};

@@ -96,6 +96,9 @@ pub struct DtCheckpoint {
     /// The return an evaluation episode starts from ([`eval_target_return`]).
     pub target_return: f64,
     pub final_loss: f64,
+    /// The Adaptor baseline's modules, stored beside the PLM's weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adaptor: Option<crate::baselines::adaptor::AdaptorConfig>,
 }
 
 /// The return-to-go an evaluation episode starts from (DESIGN section 5):
@@ -132,10 +135,9 @@ pub fn load_expert_data(root: &Path, suite: Suite, tasks: &[usize]) -> Result<Ve
 }
 
 /// Global L2 norm of all gradients, scaled down to `max_norm` if above; returns the norm before clipping.
-fn clip_grad_norm(varmap: &VarMap, grads: &mut candle_core::backprop::GradStore, max_norm: f64) -> candle_core::Result<f64> {
-    let vars = varmap.all_vars();
+pub(crate) fn clip_grad_norm(vars: &[candle_core::Var], grads: &mut candle_core::backprop::GradStore, max_norm: f64) -> candle_core::Result<f64> {
     let mut total = 0.0f64;
-    for var in &vars {
+    for var in vars {
         if let Some(g) = grads.get(var) {
             total += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         }
@@ -143,7 +145,7 @@ fn clip_grad_norm(varmap: &VarMap, grads: &mut candle_core::backprop::GradStore,
     let norm = total.sqrt();
     if norm > max_norm {
         let scale = max_norm / (norm + 1e-6);
-        for var in &vars {
+        for var in vars {
             if let Some(g) = grads.get(var) {
                 let scaled = (g * scale)?;
                 grads.insert(var, scaled);
@@ -169,13 +171,26 @@ pub struct DtTrainer<'a> {
 impl<'a> DtTrainer<'a> {
     /// A fresh model for `config.suite`, the state statistics taken from `datasets`.
     pub fn new(config: &DtTrainConfig, datasets: &'a [&'a Dataset], stats: &'a StateStats) -> Result<DtTrainer<'a>, ModelError> {
+        DtTrainer::build(config, datasets, stats, None)
+    }
+
+    /// The weights of the checkpoint in `start` as trainable variables
+    /// (Prompt-DT-FT); `stats` must be that checkpoint's statistics.
+    pub fn from_checkpoint(config: &DtTrainConfig, datasets: &'a [&'a Dataset], stats: &'a StateStats, start: &Path) -> Result<DtTrainer<'a>, ModelError> {
+        DtTrainer::build(config, datasets, stats, Some(start))
+    }
+
+    fn build(config: &DtTrainConfig, datasets: &'a [&'a Dataset], stats: &'a StateStats, start: Option<&Path>) -> Result<DtTrainer<'a>, ModelError> {
         pd_sim::heap::keep_tensors_on_the_heap();
         let segments = SegmentConfig::for_suite(config.suite);
         let sampler = SegmentSampler::new(segments, stats, datasets, datasets)?.with_episode_starts(config.episode_start_share)?;
         let info = config.suite.info();
         let model_config = PromptDtConfig::new(info.obs_dim, info.act_dim);
-        let varmap = VarMap::new();
-        let model = PromptDt::new(model_config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+        let mut varmap = VarMap::new();
+        let model = match start {
+            Some(dir) => build_on_weights(dir, Some(&mut varmap), |vb| PromptDt::new(model_config.clone(), vb))?,
+            None => PromptDt::new(model_config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?,
+        };
         let opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
         Ok(DtTrainer { config: config.clone(), model_config, stats, sampler, varmap, model, opt, rng: ChaCha8Rng::seed_from_u64(config.seed) })
     }
@@ -187,10 +202,35 @@ impl<'a> DtTrainer<'a> {
         let prompt = if self.config.prompted { Some(tokens_from_segments(&batch.prompt, &Device::Cpu)?) } else { None };
         let loss = self.model.action_loss(&history, prompt.as_ref(), None, &mut Mode::Train(&mut self.rng))?;
         let mut grads = loss.backward()?;
-        let norm = clip_grad_norm(&self.varmap, &mut grads, self.config.clip_norm)?;
+        let norm = clip_grad_norm(&self.varmap.all_vars(), &mut grads, self.config.clip_norm)?;
         self.opt.set_learning_rate(self.config.lr_at(step));
         self.opt.step(&grads)?;
         Ok((loss.to_scalar::<f32>()? as f64, norm))
+    }
+
+    /// Runs every step of the config, reporting through `on_event`; the mean loss of the last report.
+    pub fn run(&mut self, report_every: usize, on_event: &dyn Fn(DtEvent)) -> Result<f64, ModelError> {
+        let steps = self.config.steps;
+        let (mut since, mut losses, mut norms) = (Instant::now(), Vec::new(), Vec::new());
+        for step in 0..steps {
+            let (loss, norm) = self.step(step)?;
+            losses.push(loss);
+            norms.push(norm);
+            if (step + 1) % report_every.max(1) == 0 || step + 1 == steps {
+                let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+                let segments_per_s = (losses.len() * self.config.batch_size) as f64 / since.elapsed().as_secs_f64();
+                on_event(DtEvent::Progress { step: step + 1, steps, loss: mean(&losses), grad_norm: mean(&norms), lr: self.config.lr_at(step), segments_per_s });
+                if step + 1 < steps {
+                    (since, losses, norms) = (Instant::now(), Vec::new(), Vec::new());
+                }
+            }
+        }
+        Ok(losses.iter().sum::<f64>() / losses.len().max(1) as f64)
+    }
+
+    /// Writes the current weights and `checkpoint` into `out`.
+    pub fn save(&self, checkpoint: &DtCheckpoint, out: &Path) -> Result<(), ModelError> {
+        save_checkpoint(&self.varmap, checkpoint, out)
     }
 }
 
@@ -200,21 +240,7 @@ pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, 
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let stats = StateStats::from_datasets(&refs)?;
     let mut trainer = DtTrainer::new(config, &refs, &stats)?;
-    let (mut since, mut losses, mut norms) = (Instant::now(), Vec::new(), Vec::new());
-    for step in 0..config.steps {
-        let (loss, norm) = trainer.step(step)?;
-        losses.push(loss);
-        norms.push(norm);
-        if (step + 1) % report_every.max(1) == 0 || step + 1 == config.steps {
-            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-            let segments_per_s = (losses.len() * config.batch_size) as f64 / since.elapsed().as_secs_f64();
-            on_event(DtEvent::Progress { step: step + 1, steps: config.steps, loss: mean(&losses), grad_norm: mean(&norms), lr: config.lr_at(step), segments_per_s });
-            if step + 1 < config.steps {
-                (since, losses, norms) = (Instant::now(), Vec::new(), Vec::new());
-            }
-        }
-    }
-    let final_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
+    let final_loss = trainer.run(report_every, on_event)?;
     let checkpoint = DtCheckpoint {
         code_version: CODE_VERSION.to_string(),
         suite: config.suite,
@@ -226,8 +252,9 @@ pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, 
         data_root: data_root.to_path_buf(),
         target_return: eval_target_return(config.suite, datasets),
         final_loss,
+        adaptor: None,
     };
-    save_checkpoint(&trainer.varmap, &checkpoint, out)?;
+    trainer.save(&checkpoint, out)?;
     on_event(DtEvent::Saved { dir: out.to_path_buf() });
     Ok(checkpoint)
 }
@@ -237,7 +264,16 @@ pub(crate) const CONFIG_FILE: &str = "config.json";
 
 /// Writes `varmap`'s tensors and `checkpoint` into `out`, each file whole or not at all.
 pub(crate) fn save_checkpoint(varmap: &VarMap, checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelError> {
-    let tensors: std::collections::HashMap<String, Tensor> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    save_tensors(&varmap_tensors(varmap), checkpoint, out)
+}
+
+/// The tensors of `varmap` by name.
+pub(crate) fn varmap_tensors(varmap: &VarMap) -> std::collections::HashMap<String, Tensor> {
+    varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
+}
+
+/// Writes `tensors` and `checkpoint` into `out`, each file whole or not at all.
+pub(crate) fn save_tensors(tensors: &std::collections::HashMap<String, Tensor>, checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelError> {
     let weights = out.join(WEIGHTS_FILE);
     let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() })?;
     pd_sim::atomic::write_atomically(&weights, &bytes).map_err(|source| ModelError::Write { path: weights.clone(), source })?;
@@ -254,7 +290,7 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path, hint: &str)
 }
 
 /// `dir`'s `config.json`, checked against the code's version and `suite`.
-fn read_dt_config(dir: &Path, suite: Suite) -> Result<DtCheckpoint, ModelError> {
+pub fn read_dt_config(dir: &Path, suite: Suite) -> Result<DtCheckpoint, ModelError> {
     let config_path = dir.join(CONFIG_FILE);
     let checkpoint: DtCheckpoint = read_json(&config_path, &format!("train one with `pd train dt --suite {suite}`"))?;
     if checkpoint.code_version != CODE_VERSION {

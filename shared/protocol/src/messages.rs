@@ -251,6 +251,8 @@ pub enum GeneratorId {
     Dataset = 0,
     /// The conditional diffusion model, from noise (Prompt Diffuser).
     Diffuser = 1,
+    /// A prompt tuned for the task by a baseline (Soft Prompt, Prompt-Tuning DT).
+    Tuned = 2,
 }
 
 impl GeneratorId {
@@ -258,6 +260,7 @@ impl GeneratorId {
         match value {
             0 => Ok(Self::Dataset),
             1 => Ok(Self::Diffuser),
+            2 => Ok(Self::Tuned),
             v => Err(ProtocolError::UnknownValue { what: "generator id", value: v as u32 }),
         }
     }

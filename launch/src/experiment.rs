@@ -1,0 +1,444 @@
+//! `pd experiment`'s library side: each of the paper's experiments as a
+//! grid of cells (method × suite × test task × seed, and the experiment's
+//! own variable), each cell tuned on its task's data where the method tunes
+//! anything, then rolled out with [`evaluate`]; its raw result is one JSON
+//! file, so a finished cell is never run again.
+//!
+//! Every method runs on the same frozen Prompt-DT of the suite. The models
+//! a suite's cells share (the Prompt-DT, the MT-ORL network and the
+//! pre-trained diffuser) come from the checkpoint root at `cpu` and
+//! `paper` scale; at `smoke` scale they are trained in seconds from the
+//! few-shot data, so the smoke runs need nothing but the committed data.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
+use pd_model::baselines::{adaptor, parameter_count, prompt_dt_ft, prompt_tuning_dt, soft_prompt, TuneReport, TuneSettings};
+use pd_model::{run_diffuser_training, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, Guidance, Scale, Stage};
+use pd_policy::{BackendKind, BackendSpec};
+use pd_prompt::{Condition, PromptSource, PromptSpec};
+use pd_sim::Suite;
+use serde::{Deserialize, Serialize};
+
+use crate::{evaluate, EvalConfig, LaunchError};
+
+/// The methods of the paper's Table 1, in its column order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    PromptDtRandom,
+    PromptDtExpert,
+    MtOrl,
+    SoftPrompt,
+    Adaptor,
+    PromptDtFt,
+    PromptTuningDt,
+    PromptDiffuser,
+    PromptDtFtFull,
+}
+
+impl Method {
+    pub const ALL: [Method; 9] = [Method::PromptDtRandom, Method::PromptDtExpert, Method::MtOrl, Method::SoftPrompt, Method::Adaptor, Method::PromptDtFt, Method::PromptTuningDt, Method::PromptDiffuser, Method::PromptDtFtFull];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::PromptDtRandom => "prompt-dt-random",
+            Method::PromptDtExpert => "prompt-dt-expert",
+            Method::MtOrl => "mt-orl",
+            Method::SoftPrompt => soft_prompt::METHOD,
+            Method::Adaptor => adaptor::METHOD,
+            Method::PromptDtFt => prompt_dt_ft::METHOD,
+            Method::PromptTuningDt => prompt_tuning_dt::METHOD,
+            Method::PromptDiffuser => "prompt-diffuser",
+            Method::PromptDtFtFull => prompt_dt_ft::METHOD_FULL,
+        }
+    }
+
+    /// The paper's name for it.
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::PromptDtRandom => "Prompt-DT-Random",
+            Method::PromptDtExpert => "Prompt-DT-Expert",
+            Method::MtOrl => "MT-ORL",
+            Method::SoftPrompt => "Soft Prompt",
+            Method::Adaptor => "Adaptor",
+            Method::PromptDtFt => "Prompt-DT-FT",
+            Method::PromptTuningDt => "Prompt-Tuning DT",
+            Method::PromptDiffuser => "Prompt Diffuser",
+            Method::PromptDtFtFull => "Prompt-DT-FT-Full",
+        }
+    }
+
+    /// The parameter-efficient tuning methods the paper ranks Prompt Diffuser against.
+    pub fn parameter_efficient(self) -> bool {
+        matches!(self, Method::SoftPrompt | Method::Adaptor | Method::PromptTuningDt)
+    }
+}
+
+/// The experiments `pd experiment` runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Experiment {
+    /// Every method on the four suites' test tasks (the paper's Table 1).
+    Table1,
+    /// Cheetah-vel: prompt initialisation × tuning-data quality, Prompt-Tuning DT against Prompt Diffuser (Table 2).
+    Table2,
+    /// The four update variants of the diffuser's guidance (Figure 4).
+    Guidance,
+    /// Ant-dir's out-of-distribution tasks, few-shot and zero-shot (Table 3).
+    Ood,
+    /// λ, the weight of the PLM's gradient, on cheetah-vel.
+    Lambda,
+}
+
+impl Experiment {
+    pub const ALL: [Experiment; 5] = [Experiment::Table1, Experiment::Table2, Experiment::Guidance, Experiment::Ood, Experiment::Lambda];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Experiment::Table1 => "table1",
+            Experiment::Table2 => "table2",
+            Experiment::Guidance => "guidance",
+            Experiment::Ood => "ood",
+            Experiment::Lambda => "lambda",
+        }
+    }
+
+    /// The suites it runs on.
+    pub fn suites(self) -> Vec<Suite> {
+        match self {
+            Experiment::Table1 | Experiment::Guidance => vec![Suite::CheetahDir, Suite::CheetahVel, Suite::AntDir, Suite::Reach],
+            Experiment::Table2 | Experiment::Lambda => vec![Suite::CheetahVel],
+            Experiment::Ood => vec![Suite::AntDirOod],
+        }
+    }
+
+    /// The λ values of the sweep.
+    pub const LAMBDAS: [f64; 5] = [0.0, 0.5, 1.0, 2.0, 5.0];
+
+    /// Its cells on `suite`'s `tasks` for `seeds`.
+    pub fn cells(self, suite: Suite, tasks: &[usize], seeds: &[u64]) -> Vec<Cell> {
+        let base = |method: Method, task: usize, seed: u64| Cell { experiment: self, suite, method, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false };
+        let mut cells = Vec::new();
+        for &task in tasks {
+            for &seed in seeds {
+                let cell = |method| base(method, task, seed);
+                match self {
+                    Experiment::Table1 => cells.extend(Method::ALL.map(cell)),
+                    Experiment::Table2 => {
+                        for method in [Method::PromptTuningDt, Method::PromptDiffuser] {
+                            for init in Quality::ALL {
+                                cells.extend(Quality::ALL.map(|data| Cell { init, data, ..cell(method) }));
+                            }
+                        }
+                    }
+                    Experiment::Guidance => cells.extend(Guidance::ALL.map(|guidance| Cell { guidance, ..cell(Method::PromptDiffuser) })),
+                    Experiment::Ood => {
+                        cells.extend([Method::PromptDtExpert, Method::PromptTuningDt, Method::PromptDiffuser].map(cell));
+                        cells.push(Cell { zero_shot: true, ..cell(Method::PromptDiffuser) });
+                    }
+                    Experiment::Lambda => cells.extend(Experiment::LAMBDAS.map(|lambda| Cell { lambda, ..cell(Method::PromptDiffuser) })),
+                }
+            }
+        }
+        cells
+    }
+}
+
+impl std::fmt::Display for Experiment {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Experiment {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Experiment, String> {
+        Experiment::ALL.into_iter().find(|e| e.name() == name).ok_or_else(|| {
+            let known: Vec<&str> = Experiment::ALL.iter().map(|e| e.name()).collect();
+            format!("unknown experiment '{name}': expected one of {}", known.join(", "))
+        })
+    }
+}
+
+/// One run: a method on one task and seed, with the experiment's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    pub experiment: Experiment,
+    pub suite: Suite,
+    pub method: Method,
+    pub task: usize,
+    pub seed: u64,
+    /// The few-shot data a prompt-tuning method starts from, or the diffuser's conditions come from.
+    pub init: Quality,
+    /// The few-shot data the tuning runs on.
+    pub data: Quality,
+    /// The diffuser's update variant.
+    pub guidance: Guidance,
+    pub lambda: f64,
+    /// No few-shot data at all: the diffuser untuned, conditioned on the target return.
+    pub zero_shot: bool,
+}
+
+impl Cell {
+    /// Its file name (without `.json`): every setting that tells it apart.
+    pub fn id(&self) -> String {
+        let mut id = format!("{}-task{:03}-seed{}", self.method.name(), self.task, self.seed);
+        if self.experiment == Experiment::Table2 {
+            id.push_str(&format!("-init-{}-data-{}", self.init, self.data));
+        }
+        if self.experiment == Experiment::Guidance {
+            id.push_str(&format!("-{}", self.guidance));
+        }
+        if self.experiment == Experiment::Lambda {
+            id.push_str(&format!("-lambda{}", self.lambda));
+        }
+        if self.zero_shot {
+            id.push_str("-zero-shot");
+        }
+        id
+    }
+}
+
+/// How much tuning and evaluation a cell gets.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Budget {
+    pub scale: Scale,
+    /// Evaluation episodes per cell.
+    pub episodes: usize,
+    /// Optimisation steps of every gradient method on the few-shot data (Soft Prompt, Adaptor, Prompt-DT-FT, Prompt Diffuser).
+    pub tune_steps: usize,
+    /// Prompt-DT-FT-Full's steps on the task's full data.
+    pub full_steps: usize,
+    /// Prompt-Tuning DT's iterations.
+    pub rank_iterations: usize,
+    pub batch_size: usize,
+}
+
+impl Budget {
+    /// `paper`: the paper's 20 epochs × 100 steps (100 epochs for FT-Full);
+    /// `cpu`: one epoch (five for FT-Full), about 7 core-minutes per task and
+    /// seed of Table 1 on cheetah (measured: 100 steps of Prompt Diffuser's
+    /// guided tuning ~55 s, Prompt-DT-FT ~38 s, Soft Prompt and Adaptor
+    /// ~17 s, 50 Prompt-Tuning DT iterations ~50 s); `smoke`: seconds.
+    pub fn for_scale(scale: Scale) -> Budget {
+        match scale {
+            Scale::Smoke => Budget { scale, episodes: 1, tune_steps: 2, full_steps: 2, rank_iterations: 2, batch_size: 4 },
+            Scale::Cpu => Budget { scale, episodes: 5, tune_steps: 100, full_steps: 500, rank_iterations: 50, batch_size: 32 },
+            Scale::Paper => Budget { scale, episodes: 10, tune_steps: 2_000, full_steps: 10_000, rank_iterations: 2_000, batch_size: 32 },
+        }
+    }
+}
+
+/// One cell's raw result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CellResult {
+    pub cell: Cell,
+    pub budget: Budget,
+    /// What the method tuned (absent for the untuned methods).
+    pub tuning: Option<TuneReport>,
+    pub returns: Vec<f64>,
+    pub mean_return: f64,
+    pub expert_return: Option<f64>,
+    pub random_return: Option<f64>,
+    pub normalised: Option<f64>,
+    pub tune_seconds: f64,
+    pub eval_seconds: f64,
+}
+
+/// Where a run reads and writes.
+#[derive(Debug, Clone)]
+pub struct ExperimentConfig {
+    pub budget: Budget,
+    /// The few-shot data: tuning data, prompts and the normalised score's returns.
+    pub data: PathBuf,
+    /// The tasks' full datasets (Prompt-DT-FT-Full) and, for a missing pre-trained diffuser, the training tasks' data.
+    pub full_data: PathBuf,
+    /// `<suite>/prompt-dt`, `<suite>/mt-orl` and `<suite>/diffuser` at cpu and paper scale.
+    pub checkpoints: PathBuf,
+    /// Results go to `<out>/<experiment>/<suite>/<cell>.json`; work files to `<out>/.work`.
+    pub out: PathBuf,
+}
+
+/// The models every cell of a suite shares.
+#[derive(Debug, Clone)]
+pub struct SuiteModels {
+    pub plm: PathBuf,
+    /// The MT-ORL network, or why there is none (only its cells need it).
+    pub mt_orl: Result<PathBuf, String>,
+    pub diffuser: PathBuf,
+}
+
+impl ExperimentConfig {
+    pub fn result_path(&self, cell: &Cell) -> PathBuf {
+        self.out.join(cell.experiment.name()).join(cell.suite.name()).join(format!("{}.json", cell.id()))
+    }
+
+    fn work_dir(&self) -> PathBuf {
+        self.out.join(".work")
+    }
+
+    fn dataset(&self, root: &Path, suite: Suite, task: usize, quality: Quality) -> Result<Dataset, LaunchError> {
+        let key = DatasetKey::new(suite, task, quality);
+        Ok(Dataset::load(&dataset_path(root, key), Some(key))?)
+    }
+
+    /// The suite's shared models: from the checkpoint root (cpu, paper),
+    /// pre-training the diffuser where the root has none; or, at smoke
+    /// scale, trained in seconds on the few-shot data of `tasks`.
+    pub fn suite_models(&self, suite: Suite, tasks: &[usize]) -> Result<SuiteModels, LaunchError> {
+        let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: e.to_string() };
+        if self.budget.scale == Scale::Smoke {
+            let dir = self.work_dir().join(suite.name());
+            let datasets = pd_model::load_expert_data(&self.data, suite, tasks).map_err(model_err)?;
+            let models = SuiteModels { plm: dir.join("prompt-dt"), mt_orl: Ok(dir.join("mt-orl")), diffuser: dir.join("diffuser") };
+            for (out, prompted) in [(models.plm.clone(), true), (dir.join("mt-orl"), false)] {
+                if !out.join("config.json").is_file() {
+                    pd_model::train_dt(&DtTrainConfig::new(suite, Scale::Smoke, prompted, 0), &datasets, &self.data, &out, usize::MAX, &|_| {}).map_err(model_err)?;
+                }
+            }
+            if !models.diffuser.join("config.json").is_file() {
+                self.pretrain_diffuser(suite, &models.plm, &datasets, &self.data, &models.diffuser).map_err(model_err)?;
+            }
+            return Ok(models);
+        }
+        let root = self.checkpoints.join(suite.name());
+        let need = |name: &str, how: String| -> Result<PathBuf, LaunchError> {
+            let dir = root.join(name);
+            if dir.join("config.json").is_file() {
+                Ok(dir)
+            } else {
+                Err(LaunchError::Experiment { reason: format!("{suite} has no {name} checkpoint at {}: make one with `{how} --out {}`", dir.display(), dir.display()) })
+            }
+        };
+        let plm = need("prompt-dt", format!("pd train dt --suite {suite} --scale cpu --data datasets-full"))?;
+        let mt_orl = need("mt-orl", format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets-full")).map_err(|e| e.to_string());
+        let diffuser = match need("diffuser", String::new()) {
+            Ok(dir) => dir,
+            Err(_) => {
+                let dir = self.work_dir().join(suite.name()).join("diffuser");
+                if !dir.join("config.json").is_file() {
+                    let datasets = pd_model::load_expert_data(&self.full_data, suite, &suite.train_tasks()).map_err(model_err)?;
+                    self.pretrain_diffuser(suite, &plm, &datasets, &self.full_data, &dir).map_err(model_err)?;
+                }
+                dir
+            }
+        };
+        Ok(SuiteModels { plm, mt_orl, diffuser })
+    }
+
+    fn pretrain_diffuser(&self, suite: Suite, plm_dir: &Path, datasets: &[Dataset], data_root: &Path, out: &Path) -> Result<(), pd_model::ModelError> {
+        let plm = FrozenPlm::load(plm_dir, suite)?;
+        let refs: Vec<&Dataset> = datasets.iter().collect();
+        let config = DiffuserTrainConfig::new(suite, Stage::Pretrain, self.budget.scale, Guidance::Dm, 1.0, 0);
+        let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, None)?;
+        run_diffuser_training(&mut trainer, plm_dir, data_root, out, usize::MAX, &mut |_| {})?;
+        Ok(())
+    }
+
+    /// Tunes (where the method tunes) and evaluates `cell`, writes its JSON and returns it.
+    pub fn run_cell(&self, cell: &Cell, models: &SuiteModels) -> Result<CellResult, LaunchError> {
+        let work = self.work_dir().join(cell.experiment.name()).join(cell.suite.name()).join(cell.id());
+        let started = Instant::now();
+        let (tuning, policy, source, quality) = self.tune(cell, models, &work)?;
+        let tune_seconds = started.elapsed().as_secs_f64();
+        let started = Instant::now();
+        let config = EvalConfig {
+            suite: cell.suite,
+            tasks: vec![cell.task],
+            policy: BackendSpec { checkpoint: Some(policy), ..BackendSpec::new(BackendKind::PromptDt, 0, 1) },
+            prompts: PromptSpec { source, data: self.data.clone(), quality, seed: cell.seed },
+            data: self.data.clone(),
+            episodes: self.budget.episodes,
+            seeds: vec![cell.seed],
+            env_threads: 1,
+        };
+        let report = evaluate(&config, &mut |_, _| {})?;
+        let task = &report.tasks[0];
+        let result = CellResult {
+            cell: cell.clone(),
+            budget: self.budget,
+            tuning,
+            returns: task.returns.clone(),
+            mean_return: task.mean,
+            expert_return: task.expert_return,
+            random_return: task.random_return,
+            normalised: task.normalised,
+            tune_seconds,
+            eval_seconds: started.elapsed().as_secs_f64(),
+        };
+        let path = self.result_path(cell);
+        let mut json = serde_json::to_vec_pretty(&result).expect("plain data serialises");
+        json.push(b'\n');
+        pd_sim::atomic::write_atomically(&path, &json).map_err(|source| LaunchError::Write { path: path.clone(), source })?;
+        if work.exists() {
+            std::fs::remove_dir_all(&work).map_err(|source| LaunchError::Write { path: work.clone(), source })?;
+        }
+        Ok(result)
+    }
+
+    /// Runs the method's tuning into `work`: what it tuned, the policy
+    /// checkpoint to roll out, and where its prompts come from.
+    fn tune(&self, cell: &Cell, models: &SuiteModels, work: &Path) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
+        let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("{} {} task {} seed {}: {e}", cell.method.name(), cell.suite, cell.task, cell.seed) };
+        let budget = &self.budget;
+        let settings = |steps: usize| TuneSettings { batch_size: budget.batch_size, ..TuneSettings::paper(steps, cell.seed) };
+        let few_shot = || self.dataset(&self.data, cell.suite, cell.task, cell.data);
+        let init = || self.dataset(&self.data, cell.suite, cell.task, cell.init);
+        let tuned = PromptSource::Tuned { dir: work.to_path_buf() };
+        let plm = models.plm.clone();
+        Ok(match cell.method {
+            Method::PromptDtExpert => (None, plm, PromptSource::Dataset, Quality::Expert),
+            Method::PromptDtRandom => (None, plm, PromptSource::Dataset, Quality::Random),
+            Method::MtOrl => (None, models.mt_orl.clone().map_err(|reason| LaunchError::Experiment { reason })?, PromptSource::Dataset, Quality::Expert),
+            Method::SoftPrompt => {
+                let (prompt, report) = soft_prompt::tune(&plm, cell.task, &few_shot()?, &init()?, &settings(budget.tune_steps)).map_err(model_err)?;
+                prompt.save(work).map_err(model_err)?;
+                (Some(report), plm, tuned, Quality::Expert)
+            }
+            Method::PromptTuningDt => {
+                let rank = prompt_tuning_dt::RankSettings { batch_size: budget.batch_size.min(16), ..prompt_tuning_dt::RankSettings::new(budget.rank_iterations, cell.seed) };
+                let (prompt, report) = prompt_tuning_dt::tune(&plm, cell.task, &few_shot()?, &init()?, &rank).map_err(model_err)?;
+                prompt.save(work).map_err(model_err)?;
+                (Some(report), plm, tuned, Quality::Expert)
+            }
+            Method::Adaptor => {
+                let report = adaptor::tune(&plm, cell.task, &few_shot()?, &settings(budget.tune_steps), work).map_err(model_err)?;
+                (Some(report), work.to_path_buf(), PromptSource::Dataset, Quality::Expert)
+            }
+            Method::PromptDtFt => {
+                let report = prompt_dt_ft::tune(&plm, &few_shot()?, &settings(budget.tune_steps), work).map_err(model_err)?;
+                (Some(report), work.to_path_buf(), PromptSource::Dataset, Quality::Expert)
+            }
+            Method::PromptDtFtFull => {
+                let full = self.dataset(&self.full_data, cell.suite, cell.task, Quality::Expert)?;
+                let report = prompt_dt_ft::tune(&plm, &full, &settings(budget.full_steps), work).map_err(model_err)?;
+                (Some(report), work.to_path_buf(), PromptSource::Dataset, Quality::Expert)
+            }
+            Method::PromptDiffuser if cell.zero_shot => {
+                (None, plm, PromptSource::Diffuser { checkpoint: models.diffuser.clone(), condition: Condition::TargetReturn }, Quality::Expert)
+            }
+            Method::PromptDiffuser => {
+                let frozen = FrozenPlm::load(&plm, cell.suite).map_err(model_err)?;
+                let data = few_shot()?;
+                let refs = [&data];
+                let mut config = DiffuserTrainConfig::new(cell.suite, Stage::Tune, budget.scale, cell.guidance, cell.lambda, cell.seed);
+                (config.steps, config.batch_size) = (budget.tune_steps, budget.batch_size);
+                let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&models.diffuser)).map_err(model_err)?;
+                let mut losses = Vec::new();
+                let checkpoint = run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |p| losses.push(p.dt_loss.or(p.dm_loss).unwrap_or(f64::NAN))).map_err(model_err)?;
+                let tenth = (losses.len() / 10).max(1);
+                let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+                let report = TuneReport {
+                    tuned_parameters: parameter_count(work).map_err(model_err)?,
+                    plm_parameters: parameter_count(&plm).map_err(model_err)?,
+                    first_loss: mean(&losses[..tenth.min(losses.len())]),
+                    final_loss: checkpoint.final_dt_loss.or(checkpoint.final_dm_loss).unwrap_or(f64::NAN),
+                };
+                (Some(report), plm, PromptSource::Diffuser { checkpoint: work.to_path_buf(), condition: Condition::FewShot }, cell.init)
+            }
+        })
+    }
+}

@@ -1,0 +1,139 @@
+//! `pd experiment NAME` and `pd report DIR`: the paper's experiments as
+//! resumable grids of cells, and the report that sets them beside the
+//! paper's numbers.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use pd_launch::experiment::{Budget, Experiment, ExperimentConfig};
+use pd_model::Scale;
+use pd_sim::Suite;
+
+use crate::data_cmd::parse_tasks;
+use crate::error::CliError;
+use crate::progress::progress_bar;
+
+#[derive(Args)]
+pub struct ExperimentArgs {
+    /// table1, table2, guidance, ood or lambda.
+    name: Experiment,
+    /// smoke (seconds per cell, its own tiny models: CI), cpu or paper
+    /// (the committed checkpoints under --checkpoints).
+    #[arg(long, default_value = "cpu")]
+    scale: String,
+    /// Seeds, comma-separated: each tunes and evaluates on its own.
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
+    seeds: Vec<u64>,
+    /// Suites to run, comma-separated (default: all of the experiment's).
+    #[arg(long, value_delimiter = ',')]
+    suites: Vec<String>,
+    /// Tasks: indices, or `test` (each suite's split; at smoke scale, which
+    /// checks the mechanics, only its first test task).
+    #[arg(long, default_value = "test")]
+    tasks: String,
+    /// Results: <out>/<experiment>/<suite>/<cell>.json; finished cells are not run again.
+    #[arg(long, default_value = "results")]
+    out: PathBuf,
+    /// Few-shot data: the tuning data, the prompts and the normalised score's returns.
+    #[arg(long, default_value = "data/fewshot")]
+    data: PathBuf,
+    /// The tasks' full datasets (Prompt-DT-FT-Full; default datasets-full, at smoke scale the few-shot data).
+    #[arg(long)]
+    full_data: Option<PathBuf>,
+    /// <suite>/prompt-dt, <suite>/mt-orl and <suite>/diffuser (cpu and paper scale).
+    #[arg(long, default_value = "data/checkpoints")]
+    checkpoints: PathBuf,
+}
+
+pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
+    if args.seeds.is_empty() {
+        return Err(CliError::Zero { what: "--seeds" });
+    }
+    let scale: Scale = args.scale.parse()?;
+    let suites: Vec<Suite> = if args.suites.is_empty() { args.name.suites() } else { args.suites.iter().map(|s| s.parse()).collect::<Result<_, _>>()? };
+    if let Some(other) = suites.iter().find(|s| !args.name.suites().contains(s)) {
+        let known: Vec<&str> = args.name.suites().iter().map(|s| s.name()).collect();
+        return Err(CliError::Usage(format!("{} runs on {}, not on {other}", args.name, known.join(", "))));
+    }
+    let full_data = args.full_data.clone().unwrap_or_else(|| if scale == Scale::Smoke { args.data.clone() } else { PathBuf::from("datasets-full") });
+    let config = ExperimentConfig { budget: Budget::for_scale(scale), data: args.data.clone(), full_data, checkpoints: args.checkpoints.clone(), out: args.out.clone() };
+    let mut plan = Vec::new();
+    for &suite in &suites {
+        let mut tasks = parse_tasks(suite, &args.tasks)?;
+        if scale == Scale::Smoke && args.tasks == "test" {
+            tasks.truncate(1);
+        }
+        plan.push((suite, tasks.clone(), args.name.cells(suite, &tasks, &args.seeds)));
+    }
+    let total: usize = plan.iter().map(|(_, _, cells)| cells.len()).sum();
+    let done: usize = plan.iter().flat_map(|(_, _, cells)| cells).filter(|c| config.result_path(c).is_file()).count();
+    println!("{} at {} scale: {total} cells on {}, {done} already done (under {})", args.name, args.scale, suites.iter().map(|s| s.name()).collect::<Vec<_>>().join(", "), args.out.display());
+    let bar = progress_bar(total as u64, "cells", format!("{}", args.name));
+    bar.set_position(done as u64);
+    let mut failed = Vec::new();
+    for (suite, tasks, cells) in &plan {
+        let todo: Vec<_> = cells.iter().filter(|c| !config.result_path(c).is_file()).collect();
+        if todo.is_empty() {
+            continue;
+        }
+        bar.set_message(format!("{suite}: preparing its models"));
+        let models = match config.suite_models(*suite, tasks) {
+            Ok(models) => models,
+            Err(e) => {
+                bar.inc(todo.len() as u64);
+                failed.push(format!("{suite} ({} cells not run): {e}", todo.len()));
+                continue;
+            }
+        };
+        for cell in todo {
+            bar.set_message(format!("{suite} {}", cell.id()));
+            match config.run_cell(cell, &models) {
+                Ok(result) => {
+                    let line = format!("{suite} {}: return {:.1}{}", cell.id(), result.mean_return, result.normalised.map_or(String::new(), |n| format!(", normalised {n:.1}")));
+                    if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
+                }
+                Err(e) => failed.push(format!("{suite} {}: {e}", cell.id())),
+            }
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    if failed.is_empty() {
+        println!("{}: all {total} cells done; `pd report {}` writes the tables", args.name, args.out.display());
+        Ok(())
+    } else {
+        Err(CliError::Usage(format!("{}: {} of {total} cells or suites did not run:\n  {}", args.name, failed.len(), failed.join("\n  "))))
+    }
+}
+
+#[derive(Args)]
+pub struct ReportArgs {
+    /// The results folder of `pd experiment` (its --out).
+    #[arg(default_value = "results")]
+    results: PathBuf,
+    /// The TrueType font of the plots' text (scripts/setup.sh fetches it).
+    #[arg(long, default_value = ".cache/fonts/DejaVuSans.ttf")]
+    font: PathBuf,
+    /// A tuned diffuser whose reverse chain the denoising plot shows
+    /// (a folder of task<III> checkpoints, or one); `none` for no plot.
+    #[arg(long, default_value = "data/checkpoints/cheetah-vel/diffuser-tuned")]
+    diffuser: String,
+    /// The diffuser's suite and task.
+    #[arg(long, default_value = "cheetah-vel")]
+    diffuser_suite: String,
+    #[arg(long, default_value_t = 2)]
+    diffuser_task: usize,
+    /// The few-shot data its conditions, and the probe's segments, come from.
+    #[arg(long, default_value = "data/fewshot")]
+    data: PathBuf,
+    /// <suite>/prompt-dt of the cpu- and paper-scale results (probed for whether they read their prompts).
+    #[arg(long, default_value = "data/checkpoints")]
+    checkpoints: PathBuf,
+}
+
+pub fn report(args: &ReportArgs) -> Result<(), CliError> {
+    let diffuser = if args.diffuser == "none" { None } else { Some((args.diffuser_suite.parse()?, args.diffuser_task, PathBuf::from(&args.diffuser), args.data.clone())) };
+    let path = pd_launch::report::write_report(&pd_launch::report::ReportConfig { results: args.results.clone(), font: args.font.clone(), diffuser, checkpoints: args.checkpoints.clone(), data: args.data.clone() })?;
+    println!("wrote {} (plots in {})", path.display(), args.results.join("plots").display());
+    Ok(())
+}

@@ -1,0 +1,482 @@
+//! `pd report`'s library side: reads every cell result under a results
+//! folder, sets each experiment's table beside the paper's numbers for the
+//! same cell, says which of the paper's claims held here, and draws the
+//! plots (guidance ablation, λ sweep, the denoising process) as PNGs.
+//!
+//! A table entry is the mean over the suite's test tasks, then mean ±
+//! population std over seeds, of the return and of the normalised score
+//! 100·(R − R_random)/(R_expert − R_random) (the few-shot data's returns).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use pd_data::Quality;
+use pd_model::Guidance;
+use pd_sim::Suite;
+use plotters::prelude::*;
+
+use crate::evaluate::mean_std;
+use crate::experiment::{CellResult, Experiment, Method};
+use crate::LaunchError;
+
+/// Every cell result under `dir` (`<experiment>/<suite>/<cell>.json`).
+pub fn load_results(dir: &Path) -> Result<Vec<CellResult>, LaunchError> {
+    let read_dir = |d: &Path| std::fs::read_dir(d).map_err(|source| LaunchError::Read { path: d.to_path_buf(), source });
+    let mut results = Vec::new();
+    for experiment in Experiment::ALL {
+        let folder = dir.join(experiment.name());
+        if !folder.is_dir() {
+            continue;
+        }
+        for suite in read_dir(&folder)? {
+            let suite = suite.map_err(|source| LaunchError::Read { path: folder.clone(), source })?.path();
+            if !suite.is_dir() {
+                continue;
+            }
+            let mut files: Vec<PathBuf> = read_dir(&suite)?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e == "json")).collect();
+            files.sort();
+            for path in files {
+                let text = std::fs::read_to_string(&path).map_err(|source| LaunchError::Read { path: path.clone(), source })?;
+                let result: CellResult = serde_json::from_str(&text).map_err(|e| LaunchError::Parse { path: path.clone(), message: format!("not a cell result of `pd experiment`: {e}; delete it and run the experiment again") })?;
+                results.push(result);
+            }
+        }
+    }
+    Ok(results)
+}
+
+/// Mean ± population std over seeds of the per-seed task means.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Summary {
+    pub mean: f64,
+    pub std: f64,
+    pub normalised: Option<f64>,
+    pub normalised_std: Option<f64>,
+    pub seeds: usize,
+    pub cells: usize,
+}
+
+/// The summary of `cells` (one method and setting of one suite), if any.
+pub fn summarise(cells: &[&CellResult]) -> Option<Summary> {
+    if cells.is_empty() {
+        return None;
+    }
+    let mut by_seed: BTreeMap<u64, Vec<&CellResult>> = BTreeMap::new();
+    for c in cells {
+        by_seed.entry(c.cell.seed).or_default().push(c);
+    }
+    let returns: Vec<f64> = by_seed.values().map(|cs| mean_std(&cs.iter().map(|c| c.mean_return).collect::<Vec<_>>()).0).collect();
+    let normalised: Option<Vec<f64>> = by_seed.values().map(|cs| cs.iter().map(|c| c.normalised).collect::<Option<Vec<f64>>>().map(|n| mean_std(&n).0)).collect();
+    let (mean, std) = mean_std(&returns);
+    let n = normalised.as_deref().map(mean_std);
+    Some(Summary { mean, std, normalised: n.map(|n| n.0), normalised_std: n.map(|n| n.1), seeds: by_seed.len(), cells: cells.len() })
+}
+
+/// The paper's numbers (mean ± std), for the cells our tables share with it.
+mod paper {
+    use super::*;
+
+    /// Table 1, by suite and method (the paper's column order).
+    pub fn table1(suite: Suite, method: Method) -> Option<(f64, f64)> {
+        let row: [(f64, f64); 9] = match suite {
+            Suite::CheetahDir => [(935.3, 2.6), (934.6, 4.4), (-46.2, 3.4), (940.2, 1.0), (875.2, 4.2), (936.9, 4.8), (941.5, 3.2), (945.3, 7.2), (950.6, 1.2)],
+            Suite::CheetahVel => [(-127.7, 9.9), (-43.5, 3.4), (-146.6, 2.1), (-41.8, 2.1), (-63.8, 6.3), (-40.1, 3.8), (-39.5, 3.7), (-35.3, 2.4), (-23.0, 1.1)],
+            Suite::AntDir => [(278.7, 38.7), (420.2, 5.1), (110.5, 2.2), (379.1, 33.7), (361.4, 5.6), (425.2, 8.6), (427.9, 4.3), (432.1, 6.7), (494.2, 2.3)],
+            Suite::Reach => [(457.2, 30.3), (469.8, 29.9), (264.1, 9.6), (448.7, 41.3), (477.9, 2.1), (478.1, 27.8), (472.5, 29.0), (555.7, 6.8), (564.7, 0.7)],
+            Suite::AntDirOod => return None,
+        };
+        Method::ALL.iter().position(|&m| m == method).map(|i| row[i])
+    }
+
+    /// Table 1's "Sizes" row.
+    pub fn size(method: Method) -> &'static str {
+        match method {
+            Method::SoftPrompt | Method::PromptTuningDt => "0.24K (0.0018%)",
+            Method::Adaptor => "13.49K (0.098%)",
+            Method::PromptDtFt | Method::PromptDtFtFull => "13.71M (100%)",
+            Method::PromptDiffuser => "0.17M (1.24%)",
+            _ => "-",
+        }
+    }
+
+    /// Table 2 (cheetah-vel): by method, prompt initialisation and dataset quality.
+    pub fn table2(method: Method, init: Quality, data: Quality) -> Option<(f64, f64)> {
+        let q = |q: Quality| Quality::ALL.iter().position(|&x| x == q).unwrap_or(0);
+        let ptdt = [[(-42.1, 1.3), (-49.9, 1.6), (-89.2, 5.8)], [(-41.4, 0.8), (-50.3, 1.9), (-90.3, 5.3)], [(-41.2, 0.8), (-50.4, 1.9), (-90.4, 4.8)]];
+        let pd = [[(-32.6, 1.3), (-34.2, 2.8), (-33.5, 2.0)], [(-34.2, 2.8), (-33.5, 2.0), (-34.4, 2.4)], [(-33.5, 2.0), (-33.2, 2.2), (-32.5, 1.6)]];
+        match method {
+            Method::PromptTuningDt => Some(ptdt[q(data)][q(init)]),
+            Method::PromptDiffuser => Some(pd[q(data)][q(init)]),
+            _ => None,
+        }
+    }
+
+    /// Table 3 (ant-dir-ood): few-shot and zero-shot.
+    pub fn ood(method: Method, zero_shot: bool) -> Option<(f64, f64)> {
+        match (method, zero_shot) {
+            (Method::PromptDtExpert, false) => Some((526.0, 1.5)),
+            (Method::PromptTuningDt, false) => Some((540.8, 8.7)),
+            (Method::PromptDiffuser, false) => Some((546.8, 9.3)),
+            (Method::PromptDiffuser, true) => Some((329.2, 21.8)),
+            _ => None,
+        }
+    }
+}
+
+fn ours(s: Option<Summary>) -> String {
+    match s {
+        None => "not run".into(),
+        Some(s) => {
+            let n = s.normalised.map_or(String::new(), |n| format!(" (norm. {n:.1} ± {:.1})", s.normalised_std.unwrap_or(0.0)));
+            format!("{:.1} ± {:.1}{n}", s.mean, s.std)
+        }
+    }
+}
+
+fn theirs(p: Option<(f64, f64)>) -> String {
+    p.map_or("-".into(), |(m, s)| format!("{m:.1} ± {s:.1}"))
+}
+
+/// How far `a` is ahead of `b` on the normalised score (else the return),
+/// and what that is beside their spread over seeds.
+fn compare(a: Summary, b: Summary) -> (f64, &'static str) {
+    let (x, y, sx, sy) = match (a.normalised, b.normalised) {
+        (Some(x), Some(y)) => (x, y, a.normalised_std.unwrap_or(0.0), b.normalised_std.unwrap_or(0.0)),
+        _ => (a.mean, b.mean, a.std, b.std),
+    };
+    let spread = if a.seeds.min(b.seeds) < 2 {
+        "one seed: no spread to compare with"
+    } else if (x - y).abs() > sx.max(sy) {
+        "beyond the spread over seeds"
+    } else {
+        "within the spread over seeds"
+    };
+    (x - y, spread)
+}
+
+fn held(yes: bool) -> &'static str {
+    if yes { "**held**" } else { "**did not hold**" }
+}
+
+/// What the report is made from.
+pub struct ReportConfig {
+    pub results: PathBuf,
+    /// The TTF the plots' text is drawn with.
+    pub font: PathBuf,
+    /// A tuned diffuser (a folder of `task<III>` checkpoints or one) whose
+    /// reverse chain the denoising plot shows, with the data of its conditions.
+    pub diffuser: Option<(Suite, usize, PathBuf, PathBuf)>,
+    /// `<suite>/prompt-dt` of the cpu- and paper-scale cells, which the
+    /// report probes for whether they read their prompts.
+    pub checkpoints: PathBuf,
+    /// The few-shot data the probe draws its segments from.
+    pub data: PathBuf,
+}
+
+/// Writes `<results>/REPORT.md` and `<results>/plots/*.png`; returns the report's path.
+pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
+    let results = load_results(&config.results)?;
+    if results.is_empty() {
+        return Err(LaunchError::Experiment { reason: format!("{} holds no cell results: run `pd experiment NAME --out {}` first", config.results.display(), config.results.display()) });
+    }
+    let font = std::fs::read(&config.font).map_err(|source| LaunchError::Read { path: config.font.clone(), source })?;
+    plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(font.into_boxed_slice())).map_err(|_| LaunchError::Experiment { reason: format!("{} is not a TrueType font: run scripts/setup.sh to fetch DejaVu Sans", config.font.display()) })?;
+    let plots = config.results.join("plots");
+    std::fs::create_dir_all(&plots).map_err(|source| LaunchError::Write { path: plots.clone(), source })?;
+    let mut md = String::from("# Prompt Diffuser: the paper's experiments, run here\n\n");
+    md.push_str("Written by `pd report` from the cell results beside it (`<experiment>/<suite>/<cell>.json`, one per method × task × seed × setting, made by `pd experiment`). Each entry is the mean over the suite's test tasks, then mean ± std over seeds, of the episode return, with the normalised score 100·(R − R_random)/(R_expert − R_random) against the few-shot data's expert and random returns in brackets; the paper's number for the same cell beside it. \"Held\" compares point estimates; where a claim compares two entries, the note says whether the gap exceeds the larger std over seeds.\n\n");
+    let of = |e: Experiment| -> Vec<&CellResult> { results.iter().filter(|r| r.cell.experiment == e).collect() };
+    table1(&mut md, &of(Experiment::Table1));
+    probe(&mut md, &results, config)?;
+    table2(&mut md, &of(Experiment::Table2));
+    guidance(&mut md, &of(Experiment::Guidance), &plots)?;
+    ood(&mut md, &of(Experiment::Ood));
+    lambda(&mut md, &of(Experiment::Lambda), &plots)?;
+    if let Some((suite, task, diffuser, data)) = &config.diffuser {
+        denoising(&mut md, *suite, *task, diffuser, data, &plots)?;
+    }
+    let path = config.results.join("REPORT.md");
+    pd_sim::atomic::write_atomically(&path, md.as_bytes()).map_err(|source| LaunchError::Write { path: path.clone(), source })?;
+    Ok(path)
+}
+
+fn budget_line(md: &mut String, cells: &[&CellResult]) {
+    if let Some(c) = cells.first() {
+        let b = c.budget;
+        let scale = format!("{:?}", b.scale).to_lowercase();
+        let _ = writeln!(md, "Scale `{scale}`: {} evaluation episodes per cell; {} tuning steps of batch {} (Soft Prompt, Adaptor, Prompt-DT-FT, Prompt Diffuser), {} for Prompt-DT-FT-Full, {} Prompt-Tuning DT iterations. {} cells.\n", b.episodes, b.tune_steps, b.batch_size, b.full_steps, b.rank_iterations, cells.len());
+    }
+}
+
+fn table1(md: &mut String, cells: &[&CellResult]) {
+    if cells.is_empty() {
+        return;
+    }
+    md.push_str("## Table 1: every method on the four suites\n\n");
+    budget_line(md, cells);
+    let suites: Vec<Suite> = Experiment::Table1.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
+    let get = |suite: Suite, method: Method| summarise(&cells.iter().copied().filter(|c| c.cell.suite == suite && c.cell.method == method).collect::<Vec<_>>());
+    let _ = writeln!(md, "| | {} |", Method::ALL.map(Method::label).join(" | "));
+    let _ = writeln!(md, "|---|{}", "---|".repeat(Method::ALL.len()));
+    let size = |m: Method| {
+        cells.iter().find(|c| c.cell.method == m).and_then(|c| c.tuning).map_or("-".to_string(), |t| {
+            let share = 100.0 * t.tuned_parameters as f64 / t.plm_parameters.max(1) as f64;
+            format!("{} ({share:.3}%)", t.tuned_parameters)
+        })
+    };
+    let _ = writeln!(md, "| Sizes (here) | {} |", Method::ALL.map(size).join(" | "));
+    let _ = writeln!(md, "| Sizes (paper) | {} |", Method::ALL.map(paper::size).join(" | "));
+    for &suite in &suites {
+        let count = cells.iter().filter(|c| c.cell.suite == suite).count();
+        let expected = suite.test_tasks().len() * Method::ALL.len() * cells.iter().filter(|c| c.cell.suite == suite).map(|c| c.cell.seed).collect::<std::collections::BTreeSet<_>>().len();
+        let _ = writeln!(md, "| {suite} (here, {count} of {expected} cells) | {} |", Method::ALL.map(|m| ours(get(suite, m))).join(" | "));
+        let _ = writeln!(md, "| {suite} (paper) | {} |", Method::ALL.map(|m| theirs(paper::table1(suite, m))).join(" | "));
+    }
+    let average = |m: Method| -> Option<f64> {
+        let scores: Option<Vec<f64>> = suites.iter().map(|&s| get(s, m).and_then(|x| x.normalised)).collect();
+        scores.filter(|s| !s.is_empty()).map(|s| mean_std(&s).0)
+    };
+    let _ = writeln!(md, "| Average normalised (here, {} suites) | {} |", suites.len(), Method::ALL.map(|m| average(m).map_or("-".into(), |a| format!("{a:.1}"))).join(" | "));
+    let paper_avg = [385.9, 445.3, 45.5, 431.6, 412.7, 450.0, 450.3, 474.4, 496.6];
+    let _ = writeln!(md, "| Average return (paper, 4 suites) | {} |\n", paper_avg.map(|a| format!("{a:.1}")).join(" | "));
+    let missing: Vec<String> = Experiment::Table1.suites().into_iter().filter(|s| !suites.contains(s)).map(|s| s.to_string()).collect();
+    if !missing.is_empty() {
+        let _ = writeln!(md, "Not in these results: {} (`pd experiment table1 --suites NAME` runs a suite, and names any checkpoint it lacks).\n", missing.join(", "));
+    }
+    md.push_str("Claims of the paper:\n\n");
+    let pd = average(Method::PromptDiffuser);
+    let peft: Vec<(Method, f64)> = [Method::SoftPrompt, Method::Adaptor, Method::PromptTuningDt].into_iter().filter_map(|m| average(m).map(|a| (m, a))).collect();
+    if let (Some(pd), false) = (pd, peft.is_empty()) {
+        let best = peft.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1)).expect("not empty");
+        let _ = writeln!(md, "- Prompt Diffuser has the best average normalised score of the parameter-efficient methods: {} (Prompt Diffuser {pd:.1}, best other {} {:.1}).", held(pd > best.1), best.0.label(), best.1);
+    }
+    if let (Some(pd), Some(full)) = (pd, average(Method::PromptDtFtFull)) {
+        let _ = writeln!(md, "- Prompt-DT-FT-Full, the upper bound, is at or above Prompt Diffuser: {} ({full:.1} against {pd:.1}).", held(full >= pd));
+    }
+    if let (Some(e), Some(r)) = (average(Method::PromptDtExpert), average(Method::PromptDtRandom)) {
+        let _ = writeln!(md, "- Expert prompts beat random ones for Prompt-DT: {} ({e:.1} against {r:.1}).", held(e > r));
+    }
+    for &suite in &suites {
+        if let (Some(pd), Some(expert)) = (get(suite, Method::PromptDiffuser), get(suite, Method::PromptDtExpert)) {
+            let (gap, spread) = compare(pd, expert);
+            let _ = writeln!(md, "- {suite}: Prompt Diffuser beats Prompt-DT with expert prompts: {} (by {gap:+.1}; {spread}).", held(gap > 0.0));
+        }
+    }
+    md.push('\n');
+}
+
+/// For each suite of the cpu- and paper-scale results: does its Prompt-DT
+/// read the prompt? Every prompt-tuning method can only act through it.
+fn probe(md: &mut String, results: &[CellResult], config: &ReportConfig) -> Result<(), LaunchError> {
+    let mut suites: Vec<Suite> = results.iter().filter(|r| r.budget.scale != pd_model::Scale::Smoke).map(|r| r.cell.suite).collect();
+    suites.sort_by_key(|s| Suite::ALL.iter().position(|x| x == s));
+    suites.dedup();
+    let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("probing the Prompt-DT: {e}") };
+    let mut rows = Vec::new();
+    for suite in suites {
+        let dir = config.checkpoints.join(suite.name()).join("prompt-dt");
+        if !dir.join("config.json").is_file() {
+            continue;
+        }
+        let (checkpoint, model) = pd_model::load_frozen(&dir, suite).map_err(model_err)?;
+        let datasets = pd_model::load_expert_data(&config.data, suite, &suite.test_tasks()).map_err(model_err)?;
+        let refs: Vec<&pd_data::Dataset> = datasets.iter().collect();
+        let p = pd_model::probe_prompts(&model, &checkpoint, &refs, 256, 0).map_err(model_err)?;
+        let n = p.tasks.len();
+        let own = (0..n).map(|i| p.loss[i][i]).sum::<f64>() / n as f64;
+        let others = if n > 1 { (0..n).flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| p.loss[i][j]).sum::<f64>() / (n * (n - 1)) as f64 } else { f64::NAN };
+        let spread = (0..n).map(|i| { let row = &p.loss[i]; (row.iter().copied().fold(f64::MIN, f64::max) - row.iter().copied().fold(f64::MAX, f64::min)) / row[i] }).fold(0.0, f64::max);
+        let rtg = (0..n).map(|i| (p.rtg_zeroed[i] - p.loss[i][i]).abs() / p.loss[i][i]).fold(0.0, f64::max);
+        rows.push(format!("| {suite} | `{}` | {own:.4} | {others:.4} | {:.1}% | {:.1}% |", dir.display(), 100.0 * spread, 100.0 * rtg));
+    }
+    if rows.is_empty() {
+        return Ok(());
+    }
+    md.push_str("### Does the frozen Prompt-DT read its prompt?\n\nEvery prompt-tuning method (Soft Prompt, Prompt-Tuning DT, Prompt Diffuser) acts only through the prompt the PLM is given. The probe (`pd probe`, 256 segments per test task of the few-shot data): the PLM's offline action loss on each task's history with the task's own prompt and with the other tasks' prompts, the largest spread of a row relative to its own-prompt loss, and the largest relative change when the history's returns-to-go are zeroed. A PLM that reads its prompt scores clearly better with its own.\n\n| suite | Prompt-DT | own prompt | other tasks' prompts | largest row spread | returns-to-go zeroed |\n|---|---|---|---|---|---|\n");
+    for row in rows {
+        let _ = writeln!(md, "{row}");
+    }
+    md.push('\n');
+    Ok(())
+}
+
+fn table2(md: &mut String, cells: &[&CellResult]) {
+    if cells.is_empty() {
+        return;
+    }
+    md.push_str("## Table 2: prompt initialisation × tuning data (cheetah-vel)\n\n");
+    budget_line(md, cells);
+    md.push_str("Rows: the few-shot data tuned on. Columns: the data the initial prompt (Prompt-Tuning DT) or the condition (Prompt Diffuser) comes from.\n\n");
+    let methods = [Method::PromptTuningDt, Method::PromptDiffuser];
+    let _ = writeln!(md, "| dataset | {} |", methods.iter().flat_map(|m| Quality::ALL.map(|q| format!("{} ({q} init)", m.label()))).collect::<Vec<_>>().join(" | "));
+    let _ = writeln!(md, "|---|{}", "---|".repeat(6));
+    let get = |m: Method, init: Quality, data: Quality| summarise(&cells.iter().copied().filter(|c| c.cell.method == m && c.cell.init == init && c.cell.data == data).collect::<Vec<_>>());
+    for data in Quality::ALL {
+        let row: Vec<String> = methods.iter().flat_map(|&m| Quality::ALL.map(|init| format!("{} / paper {}", ours(get(m, init, data)), theirs(paper::table2(m, init, data))))).collect();
+        let _ = writeln!(md, "| {data} | {} |", row.join(" | "));
+    }
+    let spread = |m: Method| -> Option<f64> {
+        let v: Vec<f64> = Quality::ALL.iter().flat_map(|&i| Quality::ALL.map(move |d| (i, d))).filter_map(|(i, d)| get(m, i, d).map(|s| s.mean)).collect();
+        (v.len() == 9).then(|| v.iter().copied().fold(f64::MIN, f64::max) - v.iter().copied().fold(f64::MAX, f64::min))
+    };
+    if let (Some(p), Some(d)) = (spread(Method::PromptTuningDt), spread(Method::PromptDiffuser)) {
+        let _ = writeln!(md, "\n- Prompt Diffuser is less sensitive to initialisation and data than Prompt-Tuning DT (range of the nine returns): {} ({d:.1} against {p:.1}).", held(d < p));
+    }
+    md.push('\n');
+}
+
+/// One bar per variant and suite: the normalised score minus `dm`'s.
+fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), LaunchError> {
+    if cells.is_empty() {
+        return Ok(());
+    }
+    md.push_str("## Guidance ablation: the four update variants, relative to `dm`\n\n");
+    budget_line(md, cells);
+    let suites: Vec<Suite> = Experiment::Guidance.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
+    let get = |s: Suite, g: Guidance| summarise(&cells.iter().copied().filter(|c| c.cell.suite == s && c.cell.guidance == g).collect::<Vec<_>>());
+    let _ = writeln!(md, "| suite | {} | projected − dm |", Guidance::ALL.map(|g| format!("`{g}`")).join(" | "));
+    let _ = writeln!(md, "|---|{}---|", "---|".repeat(4));
+    let mut bars = Vec::new();
+    for &suite in &suites {
+        let dm = get(suite, Guidance::Dm);
+        let row = Guidance::ALL.map(|g| ours(get(suite, g)));
+        let delta = |g: Guidance| -> Option<f64> {
+            let (a, b) = (get(suite, g)?, dm?);
+            Some(a.normalised.zip(b.normalised).map_or(a.mean - b.mean, |(x, y)| x - y))
+        };
+        let _ = writeln!(md, "| {suite} | {} | {} |", row.join(" | "), delta(Guidance::Projected).map_or("-".into(), |d| format!("{d:+.2}")));
+        bars.push((suite, Guidance::ALL.map(delta)));
+    }
+    let projected_best: Vec<bool> = suites.iter().filter_map(|&s| {
+        let scores: Option<Vec<f64>> = Guidance::ALL.iter().map(|&g| get(s, g).map(|x| x.normalised.unwrap_or(x.mean))).collect();
+        scores.map(|v| v[3] >= v.iter().copied().fold(f64::MIN, f64::max))
+    }).collect();
+    let _ = writeln!(md, "\n- Projected guidance is the best variant in every suite: {} (best in {} of {} suites).\n", held(!projected_best.is_empty() && projected_best.iter().all(|&b| b)), projected_best.iter().filter(|&&b| b).count(), projected_best.len());
+    let path = plots.join("guidance.png");
+    draw_bars(&path, "Guidance variants: normalised score minus dm's", &bars).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
+    md.push_str("![guidance](plots/guidance.png)\n\n");
+    Ok(())
+}
+
+fn ood(md: &mut String, cells: &[&CellResult]) {
+    if cells.is_empty() {
+        return;
+    }
+    md.push_str("## Out of distribution (ant-dir-ood), few-shot and zero-shot\n\n");
+    budget_line(md, cells);
+    let _ = writeln!(md, "| method | setting | here | paper |\n|---|---|---|---|");
+    for (method, zero_shot) in [(Method::PromptDtExpert, false), (Method::PromptTuningDt, false), (Method::PromptDiffuser, false), (Method::PromptDiffuser, true)] {
+        let s = summarise(&cells.iter().copied().filter(|c| c.cell.method == method && c.cell.zero_shot == zero_shot).collect::<Vec<_>>());
+        let _ = writeln!(md, "| {} | {} | {} | {} |", method.label(), if zero_shot { "zero-shot" } else { "few-shot" }, ours(s), theirs(paper::ood(method, zero_shot)));
+    }
+    md.push('\n');
+}
+
+fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), LaunchError> {
+    if cells.is_empty() {
+        return Ok(());
+    }
+    md.push_str("## λ sweep (cheetah-vel, projected guidance)\n\n");
+    budget_line(md, cells);
+    let _ = writeln!(md, "| λ | here |\n|---|---|");
+    let mut points = Vec::new();
+    for lambda in Experiment::LAMBDAS {
+        let s = summarise(&cells.iter().copied().filter(|c| c.cell.lambda == lambda).collect::<Vec<_>>());
+        let _ = writeln!(md, "| {lambda} | {} |", ours(s));
+        if let Some(s) = s {
+            points.push((lambda, s.normalised.unwrap_or(s.mean), s.normalised_std.unwrap_or(s.std)));
+        }
+    }
+    if let Some(best) = points.iter().max_by(|a, b| a.1.total_cmp(&b.1)) {
+        let _ = writeln!(md, "\nThe best λ here is {} (the paper uses λ = 1 throughout).\n", best.0);
+    }
+    let path = plots.join("lambda.png");
+    draw_line(&path, "λ sweep: normalised score (± std over seeds)", "λ", &points).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
+    md.push_str("![lambda](plots/lambda.png)\n\n");
+    Ok(())
+}
+
+/// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.
+fn denoising(md: &mut String, suite: Suite, task: usize, diffuser: &Path, data: &Path, plots: &Path) -> Result<(), LaunchError> {
+    use pd_prompt::{Condition, DiffuserPrompts, PromptBackend};
+    use pd_protocol::{GeneratorId, Message, Prompt, PromptRequest};
+    let mut backend = DiffuserPrompts::new(diffuser, data, Quality::Expert, Condition::FewShot, 0);
+    let index = Suite::ALL.iter().position(|&s| s == suite).unwrap_or(0) as u32;
+    let mut frames: Vec<(u32, Vec<f32>, usize)> = Vec::new();
+    let mut prompt = Prompt::zeroed();
+    backend.generate(&PromptRequest::new(0, index, task as u32, 0.0, GeneratorId::Diffuser), &mut |f| {
+        frames.push((f.k, f.values().to_vec(), f.obs_dim() + f.act_dim() + 1));
+        Ok(())
+    }, &mut prompt)?;
+    let Some(&(total, _, width)) = frames.first() else { return Ok(()) };
+    let tokens = frames[0].1.len() / width;
+    let series = |column: usize| -> Vec<Vec<(f64, f64)>> { (0..tokens).map(|t| frames.iter().map(|(k, v, _)| (f64::from(total - k), f64::from(v[t * width + column]))).collect()).collect() };
+    let path = plots.join("denoising.png");
+    draw_chains(&path, &format!("Denoising a {suite} task {task} prompt: reward token (top), first state value (bottom)"), &series(width - 1), &series(0)).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
+    let _ = writeln!(md, "## The denoising process\n\nThe reverse chain of the diffuser in `{}` answering a prompt request for {suite} task {task} (seed 0): x^k de-normalised, one line per prompt token, from pure noise (step 0, k = N) to the prompt (step N = {total}).\n\n![denoising](plots/denoising.png)\n", diffuser.display());
+    Ok(())
+}
+
+type DrawResult = Result<(), Box<dyn std::error::Error>>;
+
+const PALETTE: [RGBColor; 5] = [RGBColor(31, 119, 180), RGBColor(255, 127, 14), RGBColor(44, 160, 44), RGBColor(214, 39, 40), RGBColor(148, 103, 189)];
+
+fn draw_bars(path: &Path, title: &str, bars: &[(Suite, [Option<f64>; 4])]) -> DrawResult {
+    let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let values: Vec<f64> = bars.iter().flat_map(|(_, v)| v.iter().flatten().copied()).collect();
+    let (lo, hi) = (values.iter().copied().fold(0.0, f64::min), values.iter().copied().fold(0.0, f64::max));
+    let pad = ((hi - lo) * 0.15).max(0.5);
+    let mut chart = ChartBuilder::on(&root).caption(title, ("sans-serif", 22)).margin(15).x_label_area_size(40).y_label_area_size(60).build_cartesian_2d(0.0..bars.len() as f64, (lo - pad)..(hi + pad))?;
+    let names: Vec<String> = bars.iter().map(|(s, _)| s.to_string()).collect();
+    chart.configure_mesh().disable_x_mesh().x_labels(bars.len() * 2 + 1).x_label_formatter(&|x| {
+        let i = x.floor() as usize;
+        if (x - x.floor() - 0.5).abs() < 0.26 { names.get(i).cloned().unwrap_or_default() } else { String::new() }
+    }).y_desc("normalised score − dm").draw()?;
+    for (g, guidance) in Guidance::ALL.iter().enumerate() {
+        let color = PALETTE[g];
+        chart.draw_series(bars.iter().enumerate().filter_map(|(i, (_, v))| v[g].map(|y| {
+            let x0 = i as f64 + 0.1 + 0.2 * g as f64;
+            Rectangle::new([(x0, 0.0), (x0 + 0.18, y)], color.filled())
+        })))?.label(guidance.name()).legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], color.filled()));
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    root.present()?;
+    Ok(())
+}
+
+fn draw_line(path: &Path, title: &str, x_desc: &str, points: &[(f64, f64, f64)]) -> DrawResult {
+    let root = BitMapBackend::new(path, (800, 450)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (lo, hi) = points.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &(_, y, s)| (lo.min(y - s), hi.max(y + s)));
+    let pad = ((hi - lo) * 0.15).max(0.5);
+    let x_max = points.iter().map(|p| p.0).fold(1.0, f64::max);
+    let mut chart = ChartBuilder::on(&root).caption(title, ("sans-serif", 22)).margin(15).x_label_area_size(40).y_label_area_size(60).build_cartesian_2d(-0.2..x_max + 0.2, (lo - pad)..(hi + pad))?;
+    chart.configure_mesh().x_desc(x_desc).y_desc("normalised score").draw()?;
+    chart.draw_series(LineSeries::new(points.iter().map(|&(x, y, _)| (x, y)), PALETTE[0].stroke_width(2)))?;
+    chart.draw_series(points.iter().map(|&(x, y, _)| Circle::new((x, y), 4, PALETTE[0].filled())))?;
+    chart.draw_series(points.iter().map(|&(x, y, s)| PathElement::new(vec![(x, y - s), (x, y + s)], PALETTE[0])))?;
+    root.present()?;
+    Ok(())
+}
+
+fn draw_chains(path: &Path, title: &str, top: &[Vec<(f64, f64)>], bottom: &[Vec<(f64, f64)>]) -> DrawResult {
+    let root = BitMapBackend::new(path, (900, 700)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let root = root.titled(title, ("sans-serif", 20))?;
+    let (upper, lower) = root.split_vertically(330);
+    for (area, lines, desc) in [(&upper, top, "reward token"), (&lower, bottom, "state[0]")] {
+        let all: Vec<(f64, f64)> = lines.iter().flatten().copied().collect();
+        let x_max = all.iter().map(|p| p.0).fold(1.0, f64::max);
+        let (lo, hi) = all.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &(_, y)| (lo.min(y), hi.max(y)));
+        let pad = ((hi - lo) * 0.1).max(1e-3);
+        let mut chart = ChartBuilder::on(area).margin(15).x_label_area_size(35).y_label_area_size(60).build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))?;
+        chart.configure_mesh().x_desc("reverse step (N − k)").y_desc(desc).draw()?;
+        for (t, line) in lines.iter().enumerate() {
+            chart.draw_series(LineSeries::new(line.iter().copied(), PALETTE[t % PALETTE.len()].stroke_width(2)))?;
+        }
+    }
+    root.present()?;
+    Ok(())
+}

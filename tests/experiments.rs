@@ -1,0 +1,91 @@
+//! `pd experiment` and `pd report` as CI runs them: every experiment at
+//! smoke scale on the suites with committed data gives a finite score in
+//! every cell, a second run finds every cell done, a suite without data is
+//! named with what to run, and the report holds each table, the paper's
+//! numbers and the plots.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use common::{binary, repo_root, tempdir};
+use serde_json::Value;
+
+fn pd(args: &[&str]) -> Output {
+    Command::new(binary("pd")).args(args).current_dir(repo_root()).output().expect("running pd")
+}
+
+fn text(out: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+/// Every cell result under `dir/experiment`, parsed.
+fn cells(dir: &Path, experiment: &str) -> Vec<Value> {
+    let mut found = Vec::new();
+    for suite in std::fs::read_dir(dir.join(experiment)).unwrap() {
+        for file in std::fs::read_dir(suite.unwrap().path()).unwrap() {
+            found.push(serde_json::from_str(&std::fs::read_to_string(file.unwrap().path()).unwrap()).unwrap());
+        }
+    }
+    found
+}
+
+#[test]
+fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
+    let out = tempdir("experiments");
+    let out_arg = out.to_str().unwrap();
+    // (experiment, suites, cells: one test task per suite at smoke scale, seed 0)
+    let runs: [(&str, &str, usize); 4] = [("table1", "cheetah-dir,cheetah-vel,reach", 3 * 9), ("table2", "cheetah-vel", 2 * 3 * 3), ("guidance", "cheetah-dir,cheetah-vel,reach", 3 * 4), ("lambda", "cheetah-vel", 5)];
+    for (experiment, suites, count) in runs {
+        let run = pd(&["experiment", experiment, "--scale", "smoke", "--seeds", "0", "--suites", suites, "--out", out_arg]);
+        assert!(run.status.success(), "{experiment}: {}", text(&run));
+        let results = cells(&out, experiment);
+        assert_eq!(results.len(), count, "{experiment}: one result per cell");
+        for cell in &results {
+            let returns = cell["returns"].as_array().unwrap();
+            assert_eq!(returns.len(), 1, "one smoke episode: {cell}");
+            assert!(cell["mean_return"].as_f64().is_some_and(f64::is_finite), "{experiment}: a finite score: {cell}");
+            assert!(cell["normalised"].as_f64().is_some_and(f64::is_finite), "{experiment}: the few-shot data has expert and random returns: {cell}");
+        }
+    }
+    let sizes: Vec<(String, u64)> = cells(&out, "table1").iter().filter(|c| c["cell"]["suite"] == "cheetah-vel" && !c["tuning"].is_null()).map(|c| (c["cell"]["method"].as_str().unwrap().to_string(), c["tuning"]["tuned_parameters"].as_u64().unwrap())).collect();
+    assert!(sizes.contains(&("adaptor".into(), 13_488)) && sizes.contains(&("soft-prompt".into(), 135)) && sizes.contains(&("prompt-tuning-dt".into(), 135)), "{sizes:?}");
+
+    let again = pd(&["experiment", "lambda", "--scale", "smoke", "--seeds", "0", "--out", out_arg]);
+    assert!(again.status.success() && text(&again).contains("5 cells on cheetah-vel, 5 already done"), "{}", text(&again));
+
+    let ood = pd(&["experiment", "ood", "--scale", "smoke", "--seeds", "0", "--out", out_arg]);
+    assert!(!ood.status.success());
+    let message = text(&ood);
+    assert!(message.contains("ant-dir-ood (4 cells not run)") && message.contains("ant-dir-ood/task"), "names the suite and the missing file: {message}");
+
+    let report = pd(&["report", out_arg]);
+    assert!(report.status.success(), "{}", text(&report));
+    let md = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
+    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "![denoising](plots/denoising.png)"] {
+        assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
+    }
+    for plot in ["guidance.png", "lambda.png", "denoising.png"] {
+        let bytes = std::fs::read(out.join("plots").join(plot)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{plot} is a PNG");
+    }
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+#[test]
+fn bad_arguments_get_clear_errors() {
+    let out = pd(&["experiment", "table9"]);
+    assert!(!out.status.success() && text(&out).contains("unknown experiment 'table9': expected one of table1, table2, guidance, ood, lambda"), "{}", text(&out));
+    let out = pd(&["experiment", "table2", "--suites", "reach", "--scale", "smoke"]);
+    assert!(!out.status.success() && text(&out).contains("table2 runs on cheetah-vel, not on reach"), "{}", text(&out));
+    let empty = tempdir("empty-results");
+    let out = pd(&["report", empty.to_str().unwrap()]);
+    assert!(!out.status.success() && text(&out).contains("holds no cell results: run `pd experiment NAME --out"), "{}", text(&out));
+    let broken = empty.join("table1").join("cheetah-vel");
+    std::fs::create_dir_all(&broken).unwrap();
+    std::fs::write(broken.join("adaptor-task002-seed0.json"), "{\"cell\": 3}").unwrap();
+    let out = pd(&["report", empty.to_str().unwrap()]);
+    assert!(!out.status.success() && text(&out).contains("adaptor-task002-seed0.json") && text(&out).contains("not a cell result"), "{}", text(&out));
+    std::fs::remove_dir_all(&empty).unwrap();
+}
