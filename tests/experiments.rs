@@ -89,3 +89,38 @@ fn bad_arguments_get_clear_errors() {
     assert!(!out.status.success() && text(&out).contains("adaptor-task002-seed0.json") && text(&out).contains("not a cell result"), "{}", text(&out));
     std::fs::remove_dir_all(&empty).unwrap();
 }
+
+/// The baselines' artefacts serve a real run: Soft Prompt's tuned prompts
+/// through `pd-prompt --backend tuned`, and an Adaptor checkpoint through
+/// `pd-policy`, across processes with the same returns as in one process.
+#[test]
+fn tuned_prompts_and_adaptors_serve_a_launched_run() {
+    use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
+    use pd_model::baselines::{adaptor, soft_prompt, TuneSettings};
+    let dir = tempdir("tuned-launch");
+    let root = repo_root();
+    let (plm, fewshot) = (root.join("data/checkpoints/cheetah-vel/prompt-dt"), root.join("data/fewshot"));
+    let suite = pd_sim::Suite::CheetahVel;
+    let settings = TuneSettings { batch_size: 4, ..TuneSettings::paper(3, 0) };
+    for task in [2, 7] {
+        let key = DatasetKey::new(suite, task, Quality::Expert);
+        let data = Dataset::load(&dataset_path(&fewshot, key), Some(key)).unwrap();
+        let (prompt, _) = soft_prompt::tune(&plm, task, &data, &data, &settings).unwrap();
+        prompt.save(&dir.join(format!("task{task:03}"))).unwrap();
+        if task == 2 {
+            adaptor::tune(&plm, task, &data, &settings, &dir.join("adaptor")).unwrap();
+        }
+    }
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let launch_file = dir.join("tuned.toml");
+    let toml = |tasks: &str| format!("suite = \"cheetah-vel\"\ntasks = [{tasks}]\ncheck_in_process = true\n[policy]\nbackend = \"prompt-dt\"\ncheckpoint = {:?}\n[prompt]\nbackend = \"tuned\"\ncheckpoint = {:?}\ndata = {:?}\n", s(&dir.join("adaptor")), s(&dir), s(&fewshot));
+    std::fs::write(&launch_file, toml("2, 7")).unwrap();
+    let launched = pd(&["launch", launch_file.to_str().unwrap(), "--no-viewer", "--json"]);
+    assert!(launched.status.success(), "{}", text(&launched));
+    let report: Value = serde_json::from_slice(&launched.stdout).unwrap();
+    assert_eq!(report["in_process_identical"], true, "{report}");
+    std::fs::write(&launch_file, toml("15")).unwrap();
+    let refused = pd(&["launch", launch_file.to_str().unwrap(), "--check"]);
+    assert!(!refused.status.success() && text(&refused).contains("prompt.checkpoint") && text(&refused).contains("tuned prompt for task 15"), "{}", text(&refused));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
