@@ -209,23 +209,44 @@ fn budget_line(md: &mut String, cells: &[&CellResult]) {
     }
 }
 
-fn table1(md: &mut String, cells: &[&CellResult]) {
-    if cells.is_empty() {
+/// The cells of (suite, task, seed) triples that every method found in
+/// that suite has finished: a half-run triple would average some methods
+/// over more tasks than others.
+fn complete_triples<'a>(cells: &[&'a CellResult]) -> Vec<&'a CellResult> {
+    use std::collections::BTreeSet;
+    let methods = |suite: Suite| cells.iter().filter(|c| c.cell.suite == suite).map(|c| c.cell.method).collect::<BTreeSet<_>>();
+    cells
+        .iter()
+        .copied()
+        .filter(|c| {
+            let done: BTreeSet<Method> = cells.iter().filter(|o| o.cell.suite == c.cell.suite && o.cell.task == c.cell.task && o.cell.seed == c.cell.seed).map(|o| o.cell.method).collect();
+            done == methods(c.cell.suite)
+        })
+        .collect()
+}
+
+fn table1(md: &mut String, all: &[&CellResult]) {
+    if all.is_empty() {
         return;
     }
     md.push_str("## Table 1: every method on the four suites\n\n");
-    budget_line(md, cells);
+    budget_line(md, all);
+    let cells = &complete_triples(all);
+    if cells.len() < all.len() {
+        let _ = writeln!(md, "{} cells of (task, seed) pairs that not every method has finished are left out of the table; `pd experiment table1` resumes them.\n", all.len() - cells.len());
+    }
     let suites: Vec<Suite> = Experiment::Table1.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
     let get = |suite: Suite, method: Method| summarise(&cells.iter().copied().filter(|c| c.cell.suite == suite && c.cell.method == method).collect::<Vec<_>>());
     let _ = writeln!(md, "| | {} |", Method::ALL.map(Method::label).join(" | "));
     let _ = writeln!(md, "|---|{}", "---|".repeat(Method::ALL.len()));
+    let sized = suites.first().copied();
     let size = |m: Method| {
-        cells.iter().find(|c| c.cell.method == m).and_then(|c| c.tuning).map_or("-".to_string(), |t| {
+        cells.iter().find(|c| c.cell.method == m && Some(c.cell.suite) == sized).and_then(|c| c.tuning).map_or("-".to_string(), |t| {
             let share = 100.0 * t.tuned_parameters as f64 / t.plm_parameters.max(1) as f64;
             format!("{} ({share:.3}%)", t.tuned_parameters)
         })
     };
-    let _ = writeln!(md, "| Sizes (here) | {} |", Method::ALL.map(size).join(" | "));
+    let _ = writeln!(md, "| Sizes (here, {}) | {} |", sized.map_or(String::new(), |s| s.to_string()), Method::ALL.map(size).join(" | "));
     let _ = writeln!(md, "| Sizes (paper) | {} |", Method::ALL.map(paper::size).join(" | "));
     for &suite in &suites {
         let count = cells.iter().filter(|c| c.cell.suite == suite).count();
