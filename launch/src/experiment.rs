@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
-use pd_model::baselines::{adaptor, parameter_count, prompt_dt_ft, prompt_tuning_dt, soft_prompt, TuneReport, TuneSettings};
+use pd_model::baselines::{adaptor, first_and_final, parameter_count, prompt_dt_ft, prompt_tuning_dt, soft_prompt, TuneReport, TuneSettings};
 use pd_model::{run_diffuser_training, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, Guidance, Scale, Stage};
 use pd_policy::{BackendKind, BackendSpec};
 use pd_prompt::{Condition, PromptSource, PromptSpec};
@@ -219,10 +219,9 @@ pub struct Budget {
 
 impl Budget {
     /// `paper`: the paper's 20 epochs × 100 steps (100 epochs for FT-Full);
-    /// `cpu`: one epoch (five for FT-Full), about 7 core-minutes per task and
-    /// seed of Table 1 on cheetah (measured: 100 steps of Prompt Diffuser's
-    /// guided tuning ~55 s, Prompt-DT-FT ~38 s, Soft Prompt and Adaptor
-    /// ~17 s, 50 Prompt-Tuning DT iterations ~50 s); `smoke`: seconds.
+    /// `cpu`: one epoch (five for FT-Full), about 10 core-minutes per task
+    /// and seed of Table 1 on the cheetah (the README gives the measured
+    /// seconds per method); `smoke`: seconds.
     pub fn for_scale(scale: Scale) -> Budget {
         match scale {
             Scale::Smoke => Budget { scale, episodes: 1, tune_steps: 2, full_steps: 2, rank_iterations: 2, batch_size: 4 },
@@ -429,12 +428,10 @@ impl ExperimentConfig {
                 let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&models.diffuser)).map_err(model_err)?;
                 let mut losses = Vec::new();
                 let checkpoint = run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |p| losses.push(p.dt_loss.or(p.dm_loss).unwrap_or(f64::NAN))).map_err(model_err)?;
-                let tenth = (losses.len() / 10).max(1);
-                let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
                 let report = TuneReport {
                     tuned_parameters: parameter_count(work).map_err(model_err)?,
                     plm_parameters: parameter_count(&plm).map_err(model_err)?,
-                    first_loss: mean(&losses[..tenth.min(losses.len())]),
+                    first_loss: first_and_final(&losses).0,
                     final_loss: checkpoint.final_dt_loss.or(checkpoint.final_dm_loss).unwrap_or(f64::NAN),
                 };
                 (Some(report), plm, PromptSource::Diffuser { checkpoint: work.to_path_buf(), condition: Condition::FewShot }, cell.init)

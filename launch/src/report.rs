@@ -294,7 +294,7 @@ fn table1(md: &mut String, all: &[&CellResult]) {
 /// read the prompt? Every prompt-tuning method can only act through it.
 fn probe(md: &mut String, results: &[CellResult], config: &ReportConfig) -> Result<(), LaunchError> {
     let mut suites: Vec<Suite> = results.iter().filter(|r| r.budget.scale != pd_model::Scale::Smoke).map(|r| r.cell.suite).collect();
-    suites.sort_by_key(|s| Suite::ALL.iter().position(|x| x == s));
+    suites.sort_by_key(|&s| pd_env::suite_index(s));
     suites.dedup();
     let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("probing the Prompt-DT: {e}") };
     let mut rows = Vec::new();
@@ -426,7 +426,7 @@ fn denoising(md: &mut String, suite: Suite, task: usize, diffuser: &Path, data: 
     use pd_prompt::{Condition, DiffuserPrompts, PromptBackend};
     use pd_protocol::{GeneratorId, Message, Prompt, PromptRequest};
     let mut backend = DiffuserPrompts::new(diffuser, data, Quality::Expert, Condition::FewShot, 0);
-    let index = Suite::ALL.iter().position(|&s| s == suite).unwrap_or(0) as u32;
+    let index = pd_env::suite_index(suite);
     let mut frames: Vec<(u32, Vec<f32>, usize)> = Vec::new();
     let mut prompt = Prompt::zeroed();
     backend.generate(&PromptRequest::new(0, index, task as u32, 0.0, GeneratorId::Diffuser), &mut |f| {

@@ -80,7 +80,7 @@ pub fn initial_prompt(dataset: &Dataset, plm: &DtCheckpoint, seed: u64) -> Resul
 }
 
 /// The mean of the first and of the last tenth of `losses`.
-fn first_and_final(losses: &[f64]) -> (f64, f64) {
+pub fn first_and_final(losses: &[f64]) -> (f64, f64) {
     let tenth = (losses.len() / 10).max(1);
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     (mean(&losses[..tenth.min(losses.len())]), mean(&losses[losses.len().saturating_sub(tenth)..]))
