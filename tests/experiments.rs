@@ -36,7 +36,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let out = tempdir("experiments");
     let out_arg = out.to_str().unwrap();
     // (experiment, suites, cells: one test task per suite at smoke scale, seed 0)
-    let runs: [(&str, &str, usize); 4] = [("table1", "cheetah-dir,cheetah-vel,reach", 3 * 9), ("table2", "cheetah-vel", 2 * 3 * 3), ("guidance", "cheetah-dir,cheetah-vel,reach", 3 * 4), ("lambda", "cheetah-vel", 5)];
+    let runs: [(&str, &str, usize); 5] = [("table1", "cheetah-dir,cheetah-vel,reach", 3 * 9), ("table2", "cheetah-vel", 2 * 3 * 3), ("guidance", "cheetah-dir,cheetah-vel,reach", 3 * 4), ("lambda", "cheetah-vel", 5), ("generator", "cheetah-vel,reach", 2 * 2)];
     for (experiment, suites, count) in runs {
         let run = pd(&["experiment", experiment, "--scale", "smoke", "--seeds", "0", "--suites", suites, "--out", out_arg]);
         assert!(run.status.success(), "{experiment}: {}", text(&run));
@@ -51,6 +51,10 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     }
     let sizes: Vec<(String, u64)> = cells(&out, "table1").iter().filter(|c| c["cell"]["suite"] == "cheetah-vel" && !c["tuning"].is_null()).map(|c| (c["cell"]["method"].as_str().unwrap().to_string(), c["tuning"]["tuned_parameters"].as_u64().unwrap())).collect();
     assert!(sizes.contains(&("adaptor".into(), 13_488)) && sizes.contains(&("soft-prompt".into(), 135)) && sizes.contains(&("prompt-tuning-dt".into(), 135)), "{sizes:?}");
+    // The VAE is the widest that has no more weights than the diffuser's 146 055 (cheetah: 135 prompt values, 10 condition values).
+    let generators: Vec<(String, u64)> = cells(&out, "generator").iter().filter(|c| c["cell"]["suite"] == "cheetah-vel").map(|c| (c["cell"]["generator"].as_str().unwrap().to_string(), c["tuning"]["tuned_parameters"].as_u64().unwrap())).collect();
+    let vae = generators.iter().find(|(g, _)| g == "vae").map(|g| g.1).unwrap();
+    assert!(generators.contains(&("diffusion".into(), 146_055)) && vae <= 146_055 && vae > 144_000, "{generators:?}");
 
     let again = pd(&["experiment", "lambda", "--scale", "smoke", "--seeds", "0", "--out", out_arg]);
     assert!(again.status.success() && text(&again).contains("5 cells on cheetah-vel, 5 already done"), "{}", text(&again));
@@ -63,7 +67,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let report = pd(&["report", out_arg]);
     assert!(report.status.success(), "{}", text(&report));
     let md = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
-    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "![denoising](plots/denoising.png)"] {
+    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "![denoising](plots/denoising.png)"] {
         assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
     }
     for plot in ["guidance.png", "lambda.png", "denoising.png"] {
@@ -76,7 +80,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
 #[test]
 fn bad_arguments_get_clear_errors() {
     let out = pd(&["experiment", "table9"]);
-    assert!(!out.status.success() && text(&out).contains("unknown experiment 'table9': expected one of table1, table2, guidance, ood, lambda"), "{}", text(&out));
+    assert!(!out.status.success() && text(&out).contains("unknown experiment 'table9': expected one of table1, table2, guidance, ood, lambda, generator"), "{}", text(&out));
     let out = pd(&["experiment", "table2", "--suites", "reach", "--scale", "smoke"]);
     assert!(!out.status.success() && text(&out).contains("table2 runs on cheetah-vel, not on reach"), "{}", text(&out));
     let empty = tempdir("empty-results");

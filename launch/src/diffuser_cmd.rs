@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
-use pd_model::{load_expert_data, run_diffuser_training, DiffuserProgress, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Guidance, Scale, Stage};
+use pd_model::{load_expert_data, read_diffuser_config, run_diffuser_training, DiffuserProgress, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
@@ -57,6 +57,11 @@ pub struct TrainDiffuserArgs {
     /// Training tasks: indices, or `train` (the suite's split), `test` or `all`.
     #[arg(long, default_value = "train")]
     tasks: String,
+    /// The model that writes the prompts: diffusion (Prompt Diffuser), or
+    /// vae (the generator ablation: a conditional VAE of about the same size;
+    /// `--guidance dm` then trains it by its ELBO alone).
+    #[arg(long, default_value = "diffusion")]
+    generator: GeneratorKind,
 }
 
 #[derive(Args)]
@@ -121,12 +126,13 @@ fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &Dif
     curves.finish()?;
     let checkpoint = checkpoint?;
     let loss = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
-    println!("prompt diffuser ({}, {} guidance) on tasks {:?}: final L_DM {}, L_DT {} -> {}", config.suite, config.guidance, checkpoint.tasks, loss(checkpoint.final_dm_loss), loss(checkpoint.final_dt_loss), args.out.display());
+    println!("prompt {} ({}, {} guidance) on tasks {:?}: final L_DM {}, L_DT {} -> {}", config.generator, config.suite, config.guidance, checkpoint.tasks, loss(checkpoint.final_dm_loss), loss(checkpoint.final_dt_loss), args.out.display());
     Ok(())
 }
 
 pub fn train_diffuser(args: &TrainDiffuserArgs) -> Result<(), CliError> {
-    let (suite, config) = run_config(&args.run, Stage::Pretrain, Guidance::Dm)?;
+    let (suite, mut config) = run_config(&args.run, Stage::Pretrain, Guidance::Dm)?;
+    config.generator = args.generator;
     let plm = FrozenPlm::load(&args.run.plm, suite)?;
     let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
     let refs: Vec<&Dataset> = datasets.iter().collect();
@@ -135,7 +141,8 @@ pub fn train_diffuser(args: &TrainDiffuserArgs) -> Result<(), CliError> {
 }
 
 pub fn tune_diffuser(args: &TuneDiffuserArgs) -> Result<(), CliError> {
-    let (suite, config) = run_config(&args.run, Stage::Tune, Guidance::Projected)?;
+    let (suite, mut config) = run_config(&args.run, Stage::Tune, Guidance::Projected)?;
+    config.generator = read_diffuser_config(&args.diffuser, suite)?.model.generator;
     let plm = FrozenPlm::load(&args.run.plm, suite)?;
     suite.task(args.task)?;
     let key = DatasetKey::new(suite, args.task, args.quality);

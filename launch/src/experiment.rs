@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
 use pd_model::baselines::{adaptor, first_and_final, parameter_count, prompt_dt_ft, prompt_tuning_dt, soft_prompt, TuneReport, TuneSettings};
-use pd_model::{run_diffuser_training, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, Guidance, Scale, Stage};
+use pd_model::{run_diffuser_training, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
 use pd_policy::{BackendKind, BackendSpec};
 use pd_prompt::{Condition, PromptSource, PromptSpec};
 use pd_sim::Suite;
@@ -90,10 +90,12 @@ pub enum Experiment {
     Ood,
     /// λ, the weight of the PLM's gradient, on cheetah-vel.
     Lambda,
+    /// The prompt generator: the diffusion model against a VAE of about the same size, trained the same way.
+    Generator,
 }
 
 impl Experiment {
-    pub const ALL: [Experiment; 5] = [Experiment::Table1, Experiment::Table2, Experiment::Guidance, Experiment::Ood, Experiment::Lambda];
+    pub const ALL: [Experiment; 6] = [Experiment::Table1, Experiment::Table2, Experiment::Guidance, Experiment::Ood, Experiment::Lambda, Experiment::Generator];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -102,13 +104,14 @@ impl Experiment {
             Experiment::Guidance => "guidance",
             Experiment::Ood => "ood",
             Experiment::Lambda => "lambda",
+            Experiment::Generator => "generator",
         }
     }
 
     /// The suites it runs on.
     pub fn suites(self) -> Vec<Suite> {
         match self {
-            Experiment::Table1 | Experiment::Guidance => vec![Suite::CheetahDir, Suite::CheetahVel, Suite::AntDir, Suite::Reach],
+            Experiment::Table1 | Experiment::Guidance | Experiment::Generator => vec![Suite::CheetahDir, Suite::CheetahVel, Suite::AntDir, Suite::Reach],
             Experiment::Table2 | Experiment::Lambda => vec![Suite::CheetahVel],
             Experiment::Ood => vec![Suite::AntDirOod],
         }
@@ -119,7 +122,7 @@ impl Experiment {
 
     /// Its cells on `suite`'s `tasks` for `seeds`.
     pub fn cells(self, suite: Suite, tasks: &[usize], seeds: &[u64]) -> Vec<Cell> {
-        let base = |method: Method, task: usize, seed: u64| Cell { experiment: self, suite, method, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false };
+        let base = |method: Method, task: usize, seed: u64| Cell { experiment: self, suite, method, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion };
         let mut cells = Vec::new();
         for &task in tasks {
             for &seed in seeds {
@@ -139,6 +142,7 @@ impl Experiment {
                         cells.push(Cell { zero_shot: true, ..cell(Method::PromptDiffuser) });
                     }
                     Experiment::Lambda => cells.extend(Experiment::LAMBDAS.map(|lambda| Cell { lambda, ..cell(Method::PromptDiffuser) })),
+                    Experiment::Generator => cells.extend(GeneratorKind::ALL.map(|generator| Cell { generator, ..cell(Method::PromptDiffuser) })),
                 }
             }
         }
@@ -180,6 +184,9 @@ pub struct Cell {
     pub lambda: f64,
     /// No few-shot data at all: the diffuser untuned, conditioned on the target return.
     pub zero_shot: bool,
+    /// The model that writes Prompt Diffuser's prompts (absent in cells made before the generator experiment: diffusion).
+    #[serde(default)]
+    pub generator: GeneratorKind,
 }
 
 impl Cell {
@@ -197,6 +204,9 @@ impl Cell {
         }
         if self.zero_shot {
             id.push_str("-zero-shot");
+        }
+        if self.experiment == Experiment::Generator {
+            id.push_str(&format!("-{}", self.generator));
         }
         id
     }
@@ -299,7 +309,7 @@ impl ExperimentConfig {
                 }
             }
             if !models.diffuser.join("config.json").is_file() {
-                self.pretrain_diffuser(suite, &models.plm, &datasets, &self.data, &models.diffuser).map_err(model_err)?;
+                self.pretrain_generator(suite, GeneratorKind::Diffusion, &models.plm, &datasets, &self.data, &models.diffuser).map_err(model_err)?;
             }
             return Ok(models);
         }
@@ -320,7 +330,7 @@ impl ExperimentConfig {
                 let dir = self.work_dir().join(suite.name()).join("diffuser");
                 if !dir.join("config.json").is_file() {
                     let datasets = pd_model::load_expert_data(&self.full_data, suite, &suite.train_tasks()).map_err(model_err)?;
-                    self.pretrain_diffuser(suite, &plm, &datasets, &self.full_data, &dir).map_err(model_err)?;
+                    self.pretrain_generator(suite, GeneratorKind::Diffusion, &plm, &datasets, &self.full_data, &dir).map_err(model_err)?;
                 }
                 dir
             }
@@ -328,10 +338,28 @@ impl ExperimentConfig {
         Ok(SuiteModels { plm, mt_orl, diffuser })
     }
 
-    fn pretrain_diffuser(&self, suite: Suite, plm_dir: &Path, datasets: &[Dataset], data_root: &Path, out: &Path) -> Result<(), pd_model::ModelError> {
+    /// The generator ablation's VAE, pre-trained as the diffuser is (on the
+    /// training tasks' full data; at smoke scale on `task`'s few-shot data)
+    /// into the work folder, once; `<checkpoints>/<suite>/vae` if it exists.
+    fn pretrained_vae(&self, suite: Suite, plm: &Path, task: usize) -> Result<PathBuf, LaunchError> {
+        let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("pre-training the {suite} VAE: {e}") };
+        let committed = self.checkpoints.join(suite.name()).join("vae");
+        if self.budget.scale != Scale::Smoke && committed.join("config.json").is_file() {
+            return Ok(committed);
+        }
+        let dir = self.work_dir().join(suite.name()).join("vae");
+        if !dir.join("config.json").is_file() {
+            let (root, tasks) = if self.budget.scale == Scale::Smoke { (&self.data, vec![task]) } else { (&self.full_data, suite.train_tasks()) };
+            let datasets = pd_model::load_expert_data(root, suite, &tasks).map_err(model_err)?;
+            self.pretrain_generator(suite, GeneratorKind::Vae, plm, &datasets, root, &dir).map_err(model_err)?;
+        }
+        Ok(dir)
+    }
+
+    fn pretrain_generator(&self, suite: Suite, generator: GeneratorKind, plm_dir: &Path, datasets: &[Dataset], data_root: &Path, out: &Path) -> Result<(), pd_model::ModelError> {
         let plm = FrozenPlm::load(plm_dir, suite)?;
         let refs: Vec<&Dataset> = datasets.iter().collect();
-        let config = DiffuserTrainConfig::new(suite, Stage::Pretrain, self.budget.scale, Guidance::Dm, 1.0, 0);
+        let config = DiffuserTrainConfig { generator, ..DiffuserTrainConfig::new(suite, Stage::Pretrain, self.budget.scale, Guidance::Dm, 1.0, 0) };
         let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, None)?;
         run_diffuser_training(&mut trainer, plm_dir, data_root, out, usize::MAX, &mut |_| {})?;
         Ok(())
@@ -423,9 +451,13 @@ impl ExperimentConfig {
                 let frozen = FrozenPlm::load(&plm, cell.suite).map_err(model_err)?;
                 let data = few_shot()?;
                 let refs = [&data];
-                let mut config = DiffuserTrainConfig::new(cell.suite, Stage::Tune, budget.scale, cell.guidance, cell.lambda, cell.seed);
+                let mut config = DiffuserTrainConfig { generator: cell.generator, ..DiffuserTrainConfig::new(cell.suite, Stage::Tune, budget.scale, cell.guidance, cell.lambda, cell.seed) };
                 (config.steps, config.batch_size) = (budget.tune_steps, budget.batch_size);
-                let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&models.diffuser)).map_err(model_err)?;
+                let start = match cell.generator {
+                    GeneratorKind::Diffusion => models.diffuser.clone(),
+                    GeneratorKind::Vae => self.pretrained_vae(cell.suite, &plm, cell.task)?,
+                };
+                let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
                 let mut losses = Vec::new();
                 let checkpoint = run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |p| losses.push(p.dt_loss.or(p.dm_loss).unwrap_or(f64::NAN))).map_err(model_err)?;
                 let report = TuneReport {

@@ -37,6 +37,11 @@ pub struct TrainArgs {
     install: Option<Option<PathBuf>>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Width of the actor's and critics' two hidden layers (the issue's
+    /// reference run, which took off after ~230k steps, used 256; a run at
+    /// 128 stood still for 600k steps).
+    #[arg(long, default_value_t = 256)]
+    hidden: usize,
 }
 
 #[derive(Args)]
@@ -66,7 +71,10 @@ fn train(args: &TrainArgs) -> Result<(), CliError> {
     if args.steps == 0 {
         return Err(CliError::Zero { what: "--steps" });
     }
-    let config = SacConfig { total_steps: args.steps, seed: args.seed, ..SacConfig::new(suite) };
+    if args.hidden == 0 {
+        return Err(CliError::Zero { what: "--hidden" });
+    }
+    let config = SacConfig { total_steps: args.steps, seed: args.seed, hidden: args.hidden, ..SacConfig::new(suite) };
     let bar = progress_bar(args.steps as u64, "steps", format!("SAC {suite}"));
     let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
     let on_event = |event: SacEvent| match event {

@@ -12,7 +12,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use pd_data::Quality;
-use pd_model::Guidance;
+use pd_model::{GeneratorKind, Guidance};
 use pd_sim::Suite;
 use plotters::prelude::*;
 
@@ -193,6 +193,7 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
     guidance(&mut md, &of(Experiment::Guidance), &plots)?;
     ood(&mut md, &of(Experiment::Ood));
     lambda(&mut md, &of(Experiment::Lambda), &plots)?;
+    generator(&mut md, &of(Experiment::Generator));
     if let Some((suite, task, diffuser, data)) = &config.diffuser {
         denoising(&mut md, *suite, *task, diffuser, data, &plots)?;
     }
@@ -419,6 +420,33 @@ fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), La
     draw_line(&path, "λ sweep: normalised score (± std over seeds)", "λ", &points).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
     md.push_str("![lambda](plots/lambda.png)\n\n");
     Ok(())
+}
+
+fn generator(md: &mut String, cells: &[&CellResult]) {
+    if cells.is_empty() {
+        return;
+    }
+    md.push_str("## Generator ablation: diffusion against a VAE of about the same size\n\n");
+    budget_line(md, cells);
+    md.push_str("Both are pre-trained by their generative loss alone (L_DM, or the VAE's negative ELBO) on the training tasks and tuned with projected guidance on the task's few-shot data; the VAE's hidden width is the widest with no more weights than the diffuser's ε_θ.\n\n");
+    let suites: Vec<Suite> = Experiment::Generator.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
+    let of = |s: Suite, g: GeneratorKind| cells.iter().copied().filter(|c| c.cell.suite == s && c.cell.generator == g).collect::<Vec<_>>();
+    let size = |s: Suite, g: GeneratorKind| of(s, g).iter().find_map(|c| c.tuning.map(|t| t.tuned_parameters.to_string())).unwrap_or_else(|| "-".into());
+    let _ = writeln!(md, "| suite | diffusion | VAE | diffusion − VAE | weights (diffusion / VAE) |\n|---|---|---|---|---|");
+    let mut wins = Vec::new();
+    for &suite in &suites {
+        let (d, v) = (summarise(&of(suite, GeneratorKind::Diffusion)), summarise(&of(suite, GeneratorKind::Vae)));
+        let gap = d.zip(v).map(|(d, v)| {
+            let (a, b, spread) = match (d.normalised, v.normalised) {
+                (Some(a), Some(b)) => (a, b, d.normalised_std.unwrap_or(0.0).max(v.normalised_std.unwrap_or(0.0))),
+                _ => (d.mean, v.mean, d.std.max(v.std)),
+            };
+            wins.push(a > b);
+            format!("{:+.2}{}", a - b, if (a - b).abs() > spread { "" } else { " (within the spread over seeds)" })
+        });
+        let _ = writeln!(md, "| {suite} | {} | {} | {} | {} / {} |", ours(d), ours(v), gap.unwrap_or_else(|| "-".into()), size(suite, GeneratorKind::Diffusion), size(suite, GeneratorKind::Vae));
+    }
+    let _ = writeln!(md, "\n- The diffusion generator beats the VAE in every suite: {} (in {} of {} suites).\n", held(!wins.is_empty() && wins.iter().all(|&w| w)), wins.iter().filter(|&&w| w).count(), wins.len());
 }
 
 /// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.

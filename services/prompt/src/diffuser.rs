@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use pd_data::Quality;
 use pd_env::suite_from_index;
-use pd_model::{load_diffuser, DiffuserCheckpoint, PromptDiffuser};
+use pd_model::{load_diffuser, DiffuserCheckpoint, GeneratorKind, PromptGenerator};
 use pd_protocol::{DenoiseFrame, GeneratorId, Message, Prompt, PromptRequest, ProtocolError};
 use pd_sim::Suite;
 use rand::SeedableRng;
@@ -71,7 +71,7 @@ pub struct DiffuserPrompts {
     seed: u64,
     /// The few-shot prompts whose conditions the diffuser gets.
     few_shot: DatasetPrompts,
-    models: BTreeMap<(u32, u32), (DiffuserCheckpoint, PromptDiffuser)>,
+    models: BTreeMap<(u32, u32), (DiffuserCheckpoint, PromptGenerator)>,
     frame: Box<DenoiseFrame>,
 }
 
@@ -138,7 +138,7 @@ impl PromptBackend for DiffuserPrompts {
             frame.request_id = request.request_id;
             frame.task = request.task;
             frame.k = k as u32;
-            frame.total_steps = config.steps as u32;
+            frame.total_steps = diffuser.chain_steps() as u32;
             if frame_error.is_none() {
                 frame_error = frame.write(obs_dim, act_dim, &values).and_then(|()| on_frame(frame)).err();
             }
@@ -153,7 +153,11 @@ impl PromptBackend for DiffuserPrompts {
         if let Some(e) = frame_error {
             return Err(e.into());
         }
-        prompt.reset(request.request_id, request.suite, request.task, GeneratorId::Diffuser, obs_dim, act_dim)?;
+        let generator = match config.generator {
+            GeneratorKind::Diffusion => GeneratorId::Diffuser,
+            GeneratorKind::Vae => GeneratorId::Vae,
+        };
+        prompt.reset(request.request_id, request.suite, request.task, generator, obs_dim, act_dim)?;
         let width = obs_dim + act_dim + 1;
         for (token, c) in x0.chunks_exact(width).zip(y.chunks_exact(2)) {
             prompt.push_token(c[0], &token[..obs_dim], &token[obs_dim..obs_dim + act_dim], c[1] as u32)?;

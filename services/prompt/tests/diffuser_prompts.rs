@@ -71,3 +71,30 @@ fn a_task_without_a_tuned_diffuser_is_named_with_the_command_that_makes_one() {
         other => panic!("expected a missing diffuser, got {other:?}"),
     }
 }
+
+/// A VAE checkpoint (the generator ablation) is served by the same backend:
+/// one frame (k = 0, the prompt itself), and the prompt says it is the VAE's.
+#[test]
+fn a_vae_checkpoint_answers_with_one_frame_and_its_generator_id() {
+    use pd_model::{DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
+    use pd_sim::Suite;
+    let plm_dir = data("checkpoints/cheetah-vel/prompt-dt");
+    let plm = FrozenPlm::load(&plm_dir, Suite::CheetahVel).unwrap();
+    let key = pd_data::DatasetKey::new(Suite::CheetahVel, 2, Quality::Expert);
+    let fewshot = pd_data::Dataset::load(&pd_data::dataset_path(&data("fewshot"), key), Some(key)).unwrap();
+    let datasets = [&fewshot];
+    let config = DiffuserTrainConfig { generator: GeneratorKind::Vae, ..DiffuserTrainConfig::new(Suite::CheetahVel, Stage::Pretrain, Scale::Smoke, Guidance::Dm, 1.0, 0) };
+    let mut trainer = DiffuserTrainer::new(&config, &plm, &datasets, None, None).unwrap();
+    trainer.step().unwrap();
+    let out = std::env::temp_dir().join(format!("pd-prompt-vae-{}", std::process::id()));
+    trainer.save(&plm_dir, &data("fewshot"), &out, None, None).unwrap();
+
+    let mut backend = DiffuserPrompts::new(&out, &data("fewshot"), Quality::Expert, Condition::FewShot, 0);
+    let (prompt, frames) = answer(&mut backend, 2).unwrap();
+    std::fs::remove_dir_all(&out).unwrap();
+    assert_eq!(prompt.generator().unwrap(), GeneratorId::Vae);
+    assert_eq!(frames.iter().map(|f| (f.k, f.total_steps)).collect::<Vec<_>>(), [(0, 0)]);
+    for (i, token) in prompt.tokens().enumerate() {
+        assert_eq!(&frames[0].values()[i * 27..i * 27 + 20], token.state, "token {i}");
+    }
+}

@@ -6,6 +6,8 @@
 //! - [`dt_policy`]: a checkpoint acting for a batch of environments.
 //! - [`probe`]: whether a checkpoint reads its prompt and return-to-go.
 //! - [`prompt_diffuser`]: the conditional diffusion model that writes prompts.
+//! - [`prompt_vae`] and [`generator`]: the VAE of the generator ablation, and
+//!   the one type the trainer and the prompt service use for either model.
 //! - [`guided_update`]: its update from the diffusion and the PLM's gradients.
 //! - [`train_diffuser`]: its pre-training and fine-tuning against a frozen PLM.
 //! - [`baselines`]: the paper's other tuning methods on the same frozen PLM.
@@ -14,10 +16,12 @@ pub mod baselines;
 pub mod dt_policy;
 mod error;
 pub mod fused;
+pub mod generator;
 pub mod guided_update;
 pub mod probe;
 pub mod prompt_diffuser;
 pub mod prompt_dt;
+pub mod prompt_vae;
 pub mod train_diffuser;
 pub mod train_dt;
 
@@ -26,6 +30,7 @@ pub use probe::{probe_prompts, PromptProbe};
 pub use prompt_dt::{tokens_from_segments, Adaptor, Mode, PromptDt, PromptDtConfig, Tokens};
 pub use dt_policy::{DtPolicy, Observed, PromptStep};
 pub use train_dt::{eval_target_return, load_checkpoint, load_expert_data, load_frozen, read_dt_config, train_dt, DtCheckpoint, DtEvent, DtTrainConfig, DtTrainer, Scale, CODE_VERSION};
+pub use generator::{GeneratorKind, PromptGenerator};
 pub use guided_update::{merge, Guidance, GuidanceStats, GuidedUpdate};
 pub use prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling, Schedule};
 pub use train_diffuser::{load_diffuser, read_diffuser_config, run_diffuser_training, DiffuserCheckpoint, DiffuserProgress, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Stage, StepLog, DIFFUSER_VERSION};

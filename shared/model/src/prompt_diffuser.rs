@@ -24,6 +24,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::fused::{mish, Linear};
+use crate::generator::GeneratorKind;
 
 /// The smallest and largest number of diffusion steps a model may have.
 pub const STEPS_RANGE: std::ops::RangeInclusive<usize> = 5..=1000;
@@ -40,12 +41,21 @@ pub struct DiffuserConfig {
     pub steps: usize,
     /// Width of the sinusoidal step embedding.
     pub step_embedding: usize,
+    /// The model that writes the prompts (absent in checkpoints made before the VAE ablation: diffusion).
+    #[serde(default)]
+    pub generator: GeneratorKind,
 }
 
 impl DiffuserConfig {
     /// K* = 5 tokens, 256 hidden, N = 100 steps.
     pub fn new(obs_dim: usize, act_dim: usize) -> DiffuserConfig {
-        DiffuserConfig { obs_dim, act_dim, prompt_len: pd_data::PROMPT_LEN, hidden: 256, steps: 100, step_embedding: 32 }
+        DiffuserConfig { obs_dim, act_dim, prompt_len: pd_data::PROMPT_LEN, hidden: 256, steps: 100, step_embedding: 32, generator: GeneratorKind::Diffusion }
+    }
+
+    /// The number of weights of ε_θ.
+    pub fn parameters(&self) -> usize {
+        let linear = |inputs: usize, outputs: usize| inputs * outputs + outputs;
+        linear(self.x_len() + self.y_len() + self.step_embedding, self.hidden) + linear(self.hidden, self.hidden) + linear(self.hidden, self.x_len())
     }
 
     /// Values per token of x⁰: state, action, reward.
@@ -297,7 +307,7 @@ impl PromptDiffuser {
 
 /// β multiplies the posterior variance: 0 is deterministic given x^N, below
 /// 1 is low-temperature sampling, 1 is DDPM's own.
-fn check_temperature(temperature: f64) -> Result<()> {
+pub(crate) fn check_temperature(temperature: f64) -> Result<()> {
     if !(0.0..=1.0).contains(&temperature) {
         candle_core::bail!("sampling temperature {temperature}: expected 0 ≤ β ≤ 1");
     }

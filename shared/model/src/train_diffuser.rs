@@ -9,7 +9,8 @@
 //! whole reverse chain with gradients kept, conditioned on the drawn
 //! prompts' returns-to-go and timesteps, hands them to the frozen PLM with
 //! the history segments and takes its action MSE. [`GuidedUpdate`] merges
-//! the two gradients. The PLM is loaded as plain tensors: nothing can
+//! the two gradients. The same loop trains the VAE of the generator
+//! ablation ([`GeneratorKind::Vae`]), its negative ELBO in L_DM's place. The PLM is loaded as plain tensors: nothing can
 //! update it.
 
 use std::path::{Path, PathBuf};
@@ -22,8 +23,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::generator::{GeneratorKind, PromptGenerator};
 use crate::guided_update::{Guidance, GuidanceStats, GuidedUpdate};
-use crate::prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling};
+use crate::prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptScaling};
+use crate::prompt_vae::vae_config;
 use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, Tokens};
 use crate::train_dt::{build_on_weights, load_frozen, read_json, save_checkpoint, DtCheckpoint, Scale, CONFIG_FILE};
 use crate::ModelError;
@@ -57,6 +60,9 @@ pub struct DiffuserTrainConfig {
     /// β of the reverse chains L_DT samples through, and of generation.
     pub temperature: f64,
     pub seed: u64,
+    /// The model a fresh run builds (a run from a checkpoint must match it).
+    #[serde(default)]
+    pub generator: GeneratorKind,
 }
 
 impl DiffuserTrainConfig {
@@ -72,7 +78,7 @@ impl DiffuserTrainConfig {
             (Stage::Pretrain, Scale::Cpu | Scale::Paper) => 100_000,
         };
         let batch_size = if scale == Scale::Smoke { 4 } else { 32 };
-        DiffuserTrainConfig { suite, stage, scale, steps, batch_size, lr: 1e-4, betas: (0.9, 0.95), weight_decay: 1e-4, clip_norm: 0.25, guidance, lambda, temperature: 0.5, seed }
+        DiffuserTrainConfig { suite, stage, scale, steps, batch_size, lr: 1e-4, betas: (0.9, 0.95), weight_decay: 1e-4, clip_norm: 0.25, guidance, lambda, temperature: 0.5, seed, generator: GeneratorKind::Diffusion }
     }
 }
 
@@ -172,7 +178,7 @@ pub struct DiffuserTrainer<'a> {
     plm: &'a FrozenPlm,
     sampler: SegmentSampler<'a>,
     task: Option<usize>,
-    diffuser: PromptDiffuser,
+    diffuser: PromptGenerator,
     varmap: VarMap,
     scaling: PromptScaling,
     update: GuidedUpdate,
@@ -189,20 +195,27 @@ impl<'a> DiffuserTrainer<'a> {
         let sampler = SegmentSampler::new(segments, &plm.checkpoint.state_stats, datasets, datasets)?;
         let info = config.suite.info();
         let mut varmap = VarMap::new();
-        let model_config = DiffuserConfig { prompt_len: segments.prompt_len, ..DiffuserConfig::new(info.obs_dim, info.act_dim) };
+        let diffusion = DiffuserConfig { prompt_len: segments.prompt_len, ..DiffuserConfig::new(info.obs_dim, info.act_dim) };
+        let model_config = match config.generator {
+            GeneratorKind::Diffusion => diffusion,
+            GeneratorKind::Vae => vae_config(&diffusion),
+        };
         let (diffuser, scaling) = match start {
             Some(dir) => {
                 let checkpoint = read_diffuser_config(dir, config.suite)?;
-                (build_on_weights(dir, Some(&mut varmap), |vb| PromptDiffuser::new(checkpoint.model.clone(), vb))?, checkpoint.scaling)
+                if checkpoint.model.generator != config.generator {
+                    return Err(ModelError::Checkpoint { path: dir.join(CONFIG_FILE), reason: format!("a {} generator, and the run asks for {}: start from a {} checkpoint", checkpoint.model.generator, config.generator, config.generator) });
+                }
+                (build_on_weights(dir, Some(&mut varmap), |vb| PromptGenerator::new(checkpoint.model.clone(), vb))?, checkpoint.scaling)
             }
-            None => (PromptDiffuser::new(model_config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?, fit_scaling(plm, datasets)?),
+            None => (PromptGenerator::new(model_config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?, fit_scaling(plm, datasets)?),
         };
         let params = ParamsAdamW { lr: config.lr, beta1: config.betas.0, beta2: config.betas.1, weight_decay: config.weight_decay, ..Default::default() };
         let update = GuidedUpdate::new(varmap.all_vars(), params, config.guidance, config.lambda, config.clip_norm)?;
         Ok(DiffuserTrainer { config: config.clone(), plm, sampler, task, diffuser, varmap, scaling, update, rng: ChaCha8Rng::seed_from_u64(config.seed) })
     }
 
-    pub fn diffuser(&self) -> &PromptDiffuser {
+    pub fn diffuser(&self) -> &PromptGenerator {
         &self.diffuser
     }
 
@@ -215,7 +228,7 @@ impl<'a> DiffuserTrainer<'a> {
         let prompts = self.plm.raw_prompts(&batch.prompt)?;
         let y = self.scaling.y.normalise(&prompts.y)?;
         let guidance = self.config.guidance;
-        let dm = if guidance.uses_dm() { Some(self.diffuser.dm_loss(&self.scaling.x.normalise(&prompts.x0)?, &y, &mut self.rng)?) } else { None };
+        let dm = if guidance.uses_dm() { Some(self.diffuser.generative_loss(&self.scaling.x.normalise(&prompts.x0)?, &y, &mut self.rng)?) } else { None };
         let dt = if guidance.uses_dt() { Some(self.dt_loss(&batch.history, &batch.prompt, &y)?) } else { None };
         let dm_grads = dm.as_ref().map(|l| l.backward()).transpose()?;
         let dt_grads = dt.as_ref().map(|l| l.backward()).transpose()?;
@@ -303,8 +316,8 @@ pub fn read_diffuser_config(dir: &Path, suite: Suite) -> Result<DiffuserCheckpoi
 }
 
 /// A diffuser checkpoint for generation (plain tensors, no gradients).
-pub fn load_diffuser(dir: &Path, suite: Suite) -> Result<(DiffuserCheckpoint, PromptDiffuser), ModelError> {
+pub fn load_diffuser(dir: &Path, suite: Suite) -> Result<(DiffuserCheckpoint, PromptGenerator), ModelError> {
     let checkpoint = read_diffuser_config(dir, suite)?;
-    let diffuser = build_on_weights(dir, None, |vb| PromptDiffuser::new(checkpoint.model.clone(), vb))?;
+    let diffuser = build_on_weights(dir, None, |vb| PromptGenerator::new(checkpoint.model.clone(), vb))?;
     Ok((checkpoint, diffuser))
 }

@@ -225,7 +225,7 @@ fn tuning_leaves_the_plm_bit_identical() {
     let (x0, y) = (scaling.x.normalise(&prompts.x0).unwrap(), scaling.y.normalise(&prompts.y).unwrap());
     let config = DiffuserTrainConfig { steps: 3, batch_size: 8, ..DiffuserTrainConfig::new(Suite::CheetahVel, Stage::Tune, Scale::Smoke, Guidance::Projected, 1.0, 0) };
     let mut trainer = DiffuserTrainer::new(&config, &plm, &datasets, Some(2), None).unwrap();
-    let dm_loss = |t: &DiffuserTrainer| t.diffuser().dm_loss(&x0, &y, &mut ChaCha8Rng::seed_from_u64(11)).unwrap().to_scalar::<f32>().unwrap();
+    let dm_loss = |t: &DiffuserTrainer| t.diffuser().generative_loss(&x0, &y, &mut ChaCha8Rng::seed_from_u64(11)).unwrap().to_scalar::<f32>().unwrap();
     let loss_before = dm_loss(&trainer);
     for _ in 0..config.steps {
         let log = trainer.step().unwrap();
@@ -242,7 +242,7 @@ fn tuning_leaves_the_plm_bit_identical() {
 
 /// A diffuser over x = (state, reward) ∈ R², one token, no condition.
 fn tiny_diffuser(varmap: &VarMap, steps: usize) -> PromptDiffuser {
-    let config = DiffuserConfig { obs_dim: 1, act_dim: 0, prompt_len: 1, hidden: 64, steps, step_embedding: 16 };
+    let config = DiffuserConfig { prompt_len: 1, hidden: 64, steps, step_embedding: 16, ..DiffuserConfig::new(1, 0) };
     assert_eq!(config.token_dim(), 2);
     PromptDiffuser::new(config, VarBuilder::from_varmap(varmap, DType::F32, &CPU)).unwrap()
 }

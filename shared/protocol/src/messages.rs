@@ -253,6 +253,8 @@ pub enum GeneratorId {
     Diffuser = 1,
     /// A prompt tuned for the task by a baseline (Soft Prompt, Prompt-Tuning DT).
     Tuned = 2,
+    /// The conditional VAE of the generator ablation, from noise.
+    Vae = 3,
 }
 
 impl GeneratorId {
@@ -261,6 +263,7 @@ impl GeneratorId {
             0 => Ok(Self::Dataset),
             1 => Ok(Self::Diffuser),
             2 => Ok(Self::Tuned),
+            3 => Ok(Self::Vae),
             v => Err(ProtocolError::UnknownValue { what: "generator id", value: v as u32 }),
         }
     }

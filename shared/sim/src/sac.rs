@@ -63,7 +63,7 @@ impl SacConfig {
             total_steps: 600_000,
             learning_starts: 5_000,
             batch_size: 256,
-            hidden: 128,
+            hidden: 256,
             gamma: 0.99,
             tau: 0.005,
             policy_lr: 3e-4,

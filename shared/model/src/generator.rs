@@ -1,0 +1,95 @@
+//! The prompt generator a trainer tunes and the prompt service runs: the
+//! diffusion model (Prompt Diffuser) or, for the paper's generator
+//! ablation, a VAE of about the same size. Both map the condition y to a
+//! prompt x⁰ with gradients kept, so the same guided update trains either.
+
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::prompt_diffuser::{DiffuserConfig, PromptDiffuser};
+use crate::prompt_vae::PromptVae;
+
+/// Which model writes the prompts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GeneratorKind {
+    /// The conditional DDPM (Prompt Diffuser).
+    #[default]
+    Diffusion,
+    /// A conditional VAE (the ablation).
+    Vae,
+}
+
+impl GeneratorKind {
+    pub const ALL: [GeneratorKind; 2] = [GeneratorKind::Diffusion, GeneratorKind::Vae];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            GeneratorKind::Diffusion => "diffusion",
+            GeneratorKind::Vae => "vae",
+        }
+    }
+}
+
+impl std::fmt::Display for GeneratorKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for GeneratorKind {
+    type Err = String;
+
+    fn from_str(name: &str) -> std::result::Result<GeneratorKind, String> {
+        GeneratorKind::ALL.into_iter().find(|g| g.name() == name).ok_or_else(|| format!("unknown generator '{name}': expected diffusion or vae"))
+    }
+}
+
+/// A generator of either kind.
+pub enum PromptGenerator {
+    Diffusion(PromptDiffuser),
+    Vae(PromptVae),
+}
+
+impl PromptGenerator {
+    /// The kind `config.generator` names.
+    pub fn new(config: DiffuserConfig, vb: VarBuilder) -> Result<PromptGenerator> {
+        Ok(match config.generator {
+            GeneratorKind::Diffusion => PromptGenerator::Diffusion(PromptDiffuser::new(config, vb)?),
+            GeneratorKind::Vae => PromptGenerator::Vae(PromptVae::new(config, vb)?),
+        })
+    }
+
+    pub fn config(&self) -> &DiffuserConfig {
+        match self {
+            PromptGenerator::Diffusion(d) => d.config(),
+            PromptGenerator::Vae(v) => v.config(),
+        }
+    }
+
+    /// The generative loss on scaled prompts `x0` given scaled `y`: L_DM, or the VAE's negative ELBO.
+    pub fn generative_loss(&self, x0: &Tensor, y: &Tensor, rng: &mut impl Rng) -> Result<Tensor> {
+        match self {
+            PromptGenerator::Diffusion(d) => d.dm_loss(x0, y, rng),
+            PromptGenerator::Vae(v) => v.loss(x0, y, rng),
+        }
+    }
+
+    /// Scaled prompts for scaled `y`; `on_step(k, x^k)` sees every step of the chain (the VAE has one, k = 0).
+    pub fn sample(&self, y: &Tensor, temperature: f64, rng: &mut impl Rng, on_step: &mut dyn FnMut(usize, &Tensor) -> Result<()>) -> Result<Tensor> {
+        match self {
+            PromptGenerator::Diffusion(d) => d.sample(y, temperature, rng, on_step),
+            PromptGenerator::Vae(v) => v.sample(y, temperature, rng, on_step),
+        }
+    }
+
+    /// The steps before x⁰ that `sample` shows: N, or 0 for the VAE.
+    pub fn chain_steps(&self) -> usize {
+        match self {
+            PromptGenerator::Diffusion(d) => d.config().steps,
+            PromptGenerator::Vae(_) => 0,
+        }
+    }
+}
