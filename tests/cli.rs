@@ -29,6 +29,18 @@ fn env_list_shows_every_suite_with_its_split() {
     assert_eq!(ant["train"].as_array().unwrap().len(), 45);
 }
 
+/// `pd env list | head -0`: the reader gone before the first line, pd ends
+/// by SIGPIPE as other tools do, without a panic.
+#[test]
+fn a_closed_pipe_ends_pd_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = std::process::Command::new(common::binary("pd")).args(["env", "list"]).stdout(writer).stderr(std::process::Stdio::piped()).output().unwrap();
+    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{}", stderr(&out));
+    assert!(!stderr(&out).contains("panicked"), "{}", stderr(&out));
+}
+
 #[test]
 fn demo_runs_every_suite_and_the_reach_expert_reaches_every_goal() {
     let out = pd(&["demo"]);

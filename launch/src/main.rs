@@ -94,6 +94,11 @@ struct DemoArgs {
 }
 
 fn main() -> ExitCode {
+    // Rust ignores SIGPIPE, so `pd ... | head` made the first print after
+    // the reader left panic. With the default action the launcher ends
+    // quietly as other Unix tools do, and its children get SIGTERM through
+    // their parent-death signal.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
