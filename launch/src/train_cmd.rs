@@ -45,9 +45,15 @@ pub struct TrainDtArgs {
     /// Checkpoint folder (model.safetensors and config.json).
     #[arg(long)]
     out: PathBuf,
-    /// Optimisation steps instead of the scale's (its batch size and warm-up stay).
+    /// Optimisation steps instead of the scale's.
     #[arg(long)]
     steps: Option<usize>,
+    /// Segments per step instead of the scale's.
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Steps of the linear learning-rate warm-up instead of the scale's.
+    #[arg(long)]
+    warmup_steps: Option<usize>,
     /// Peak learning rate instead of the scale's (AdamW, after the linear warm-up).
     #[arg(long)]
     lr: Option<f64>,
@@ -83,6 +89,15 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
     let mut config = DtTrainConfig::new(suite, scale, args.method == DtMethod::PromptDt, args.seed);
     if let Some(steps) = args.steps {
         config.steps = steps.max(1);
+    }
+    if let Some(batch_size) = args.batch_size {
+        if batch_size == 0 {
+            return Err(CliError::Zero { what: "--batch-size" });
+        }
+        config.batch_size = batch_size;
+    }
+    if let Some(warmup) = args.warmup_steps {
+        config.warmup_steps = warmup;
     }
     if let Some(lr) = args.lr {
         if !(lr.is_finite() && lr > 0.0) {
