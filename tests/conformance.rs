@@ -6,10 +6,9 @@
 mod common;
 
 use std::io::Write;
-use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
-use common::{binary, repo_root, tempdir};
+use common::{binary, repo_root, tempdir, venv_python};
 
 use pd_sim::{Env, Suite, TaskParams};
 use rand::{Rng, SeedableRng};
@@ -18,12 +17,6 @@ use serde_json::{json, Value};
 
 const TOLERANCE: f64 = 1e-6;
 const STEPS: usize = 120;
-
-fn venv_python() -> PathBuf {
-    let python = repo_root().join(".cache/venv/bin/python");
-    assert!(python.is_file(), "{} is missing: run scripts/setup.sh --venv (scripts/test.sh does)", python.display());
-    python
-}
 
 fn json_lines(bytes: &[u8]) -> Vec<Value> {
     String::from_utf8_lossy(bytes).lines().filter(|l| !l.trim().is_empty()).map(|l| serde_json::from_str(l).expect("one JSON object per line")).collect()

@@ -11,6 +11,13 @@ pub fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// The Python of the set-up's venv (Gymnasium, safetensors).
+pub fn venv_python() -> PathBuf {
+    let python = repo_root().join(".cache/venv/bin/python");
+    assert!(python.is_file(), "{} is missing: run scripts/setup.sh --venv (scripts/test.sh does)", python.display());
+    python
+}
+
 /// A binary of the same build as this test (target/<profile>/NAME).
 pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test binary path");
