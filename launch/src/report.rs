@@ -442,7 +442,14 @@ fn generator(md: &mut String, cells: &[&CellResult]) {
                 _ => (d.mean, v.mean, d.std.max(v.std)),
             };
             wins.push(a > b);
-            format!("{:+.2}{}", a - b, if (a - b).abs() > spread { "" } else { " (within the spread over seeds)" })
+            let note = if d.seeds.min(v.seeds) < 2 {
+                " (one seed: no spread to compare with)"
+            } else if (a - b).abs() > spread {
+                ""
+            } else {
+                " (within the spread over seeds)"
+            };
+            format!("{:+.2}{note}", a - b)
         });
         let _ = writeln!(md, "| {suite} | {} | {} | {} | {} / {} |", ours(d), ours(v), gap.unwrap_or_else(|| "-".into()), size(suite, GeneratorKind::Diffusion), size(suite, GeneratorKind::Vae));
     }
