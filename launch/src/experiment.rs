@@ -302,16 +302,14 @@ impl ExperimentConfig {
         if self.budget.scale == Scale::Smoke {
             let dir = self.work_dir().join(suite.name());
             let datasets = pd_model::load_expert_data(&self.data, suite, tasks).map_err(model_err)?;
-            let models = SuiteModels { plm: dir.join("prompt-dt"), mt_orl: Ok(dir.join("mt-orl")), diffuser: dir.join("diffuser") };
-            for (out, prompted) in [(models.plm.clone(), true), (dir.join("mt-orl"), false)] {
+            let plm = dir.join("prompt-dt");
+            for (out, prompted) in [(plm.clone(), true), (dir.join("mt-orl"), false)] {
                 if !out.join("config.json").is_file() {
                     pd_model::train_dt(&DtTrainConfig::new(suite, Scale::Smoke, prompted, 0), &datasets, &self.data, &out, usize::MAX, &|_| {}).map_err(model_err)?;
                 }
             }
-            if !models.diffuser.join("config.json").is_file() {
-                self.pretrain_generator(suite, GeneratorKind::Diffusion, &models.plm, &datasets, &self.data, &models.diffuser).map_err(model_err)?;
-            }
-            return Ok(models);
+            let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks)?;
+            return Ok(SuiteModels { plm, mt_orl: Ok(dir.join("mt-orl")), diffuser });
         }
         let root = self.checkpoints.join(suite.name());
         let need = |name: &str, how: String| -> Result<PathBuf, LaunchError> {
@@ -324,45 +322,36 @@ impl ExperimentConfig {
         };
         let plm = need("prompt-dt", format!("pd train dt --suite {suite} --scale cpu --data datasets-full"))?;
         let mt_orl = need("mt-orl", format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets-full")).map_err(|e| e.to_string());
-        let diffuser = match need("diffuser", String::new()) {
-            Ok(dir) => dir,
-            Err(_) => {
-                let dir = self.work_dir().join(suite.name()).join("diffuser");
-                if !dir.join("config.json").is_file() {
-                    let datasets = pd_model::load_expert_data(&self.full_data, suite, &suite.train_tasks()).map_err(model_err)?;
-                    self.pretrain_generator(suite, GeneratorKind::Diffusion, &plm, &datasets, &self.full_data, &dir).map_err(model_err)?;
-                }
-                dir
-            }
-        };
+        let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks)?;
         Ok(SuiteModels { plm, mt_orl, diffuser })
     }
 
-    /// The generator ablation's VAE, pre-trained as the diffuser is (on the
-    /// training tasks' full data; at smoke scale on `task`'s few-shot data)
-    /// into the work folder, once; `<checkpoints>/<suite>/vae` if it exists.
-    fn pretrained_vae(&self, suite: Suite, plm: &Path, task: usize) -> Result<PathBuf, LaunchError> {
-        let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("pre-training the {suite} VAE: {e}") };
-        let committed = self.checkpoints.join(suite.name()).join("vae");
+    /// The suite's pre-trained generator of `kind` (the diffuser, or the
+    /// generator ablation's VAE): `<checkpoints>/<suite>/diffuser` (or
+    /// `vae`) at cpu and paper scale if it exists, else pre-trained once
+    /// into the work folder by its generative loss alone, on the training
+    /// tasks' full data (at smoke scale: on `smoke_tasks`' few-shot data).
+    fn pretrained(&self, suite: Suite, kind: GeneratorKind, plm_dir: &Path, smoke_tasks: &[usize]) -> Result<PathBuf, LaunchError> {
+        let name = match kind {
+            GeneratorKind::Diffusion => "diffuser",
+            GeneratorKind::Vae => "vae",
+        };
+        let committed = self.checkpoints.join(suite.name()).join(name);
         if self.budget.scale != Scale::Smoke && committed.join("config.json").is_file() {
             return Ok(committed);
         }
-        let dir = self.work_dir().join(suite.name()).join("vae");
+        let dir = self.work_dir().join(suite.name()).join(name);
         if !dir.join("config.json").is_file() {
-            let (root, tasks) = if self.budget.scale == Scale::Smoke { (&self.data, vec![task]) } else { (&self.full_data, suite.train_tasks()) };
+            let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("pre-training the {suite} {name}: {e}") };
+            let (root, tasks) = if self.budget.scale == Scale::Smoke { (&self.data, smoke_tasks.to_vec()) } else { (&self.full_data, suite.train_tasks()) };
             let datasets = pd_model::load_expert_data(root, suite, &tasks).map_err(model_err)?;
-            self.pretrain_generator(suite, GeneratorKind::Vae, plm, &datasets, root, &dir).map_err(model_err)?;
+            let plm = FrozenPlm::load(plm_dir, suite).map_err(model_err)?;
+            let refs: Vec<&Dataset> = datasets.iter().collect();
+            let config = DiffuserTrainConfig { generator: kind, ..DiffuserTrainConfig::new(suite, Stage::Pretrain, self.budget.scale, Guidance::Dm, 1.0, 0) };
+            let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, None).map_err(model_err)?;
+            run_diffuser_training(&mut trainer, plm_dir, root, &dir, usize::MAX, &mut |_| {}).map_err(model_err)?;
         }
         Ok(dir)
-    }
-
-    fn pretrain_generator(&self, suite: Suite, generator: GeneratorKind, plm_dir: &Path, datasets: &[Dataset], data_root: &Path, out: &Path) -> Result<(), pd_model::ModelError> {
-        let plm = FrozenPlm::load(plm_dir, suite)?;
-        let refs: Vec<&Dataset> = datasets.iter().collect();
-        let config = DiffuserTrainConfig { generator, ..DiffuserTrainConfig::new(suite, Stage::Pretrain, self.budget.scale, Guidance::Dm, 1.0, 0) };
-        let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, None)?;
-        run_diffuser_training(&mut trainer, plm_dir, data_root, out, usize::MAX, &mut |_| {})?;
-        Ok(())
     }
 
     /// Tunes (where the method tunes) and evaluates `cell`, writes its JSON and returns it.
@@ -455,7 +444,7 @@ impl ExperimentConfig {
                 (config.steps, config.batch_size) = (budget.tune_steps, budget.batch_size);
                 let start = match cell.generator {
                     GeneratorKind::Diffusion => models.diffuser.clone(),
-                    GeneratorKind::Vae => self.pretrained_vae(cell.suite, &plm, cell.task)?,
+                    GeneratorKind::Vae => self.pretrained(cell.suite, GeneratorKind::Vae, &plm, &[cell.task])?,
                 };
                 let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
                 let mut losses = Vec::new();

@@ -4,11 +4,12 @@
 //! learning a 2-D Gaussian, deterministic sampling at β = 0, the forward
 //! process against its closed form, and the min/max scaling.
 
-use std::path::{Path, PathBuf};
+mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
-use pd_data::{Dataset, SegmentSampler};
+use common::{fewshot_task2, plm_dir};
+use pd_data::SegmentSampler;
 use pd_model::prompt_diffuser::gaussian;
 use pd_model::train_diffuser::fit_scaling;
 use pd_model::{merge, tokens_from_segments, DiffuserConfig, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Guidance, MinMax, Mode, PromptDiffuser, Scale, Schedule, Stage};
@@ -18,18 +19,6 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 const CPU: Device = Device::Cpu;
-
-fn repo() -> &'static Path {
-    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
-}
-
-fn plm_dir() -> PathBuf {
-    repo().join("data/checkpoints/cheetah-vel/prompt-dt")
-}
-
-fn fewshot_task2() -> Dataset {
-    Dataset::load(&repo().join("data/fewshot/cheetah-vel/task002-expert.safetensors"), None).unwrap()
-}
 
 fn values(t: &Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
