@@ -3,11 +3,12 @@
 //! never encodes, no encoder weight), a tiny VAE learning a conditional
 //! target, and a fine-tuning run that refuses a checkpoint of the other kind.
 
-use std::path::{Path, PathBuf};
+mod common;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
-use pd_data::{Dataset, SegmentSampler};
+use common::{fewshot_task2, plm_dir, repo};
+use pd_data::SegmentSampler;
 use pd_model::prompt_vae::{parameters, vae_config, PromptVae};
 use pd_model::train_diffuser::fit_scaling;
 use pd_model::{tokens_from_segments, DiffuserConfig, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Mode, PromptGenerator, Scale, Stage};
@@ -16,18 +17,6 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 const CPU: Device = Device::Cpu;
-
-fn repo() -> &'static Path {
-    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
-}
-
-fn plm_dir() -> PathBuf {
-    repo().join("data/checkpoints/cheetah-vel/prompt-dt")
-}
-
-fn fewshot_task2() -> Dataset {
-    Dataset::load(&repo().join("data/fewshot/cheetah-vel/task002-expert.safetensors"), None).unwrap()
-}
 
 fn weights(varmap: &VarMap) -> usize {
     varmap.all_vars().iter().map(|v| v.elem_count()).sum()
@@ -76,6 +65,26 @@ fn dt_loss_reaches_every_decoder_weight_and_no_encoder_weight() {
     }
 }
 
+const SEED: u64 = 0;
+
+/// candle draws a fresh model's weights from an unseeded generator, and
+/// from some of its draws the tiny VAE below ended above its bound (4 of
+/// 30 runs); redrawn from `rng` (uniform ±1/√fan-in weights, zero biases)
+/// it ended at 0.0002–0.0035 for each of 12 seeds.
+fn reinitialise(varmap: &VarMap, rng: &mut ChaCha8Rng) {
+    use rand::Rng;
+    for var in varmap.all_vars() {
+        let values: Vec<f32> = match var.dims() {
+            [_, inputs] => {
+                let bound = 1.0 / (*inputs as f32).sqrt();
+                (0..var.elem_count()).map(|_| rng.random_range(-bound..bound)).collect()
+            }
+            _ => vec![0.0; var.elem_count()],
+        };
+        var.set(&Tensor::from_vec(values, var.shape(), &CPU).unwrap()).unwrap();
+    }
+}
+
 /// One token of (state, reward), its condition (return-to-go, timestep)
 /// either (−1, −1) or (1, 1), the target (−0.5, 0.3) or (0.5, −0.3): after
 /// training, the mean (z = 0) decodes each condition to its target.
@@ -84,6 +93,8 @@ fn a_tiny_vae_learns_a_conditional_target() {
     let config = DiffuserConfig { prompt_len: 1, hidden: 32, generator: GeneratorKind::Vae, ..DiffuserConfig::new(1, 0) };
     let varmap = VarMap::new();
     let vae = PromptVae::new(config, VarBuilder::from_varmap(&varmap, DType::F32, &CPU)).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+    reinitialise(&varmap, &mut rng);
     let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
     let batch = |sign: &[f32]| -> (Tensor, Tensor) {
         let x: Vec<f32> = sign.iter().flat_map(|&s| [0.5 * s, -0.3 * s]).collect();
@@ -92,8 +103,8 @@ fn a_tiny_vae_learns_a_conditional_target() {
     };
     let signs: Vec<f32> = (0..64).map(|i| if i % 2 == 0 { 1.0 } else { -1.0 }).collect();
     let (x0, y) = batch(&signs);
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    for _ in 0..600 {
+    for step in 0..2000 {
+        opt.set_learning_rate(3e-3 * (1.0 - step as f64 / 2000.0));
         opt.backward_step(&vae.loss(&x0, &y, &mut rng).unwrap()).unwrap();
     }
     let (targets, conditions) = batch(&[1.0, -1.0]);
