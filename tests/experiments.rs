@@ -36,7 +36,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let out = tempdir("experiments");
     let out_arg = out.to_str().unwrap();
     // (experiment, suites, cells: one test task per suite at smoke scale, seed 0)
-    let runs: [(&str, &str, usize); 5] = [("table1", "cheetah-dir,cheetah-vel,reach", 3 * 9), ("table2", "cheetah-vel", 2 * 3 * 3), ("guidance", "cheetah-dir,cheetah-vel,reach", 3 * 4), ("lambda", "cheetah-vel", 5), ("generator", "cheetah-vel,reach", 2 * 2)];
+    let runs: [(&str, &str, usize); 6] = [("table1", "cheetah-dir,cheetah-vel,reach", 3 * 9), ("table2", "cheetah-vel", 2 * 3 * 3), ("guidance", "cheetah-dir,cheetah-vel,reach", 3 * 4), ("lambda", "cheetah-vel", 5), ("generator", "cheetah-vel,reach", 2 * 2), ("prompt-length", "cheetah-vel", 4 * 2)];
     for (experiment, suites, count) in runs {
         let run = pd(&["experiment", experiment, "--scale", "smoke", "--seeds", "0", "--suites", suites, "--out", out_arg]);
         assert!(run.status.success(), "{experiment}: {}", text(&run));
@@ -56,6 +56,15 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let vae = generators.iter().find(|(g, _)| g == "vae").map(|g| g.1).unwrap();
     assert!(generators.contains(&("diffusion".into(), 146_055)) && vae <= 146_055 && vae > 144_000, "{generators:?}");
 
+    // Each K* cell's prompts have K* tokens: its Prompt-DT copy reads that many and its diffuser makes that many.
+    let lengths: Vec<u64> = cells(&out, "prompt-length").iter().map(|c| c["cell"]["prompt_len"].as_u64().unwrap()).collect();
+    assert!([2, 5, 10, 40].iter().all(|k| lengths.iter().filter(|&&l| l == *k).count() == 2), "{lengths:?}");
+    for k in [2, 10, 40] {
+        let plm: Value = serde_json::from_str(&std::fs::read_to_string(out.join(format!(".work/cheetah-vel/prompt-dt-k{k}/config.json"))).unwrap()).unwrap();
+        let diffuser: Value = serde_json::from_str(&std::fs::read_to_string(out.join(format!(".work/cheetah-vel/diffuser-k{k}/config.json"))).unwrap()).unwrap();
+        assert_eq!((plm["segments"]["prompt_len"].as_u64(), diffuser["model"]["prompt_len"].as_u64()), (Some(k), Some(k)));
+    }
+
     let again = pd(&["experiment", "lambda", "--scale", "smoke", "--seeds", "0", "--out", out_arg]);
     assert!(again.status.success() && text(&again).contains("5 cells on cheetah-vel, 5 already done"), "{}", text(&again));
 
@@ -67,7 +76,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let report = pd(&["report", out_arg]);
     assert!(report.status.success(), "{}", text(&report));
     let md = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
-    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "![denoising](plots/denoising.png)"] {
+    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "| cheetah-vel | Prompt Diffuser | ", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "![denoising](plots/denoising.png)"] {
         assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
     }
     for plot in ["guidance.png", "lambda.png", "denoising.png"] {

@@ -78,7 +78,7 @@ fn published_frames(task: usize) -> Vec<(u32, Vec<f32>)> {
         seed: 0,
     };
     let mut backend = spec.build();
-    let request = PromptRequest::new(1, pd_env::suite_index(Suite::CheetahVel), task as u32, 0.0, GeneratorId::Diffuser);
+    let request = PromptRequest::new(1, pd_env::suite_index(Suite::CheetahVel), task as u32, 0.0, pd_data::PROMPT_LEN, GeneratorId::Diffuser).unwrap();
     let mut frames = Vec::new();
     let mut prompt = Prompt::zeroed();
     backend
@@ -100,7 +100,7 @@ fn a_recorded_run_holds_every_denoise_step_and_every_rollout_step_as_published()
     let file = launch_file(&dir, 1, "\n[viewer]\nsave = \"run.rrd\"\n");
     let report = launch(&file, &[]);
     let rrd = dir.join("run.rrd");
-    assert!(rrd.is_file(), "the viewer wrote no {}", rrd.display());
+    assert!(rrd.is_file(), "the viewer wrote no {}; the launch's report:\n{report:#}", rrd.display());
     assert!(!pd_viewer::Output::partial_path(&rrd).exists(), "the temporary file is left behind");
     let recording = Recording::read(&rrd).unwrap();
     assert!(recording.has_blueprint, "the recording carries no default blueprint");

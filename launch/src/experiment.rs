@@ -13,9 +13,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
+use pd_data::{dataset_path, Dataset, DatasetKey, Quality, PROMPT_LEN};
 use pd_model::baselines::{adaptor, first_and_final, parameter_count, prompt_dt_ft, prompt_tuning_dt, soft_prompt, TuneReport, TuneSettings};
-use pd_model::{run_diffuser_training, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
+use pd_model::{read_dt_config, run_diffuser_training, with_prompt_len, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
 use pd_policy::{BackendKind, BackendSpec};
 use pd_prompt::{Condition, PromptSource, PromptSpec};
 use pd_sim::Suite;
@@ -92,10 +92,12 @@ pub enum Experiment {
     Lambda,
     /// The prompt generator: the diffusion model against a VAE of about the same size, trained the same way.
     Generator,
+    /// K*, the prompt's length (2, 5, 10, 40): Prompt-DT with expert prompts against Prompt Diffuser, the same frozen weights read with K* tokens.
+    PromptLength,
 }
 
 impl Experiment {
-    pub const ALL: [Experiment; 6] = [Experiment::Table1, Experiment::Table2, Experiment::Guidance, Experiment::Ood, Experiment::Lambda, Experiment::Generator];
+    pub const ALL: [Experiment; 7] = [Experiment::Table1, Experiment::Table2, Experiment::Guidance, Experiment::Ood, Experiment::Lambda, Experiment::Generator, Experiment::PromptLength];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -105,6 +107,7 @@ impl Experiment {
             Experiment::Ood => "ood",
             Experiment::Lambda => "lambda",
             Experiment::Generator => "generator",
+            Experiment::PromptLength => "prompt-length",
         }
     }
 
@@ -114,15 +117,20 @@ impl Experiment {
             Experiment::Table1 | Experiment::Guidance | Experiment::Generator => vec![Suite::CheetahDir, Suite::CheetahVel, Suite::AntDir, Suite::Reach],
             Experiment::Table2 | Experiment::Lambda => vec![Suite::CheetahVel],
             Experiment::Ood => vec![Suite::AntDirOod],
+            // The paper's suite, and cheetah-vel, whose data every experiment here has.
+            Experiment::PromptLength => vec![Suite::AntDirOod, Suite::CheetahVel],
         }
     }
 
     /// The λ values of the sweep.
     pub const LAMBDAS: [f64; 5] = [0.0, 0.5, 1.0, 2.0, 5.0];
 
+    /// The prompt lengths K* of the prompt-length ablation (the paper's).
+    pub const PROMPT_LENGTHS: [usize; 4] = [2, 5, 10, 40];
+
     /// Its cells on `suite`'s `tasks` for `seeds`.
     pub fn cells(self, suite: Suite, tasks: &[usize], seeds: &[u64]) -> Vec<Cell> {
-        let base = |method: Method, task: usize, seed: u64| Cell { experiment: self, suite, method, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion };
+        let base = |method: Method, task: usize, seed: u64| Cell { experiment: self, suite, method, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: PROMPT_LEN };
         let mut cells = Vec::new();
         for &task in tasks {
             for &seed in seeds {
@@ -143,6 +151,11 @@ impl Experiment {
                     }
                     Experiment::Lambda => cells.extend(Experiment::LAMBDAS.map(|lambda| Cell { lambda, ..cell(Method::PromptDiffuser) })),
                     Experiment::Generator => cells.extend(GeneratorKind::ALL.map(|generator| Cell { generator, ..cell(Method::PromptDiffuser) })),
+                    Experiment::PromptLength => {
+                        for prompt_len in Experiment::PROMPT_LENGTHS {
+                            cells.extend([Method::PromptDtExpert, Method::PromptDiffuser].map(|method| Cell { prompt_len, ..cell(method) }));
+                        }
+                    }
                 }
             }
         }
@@ -187,6 +200,13 @@ pub struct Cell {
     /// The model that writes Prompt Diffuser's prompts (absent in cells made before the generator experiment: diffusion).
     #[serde(default)]
     pub generator: GeneratorKind,
+    /// K*: the tokens of every prompt the cell's PLM reads (absent in cells made before the prompt-length experiment: 5).
+    #[serde(default = "paper_prompt_len")]
+    pub prompt_len: usize,
+}
+
+fn paper_prompt_len() -> usize {
+    PROMPT_LEN
 }
 
 impl Cell {
@@ -207,6 +227,9 @@ impl Cell {
         }
         if self.experiment == Experiment::Generator {
             id.push_str(&format!("-{}", self.generator));
+        }
+        if self.experiment == Experiment::PromptLength {
+            id.push_str(&format!("-k{}", self.prompt_len));
         }
         id
     }
@@ -332,10 +355,14 @@ impl ExperimentConfig {
     /// into the work folder by its generative loss alone, on the training
     /// tasks' full data (at smoke scale: on `smoke_tasks`' few-shot data).
     fn pretrained(&self, suite: Suite, kind: GeneratorKind, plm_dir: &Path, smoke_tasks: &[usize]) -> Result<PathBuf, LaunchError> {
-        let name = match kind {
+        let kind_name = match kind {
             GeneratorKind::Diffusion => "diffuser",
             GeneratorKind::Vae => "vae",
         };
+        let prompt_len = read_dt_config(plm_dir, suite).map_err(|e| LaunchError::Experiment { reason: e.to_string() })?.segments.prompt_len;
+        // A generator writes prompts of its PLM's K*: one per length, the paper's 5 under the plain name.
+        let name = if prompt_len == PROMPT_LEN { kind_name.to_string() } else { format!("{kind_name}-k{prompt_len}") };
+        let name = name.as_str();
         let committed = self.checkpoints.join(suite.name()).join(name);
         if self.budget.scale != Scale::Smoke && committed.join("config.json").is_file() {
             return Ok(committed);
@@ -395,6 +422,20 @@ impl ExperimentConfig {
         Ok(result)
     }
 
+    /// The suite's PLM read with the cell's K*: the shared one at the
+    /// paper's 5, else a copy that reads `cell.prompt_len` tokens (made once
+    /// into the work folder).
+    fn plm_for(&self, cell: &Cell, models: &SuiteModels) -> Result<PathBuf, LaunchError> {
+        if cell.prompt_len == PROMPT_LEN {
+            return Ok(models.plm.clone());
+        }
+        let dir = self.work_dir().join(cell.suite.name()).join(format!("prompt-dt-k{}", cell.prompt_len));
+        if !dir.join("config.json").is_file() {
+            with_prompt_len(&models.plm, cell.suite, cell.prompt_len, &dir).map_err(|e| LaunchError::Experiment { reason: format!("the {} Prompt-DT read with K* = {}: {e}", cell.suite, cell.prompt_len) })?;
+        }
+        Ok(dir)
+    }
+
     /// Runs the method's tuning into `work`: what it tuned, the policy
     /// checkpoint to roll out, and where its prompts come from.
     fn tune(&self, cell: &Cell, models: &SuiteModels, work: &Path) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
@@ -404,7 +445,7 @@ impl ExperimentConfig {
         let few_shot = || self.dataset(&self.data, cell.suite, cell.task, cell.data);
         let init = || self.dataset(&self.data, cell.suite, cell.task, cell.init);
         let tuned = PromptSource::Tuned { dir: work.to_path_buf() };
-        let plm = models.plm.clone();
+        let plm = self.plm_for(cell, models)?;
         Ok(match cell.method {
             Method::PromptDtExpert => (None, plm, PromptSource::Dataset, Quality::Expert),
             Method::PromptDtRandom => (None, plm, PromptSource::Dataset, Quality::Random),
@@ -442,9 +483,9 @@ impl ExperimentConfig {
                 let refs = [&data];
                 let mut config = DiffuserTrainConfig { generator: cell.generator, ..DiffuserTrainConfig::new(cell.suite, Stage::Tune, budget.scale, cell.guidance, cell.lambda, cell.seed) };
                 (config.steps, config.batch_size) = (budget.tune_steps, budget.batch_size);
-                let start = match cell.generator {
-                    GeneratorKind::Diffusion => models.diffuser.clone(),
-                    GeneratorKind::Vae => self.pretrained(cell.suite, GeneratorKind::Vae, &plm, &[cell.task])?,
+                let start = match (cell.generator, cell.prompt_len == PROMPT_LEN) {
+                    (GeneratorKind::Diffusion, true) => models.diffuser.clone(),
+                    (kind, _) => self.pretrained(cell.suite, kind, &plm, &[cell.task])?,
                 };
                 let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
                 let mut losses = Vec::new();

@@ -15,7 +15,7 @@ use crate::progress::progress_bar;
 
 #[derive(Args)]
 pub struct ExperimentArgs {
-    /// table1, table2, guidance, ood, lambda or generator.
+    /// table1, table2, guidance, ood, lambda, generator or prompt-length.
     name: Experiment,
     /// smoke (seconds per cell, its own tiny models: CI), cpu or paper
     /// (the committed checkpoints under --checkpoints).

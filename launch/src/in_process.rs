@@ -38,7 +38,7 @@ impl LocalPolicy {
     pub fn answer(&mut self, observations: &ObservationBatch) -> Result<&[f32], LaunchError> {
         for task in self.core.missing_prompts(observations) {
             self.request_id += 1;
-            self.prompts.generate(&self.core.prompt_request(self.request_id, task), &mut |_| Ok(()), &mut self.prompt)?;
+            self.prompts.generate(&self.core.prompt_request(self.request_id, task)?, &mut |_| Ok(()), &mut self.prompt)?;
             self.core.add_prompt(&self.prompt);
         }
         Ok(self.core.act(observations)?)

@@ -194,12 +194,23 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
     ood(&mut md, &of(Experiment::Ood));
     lambda(&mut md, &of(Experiment::Lambda), &plots)?;
     generator(&mut md, &of(Experiment::Generator));
+    prompt_length(&mut md, &of(Experiment::PromptLength));
     if let Some((suite, task, diffuser, data)) = &config.diffuser {
         denoising(&mut md, *suite, *task, diffuser, data, &plots)?;
     }
     let path = config.results.join("REPORT.md");
     pd_sim::atomic::write_atomically(&path, md.as_bytes()).map_err(|source| LaunchError::Write { path: path.clone(), source })?;
     Ok(path)
+}
+
+/// Opens an experiment's section (its title and budget) if it has cells; whether it did.
+fn section(md: &mut String, title: &str, cells: &[&CellResult]) -> bool {
+    if cells.is_empty() {
+        return false;
+    }
+    let _ = write!(md, "## {title}\n\n");
+    budget_line(md, cells);
+    true
 }
 
 fn budget_line(md: &mut String, cells: &[&CellResult]) {
@@ -227,11 +238,9 @@ fn complete_triples<'a>(cells: &[&'a CellResult]) -> Vec<&'a CellResult> {
 }
 
 fn table1(md: &mut String, all: &[&CellResult]) {
-    if all.is_empty() {
+    if !section(md, "Table 1: every method on the four suites", all) {
         return;
     }
-    md.push_str("## Table 1: every method on the four suites\n\n");
-    budget_line(md, all);
     let cells = &complete_triples(all);
     if cells.len() < all.len() {
         let _ = writeln!(md, "{} cells of (task, seed) pairs that not every method has finished are left out of the table; `pd experiment table1` resumes them.\n", all.len() - cells.len());
@@ -327,11 +336,9 @@ fn probe(md: &mut String, results: &[CellResult], config: &ReportConfig) -> Resu
 }
 
 fn table2(md: &mut String, cells: &[&CellResult]) {
-    if cells.is_empty() {
+    if !section(md, "Table 2: prompt initialisation × tuning data (cheetah-vel)", cells) {
         return;
     }
-    md.push_str("## Table 2: prompt initialisation × tuning data (cheetah-vel)\n\n");
-    budget_line(md, cells);
     md.push_str("Rows: the few-shot data tuned on. Columns: the data the initial prompt (Prompt-Tuning DT) or the condition (Prompt Diffuser) comes from.\n\n");
     let methods = [Method::PromptTuningDt, Method::PromptDiffuser];
     let _ = writeln!(md, "| dataset | {} |", methods.iter().flat_map(|m| Quality::ALL.map(|q| format!("{} ({q} init)", m.label()))).collect::<Vec<_>>().join(" | "));
@@ -353,11 +360,9 @@ fn table2(md: &mut String, cells: &[&CellResult]) {
 
 /// One bar per variant and suite: the normalised score minus `dm`'s.
 fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), LaunchError> {
-    if cells.is_empty() {
+    if !section(md, "Guidance ablation: the four update variants, relative to `dm`", cells) {
         return Ok(());
     }
-    md.push_str("## Guidance ablation: the four update variants, relative to `dm`\n\n");
-    budget_line(md, cells);
     let suites: Vec<Suite> = Experiment::Guidance.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
     let get = |s: Suite, g: Guidance| summarise(&cells.iter().copied().filter(|c| c.cell.suite == s && c.cell.guidance == g).collect::<Vec<_>>());
     let _ = writeln!(md, "| suite | {} | projected − dm |", Guidance::ALL.map(|g| format!("`{g}`")).join(" | "));
@@ -385,11 +390,9 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
 }
 
 fn ood(md: &mut String, cells: &[&CellResult]) {
-    if cells.is_empty() {
+    if !section(md, "Out of distribution (ant-dir-ood), few-shot and zero-shot", cells) {
         return;
     }
-    md.push_str("## Out of distribution (ant-dir-ood), few-shot and zero-shot\n\n");
-    budget_line(md, cells);
     let _ = writeln!(md, "| method | setting | here | paper |\n|---|---|---|---|");
     for (method, zero_shot) in [(Method::PromptDtExpert, false), (Method::PromptTuningDt, false), (Method::PromptDiffuser, false), (Method::PromptDiffuser, true)] {
         let s = summarise(&cells.iter().copied().filter(|c| c.cell.method == method && c.cell.zero_shot == zero_shot).collect::<Vec<_>>());
@@ -399,11 +402,9 @@ fn ood(md: &mut String, cells: &[&CellResult]) {
 }
 
 fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), LaunchError> {
-    if cells.is_empty() {
+    if !section(md, "λ sweep (cheetah-vel, projected guidance)", cells) {
         return Ok(());
     }
-    md.push_str("## λ sweep (cheetah-vel, projected guidance)\n\n");
-    budget_line(md, cells);
     let _ = writeln!(md, "| λ | here |\n|---|---|");
     let mut points = Vec::new();
     for lambda in Experiment::LAMBDAS {
@@ -423,11 +424,9 @@ fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), La
 }
 
 fn generator(md: &mut String, cells: &[&CellResult]) {
-    if cells.is_empty() {
+    if !section(md, "Generator ablation: diffusion against a VAE of about the same size", cells) {
         return;
     }
-    md.push_str("## Generator ablation: diffusion against a VAE of about the same size\n\n");
-    budget_line(md, cells);
     md.push_str("Both are pre-trained by their generative loss alone (L_DM, or the VAE's negative ELBO) on the training tasks and tuned with projected guidance on the task's few-shot data; the VAE's hidden width is the widest with no more weights than the diffuser's ε_θ.\n\n");
     let suites: Vec<Suite> = Experiment::Generator.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
     let of = |s: Suite, g: GeneratorKind| cells.iter().copied().filter(|c| c.cell.suite == s && c.cell.generator == g).collect::<Vec<_>>();
@@ -456,6 +455,32 @@ fn generator(md: &mut String, cells: &[&CellResult]) {
     let _ = writeln!(md, "\n- The diffusion generator beats the VAE in every suite: {} (in {} of {} suites).\n", held(!wins.is_empty() && wins.iter().all(|&w| w)), wins.iter().filter(|&&w| w).count(), wins.len());
 }
 
+fn prompt_length(md: &mut String, cells: &[&CellResult]) {
+    if !section(md, "Prompt length K*", cells) {
+        return;
+    }
+    md.push_str("The same frozen Prompt-DT (pre-trained with K* = 5; it has no positional embedding, so it reads any K*) prompted with K* tokens: expert prompts from the task's few-shot data, or Prompt Diffuser's, pre-trained and tuned for that K*.\n\n");
+    let lengths = Experiment::PROMPT_LENGTHS;
+    let _ = writeln!(md, "| suite | method | {} |\n|---|---|{}", lengths.map(|k| format!("K* = {k}")).join(" | "), "---|".repeat(lengths.len()));
+    let suites: Vec<Suite> = Experiment::PromptLength.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
+    let mut verdicts = Vec::new();
+    for &suite in &suites {
+        let of = |m: Method, k: usize| summarise(&cells.iter().copied().filter(|c| c.cell.suite == suite && c.cell.method == m && c.cell.prompt_len == k).collect::<Vec<_>>());
+        for method in [Method::PromptDtExpert, Method::PromptDiffuser] {
+            let _ = writeln!(md, "| {suite} | {} | {} |", method.label(), lengths.map(|k| ours(of(method, k))).join(" | "));
+        }
+        for k in lengths {
+            if let (Some(pd), Some(dt)) = (of(Method::PromptDiffuser, k), of(Method::PromptDtExpert, k)) {
+                let (gap, spread) = compare(pd, dt);
+                verdicts.push((gap >= 0.0, format!("{suite} K* = {k}: {gap:+.2} ({spread})")));
+            }
+        }
+    }
+    let ahead = verdicts.iter().filter(|(at_or_above, _)| *at_or_above).count();
+    let gaps: Vec<&str> = verdicts.iter().map(|(_, text)| text.as_str()).collect();
+    let _ = writeln!(md, "\n- Prompt Diffuser scores at or above Prompt-DT's expert prompts at every K*: {} ({ahead} of {}; Prompt Diffuser − Prompt-DT: {}).\n", held(!verdicts.is_empty() && ahead == verdicts.len()), verdicts.len(), gaps.join("; "));
+}
+
 /// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.
 fn denoising(md: &mut String, suite: Suite, task: usize, diffuser: &Path, data: &Path, plots: &Path) -> Result<(), LaunchError> {
     use pd_prompt::{Condition, DiffuserPrompts, PromptBackend};
@@ -464,7 +489,7 @@ fn denoising(md: &mut String, suite: Suite, task: usize, diffuser: &Path, data: 
     let index = pd_env::suite_index(suite);
     let mut frames: Vec<(u32, Vec<f32>, usize)> = Vec::new();
     let mut prompt = Prompt::zeroed();
-    backend.generate(&PromptRequest::new(0, index, task as u32, 0.0, GeneratorId::Diffuser), &mut |f| {
+    backend.generate(&PromptRequest::new(0, index, task as u32, 0.0, pd_data::PROMPT_LEN, GeneratorId::Diffuser)?, &mut |f| {
         frames.push((f.k, f.values().to_vec(), f.obs_dim() + f.act_dim() + 1));
         Ok(())
     }, &mut prompt)?;

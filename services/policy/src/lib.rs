@@ -75,6 +75,11 @@ pub trait PolicyBackend: Send {
     fn target_return(&self) -> Option<f64> {
         None
     }
+    /// K*, the tokens of the prompts it reads: prompt requests ask for that
+    /// many (the paper's 5 where the backend reads none).
+    fn prompt_len(&self) -> usize {
+        pd_data::PROMPT_LEN
+    }
 }
 
 /// The backends there are.
@@ -212,10 +217,11 @@ impl PolicyCore {
         tasks
     }
 
-    /// The request for `task`'s prompt, with the backend's target return (0 without one).
-    pub fn prompt_request(&self, request_id: u64, task: usize) -> PromptRequest {
+    /// The request for `task`'s prompt, with the backend's target return (0
+    /// without one) and prompt length.
+    pub fn prompt_request(&self, request_id: u64, task: usize) -> Result<PromptRequest, PolicyError> {
         let target = self.backend.target_return().unwrap_or(0.0) as f32;
-        PromptRequest::new(request_id, suite_index(self.suite), task as u32, target, GeneratorId::Dataset)
+        Ok(PromptRequest::new(request_id, suite_index(self.suite), task as u32, target, self.backend.prompt_len(), GeneratorId::Dataset)?)
     }
 
     /// Caches a prompt; returns whether it was one this policy asked for (its suite).
@@ -427,5 +433,9 @@ impl PolicyBackend for PromptDtBackend {
 
     fn target_return(&self) -> Option<f64> {
         Some(self.policy.checkpoint().target_return)
+    }
+
+    fn prompt_len(&self) -> usize {
+        self.policy.checkpoint().segments.prompt_len
     }
 }

@@ -75,7 +75,7 @@ impl PromptClient {
         let mut pending: BTreeMap<u64, (usize, MessageHeader)> = BTreeMap::new();
         for &task in tasks {
             self.next_id += 1;
-            pending.insert(self.next_id, (task, self.requests.send(&core.prompt_request(self.next_id, task))?));
+            pending.insert(self.next_id, (task, self.requests.send(&core.prompt_request(self.next_id, task)?)?));
         }
         let mut asked = Instant::now();
         while !pending.is_empty() {
@@ -84,7 +84,7 @@ impl PromptClient {
             }
             if asked.elapsed() >= RETRY_INTERVAL {
                 for (&id, (task, sent)) in pending.iter_mut() {
-                    *sent = self.requests.send(&core.prompt_request(id, *task))?;
+                    *sent = self.requests.send(&core.prompt_request(id, *task)?)?;
                 }
                 asked = Instant::now();
             }

@@ -6,7 +6,7 @@ use pd_protocol::{GeneratorId, Message, ObservationBatch, Prompt};
 use pd_sim::Suite;
 
 fn prompt_for(core: &PolicyCore, task: usize) -> Prompt {
-    let request = core.prompt_request(1, task);
+    let request = core.prompt_request(1, task).unwrap();
     let mut prompt = Prompt::zeroed();
     prompt.reset(request.request_id, request.suite, request.task, GeneratorId::Dataset, 20, 6).unwrap();
     prompt
@@ -30,7 +30,9 @@ fn prompts_are_asked_once_per_task_and_required_at_episode_start() {
         assert!(core.add_prompt(&prompt));
     }
     assert!(core.missing_prompts(&obs).is_empty());
-    assert_eq!(core.prompt_request(3, 2).target_return, 0.0, "a backend without a target asks with 0");
+    let request = core.prompt_request(3, 2).unwrap();
+    assert_eq!(request.target_return, 0.0, "a backend without a target asks with 0");
+    assert_eq!(request.prompt_len(), Ok(5), "a backend that reads no prompt asks for the paper's K*");
     let actions = core.act(&obs).unwrap();
     assert_eq!(actions.len(), 18);
     assert!(actions.iter().all(|a| (-1.0..=1.0).contains(a)));
@@ -61,11 +63,12 @@ fn bad_batches_and_names_are_typed_errors() {
 }
 
 /// A Prompt-DT policy asks for prompts with its target return (what a
-/// zero-shot diffuser is conditioned on).
+/// zero-shot diffuser is conditioned on) and its checkpoint's K*.
 #[test]
-fn prompt_requests_carry_the_prompt_dt_target_return() {
+fn prompt_requests_carry_the_prompt_dt_target_return_and_length() {
     let checkpoint = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/checkpoints/cheetah-vel/prompt-dt");
     let spec = BackendSpec { checkpoint: Some(checkpoint), target_return: Some(-40.0), ..BackendSpec::new(BackendKind::PromptDt, 0, 1) };
     let core = PolicyCore::new(Suite::CheetahVel, vec![2], spec.build(Suite::CheetahVel).unwrap()).unwrap();
-    assert_eq!(core.prompt_request(1, 2).target_return, -40.0);
+    let request = core.prompt_request(1, 2).unwrap();
+    assert_eq!((request.target_return, request.prompt_len()), (-40.0, Ok(5)));
 }

@@ -15,7 +15,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use pd_data::{Dataset, DatasetKey, DataError, Quality, SegmentConfig, Segments, StateStats, HISTORY_LEN, PROMPT_LEN};
+use pd_data::{Dataset, DatasetKey, DataError, Quality, SegmentConfig, Segments, StateStats, HISTORY_LEN};
 use pd_env::suite_from_index;
 use pd_protocol::{DenoiseFrame, GeneratorId, Prompt, PromptRequest, ProtocolError};
 use pd_sim::Suite;
@@ -44,6 +44,8 @@ pub enum PromptError {
     Tuned { dir: PathBuf, task: u32, source: Box<pd_model::ModelError> },
     #[error("{key}: the dataset has no episodes to take a prompt from")]
     NoEpisodes { key: DatasetKey },
+    #[error("prompt request {request_id} asks for {asked} tokens, but the {source_name} for task {task} makes prompts of {made}: use a Prompt-DT checkpoint whose segments.prompt_len is {made}, or a {source_name} made for {asked}")]
+    PromptLength { request_id: u64, task: u32, asked: usize, made: usize, source_name: &'static str },
 }
 
 impl From<pd_model::ModelError> for PromptError {
@@ -153,7 +155,7 @@ impl PromptBackend for DatasetPrompts {
         let (obs_dim, act_dim) = (episode.obs_dim(), episode.act_dim());
         // The identity normalisation and scale 1: the raw values, cut and padded by pd-data's rule.
         let raw = StateStats { suite: key.suite, mean: vec![0.0; obs_dim], std: vec![1.0; obs_dim] };
-        let config = SegmentConfig { history_len: HISTORY_LEN, prompt_len: PROMPT_LEN, rtg_scale: 1.0 };
+        let config = SegmentConfig { history_len: HISTORY_LEN, prompt_len: request.prompt_len()?, rtg_scale: 1.0 };
         let tokens = Segments::prompt(&episode, &raw, &config)?;
         prompt.reset(request.request_id, request.suite, request.task, GeneratorId::Dataset, obs_dim, act_dim)?;
         for t in (0..tokens.len).filter(|&t| tokens.mask[t] > 0.0) {

@@ -11,9 +11,13 @@ fn fewshot() -> PathBuf {
 }
 
 fn answer(backend: &mut DatasetPrompts, suite: u32, task: u32) -> Result<Prompt, PromptError> {
+    answer_with(backend, suite, task, 5)
+}
+
+fn answer_with(backend: &mut DatasetPrompts, suite: u32, task: u32, prompt_len: usize) -> Result<Prompt, PromptError> {
     let mut prompt = Prompt::zeroed();
     let mut frames = 0;
-    backend.generate(&PromptRequest::new(7, suite, task, 0.0, GeneratorId::Dataset), &mut |_| {
+    backend.generate(&PromptRequest::new(7, suite, task, 0.0, prompt_len, GeneratorId::Dataset).unwrap(), &mut |_| {
         frames += 1;
         Ok(())
     }, &mut prompt)?;
@@ -35,6 +39,21 @@ fn a_prompt_is_the_tail_of_an_episode_with_raw_returns_to_go() {
     assert!(tokens[0].rtg < -0.5 && tokens[0].rtg > -30.0, "{}", tokens[0].rtg);
     let again = answer(&mut DatasetPrompts::new(&fewshot(), Quality::Expert, 0), cheetah_vel, 2).unwrap();
     assert_eq!(prompt, again, "the same seed gives the same prompt, so a restarted service answers alike");
+}
+
+#[test]
+fn a_request_gets_as_many_tokens_as_it_asks_for() {
+    let mut backend = DatasetPrompts::new(&fewshot(), Quality::Expert, 0);
+    let five = answer(&mut backend, 1, 2).unwrap();
+    for len in [2, 10, 40] {
+        let prompt = answer_with(&mut backend, 1, 2, len).unwrap();
+        let timesteps: Vec<u32> = prompt.tokens().map(|t| t.timestep).collect();
+        assert_eq!(timesteps, (199 - len as u32..199).collect::<Vec<_>>(), "K* = {len}: the episode's tail");
+        let tail: Vec<f32> = prompt.tokens().skip(len.saturating_sub(5)).map(|t| t.rtg).collect();
+        if len >= 5 {
+            assert_eq!(tail, five.tokens().map(|t| t.rtg).collect::<Vec<_>>(), "the same episode: a longer prompt ends as the 5-token one");
+        }
+    }
 }
 
 #[test]

@@ -15,7 +15,7 @@ const CHEETAH_VEL: u32 = 1;
 fn answer(backend: &mut dyn PromptBackend, task: u32) -> Result<(Prompt, Vec<DenoiseFrame>), PromptError> {
     let mut prompt = Prompt::zeroed();
     let mut frames = Vec::new();
-    backend.generate(&PromptRequest::new(11, CHEETAH_VEL, task, 0.0, GeneratorId::Diffuser), &mut |f| {
+    backend.generate(&PromptRequest::new(11, CHEETAH_VEL, task, 0.0, 5, GeneratorId::Diffuser).unwrap(), &mut |f| {
         frames.push(*f);
         Ok(())
     }, &mut prompt)?;
@@ -38,7 +38,7 @@ fn every_reverse_step_is_a_frame_and_the_last_is_the_prompt() {
     }
     // The condition is the expert prompt's returns-to-go and timesteps; the states are generated.
     let mut dataset = Prompt::zeroed();
-    DatasetPrompts::new(&data("fewshot"), Quality::Expert, 0).generate(&PromptRequest::new(11, CHEETAH_VEL, 2, 0.0, GeneratorId::Dataset), &mut |_| Ok(()), &mut dataset).unwrap();
+    DatasetPrompts::new(&data("fewshot"), Quality::Expert, 0).generate(&PromptRequest::new(11, CHEETAH_VEL, 2, 0.0, 5, GeneratorId::Dataset).unwrap(), &mut |_| Ok(()), &mut dataset).unwrap();
     for (generated, expert) in prompt.tokens().zip(dataset.tokens()) {
         assert_eq!((generated.rtg, generated.timestep), (expert.rtg, expert.timestep));
         assert_ne!(generated.state, expert.state);
@@ -56,11 +56,21 @@ fn every_reverse_step_is_a_frame_and_the_last_is_the_prompt() {
 fn zero_shot_prompts_are_conditioned_on_the_target_return_alone() {
     let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser"), &data("fewshot"), Quality::Expert, Condition::TargetReturn, 0);
     let mut prompt = Prompt::zeroed();
-    backend.generate(&PromptRequest::new(3, CHEETAH_VEL, 7, -50.0, GeneratorId::Diffuser), &mut |_| Ok(()), &mut prompt).unwrap();
+    backend.generate(&PromptRequest::new(3, CHEETAH_VEL, 7, -50.0, 5, GeneratorId::Diffuser).unwrap(), &mut |_| Ok(()), &mut prompt).unwrap();
     // −50 over the 200-step horizon: −0.25 per step, the last five steps' returns-to-go.
     let tokens: Vec<_> = prompt.tokens().collect();
     assert_eq!(tokens.iter().map(|t| t.timestep).collect::<Vec<_>>(), vec![195, 196, 197, 198, 199]);
     assert_eq!(tokens.iter().map(|t| t.rtg).collect::<Vec<_>>(), vec![-1.25, -1.0, -0.75, -0.5, -0.25]);
+}
+
+#[test]
+fn a_request_for_another_prompt_length_than_the_diffusers_is_refused_by_name() {
+    let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Quality::Expert, Condition::FewShot, 0);
+    let mut prompt = Prompt::zeroed();
+    match backend.generate(&PromptRequest::new(4, CHEETAH_VEL, 2, 0.0, 10, GeneratorId::Diffuser).unwrap(), &mut |_| Ok(()), &mut prompt) {
+        Err(e @ PromptError::PromptLength { asked: 10, made: 5, task: 2, .. }) => assert!(e.to_string().contains("segments.prompt_len is 5"), "{e}"),
+        other => panic!("expected a prompt-length mismatch, got {other:?}"),
+    }
 }
 
 #[test]

@@ -206,6 +206,9 @@ impl<'a> DiffuserTrainer<'a> {
                 if checkpoint.model.generator != config.generator {
                     return Err(ModelError::Checkpoint { path: dir.join(CONFIG_FILE), reason: format!("a {} generator, and the run asks for {}: start from a {} checkpoint", checkpoint.model.generator, config.generator, config.generator) });
                 }
+                if checkpoint.model.prompt_len != segments.prompt_len {
+                    return Err(ModelError::Checkpoint { path: dir.join(CONFIG_FILE), reason: format!("makes prompts of {} tokens, and the Prompt-DT reads {}: start from a diffuser pre-trained for this Prompt-DT", checkpoint.model.prompt_len, segments.prompt_len) });
+                }
                 (build_on_weights(dir, Some(&mut varmap), |vb| PromptGenerator::new(checkpoint.model.clone(), vb))?, checkpoint.scaling)
             }
             None => (PromptGenerator::new(model_config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?, fit_scaling(plm, datasets)?),

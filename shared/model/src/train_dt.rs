@@ -277,6 +277,11 @@ pub(crate) fn save_tensors(tensors: &std::collections::HashMap<String, Tensor>, 
     let weights = out.join(WEIGHTS_FILE);
     let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() })?;
     pd_sim::atomic::write_atomically(&weights, &bytes).map_err(|source| ModelError::Write { path: weights.clone(), source })?;
+    write_config(checkpoint, out)
+}
+
+/// Writes `checkpoint` as `out/config.json`, whole or not at all.
+fn write_config(checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelError> {
     let config = out.join(CONFIG_FILE);
     let mut json = serde_json::to_vec_pretty(checkpoint).expect("plain data serialises");
     json.push(b'\n');
@@ -299,6 +304,25 @@ pub fn read_dt_config(dir: &Path, suite: Suite) -> Result<DtCheckpoint, ModelErr
     if checkpoint.suite != suite {
         return Err(ModelError::Checkpoint { path: config_path, reason: format!("a {} model, not one for {suite}", checkpoint.suite) });
     }
+    Ok(checkpoint)
+}
+
+/// Copies the checkpoint in `dir` into `out` as one that reads prompts of
+/// `prompt_len` tokens (K*): the same weights, which fit any K* because
+/// Prompt-DT has no positional embedding, and `segments.prompt_len` changed,
+/// so every reader of the copy (the policy, the diffuser's trainer, the
+/// baselines) asks for and builds prompts of that length. The prompt-length
+/// ablation tunes and evaluates on such copies.
+pub fn with_prompt_len(dir: &Path, suite: Suite, prompt_len: usize, out: &Path) -> Result<DtCheckpoint, ModelError> {
+    let mut checkpoint = read_dt_config(dir, suite)?;
+    if prompt_len == 0 {
+        return Err(ModelError::Data(pd_data::DataError::ZeroLength { what: "prompt_len (K*)" }));
+    }
+    checkpoint.segments.prompt_len = prompt_len;
+    let (from, to) = (dir.join(WEIGHTS_FILE), out.join(WEIGHTS_FILE));
+    let weights = std::fs::read(&from).map_err(|e| ModelError::Checkpoint { path: from.clone(), reason: e.to_string() })?;
+    pd_sim::atomic::write_atomically(&to, &weights).map_err(|source| ModelError::Write { path: to.clone(), source })?;
+    write_config(&checkpoint, out)?;
     Ok(checkpoint)
 }
 

@@ -1,10 +1,11 @@
 //! Prompt-DT acting for a batch: each environment's actions do not depend on
 //! the others in the batch, the context slides after K steps, and a
-//! checkpoint refuses the wrong kind of prompt.
+//! checkpoint refuses the wrong kind of prompt; a copy read with a longer
+//! K* acts as the original on the original's prompt.
 
 use std::path::{Path, PathBuf};
 
-use pd_model::{load_expert_data, train_dt, DtPolicy, DtTrainConfig, ModelError, Observed, PromptStep, Scale};
+use pd_model::{load_expert_data, train_dt, with_prompt_len, DtPolicy, DtTrainConfig, ModelError, Observed, PromptStep, Scale};
 use pd_sim::Suite;
 
 fn fewshot() -> PathBuf {
@@ -77,4 +78,35 @@ fn a_checkpoint_takes_only_its_kind_of_prompt() {
     let mut actions = vec![0.0; 6];
     policy.act(&[Observed { observation: &state, reward: 0.0, episode_start: true }], &mut actions).unwrap();
     std::fs::remove_dir_all(&mt_orl).unwrap();
+}
+
+/// The prompt-length ablation's copies: the same weights read with K* = 10
+/// tokens. A 5-token prompt is left-padded to 10 with masked tokens, so the
+/// copy's actions are the original's; K* = 0 is refused.
+#[test]
+fn a_copy_with_a_longer_prompt_length_acts_as_the_original_on_a_short_prompt() {
+    let dir = checkpoint("k10", true);
+    let long = dir.with_file_name(format!("{}-long", dir.file_name().unwrap().to_string_lossy()));
+    let copy = with_prompt_len(&dir, Suite::CheetahVel, 10, &long).unwrap();
+    assert_eq!(copy.segments.prompt_len, 10);
+    let (mut original, mut read_long) = (DtPolicy::load(&dir, Suite::CheetahVel).unwrap(), DtPolicy::load(&long, Suite::CheetahVel).unwrap());
+    assert_eq!(read_long.checkpoint().segments.prompt_len, 10);
+    let prompt_states: Vec<Vec<f32>> = (0..5).map(|t| observation(3, t)).collect();
+    let action = [0.25f32; 6];
+    let steps: Vec<PromptStep> = (0..5).map(|t| PromptStep { return_to_go: -8.0 * (5 - t) as f32, timestep: 195 + t as u32, state: &prompt_states[t], action: &action }).collect();
+    let padded = read_long.prompt_segments(&steps).unwrap();
+    assert_eq!(padded.mask, [0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+    original.start_episode(0, Some(original.prompt_segments(&steps).unwrap())).unwrap();
+    read_long.start_episode(0, Some(padded)).unwrap();
+    for t in 0..3 {
+        let o = observation(0, t);
+        let now = [Observed { observation: &o, reward: -0.1, episode_start: t == 0 }];
+        let (mut a, mut b) = (vec![0.0; 6], vec![0.0; 6]);
+        original.act(&now, &mut a).unwrap();
+        read_long.act(&now, &mut b).unwrap();
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5), "step {t}: {a:?} vs {b:?}");
+    }
+    assert!(matches!(with_prompt_len(&dir, Suite::CheetahVel, 0, &long), Err(ModelError::Data(_))));
+    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(&long).unwrap();
 }

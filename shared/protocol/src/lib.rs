@@ -40,7 +40,7 @@ pub use channel::{LatencyLog, Received, Receiver, RunNode, Sender, WaitStrategy,
 pub use error::{ProtocolError, Result};
 pub use messages::{
     ActionBatch, DenoiseFrame, EpisodeResult, GeneratorId, Hop, LatencySample, MAX_ACT_DIM, MAX_BODIES, MAX_ENVS,
-    MAX_OBS_DIM, Message, MessageHeader, ObservationBatch, PROMPT_TOKENS, Prompt, PromptRequest, RolloutFrame,
+    MAX_OBS_DIM, Message, MessageHeader, ObservationBatch, MAX_PROMPT_TOKENS, Prompt, PromptRequest, RolloutFrame,
     TokenView,
 };
 pub use names::{Channel, RunId};

@@ -21,9 +21,10 @@ use crate::version::{layout_hash, zero_copy_message};
 pub const MAX_OBS_DIM: usize = 39;
 /// Largest action of any suite: the ant has 8; cheetah 6, reach 4.
 pub const MAX_ACT_DIM: usize = 8;
-/// K*, the number of (return-to-go, state, action) tokens in a trajectory prompt
-/// (the paper's prompt length, its hyper-parameter table).
-pub const PROMPT_TOKENS: usize = 5;
+/// The most (return-to-go, state, action) tokens a trajectory prompt holds:
+/// the longest K* of the paper's prompt-length ablation (2, 5, 10, 40; its
+/// default is 5). A request says how many it wants.
+pub const MAX_PROMPT_TOKENS: usize = 40;
 /// Environments in one batch: one env process steps up to this many in lockstep.
 pub const MAX_ENVS: usize = 64;
 /// Bodies drawn per rollout frame: the Sawyer reach scene has about 40 (world
@@ -269,7 +270,8 @@ impl GeneratorId {
     }
 }
 
-/// Policy → prompt service: a prompt for `task` of `suite`, conditioned on `target_return`.
+/// Policy → prompt service: a prompt of `prompt_len` tokens for `task` of
+/// `suite`, conditioned on `target_return`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PromptRequest {
@@ -280,19 +282,30 @@ pub struct PromptRequest {
     pub suite: u32,
     /// The condition y: the return the prompt should lead to.
     pub target_return: f32,
+    /// K*: the tokens the policy's model reads (1 to [`MAX_PROMPT_TOKENS`]).
+    prompt_len: u32,
     /// [`GeneratorId`] asked for, as `u8`.
     generator: u8,
-    _pad: [u8; 3],
+    _pad: [u8; 7],
 }
-zero_copy_message!(PromptRequest { header, request_id, task, suite, target_return, generator, _pad });
+zero_copy_message!(PromptRequest { header, request_id, task, suite, target_return, prompt_len, generator, _pad });
 impl_message!(PromptRequest, Channel::PromptRequests);
 
 impl PromptRequest {
-    pub fn new(request_id: u64, suite: u32, task: u32, target_return: f32, generator: GeneratorId) -> Self {
-        Self { request_id, suite, task, target_return, generator: generator as u8, ..Self::zeroed() }
+    /// Refuses a `prompt_len` of 0 or over [`MAX_PROMPT_TOKENS`].
+    pub fn new(request_id: u64, suite: u32, task: u32, target_return: f32, prompt_len: usize, generator: GeneratorId) -> Result<Self> {
+        let request = Self { request_id, suite, task, target_return, prompt_len: prompt_len.min(u32::MAX as usize) as u32, generator: generator as u8, ..Self::zeroed() };
+        request.prompt_len().map(|_| request)
     }
     pub fn generator(&self) -> Result<GeneratorId> {
         GeneratorId::from_u8(self.generator)
+    }
+    /// K*, or why a peer's value is not one.
+    pub fn prompt_len(&self) -> Result<usize> {
+        match self.prompt_len as usize {
+            0 => Err(ProtocolError::UnknownValue { what: "prompt length (K*, at least 1)", value: 0 }),
+            len => check_capacity("prompt length (K*)", len, MAX_PROMPT_TOKENS).map(|()| len),
+        }
     }
 }
 
@@ -330,7 +343,7 @@ pub struct Prompt {
     num_tokens: u32,
     generator: u8,
     _pad: [u8; 3],
-    tokens: [PromptToken; PROMPT_TOKENS],
+    tokens: [PromptToken; MAX_PROMPT_TOKENS],
 }
 zero_copy_message!(Prompt { header, request_id, suite, task, obs_dim, act_dim, num_tokens, generator, _pad, tokens });
 impl_message!(Prompt, Channel::Prompts);
@@ -363,7 +376,7 @@ impl Prompt {
     /// Appends a token; `state` and `action` must have the prompt's dimensions.
     pub fn push_token(&mut self, rtg: f32, state: &[f32], action: &[f32], timestep: u32) -> Result<()> {
         let n = self.num_tokens();
-        check_capacity("prompt tokens", n + 1, PROMPT_TOKENS)?;
+        check_capacity("prompt tokens", n + 1, MAX_PROMPT_TOKENS)?;
         for (what, got, want) in [("prompt token state", state.len(), self.obs_dim()), ("prompt token action", action.len(), self.act_dim())] {
             if got != want {
                 return Err(ProtocolError::Shape { what, detail: format!("has {got} values, the prompt's dimension is {want}") });
@@ -388,7 +401,7 @@ impl Prompt {
         (self.act_dim as usize).min(MAX_ACT_DIM)
     }
     pub fn num_tokens(&self) -> usize {
-        (self.num_tokens as usize).min(PROMPT_TOKENS)
+        (self.num_tokens as usize).min(MAX_PROMPT_TOKENS)
     }
     pub fn token(&self, i: usize) -> Option<TokenView<'_>> {
         (i < self.num_tokens()).then(|| {
@@ -491,7 +504,7 @@ pub struct DenoiseFrame {
     act_dim: u32,
     num_tokens: u32,
     /// `num_tokens` rows of (state, action, reward), each `obs_dim + act_dim + 1` values, packed.
-    values: [f32; PROMPT_TOKENS * DENOISE_TOKEN_CAPACITY],
+    values: [f32; MAX_PROMPT_TOKENS * DENOISE_TOKEN_CAPACITY],
 }
 zero_copy_message!(DenoiseFrame { header, request_id, task, k, total_steps, obs_dim, act_dim, num_tokens, values });
 impl_message!(DenoiseFrame, Channel::Denoise);
@@ -501,7 +514,7 @@ impl DenoiseFrame {
     pub fn write(&mut self, obs_dim: usize, act_dim: usize, values: &[f32]) -> Result<()> {
         check_capacity("denoise frame obs_dim", obs_dim, MAX_OBS_DIM)?;
         check_capacity("denoise frame act_dim", act_dim, MAX_ACT_DIM)?;
-        let n = rows("denoise frame", values, obs_dim + act_dim + 1, DENOISE_TOKEN_CAPACITY, PROMPT_TOKENS)?;
+        let n = rows("denoise frame", values, obs_dim + act_dim + 1, DENOISE_TOKEN_CAPACITY, MAX_PROMPT_TOKENS)?;
         self.obs_dim = obs_dim as u32;
         self.act_dim = act_dim as u32;
         self.num_tokens = n as u32;
@@ -515,7 +528,7 @@ impl DenoiseFrame {
         (self.act_dim as usize).min(MAX_ACT_DIM)
     }
     pub fn num_tokens(&self) -> usize {
-        (self.num_tokens as usize).min(PROMPT_TOKENS)
+        (self.num_tokens as usize).min(MAX_PROMPT_TOKENS)
     }
     pub fn values(&self) -> &[f32] {
         &self.values[..self.num_tokens() * (self.obs_dim() + self.act_dim() + 1)]

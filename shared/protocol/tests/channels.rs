@@ -56,11 +56,11 @@ fn action_batch_round_trip() {
 #[test]
 fn prompt_request_and_prompt_round_trip() {
     let run = TestRun::new("prompt");
-    round_trip(&run, PromptRequest::new(5, 2, 17, 812.5, GeneratorId::Diffuser));
+    round_trip(&run, PromptRequest::new(5, 2, 17, 812.5, 5, GeneratorId::Diffuser).unwrap());
 
     let mut p = Prompt::zeroed();
     p.reset(5, 2, 17, GeneratorId::Dataset, 20, 6).unwrap();
-    for t in 0..PROMPT_TOKENS {
+    for t in 0..MAX_PROMPT_TOKENS {
         let state: Vec<f32> = (0..20).map(|i| (t * 100 + i) as f32).collect();
         p.push_token(100.0 - t as f32, &state, &[t as f32; 6], t as u32).unwrap();
     }
@@ -95,7 +95,7 @@ fn telemetry_round_trip() {
     denoise.request_id = 5;
     denoise.k = 17;
     denoise.total_steps = 100;
-    denoise.write(39, 4, &(0..PROMPT_TOKENS * 44).map(|i| i as f32).collect::<Vec<_>>()).unwrap();
+    denoise.write(39, 4, &(0..MAX_PROMPT_TOKENS * 44).map(|i| i as f32).collect::<Vec<_>>()).unwrap();
     round_trip(&run, denoise);
 
     round_trip(&run, LatencySample::new(Hop::StepRoundTrip, 12, 1_000, 81_000));

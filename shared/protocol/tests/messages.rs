@@ -26,12 +26,12 @@ fn oversize_and_misshapen_slices_are_refused_not_panicked_on() {
     assert!(matches!(prompt.reset(0, 0, 0, GeneratorId::Diffuser, 40, 4), Err(ProtocolError::Capacity { .. })));
     prompt.reset(0, 0, 0, GeneratorId::Diffuser, 3, 2).unwrap();
     assert!(matches!(prompt.push_token(0.0, &[0.0; 4], &[0.0; 2], 0), Err(ProtocolError::Shape { .. })));
-    for t in 0..PROMPT_TOKENS {
+    for t in 0..MAX_PROMPT_TOKENS {
         prompt.push_token(t as f32, &[0.0; 3], &[0.0; 2], t as u32).unwrap();
     }
     assert_eq!(
         prompt.push_token(0.0, &[0.0; 3], &[0.0; 2], 0),
-        Err(ProtocolError::Capacity { what: "prompt tokens", len: PROMPT_TOKENS + 1, capacity: PROMPT_TOKENS })
+        Err(ProtocolError::Capacity { what: "prompt tokens", len: MAX_PROMPT_TOKENS + 1, capacity: MAX_PROMPT_TOKENS })
     );
 
     let mut frame = RolloutFrame::zeroed();
@@ -40,8 +40,22 @@ fn oversize_and_misshapen_slices_are_refused_not_panicked_on() {
     assert!(matches!(frame.set_body_positions(&[0.0; 4]), Err(ProtocolError::Shape { .. })));
 
     let mut denoise = DenoiseFrame::zeroed();
-    assert!(matches!(denoise.write(3, 2, &[0.0; 6 * (PROMPT_TOKENS + 1)]), Err(ProtocolError::Capacity { .. })));
+    assert!(matches!(denoise.write(3, 2, &[0.0; 6 * (MAX_PROMPT_TOKENS + 1)]), Err(ProtocolError::Capacity { .. })));
     assert!(matches!(denoise.write(3, 2, &[0.0; 7]), Err(ProtocolError::Shape { .. })));
+}
+
+#[test]
+fn a_prompt_request_asks_for_one_to_max_tokens() {
+    for len in [1, 5, MAX_PROMPT_TOKENS] {
+        assert_eq!(PromptRequest::new(1, 0, 2, -50.0, len, GeneratorId::Dataset).unwrap().prompt_len(), Ok(len));
+    }
+    assert_eq!(PromptRequest::new(1, 0, 2, -50.0, 0, GeneratorId::Dataset), Err(ProtocolError::UnknownValue { what: "prompt length (K*, at least 1)", value: 0 }));
+    assert_eq!(
+        PromptRequest::new(1, 0, 2, -50.0, MAX_PROMPT_TOKENS + 1, GeneratorId::Dataset),
+        Err(ProtocolError::Capacity { what: "prompt length (K*)", len: MAX_PROMPT_TOKENS + 1, capacity: MAX_PROMPT_TOKENS })
+    );
+    // A zeroed request, as a peer that never set the length would send it, is refused when read.
+    assert!(PromptRequest::zeroed().prompt_len().is_err());
 }
 
 #[test]
