@@ -154,6 +154,8 @@ fn tiny_collect_then_data_info() {
         (vec!["collect", "--suite", "reach", "--tasks", "six", "--out", out], "--tasks: 'six' is not a task index"),
         (vec!["collect", "--suite", "reach", "--quality", "superb", "--out", out], "unknown dataset quality 'superb'"),
         (vec!["data", "info", "/nonexistent-data"], "/nonexistent-data"),
+        (vec!["collect", "--suite", "reach", "--mppi-noise-correlation", "0.5", "--out", out], "reach's expert is not MPPI"),
+        (vec!["collect", "--suite", "cheetah-vel", "--mppi-noise-correlation", "1", "--out", out], "--mppi-noise-correlation 1: expected a correlation in [0, 1)"),
     ] {
         let out = pd(&args);
         assert!(!out.status.success(), "{args:?} should fail");

@@ -42,6 +42,12 @@ pub struct CollectArgs {
     /// Worker threads (default: one per core).
     #[arg(long)]
     threads: Option<usize>,
+    /// Cheetah only: ρ in [0, 1), the correlation of the MPPI expert's
+    /// planning noise from one step to the next (default 0, white: the
+    /// committed data's). Write to a fresh --out: complete files are kept
+    /// whatever made them; each file's metadata records its planner.
+    #[arg(long)]
+    mppi_noise_correlation: Option<f64>,
 }
 
 pub fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
@@ -74,6 +80,12 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
         root: args.out.clone(),
         seed: args.seed,
         threads: args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        mppi: match args.mppi_noise_correlation {
+            None => None,
+            Some(_) if !matches!(suite, Suite::CheetahDir | Suite::CheetahVel) => return Err(CliError::Usage(format!("--mppi-noise-correlation sets the cheetah's MPPI expert; {suite}'s expert is not MPPI"))),
+            Some(rho) if !(0.0..1.0).contains(&rho) => return Err(CliError::Usage(format!("--mppi-noise-correlation {rho}: expected a correlation in [0, 1)"))),
+            Some(rho) => Some(pd_sim::MppiConfig { noise_correlation: rho, ..pd_sim::mppi_config(suite) }),
+        },
     };
     let total = (plan.tasks.len() * plan.qualities.len() * plan.episodes) as u64;
     let bar = progress_bar(total, "episodes", format!("{suite}: {} tasks × {} qualities", plan.tasks.len(), plan.qualities.len()));

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use pd_sim::{BehaviourPolicy, Env, RobotModel, Suite};
+use pd_sim::{BehaviourPolicy, Env, MppiConfig, RobotModel, Suite};
 
 use crate::dataset::{Dataset, Episode, Generator};
 use crate::layout::{dataset_path, DatasetKey, Quality};
@@ -25,6 +25,17 @@ pub struct CollectPlan {
     pub root: PathBuf,
     pub seed: u64,
     pub threads: usize,
+    /// The cheetah expert's planner, if not the suite's default ([`pd_sim::mppi_config`]).
+    pub mppi: Option<MppiConfig>,
+}
+
+impl CollectPlan {
+    fn policy(&self, env: &Env, quality: Quality, seed: u64) -> Result<BehaviourPolicy, pd_sim::SimError> {
+        match &self.mppi {
+            Some(mppi) => BehaviourPolicy::with_mppi(env, quality, seed, mppi),
+            None => BehaviourPolicy::new(env, quality, seed),
+        }
+    }
 }
 
 /// What collection reports as it goes (for progress bars and logs).
@@ -54,7 +65,7 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
     if let Some(&task) = plan.tasks.first() {
         let env = Env::with_model(model.clone(), plan.suite, task)?;
         for &quality in &plan.qualities {
-            BehaviourPolicy::new(&env, quality, plan.seed)?;
+            plan.policy(&env, quality, plan.seed)?;
         }
     }
     pd_sim::atomic::remove_stale_temp_files(&crate::layout::suite_dir(&plan.root, plan.suite));
@@ -85,7 +96,7 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
                 while !abort.load(Ordering::Relaxed) {
                     let Some(&(j, e)) = work.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
                     let job = &jobs[j];
-                    let result = run_episode(&model, job.key, episode_seed(plan.seed, job.key, e)).and_then(|(episode, generator)| {
+                    let result = run_episode(plan, &model, job.key, episode_seed(plan.seed, job.key, e)).and_then(|(episode, generator)| {
                         let episode_return = episode.rewards.iter().map(|&r| r as f64).sum();
                         job.episodes.lock().unwrap_or_else(|p| p.into_inner())[e] = Some(episode);
                         on_event(CollectEvent::EpisodeDone { key: job.key, episode: e, episode_return });
@@ -132,9 +143,9 @@ fn episode_seed(seed: u64, key: DatasetKey, episode: usize) -> u64 {
     z ^ (z >> 31)
 }
 
-fn run_episode(model: &std::sync::Arc<RobotModel>, key: DatasetKey, seed: u64) -> Result<(Episode, Generator), DataError> {
+fn run_episode(plan: &CollectPlan, model: &std::sync::Arc<RobotModel>, key: DatasetKey, seed: u64) -> Result<(Episode, Generator), DataError> {
     let mut env = Env::with_model(model.clone(), key.suite, key.task)?;
-    let mut policy = BehaviourPolicy::new(&env, key.quality, seed)?;
+    let mut policy = plan.policy(&env, key.quality, seed)?;
     let info = key.suite.info();
     let mut episode = Episode { observations: Vec::new(), actions: Vec::new(), rewards: Vec::new(), terminated: false, truncated: false };
     let mut obs = env.reset(seed);

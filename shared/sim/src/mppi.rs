@@ -24,6 +24,11 @@ pub struct MppiConfig {
     pub horizon: usize,
     /// Standard deviation of the action noise.
     pub noise_std: f64,
+    /// ρ, the noise's correlation from one planned step to the next (AR(1):
+    /// e_t = ρ·e_(t−1) + √(1 − ρ²)·n_t, so every step keeps `noise_std`).
+    /// 0 draws white noise, whose best sample makes near-white actions from
+    /// step to step; towards 1 the candidates are smooth action sequences.
+    pub noise_correlation: f64,
     /// Temperature of the exponential weights, on returns normalised to [0, 1].
     pub temperature: f64,
     /// Weight of the planning-only penalty w·(1 − cos rooty): without it the
@@ -33,7 +38,7 @@ pub struct MppiConfig {
 
 impl Default for MppiConfig {
     fn default() -> Self {
-        MppiConfig { samples: 32, horizon: 12, noise_std: 0.6, temperature: 0.1, upright_weight: 5.0 }
+        MppiConfig { samples: 32, horizon: 12, noise_std: 0.6, noise_correlation: 0.0, temperature: 0.1, upright_weight: 5.0 }
     }
 }
 
@@ -60,9 +65,9 @@ impl MppiExpert {
         if !matches!(env.spec().params, TaskParams::Direction { .. } | TaskParams::Velocity { .. }) {
             return Err(SimError::PolicyNotForSuite { policy: "mppi", suite: env.spec().suite.name() });
         }
-        let valid = config.samples > 0 && config.horizon >= 2 && config.noise_std.is_finite() && config.noise_std >= 0.0 && config.temperature.is_finite() && config.temperature > 0.0;
+        let valid = config.samples > 0 && config.horizon >= 2 && config.noise_std.is_finite() && config.noise_std >= 0.0 && (0.0..1.0).contains(&config.noise_correlation) && config.temperature.is_finite() && config.temperature > 0.0;
         if !valid {
-            return Err(SimError::InvalidSetting { what: "MPPI config", value: format!("{config:?}"), expected: "samples ≥ 1, horizon ≥ 2, noise_std ≥ 0, temperature > 0" });
+            return Err(SimError::InvalidSetting { what: "MPPI config", value: format!("{config:?}"), expected: "samples ≥ 1, horizon ≥ 2, noise_std ≥ 0, 0 ≤ noise_correlation < 1, temperature > 0" });
         }
         let act_dim = env.spec().act_dim;
         Ok(MppiExpert {
@@ -92,12 +97,21 @@ impl MppiExpert {
         let data = &env.physics().data;
         let (h, a) = (self.config.horizon, self.act_dim);
         let noise = Normal::new(0.0, self.config.noise_std).expect("noise_std is finite and non-negative");
+        let rho = self.config.noise_correlation;
+        let fresh = (1.0 - rho * rho).sqrt();
+        let mut eps = vec![0.0; a];
         for k in 0..self.config.samples {
             let candidate = &mut self.candidates[k * h * a..(k + 1) * h * a];
-            for (c, p) in candidate.iter_mut().zip(&self.plan) {
-                // The first candidate is the plan itself, so a good plan is never lost.
-                let eps = if k == 0 { 0.0 } else { noise.sample(&mut self.rng) };
-                *c = (p + eps).clamp(-1.0, 1.0);
+            for (t, (c, p)) in candidate.chunks_mut(a).zip(self.plan.chunks(a)).enumerate() {
+                for ((c, p), e) in c.iter_mut().zip(p).zip(eps.iter_mut()) {
+                    // The first candidate is the plan itself, so a good plan is never lost.
+                    *e = match (k, t) {
+                        (0, _) => 0.0,
+                        (_, 0) => noise.sample(&mut self.rng),
+                        _ => rho * *e + fresh * noise.sample(&mut self.rng),
+                    };
+                    *c = (p + *e).clamp(-1.0, 1.0);
+                }
             }
             self.scratch.qpos_mut().copy_from_slice(data.qpos());
             self.scratch.qvel_mut().copy_from_slice(data.qvel());

@@ -107,11 +107,17 @@ pub struct BehaviourPolicy {
 impl BehaviourPolicy {
     /// The policy of `quality` for `env`, drawing its randomness from `seed`.
     pub fn new(env: &Env, quality: Quality, seed: u64) -> Result<BehaviourPolicy, SimError> {
+        BehaviourPolicy::with_mppi(env, quality, seed, &mppi_config(env.spec().suite))
+    }
+
+    /// As [`BehaviourPolicy::new`], a cheetah expert planning with `mppi`
+    /// instead of the suite's [`mppi_config`] (the other robots' experts ignore it).
+    pub fn with_mppi(env: &Env, quality: Quality, seed: u64, mppi: &MppiConfig) -> Result<BehaviourPolicy, SimError> {
         let spec = env.spec();
         let expert = match (quality, spec.params) {
             (Quality::Random, _) => None,
             (_, TaskParams::Goal { goal, .. }) => Some(Expert::Reach { goal }),
-            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }) => Some(Expert::Mppi(Box::new(MppiExpert::new(env, mppi_config(spec.suite), seed ^ 0x6d70_7069)?))),
+            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }) => Some(Expert::Mppi(Box::new(MppiExpert::new(env, mppi.clone(), seed ^ 0x6d70_7069)?))),
             (_, TaskParams::Angle { .. }) => Some(Expert::Sac(Box::new(SacPolicy::load(&expert_policy_path(spec.suite), spec.suite)?))),
         };
         let random_share = match quality {

@@ -1,8 +1,9 @@
 //! The data-collection policies: the MPPI cheetah expert runs at the goal
 //! velocity and stays upright, the three qualities are ordered, and the
-//! MPPI settings are checked (the ant's SAC expert: tests/missing_expert.rs, tests/sac.rs).
+//! MPPI settings are checked; correlated planning noise makes smoother
+//! actions (the ant's SAC expert: tests/missing_expert.rs, tests/sac.rs).
 
-use pd_sim::{BehaviourPolicy, Env, MppiConfig, MppiExpert, Quality, SimError, Suite};
+use pd_sim::{mppi_config, BehaviourPolicy, Env, MppiConfig, MppiExpert, Quality, SimError, Suite};
 
 fn episode_return(suite: Suite, task: usize, quality: Quality, steps: usize) -> (f64, f64) {
     let mut env = Env::new(suite, task).unwrap();
@@ -40,10 +41,41 @@ fn reach_qualities_are_ordered() {
 #[test]
 fn bad_mppi_settings_and_qualities_are_refused() {
     let env = Env::new(Suite::CheetahVel, 0).unwrap();
-    let err = MppiExpert::new(&env, MppiConfig { horizon: 1, ..MppiConfig::default() }, 0).unwrap_err();
-    assert!(matches!(err, SimError::InvalidSetting { what: "MPPI config", .. }), "{err:?}");
+    for bad in [MppiConfig { horizon: 1, ..MppiConfig::default() }, MppiConfig { noise_correlation: 1.0, ..MppiConfig::default() }, MppiConfig { noise_correlation: -0.1, ..MppiConfig::default() }] {
+        let err = MppiExpert::new(&env, bad, 0).unwrap_err();
+        assert!(matches!(err, SimError::InvalidSetting { what: "MPPI config", .. }), "{err:?}");
+    }
     let ant = Env::new(Suite::AntDir, 0).unwrap();
     assert!(matches!(MppiExpert::new(&ant, MppiConfig::default(), 0), Err(SimError::PolicyNotForSuite { policy: "mppi", .. })));
     let err = "excellent".parse::<Quality>().unwrap_err();
     assert_eq!(err.to_string(), "unknown dataset quality 'excellent': expected expert, medium or random");
+}
+
+/// The mean over action dimensions of the lag-1 autocorrelation of the
+/// expert's actions over `steps` steps of cheetah-vel task 7.
+fn action_autocorrelation(noise_correlation: f64, steps: usize) -> f64 {
+    let mut env = Env::new(Suite::CheetahVel, 7).unwrap();
+    let mppi = MppiConfig { noise_correlation, ..mppi_config(Suite::CheetahVel) };
+    let mut policy = BehaviourPolicy::with_mppi(&env, Quality::Expert, 3, &mppi).unwrap();
+    let mut obs = env.reset(3);
+    let mut actions = Vec::new();
+    for _ in 0..steps {
+        let action = policy.act(&env, &obs).unwrap();
+        obs = env.step(&action).unwrap().obs;
+        actions.push(action);
+    }
+    let dims = actions[0].len();
+    let per_dim = (0..dims).map(|d| {
+        let x: Vec<f64> = actions.iter().map(|a| a[d]).collect();
+        let mean = x.iter().sum::<f64>() / x.len() as f64;
+        let var: f64 = x.iter().map(|v| (v - mean).powi(2)).sum();
+        x.windows(2).map(|w| (w[0] - mean) * (w[1] - mean)).sum::<f64>() / var
+    });
+    per_dim.sum::<f64>() / dims as f64
+}
+
+#[test]
+fn correlated_planning_noise_makes_smoother_actions() {
+    let (white, smooth) = (action_autocorrelation(0.0, 80), action_autocorrelation(0.9, 80));
+    assert!(smooth > white + 0.2, "lag-1 autocorrelation: ρ 0.9 gives {smooth:.3}, white noise {white:.3}");
 }
