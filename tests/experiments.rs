@@ -40,6 +40,9 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     for (experiment, suites, count) in runs {
         let run = pd(&["experiment", experiment, "--scale", "smoke", "--seeds", "0", "--suites", suites, "--out", out_arg]);
         assert!(run.status.success(), "{experiment}: {}", text(&run));
+        if experiment == "prompt-length" {
+            assert!(text(&run).contains("pre-training the cheetah-vel diffuser-k40: step 4 of 4, generative loss "), "a pre-training says how it goes: {}", text(&run));
+        }
         let results = cells(&out, experiment);
         assert_eq!(results.len(), count, "{experiment}: one result per cell");
         for cell in &results {

@@ -319,8 +319,9 @@ impl ExperimentConfig {
 
     /// The suite's shared models: from the checkpoint root (cpu, paper),
     /// pre-training the diffuser where the root has none; or, at smoke
-    /// scale, trained in seconds on the few-shot data of `tasks`.
-    pub fn suite_models(&self, suite: Suite, tasks: &[usize]) -> Result<SuiteModels, LaunchError> {
+    /// scale, trained in seconds on the few-shot data of `tasks`. `note`
+    /// hears how a pre-training goes, every 5 % of its steps.
+    pub fn suite_models(&self, suite: Suite, tasks: &[usize], note: &dyn Fn(&str)) -> Result<SuiteModels, LaunchError> {
         let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: e.to_string() };
         if self.budget.scale == Scale::Smoke {
             let dir = self.work_dir().join(suite.name());
@@ -331,7 +332,7 @@ impl ExperimentConfig {
                     pd_model::train_dt(&DtTrainConfig::new(suite, Scale::Smoke, prompted, 0), &datasets, &self.data, &out, usize::MAX, &|_| {}).map_err(model_err)?;
                 }
             }
-            let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks)?;
+            let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, note)?;
             return Ok(SuiteModels { plm, mt_orl: Ok(dir.join("mt-orl")), diffuser });
         }
         let root = self.checkpoints.join(suite.name());
@@ -345,7 +346,7 @@ impl ExperimentConfig {
         };
         let plm = need("prompt-dt", format!("pd train dt --suite {suite} --scale cpu --data datasets-full"))?;
         let mt_orl = need("mt-orl", format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets-full")).map_err(|e| e.to_string());
-        let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks)?;
+        let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, note)?;
         Ok(SuiteModels { plm, mt_orl, diffuser })
     }
 
@@ -354,7 +355,7 @@ impl ExperimentConfig {
     /// `vae`) at cpu and paper scale if it exists, else pre-trained once
     /// into the work folder by its generative loss alone, on the training
     /// tasks' full data (at smoke scale: on `smoke_tasks`' few-shot data).
-    fn pretrained(&self, suite: Suite, kind: GeneratorKind, plm_dir: &Path, smoke_tasks: &[usize]) -> Result<PathBuf, LaunchError> {
+    fn pretrained(&self, suite: Suite, kind: GeneratorKind, plm_dir: &Path, smoke_tasks: &[usize], note: &dyn Fn(&str)) -> Result<PathBuf, LaunchError> {
         let kind_name = match kind {
             GeneratorKind::Diffusion => "diffuser",
             GeneratorKind::Vae => "vae",
@@ -376,16 +377,22 @@ impl ExperimentConfig {
             let refs: Vec<&Dataset> = datasets.iter().collect();
             let config = DiffuserTrainConfig { generator: kind, ..DiffuserTrainConfig::new(suite, Stage::Pretrain, self.budget.scale, Guidance::Dm, 1.0, 0) };
             let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, None).map_err(model_err)?;
-            run_diffuser_training(&mut trainer, plm_dir, root, &dir, usize::MAX, &mut |_| {}).map_err(model_err)?;
+            let report_every = (config.steps / 20).max(1);
+            run_diffuser_training(&mut trainer, plm_dir, root, &dir, report_every, &mut |p| {
+                let loss = p.dm_loss.map_or(String::new(), |l| format!(", generative loss {l:.3}"));
+                note(&format!("pre-training the {suite} {name}: step {} of {}{loss}, {:.0} steps/s", p.step, p.steps, p.steps_per_s));
+            })
+            .map_err(model_err)?;
         }
         Ok(dir)
     }
 
-    /// Tunes (where the method tunes) and evaluates `cell`, writes its JSON and returns it.
-    pub fn run_cell(&self, cell: &Cell, models: &SuiteModels) -> Result<CellResult, LaunchError> {
+    /// Tunes (where the method tunes) and evaluates `cell`, writes its JSON
+    /// and returns it; `note` hears how a generator it pre-trains first goes.
+    pub fn run_cell(&self, cell: &Cell, models: &SuiteModels, note: &dyn Fn(&str)) -> Result<CellResult, LaunchError> {
         let work = self.work_dir().join(cell.experiment.name()).join(cell.suite.name()).join(cell.id());
         let started = Instant::now();
-        let (tuning, policy, source, quality) = self.tune(cell, models, &work)?;
+        let (tuning, policy, source, quality) = self.tune(cell, models, &work, note)?;
         let tune_seconds = started.elapsed().as_secs_f64();
         let started = Instant::now();
         let config = EvalConfig {
@@ -438,7 +445,7 @@ impl ExperimentConfig {
 
     /// Runs the method's tuning into `work`: what it tuned, the policy
     /// checkpoint to roll out, and where its prompts come from.
-    fn tune(&self, cell: &Cell, models: &SuiteModels, work: &Path) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
+    fn tune(&self, cell: &Cell, models: &SuiteModels, work: &Path, note: &dyn Fn(&str)) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
         let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("{} {} task {} seed {}: {e}", cell.method.name(), cell.suite, cell.task, cell.seed) };
         let budget = &self.budget;
         let settings = |steps: usize| TuneSettings { batch_size: budget.batch_size, ..TuneSettings::paper(steps, cell.seed) };
@@ -485,7 +492,7 @@ impl ExperimentConfig {
                 (config.steps, config.batch_size) = (budget.tune_steps, budget.batch_size);
                 let start = match (cell.generator, cell.prompt_len == PROMPT_LEN) {
                     (GeneratorKind::Diffusion, true) => models.diffuser.clone(),
-                    (kind, _) => self.pretrained(cell.suite, kind, &plm, &[cell.task])?,
+                    (kind, _) => self.pretrained(cell.suite, kind, &plm, &[cell.task], note)?,
                 };
                 let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
                 let mut losses = Vec::new();

@@ -77,7 +77,8 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
             continue;
         }
         bar.set_message(format!("{suite}: preparing its models"));
-        let models = match config.suite_models(*suite, tasks) {
+        let note = |line: &str| if bar.is_hidden() { println!("{line}") } else { bar.set_message(line.to_string()) };
+        let models = match config.suite_models(*suite, tasks, &note) {
             Ok(models) => models,
             Err(e) => {
                 bar.inc(todo.len() as u64);
@@ -87,7 +88,7 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
         };
         for cell in todo {
             bar.set_message(format!("{suite} {}", cell.id()));
-            match config.run_cell(cell, &models) {
+            match config.run_cell(cell, &models, &note) {
                 Ok(result) => {
                     let line = format!("{suite} {}: return {:.1}{}", cell.id(), result.mean_return, result.normalised.map_or(String::new(), |n| format!(", normalised {n:.1}")));
                     if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
