@@ -156,6 +156,7 @@ fn tiny_collect_then_data_info() {
         (vec!["data", "info", "/nonexistent-data"], "/nonexistent-data"),
         (vec!["collect", "--suite", "reach", "--mppi-noise-correlation", "0.5", "--out", out], "reach's expert is not MPPI"),
         (vec!["collect", "--suite", "cheetah-vel", "--mppi-noise-correlation", "1", "--out", out], "--mppi-noise-correlation 1: expected a correlation in [0, 1)"),
+        (vec!["collect", "--suite", "cheetah-dir", "--mppi-samples", "0", "--out", out], "--mppi-samples"),
     ] {
         let out = pd(&args);
         assert!(!out.status.success(), "{args:?} should fail");

@@ -48,6 +48,10 @@ pub struct CollectArgs {
     /// whatever made them; each file's metadata records its planner.
     #[arg(long)]
     mppi_noise_correlation: Option<f64>,
+    /// Cheetah only: action sequences the MPPI expert samples per step
+    /// (default 32, the committed data's; planning time grows with it).
+    #[arg(long)]
+    mppi_samples: Option<usize>,
 }
 
 pub fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
@@ -66,6 +70,26 @@ pub fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
     }
 }
 
+/// The cheetah expert's planner with the `--mppi-*` settings, or `None` (the suite's default) without any.
+fn mppi_settings(suite: Suite, args: &CollectArgs) -> Result<Option<pd_sim::MppiConfig>, CliError> {
+    if args.mppi_noise_correlation.is_none() && args.mppi_samples.is_none() {
+        return Ok(None);
+    }
+    if !matches!(suite, Suite::CheetahDir | Suite::CheetahVel) {
+        return Err(CliError::Usage(format!("--mppi-noise-correlation and --mppi-samples set the cheetah's MPPI expert; {suite}'s expert is not MPPI")));
+    }
+    let default = pd_sim::mppi_config(suite);
+    let rho = args.mppi_noise_correlation.unwrap_or(default.noise_correlation);
+    if !(0.0..1.0).contains(&rho) {
+        return Err(CliError::Usage(format!("--mppi-noise-correlation {rho}: expected a correlation in [0, 1)")));
+    }
+    let samples = args.mppi_samples.unwrap_or(default.samples);
+    if samples == 0 {
+        return Err(CliError::Zero { what: "--mppi-samples" });
+    }
+    Ok(Some(pd_sim::MppiConfig { noise_correlation: rho, samples, ..default }))
+}
+
 pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
     let suite: Suite = args.suite.parse()?;
     if args.episodes == 0 {
@@ -80,12 +104,7 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
         root: args.out.clone(),
         seed: args.seed,
         threads: args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
-        mppi: match args.mppi_noise_correlation {
-            None => None,
-            Some(_) if !matches!(suite, Suite::CheetahDir | Suite::CheetahVel) => return Err(CliError::Usage(format!("--mppi-noise-correlation sets the cheetah's MPPI expert; {suite}'s expert is not MPPI"))),
-            Some(rho) if !(0.0..1.0).contains(&rho) => return Err(CliError::Usage(format!("--mppi-noise-correlation {rho}: expected a correlation in [0, 1)"))),
-            Some(rho) => Some(pd_sim::MppiConfig { noise_correlation: rho, ..pd_sim::mppi_config(suite) }),
-        },
+        mppi: mppi_settings(suite, args)?,
     };
     let total = (plan.tasks.len() * plan.qualities.len() * plan.episodes) as u64;
     let bar = progress_bar(total, "episodes", format!("{suite}: {} tasks × {} qualities", plan.tasks.len(), plan.qualities.len()));
