@@ -363,12 +363,11 @@ impl ExperimentConfig {
         let prompt_len = read_dt_config(plm_dir, suite).map_err(|e| LaunchError::Experiment { reason: e.to_string() })?.segments.prompt_len;
         // A generator writes prompts of its PLM's K*: one per length, the paper's 5 under the plain name.
         let name = if prompt_len == PROMPT_LEN { kind_name.to_string() } else { format!("{kind_name}-k{prompt_len}") };
-        let name = name.as_str();
-        let committed = self.checkpoints.join(suite.name()).join(name);
+        let committed = self.checkpoints.join(suite.name()).join(&name);
         if self.budget.scale != Scale::Smoke && committed.join("config.json").is_file() {
             return Ok(committed);
         }
-        let dir = self.work_dir().join(suite.name()).join(name);
+        let dir = self.work_dir().join(suite.name()).join(&name);
         if !dir.join("config.json").is_file() {
             let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("pre-training the {suite} {name}: {e}") };
             let (root, tasks) = if self.budget.scale == Scale::Smoke { (&self.data, smoke_tasks.to_vec()) } else { (&self.full_data, suite.train_tasks()) };

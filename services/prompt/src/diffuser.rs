@@ -123,9 +123,7 @@ impl PromptBackend for DiffuserPrompts {
     fn generate(&mut self, request: &PromptRequest, on_frame: &mut dyn FnMut(&DenoiseFrame) -> Result<(), ProtocolError>, prompt: &mut Prompt) -> Result<(), PromptError> {
         self.load(request)?;
         let prompt_len = self.models[&(request.suite, request.task)].1.config().prompt_len;
-        if request.prompt_len()? != prompt_len {
-            return Err(PromptError::PromptLength { request_id: request.request_id, task: request.task, asked: request.prompt_len()?, made: prompt_len, source_name: "diffuser" });
-        }
+        PromptError::check_length(request, prompt_len, "diffuser")?;
         let y = self.condition(request, prompt, prompt_len)?;
         let (checkpoint, diffuser) = &self.models[&(request.suite, request.task)];
         let config = diffuser.config();

@@ -48,6 +48,14 @@ pub enum PromptError {
     PromptLength { request_id: u64, task: u32, asked: usize, made: usize, source_name: &'static str },
 }
 
+impl PromptError {
+    /// Refuses `request` unless it asks for the `made` tokens its answer, from `source_name`, has.
+    pub(crate) fn check_length(request: &PromptRequest, made: usize, source_name: &'static str) -> Result<(), PromptError> {
+        let asked = request.prompt_len()?;
+        if asked == made { Ok(()) } else { Err(PromptError::PromptLength { request_id: request.request_id, task: request.task, asked, made, source_name }) }
+    }
+}
+
 impl From<pd_model::ModelError> for PromptError {
     fn from(e: pd_model::ModelError) -> PromptError {
         PromptError::Model(Box::new(e))

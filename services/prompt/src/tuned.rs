@@ -41,9 +41,7 @@ impl PromptBackend for TunedPrompts {
             self.prompts.insert(key, tuned);
         }
         let tuned = &self.prompts[&key];
-        if request.prompt_len()? != tuned.timesteps.len() {
-            return Err(PromptError::PromptLength { request_id: request.request_id, task: request.task, asked: request.prompt_len()?, made: tuned.timesteps.len(), source_name: "tuned prompt" });
-        }
+        PromptError::check_length(request, tuned.timesteps.len(), "tuned prompt")?;
         let info = suite.info();
         prompt.reset(request.request_id, request.suite, request.task, GeneratorId::Tuned, info.obs_dim, info.act_dim)?;
         for (k, &timestep) in tuned.timesteps.iter().enumerate() {

@@ -57,7 +57,8 @@ impl SegmentConfig {
         SegmentConfig { history_len: HISTORY_LEN, prompt_len: PROMPT_LEN, rtg_scale: rtg_scale(suite) }
     }
 
-    fn check(&self) -> Result<(), DataError> {
+    /// K and K* at least 1, the return-to-go scale finite and positive.
+    pub fn check(&self) -> Result<(), DataError> {
         if self.history_len == 0 {
             return Err(DataError::ZeroLength { what: "history_len (K)" });
         }

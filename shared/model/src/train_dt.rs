@@ -315,10 +315,8 @@ pub fn read_dt_config(dir: &Path, suite: Suite) -> Result<DtCheckpoint, ModelErr
 /// ablation tunes and evaluates on such copies.
 pub fn with_prompt_len(dir: &Path, suite: Suite, prompt_len: usize, out: &Path) -> Result<DtCheckpoint, ModelError> {
     let mut checkpoint = read_dt_config(dir, suite)?;
-    if prompt_len == 0 {
-        return Err(ModelError::Data(pd_data::DataError::ZeroLength { what: "prompt_len (K*)" }));
-    }
     checkpoint.segments.prompt_len = prompt_len;
+    checkpoint.segments.check()?;
     let (from, to) = (dir.join(WEIGHTS_FILE), out.join(WEIGHTS_FILE));
     let weights = std::fs::read(&from).map_err(|e| ModelError::Checkpoint { path: from.clone(), reason: e.to_string() })?;
     pd_sim::atomic::write_atomically(&to, &weights).map_err(|source| ModelError::Write { path: to.clone(), source })?;
