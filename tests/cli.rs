@@ -157,6 +157,9 @@ fn tiny_collect_then_data_info() {
         (vec!["collect", "--suite", "reach", "--mppi-noise-correlation", "0.5", "--out", out], "reach's expert is not MPPI"),
         (vec!["collect", "--suite", "cheetah-vel", "--mppi-noise-correlation", "1", "--out", out], "--mppi-noise-correlation 1: expected a correlation in [0, 1)"),
         (vec!["collect", "--suite", "cheetah-dir", "--mppi-samples", "0", "--out", out], "--mppi-samples"),
+        (vec!["collect", "--suite", "ant-dir", "--expert", "sac", "--out", out], "--expert chooses the cheetah's expert"),
+        (vec!["collect", "--suite", "cheetah-dir", "--expert", "sac", "--mppi-samples", "64", "--out", out], "they do not go with --expert sac"),
+        (vec!["collect", "--suite", "cheetah-dir", "--expert", "planner", "--out", out], "--expert planner: expected mppi or sac"),
     ] {
         let out = pd(&args);
         assert!(!out.status.success(), "{args:?} should fail");
@@ -168,7 +171,13 @@ fn tiny_collect_then_data_info() {
         .env("PD_EXPERTS_DIR", &no_experts)
         .output()
         .unwrap();
-    assert!(!ant.status.success() && stderr(&ant).contains("pd expert train --suite ant-dir"), "{}", stderr(&ant));
+    assert!(!ant.status.success() && stderr(&ant).contains("pd expert train --suite ant-dir --install"), "{}", stderr(&ant));
+    let cheetah = std::process::Command::new(common::binary("pd"))
+        .args(["collect", "--suite", "cheetah-dir", "--expert", "sac", "--tasks", "0", "--quality", "expert", "--out", out])
+        .env("PD_EXPERTS_DIR", &no_experts)
+        .output()
+        .unwrap();
+    assert!(!cheetah.status.success() && stderr(&cheetah).contains("cheetah-dir.safetensors"), "{}", stderr(&cheetah));
     let empty = tempdir("empty-data");
     assert!(stderr(&pd(&["data", "info", empty.to_str().unwrap()])).contains("no dataset files under"));
     std::fs::remove_dir_all(&dir).ok();
@@ -279,6 +288,21 @@ fn training_commands_write_checkpoints_that_load() {
     let eval = pd(&["expert", "eval", "--suite", "ant-dir", "--policy", policy.to_str().unwrap(), "--episodes", "1"]);
     assert!(eval.status.success(), "{}", stderr(&eval));
     assert!(String::from_utf8_lossy(&eval.stdout).contains("ant-dir: mean over test tasks"), "{}", String::from_utf8_lossy(&eval.stdout));
+
+    // A cheetah SAC expert, installed where PD_EXPERTS_DIR points, makes
+    // `pd collect --expert sac` data whose metadata names it.
+    let experts = dir.join("experts");
+    let out = pd(&["expert", "train", "--suite", "cheetah-dir", "--steps", "300", "--out", dir.join("sac-cheetah").to_str().unwrap(), "--install", experts.join("cheetah-dir.safetensors").to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let data = dir.join("sac-data");
+    let collect = std::process::Command::new(common::binary("pd"))
+        .args(["collect", "--suite", "cheetah-dir", "--expert", "sac", "--tasks", "1", "--quality", "expert", "--episodes", "1", "--out", data.to_str().unwrap()])
+        .env("PD_EXPERTS_DIR", &experts)
+        .output()
+        .unwrap();
+    assert!(collect.status.success(), "{}", stderr(&collect));
+    let meta: Value = serde_json::from_slice(&pd(&["data", "info", data.join("cheetah-dir/task001-expert.safetensors").to_str().unwrap()]).stdout).expect("one file's metadata is JSON");
+    assert_eq!((meta["generator"]["name"].as_str(), meta["generator"]["settings"]["expert"]["sac"]["training_steps"].as_u64()), (Some("sac"), Some(300)));
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand};
 use pd_data::{CollectEvent, CollectPlan, Dataset, Quality};
-use pd_sim::Suite;
+use pd_sim::{CheetahExpert, Suite};
 
 use crate::error::CliError;
 use crate::progress::progress_bar;
@@ -42,6 +42,12 @@ pub struct CollectArgs {
     /// Worker threads (default: one per core).
     #[arg(long)]
     threads: Option<usize>,
+    /// Cheetah only: the expert, `mppi` (planning through the true model;
+    /// the committed data's) or `sac` (the suite's trained policy,
+    /// data/experts/<suite>.safetensors, from `pd expert train --suite S
+    /// --install`). The ant's expert is always SAC, reach's scripted.
+    #[arg(long, default_value = "mppi")]
+    expert: String,
     /// Cheetah only: ρ in [0, 1), the correlation of the MPPI expert's
     /// planning noise from one step to the next (default 0, white: the
     /// committed data's). Write to a fresh --out: complete files are kept
@@ -70,24 +76,31 @@ pub fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
     }
 }
 
-/// The cheetah expert's planner with the `--mppi-*` settings, or `None` (the suite's default) without any.
-fn mppi_settings(suite: Suite, args: &CollectArgs) -> Result<Option<pd_sim::MppiConfig>, CliError> {
-    if args.mppi_noise_correlation.is_none() && args.mppi_samples.is_none() {
-        return Ok(None);
+/// The cheetah's expert from `--expert` and the `--mppi-*` settings, or
+/// `None` (MPPI with the suite's default planner) without any.
+fn cheetah_expert(suite: Suite, args: &CollectArgs) -> Result<Option<CheetahExpert>, CliError> {
+    let mppi_flags = args.mppi_noise_correlation.is_some() || args.mppi_samples.is_some();
+    let is_cheetah = matches!(suite, Suite::CheetahDir | Suite::CheetahVel);
+    match args.expert.as_str() {
+        "mppi" if !mppi_flags => Ok(None),
+        "mppi" if !is_cheetah => Err(CliError::Usage(format!("--mppi-noise-correlation and --mppi-samples set the cheetah's MPPI expert; {suite}'s expert is not MPPI"))),
+        "mppi" => {
+            let default = pd_sim::mppi_config(suite);
+            let rho = args.mppi_noise_correlation.unwrap_or(default.noise_correlation);
+            if !(0.0..1.0).contains(&rho) {
+                return Err(CliError::Usage(format!("--mppi-noise-correlation {rho}: expected a correlation in [0, 1)")));
+            }
+            let samples = args.mppi_samples.unwrap_or(default.samples);
+            if samples == 0 {
+                return Err(CliError::Zero { what: "--mppi-samples" });
+            }
+            Ok(Some(CheetahExpert::Mppi(pd_sim::MppiConfig { noise_correlation: rho, samples, ..default })))
+        }
+        "sac" if !is_cheetah => Err(CliError::Usage(format!("--expert chooses the cheetah's expert; {suite}'s is fixed (the ant's is SAC, reach's scripted): leave the flag out"))),
+        "sac" if mppi_flags => Err(CliError::Usage("--mppi-noise-correlation and --mppi-samples set the MPPI expert; they do not go with --expert sac".into())),
+        "sac" => Ok(Some(CheetahExpert::Sac)),
+        other => Err(CliError::Usage(format!("--expert {other}: expected mppi or sac"))),
     }
-    if !matches!(suite, Suite::CheetahDir | Suite::CheetahVel) {
-        return Err(CliError::Usage(format!("--mppi-noise-correlation and --mppi-samples set the cheetah's MPPI expert; {suite}'s expert is not MPPI")));
-    }
-    let default = pd_sim::mppi_config(suite);
-    let rho = args.mppi_noise_correlation.unwrap_or(default.noise_correlation);
-    if !(0.0..1.0).contains(&rho) {
-        return Err(CliError::Usage(format!("--mppi-noise-correlation {rho}: expected a correlation in [0, 1)")));
-    }
-    let samples = args.mppi_samples.unwrap_or(default.samples);
-    if samples == 0 {
-        return Err(CliError::Zero { what: "--mppi-samples" });
-    }
-    Ok(Some(pd_sim::MppiConfig { noise_correlation: rho, samples, ..default }))
 }
 
 pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
@@ -104,7 +117,7 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
         root: args.out.clone(),
         seed: args.seed,
         threads: args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
-        mppi: mppi_settings(suite, args)?,
+        cheetah_expert: cheetah_expert(suite, args)?,
     };
     let total = (plan.tasks.len() * plan.qualities.len() * plan.episodes) as u64;
     let bar = progress_bar(total, "episodes", format!("{suite}: {} tasks × {} qualities", plan.tasks.len(), plan.qualities.len()));

@@ -1,4 +1,4 @@
-//! `pd expert ...`: train the ant's SAC expert and measure an expert policy.
+//! `pd expert ...`: train a goal-conditioned SAC expert and measure an expert policy.
 
 use std::path::PathBuf;
 
@@ -11,8 +11,8 @@ use crate::progress::progress_bar;
 #[derive(Subcommand)]
 pub enum ExpertCommand {
     /// Train the goal-conditioned SAC expert of a suite across all its tasks
-    /// (the ant's expert; the cheetah's is MPPI, reach's is scripted).
-    /// Resumable: rerun the same command after a stop.
+    /// (the ant's expert; data collection's cheetah expert is still MPPI,
+    /// reach's is scripted). Resumable: rerun the same command after a stop.
     Train(TrainArgs),
     /// Mean return of a trained policy on a suite's test tasks.
     Eval(EvalArgs),
@@ -26,11 +26,13 @@ pub struct TrainArgs {
     /// Environment steps (one gradient step each).
     #[arg(long, default_value_t = 600_000)]
     steps: usize,
-    /// Folder of the run's checkpoint and policy (resumed if present).
-    #[arg(long, default_value = "experts-train/ant-dir")]
-    out: PathBuf,
+    /// Folder of the run's checkpoint and policy, resumed if present
+    /// (default: experts-train/<suite>).
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// Copy the finished policy to FILE (without FILE: to the file data
-    /// collection uses, data/experts/<robot>.safetensors). Without the flag
+    /// collection uses, data/experts/<expert>.safetensors, where <expert> is
+    /// "ant" for ant-dir and ant-dir-ood, else the suite). Without the flag
     /// the policy stays in OUT/policy.safetensors: check it with `pd expert
     /// eval --policy` first.
     #[arg(long, value_name = "FILE", num_args = 0..=1)]
@@ -49,7 +51,7 @@ pub struct EvalArgs {
     #[arg(long, default_value = "ant-dir")]
     suite: String,
     /// A policy file written by `pd expert train` (default: the one data
-    /// collection uses, data/experts/<robot>.safetensors).
+    /// collection uses, data/experts/<expert>.safetensors).
     #[arg(long)]
     policy: Option<PathBuf>,
     /// Episodes per test task.
@@ -98,7 +100,8 @@ fn train(args: &TrainArgs) -> Result<(), CliError> {
             say(format!("resumed at step {step}"));
         }
     };
-    let policy_path = Sac::train(config, &args.out, &on_event);
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("experts-train").join(suite.name()));
+    let policy_path = Sac::train(config, &out, &on_event);
     bar.finish_and_clear();
     let policy_path = policy_path?;
     let policy = SacPolicy::load(&policy_path, suite)?;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use pd_sim::{BehaviourPolicy, Env, MppiConfig, RobotModel, Suite};
+use pd_sim::{BehaviourPolicy, CheetahExpert, Env, RobotModel, Suite};
 
 use crate::dataset::{Dataset, Episode, Generator};
 use crate::layout::{dataset_path, DatasetKey, Quality};
@@ -25,14 +25,15 @@ pub struct CollectPlan {
     pub root: PathBuf,
     pub seed: u64,
     pub threads: usize,
-    /// The cheetah expert's planner, if not the suite's default ([`pd_sim::mppi_config`]).
-    pub mppi: Option<MppiConfig>,
+    /// The cheetah's expert, if not MPPI with the suite's default planner
+    /// ([`pd_sim::mppi_config`]).
+    pub cheetah_expert: Option<CheetahExpert>,
 }
 
 impl CollectPlan {
     fn policy(&self, env: &Env, quality: Quality, seed: u64) -> Result<BehaviourPolicy, pd_sim::SimError> {
-        match &self.mppi {
-            Some(mppi) => BehaviourPolicy::with_mppi(env, quality, seed, mppi),
+        match &self.cheetah_expert {
+            Some(cheetah) => BehaviourPolicy::with_cheetah_expert(env, quality, seed, cheetah),
             None => BehaviourPolicy::new(env, quality, seed),
         }
     }

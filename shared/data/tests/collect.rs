@@ -8,7 +8,7 @@ use pd_data::{collect, dataset_path, CollectEvent, CollectPlan, Dataset, Dataset
 use pd_sim::Suite;
 
 fn plan(root: &std::path::Path) -> CollectPlan {
-    CollectPlan { suite: Suite::Reach, tasks: vec![6, 9], qualities: vec![Quality::Expert, Quality::Random], episodes: 2, root: root.to_path_buf(), seed: 5, threads: 2, mppi: None }
+    CollectPlan { suite: Suite::Reach, tasks: vec![6, 9], qualities: vec![Quality::Expert, Quality::Random], episodes: 2, root: root.to_path_buf(), seed: 5, threads: 2, cheetah_expert: None }
 }
 
 fn run(plan: &CollectPlan) -> Vec<CollectEvent> {

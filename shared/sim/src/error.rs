@@ -44,7 +44,7 @@ pub enum SimError {
     #[error("batch has no environments: give at least one task")]
     EmptyBatch,
 
-    #[error("the expert policy of {suite}, {}, is missing: train it with `pd expert train --suite {suite}` (resumable; see the README's \"The ant's expert\")", path.display())]
+    #[error("the expert policy of {suite}, {}, is missing: train and install it with `pd expert train --suite {suite} --install` (resumable; see the README's \"The SAC experts\")", path.display())]
     MissingExpert { path: PathBuf, suite: &'static str },
 
     #[error("{} is not a usable SAC file: {reason}", path.display())]

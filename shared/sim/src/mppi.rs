@@ -13,7 +13,7 @@ use std::sync::Arc;
 
 use crate::cheetah::CTRL_COST_WEIGHT;
 use crate::env::{Env, FRAME_SKIP};
-use crate::suite::TaskParams;
+use crate::suite::{Robot, TaskParams};
 use crate::SimError;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -41,9 +41,6 @@ impl Default for MppiConfig {
         MppiConfig { samples: 32, horizon: 12, noise_std: 0.6, noise_correlation: 0.0, temperature: 0.1, upright_weight: 5.0 }
     }
 }
-
-/// The index of the cheetah's pitch joint (rooty) in qpos.
-const ROOTY: usize = 2;
 
 #[derive(Debug)]
 pub struct MppiExpert {
@@ -130,7 +127,7 @@ impl MppiExpert {
                     TaskParams::Velocity { goal_vel } => -(forward_vel - goal_vel).abs() - ctrl_cost,
                     _ => unreachable!("MppiExpert::new accepts cheetah tasks only"),
                 };
-                total += task_reward - self.config.upright_weight * (1.0 - self.scratch.qpos()[ROOTY].cos());
+                total += task_reward - self.config.upright_weight * (1.0 - Robot::Cheetah.uprightness(self.scratch.qpos()));
             }
             self.returns[k] = total;
         }

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::env::Env;
 use crate::expert::reach_expert_action;
 use crate::mppi::{MppiConfig, MppiExpert};
-use crate::sac::SacPolicy;
+use crate::sac::{expert_name, SacPolicy};
 use crate::suite::{Suite, TaskParams};
 use crate::SimError;
 
@@ -78,15 +78,24 @@ pub fn mppi_config(suite: Suite) -> MppiConfig {
     }
 }
 
-/// The file of the trained expert of `suite`'s robot, if its expert is a
-/// learned one: `data/experts/<robot>.safetensors` in the repository, or in
-/// the folder `PD_EXPERTS_DIR` names.
+/// The file of the trained expert of `suite`, if its expert is a learned
+/// one: `data/experts/<expert>.safetensors` in the repository, or in the
+/// folder `PD_EXPERTS_DIR` names, with `<expert>` from [`expert_name`].
 pub fn expert_policy_path(suite: Suite) -> PathBuf {
     let dir = match std::env::var_os("PD_EXPERTS_DIR") {
         Some(dir) => PathBuf::from(dir),
         None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/experts"),
     };
-    dir.join(format!("{}.safetensors", suite.info().robot.name()))
+    dir.join(format!("{}.safetensors", expert_name(suite)))
+}
+
+/// The expert behind a cheetah suite's data: MPPI planning through the
+/// true model (the committed data's), or the suite's trained SAC policy
+/// ([`expert_policy_path`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum CheetahExpert {
+    Mppi(MppiConfig),
+    Sac,
 }
 
 enum Expert {
@@ -107,18 +116,20 @@ pub struct BehaviourPolicy {
 impl BehaviourPolicy {
     /// The policy of `quality` for `env`, drawing its randomness from `seed`.
     pub fn new(env: &Env, quality: Quality, seed: u64) -> Result<BehaviourPolicy, SimError> {
-        BehaviourPolicy::with_mppi(env, quality, seed, &mppi_config(env.spec().suite))
+        BehaviourPolicy::with_cheetah_expert(env, quality, seed, &CheetahExpert::Mppi(mppi_config(env.spec().suite)))
     }
 
-    /// As [`BehaviourPolicy::new`], a cheetah expert planning with `mppi`
-    /// instead of the suite's [`mppi_config`] (the other robots' experts ignore it).
-    pub fn with_mppi(env: &Env, quality: Quality, seed: u64, mppi: &MppiConfig) -> Result<BehaviourPolicy, SimError> {
+    /// As [`BehaviourPolicy::new`], a cheetah suite's expert being `cheetah`
+    /// instead of MPPI with the suite's [`mppi_config`] (the other robots'
+    /// experts ignore it).
+    pub fn with_cheetah_expert(env: &Env, quality: Quality, seed: u64, cheetah: &CheetahExpert) -> Result<BehaviourPolicy, SimError> {
         let spec = env.spec();
-        let expert = match (quality, spec.params) {
-            (Quality::Random, _) => None,
-            (_, TaskParams::Goal { goal, .. }) => Some(Expert::Reach { goal }),
-            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }) => Some(Expert::Mppi(Box::new(MppiExpert::new(env, mppi.clone(), seed ^ 0x6d70_7069)?))),
-            (_, TaskParams::Angle { .. }) => Some(Expert::Sac(Box::new(SacPolicy::load(&expert_policy_path(spec.suite), spec.suite)?))),
+        let sac = || Ok::<_, SimError>(Some(Expert::Sac(Box::new(SacPolicy::load(&expert_policy_path(spec.suite), spec.suite)?))));
+        let expert = match (quality, spec.params, cheetah) {
+            (Quality::Random, _, _) => None,
+            (_, TaskParams::Goal { goal, .. }, _) => Some(Expert::Reach { goal }),
+            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }, CheetahExpert::Mppi(mppi)) => Some(Expert::Mppi(Box::new(MppiExpert::new(env, mppi.clone(), seed ^ 0x6d70_7069)?))),
+            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }, CheetahExpert::Sac) | (_, TaskParams::Angle { .. }, _) => sac()?,
         };
         let random_share = match quality {
             Quality::Expert => 0.0,

@@ -1,7 +1,9 @@
 //! Soft Actor-Critic (Haarnoja et al. 2018, with the learned temperature of
 //! "SAC: algorithms and applications"), goal-conditioned across every task of
-//! a suite: the ant's expert. MPPI cannot walk the ant within a data budget
-//! (issue 3), and the paper's ant data came from SAC replay buffers too.
+//! a suite: the ant's expert, and the cheetah's candidate. MPPI cannot walk
+//! the ant within a data budget (issue 3), its cheetah gaits are not
+//! imitable by a Prompt-DT, and the paper's data came from SAC replay
+//! buffers too.
 //!
 //! One file, read top to bottom as CleanRL's `sac_continuous_action.py`: the
 //! settings, the networks, the replay buffer, the loop. The goal reaches the
@@ -25,9 +27,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::assets::RobotModel;
 use crate::atomic::write_atomically;
-use crate::env::Env;
+use crate::env::{Env, RewardTerms};
 use crate::mlp::{Grad, Mlp};
-use crate::suite::{Suite, TaskParams};
+use crate::suite::{Robot, Suite, TaskParams};
 use crate::SimError;
 
 /// The settings of a run; the defaults are CleanRL's for MuJoCo.
@@ -54,6 +56,12 @@ pub struct SacConfig {
     pub seed: u64,
     pub checkpoint_every: usize,
     pub eval_every: usize,
+    /// Weight w of the training-only penalty w·(1 − uprightness) per step
+    /// (see [`Robot::uprightness`]): the cheetah otherwise may learn to run on its
+    /// back, which meets the reward but makes odd prompts. The ant's episode
+    /// ends when it falls, so its default is 0.
+    #[serde(default)]
+    pub upright_weight: f64,
 }
 
 impl SacConfig {
@@ -74,6 +82,7 @@ impl SacConfig {
             seed: 0,
             checkpoint_every: 25_000,
             eval_every: 20_000,
+            upright_weight: if suite.info().robot == Robot::Cheetah { 1.0 } else { 0.0 },
         }
     }
 }
@@ -88,8 +97,72 @@ pub fn goal_features(params: &TaskParams) -> Vec<f64> {
     }
 }
 
+/// The name of the goal-conditioned expert that serves `suite`: suites on
+/// one robot whose goals read alike share one (ant-dir and ant-dir-ood:
+/// "ant"); the cheetah's direction and velocity goals do not.
+pub fn expert_name(suite: Suite) -> &'static str {
+    match suite {
+        Suite::AntDir | Suite::AntDirOod => "ant",
+        other => other.name(),
+    }
+}
+
 fn input_dim(suite: Suite) -> Result<usize, SimError> {
     Ok(suite.info().obs_dim + goal_features(&suite.task(0)?).len())
+}
+
+/// The goals SAC trains on. Every goal of these suites reads only the
+/// torso's planar velocity v, through [`goal_reward`], and the dynamics do
+/// not depend on it: a transition is stored with the rest of its reward and
+/// v, and each time it is sampled gets a fresh goal with that goal's reward,
+/// so every step teaches the critic about every goal.
+#[derive(Debug, Clone, Copy)]
+enum GoalSpace {
+    /// ant-dir: a heading θ, uniform on the circle.
+    Angle,
+    /// cheetah-dir: forward (+1) or backward (−1), equally often.
+    Direction,
+    /// cheetah-vel: a target velocity, uniform over the suite's range.
+    Velocity { low: f64, high: f64 },
+}
+
+impl GoalSpace {
+    fn of(suite: Suite) -> Result<GoalSpace, SimError> {
+        let goals = (0..suite.info().num_tasks).map(|i| suite.task(i)).collect::<Result<Vec<_>, _>>()?;
+        match goals[0] {
+            TaskParams::Angle { .. } => Ok(GoalSpace::Angle),
+            TaskParams::Direction { .. } => Ok(GoalSpace::Direction),
+            TaskParams::Velocity { .. } => {
+                let velocities: Vec<f64> = goals.iter().filter_map(|g| if let TaskParams::Velocity { goal_vel } = g { Some(*goal_vel) } else { None }).collect();
+                Ok(GoalSpace::Velocity { low: velocities.iter().copied().fold(f64::INFINITY, f64::min), high: velocities.iter().copied().fold(f64::NEG_INFINITY, f64::max) })
+            }
+            TaskParams::Goal { .. } => Err(SimError::InvalidSetting {
+                what: "SAC suite",
+                value: suite.name().into(),
+                expected: "a suite whose goal is a direction or a velocity (ant-dir, ant-dir-ood, cheetah-dir, cheetah-vel); reach's expert is scripted",
+            }),
+        }
+    }
+
+    fn draw(self, rng: &mut ChaCha8Rng) -> TaskParams {
+        match self {
+            GoalSpace::Angle => TaskParams::Angle { theta: rng.random_range(0.0..std::f64::consts::TAU) },
+            GoalSpace::Direction => TaskParams::Direction { dir: if rng.random() { 1.0 } else { -1.0 } },
+            GoalSpace::Velocity { low, high } => TaskParams::Velocity { goal_vel: rng.random_range(low..=high) },
+        }
+    }
+}
+
+/// The part of a step's reward its goal decides, from the torso's planar
+/// velocity (the rest — control, contact and health terms — does not depend
+/// on the goal).
+fn goal_reward(params: &TaskParams, velocity: [f64; 2]) -> f64 {
+    match *params {
+        TaskParams::Angle { theta } => velocity[0] * theta.cos() + velocity[1] * theta.sin(),
+        TaskParams::Direction { dir } => dir * velocity[0],
+        TaskParams::Velocity { goal_vel } => -(velocity[0] - goal_vel).abs(),
+        TaskParams::Goal { .. } => unreachable!("GoalSpace::of refuses goal-position suites"),
+    }
 }
 
 const LOG_STD_MIN: f64 = -5.0;
@@ -160,16 +233,15 @@ impl Adam {
     }
 }
 
-/// Transitions, oldest overwritten first once full. A direction task's
-/// reward is `base + dot(torso velocity, (cos θ, sin θ))` and its dynamics do
-/// not depend on θ, so each transition is stored without its goal and gets a
-/// fresh uniform direction, with the reward that direction gives, whenever it
-/// is sampled: every step taught the critic about every direction, and any
-/// early stumble in some direction already pays for that direction.
+/// Transitions without their goal, oldest overwritten first once full; a
+/// sampled transition gets a goal drawn from [`GoalSpace`] (any early
+/// stumble in some direction already pays for that direction).
 struct ReplayBuffer {
     capacity: usize,
     obs_dim: usize,
     act_dim: usize,
+    goals: GoalSpace,
+    goal_dim: usize,
     len: usize,
     next_slot: usize,
     observations: Vec<f32>,
@@ -199,11 +271,14 @@ struct Batch {
 }
 
 impl ReplayBuffer {
-    fn new(capacity: usize, obs_dim: usize, act_dim: usize) -> ReplayBuffer {
-        ReplayBuffer {
+    fn new(capacity: usize, suite: Suite) -> Result<ReplayBuffer, SimError> {
+        let info = suite.info();
+        Ok(ReplayBuffer {
             capacity,
-            obs_dim,
-            act_dim,
+            obs_dim: info.obs_dim,
+            act_dim: info.act_dim,
+            goals: GoalSpace::of(suite)?,
+            goal_dim: input_dim(suite)? - info.obs_dim,
             len: 0,
             next_slot: 0,
             observations: Vec::new(),
@@ -212,7 +287,7 @@ impl ReplayBuffer {
             velocities: Vec::new(),
             next_observations: Vec::new(),
             terminals: Vec::new(),
-        }
+        })
     }
 
     fn push(&mut self, t: &Transition) {
@@ -237,28 +312,29 @@ impl ReplayBuffer {
         self.next_slot = (self.next_slot + 1) % self.capacity;
     }
 
-    /// `n` transitions drawn uniformly, each with a uniformly drawn direction.
+    /// `n` transitions drawn uniformly, each with a goal drawn from the suite's.
     fn sample(&self, n: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<Batch> {
-        let (d, a) = (self.obs_dim, self.act_dim);
-        let (mut inputs, mut next_inputs) = (Vec::with_capacity(n * (d + 2)), Vec::with_capacity(n * (d + 2)));
+        let (d, a, width) = (self.obs_dim, self.act_dim, self.obs_dim + self.goal_dim);
+        let (mut inputs, mut next_inputs) = (Vec::with_capacity(n * width), Vec::with_capacity(n * width));
         let (mut actions, mut rewards, mut terminals) = (Vec::with_capacity(n * a), Vec::with_capacity(n), Vec::with_capacity(n));
         for _ in 0..n {
             let i = rng.random_range(0..self.len);
-            let theta = rng.random_range(0.0..std::f32::consts::TAU);
-            let (sin, cos) = theta.sin_cos();
+            let goal = self.goals.draw(rng);
+            let features: Vec<f32> = goal_features(&goal).into_iter().map(|x| x as f32).collect();
             inputs.extend_from_slice(&self.observations[i * d..(i + 1) * d]);
-            inputs.extend_from_slice(&[cos, sin]);
+            inputs.extend_from_slice(&features);
             next_inputs.extend_from_slice(&self.next_observations[i * d..(i + 1) * d]);
-            next_inputs.extend_from_slice(&[cos, sin]);
+            next_inputs.extend_from_slice(&features);
             actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
-            rewards.push(self.base_rewards[i] + self.velocities[2 * i] * cos + self.velocities[2 * i + 1] * sin);
+            let velocity = [self.velocities[2 * i] as f64, self.velocities[2 * i + 1] as f64];
+            rewards.push(self.base_rewards[i] + goal_reward(&goal, velocity) as f32);
             terminals.push(self.terminals[i]);
         }
         Ok(Batch {
-            inputs: Tensor::from_vec(inputs, (n, d + 2), &Device::Cpu)?,
+            inputs: Tensor::from_vec(inputs, (n, width), &Device::Cpu)?,
             actions: Tensor::from_vec(actions, (n, a), &Device::Cpu)?,
             rewards: Tensor::from_vec(rewards, (n, 1), &Device::Cpu)?,
-            next_inputs: Tensor::from_vec(next_inputs, (n, d + 2), &Device::Cpu)?,
+            next_inputs: Tensor::from_vec(next_inputs, (n, width), &Device::Cpu)?,
             terminals: Tensor::from_vec(terminals, (n, 1), &Device::Cpu)?,
         })
     }
@@ -298,12 +374,13 @@ const POLICY_FILE: &str = "policy.safetensors";
 
 impl Sac {
     pub fn new(config: SacConfig) -> Result<Sac, SimError> {
-        Sac::build(config).map_err(candle_error)
+        let buffer = ReplayBuffer::new(config.buffer_size, config.suite)?;
+        Sac::build(config, buffer).map_err(candle_error)
     }
 
-    fn build(config: SacConfig) -> candle_core::Result<Sac> {
+    fn build(config: SacConfig, buffer: ReplayBuffer) -> candle_core::Result<Sac> {
         let info = config.suite.info();
-        let input = input_dim(config.suite).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let input = info.obs_dim + buffer.goal_dim;
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
         let actor = Actor { net: Mlp::new(input, config.hidden, 2 * info.act_dim, &mut rng)?, act_dim: info.act_dim };
         let q = [Mlp::new(input + info.act_dim, config.hidden, 1, &mut rng)?, Mlp::new(input + info.act_dim, config.hidden, 1, &mut rng)?];
@@ -312,7 +389,6 @@ impl Sac {
         let actor_opt = Adam::new(&[&actor.net.theta], config.policy_lr);
         let q_opt = Adam::new(&q_vars(&q), config.q_lr);
         let alpha_opt = Adam::new(&[&log_alpha], config.q_lr);
-        let buffer = ReplayBuffer::new(config.buffer_size, info.obs_dim, info.act_dim);
         Ok(Sac { config, actor, q, q_target, log_alpha, actor_opt, q_opt, alpha_opt, buffer, step: 0 })
     }
 
@@ -400,7 +476,7 @@ impl Sac {
                 } else {
                     self.act(&worker.input(), Some(&mut rng)).map_err(candle_error)?
                 };
-                if let Some(finished) = worker.step(&action, &mut self.buffer, &model, suite, &mut rng)? {
+                if let Some(finished) = worker.step(&action, &mut self.buffer, &model, &self.config, &mut rng)? {
                     meter.returns.push(finished);
                 }
                 self.step += 1;
@@ -613,7 +689,7 @@ impl Worker {
     fn start(model: &Arc<RobotModel>, suite: Suite, rng: &mut ChaCha8Rng) -> Result<Worker, SimError> {
         let mut env = Env::with_model(model.clone(), suite, rng.random_range(0..suite.info().num_tasks))?;
         let obs = env.reset(rng.random());
-        let torso = env.body_names().iter().position(|name| name == "torso").ok_or_else(|| SimError::InvalidSetting { what: "SAC suite", value: suite.name().into(), expected: "a suite whose robot has a torso body (ant-dir, ant-dir-ood)" })?;
+        let torso = env.body_names().iter().position(|name| name == "torso").ok_or_else(|| SimError::InvalidSetting { what: "SAC suite", value: suite.name().into(), expected: "a suite whose robot has a torso body (ant-dir, ant-dir-ood, cheetah-dir, cheetah-vel)" })?;
         Ok(Worker { env, obs, torso, episode_return: 0.0 })
     }
 
@@ -621,19 +697,24 @@ impl Worker {
         network_input(&self.obs, &goal_features(&self.env.spec().params))
     }
 
-    /// Steps with `action`, stores the transition; at the episode's end
-    /// starts the next one and returns the finished return.
-    fn step(&mut self, action: &[f32], buffer: &mut ReplayBuffer, model: &Arc<RobotModel>, suite: Suite, rng: &mut ChaCha8Rng) -> Result<Option<f64>, SimError> {
-        let TaskParams::Angle { theta } = self.env.spec().params else {
-            return Err(SimError::InvalidSetting { what: "SAC suite", value: suite.name().into(), expected: "a direction suite (ant-dir, ant-dir-ood)" });
-        };
+    /// Steps with `action`, stores the transition (its reward less the goal's
+    /// part, less the upright penalty); at the episode's end starts the next
+    /// one and returns the finished return.
+    fn step(&mut self, action: &[f32], buffer: &mut ReplayBuffer, model: &Arc<RobotModel>, config: &SacConfig, rng: &mut ChaCha8Rng) -> Result<Option<f64>, SimError> {
         let before = self.env.body_positions()[self.torso];
         let action64: Vec<f64> = action.iter().map(|&a| a as f64).collect();
         let step = self.env.step(&action64)?;
-        let after = self.env.body_positions()[self.torso];
-        let dt = self.env.dt();
-        let velocity = [(after[0] - before[0]) / dt, (after[1] - before[1]) / dt];
-        let base_reward = step.reward - (velocity[0] * theta.cos() + velocity[1] * theta.sin());
+        // The velocity the environment's reward read: the cheetah's from its
+        // root joint, the ant's from its torso's position (as Gymnasium's).
+        let velocity = match step.terms {
+            RewardTerms::Cheetah { forward_vel, .. } => [forward_vel, 0.0],
+            _ => {
+                let (after, dt) = (self.env.body_positions()[self.torso], self.env.dt());
+                [(after[0] - before[0]) / dt, (after[1] - before[1]) / dt]
+            }
+        };
+        let tilt = 1.0 - config.suite.info().robot.uprightness(&self.env.state().qpos);
+        let base_reward = step.reward - goal_reward(&self.env.spec().params, velocity) - config.upright_weight * tilt;
         let obs: Vec<f32> = self.obs.iter().map(|&x| x as f32).collect();
         let next_obs: Vec<f32> = step.obs.iter().map(|&x| x as f32).collect();
         buffer.push(&Transition { obs: &obs, action, base_reward: base_reward as f32, velocity: [velocity[0] as f32, velocity[1] as f32], next_obs: &next_obs, terminal: step.terminated });
@@ -643,7 +724,7 @@ impl Worker {
             return Ok(None);
         }
         let finished = self.episode_return;
-        *self = Worker::start(model, suite, rng)?;
+        *self = Worker::start(model, config.suite, rng)?;
         Ok(Some(finished))
     }
 }
@@ -749,9 +830,7 @@ impl SacPolicy {
             let step = env.step(&self.act(&obs, &env.spec().params)?)?;
             total += step.reward;
             steps += 1;
-            // The torso's z axis in the world: 1 − 2(x² + y²) of its quaternion (w, x, y, z).
-            let q = &env.state().qpos[3..7];
-            if 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]) > 0.0 {
+            if suite.info().robot.uprightness(&env.state().qpos) > 0.0 {
                 upright += 1;
             }
             if step.terminated || step.truncated {
@@ -787,7 +866,7 @@ impl SacPolicy {
             .and_then(|m| m.get("sac_policy"))
             .ok_or_else(|| bad("no 'sac_policy' metadata: not a policy file".into()))
             .and_then(|json| serde_json::from_str(json).map_err(|e| bad(format!("metadata: {e}"))))?;
-        if metadata.suite.info().robot != suite.info().robot || metadata.act_dim != suite.info().act_dim {
+        if expert_name(metadata.suite) != expert_name(suite) || metadata.act_dim != suite.info().act_dim {
             return Err(bad(format!("it is a {} policy, not one for {}", metadata.suite, suite)));
         }
         let file = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
@@ -826,19 +905,43 @@ impl SacPolicy {
 mod tests {
     use super::*;
 
+    /// For each suite SAC trains on: a transition stored from one task,
+    /// relabelled with another task's goal, earns what the environment pays
+    /// in that task, once the upright penalty is added back.
     #[test]
-    fn a_relabelled_transition_earns_what_the_environment_pays_for_that_direction() {
-        let model = RobotModel::load(crate::suite::Robot::Ant).unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let mut buffer = ReplayBuffer::new(10, 27, 8);
-        let mut worker = Worker::start(&model, Suite::AntDir, &mut rng).unwrap();
-        let action = [0.5f32, -0.3, 0.8, 0.1, -0.9, 0.4, 0.2, -0.6];
-        let mut twin = Env::with_model(model.clone(), Suite::AntDir, (worker.env.spec().task + 13) % 50).unwrap();
-        twin.set_state(&worker.env.state()).unwrap();
-        worker.step(&action, &mut buffer, &model, Suite::AntDir, &mut rng).unwrap();
-        let paid = twin.step(&action.map(f64::from)).unwrap().reward;
-        let TaskParams::Angle { theta } = twin.spec().params else { unreachable!() };
-        let relabelled = buffer.base_rewards[0] as f64 + buffer.velocities[0] as f64 * theta.cos() + buffer.velocities[1] as f64 * theta.sin();
-        assert!((relabelled - paid).abs() < 1e-4, "relabelled {relabelled}, paid {paid}");
+    fn a_relabelled_transition_earns_what_the_environment_pays_for_that_goal() {
+        for (suite, other) in [(Suite::AntDir, 13), (Suite::CheetahDir, 1), (Suite::CheetahVel, 17)] {
+            let robot = suite.info().robot;
+            let model = RobotModel::load(robot).unwrap();
+            let config = SacConfig { upright_weight: 0.5, ..SacConfig::new(suite) };
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let mut buffer = ReplayBuffer::new(10, suite).unwrap();
+            let mut worker = Worker::start(&model, suite, &mut rng).unwrap();
+            let action: Vec<f32> = (0..suite.info().act_dim).map(|i| (0.37 * i as f32).sin()).collect();
+            let num_tasks = suite.info().num_tasks;
+            let mut twin = Env::with_model(model.clone(), suite, (worker.env.spec().task + other) % num_tasks).unwrap();
+            twin.set_state(&worker.env.state()).unwrap();
+            worker.step(&action, &mut buffer, &model, &config, &mut rng).unwrap();
+            let action64: Vec<f64> = action.iter().map(|&a| f64::from(a)).collect();
+            let paid = twin.step(&action64).unwrap().reward;
+            let velocity = [buffer.velocities[0] as f64, buffer.velocities[1] as f64];
+            let penalty = 0.5 * (1.0 - robot.uprightness(&twin.state().qpos));
+            let relabelled = buffer.base_rewards[0] as f64 + goal_reward(&twin.spec().params, velocity) + penalty;
+            assert!((relabelled - paid).abs() < 1e-4, "{suite}: relabelled {relabelled}, paid {paid}");
+        }
+    }
+
+    #[test]
+    fn relabelled_goals_cover_the_suite_and_reach_is_refused() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let GoalSpace::Velocity { low, high } = GoalSpace::of(Suite::CheetahVel).unwrap() else { panic!("cheetah-vel's goal is a velocity") };
+        assert_eq!((low, high), (0.075, 3.0));
+        let directions: Vec<f64> = (0..64).map(|_| match GoalSpace::of(Suite::CheetahDir).unwrap().draw(&mut rng) {
+            TaskParams::Direction { dir } => dir,
+            other => panic!("{other:?}"),
+        }).collect();
+        assert!(directions.iter().all(|d| d.abs() == 1.0) && directions.contains(&1.0) && directions.contains(&-1.0), "{directions:?}");
+        let Err(err) = Sac::new(SacConfig::new(Suite::Reach)) else { panic!("reach has no SAC expert") };
+        assert!(matches!(err, SimError::InvalidSetting { .. }) && err.to_string().contains("reach's expert is scripted"), "{err}");
     }
 }

@@ -39,6 +39,18 @@ impl Robot {
             Robot::Sawyer => "sawyer",
         }
     }
+
+    /// The cosine of the torso's tilt from upright in state `qpos`: 1
+    /// upright, −1 on its back (the cheetah's pitch, rooty; for the ant, the
+    /// world z of its torso's z axis, 1 − 2(x² + y²) of its quaternion
+    /// (w, x, y, z); the arm does not tilt).
+    pub fn uprightness(self, qpos: &[f64]) -> f64 {
+        match self {
+            Robot::Cheetah => qpos[2].cos(),
+            Robot::Ant => 1.0 - 2.0 * (qpos[4] * qpos[4] + qpos[5] * qpos[5]),
+            Robot::Sawyer => 1.0,
+        }
+    }
 }
 
 /// What tells the tasks of a suite apart.

@@ -3,7 +3,7 @@
 //! MPPI settings are checked; correlated planning noise makes smoother
 //! actions (the ant's SAC expert: tests/missing_expert.rs, tests/sac.rs).
 
-use pd_sim::{mppi_config, BehaviourPolicy, Env, MppiConfig, MppiExpert, Quality, SimError, Suite};
+use pd_sim::{mppi_config, BehaviourPolicy, CheetahExpert, Env, MppiConfig, MppiExpert, Quality, SimError, Suite};
 
 fn episode_return(suite: Suite, task: usize, quality: Quality, steps: usize) -> (f64, f64) {
     let mut env = Env::new(suite, task).unwrap();
@@ -56,7 +56,7 @@ fn bad_mppi_settings_and_qualities_are_refused() {
 fn action_autocorrelation(noise_correlation: f64, steps: usize) -> f64 {
     let mut env = Env::new(Suite::CheetahVel, 7).unwrap();
     let mppi = MppiConfig { noise_correlation, ..mppi_config(Suite::CheetahVel) };
-    let mut policy = BehaviourPolicy::with_mppi(&env, Quality::Expert, 3, &mppi).unwrap();
+    let mut policy = BehaviourPolicy::with_cheetah_expert(&env, Quality::Expert, 3, &CheetahExpert::Mppi(mppi)).unwrap();
     let mut obs = env.reset(3);
     let mut actions = Vec::new();
     for _ in 0..steps {

@@ -56,6 +56,13 @@ fn a_policy_file_is_checked_on_load() {
     let err = SacPolicy::load(&path, Suite::CheetahVel).unwrap_err();
     assert!(err.to_string().contains("not one for cheetah-vel"), "{err}");
 
+    // The cheetah's direction and velocity goals are one robot's but read
+    // differently: a cheetah-dir policy does not serve cheetah-vel.
+    let cheetah = train(SacConfig { suite: Suite::CheetahDir, ..tiny(120) }, &dir.join("cheetah-dir")).0.unwrap();
+    assert_eq!(SacPolicy::load(&cheetah, Suite::CheetahDir).unwrap().steps(), 120);
+    let err = SacPolicy::load(&cheetah, Suite::CheetahVel).unwrap_err();
+    assert!(err.to_string().contains("a cheetah-dir policy, not one for cheetah-vel"), "{err}");
+
     let bytes = std::fs::read(&path).unwrap();
     let truncated = dir.join("truncated.safetensors");
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
