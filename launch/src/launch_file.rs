@@ -330,7 +330,7 @@ impl LaunchPlan {
             return Err(field(
                 "policy.backend",
                 &backend,
-                format!("random, or expert once the ant's trained expert is at {} (`pd expert train --suite {suite}` makes it)", sac.display()),
+                format!("random, or expert once the ant's trained expert is at {} (`pd expert train --suite {suite} --install` makes it)", sac.display()),
             ));
         }
         let folder = file.parent().unwrap_or(Path::new("."));
