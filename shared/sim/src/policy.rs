@@ -63,7 +63,10 @@ impl FromStr for Quality {
 pub fn medium_random_share(suite: Suite) -> f64 {
     match suite {
         Suite::CheetahDir => 0.3,
-        Suite::CheetahVel | Suite::AntDir | Suite::AntDirOod => 0.5,
+        Suite::CheetahVel => 0.5,
+        // At 0.5 the ant's medium made only 23 % of the way from random to
+        // expert; at 0.3, 40 % (README, "Where they stand").
+        Suite::AntDir | Suite::AntDirOod => 0.3,
         Suite::Reach => 0.9,
     }
 }
