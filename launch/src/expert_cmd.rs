@@ -11,7 +11,7 @@ use crate::progress::progress_bar;
 #[derive(Subcommand)]
 pub enum ExpertCommand {
     /// Train the goal-conditioned SAC expert of a suite across all its tasks
-    /// (the ant's expert; data collection's cheetah expert is still MPPI,
+    /// (the ant's expert, and the cheetah's for `pd collect --expert sac`;
     /// reach's is scripted). Resumable: rerun the same command after a stop.
     Train(TrainArgs),
     /// Mean return of a trained policy on a suite's test tasks.

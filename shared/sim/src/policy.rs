@@ -127,12 +127,11 @@ impl BehaviourPolicy {
     /// experts ignore it).
     pub fn with_cheetah_expert(env: &Env, quality: Quality, seed: u64, cheetah: &CheetahExpert) -> Result<BehaviourPolicy, SimError> {
         let spec = env.spec();
-        let sac = || Ok::<_, SimError>(Some(Expert::Sac(Box::new(SacPolicy::load(&expert_policy_path(spec.suite), spec.suite)?))));
         let expert = match (quality, spec.params, cheetah) {
             (Quality::Random, _, _) => None,
             (_, TaskParams::Goal { goal, .. }, _) => Some(Expert::Reach { goal }),
             (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }, CheetahExpert::Mppi(mppi)) => Some(Expert::Mppi(Box::new(MppiExpert::new(env, mppi.clone(), seed ^ 0x6d70_7069)?))),
-            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }, CheetahExpert::Sac) | (_, TaskParams::Angle { .. }, _) => sac()?,
+            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }, CheetahExpert::Sac) | (_, TaskParams::Angle { .. }, _) => Some(Expert::Sac(Box::new(SacPolicy::load(&expert_policy_path(spec.suite), spec.suite)?))),
         };
         let random_share = match quality {
             Quality::Expert => 0.0,

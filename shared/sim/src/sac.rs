@@ -320,11 +320,11 @@ impl ReplayBuffer {
         for _ in 0..n {
             let i = rng.random_range(0..self.len);
             let goal = self.goals.draw(rng);
-            let features: Vec<f32> = goal_features(&goal).into_iter().map(|x| x as f32).collect();
+            let features = goal_features(&goal);
             inputs.extend_from_slice(&self.observations[i * d..(i + 1) * d]);
-            inputs.extend_from_slice(&features);
+            inputs.extend(features.iter().map(|&x| x as f32));
             next_inputs.extend_from_slice(&self.next_observations[i * d..(i + 1) * d]);
-            next_inputs.extend_from_slice(&features);
+            next_inputs.extend(features.iter().map(|&x| x as f32));
             actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
             let velocity = [self.velocities[2 * i] as f64, self.velocities[2 * i + 1] as f64];
             rewards.push(self.base_rewards[i] + goal_reward(&goal, velocity) as f32);
