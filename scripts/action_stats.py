@@ -2,7 +2,7 @@
 lag-1 autocorrelation within each episode, over every expert file of a data
 root. Run with the set-up's venv:
 
-    .cache/venv/bin/python scripts/action_stats.py datasets-full cheetah-vel
+    .cache/venv/bin/python scripts/action_stats.py datasets cheetah-vel
 """
 import glob
 import sys

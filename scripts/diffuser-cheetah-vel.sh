@@ -6,15 +6,15 @@
 # (10 episodes per task, seeds 0, 1, 2). Writes the checkpoints under
 # runs/cheetah-vel/ and the evaluation reports as JSON under
 # results/cheetah-vel/. Needs the training tasks' expert data:
-#   pd collect --suite cheetah-vel --tasks train --quality expert --out datasets-full
+#   pd collect --suite cheetah-vel --tasks train --quality expert
 # Usage: scripts/diffuser-cheetah-vel.sh [--scale cpu|smoke] [--lambda L]
 #   [--data DIR] [--tasks LIST] [--episodes N] [--runs DIR] [--results DIR]
-# (--data and --tasks: the pre-training data, default datasets-full and the
+# (--data and --tasks: the pre-training data, default datasets and the
 # training tasks; the tests run it at smoke scale on data/fewshot.)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
-scale=cpu lambda=1 data=datasets-full tasks=train episodes=10
+scale=cpu lambda=1 data=datasets tasks=train episodes=10
 runs="runs/cheetah-vel" results="results/cheetah-vel"
 while [ $# -gt 0 ]; do
   case "$1" in

@@ -1,7 +1,8 @@
-//! `scripts/action_stats.py` on the committed few-shot data: the MPPI
-//! cheetah experts' actions are nearly uncorrelated from one step to the
-//! next while reach's scripted expert's are smooth, the figures the README
-//! gives; a suite without data is named with the command that makes it.
+//! `scripts/action_stats.py` on the committed few-shot data: the lag-1
+//! autocorrelations of the experts' actions within episodes are the ones the
+//! README gives (the SAC experts' between 0.1 and 0.5, reach's scripted
+//! expert's near 1); a suite without data is named with the command that
+//! makes it.
 
 mod common;
 
@@ -22,16 +23,19 @@ fn autocorrelation(suite: &str) -> f64 {
 }
 
 #[test]
-fn cheetah_expert_actions_are_nearly_white_and_reach_ones_are_smooth() {
-    let (dir, vel, reach) = (autocorrelation("cheetah-dir"), autocorrelation("cheetah-vel"), autocorrelation("reach"));
-    assert!((0.0..0.1).contains(&dir), "cheetah-dir {dir}");
-    assert!((0.1..0.4).contains(&vel), "cheetah-vel {vel}");
-    assert!(reach > 0.99, "reach {reach}");
+fn expert_action_autocorrelations_are_the_readme_ones() {
+    for (suite, range) in [("cheetah-dir", 0.15..0.25), ("cheetah-vel", 0.3..0.45), ("ant-dir", 0.4..0.5), ("reach", 0.99..1.0)] {
+        let lag1 = autocorrelation(suite);
+        assert!(range.contains(&lag1), "{suite}: {lag1}, expected within {range:?}");
+    }
 }
 
 #[test]
 fn a_suite_without_data_is_named_with_the_command_that_makes_it() {
-    let out = action_stats("data/fewshot", "ant-dir");
+    let empty = common::tempdir("action-stats");
+    let root = empty.to_str().unwrap();
+    let out = action_stats(root, "ant-dir");
     let message = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && message.contains("no expert files under data/fewshot/ant-dir") && message.contains("pd collect --suite ant-dir --quality expert --out data/fewshot"), "{message}");
+    assert!(!out.status.success() && message.contains(&format!("no expert files under {root}/ant-dir")) && message.contains(&format!("pd collect --suite ant-dir --quality expert --out {root}")), "{message}");
+    std::fs::remove_dir_all(&empty).ok();
 }

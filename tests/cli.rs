@@ -154,12 +154,13 @@ fn tiny_collect_then_data_info() {
         (vec!["collect", "--suite", "reach", "--tasks", "six", "--out", out], "--tasks: 'six' is not a task index"),
         (vec!["collect", "--suite", "reach", "--quality", "superb", "--out", out], "unknown dataset quality 'superb'"),
         (vec!["data", "info", "/nonexistent-data"], "/nonexistent-data"),
-        (vec!["collect", "--suite", "reach", "--mppi-noise-correlation", "0.5", "--out", out], "reach's expert is not MPPI"),
-        (vec!["collect", "--suite", "cheetah-vel", "--mppi-noise-correlation", "1", "--out", out], "--mppi-noise-correlation 1: expected a correlation in [0, 1)"),
-        (vec!["collect", "--suite", "cheetah-dir", "--mppi-samples", "0", "--out", out], "--mppi-samples"),
+        (vec!["collect", "--suite", "reach", "--mppi-noise-correlation", "0.5", "--out", out], "they go with --expert mppi"),
+        (vec!["collect", "--suite", "reach", "--expert", "mppi", "--out", out], "reach's is fixed"),
+        (vec!["collect", "--suite", "cheetah-vel", "--expert", "mppi", "--mppi-noise-correlation", "1", "--out", out], "--mppi-noise-correlation 1: expected a correlation in [0, 1)"),
+        (vec!["collect", "--suite", "cheetah-dir", "--expert", "mppi", "--mppi-samples", "0", "--out", out], "--mppi-samples"),
         (vec!["collect", "--suite", "ant-dir", "--expert", "sac", "--out", out], "--expert chooses the cheetah's expert"),
-        (vec!["collect", "--suite", "cheetah-dir", "--expert", "sac", "--mppi-samples", "64", "--out", out], "they do not go with --expert sac"),
-        (vec!["collect", "--suite", "cheetah-dir", "--expert", "planner", "--out", out], "--expert planner: expected mppi or sac"),
+        (vec!["collect", "--suite", "cheetah-dir", "--expert", "sac", "--mppi-samples", "64", "--out", out], "they go with --expert mppi"),
+        (vec!["collect", "--suite", "cheetah-dir", "--expert", "planner", "--out", out], "--expert planner: expected sac or mppi"),
     ] {
         let out = pd(&args);
         assert!(!out.status.success(), "{args:?} should fail");
@@ -173,7 +174,7 @@ fn tiny_collect_then_data_info() {
         .unwrap();
     assert!(!ant.status.success() && stderr(&ant).contains("pd expert train --suite ant-dir --install"), "{}", stderr(&ant));
     let cheetah = std::process::Command::new(common::binary("pd"))
-        .args(["collect", "--suite", "cheetah-dir", "--expert", "sac", "--tasks", "0", "--quality", "expert", "--out", out])
+        .args(["collect", "--suite", "cheetah-dir", "--tasks", "0", "--quality", "expert", "--out", out])
         .env("PD_EXPERTS_DIR", &no_experts)
         .output()
         .unwrap();
@@ -290,13 +291,14 @@ fn training_commands_write_checkpoints_that_load() {
     assert!(String::from_utf8_lossy(&eval.stdout).contains("ant-dir: mean over test tasks"), "{}", String::from_utf8_lossy(&eval.stdout));
 
     // A cheetah SAC expert, installed where PD_EXPERTS_DIR points, makes
-    // `pd collect --expert sac` data whose metadata names it.
+    // `pd collect`'s data (SAC is the cheetah's default), whose metadata
+    // names it.
     let experts = dir.join("experts");
     let out = pd(&["expert", "train", "--suite", "cheetah-dir", "--steps", "300", "--out", dir.join("sac-cheetah").to_str().unwrap(), "--install", experts.join("cheetah-dir.safetensors").to_str().unwrap()]);
     assert!(out.status.success(), "{}", stderr(&out));
     let data = dir.join("sac-data");
     let collect = std::process::Command::new(common::binary("pd"))
-        .args(["collect", "--suite", "cheetah-dir", "--expert", "sac", "--tasks", "1", "--quality", "expert", "--episodes", "1", "--out", data.to_str().unwrap()])
+        .args(["collect", "--suite", "cheetah-dir", "--tasks", "1", "--quality", "expert", "--episodes", "1", "--out", data.to_str().unwrap()])
         .env("PD_EXPERTS_DIR", &experts)
         .output()
         .unwrap();

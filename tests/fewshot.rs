@@ -1,6 +1,6 @@
 //! The committed few-shot data (data/fewshot) is complete and valid: every
-//! test task of the suites that have an expert, 5 episodes each, loading
-//! with every check, and the expert data better than the random.
+//! test task of every suite, 5 episodes each, loading with every check, and
+//! the expert data better than the medium, the medium than the random.
 
 mod common;
 
@@ -10,10 +10,13 @@ use pd_sim::Suite;
 #[test]
 fn committed_few_shot_data_is_complete_and_valid() {
     let root = common::repo_root().join("data/fewshot");
-    let wanted: [(Suite, &[Quality]); 3] = [
-        (Suite::CheetahVel, &[Quality::Expert, Quality::Medium, Quality::Random]),
+    let all = &[Quality::Expert, Quality::Medium, Quality::Random];
+    let wanted: [(Suite, &[Quality]); 5] = [
+        (Suite::CheetahVel, all),
         (Suite::CheetahDir, &[Quality::Expert, Quality::Random]),
-        (Suite::Reach, &[Quality::Expert]),
+        (Suite::AntDir, all),
+        (Suite::AntDirOod, all),
+        (Suite::Reach, &[Quality::Expert, Quality::Random]),
     ];
     for (suite, qualities) in wanted {
         let manifest = SuiteManifest::load(&root, suite).expect("the suite's manifest loads");
@@ -25,22 +28,18 @@ fn committed_few_shot_data_is_complete_and_valid() {
                 assert!(manifest.entry(task, quality).is_some(), "{key} is in the manifest");
             }
             let mean = |q| Dataset::load(&dataset_path(&root, DatasetKey::new(suite, task, q)), None).unwrap().metadata().returns.mean;
-            if suite == Suite::CheetahVel {
-                assert!(mean(Quality::Expert) > mean(Quality::Medium) && mean(Quality::Medium) > mean(Quality::Random), "task {task}");
-            }
-            if suite == Suite::CheetahDir {
-                assert!(mean(Quality::Expert) > mean(Quality::Random), "task {task}");
-            }
+            let means: Vec<f64> = qualities.iter().map(|&q| mean(q)).collect();
+            assert!(means.windows(2).all(|pair| pair[0] > pair[1]), "{suite} task {task}: {qualities:?} means {means:?}");
         }
     }
 }
 
 /// The README's collect commands reproduce the committed files byte for
-/// byte (here the files that are quick to remake).
+/// byte (here the files that are quick to remake), the SAC experts' too.
 #[test]
 fn readme_collect_commands_reproduce_the_committed_files() {
     let out = common::tempdir("fewshot");
-    for (suite, quality, task) in [("reach", "expert", "6"), ("cheetah-vel", "random", "23"), ("cheetah-dir", "random", "1")] {
+    for (suite, quality, task) in [("reach", "expert", "6"), ("cheetah-vel", "medium", "23"), ("cheetah-dir", "expert", "1"), ("ant-dir", "medium", "6")] {
         let run = common::pd(&["collect", "--suite", suite, "--tasks", task, "--episodes", "5", "--quality", quality, "--out", out.to_str().unwrap()]);
         assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
         let name = format!("{suite}/task{:03}-{quality}.safetensors", task.parse::<usize>().unwrap());

@@ -42,20 +42,20 @@ pub struct CollectArgs {
     /// Worker threads (default: one per core).
     #[arg(long)]
     threads: Option<usize>,
-    /// Cheetah only: the expert, `mppi` (planning through the true model;
-    /// the committed data's) or `sac` (the suite's trained policy,
-    /// data/experts/<suite>.safetensors, from `pd expert train --suite S
-    /// --install`). The ant's expert is always SAC, reach's scripted.
-    #[arg(long, default_value = "mppi")]
-    expert: String,
-    /// Cheetah only: ρ in [0, 1), the correlation of the MPPI expert's
-    /// planning noise from one step to the next (default 0, white: the
-    /// committed data's). Write to a fresh --out: complete files are kept
-    /// whatever made them; each file's metadata records its planner.
+    /// Cheetah only: the expert, `sac` (the default and the committed
+    /// data's: the suite's trained policy, data/experts/<suite>.safetensors,
+    /// from `pd expert train --suite S --install`) or `mppi` (planning
+    /// through the true model). The ant's expert is always SAC, reach's
+    /// scripted. Write to a fresh --out: complete files are kept whatever
+    /// made them; each file's metadata records its expert.
+    #[arg(long)]
+    expert: Option<String>,
+    /// With `--expert mppi`: ρ in [0, 1), the correlation of the planning
+    /// noise from one step to the next (default 0, white).
     #[arg(long)]
     mppi_noise_correlation: Option<f64>,
-    /// Cheetah only: action sequences the MPPI expert samples per step
-    /// (default 32, the committed data's; planning time grows with it).
+    /// With `--expert mppi`: action sequences sampled per step (default
+    /// 32; planning time grows with it).
     #[arg(long)]
     mppi_samples: Option<usize>,
 }
@@ -77,14 +77,13 @@ pub fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
 }
 
 /// The cheetah's expert from `--expert` and the `--mppi-*` settings, or
-/// `None` (MPPI with the suite's default planner) without any.
+/// `None` (every suite's default expert) without them.
 fn cheetah_expert(suite: Suite, args: &CollectArgs) -> Result<Option<CheetahExpert>, CliError> {
     let mppi_flags = args.mppi_noise_correlation.is_some() || args.mppi_samples.is_some();
     let is_cheetah = matches!(suite, Suite::CheetahDir | Suite::CheetahVel);
-    match args.expert.as_str() {
-        "mppi" if !mppi_flags => Ok(None),
-        "mppi" if !is_cheetah => Err(CliError::Usage(format!("--mppi-noise-correlation and --mppi-samples set the cheetah's MPPI expert; {suite}'s expert is not MPPI"))),
-        "mppi" => {
+    match args.expert.as_deref() {
+        Some(_) if !is_cheetah => Err(CliError::Usage(format!("--expert chooses the cheetah's expert; {suite}'s is fixed (the ant's is SAC, reach's scripted): leave the flag out"))),
+        Some("mppi") => {
             let default = pd_sim::mppi_config(suite);
             let rho = args.mppi_noise_correlation.unwrap_or(default.noise_correlation);
             if !(0.0..1.0).contains(&rho) {
@@ -96,10 +95,10 @@ fn cheetah_expert(suite: Suite, args: &CollectArgs) -> Result<Option<CheetahExpe
             }
             Ok(Some(CheetahExpert::Mppi(pd_sim::MppiConfig { noise_correlation: rho, samples, ..default })))
         }
-        "sac" if !is_cheetah => Err(CliError::Usage(format!("--expert chooses the cheetah's expert; {suite}'s is fixed (the ant's is SAC, reach's scripted): leave the flag out"))),
-        "sac" if mppi_flags => Err(CliError::Usage("--mppi-noise-correlation and --mppi-samples set the MPPI expert; they do not go with --expert sac".into())),
-        "sac" => Ok(Some(CheetahExpert::Sac)),
-        other => Err(CliError::Usage(format!("--expert {other}: expected mppi or sac"))),
+        _ if mppi_flags => Err(CliError::Usage("--mppi-noise-correlation and --mppi-samples set the cheetah's MPPI expert: they go with --expert mppi".into())),
+        None => Ok(None),
+        Some("sac") => Ok(Some(CheetahExpert::Sac)),
+        Some(other) => Err(CliError::Usage(format!("--expert {other}: expected sac or mppi"))),
     }
 }
 

@@ -344,8 +344,8 @@ impl ExperimentConfig {
                 Err(LaunchError::Experiment { reason: format!("{suite} has no {name} checkpoint at {}: make one with `{how} --out {}`", dir.display(), dir.display()) })
             }
         };
-        let plm = need("prompt-dt", format!("pd train dt --suite {suite} --scale cpu --data datasets-full"))?;
-        let mt_orl = need("mt-orl", format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets-full")).map_err(|e| e.to_string());
+        let plm = need("prompt-dt", format!("pd train dt --suite {suite} --scale cpu --data datasets"))?;
+        let mt_orl = need("mt-orl", format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets")).map_err(|e| e.to_string());
         let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, note)?;
         Ok(SuiteModels { plm, mt_orl, diffuser })
     }

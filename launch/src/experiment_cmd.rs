@@ -37,7 +37,7 @@ pub struct ExperimentArgs {
     /// Few-shot data: the tuning data, the prompts and the normalised score's returns.
     #[arg(long, default_value = "data/fewshot")]
     data: PathBuf,
-    /// The tasks' full datasets (Prompt-DT-FT-Full; default datasets-full, at smoke scale the few-shot data).
+    /// The tasks' full datasets (Prompt-DT-FT-Full; default datasets, at smoke scale the few-shot data).
     #[arg(long)]
     full_data: Option<PathBuf>,
     /// <suite>/prompt-dt, <suite>/mt-orl and <suite>/diffuser (cpu and paper scale).
@@ -55,7 +55,7 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
         let known: Vec<&str> = args.name.suites().iter().map(|s| s.name()).collect();
         return Err(CliError::Usage(format!("{} runs on {}, not on {other}", args.name, known.join(", "))));
     }
-    let full_data = args.full_data.clone().unwrap_or_else(|| if scale == Scale::Smoke { args.data.clone() } else { PathBuf::from("datasets-full") });
+    let full_data = args.full_data.clone().unwrap_or_else(|| if scale == Scale::Smoke { args.data.clone() } else { PathBuf::from("datasets") });
     let config = ExperimentConfig { budget: Budget::for_scale(scale), data: args.data.clone(), full_data, checkpoints: args.checkpoints.clone(), out: args.out.clone() };
     let mut plan = Vec::new();
     for &suite in &suites {

@@ -22,7 +22,7 @@ use std::str::FromStr;
 use pd_env::suite_index;
 use pd_model::{DtPolicy, ModelError, Observed, PromptStep};
 use pd_protocol::{GeneratorId, ObservationBatch, Prompt, PromptRequest, ProtocolError};
-use pd_sim::{BehaviourPolicy, Env, PhysicsState, Quality, Robot, SimError, Suite};
+use pd_sim::{mppi_config, BehaviourPolicy, CheetahExpert, Env, PhysicsState, Quality, Robot, SimError, Suite};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -303,9 +303,12 @@ impl PolicyBackend for RandomBackend {
     }
 }
 
-/// `pd-sim`'s data-collection expert ([`BehaviourPolicy`] of quality
-/// expert): MPPI through the true model for the cheetah, the scripted expert
-/// for reach. MPPI plans from the exact physics state, which the policy
+/// A `pd-sim` data-collection expert ([`BehaviourPolicy`] of quality
+/// expert): for the cheetah MPPI through the true model (`pd collect
+/// --expert mppi`'s planner, not the SAC policy of the committed data: its
+/// ~10 ms of planning a step gives the fault tests episodes long enough to
+/// kill a process in), SAC for the ant, the scripted expert for reach.
+/// MPPI plans from the exact physics state, which the policy
 /// process does not have; the cheetah's observation holds all of it
 /// (qpos[1:], qvel, and the torso position, whose x is qpos[0]), so each
 /// environment gets a mirror [`Env`] set to the observed state before it
@@ -367,7 +370,8 @@ impl PolicyBackend for ExpertBackend {
             Some(expert) if expert.mirror.spec().task == context.task => expert.mirror,
             _ => Env::new(self.suite, context.task)?,
         };
-        let policy = BehaviourPolicy::new(&mirror, Quality::Expert, pd_protocol::episode_seed(self.seed, env, context.episode))?;
+        let planner = CheetahExpert::Mppi(mppi_config(self.suite));
+        let policy = BehaviourPolicy::with_cheetah_expert(&mirror, Quality::Expert, pd_protocol::episode_seed(self.seed, env, context.episode), &planner)?;
         self.experts[env] = Some(Expert { obs: vec![0.0; mirror.spec().obs_dim], mirror, policy });
         Ok(())
     }

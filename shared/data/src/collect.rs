@@ -25,8 +25,8 @@ pub struct CollectPlan {
     pub root: PathBuf,
     pub seed: u64,
     pub threads: usize,
-    /// The cheetah's expert, if not MPPI with the suite's default planner
-    /// ([`pd_sim::mppi_config`]).
+    /// The cheetah's expert, if not its default (SAC, as
+    /// [`pd_sim::BehaviourPolicy::new`] takes).
     pub cheetah_expert: Option<CheetahExpert>,
 }
 

@@ -1,5 +1,6 @@
 //! The data-collection policies of the three dataset qualities: `expert`
-//! (MPPI for the cheetah, the scripted expert for reach), `medium` (at each
+//! (the trained SAC policy for the cheetah and the ant, or MPPI for the
+//! cheetah on request; the scripted expert for reach), `medium` (at each
 //! step, with a per-suite probability, a uniform action instead of the
 //! expert's) and `random` (uniform actions). Gaussian noise on the expert's
 //! actions was tried for medium and rejected: its effect depends on the task
@@ -92,9 +93,9 @@ pub fn expert_policy_path(suite: Suite) -> PathBuf {
     dir.join(format!("{}.safetensors", expert_name(suite)))
 }
 
-/// The expert behind a cheetah suite's data: MPPI planning through the
-/// true model (the committed data's), or the suite's trained SAC policy
-/// ([`expert_policy_path`]).
+/// The expert behind a cheetah suite's data: the suite's trained SAC policy
+/// ([`expert_policy_path`]; the committed data's), or MPPI planning through
+/// the true model.
 #[derive(Debug, Clone, PartialEq)]
 pub enum CheetahExpert {
     Mppi(MppiConfig),
@@ -117,14 +118,15 @@ pub struct BehaviourPolicy {
 }
 
 impl BehaviourPolicy {
-    /// The policy of `quality` for `env`, drawing its randomness from `seed`.
+    /// The policy of `quality` for `env`, drawing its randomness from `seed`;
+    /// the expert is the committed data's: SAC for the cheetah and the ant,
+    /// scripted for reach.
     pub fn new(env: &Env, quality: Quality, seed: u64) -> Result<BehaviourPolicy, SimError> {
-        BehaviourPolicy::with_cheetah_expert(env, quality, seed, &CheetahExpert::Mppi(mppi_config(env.spec().suite)))
+        BehaviourPolicy::with_cheetah_expert(env, quality, seed, &CheetahExpert::Sac)
     }
 
     /// As [`BehaviourPolicy::new`], a cheetah suite's expert being `cheetah`
-    /// instead of MPPI with the suite's [`mppi_config`] (the other robots'
-    /// experts ignore it).
+    /// (the other robots' experts ignore it).
     pub fn with_cheetah_expert(env: &Env, quality: Quality, seed: u64, cheetah: &CheetahExpert) -> Result<BehaviourPolicy, SimError> {
         let spec = env.spec();
         let expert = match (quality, spec.params, cheetah) {

@@ -1,6 +1,6 @@
 //! Soft Actor-Critic (Haarnoja et al. 2018, with the learned temperature of
 //! "SAC: algorithms and applications"), goal-conditioned across every task of
-//! a suite: the ant's expert, and the cheetah's candidate. MPPI cannot walk
+//! a suite: the expert of the ant's and the cheetah's data. MPPI cannot walk
 //! the ant within a data budget (issue 3), its cheetah gaits are not
 //! imitable by a Prompt-DT, and the paper's data came from SAC replay
 //! buffers too.
