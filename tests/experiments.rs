@@ -1,5 +1,5 @@
 //! `pd experiment` and `pd report` as CI runs them: every experiment at
-//! smoke scale on the suites with committed data gives a finite score in
+//! smoke scale on every suite it runs on gives a finite score in
 //! every cell, a second run finds every cell done, a suite without data is
 //! named with what to run, and the report holds each table, the paper's
 //! numbers and the plots.
@@ -36,7 +36,15 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let out = tempdir("experiments");
     let out_arg = out.to_str().unwrap();
     // (experiment, suites, cells: one test task per suite at smoke scale, seed 0)
-    let runs: [(&str, &str, usize); 6] = [("table1", "cheetah-dir,cheetah-vel,reach", 3 * 9), ("table2", "cheetah-vel", 2 * 3 * 3), ("guidance", "cheetah-dir,cheetah-vel,reach", 3 * 4), ("lambda", "cheetah-vel", 5), ("generator", "cheetah-vel,reach", 2 * 2), ("prompt-length", "cheetah-vel", 4 * 2)];
+    let runs: [(&str, &str, usize); 7] = [
+        ("table1", "cheetah-dir,cheetah-vel,ant-dir,reach", 4 * 9),
+        ("table2", "cheetah-vel", 2 * 3 * 3),
+        ("guidance", "cheetah-dir,cheetah-vel,ant-dir,reach", 4 * 4),
+        ("ood", "ant-dir-ood", 4),
+        ("lambda", "cheetah-vel", 5),
+        ("generator", "cheetah-vel,reach", 2 * 2),
+        ("prompt-length", "cheetah-vel", 4 * 2),
+    ];
     for (experiment, suites, count) in runs {
         let run = pd(&["experiment", experiment, "--scale", "smoke", "--seeds", "0", "--suites", suites, "--out", out_arg]);
         assert!(run.status.success(), "{experiment}: {}", text(&run));
@@ -71,7 +79,8 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let again = pd(&["experiment", "lambda", "--scale", "smoke", "--seeds", "0", "--out", out_arg]);
     assert!(again.status.success() && text(&again).contains("5 cells on cheetah-vel, 5 already done"), "{}", text(&again));
 
-    let ood = pd(&["experiment", "ood", "--scale", "smoke", "--seeds", "0", "--out", out_arg]);
+    let no_data = tempdir("no-data");
+    let ood = pd(&["experiment", "ood", "--scale", "smoke", "--seeds", "0", "--data", no_data.to_str().unwrap(), "--out", no_data.join("results").to_str().unwrap()]);
     assert!(!ood.status.success());
     let message = text(&ood);
     assert!(message.contains("ant-dir-ood (4 cells not run)") && message.contains("ant-dir-ood/task"), "names the suite and the missing file: {message}");
@@ -87,6 +96,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{plot} is a PNG");
     }
     std::fs::remove_dir_all(&out).unwrap();
+    std::fs::remove_dir_all(&no_data).ok();
 }
 
 #[test]
