@@ -166,7 +166,9 @@ fn a_recorded_run_holds_every_denoise_step_and_every_rollout_step_as_published()
 #[test]
 fn killing_the_viewer_mid_run_changes_neither_the_returns_nor_the_latency_samples() {
     let dir = tempdir("viewer-kill");
-    let file = launch_file(&dir, 3, "\n[telemetry]\nlatency = true\n\n[viewer]\nsave = \"run.rrd\"\n");
+    // Long enough (6 episodes a task) that the kill lands mid-run even when
+    // a loaded machine lets this thread read the launcher's line late.
+    let file = launch_file(&dir, 6, "\n[telemetry]\nlatency = true\n\n[viewer]\nsave = \"run.rrd\"\n");
     let without = launch(&file, &["--no-viewer"]);
 
     let mut child = Command::new(binary("pd")).arg("launch").arg(&file).arg("--json").stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();

@@ -11,8 +11,8 @@ use crate::progress::progress_bar;
 #[derive(Subcommand)]
 pub enum ExpertCommand {
     /// Train the goal-conditioned SAC expert of a suite across all its tasks
-    /// (the ant's expert, and the cheetah's for `pd collect --expert sac`;
-    /// reach's is scripted). Resumable: rerun the same command after a stop.
+    /// (the expert of the ant's and the cheetah's data; reach's is
+    /// scripted). Resumable: rerun the same command after a stop.
     Train(TrainArgs),
     /// Mean return of a trained policy on a suite's test tasks.
     Eval(EvalArgs),
