@@ -36,7 +36,9 @@ fn a_prompt_is_the_tail_of_an_episode_with_raw_returns_to_go() {
     assert_eq!(tokens.iter().map(|t| t.timestep).collect::<Vec<_>>(), vec![194, 195, 196, 197, 198]);
     // Cheetah-vel rewards are negative: the return-to-go shrinks towards the end, unscaled.
     assert!(tokens.windows(2).all(|w| w[0].rtg < w[1].rtg), "{tokens:?}");
-    assert!(tokens[0].rtg < -0.5 && tokens[0].rtg > -30.0, "{}", tokens[0].rtg);
+    // Six steps of the SAC expert's task-2 rewards (about −0.06 each);
+    // scaled by the suite's 500 they would be under 0.001 in size.
+    assert!(tokens[0].rtg < -0.05 && tokens[0].rtg > -30.0, "{}", tokens[0].rtg);
     let again = answer(&mut DatasetPrompts::new(&fewshot(), Quality::Expert, 0), cheetah_vel, 2).unwrap();
     assert_eq!(prompt, again, "the same seed gives the same prompt, so a restarted service answers alike");
 }
