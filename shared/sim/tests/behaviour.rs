@@ -1,7 +1,8 @@
-//! The data-collection policies: the MPPI cheetah expert runs at the goal
-//! velocity and stays upright, the three qualities are ordered, and the
-//! MPPI settings are checked; correlated planning noise makes smoother
-//! actions (the ant's SAC expert: tests/missing_expert.rs, tests/sac.rs).
+//! The data-collection policies: the cheetah's default (SAC) expert runs at
+//! the goal velocity and stays upright, the three qualities are ordered, and
+//! the MPPI settings are checked; correlated planning noise makes smoother
+//! MPPI actions (missing expert files: tests/missing_expert.rs; SAC
+//! training: tests/sac.rs).
 
 use pd_sim::{mppi_config, BehaviourPolicy, CheetahExpert, Env, MppiConfig, MppiExpert, Quality, SimError, Suite};
 
@@ -20,7 +21,7 @@ fn episode_return(suite: Suite, task: usize, quality: Quality, steps: usize) -> 
 }
 
 #[test]
-fn mppi_tracks_the_goal_velocity_upright_and_the_qualities_are_ordered() {
+fn the_cheetah_expert_tracks_the_goal_velocity_upright_and_the_qualities_are_ordered() {
     // cheetah-vel task 7: goal 0.6. Random actions cost ~0.84 per step here.
     let steps = 60;
     let (expert, expert_pitch) = episode_return(Suite::CheetahVel, 7, Quality::Expert, steps);
