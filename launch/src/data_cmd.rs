@@ -76,8 +76,8 @@ pub fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
     }
 }
 
-/// The cheetah's expert from `--expert` and the `--mppi-*` settings, or
-/// `None` (every suite's default expert) without them.
+/// The cheetah's expert from `--expert mppi` and the `--mppi-*` settings,
+/// or `None`: every suite's default expert (SAC for the cheetah).
 fn cheetah_expert(suite: Suite, args: &CollectArgs) -> Result<Option<CheetahExpert>, CliError> {
     let mppi_flags = args.mppi_noise_correlation.is_some() || args.mppi_samples.is_some();
     let is_cheetah = matches!(suite, Suite::CheetahDir | Suite::CheetahVel);
@@ -96,8 +96,7 @@ fn cheetah_expert(suite: Suite, args: &CollectArgs) -> Result<Option<CheetahExpe
             Ok(Some(CheetahExpert::Mppi(pd_sim::MppiConfig { noise_correlation: rho, samples, ..default })))
         }
         _ if mppi_flags => Err(CliError::Usage("--mppi-noise-correlation and --mppi-samples set the cheetah's MPPI expert: they go with --expert mppi".into())),
-        None => Ok(None),
-        Some("sac") => Ok(Some(CheetahExpert::Sac)),
+        None | Some("sac") => Ok(None),
         Some(other) => Err(CliError::Usage(format!("--expert {other}: expected sac or mppi"))),
     }
 }
