@@ -150,3 +150,49 @@ fn tuned_prompts_and_adaptors_serve_a_launched_run() {
     assert!(!refused.status.success() && text(&refused).contains("prompt.checkpoint") && text(&refused).contains("tuned prompt for task 15"), "{}", text(&refused));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A cpu-scale cell records the digest of the checkpoints it was made from;
+/// once they change it is stale: not done for `pd experiment`, and left out
+/// of the report's tables with the command that runs it again.
+#[test]
+fn cells_made_from_other_checkpoints_are_stale() {
+    use pd_data::Quality;
+    use pd_launch::experiment::{checkpoint_digest, Budget, Cell, CellResult, Experiment, ExperimentConfig, Method};
+    use pd_model::{GeneratorKind, Guidance, Scale};
+    use pd_sim::Suite;
+
+    let dir = tempdir("stale-cells");
+    let checkpoints = dir.join("checkpoints");
+    let model = |name: &str, bytes: &[u8]| {
+        std::fs::create_dir_all(checkpoints.join("cheetah-vel").join(name)).unwrap();
+        std::fs::write(checkpoints.join("cheetah-vel").join(name).join("model.safetensors"), bytes).unwrap();
+    };
+    model("prompt-dt", b"first weights");
+    model("mt-orl", b"other weights");
+    let digest = |scale| checkpoint_digest(&checkpoints, Suite::CheetahVel, scale).unwrap();
+    let first = digest(Scale::Cpu);
+    assert_eq!(first.as_ref().map(String::len), Some(16), "{first:?}");
+    assert_eq!(digest(Scale::Smoke), None, "smoke cells use their run's own models");
+    std::fs::create_dir_all(checkpoints.join("cheetah-vel/diffuser-tuned/task002")).unwrap();
+    assert_eq!(digest(Scale::Cpu), first, "only the suite's own checkpoints count, not tuned copies below them");
+
+    let config = ExperimentConfig { budget: Budget::for_scale(Scale::Cpu), data: "data/fewshot".into(), full_data: "datasets".into(), checkpoints: checkpoints.clone(), out: dir.join("results") };
+    let cell = Cell { experiment: Experiment::Table1, suite: Suite::CheetahVel, method: Method::PromptDtExpert, task: 2, seed: 0, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5 };
+    let result = CellResult { cell: cell.clone(), budget: config.budget, tuning: None, returns: vec![-90.0], mean_return: -90.0, expert_return: Some(-30.0), random_return: Some(-300.0), normalised: Some(77.8), tune_seconds: 0.0, eval_seconds: 1.0, checkpoints: first.clone() };
+    let path = config.result_path(&cell);
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(&path, serde_json::to_vec(&result).unwrap()).unwrap();
+    assert!(config.is_done(&cell, &first));
+
+    model("prompt-dt", b"retrained weights");
+    let second = digest(Scale::Cpu);
+    assert_ne!(second, first, "new Prompt-DT weights, a new digest");
+    assert!(!config.is_done(&cell, &second), "a cell of the old Prompt-DT is run again");
+
+    let report = pd(&["report", dir.join("results").to_str().unwrap(), "--checkpoints", checkpoints.to_str().unwrap(), "--diffuser", "none"]);
+    assert!(report.status.success(), "{}", text(&report));
+    let md = std::fs::read_to_string(dir.join("results/REPORT.md")).unwrap();
+    assert!(md.contains("## Left out: stale cells") && md.contains("- table1 on cheetah-vel: 1 cells; `pd experiment table1 --suites cheetah-vel --scale cpu` runs them again."), "{md}");
+    assert!(!md.contains("## Table 1"), "no table holds the stale cell:\n{md}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

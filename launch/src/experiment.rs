@@ -278,6 +278,41 @@ pub struct CellResult {
     pub normalised: Option<f64>,
     pub tune_seconds: f64,
     pub eval_seconds: f64,
+    /// [`checkpoint_digest`] of the models the cell was made from (absent at
+    /// smoke scale, and in cells made before the digest was recorded).
+    #[serde(default)]
+    pub checkpoints: Option<String>,
+}
+
+/// One SHA-256 (its first 16 hex digits) over the weights of every
+/// checkpoint in `<root>/<suite>/*/` (Prompt-DT, MT-ORL, the pre-trained
+/// generators) at cpu and paper scale: what a suite's cells are made from,
+/// so a cell recorded under another digest is stale. None at smoke scale,
+/// whose models are each run's own.
+pub fn checkpoint_digest(root: &Path, suite: Suite, scale: Scale) -> Result<Option<String>, LaunchError> {
+    use sha2::{Digest, Sha256};
+    if scale == Scale::Smoke {
+        return Ok(None);
+    }
+    let dir = root.join(suite.name());
+    // No folder: no models, a digest no cell has (the run then says what to train).
+    let entries = match std::fs::read_dir(&dir) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        entries => Some(entries.map_err(|source| LaunchError::Read { path: dir.clone(), source })?),
+    };
+    let mut models: Vec<(std::ffi::OsString, PathBuf)> = entries
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.ok().map(|e| (e.file_name(), e.path().join("model.safetensors"))))
+        .filter(|(_, p)| p.is_file())
+        .collect();
+    models.sort();
+    let mut hasher = Sha256::new();
+    for (name, model) in &models {
+        hasher.update(name.as_encoded_bytes());
+        hasher.update(std::fs::read(model).map_err(|source| LaunchError::Read { path: model.clone(), source })?);
+    }
+    Ok(Some(hasher.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect()))
 }
 
 /// Where a run reads and writes.
@@ -301,6 +336,10 @@ pub struct SuiteModels {
     /// The MT-ORL network, or why there is none (only its cells need it).
     pub mt_orl: Result<PathBuf, String>,
     pub diffuser: PathBuf,
+    /// Their [`checkpoint_digest`].
+    pub digest: Option<String>,
+    /// Where the models made for them (a generator pre-trained here, a PLM read with another K*) live.
+    work: PathBuf,
 }
 
 impl ExperimentConfig {
@@ -310,6 +349,13 @@ impl ExperimentConfig {
 
     fn work_dir(&self) -> PathBuf {
         self.out.join(".work")
+    }
+
+    /// Whether `cell` has a result made from the models of `digest`.
+    pub fn is_done(&self, cell: &Cell, digest: &Option<String>) -> bool {
+        let path = self.result_path(cell);
+        let recorded = std::fs::read_to_string(&path).ok().and_then(|text| serde_json::from_str::<CellResult>(&text).ok());
+        recorded.is_some_and(|r| &r.checkpoints == digest)
     }
 
     fn dataset(&self, root: &Path, suite: Suite, task: usize, quality: Quality) -> Result<Dataset, LaunchError> {
@@ -323,8 +369,14 @@ impl ExperimentConfig {
     /// hears how a pre-training goes, every 5 % of its steps.
     pub fn suite_models(&self, suite: Suite, tasks: &[usize], note: &dyn Fn(&str)) -> Result<SuiteModels, LaunchError> {
         let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: e.to_string() };
+        let digest = checkpoint_digest(&self.checkpoints, suite, self.budget.scale)?;
+        // Models made from other checkpoints are never reused.
+        let work = self.work_dir().join(match &digest {
+            Some(d) => format!("{suite}-{d}"),
+            None => suite.name().to_string(),
+        });
         if self.budget.scale == Scale::Smoke {
-            let dir = self.work_dir().join(suite.name());
+            let dir = work.clone();
             let datasets = pd_model::load_expert_data(&self.data, suite, tasks).map_err(model_err)?;
             let plm = dir.join("prompt-dt");
             for (out, prompted) in [(plm.clone(), true), (dir.join("mt-orl"), false)] {
@@ -332,8 +384,8 @@ impl ExperimentConfig {
                     pd_model::train_dt(&DtTrainConfig::new(suite, Scale::Smoke, prompted, 0), &datasets, &self.data, &out, usize::MAX, &|_| {}).map_err(model_err)?;
                 }
             }
-            let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, note)?;
-            return Ok(SuiteModels { plm, mt_orl: Ok(dir.join("mt-orl")), diffuser });
+            let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
+            return Ok(SuiteModels { plm, mt_orl: Ok(dir.join("mt-orl")), diffuser, digest, work });
         }
         let root = self.checkpoints.join(suite.name());
         let need = |name: &str, how: String| -> Result<PathBuf, LaunchError> {
@@ -346,16 +398,16 @@ impl ExperimentConfig {
         };
         let plm = need("prompt-dt", format!("pd train dt --suite {suite} --scale cpu --data datasets"))?;
         let mt_orl = need("mt-orl", format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets")).map_err(|e| e.to_string());
-        let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, note)?;
-        Ok(SuiteModels { plm, mt_orl, diffuser })
+        let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
+        Ok(SuiteModels { plm, mt_orl, diffuser, digest, work })
     }
 
     /// The suite's pre-trained generator of `kind` (the diffuser, or the
     /// generator ablation's VAE): `<checkpoints>/<suite>/diffuser` (or
     /// `vae`) at cpu and paper scale if it exists, else pre-trained once
-    /// into the work folder by its generative loss alone, on the training
+    /// into `work` by its generative loss alone, on the training
     /// tasks' full data (at smoke scale: on `smoke_tasks`' few-shot data).
-    fn pretrained(&self, suite: Suite, kind: GeneratorKind, plm_dir: &Path, smoke_tasks: &[usize], note: &dyn Fn(&str)) -> Result<PathBuf, LaunchError> {
+    fn pretrained(&self, suite: Suite, kind: GeneratorKind, plm_dir: &Path, smoke_tasks: &[usize], work: &Path, note: &dyn Fn(&str)) -> Result<PathBuf, LaunchError> {
         let kind_name = match kind {
             GeneratorKind::Diffusion => "diffuser",
             GeneratorKind::Vae => "vae",
@@ -367,7 +419,7 @@ impl ExperimentConfig {
         if self.budget.scale != Scale::Smoke && committed.join("config.json").is_file() {
             return Ok(committed);
         }
-        let dir = self.work_dir().join(suite.name()).join(&name);
+        let dir = work.join(&name);
         if !dir.join("config.json").is_file() {
             let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("pre-training the {suite} {name}: {e}") };
             let (root, tasks) = if self.budget.scale == Scale::Smoke { (&self.data, smoke_tasks.to_vec()) } else { (&self.full_data, suite.train_tasks()) };
@@ -417,6 +469,7 @@ impl ExperimentConfig {
             normalised: task.normalised,
             tune_seconds,
             eval_seconds: started.elapsed().as_secs_f64(),
+            checkpoints: models.digest.clone(),
         };
         let path = self.result_path(cell);
         let mut json = serde_json::to_vec_pretty(&result).expect("plain data serialises");
@@ -435,7 +488,7 @@ impl ExperimentConfig {
         if cell.prompt_len == PROMPT_LEN {
             return Ok(models.plm.clone());
         }
-        let dir = self.work_dir().join(cell.suite.name()).join(format!("prompt-dt-k{}", cell.prompt_len));
+        let dir = models.work.join(format!("prompt-dt-k{}", cell.prompt_len));
         if !dir.join("config.json").is_file() {
             with_prompt_len(&models.plm, cell.suite, cell.prompt_len, &dir).map_err(|e| LaunchError::Experiment { reason: format!("the {} Prompt-DT read with K* = {}: {e}", cell.suite, cell.prompt_len) })?;
         }
@@ -491,7 +544,7 @@ impl ExperimentConfig {
                 (config.steps, config.batch_size) = (budget.tune_steps, budget.batch_size);
                 let start = match (cell.generator, cell.prompt_len == PROMPT_LEN) {
                     (GeneratorKind::Diffusion, true) => models.diffuser.clone(),
-                    (kind, _) => self.pretrained(cell.suite, kind, &plm, &[cell.task], note)?,
+                    (kind, _) => self.pretrained(cell.suite, kind, &plm, &[cell.task], &models.work, note)?,
                 };
                 let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
                 let mut losses = Vec::new();

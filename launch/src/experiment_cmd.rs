@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use pd_launch::experiment::{Budget, Experiment, ExperimentConfig};
+use pd_launch::experiment::{checkpoint_digest, Budget, Experiment, ExperimentConfig};
 use pd_model::Scale;
 use pd_sim::Suite;
 
@@ -63,16 +63,20 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
         if scale == Scale::Smoke && args.tasks == "test" {
             tasks.truncate(1);
         }
-        plan.push((suite, tasks.clone(), args.name.cells(suite, &tasks, &args.seeds)));
+        let digest = checkpoint_digest(&args.checkpoints, suite, scale)?;
+        let cells = args.name.cells(suite, &tasks, &args.seeds);
+        let todo: Vec<_> = cells.iter().filter(|c| !config.is_done(c, &digest)).cloned().collect();
+        plan.push((suite, tasks, cells.len(), todo));
     }
-    let total: usize = plan.iter().map(|(_, _, cells)| cells.len()).sum();
-    let done: usize = plan.iter().flat_map(|(_, _, cells)| cells).filter(|c| config.result_path(c).is_file()).count();
-    println!("{} at {} scale: {total} cells on {}, {done} already done (under {})", args.name, args.scale, suites.iter().map(|s| s.name()).collect::<Vec<_>>().join(", "), args.out.display());
+    let total: usize = plan.iter().map(|(_, _, n, _)| n).sum();
+    let todo: usize = plan.iter().map(|(_, _, _, todo)| todo.len()).sum();
+    let stale = plan.iter().flat_map(|(_, _, _, todo)| todo).filter(|c| config.result_path(c).is_file()).count();
+    let stale_note = if stale > 0 { format!("; {stale} of the rest were made from other checkpoints and run again") } else { String::new() };
+    println!("{} at {} scale: {total} cells on {}, {} already done (under {}){stale_note}", args.name, args.scale, suites.iter().map(|s| s.name()).collect::<Vec<_>>().join(", "), total - todo, args.out.display());
     let bar = progress_bar(total as u64, "cells", format!("{}", args.name));
-    bar.set_position(done as u64);
+    bar.set_position((total - todo) as u64);
     let mut failed = Vec::new();
-    for (suite, tasks, cells) in &plan {
-        let todo: Vec<_> = cells.iter().filter(|c| !config.result_path(c).is_file()).collect();
+    for (suite, tasks, _, todo) in &plan {
         if todo.is_empty() {
             continue;
         }

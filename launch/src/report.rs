@@ -17,7 +17,7 @@ use pd_sim::Suite;
 use plotters::prelude::*;
 
 use crate::evaluate::mean_std;
-use crate::experiment::{CellResult, Experiment, Method};
+use crate::experiment::{checkpoint_digest, CellResult, Experiment, Method};
 use crate::LaunchError;
 
 /// Every cell result under `dir` (`<experiment>/<suite>/<cell>.json`).
@@ -176,16 +176,18 @@ pub struct ReportConfig {
 
 /// Writes `<results>/REPORT.md` and `<results>/plots/*.png`; returns the report's path.
 pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
-    let results = load_results(&config.results)?;
-    if results.is_empty() {
+    let loaded = load_results(&config.results)?;
+    if loaded.is_empty() {
         return Err(LaunchError::Experiment { reason: format!("{} holds no cell results: run `pd experiment NAME --out {}` first", config.results.display(), config.results.display()) });
     }
+    let (results, stale) = split_stale(loaded, &config.checkpoints)?;
     let font = std::fs::read(&config.font).map_err(|source| LaunchError::Read { path: config.font.clone(), source })?;
     plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(font.into_boxed_slice())).map_err(|_| LaunchError::Experiment { reason: format!("{} is not a TrueType font: run scripts/setup.sh to fetch DejaVu Sans", config.font.display()) })?;
     let plots = config.results.join("plots");
     std::fs::create_dir_all(&plots).map_err(|source| LaunchError::Write { path: plots.clone(), source })?;
     let mut md = String::from("# Prompt Diffuser: the paper's experiments, run here\n\n");
     md.push_str("Written by `pd report` from the cell results beside it (`<experiment>/<suite>/<cell>.json`, one per method × task × seed × setting, made by `pd experiment`). Each entry is the mean over the suite's test tasks, then mean ± std over seeds, of the episode return, with the normalised score 100·(R − R_random)/(R_expert − R_random) against the few-shot data's expert and random returns in brackets; the paper's number for the same cell beside it. \"Held\" compares point estimates; where a claim compares two entries, the note says whether the gap exceeds the larger std over seeds.\n\n");
+    stale_note(&mut md, &stale, &config.checkpoints);
     let of = |e: Experiment| -> Vec<&CellResult> { results.iter().filter(|r| r.cell.experiment == e).collect() };
     table1(&mut md, &of(Experiment::Table1));
     probe(&mut md, &results, config)?;
@@ -201,6 +203,42 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
     let path = config.results.join("REPORT.md");
     pd_sim::atomic::write_atomically(&path, md.as_bytes()).map_err(|source| LaunchError::Write { path: path.clone(), source })?;
     Ok(path)
+}
+
+/// `results` split into those made from the checkpoints `checkpoints`
+/// holds now and the stale rest (made from others, or before cells
+/// recorded theirs), which no table may mix in.
+fn split_stale(results: Vec<CellResult>, checkpoints: &Path) -> Result<(Vec<CellResult>, Vec<CellResult>), LaunchError> {
+    let mut digests = BTreeMap::new();
+    let (mut current, mut stale) = (Vec::new(), Vec::new());
+    for r in results {
+        let key = (r.cell.suite.name(), format!("{:?}", r.budget.scale));
+        if !digests.contains_key(&key) {
+            digests.insert(key.clone(), checkpoint_digest(checkpoints, r.cell.suite, r.budget.scale)?);
+        }
+        if r.checkpoints == digests[&key] { current.push(r) } else { stale.push(r) }
+    }
+    Ok((current, stale))
+}
+
+/// Says which cells were left out as stale, and what runs them again.
+fn stale_note(md: &mut String, stale: &[CellResult], checkpoints: &Path) {
+    let mut groups: BTreeMap<(&str, &str, String), usize> = BTreeMap::new();
+    for r in stale {
+        *groups.entry((r.cell.experiment.name(), r.cell.suite.name(), format!("{:?}", r.budget.scale).to_lowercase())).or_default() += 1;
+    }
+    if groups.is_empty() {
+        return;
+    }
+    md.push_str("## Left out: stale cells
+
+");
+    let _ = writeln!(md, "These cells were made from other models than {} holds now (or before a cell recorded which), so no table below uses them:
+", checkpoints.display());
+    for ((experiment, suite, scale), n) in groups {
+        let _ = writeln!(md, "- {experiment} on {suite}: {n} cells; `pd experiment {experiment} --suites {suite} --scale {scale}` runs them again.");
+    }
+    md.push('\n');
 }
 
 /// Opens an experiment's section (its title and budget) if it has cells; whether it did.
