@@ -319,8 +319,9 @@ fn table1(md: &mut String, all: &[&CellResult]) {
     if let (Some(pd), false) = (pd, peft.is_empty()) {
         let best = peft.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1)).expect("not empty");
         let _ = writeln!(md, "- Prompt Diffuser has the best average normalised score of the parameter-efficient methods: {} (Prompt Diffuser {pd:.1}, best other {} {:.1}).", held(pd > best.1), best.0.label(), best.1);
-        if pd <= best.1 {
-            md.push_str("  Why: a prompt can only help a PLM that reads it, and the probe below shows how little these PLMs do; the methods that change weights (Adaptor, Prompt-DT-FT, -FT-Full) are not bound by that. What was tried to make a Prompt-DT read its prompt (a ten times higher learning rate, history segments drawn from episode starts where only the prompt tells the task) is in the README's section on the committed diffuser.\n");
+        if let (true, Some(expert)) = (pd <= best.1, average(Method::PromptDtExpert)) {
+            let versus = if pd > expert { "better than" } else { "no better than" };
+            let _ = writeln!(md, "  As far as measured: Prompt Diffuser's tuned prompts score {pd:.1} against {expert:.1} for the few-shot data's own expert prompts, {versus} the prompts it learns from, and below {} ({:.1}); the probe below shows how strongly each PLM reads its prompt, which bounds every prompt method.", best.0.label(), best.1);
         }
     }
     if let (Some(pd), Some(full)) = (pd, average(Method::PromptDtFtFull)) {
