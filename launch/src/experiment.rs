@@ -363,29 +363,28 @@ impl ExperimentConfig {
         Ok(Dataset::load(&dataset_path(root, key), Some(key))?)
     }
 
-    /// The suite's shared models: from the checkpoint root (cpu, paper),
-    /// pre-training the diffuser where the root has none; or, at smoke
-    /// scale, trained in seconds on the few-shot data of `tasks`. `note`
-    /// hears how a pre-training goes, every 5 % of its steps.
-    pub fn suite_models(&self, suite: Suite, tasks: &[usize], note: &dyn Fn(&str)) -> Result<SuiteModels, LaunchError> {
+    /// The suite's shared models, whose [`checkpoint_digest`] is `digest`:
+    /// from the checkpoint root (cpu, paper), pre-training the diffuser
+    /// where the root has none; or, at smoke scale, trained in seconds on
+    /// the few-shot data of `tasks`. `note` hears how a pre-training goes,
+    /// every 5 % of its steps.
+    pub fn suite_models(&self, suite: Suite, tasks: &[usize], digest: Option<String>, note: &dyn Fn(&str)) -> Result<SuiteModels, LaunchError> {
         let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: e.to_string() };
-        let digest = checkpoint_digest(&self.checkpoints, suite, self.budget.scale)?;
         // Models made from other checkpoints are never reused.
         let work = self.work_dir().join(match &digest {
             Some(d) => format!("{suite}-{d}"),
             None => suite.name().to_string(),
         });
         if self.budget.scale == Scale::Smoke {
-            let dir = work.clone();
             let datasets = pd_model::load_expert_data(&self.data, suite, tasks).map_err(model_err)?;
-            let plm = dir.join("prompt-dt");
-            for (out, prompted) in [(plm.clone(), true), (dir.join("mt-orl"), false)] {
+            let plm = work.join("prompt-dt");
+            for (out, prompted) in [(plm.clone(), true), (work.join("mt-orl"), false)] {
                 if !out.join("config.json").is_file() {
                     pd_model::train_dt(&DtTrainConfig::new(suite, Scale::Smoke, prompted, 0), &datasets, &self.data, &out, usize::MAX, &|_| {}).map_err(model_err)?;
                 }
             }
             let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
-            return Ok(SuiteModels { plm, mt_orl: Ok(dir.join("mt-orl")), diffuser, digest, work });
+            return Ok(SuiteModels { plm, mt_orl: Ok(work.join("mt-orl")), diffuser, digest, work });
         }
         let root = self.checkpoints.join(suite.name());
         let need = |name: &str, how: String| -> Result<PathBuf, LaunchError> {

@@ -66,23 +66,23 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
         let digest = checkpoint_digest(&args.checkpoints, suite, scale)?;
         let cells = args.name.cells(suite, &tasks, &args.seeds);
         let todo: Vec<_> = cells.iter().filter(|c| !config.is_done(c, &digest)).cloned().collect();
-        plan.push((suite, tasks, cells.len(), todo));
+        plan.push((suite, tasks, digest, cells.len(), todo));
     }
-    let total: usize = plan.iter().map(|(_, _, n, _)| n).sum();
-    let todo: usize = plan.iter().map(|(_, _, _, todo)| todo.len()).sum();
-    let stale = plan.iter().flat_map(|(_, _, _, todo)| todo).filter(|c| config.result_path(c).is_file()).count();
+    let total: usize = plan.iter().map(|(_, _, _, n, _)| n).sum();
+    let todo: usize = plan.iter().map(|(_, _, _, _, todo)| todo.len()).sum();
+    let stale = plan.iter().flat_map(|(_, _, _, _, todo)| todo).filter(|c| config.result_path(c).is_file()).count();
     let stale_note = if stale > 0 { format!("; {stale} of the rest were made from other checkpoints and run again") } else { String::new() };
     println!("{} at {} scale: {total} cells on {}, {} already done (under {}){stale_note}", args.name, args.scale, suites.iter().map(|s| s.name()).collect::<Vec<_>>().join(", "), total - todo, args.out.display());
     let bar = progress_bar(total as u64, "cells", format!("{}", args.name));
     bar.set_position((total - todo) as u64);
     let mut failed = Vec::new();
-    for (suite, tasks, _, todo) in &plan {
+    for (suite, tasks, digest, _, todo) in &plan {
         if todo.is_empty() {
             continue;
         }
         bar.set_message(format!("{suite}: preparing its models"));
         let note = |line: &str| if bar.is_hidden() { println!("{line}") } else { bar.set_message(line.to_string()) };
-        let models = match config.suite_models(*suite, tasks, &note) {
+        let models = match config.suite_models(*suite, tasks, digest.clone(), &note) {
             Ok(models) => models,
             Err(e) => {
                 bar.inc(todo.len() as u64);

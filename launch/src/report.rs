@@ -212,20 +212,20 @@ fn split_stale(results: Vec<CellResult>, checkpoints: &Path) -> Result<(Vec<Cell
     let mut digests = BTreeMap::new();
     let (mut current, mut stale) = (Vec::new(), Vec::new());
     for r in results {
-        let key = (r.cell.suite.name(), format!("{:?}", r.budget.scale));
-        if !digests.contains_key(&key) {
-            digests.insert(key.clone(), checkpoint_digest(checkpoints, r.cell.suite, r.budget.scale)?);
-        }
-        if r.checkpoints == digests[&key] { current.push(r) } else { stale.push(r) }
+        let digest = match digests.entry((r.cell.suite.name(), r.budget.scale.name())) {
+            std::collections::btree_map::Entry::Occupied(known) => known.into_mut(),
+            std::collections::btree_map::Entry::Vacant(new) => new.insert(checkpoint_digest(checkpoints, r.cell.suite, r.budget.scale)?),
+        };
+        if r.checkpoints == *digest { current.push(r) } else { stale.push(r) }
     }
     Ok((current, stale))
 }
 
 /// Says which cells were left out as stale, and what runs them again.
 fn stale_note(md: &mut String, stale: &[CellResult], checkpoints: &Path) {
-    let mut groups: BTreeMap<(&str, &str, String), usize> = BTreeMap::new();
+    let mut groups: BTreeMap<(&str, &str, &str), usize> = BTreeMap::new();
     for r in stale {
-        *groups.entry((r.cell.experiment.name(), r.cell.suite.name(), format!("{:?}", r.budget.scale).to_lowercase())).or_default() += 1;
+        *groups.entry((r.cell.experiment.name(), r.cell.suite.name(), r.budget.scale.name())).or_default() += 1;
     }
     if groups.is_empty() {
         return;
@@ -254,8 +254,7 @@ fn section(md: &mut String, title: &str, cells: &[&CellResult]) -> bool {
 fn budget_line(md: &mut String, cells: &[&CellResult]) {
     if let Some(c) = cells.first() {
         let b = c.budget;
-        let scale = format!("{:?}", b.scale).to_lowercase();
-        let _ = writeln!(md, "Scale `{scale}`: {} evaluation episodes per cell; {} tuning steps of batch {} (Soft Prompt, Adaptor, Prompt-DT-FT, Prompt Diffuser), {} for Prompt-DT-FT-Full, {} Prompt-Tuning DT iterations. {} cells.\n", b.episodes, b.tune_steps, b.batch_size, b.full_steps, b.rank_iterations, cells.len());
+        let _ = writeln!(md, "Scale `{}`: {} evaluation episodes per cell; {} tuning steps of batch {} (Soft Prompt, Adaptor, Prompt-DT-FT, Prompt Diffuser), {} for Prompt-DT-FT-Full, {} Prompt-Tuning DT iterations. {} cells.\n", b.scale.name(), b.episodes, b.tune_steps, b.batch_size, b.full_steps, b.rank_iterations, cells.len());
     }
 }
 

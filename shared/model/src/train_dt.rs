@@ -30,16 +30,24 @@ pub enum Scale {
     Paper,
 }
 
+impl Scale {
+    pub const ALL: [Scale; 3] = [Scale::Smoke, Scale::Cpu, Scale::Paper];
+
+    /// Its name on the command line and in checkpoints.
+    pub fn name(self) -> &'static str {
+        match self {
+            Scale::Smoke => "smoke",
+            Scale::Cpu => "cpu",
+            Scale::Paper => "paper",
+        }
+    }
+}
+
 impl std::str::FromStr for Scale {
     type Err = ModelError;
 
     fn from_str(name: &str) -> Result<Scale, ModelError> {
-        match name {
-            "smoke" => Ok(Scale::Smoke),
-            "cpu" => Ok(Scale::Cpu),
-            "paper" => Ok(Scale::Paper),
-            _ => Err(ModelError::UnknownScale { name: name.to_string() }),
-        }
+        Scale::ALL.into_iter().find(|s| s.name() == name).ok_or_else(|| ModelError::UnknownScale { name: name.to_string() })
     }
 }
 
