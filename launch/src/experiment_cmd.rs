@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use pd_launch::experiment::{checkpoint_digest, Budget, Experiment, ExperimentConfig};
+use pd_launch::experiment::{checkpoint_digest, Budget, Cell, Experiment, ExperimentConfig};
 use pd_model::Scale;
 use pd_sim::Suite;
 
@@ -45,6 +45,17 @@ pub struct ExperimentArgs {
     checkpoints: PathBuf,
 }
 
+/// One suite's share of an experiment: its tasks, the digest of the
+/// checkpoints its cells are made from, how many cells it has and which of
+/// them are still to run.
+struct SuitePlan {
+    suite: Suite,
+    tasks: Vec<usize>,
+    digest: Option<String>,
+    cells: usize,
+    todo: Vec<Cell>,
+}
+
 pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
     if args.seeds.is_empty() {
         return Err(CliError::Zero { what: "--seeds" });
@@ -66,17 +77,17 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
         let digest = checkpoint_digest(&args.checkpoints, suite, scale)?;
         let cells = args.name.cells(suite, &tasks, &args.seeds);
         let todo: Vec<_> = cells.iter().filter(|c| !config.is_done(c, &digest)).cloned().collect();
-        plan.push((suite, tasks, digest, cells.len(), todo));
+        plan.push(SuitePlan { suite, tasks, digest, cells: cells.len(), todo });
     }
-    let total: usize = plan.iter().map(|(_, _, _, n, _)| n).sum();
-    let todo: usize = plan.iter().map(|(_, _, _, _, todo)| todo.len()).sum();
-    let stale = plan.iter().flat_map(|(_, _, _, _, todo)| todo).filter(|c| config.result_path(c).is_file()).count();
+    let total: usize = plan.iter().map(|p| p.cells).sum();
+    let todo: usize = plan.iter().map(|p| p.todo.len()).sum();
+    let stale = plan.iter().flat_map(|p| &p.todo).filter(|c| config.result_path(c).is_file()).count();
     let stale_note = if stale > 0 { format!("; {stale} of the rest were made from other checkpoints and run again") } else { String::new() };
     println!("{} at {} scale: {total} cells on {}, {} already done (under {}){stale_note}", args.name, args.scale, suites.iter().map(|s| s.name()).collect::<Vec<_>>().join(", "), total - todo, args.out.display());
     let bar = progress_bar(total as u64, "cells", format!("{}", args.name));
     bar.set_position((total - todo) as u64);
     let mut failed = Vec::new();
-    for (suite, tasks, digest, _, todo) in &plan {
+    for SuitePlan { suite, tasks, digest, todo, .. } in &plan {
         if todo.is_empty() {
             continue;
         }
@@ -126,6 +137,7 @@ pub struct ReportArgs {
     /// The diffuser's suite and task.
     #[arg(long, default_value = "cheetah-vel")]
     diffuser_suite: String,
+    /// The task (index within the suite) whose tuned checkpoint the plot runs.
     #[arg(long, default_value_t = 2)]
     diffuser_task: usize,
     /// The few-shot data its conditions, and the probe's segments, come from.
