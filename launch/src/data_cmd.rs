@@ -85,15 +85,9 @@ fn cheetah_expert(suite: Suite, args: &CollectArgs) -> Result<Option<CheetahExpe
         Some(_) if !is_cheetah => Err(CliError::Usage(format!("--expert chooses the cheetah's expert; {suite}'s is fixed (the ant's is SAC, reach's scripted): leave the flag out"))),
         Some("mppi") => {
             let default = pd_sim::mppi_config(suite);
-            let rho = args.mppi_noise_correlation.unwrap_or(default.noise_correlation);
-            if !(0.0..1.0).contains(&rho) {
-                return Err(CliError::Usage(format!("--mppi-noise-correlation {rho}: expected a correlation in [0, 1)")));
-            }
-            let samples = args.mppi_samples.unwrap_or(default.samples);
-            if samples == 0 {
-                return Err(CliError::Zero { what: "--mppi-samples" });
-            }
-            Ok(Some(CheetahExpert::Mppi(pd_sim::MppiConfig { noise_correlation: rho, samples, ..default })))
+            let config = pd_sim::MppiConfig { noise_correlation: args.mppi_noise_correlation.unwrap_or(default.noise_correlation), samples: args.mppi_samples.unwrap_or(default.samples), ..default };
+            config.validate().map_err(|e| CliError::Usage(format!("--expert mppi with --mppi-samples {} and --mppi-noise-correlation {}: {e}", config.samples, config.noise_correlation)))?;
+            Ok(Some(CheetahExpert::Mppi(config)))
         }
         _ if mppi_flags => Err(CliError::Usage("--mppi-noise-correlation and --mppi-samples set the cheetah's MPPI expert: they go with --expert mppi".into())),
         None | Some("sac") => Ok(None),

@@ -36,6 +36,23 @@ pub struct MppiConfig {
     pub upright_weight: f64,
 }
 
+impl MppiConfig {
+    /// Checks every setting, naming the first one out of range.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let checks = [
+            ("MPPI samples", self.samples >= 1, self.samples.to_string(), "at least 1"),
+            ("MPPI horizon", self.horizon >= 2, self.horizon.to_string(), "at least 2"),
+            ("MPPI noise_std", self.noise_std.is_finite() && self.noise_std >= 0.0, self.noise_std.to_string(), "a finite value ≥ 0"),
+            ("MPPI noise_correlation", (0.0..1.0).contains(&self.noise_correlation), self.noise_correlation.to_string(), "a correlation in [0, 1)"),
+            ("MPPI temperature", self.temperature.is_finite() && self.temperature > 0.0, self.temperature.to_string(), "a finite value > 0"),
+        ];
+        match checks.into_iter().find(|(_, ok, _, _)| !ok) {
+            Some((what, _, value, expected)) => Err(SimError::InvalidSetting { what, value, expected }),
+            None => Ok(()),
+        }
+    }
+}
+
 impl Default for MppiConfig {
     fn default() -> Self {
         MppiConfig { samples: 32, horizon: 12, noise_std: 0.6, noise_correlation: 0.0, temperature: 0.1, upright_weight: 5.0 }
@@ -62,10 +79,7 @@ impl MppiExpert {
         if !matches!(env.spec().params, TaskParams::Direction { .. } | TaskParams::Velocity { .. }) {
             return Err(SimError::PolicyNotForSuite { policy: "mppi", suite: env.spec().suite.name() });
         }
-        let valid = config.samples > 0 && config.horizon >= 2 && config.noise_std.is_finite() && config.noise_std >= 0.0 && (0.0..1.0).contains(&config.noise_correlation) && config.temperature.is_finite() && config.temperature > 0.0;
-        if !valid {
-            return Err(SimError::InvalidSetting { what: "MPPI config", value: format!("{config:?}"), expected: "samples ≥ 1, horizon ≥ 2, noise_std ≥ 0, 0 ≤ noise_correlation < 1, temperature > 0" });
-        }
+        config.validate()?;
         let act_dim = env.spec().act_dim;
         Ok(MppiExpert {
             scratch: MjData::new(physics.model.mj.clone()),

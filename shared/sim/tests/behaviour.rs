@@ -42,9 +42,14 @@ fn reach_qualities_are_ordered() {
 #[test]
 fn bad_mppi_settings_and_qualities_are_refused() {
     let env = Env::new(Suite::CheetahVel, 0).unwrap();
-    for bad in [MppiConfig { horizon: 1, ..MppiConfig::default() }, MppiConfig { noise_correlation: 1.0, ..MppiConfig::default() }, MppiConfig { noise_correlation: -0.1, ..MppiConfig::default() }] {
+    for (bad, field) in [
+        (MppiConfig { horizon: 1, ..MppiConfig::default() }, "MPPI horizon"),
+        (MppiConfig { noise_correlation: 1.0, ..MppiConfig::default() }, "MPPI noise_correlation"),
+        (MppiConfig { noise_correlation: -0.1, ..MppiConfig::default() }, "MPPI noise_correlation"),
+        (MppiConfig { temperature: f64::NAN, ..MppiConfig::default() }, "MPPI temperature"),
+    ] {
         let err = MppiExpert::new(&env, bad, 0).unwrap_err();
-        assert!(matches!(err, SimError::InvalidSetting { what: "MPPI config", .. }), "{err:?}");
+        assert!(matches!(err, SimError::InvalidSetting { what, .. } if what == field), "{err:?}");
     }
     let ant = Env::new(Suite::AntDir, 0).unwrap();
     assert!(matches!(MppiExpert::new(&ant, MppiConfig::default(), 0), Err(SimError::PolicyNotForSuite { policy: "mppi", .. })));
