@@ -194,5 +194,13 @@ fn cells_made_from_other_checkpoints_are_stale() {
     let md = std::fs::read_to_string(dir.join("results/REPORT.md")).unwrap();
     assert!(md.contains("## Left out: stale cells") && md.contains("- table1 on cheetah-vel: 1 cells; `pd experiment table1 --suites cheetah-vel --scale cpu` runs them again."), "{md}");
     assert!(!md.contains("## Table 1"), "no table holds the stale cell:\n{md}");
+
+    // A current cell of 150 s of tuning and 30 s of evaluation: 3 minutes in the suite's time line.
+    let current = CellResult { tune_seconds: 150.0, eval_seconds: 30.0, checkpoints: second, ..result };
+    std::fs::write(&path, serde_json::to_vec(&current).unwrap()).unwrap();
+    let report = pd(&["report", dir.join("results").to_str().unwrap(), "--checkpoints", checkpoints.to_str().unwrap(), "--diffuser", "none"]);
+    assert!(report.status.success(), "{}", text(&report));
+    let md = std::fs::read_to_string(dir.join("results/REPORT.md")).unwrap();
+    assert!(md.contains("## Table 1") && md.contains("summed over them; shared models trained by the run itself, such as a pre-trained diffuser, come on top): cheetah-vel 3 min."), "{md}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -255,7 +255,21 @@ fn budget_line(md: &mut String, cells: &[&CellResult]) {
     if let Some(c) = cells.first() {
         let b = c.budget;
         let _ = writeln!(md, "Scale `{}`: {} evaluation episodes per cell; {} tuning steps of batch {} (Soft Prompt, Adaptor, Prompt-DT-FT, Prompt Diffuser), {} for Prompt-DT-FT-Full, {} Prompt-Tuning DT iterations. {} cells.\n", b.scale.name(), b.episodes, b.tune_steps, b.batch_size, b.full_steps, b.rank_iterations, cells.len());
+        let _ = writeln!(md, "Time in the cells (tuning plus evaluation, summed over them; shared models trained by the run itself, such as a pre-trained diffuser, come on top): {}.\n", cell_minutes(cells));
     }
+}
+
+/// Each suite's summed `tune_seconds + eval_seconds`, in minutes.
+fn cell_minutes(cells: &[&CellResult]) -> String {
+    let mut minutes: Vec<(Suite, f64)> = Vec::new();
+    for c in cells {
+        let spent = (c.tune_seconds + c.eval_seconds) / 60.0;
+        match minutes.iter_mut().find(|(s, _)| *s == c.cell.suite) {
+            Some((_, m)) => *m += spent,
+            None => minutes.push((c.cell.suite, spent)),
+        }
+    }
+    minutes.iter().map(|(s, m)| format!("{s} {m:.0} min")).collect::<Vec<_>>().join(", ")
 }
 
 /// The cells of (suite, task, seed) triples that every method found in
