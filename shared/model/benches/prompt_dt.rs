@@ -1,6 +1,8 @@
 //! Prompt-DT's speed on this machine: inference latency per action for a
-//! batch of 1 and of 32 environments (one forward pass over K = 20 history
-//! and K* = 5 prompt steps each), training throughput in segments per second
+//! batch of 1 and of 32 environments, as `DtPolicy` acts (the prompts
+//! encoded once per episode, `next_action` over K = 20 history steps each),
+//! beside the full forward pass over history and K* = 5 prompt steps that
+//! it replaces (the baseline), training throughput in segments per second
 //! at the `cpu` batch size of 128, the FLOPs of a forward pass and the
 //! GFLOP/s each reached, beside a plain 1024³ matrix product measured in the
 //! same run (the practical ceiling of candle's matmul here).
@@ -22,7 +24,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use pd_data::{Dataset, StateStats, HISTORY_LEN, PROMPT_LEN};
-use pd_model::{load_expert_data, DtTrainConfig, DtTrainer, Mode, PromptDt, PromptDtConfig, Scale, Tokens};
+use pd_model::{load_expert_data, DtTrainConfig, DtTrainer, EncodedPrompt, Mode, PromptDt, PromptDtConfig, Scale, Tokens};
 use pd_sim::Suite;
 
 fn random_tokens(batch: usize, steps: usize, config: &PromptDtConfig) -> candle_core::Result<Tokens> {
@@ -57,14 +59,31 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let weights: std::collections::HashMap<String, Tensor> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
     let model = PromptDt::new(config.clone(), VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu))?;
     let flops = config.forward_flops(HISTORY_LEN, PROMPT_LEN);
-    println!("  one forward pass per action: {:.1} MFLOP per environment", flops as f64 / 1e6);
+    let fast_flops = config.next_action_flops(HISTORY_LEN, PROMPT_LEN);
+    println!("  per action and environment: {:.1} MFLOP in the full forward pass, {:.1} MFLOP in next_action", flops as f64 / 1e6, fast_flops as f64 / 1e6);
     for batch in [1, 32] {
         let (history, prompt) = (random_tokens(batch, HISTORY_LEN, &config)?, random_tokens(batch, PROMPT_LEN, &config)?);
-        let t = median_seconds(31, || {
+        let full = median_seconds(31, || {
             model.forward(&history, Some(&prompt), None, &mut Mode::Eval).expect("forward");
         });
-        let gflops = (flops * batch as u64) as f64 / t / 1e9;
-        println!("  inference, {batch:>2} environment(s): {:.2} ms per batch of actions, {gflops:.1} GFLOP/s = {:.0} % of the matmul ceiling", t * 1e3, 100.0 * gflops / ceiling);
+        // Each environment's prompt is encoded when its episode starts; every
+        // step stacks the batch's encodings and predicts.
+        let encoded = (0..batch).map(|_| model.encode_prompt(&random_tokens(1, PROMPT_LEN, &config)?, None)).collect::<candle_core::Result<Vec<EncodedPrompt>>>()?;
+        let rows: Vec<&EncodedPrompt> = encoded.iter().collect();
+        let fast = median_seconds(31, || {
+            let prompts = EncodedPrompt::stack(&rows).expect("stack");
+            model.next_action(&history, Some(&prompts), None).expect("next action");
+        });
+        let rate = |f: u64, t: f64| (f * batch as u64) as f64 / t / 1e9;
+        println!(
+            "  inference, {batch:>2} environment(s): next_action {:.2} ms per batch of actions ({:.1} GFLOP/s = {:.0} % of the matmul ceiling), full forward pass {:.2} ms ({:.1} GFLOP/s): {:.2}x faster",
+            fast * 1e3,
+            rate(fast_flops, fast),
+            100.0 * rate(fast_flops, fast) / ceiling,
+            full * 1e3,
+            rate(flops, full),
+            full / fast
+        );
     }
 
     let fewshot = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/fewshot");

@@ -1,6 +1,7 @@
 //! Prompt-DT as a policy: one forward pass for a whole batch of
 //! environments, each with its own context (its last K steps of normalised
-//! states, actions, scaled returns-to-go and timesteps) and its own prompt.
+//! states, actions, scaled returns-to-go and timesteps) and its own prompt,
+//! encoded once when its episode starts ([`PromptDt::encode_prompt`]).
 //!
 //! An episode starts at the checkpoint's target return; after each step the
 //! return-to-go drops by the reward just received (Prompt-DT's evaluation).
@@ -13,12 +14,12 @@
 
 use std::path::Path;
 
-use candle_core::{Device, IndexOp};
+use candle_core::Device;
 use pd_data::Segments;
 use pd_sim::Suite;
 
 use crate::baselines::adaptor::{load_adaptors, FilmAdaptors};
-use crate::prompt_dt::{tokens_from_segments, Adaptor, Mode, PromptDt};
+use crate::prompt_dt::{tokens_from_segments, Adaptor, EncodedPrompt, PromptDt};
 use crate::train_dt::{load_frozen, DtCheckpoint};
 use crate::ModelError;
 
@@ -52,7 +53,7 @@ struct Context {
     timesteps: Vec<u32>,
     /// Steps taken in the episode.
     steps: u32,
-    prompt: Option<Segments>,
+    prompt: Option<EncodedPrompt>,
 }
 
 /// A loaded Prompt-DT checkpoint and the contexts of a batch of environments.
@@ -118,6 +119,8 @@ impl DtPolicy {
             (Some(_), false) => return Err(ModelError::Prompt { reason: "this checkpoint was trained without prompts (MT-ORL): it takes none".into() }),
             _ => {}
         }
+        let adaptors = self.adaptors.as_ref().map(|a| a as &dyn Adaptor);
+        let prompt = prompt.map(|p| self.model.encode_prompt(&tokens_from_segments(&p, &Device::Cpu)?, adaptors)).transpose()?;
         if self.contexts.len() <= env {
             self.contexts.resize_with(env + 1, Context::default);
         }
@@ -177,14 +180,13 @@ impl DtPolicy {
                 .iter()
                 .enumerate()
                 .map(|(env, c)| c.prompt.as_ref().ok_or_else(|| ModelError::Prompt { reason: format!("environment {env} acts before its episode started with a prompt") }))
-                .collect::<Result<Vec<&Segments>, ModelError>>()?;
-            Some(tokens_from_segments(&Segments::concat(&rows), &Device::Cpu)?)
+                .collect::<Result<Vec<&EncodedPrompt>, ModelError>>()?;
+            Some(EncodedPrompt::stack(&rows)?)
         } else {
             None
         };
         let adaptors = self.adaptors.as_ref().map(|a| a as &dyn Adaptor);
-        let predicted = self.model.forward(&history, prompt.as_ref(), adaptors, &mut Mode::Eval)?;
-        let last: Vec<f32> = predicted.i((.., k_len - 1, ..))?.flatten_all()?.to_vec1()?;
+        let last: Vec<f32> = self.model.next_action(&history, prompt.as_ref(), adaptors)?.flatten_all()?.to_vec1()?;
         actions.copy_from_slice(&last);
         for (env, action) in last.chunks_exact(act_dim).enumerate() {
             let context = &mut self.contexts[env];

@@ -27,7 +27,7 @@ pub mod train_dt;
 
 pub use error::ModelError;
 pub use probe::{probe_prompts, PromptProbe};
-pub use prompt_dt::{tokens_from_segments, Adaptor, Mode, PromptDt, PromptDtConfig, Tokens};
+pub use prompt_dt::{tokens_from_segments, Adaptor, EncodedPrompt, Mode, PromptDt, PromptDtConfig, Tokens};
 pub use dt_policy::{DtPolicy, Observed, PromptStep};
 pub use train_dt::{eval_target_return, load_checkpoint, load_expert_data, load_frozen, read_dt_config, train_dt, with_prompt_len, DtCheckpoint, DtEvent, DtTrainConfig, DtTrainer, Scale, CODE_VERSION};
 pub use generator::{GeneratorKind, PromptGenerator};

@@ -54,6 +54,21 @@ impl PromptDtConfig {
         let head = 2 * history_len as u64 * h * self.act_dim as u64;
         embed + self.n_layer as u64 * (projections + attention) + head
     }
+
+    /// Floating-point operations of [`PromptDt::next_action`] for one
+    /// sequence, counted as [`PromptDtConfig::forward_flops`] counts them:
+    /// the history's tokens attend over the encoded prompt's, and the last
+    /// layer finishes only the one token the action is read from.
+    pub fn next_action_flops(&self, history_len: usize, prompt_len: usize) -> u64 {
+        let (h, inner) = (self.hidden as u64, self.n_inner as u64);
+        let tokens = 3 * history_len as u64;
+        let keys = tokens + 3 * prompt_len as u64;
+        let embed = 2 * history_len as u64 * h * (1 + self.state_dim as u64 + self.act_dim as u64);
+        let full_layer = 2 * tokens * h * (3 * h + h + 2 * inner) + 2 * 2 * tokens * keys * h;
+        let last_layer = 2 * tokens * h * 3 * h + 2 * h * (h + 2 * inner) + 2 * 2 * keys * h;
+        let head = 2 * h * self.act_dim as u64;
+        embed + (self.n_layer as u64 - 1) * full_layer + last_layer + head
+    }
 }
 
 /// A batch of token sequences: `states [B, T, S]`, `actions [B, T, A]`,
@@ -108,15 +123,48 @@ impl CausalSelfAttention {
 
     /// `bias` is `[B, 1, L, L]`: 0 where a query may attend, −∞-like elsewhere.
     fn forward(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let (q, keys) = self.project(x)?;
+        self.attend(&q, &keys, bias, mode)
+    }
+
+    /// The queries and the keys and values of `x`, each `[B, heads, L, H/heads]`.
+    fn project(&self, x: &Tensor) -> Result<(Tensor, KeyValues)> {
         let (b, l, h) = x.dims3()?;
         let head = h / self.n_head;
         let qkv = self.c_attn.forward(x)?;
         let split = |i: usize| qkv.narrow(2, i * h, h)?.reshape((b, l, self.n_head, head))?.transpose(1, 2)?.contiguous();
-        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
-        let scores = (q.matmul(&k.t()?)? / (head as f64).sqrt())?.broadcast_add(bias)?;
+        Ok((split(0)?, KeyValues { keys: split(1)?, values: split(2)? }))
+    }
+
+    /// The queries `q` `[B, heads, Lq, d]` attending over `keys` (`Lk` of
+    /// them) with `bias` `[B, 1, Lq, Lk]`: `[B, Lq, H]`.
+    fn attend(&self, q: &Tensor, keys: &KeyValues, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let (b, heads, l, head) = q.dims4()?;
+        let scores = (q.matmul(&keys.keys.t()?)? / (head as f64).sqrt())?.broadcast_add(bias)?;
         let weights = mode.dropout(&candle_nn::ops::softmax(&scores, D::Minus1)?, self.dropout)?;
-        let y = weights.matmul(&v)?.transpose(1, 2)?.reshape((b, l, h))?;
+        let y = weights.matmul(&keys.values)?.transpose(1, 2)?.reshape((b, l, heads * head))?;
         mode.dropout(&self.c_proj.forward(&y)?, self.dropout)
+    }
+}
+
+/// One layer's attention keys and values, `[B, heads, L, H/heads]` each.
+#[derive(Debug, Clone)]
+struct KeyValues {
+    keys: Tensor,
+    values: Tensor,
+}
+
+impl KeyValues {
+    /// `self`'s tokens followed by `later`'s.
+    fn then(&self, later: &KeyValues) -> Result<KeyValues> {
+        Ok(KeyValues { keys: Tensor::cat(&[&self.keys, &later.keys], 2)?, values: Tensor::cat(&[&self.values, &later.values], 2)? })
+    }
+
+    /// The batch rows of `caches` stacked, in order.
+    fn stack_rows(caches: &[&KeyValues]) -> Result<KeyValues> {
+        let keys: Vec<&Tensor> = caches.iter().map(|c| &c.keys).collect();
+        let values: Vec<&Tensor> = caches.iter().map(|c| &c.values).collect();
+        Ok(KeyValues { keys: Tensor::cat(&keys, 0)?, values: Tensor::cat(&values, 0)? })
     }
 }
 
@@ -151,6 +199,22 @@ impl Block {
     fn forward(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
         let x = (x + self.attn.forward(&self.ln_1.forward(x)?, bias, mode)?)?;
         &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
+    }
+
+    /// Evaluation over `x` `[B, L, H]`, the tokens that follow those whose
+    /// keys and values are `past`: the block's output for the `Q` tokens of
+    /// `x` from `first_query` on (`bias` `[B, 1, Q, past + L]`), and `x`'s
+    /// own keys and values.
+    fn forward_after(&self, x: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<(Tensor, KeyValues)> {
+        let (q, own) = self.attn.project(&self.ln_1.forward(x)?)?;
+        let keys = match past {
+            Some(past) => past.then(&own)?,
+            None => own.clone(),
+        };
+        let queries = bias.dim(2)?;
+        let x = x.narrow(1, first_query, queries)?;
+        let x = (x + self.attn.attend(&q.narrow(2, first_query, queries)?.contiguous()?, &keys, bias, &mut Mode::Eval)?)?;
+        Ok(((&x + self.mlp.forward(&self.ln_2.forward(&x)?, &mut Mode::Eval)?)?, own))
     }
 }
 
@@ -245,12 +309,80 @@ impl PromptDt {
         self.predict_action.forward(&state_tokens)?.tanh()
     }
 
+    /// Evaluation's half of [`PromptDt::forward`] that depends on the prompt
+    /// alone: the prompt's keys and values at every layer. Attention is
+    /// causal and the prompt comes first, so its tokens never see the
+    /// history; an episode's prompt is encoded once, not at every step.
+    pub fn encode_prompt(&self, prompt: &Tokens, adaptor: Option<&dyn Adaptor>) -> Result<EncodedPrompt> {
+        let (p, mask) = self.prompt.forward(prompt)?;
+        let bias = attention_bias(&mask)?;
+        let mut x = p;
+        let mut layers = Vec::with_capacity(self.blocks.len());
+        for (layer, block) in self.blocks.iter().enumerate() {
+            let (out, keys) = block.forward_after(&x, None, &bias, 0)?;
+            x = match adaptor {
+                Some(adaptor) => adaptor.adapt(layer, &out)?,
+                None => out,
+            };
+            layers.push(keys);
+        }
+        Ok(EncodedPrompt { layers, mask })
+    }
+
+    /// The action `[B, A]` predicted at the last history step, as
+    /// [`PromptDt::forward`] in evaluation gives it (within float rounding),
+    /// from the prompt's encoding: the last layer computes only the token
+    /// the action is read from.
+    pub fn next_action(&self, history: &Tokens, prompt: Option<&EncodedPrompt>, adaptor: Option<&dyn Adaptor>) -> Result<Tensor> {
+        let (stacked, mask) = self.history.forward(history)?;
+        let x = self.embed_ln.forward(&stacked)?;
+        let tokens = x.dim(1)?;
+        let (mask, prompt_len) = match prompt {
+            Some(prompt) => (Tensor::cat(&[&prompt.mask, &mask], 1)?, prompt.mask.dim(1)?),
+            None => (mask, 0),
+        };
+        let bias = attention_bias(&mask)?.narrow(2, prompt_len, tokens)?;
+        let last_state = tokens - 2;
+        let mut x = x;
+        for (layer, block) in self.blocks.iter().enumerate() {
+            let past = prompt.map(|p| &p.layers[layer]);
+            let (out, _) = if layer + 1 == self.blocks.len() {
+                block.forward_after(&x, past, &bias.narrow(2, last_state, 1)?, last_state)?
+            } else {
+                block.forward_after(&x, past, &bias, 0)?
+            };
+            x = match adaptor {
+                Some(adaptor) => adaptor.adapt(layer, &out)?,
+                None => out,
+            };
+        }
+        self.predict_action.forward(&self.ln_f.forward(&x)?.squeeze(1)?)?.tanh()
+    }
+
     /// The action-prediction loss: mean squared error over unmasked steps.
     pub fn action_loss(&self, history: &Tokens, prompt: Option<&Tokens>, adaptor: Option<&dyn Adaptor>, mode: &mut Mode) -> Result<Tensor> {
         let predicted = self.forward(history, prompt, adaptor, mode)?;
         let mask = history.mask.unsqueeze(2)?;
         let squared = (predicted - &history.actions)?.sqr()?.broadcast_mul(&mask)?;
         squared.sum_all()? / (mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? * self.config.act_dim as f64).max(1.0)
+    }
+}
+
+/// A prompt's keys and values at every layer ([`PromptDt::encode_prompt`]).
+#[derive(Debug, Clone)]
+pub struct EncodedPrompt {
+    layers: Vec<KeyValues>,
+    /// `[B, 3K*]`: 1 for the tokens of real prompt steps.
+    mask: Tensor,
+}
+
+impl EncodedPrompt {
+    /// The batch rows of `prompts` as one batch, in order.
+    pub fn stack(prompts: &[&EncodedPrompt]) -> Result<EncodedPrompt> {
+        let first = prompts.first().ok_or_else(|| candle_core::Error::Msg("stacking no prompts".into()))?;
+        let layers = (0..first.layers.len()).map(|layer| KeyValues::stack_rows(&prompts.iter().map(|p| &p.layers[layer]).collect::<Vec<_>>())).collect::<Result<_>>()?;
+        let masks: Vec<&Tensor> = prompts.iter().map(|p| &p.mask).collect();
+        Ok(EncodedPrompt { layers, mask: Tensor::cat(&masks, 0)? })
     }
 }
 

@@ -1,11 +1,12 @@
 //! Gradient correctness of Prompt-DT: every parameter learns (candle's fused
 //! layer norm and softmax would silently stop gradients), the gradient
 //! matches finite differences, gradients reach the prompt tensors, and
-//! dropout is off in evaluation.
+//! dropout is off in evaluation; and evaluation's fast path (the prompt
+//! encoded once, only the last action computed) gives the full pass's action.
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use pd_model::{Mode, PromptDt, PromptDtConfig, Tokens};
+use pd_model::{Adaptor, EncodedPrompt, Mode, PromptDt, PromptDtConfig, Tokens};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -109,4 +110,44 @@ fn dropout_acts_in_training_only_and_no_prompt_runs_too() {
     let mt_orl = model.forward(&history, None, None, &mut Mode::Eval).unwrap();
     assert_eq!(mt_orl.dims(), [2, 4, 2]);
     assert!(mt_orl.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() <= 1.0, "tanh keeps actions in [-1, 1]");
+}
+
+/// A token-wise stand-in for the Adaptor baseline's modules, different per layer.
+struct Affine;
+
+impl Adaptor for Affine {
+    fn adapt(&self, layer: usize, hidden: &Tensor) -> candle_core::Result<Tensor> {
+        hidden.affine(1.0 + 0.1 * layer as f64, 0.05)
+    }
+}
+
+#[test]
+fn the_next_action_from_an_encoded_prompt_is_the_full_passs_last_action() {
+    let (_varmap, model) = model(PromptDtConfig { n_layer: 3, ..tiny_config() }, DType::F32);
+    let (b, t) = (3, 5);
+    let history = tokens(b, t, 2, 0.0, DType::F32);
+    let prompt = tokens(b, 4, 1, 5.0, DType::F32);
+    let flat = |x: Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let close = |fast: Vec<f32>, full: Vec<f32>, what: &str| {
+        assert_eq!(fast.len(), b * 2);
+        for (i, (f, g)) in fast.iter().zip(&full).enumerate() {
+            assert!((f - g).abs() <= 1e-5, "{what}, value {i}: fast {f}, full {g}");
+        }
+    };
+    for adaptor in [None, Some(&Affine as &dyn Adaptor)] {
+        let full = flat(model.forward(&history, Some(&prompt), adaptor, &mut Mode::Eval).unwrap().narrow(1, t - 1, 1).unwrap());
+        let encoded = model.encode_prompt(&prompt, adaptor).unwrap();
+        close(flat(model.next_action(&history, Some(&encoded), adaptor).unwrap()), full.clone(), "one batch");
+        let rows: Vec<EncodedPrompt> = (0..b)
+            .map(|i| {
+                let row = |x: &Tensor| x.narrow(0, i, 1).unwrap();
+                let one = Tokens { states: row(&prompt.states), actions: row(&prompt.actions), returns_to_go: row(&prompt.returns_to_go), timesteps: row(&prompt.timesteps), mask: row(&prompt.mask) };
+                model.encode_prompt(&one, adaptor).unwrap()
+            })
+            .collect();
+        let stacked = EncodedPrompt::stack(&rows.iter().collect::<Vec<_>>()).unwrap();
+        close(flat(model.next_action(&history, Some(&stacked), adaptor).unwrap()), full, "prompts encoded one by one");
+    }
+    let mt_orl = flat(model.forward(&history, None, None, &mut Mode::Eval).unwrap().narrow(1, t - 1, 1).unwrap());
+    close(flat(model.next_action(&history, None, None).unwrap()), mt_orl, "no prompt");
 }
