@@ -127,6 +127,11 @@ mod paper {
 fn ours(s: Option<Summary>) -> String {
     match s {
         None => "not run".into(),
+        // One seed has no spread over seeds to give.
+        Some(s) if s.seeds < 2 => {
+            let n = s.normalised.map_or(String::new(), |n| format!(" (norm. {n:.1})"));
+            format!("{:.1}{n}, 1 seed", s.mean)
+        }
         Some(s) => {
             let n = s.normalised.map_or(String::new(), |n| format!(" (norm. {n:.1} ± {:.1})", s.normalised_std.unwrap_or(0.0)));
             format!("{:.1} ± {:.1}{n}", s.mean, s.std)
