@@ -88,7 +88,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let report = pd(&["report", out_arg]);
     assert!(report.status.success(), "{}", text(&report));
     let md = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
-    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "| cheetah-vel | Prompt Diffuser | ", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "![denoising](plots/denoising.png)"] {
+    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "| cheetah-vel | Prompt Diffuser | ", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
         assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
     }
     for plot in ["guidance.png", "lambda.png", "denoising.png"] {

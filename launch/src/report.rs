@@ -451,9 +451,17 @@ fn ood(md: &mut String, cells: &[&CellResult]) {
         return;
     }
     let _ = writeln!(md, "| method | setting | here | paper |\n|---|---|---|---|");
+    let get = |method: Method, zero_shot: bool| summarise(&cells.iter().copied().filter(|c| c.cell.method == method && c.cell.zero_shot == zero_shot).collect::<Vec<_>>());
     for (method, zero_shot) in [(Method::PromptDtExpert, false), (Method::PromptTuningDt, false), (Method::PromptDiffuser, false), (Method::PromptDiffuser, true)] {
-        let s = summarise(&cells.iter().copied().filter(|c| c.cell.method == method && c.cell.zero_shot == zero_shot).collect::<Vec<_>>());
-        let _ = writeln!(md, "| {} | {} | {} | {} |", method.label(), if zero_shot { "zero-shot" } else { "few-shot" }, ours(s), theirs(paper::ood(method, zero_shot)));
+        let _ = writeln!(md, "| {} | {} | {} | {} |", method.label(), if zero_shot { "zero-shot" } else { "few-shot" }, ours(get(method, zero_shot)), theirs(paper::ood(method, zero_shot)));
+    }
+    md.push('\n');
+    if let (Some(pd), Some(expert), Some(tuning)) = (get(Method::PromptDiffuser, false), get(Method::PromptDtExpert, false), get(Method::PromptTuningDt, false)) {
+        let ((over_expert, expert_spread), (over_tuning, tuning_spread)) = (compare(pd, expert), compare(pd, tuning));
+        let _ = writeln!(md, "- Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: {} (by {over_expert:+.1}, {expert_spread}; by {over_tuning:+.1}, {tuning_spread}).", held(over_expert > 0.0 && over_tuning > 0.0));
+    }
+    if let Some(score) = get(Method::PromptDiffuser, true).and_then(|s| s.normalised) {
+        let _ = writeln!(md, "- Zero-shot, Prompt Diffuser's prompts do better than uniform random actions (a normalised score above 0): {} ({score:.1}).", held(score > 0.0));
     }
     md.push('\n');
 }
