@@ -74,6 +74,10 @@ impl DtPolicy {
         Ok(DtPolicy { model, adaptors, checkpoint, contexts: Vec::new() })
     }
 
+    fn adaptors(&self) -> Option<&dyn Adaptor> {
+        self.adaptors.as_ref().map(|a| a as &dyn Adaptor)
+    }
+
     pub fn checkpoint(&self) -> &DtCheckpoint {
         &self.checkpoint
     }
@@ -119,8 +123,7 @@ impl DtPolicy {
             (Some(_), false) => return Err(ModelError::Prompt { reason: "this checkpoint was trained without prompts (MT-ORL): it takes none".into() }),
             _ => {}
         }
-        let adaptors = self.adaptors.as_ref().map(|a| a as &dyn Adaptor);
-        let prompt = prompt.map(|p| self.model.encode_prompt(&tokens_from_segments(&p, &Device::Cpu)?, adaptors)).transpose()?;
+        let prompt = prompt.map(|p| self.model.encode_prompt(&tokens_from_segments(&p, &Device::Cpu)?, self.adaptors())).transpose()?;
         if self.contexts.len() <= env {
             self.contexts.resize_with(env + 1, Context::default);
         }
@@ -185,8 +188,7 @@ impl DtPolicy {
         } else {
             None
         };
-        let adaptors = self.adaptors.as_ref().map(|a| a as &dyn Adaptor);
-        let last: Vec<f32> = self.model.next_action(&history, prompt.as_ref(), adaptors)?.flatten_all()?.to_vec1()?;
+        let last: Vec<f32> = self.model.next_action(&history, prompt.as_ref(), self.adaptors())?.flatten_all()?.to_vec1()?;
         actions.copy_from_slice(&last);
         for (env, action) in last.chunks_exact(act_dim).enumerate() {
             let context = &mut self.contexts[env];

@@ -88,6 +88,14 @@ pub trait Adaptor {
     fn adapt(&self, layer: usize, hidden: &Tensor) -> Result<Tensor>;
 }
 
+/// `hidden`, the output of block `layer`, through the adaptor if there is one.
+fn adapted(adaptor: Option<&dyn Adaptor>, layer: usize, hidden: Tensor) -> Result<Tensor> {
+    match adaptor {
+        Some(adaptor) => adaptor.adapt(layer, &hidden),
+        None => Ok(hidden),
+    }
+}
+
 /// Training draws dropout masks from a seeded generator; evaluation has none.
 pub enum Mode<'a> {
     Train(&'a mut ChaCha8Rng),
@@ -298,10 +306,7 @@ impl PromptDt {
         let bias = attention_bias(&mask)?;
         let mut x = mode.dropout(&x, self.config.dropout)?;
         for (layer, block) in self.blocks.iter().enumerate() {
-            x = block.forward(&x, &bias, mode)?;
-            if let Some(adaptor) = adaptor {
-                x = adaptor.adapt(layer, &x)?;
-            }
+            x = adapted(adaptor, layer, block.forward(&x, &bias, mode)?)?;
         }
         let x = self.ln_f.forward(&x)?;
         let h = x.dim(2)?;
@@ -320,10 +325,7 @@ impl PromptDt {
         let mut layers = Vec::with_capacity(self.blocks.len());
         for (layer, block) in self.blocks.iter().enumerate() {
             let (out, keys) = block.forward_after(&x, None, &bias, 0)?;
-            x = match adaptor {
-                Some(adaptor) => adaptor.adapt(layer, &out)?,
-                None => out,
-            };
+            x = adapted(adaptor, layer, out)?;
             layers.push(keys);
         }
         Ok(EncodedPrompt { layers, mask })
@@ -351,10 +353,7 @@ impl PromptDt {
             } else {
                 block.forward_after(&x, past, &bias, 0)?
             };
-            x = match adaptor {
-                Some(adaptor) => adaptor.adapt(layer, &out)?,
-                None => out,
-            };
+            x = adapted(adaptor, layer, out)?;
         }
         self.predict_action.forward(&self.ln_f.forward(&x)?.squeeze(1)?)?.tanh()
     }
