@@ -133,10 +133,13 @@ fn env_replay_errors_name_the_problem() {
 fn tiny_collect_then_data_info() {
     let dir = tempdir("collect");
     let out = dir.to_str().unwrap();
-    let collect = |extra: &[&str]| pd(&[&["collect", "--suite", "reach", "--tasks", "6", "--episodes", "2", "--quality", "expert,random", "--out", out][..], extra].concat());
+    // Medium alone: it is placed between the task's expert and random files, so they come with it.
+    let collect = |extra: &[&str]| pd(&[&["collect", "--suite", "reach", "--tasks", "6", "--episodes", "2", "--quality", "medium", "--out", out][..], extra].concat());
     let first = collect(&[]);
     assert!(first.status.success(), "{}", stderr(&first));
-    assert!(stdout(&first).contains("wrote   reach task 6 (expert): mean return"), "{}", stdout(&first));
+    for quality in ["expert", "medium", "random"] {
+        assert!(stdout(&first).contains(&format!("wrote   reach task 6 ({quality}): mean return")), "{}", stdout(&first));
+    }
     let second = collect(&[]);
     assert!(stdout(&second).contains("kept    reach task 6 (expert) (already complete)"), "{}", stdout(&second));
 
@@ -144,6 +147,8 @@ fn tiny_collect_then_data_info() {
     assert!(info.status.success(), "{}", stderr(&info));
     let text = stdout(&info);
     assert!(text.lines().any(|l| l.starts_with("reach           6 expert         2    1000")), "{text}");
+    assert!(text.contains("medium's share of the way from random to expert (the band is 30–70 %):\nreach        1 tasks, "), "{text}");
+    assert!(text.trim_end().ends_with("all within the band"), "{text}");
     let file = dir.join("reach/task006-expert.safetensors");
     let meta: Value = serde_json::from_slice(&pd(&["data", "info", file.to_str().unwrap()]).stdout).expect("one file's metadata is JSON");
     assert_eq!(meta["quality"], "expert");

@@ -1,10 +1,11 @@
 //! The committed few-shot data (data/fewshot) is complete and valid: every
 //! test task of every suite, 5 episodes each, loading with every check, and
-//! the expert data better than the medium, the medium than the random.
+//! the expert data better than the medium, the medium than the random,
+//! and the medium 30–70 % of the way from the random to the expert.
 
 mod common;
 
-use pd_data::{dataset_path, Dataset, DatasetKey, Quality, SuiteManifest};
+use pd_data::{dataset_path, share_of_the_way, Dataset, DatasetKey, Quality, SuiteManifest, MEDIUM_BAND};
 use pd_sim::Suite;
 
 #[test]
@@ -30,6 +31,10 @@ fn committed_few_shot_data_is_complete_and_valid() {
             let mean = |q| Dataset::load(&dataset_path(&root, DatasetKey::new(suite, task, q)), None).unwrap().metadata().returns.mean;
             let means: Vec<f64> = qualities.iter().map(|&q| mean(q)).collect();
             assert!(means.windows(2).all(|pair| pair[0] > pair[1]), "{suite} task {task}: {qualities:?} means {means:?}");
+            if qualities.contains(&Quality::Medium) {
+                let place = share_of_the_way(mean(Quality::Medium), mean(Quality::Expert), mean(Quality::Random)).unwrap();
+                assert!((MEDIUM_BAND.0..=MEDIUM_BAND.1).contains(&place), "{suite} task {task}: medium at {place} of the way from random to expert");
+            }
         }
     }
 }

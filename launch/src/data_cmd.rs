@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand};
-use pd_data::{CollectEvent, CollectPlan, Dataset, Quality};
+use pd_data::{CollectEvent, CollectPlan, Dataset, Quality, MEDIUM_BAND};
 use pd_sim::{CheetahExpert, Suite};
 
 use crate::error::CliError;
@@ -27,7 +27,10 @@ pub struct CollectArgs {
     /// Task indices (comma-separated), or `test`, `train` or `all`.
     #[arg(long, default_value = "all")]
     tasks: String,
-    /// Qualities (comma-separated) among expert, medium, random.
+    /// Qualities (comma-separated) among expert, medium, random. Medium is
+    /// placed 30–70 % of the way from the task's random return to its
+    /// expert return (its share of random steps bisected per task when the
+    /// suite's misses), so it brings expert and random with it.
     #[arg(long = "quality", default_value = "expert,medium,random")]
     qualities: String,
     /// Episodes per (task, quality) file.
@@ -111,8 +114,10 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
         threads: args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
         cheetah_expert: cheetah_expert(suite, args)?,
     };
-    let total = (plan.tasks.len() * plan.qualities.len() * plan.episodes) as u64;
-    let bar = progress_bar(total, "episodes", format!("{suite}: {} tasks × {} qualities", plan.tasks.len(), plan.qualities.len()));
+    let qualities = plan.qualities_collected();
+    let total = (plan.tasks.len() * qualities.len() * plan.episodes) as u64;
+    let names: Vec<&str> = qualities.iter().map(|q| q.name()).collect();
+    let bar = progress_bar(total, "episodes", format!("{suite}: {} tasks × {}", plan.tasks.len(), names.join(", ")));
     // A hidden bar (no terminal) prints nothing, not even its println.
     let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
     let on_event = |event: CollectEvent| match event {
@@ -125,12 +130,49 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
             bar.set_message(format!("last: {key} episode {episode} return {episode_return:.1}"));
         }
         CollectEvent::Written { key, path, mean_return } => say(format!("wrote   {key}: mean return {mean_return:.1} -> {}", path.display())),
+        CollectEvent::MediumRetried { key, random_share, share_of_the_way, next_random_share } => {
+            bar.inc_length(plan.episodes as u64);
+            say(format!("again   {key}: {:.0} % of the way from random to expert with {:.0} % random steps, outside {:.0}–{:.0} %; collecting it with {:.1} %", 100.0 * share_of_the_way, 100.0 * random_share, 100.0 * MEDIUM_BAND.0, 100.0 * MEDIUM_BAND.1, 100.0 * next_random_share));
+        }
+        CollectEvent::MediumOutsideBand { key, random_share, share_of_the_way } => say(format!(
+            "warning {key}: no random share put it within {:.0}–{:.0} % of the way from random to expert; keeping {:.0} % random steps ({:.0} % of the way)",
+            100.0 * MEDIUM_BAND.0,
+            100.0 * MEDIUM_BAND.1,
+            100.0 * random_share,
+            100.0 * share_of_the_way
+        )),
     };
     let entries = pd_data::collect(&plan, &on_event);
     bar.finish_and_clear();
     let entries = entries?;
     println!("{suite}: {} files in {}", entries.len(), pd_data::suite_dir(&plan.root, suite).display());
     Ok(())
+}
+
+/// Where each task's medium lands between its random and expert returns,
+/// for every task with all three files, against [`MEDIUM_BAND`].
+fn print_medium_places(datasets: &[Dataset]) {
+    let mean = |suite: Suite, task: usize, quality: Quality| datasets.iter().find(|d| (d.suite(), d.task(), d.quality()) == (suite, task, quality)).map(|d| d.metadata().returns.mean);
+    let mut places: std::collections::BTreeMap<&str, Vec<(usize, f64)>> = Default::default();
+    for d in datasets.iter().filter(|d| d.quality() == Quality::Medium) {
+        let (suite, task) = (d.suite(), d.task());
+        if let (Some(expert), Some(random)) = (mean(suite, task, Quality::Expert), mean(suite, task, Quality::Random))
+            && let Some(place) = pd_data::share_of_the_way(d.metadata().returns.mean, expert, random)
+        {
+            places.entry(suite.name()).or_default().push((task, place));
+        }
+    }
+    if places.is_empty() {
+        return;
+    }
+    println!();
+    println!("medium's share of the way from random to expert (the band is {:.0}–{:.0} %):", 100.0 * MEDIUM_BAND.0, 100.0 * MEDIUM_BAND.1);
+    for (suite, tasks) in places {
+        let outside: Vec<String> = tasks.iter().filter(|(_, p)| !(MEDIUM_BAND.0..=MEDIUM_BAND.1).contains(p)).map(|(t, p)| format!("task {t} at {:.0} %", 100.0 * p)).collect();
+        let (low, high) = tasks.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, p)| (lo.min(p), hi.max(p)));
+        let verdict = if outside.is_empty() { "all within the band".to_string() } else { format!("outside: {}", outside.join(", ")) };
+        println!("{suite:<12} {} tasks, {:.0} to {:.0} %; {verdict}", tasks.len(), 100.0 * low, 100.0 * high);
+    }
 }
 
 pub fn data_info(path: &Path) -> Result<(), CliError> {
@@ -155,5 +197,6 @@ pub fn data_info(path: &Path) -> Result<(), CliError> {
     for ((suite, quality), means) in groups {
         println!("{:<12} {:<7} {:>6} {:>14.1}", suite, quality.name(), means.len(), means.iter().sum::<f64>() / means.len() as f64);
     }
+    print_medium_places(&datasets);
     Ok(())
 }

@@ -4,7 +4,7 @@
 
 use std::sync::Mutex;
 
-use pd_data::{collect, dataset_path, CollectEvent, CollectPlan, Dataset, DatasetKey, Quality, SuiteManifest};
+use pd_data::{collect, dataset_path, share_of_the_way, CollectEvent, CollectPlan, Dataset, DatasetKey, Quality, SuiteManifest, MEDIUM_BAND};
 use pd_sim::Suite;
 
 fn plan(root: &std::path::Path) -> CollectPlan {
@@ -56,5 +56,39 @@ fn collect_writes_valid_files_keeps_them_and_remakes_damaged_ones() {
     assert_eq!(kept, 3);
     assert_eq!(std::fs::read(&damaged).unwrap(), original);
     assert!(!stale.exists(), "the stale temporary file is removed");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// Ant-dir task 12's expert runs faster than most, and at the suite's share
+/// of random steps (0.3) its medium made only 24 % of the way from random
+/// to expert (seed 0, 20 episodes). Asked for medium alone, collection
+/// makes the task's expert and random files, places medium against them,
+/// collects it again with the share bisected, and keeps one in the band.
+#[test]
+fn a_medium_outside_the_band_is_collected_again_with_a_bisected_random_share() {
+    let root = std::env::temp_dir().join(format!("pd-collect-medium-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let plan = CollectPlan { suite: Suite::AntDir, tasks: vec![12], qualities: vec![Quality::Medium], episodes: 20, root: root.clone(), seed: 0, threads: 2, cheetah_expert: None };
+    assert_eq!(plan.qualities_collected(), Quality::ALL);
+    let events = run(&plan);
+
+    let load = |quality| Dataset::load(&dataset_path(&root, DatasetKey::new(Suite::AntDir, 12, quality)), None).unwrap();
+    let (expert, medium, random) = (load(Quality::Expert), load(Quality::Medium), load(Quality::Random));
+    let retries: Vec<(f64, f64, f64)> = events
+        .iter()
+        .filter_map(|e| match e {
+            CollectEvent::MediumRetried { random_share, share_of_the_way, next_random_share, .. } => Some((*random_share, *share_of_the_way, *next_random_share)),
+            _ => None,
+        })
+        .collect();
+    let (first_share, first_place, second_share) = retries[0];
+    assert_eq!((first_share, second_share), (0.3, 0.15), "the suite's share first, then half of it: {retries:?}");
+    assert!(first_place < MEDIUM_BAND.0, "{first_place}");
+    let place = share_of_the_way(medium.metadata().returns.mean, expert.metadata().returns.mean, random.metadata().returns.mean).unwrap();
+    assert!((MEDIUM_BAND.0..=MEDIUM_BAND.1).contains(&place), "medium at {place} of the way");
+    let kept_share = medium.metadata().generator.settings["random_action_share"].as_f64().unwrap();
+    assert_eq!(kept_share, retries.last().unwrap().2, "the file records the share that made it");
+    assert!(!events.iter().any(|e| matches!(e, CollectEvent::MediumOutsideBand { .. })), "{events:?}");
+    assert_eq!(SuiteManifest::load(&root, Suite::AntDir).unwrap().files.len(), 3);
     std::fs::remove_dir_all(&root).ok();
 }

@@ -1,11 +1,12 @@
 //! The data-collection policies of the three dataset qualities: `expert`
 //! (the trained SAC policy for the cheetah and the ant, or MPPI for the
 //! cheetah on request; the scripted expert for reach), `medium` (at each
-//! step, with a per-suite probability, a uniform action instead of the
-//! expert's) and `random` (uniform actions). Gaussian noise on the expert's
+//! step, with a probability set per suite and adjusted per task by
+//! collection, a uniform action instead of the expert's) and `random`
+//! (uniform actions). Gaussian noise on the expert's
 //! actions was tried for medium and rejected: its effect depends on the task
 //! (cheetah-vel kept 76 % of the way from random to expert at goal 0.225 but
-//! 43 % at goal 2.025), while the mixture lands near the middle everywhere.
+//! 43 % at goal 2.025), while the mixture lands near the middle on most tasks.
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -59,8 +60,9 @@ impl FromStr for Quality {
 
 /// The share of steps on which the `medium` policy acts uniformly at random,
 /// set per suite so that medium lands 30–70 % of the way from random to
-/// expert: a random step costs the running cheetah its momentum, while the
-/// reach expert undoes one within a few steps.
+/// expert on most tasks (collection bisects it for the others, see
+/// `pd_data::collect`): a random step costs the running cheetah its
+/// momentum, while the reach expert undoes one within a few steps.
 pub fn medium_random_share(suite: Suite) -> f64 {
     match suite {
         Suite::CheetahDir => 0.3,
@@ -145,6 +147,13 @@ impl BehaviourPolicy {
 
     pub fn quality(&self) -> Quality {
         self.quality
+    }
+
+    /// Sets the share of steps on which it acts uniformly at random instead
+    /// of as the expert (what places a task's `medium` between random and
+    /// expert; clamped to [0, 1]).
+    pub fn set_random_share(&mut self, share: f64) {
+        self.random_share = share.clamp(0.0, 1.0);
     }
 
     /// The expert behind the actions ("uniform-random" when there is none).
