@@ -60,6 +60,16 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
             assert!(cell["normalised"].as_f64().is_some_and(f64::is_finite), "{experiment}: the few-shot data has expert and random returns: {cell}");
         }
     }
+    // A tuned diffuser's cell keeps what its guided updates did; projected's are the two gradients together.
+    for cell in cells(&out, "guidance") {
+        let g = &cell["guidance"];
+        let (dm, dt, angle_cos) = (g["dm_norm"].as_f64().unwrap(), g["dt_norm"].as_f64().unwrap(), g["merged_dm_cosine"].as_f64().unwrap());
+        match cell["cell"]["guidance"].as_str().unwrap() {
+            "dm" => assert!(dm > 0.0 && dt == 0.0 && (angle_cos - 1.0).abs() < 1e-9, "{cell}"),
+            "dt" => assert!(dm == 0.0 && dt > 0.0, "{cell}"),
+            _ => assert!(dm > 0.0 && dt > 0.0 && angle_cos.abs() <= 1.0 + 1e-9, "{cell}"),
+        }
+    }
     let sizes: Vec<(String, u64)> = cells(&out, "table1").iter().filter(|c| c["cell"]["suite"] == "cheetah-vel" && !c["tuning"].is_null()).map(|c| (c["cell"]["method"].as_str().unwrap().to_string(), c["tuning"]["tuned_parameters"].as_u64().unwrap())).collect();
     assert!(sizes.contains(&("adaptor".into(), 13_488)) && sizes.contains(&("soft-prompt".into(), 135)) && sizes.contains(&("prompt-tuning-dt".into(), 135)), "{sizes:?}");
     // The VAE is the widest that has no more weights than the diffuser's 146 055 (cheetah: 135 prompt values, 10 condition values).
@@ -88,7 +98,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let report = pd(&["report", out_arg]);
     assert!(report.status.success(), "{}", text(&report));
     let md = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
-    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "| cheetah-vel | Prompt Diffuser | ", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
+    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "| cheetah-vel | Prompt Diffuser | ", "| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | cosine | projection fired | update's angle to g_DM |", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
         assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
     }
     for plot in ["guidance.png", "lambda.png", "denoising.png"] {
@@ -97,6 +107,32 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     }
     std::fs::remove_dir_all(&out).unwrap();
     std::fs::remove_dir_all(&no_data).ok();
+}
+
+/// `--jobs 2` runs cells side by side and gets the numbers one at a time
+/// gets: the generator experiment, whose two VAE cells of a suite want the
+/// same VAE pre-trained once.
+#[test]
+fn cells_side_by_side_give_the_numbers_of_cells_one_at_a_time() {
+    let runs: Vec<(std::path::PathBuf, Vec<Value>)> = ["1", "2"]
+        .into_iter()
+        .map(|jobs| {
+            let out = tempdir(&format!("jobs-{jobs}"));
+            let run = pd(&["experiment", "generator", "--scale", "smoke", "--seeds", "0,1", "--suites", "cheetah-vel", "--jobs", jobs, "--out", out.to_str().unwrap()]);
+            assert!(run.status.success(), "--jobs {jobs}: {}", text(&run));
+            let mut found = cells(&out, "generator");
+            found.sort_by_key(|c| c["cell"].to_string());
+            (out, found)
+        })
+        .collect();
+    let numbers = |cells: &[Value]| -> Vec<String> { cells.iter().map(|c| format!("{} {} {} {}", c["cell"], c["returns"], c["tuning"], c["guidance"])).collect() };
+    assert_eq!(runs[0].1.len(), 4);
+    assert_eq!(numbers(&runs[0].1), numbers(&runs[1].1));
+    for (out, _) in &runs {
+        std::fs::remove_dir_all(out).ok();
+    }
+    let zero = pd(&["experiment", "lambda", "--scale", "smoke", "--jobs", "0"]);
+    assert!(!zero.status.success() && text(&zero).contains("--jobs"), "{}", text(&zero));
 }
 
 #[test]
@@ -178,7 +214,7 @@ fn cells_made_from_other_checkpoints_are_stale() {
 
     let config = ExperimentConfig { budget: Budget::for_scale(Scale::Cpu), data: "data/fewshot".into(), full_data: "datasets".into(), checkpoints: checkpoints.clone(), out: dir.join("results") };
     let cell = Cell { experiment: Experiment::Table1, suite: Suite::CheetahVel, method: Method::PromptDtExpert, task: 2, seed: 0, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5 };
-    let result = CellResult { cell: cell.clone(), budget: config.budget, tuning: None, returns: vec![-90.0], mean_return: -90.0, expert_return: Some(-30.0), random_return: Some(-300.0), normalised: Some(77.8), tune_seconds: 0.0, eval_seconds: 1.0, checkpoints: first.clone() };
+    let result = CellResult { cell: cell.clone(), budget: config.budget, tuning: None, returns: vec![-90.0], mean_return: -90.0, expert_return: Some(-30.0), random_return: Some(-300.0), normalised: Some(77.8), tune_seconds: 0.0, eval_seconds: 1.0, checkpoints: first.clone(), guidance: None };
     let path = config.result_path(&cell);
     std::fs::create_dir_all(path.parent().unwrap()).unwrap();
     std::fs::write(&path, serde_json::to_vec(&result).unwrap()).unwrap();

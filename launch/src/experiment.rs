@@ -282,6 +282,39 @@ pub struct CellResult {
     /// smoke scale, and in cells made before the digest was recorded).
     #[serde(default)]
     pub checkpoints: Option<String>,
+    /// The guided update over a diffuser's tuning steps (absent for the
+    /// other methods, and in cells made before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guidance: Option<GuidanceSummary>,
+}
+
+/// Means over a diffuser's tuning steps of what each guided update did
+/// ([`pd_model::GuidanceStats`]); a norm is 0 where the variant computes
+/// no such gradient (`dm` has no g_DT, `dt` no g_DM).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GuidanceSummary {
+    pub dm_norm: f64,
+    pub dt_norm: f64,
+    /// The cosine between g_DM and g_DT.
+    pub cosine: f64,
+    /// Share of the steps where the projection fired.
+    pub projected_share: f64,
+    /// The cosine between the merged update and g_DM: 1 when the update is
+    /// the diffusion loss's alone.
+    pub merged_dm_cosine: f64,
+}
+
+impl GuidanceSummary {
+    fn of(steps: &[pd_model::GuidanceStats]) -> Option<GuidanceSummary> {
+        let mean = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| steps.iter().map(f).sum::<f64>() / steps.len() as f64;
+        (!steps.is_empty()).then(|| GuidanceSummary {
+            dm_norm: mean(&|s| s.dm_norm),
+            dt_norm: mean(&|s| s.dt_norm),
+            cosine: mean(&|s| s.cosine),
+            projected_share: mean(&|s| f64::from(u8::from(s.projected))),
+            merged_dm_cosine: mean(&|s| s.merged_dm_cosine),
+        })
+    }
 }
 
 /// One SHA-256 (its first 16 hex digits) over the weights of every
@@ -340,6 +373,9 @@ pub struct SuiteModels {
     pub digest: Option<String>,
     /// Where the models made for them (a generator pre-trained here, a PLM read with another K*) live.
     work: PathBuf,
+    /// Held while a cell looks for, or makes, one of those models, so cells
+    /// run side by side make each only once.
+    making: std::sync::Arc<std::sync::Mutex<()>>,
 }
 
 impl ExperimentConfig {
@@ -384,7 +420,7 @@ impl ExperimentConfig {
                 }
             }
             let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
-            return Ok(SuiteModels { plm, mt_orl: Ok(work.join("mt-orl")), diffuser, digest, work });
+            return Ok(SuiteModels { plm, mt_orl: Ok(work.join("mt-orl")), diffuser, digest, work, making: Default::default() });
         }
         let root = self.checkpoints.join(suite.name());
         let need = |name: &str, how: String| -> Result<PathBuf, LaunchError> {
@@ -398,7 +434,7 @@ impl ExperimentConfig {
         let plm = need("prompt-dt", format!("pd train dt --suite {suite} --scale cpu --data datasets"))?;
         let mt_orl = need("mt-orl", format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets")).map_err(|e| e.to_string());
         let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
-        Ok(SuiteModels { plm, mt_orl, diffuser, digest, work })
+        Ok(SuiteModels { plm, mt_orl, diffuser, digest, work, making: Default::default() })
     }
 
     /// The suite's pre-trained generator of `kind` (the diffuser, or the
@@ -442,7 +478,8 @@ impl ExperimentConfig {
     pub fn run_cell(&self, cell: &Cell, models: &SuiteModels, note: &dyn Fn(&str)) -> Result<CellResult, LaunchError> {
         let work = self.work_dir().join(cell.experiment.name()).join(cell.suite.name()).join(cell.id());
         let started = Instant::now();
-        let (tuning, policy, source, quality) = self.tune(cell, models, &work, note)?;
+        let mut guidance = None;
+        let (tuning, policy, source, quality) = self.tune(cell, models, &work, note, &mut guidance)?;
         let tune_seconds = started.elapsed().as_secs_f64();
         let started = Instant::now();
         let config = EvalConfig {
@@ -469,6 +506,7 @@ impl ExperimentConfig {
             tune_seconds,
             eval_seconds: started.elapsed().as_secs_f64(),
             checkpoints: models.digest.clone(),
+            guidance,
         };
         let path = self.result_path(cell);
         let mut json = serde_json::to_vec_pretty(&result).expect("plain data serialises");
@@ -495,15 +533,20 @@ impl ExperimentConfig {
     }
 
     /// Runs the method's tuning into `work`: what it tuned, the policy
-    /// checkpoint to roll out, and where its prompts come from.
-    fn tune(&self, cell: &Cell, models: &SuiteModels, work: &Path, note: &dyn Fn(&str)) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
+    /// checkpoint to roll out, and where its prompts come from; a diffuser's
+    /// tuning also fills `guidance`.
+    fn tune(&self, cell: &Cell, models: &SuiteModels, work: &Path, note: &dyn Fn(&str), guidance: &mut Option<GuidanceSummary>) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
         let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("{} {} task {} seed {}: {e}", cell.method.name(), cell.suite, cell.task, cell.seed) };
         let budget = &self.budget;
         let settings = |steps: usize| TuneSettings { batch_size: budget.batch_size, ..TuneSettings::paper(steps, cell.seed) };
         let few_shot = || self.dataset(&self.data, cell.suite, cell.task, cell.data);
         let init = || self.dataset(&self.data, cell.suite, cell.task, cell.init);
         let tuned = PromptSource::Tuned { dir: work.to_path_buf() };
-        let plm = self.plm_for(cell, models)?;
+        let making = || models.making.lock().unwrap_or_else(|p| p.into_inner());
+        let plm = {
+            let _making = making();
+            self.plm_for(cell, models)?
+        };
         Ok(match cell.method {
             Method::PromptDtExpert => (None, plm, PromptSource::Dataset, Quality::Expert),
             Method::PromptDtRandom => (None, plm, PromptSource::Dataset, Quality::Random),
@@ -543,11 +586,19 @@ impl ExperimentConfig {
                 (config.steps, config.batch_size) = (budget.tune_steps, budget.batch_size);
                 let start = match (cell.generator, cell.prompt_len == PROMPT_LEN) {
                     (GeneratorKind::Diffusion, true) => models.diffuser.clone(),
-                    (kind, _) => self.pretrained(cell.suite, kind, &plm, &[cell.task], &models.work, note)?,
+                    (kind, _) => {
+                        let _making = making();
+                        self.pretrained(cell.suite, kind, &plm, &[cell.task], &models.work, note)?
+                    }
                 };
                 let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
-                let mut losses = Vec::new();
-                let checkpoint = run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |p| losses.push(p.dt_loss.or(p.dm_loss).unwrap_or(f64::NAN))).map_err(model_err)?;
+                let (mut losses, mut steps) = (Vec::new(), Vec::new());
+                let checkpoint = run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |p| {
+                    losses.push(p.dt_loss.or(p.dm_loss).unwrap_or(f64::NAN));
+                    steps.push(p.guidance);
+                })
+                .map_err(model_err)?;
+                *guidance = GuidanceSummary::of(&steps);
                 let report = TuneReport {
                     tuned_parameters: parameter_count(work).map_err(model_err)?,
                     plm_parameters: parameter_count(&plm).map_err(model_err)?,

@@ -3,6 +3,8 @@
 //! paper's numbers.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
 
 use clap::Args;
 use pd_launch::experiment::{checkpoint_digest, Budget, Cell, Experiment, ExperimentConfig};
@@ -43,6 +45,11 @@ pub struct ExperimentArgs {
     /// <suite>/prompt-dt, <suite>/mt-orl and <suite>/diffuser (cpu and paper scale).
     #[arg(long, default_value = "data/checkpoints")]
     checkpoints: PathBuf,
+    /// Cells run side by side (default: one per core), each on one thread
+    /// (RAYON_NUM_THREADS, 1 unless set: the models are small enough that
+    /// one thread each is fastest).
+    #[arg(long)]
+    jobs: Option<usize>,
 }
 
 /// One suite's share of an experiment: its tasks, the digest of the
@@ -84,7 +91,19 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
     let stale = plan.iter().flat_map(|p| &p.todo).filter(|c| config.result_path(c).is_file()).count();
     let stale_note = if stale > 0 { format!("; {stale} of the rest were made from other checkpoints and run again") } else { String::new() };
     println!("{} at {} scale: {total} cells on {}, {} already done (under {}){stale_note}", args.name, args.scale, suites.iter().map(|s| s.name()).collect::<Vec<_>>().join(", "), total - todo, args.out.display());
-    let bar = progress_bar(total as u64, "cells", format!("{}", args.name));
+    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if jobs == 0 {
+        return Err(CliError::Zero { what: "--jobs" });
+    }
+    // A cell runs on one thread (its products are small: one thread is
+    // fastest, and cells side by side want a core each), whatever --jobs
+    // is, so its numbers do not depend on it; candle's products take as
+    // many threads as RAYON_NUM_THREADS says (all cores if unset).
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: no other thread runs yet; the cells' and the progress bar's start below.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
+    let bar = progress_bar(total as u64, "cells", format!("{}, {jobs} at a time", args.name));
     bar.set_position((total - todo) as u64);
     let mut failed = Vec::new();
     for SuitePlan { suite, tasks, digest, todo, .. } in &plan {
@@ -101,17 +120,26 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
                 continue;
             }
         };
-        for cell in todo {
-            bar.set_message(format!("{suite} {}", cell.id()));
-            match config.run_cell(cell, &models, &note) {
-                Ok(result) => {
-                    let line = format!("{suite} {}: return {:.1}{}", cell.id(), result.mean_return, result.normalised.map_or(String::new(), |n| format!(", normalised {n:.1}")));
-                    if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
-                }
-                Err(e) => failed.push(format!("{suite} {}: {e}", cell.id())),
+        let next = AtomicUsize::new(0);
+        let failed_cells = Mutex::new(Vec::new());
+        std::thread::scope(|scope| {
+            for _ in 0..jobs.min(todo.len()) {
+                scope.spawn(|| {
+                    while let Some(cell) = todo.get(next.fetch_add(1, Ordering::Relaxed)) {
+                        bar.set_message(format!("{suite} {}", cell.id()));
+                        match config.run_cell(cell, &models, &note) {
+                            Ok(result) => {
+                                let line = format!("{suite} {}: return {:.1}{}", cell.id(), result.mean_return, result.normalised.map_or(String::new(), |n| format!(", normalised {n:.1}")));
+                                if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
+                            }
+                            Err(e) => failed_cells.lock().unwrap_or_else(|p| p.into_inner()).push(format!("{suite} {}: {e}", cell.id())),
+                        }
+                        bar.inc(1);
+                    }
+                });
             }
-            bar.inc(1);
-        }
+        });
+        failed.extend(failed_cells.into_inner().unwrap_or_else(|p| p.into_inner()));
     }
     bar.finish_and_clear();
     if failed.is_empty() {

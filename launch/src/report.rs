@@ -194,7 +194,7 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
     md.push_str("Written by `pd report` from the cell results beside it (`<experiment>/<suite>/<cell>.json`, one per method × task × seed × setting, made by `pd experiment`). Each entry is the mean over the suite's test tasks, then mean ± std over seeds, of the episode return, with the normalised score 100·(R − R_random)/(R_expert − R_random) against the few-shot data's expert and random returns in brackets; the paper's number for the same cell beside it. \"Held\" compares point estimates; where a claim compares two entries, the note says whether the gap exceeds the larger std over seeds.\n\n");
     stale_note(&mut md, &stale, &config.checkpoints);
     let of = |e: Experiment| -> Vec<&CellResult> { results.iter().filter(|r| r.cell.experiment == e).collect() };
-    table1(&mut md, &of(Experiment::Table1));
+    table1(&mut md, &of(Experiment::Table1), &of(Experiment::Guidance));
     probe(&mut md, &results, config)?;
     table2(&mut md, &of(Experiment::Table2));
     guidance(&mut md, &of(Experiment::Guidance), &plots)?;
@@ -293,7 +293,9 @@ fn complete_triples<'a>(cells: &[&'a CellResult]) -> Vec<&'a CellResult> {
         .collect()
 }
 
-fn table1(md: &mut String, all: &[&CellResult]) {
+/// Table 1 from `all`; `updates` (the guidance ablation's cells) says what
+/// the guided update did where Prompt Diffuser falls short.
+fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
     if !section(md, "Table 1: every method on the four suites", all) {
         return;
     }
@@ -340,6 +342,12 @@ fn table1(md: &mut String, all: &[&CellResult]) {
         if let (true, Some(expert)) = (pd <= best.1, average(Method::PromptDtExpert)) {
             let versus = if pd > expert { "better than" } else { "no better than" };
             let _ = writeln!(md, "  As far as measured: Prompt Diffuser's tuned prompts score {pd:.1} against {expert:.1} for the few-shot data's own expert prompts, {versus} the prompts it learns from, and below {} ({:.1}); the probe below shows how strongly each PLM reads its prompt, which bounds every prompt method.", best.0.label(), best.1);
+            let mut table = String::new();
+            let same_settings: Vec<&CellResult> = updates.iter().copied().filter(|c| c.cell.guidance == Guidance::Projected && c.cell.lambda == 1.0).collect();
+            if let Some((ratio, angle)) = update_table(&mut table, &same_settings) {
+                let _ = writeln!(md, "  Why: in the guidance ablation's `projected` cells (this table's settings, the same runs for the same seeds) g_DT's norm was {:.1} % of g_DM's and the merged update pointed {angle:.1}° away from g_DM, so at λ = 1 the tuning follows the diffusion loss, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n", 100.0 * ratio);
+                md.push_str(&table);
+            }
         }
     }
     if let (Some(pd), Some(full)) = (pd, average(Method::PromptDtFtFull)) {
@@ -440,10 +448,49 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
         scores.map(|v| v[3] >= v.iter().copied().fold(f64::MIN, f64::max))
     }).collect();
     let _ = writeln!(md, "\n- Projected guidance is the best variant in every suite: {} (best in {} of {} suites).\n", held(!projected_best.is_empty() && projected_best.iter().all(|&b| b)), projected_best.iter().filter(|&&b| b).count(), projected_best.len());
+    if let Some((ratio, angle)) = update_table(md, cells) {
+        let _ = writeln!(md, "With `projected`, g_DT's norm is {:.1} % of g_DM's on average and the merged update points {angle:.1}° away from g_DM: at the paper's λ the diffusion loss steers the tuning, and only `dt` follows the PLM's loss alone.\n", 100.0 * ratio);
+    }
     let path = plots.join("guidance.png");
     draw_bars(&path, "Guidance variants: normalised score minus dm's", &bars).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
     md.push_str("![guidance](plots/guidance.png)\n\n");
     Ok(())
+}
+
+/// What the guided update did in `cells`' diffuser tunings (those that
+/// recorded it), per suite, variant and λ: the two gradients' norms, their
+/// cosine, how often the projection fired, and the angle between the
+/// merged update and g_DM. Returns the mean ‖g_DT‖/‖g_DM‖ and angle of the
+/// `projected` rows.
+fn update_table(md: &mut String, cells: &[&CellResult]) -> Option<(f64, f64)> {
+    let mut groups: BTreeMap<(usize, usize, u64), Vec<crate::experiment::GuidanceSummary>> = BTreeMap::new();
+    let suites = Experiment::Table1.suites();
+    for c in cells {
+        if let (Some(g), Some(s)) = (c.guidance, suites.iter().position(|&s| s == c.cell.suite)) {
+            let variant = Guidance::ALL.iter().position(|&v| v == c.cell.guidance).expect("a variant");
+            groups.entry((s, variant, c.cell.lambda.to_bits())).or_default().push(g);
+        }
+    }
+    if groups.is_empty() {
+        return None;
+    }
+    md.push_str("What the guided update did (means over the tuning steps, then over the cells that recorded them; `pd tune diffuser` prints the same numbers every step):\n\n");
+    md.push_str("| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | cosine | projection fired | update's angle to g_DM |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    let (mut ratios, mut angles) = (Vec::new(), Vec::new());
+    for ((s, v, lambda), gs) in &groups {
+        let mean = |f: &dyn Fn(&crate::experiment::GuidanceSummary) -> f64| gs.iter().map(f).sum::<f64>() / gs.len() as f64;
+        let (dm, dt) = (mean(&|g| g.dm_norm), mean(&|g| g.dt_norm));
+        let angle = mean(&|g| g.merged_dm_cosine.clamp(-1.0, 1.0).acos().to_degrees());
+        let (ratio, angle_text) = if dm > 0.0 { (dt / dm, format!("{angle:.1}°")) } else { (f64::NAN, "-".into()) };
+        let ratio_text = if ratio.is_finite() && dt > 0.0 { format!("{:.1} %", 100.0 * ratio) } else { "-".into() };
+        let _ = writeln!(md, "| {} | `{}` | {} | {} | {dm:.3} | {dt:.3} | {ratio_text} | {:+.3} | {:.0} % | {angle_text} |", suites[*s], Guidance::ALL[*v], f64::from_bits(*lambda), gs.len(), mean(&|g| g.cosine), 100.0 * mean(&|g| g.projected_share));
+        if Guidance::ALL[*v] == Guidance::Projected && ratio.is_finite() {
+            ratios.push(ratio);
+            angles.push(angle);
+        }
+    }
+    md.push('\n');
+    (!ratios.is_empty()).then(|| (mean_std(&ratios).0, mean_std(&angles).0))
 }
 
 fn ood(md: &mut String, cells: &[&CellResult]) {

@@ -62,7 +62,8 @@ impl std::str::FromStr for Guidance {
 }
 
 /// What one update did: the two gradients' norms and cosine, whether the
-/// projection fired, and the merged gradient's norm before clipping.
+/// projection fired, the merged gradient's norm before clipping, and its
+/// cosine with g_DM (1 when the update is the diffusion loss's alone).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct GuidanceStats {
     pub dm_norm: f64,
@@ -70,6 +71,7 @@ pub struct GuidanceStats {
     pub cosine: f64,
     pub projected: bool,
     pub norm: f64,
+    pub merged_dm_cosine: f64,
 }
 
 fn dot(a: &[Tensor], b: &[Tensor]) -> Result<f64> {
@@ -97,6 +99,9 @@ pub fn merge(dm: &[Tensor], dt: &[Tensor], guidance: Guidance, lambda: f64) -> R
         }
     };
     stats.norm = dot(&merged, &merged)?.sqrt();
+    if !dm.is_empty() {
+        stats.merged_dm_cosine = dot(&merged, dm)? / (stats.norm * stats.dm_norm).max(f64::MIN_POSITIVE);
+    }
     Ok((merged, stats))
 }
 

@@ -22,6 +22,7 @@ pub mod probe;
 pub mod prompt_diffuser;
 pub mod prompt_dt;
 pub mod prompt_vae;
+pub mod seeded_init;
 pub mod train_diffuser;
 pub mod train_dt;
 

@@ -15,8 +15,8 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{ParamsAdamW, VarBuilder, VarMap};
+use candle_core::{Device, Tensor};
+use candle_nn::{ParamsAdamW, VarMap};
 use pd_data::{Dataset, SegmentConfig, SegmentSampler, Segments};
 use pd_sim::Suite;
 use rand::SeedableRng;
@@ -29,6 +29,7 @@ use crate::prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptScaling}
 use crate::prompt_vae::vae_config;
 use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, Tokens};
 use crate::train_dt::{build_on_weights, load_frozen, read_json, save_checkpoint, DtCheckpoint, Scale, CONFIG_FILE};
+use crate::seeded_init::seeded_var_builder;
 use crate::ModelError;
 
 /// The version that must match between the code and a diffuser checkpoint.
@@ -211,7 +212,7 @@ impl<'a> DiffuserTrainer<'a> {
                 }
                 (build_on_weights(dir, Some(&mut varmap), |vb| PromptGenerator::new(checkpoint.model.clone(), vb))?, checkpoint.scaling)
             }
-            None => (PromptGenerator::new(model_config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?, fit_scaling(plm, datasets)?),
+            None => (PromptGenerator::new(model_config, seeded_var_builder(&varmap, config.seed))?, fit_scaling(plm, datasets)?),
         };
         let params = ParamsAdamW { lr: config.lr, beta1: config.betas.0, beta2: config.betas.1, weight_decay: config.weight_decay, ..Default::default() };
         let update = GuidedUpdate::new(varmap.all_vars(), params, config.guidance, config.lambda, config.clip_norm)?;

@@ -16,6 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, PromptDtConfig};
+use crate::seeded_init::seeded_var_builder;
 use crate::ModelError;
 
 /// How much training a run gets.
@@ -197,7 +198,7 @@ impl<'a> DtTrainer<'a> {
         let mut varmap = VarMap::new();
         let model = match start {
             Some(dir) => build_on_weights(dir, Some(&mut varmap), |vb| PromptDt::new(model_config.clone(), vb))?,
-            None => PromptDt::new(model_config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?,
+            None => PromptDt::new(model_config.clone(), seeded_var_builder(&varmap, config.seed))?,
         };
         let opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
         Ok(DtTrainer { config: config.clone(), model_config, stats, sampler, varmap, model, opt, rng: ChaCha8Rng::seed_from_u64(config.seed) })

@@ -66,6 +66,8 @@ fn merge_projects_only_when_the_gradients_disagree() {
     assert!(close(stats.dm_norm, 2f64.sqrt(), 1e-12) && close(stats.dt_norm, 15f64.sqrt(), 1e-12), "{stats:?}");
     assert!(close(stats.cosine, -2.0 / 30f64.sqrt(), 1e-12), "{stats:?}");
     assert!(close(stats.norm, 5.25f64.sqrt(), 1e-12), "{stats:?}");
+    // merged·g_DM = 0 + 2 = 2: its cosine with g_DM is 2/(√5.25·√2).
+    assert!(close(stats.merged_dm_cosine, 2.0 / 10.5f64.sqrt(), 1e-12), "{stats:?}");
 
     // g_DM·g_DT = 3 + 1 = 4 ≥ 0: untouched, g_DM + λ·g_DT exactly.
     let agree = params([3.0, 1.0, 0.0, 0.0, 1.0, 2.0, 0.0]);
@@ -73,6 +75,7 @@ fn merge_projects_only_when_the_gradients_disagree() {
     assert!(!stats.projected);
     assert_eq!(flat(&merged), [2.5, 0.5, 0.0, 0.0, 1.5, 1.0, 0.0]);
     assert!(close(stats.cosine, 4.0 / 30f64.sqrt(), 1e-12) && close(stats.norm, 9.75f64.sqrt(), 1e-12), "{stats:?}");
+    assert!(close(stats.merged_dm_cosine, 4.0 / 19.5f64.sqrt(), 1e-12), "{stats:?}");
     // Orthogonal (dot exactly 0) counts as agreeing.
     let orthogonal = params([0.0, 1.0, 0.0, 0.0, 0.0, 2.0, 0.0]);
     let (merged, stats) = merge(&dm, &orthogonal, Guidance::Projected, lambda).unwrap();
@@ -82,7 +85,7 @@ fn merge_projects_only_when_the_gradients_disagree() {
     // The ablations.
     let (merged, stats) = merge(&dm, &dt, Guidance::Dm, lambda).unwrap();
     assert_eq!(flat(&merged), flat(&dm));
-    assert!(!stats.projected && close(stats.norm, stats.dm_norm, 1e-12));
+    assert!(!stats.projected && close(stats.norm, stats.dm_norm, 1e-12) && close(stats.merged_dm_cosine, 1.0, 1e-12));
     let (merged, stats) = merge(&dm, &dt, Guidance::Dt, lambda).unwrap();
     assert_eq!(flat(&merged), flat(&dt));
     assert!(!stats.projected && close(stats.norm, stats.dt_norm, 1e-12));
@@ -92,7 +95,7 @@ fn merge_projects_only_when_the_gradients_disagree() {
     // A variant without one loss gets an empty list for it: it counts as zero.
     let (merged, stats) = merge(&[], &dt, Guidance::Dt, lambda).unwrap();
     assert_eq!(flat(&merged), flat(&dt));
-    assert!(stats.dm_norm == 0.0 && stats.cosine == 0.0 && close(stats.dt_norm, 15f64.sqrt(), 1e-12));
+    assert!(stats.dm_norm == 0.0 && stats.cosine == 0.0 && stats.merged_dm_cosine == 0.0 && close(stats.dt_norm, 15f64.sqrt(), 1e-12));
 }
 
 /// The projection on larger, pseudo-random f32 gradients: the projected part

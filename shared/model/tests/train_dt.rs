@@ -1,6 +1,7 @@
 //! Prompt-DT pre-training at smoke scale on the committed few-shot data: it
 //! runs, lowers the loss, writes a checkpoint that loads back with the same
-//! predictions, and refuses a checkpoint of another suite or code version.
+//! predictions, refuses a checkpoint of another suite or code version, and
+//! makes the same model from the same seed.
 
 use std::path::{Path, PathBuf};
 
@@ -57,4 +58,52 @@ fn missing_training_data_names_the_file_and_the_command() {
     let err = load_expert_data(&fewshot(), Suite::CheetahVel, &[0]).unwrap_err();
     let message = err.to_string();
     assert!(message.contains("task000-expert.safetensors") && message.contains("pd collect"), "{message}");
+}
+
+/// A seed fixes the model: two trainings with one seed write the same
+/// weights, another seed others (candle's own initialisers draw from an
+/// unseedable generator; `seeded_var_builder` replaces them).
+#[test]
+fn one_seed_makes_one_model() {
+    let suite = Suite::CheetahVel;
+    let datasets = load_expert_data(&fewshot(), suite, &[2]).unwrap();
+    let weights = |seed: u64, run: &str| {
+        let out = std::env::temp_dir().join(format!("pd-dt-seed-{}-{seed}-{run}", std::process::id()));
+        let config = DtTrainConfig { steps: 3, ..DtTrainConfig::new(suite, Scale::Smoke, true, seed) };
+        train_dt(&config, &datasets, &fewshot(), &out, 10, &|_| {}).unwrap();
+        let bytes = std::fs::read(out.join("model.safetensors")).unwrap();
+        std::fs::remove_dir_all(&out).unwrap();
+        bytes
+    };
+    let first = weights(3, "a");
+    assert!(first == weights(3, "b"), "seed 3 twice: the same weights");
+    assert!(first != weights(4, "a"), "seeds 3 and 4: other weights");
+}
+
+/// The seeded initialisers draw what candle's would: a linear layer's
+/// weight Kaiming-normal (std √2/√fan_in), its bias uniform within
+/// ±1/√fan_in, a LayerNorm's gain 1; the same name and seed, the same values.
+#[test]
+fn seeded_initialisers_follow_candles_distributions() {
+    let stats = |t: &candle_core::Tensor| {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let mean = v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
+        let std = (v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+        let max = v.iter().fold(0f64, |m, &x| m.max((x as f64).abs()));
+        (mean, std, max)
+    };
+    let varmap = candle_nn::VarMap::new();
+    let vb = pd_model::seeded_init::seeded_var_builder(&varmap, 7);
+    let layer = candle_nn::linear(256, 512, vb.pp("fc")).unwrap();
+    let (mean, std, _) = stats(layer.weight());
+    let expected = 2f64.sqrt() / 256f64.sqrt();
+    assert!(mean.abs() < 0.02 * expected && (std / expected - 1.0).abs() < 0.02, "weight mean {mean}, std {std}, expected {expected}");
+    let (_, std, max) = stats(layer.bias().unwrap());
+    let bound = 1.0 / 256f64.sqrt();
+    assert!(max <= bound && (std / (bound / 3f64.sqrt()) - 1.0).abs() < 0.1, "bias std {std}, max {max}, bound {bound}");
+    let gain = vb.get_with_hints(16, "ln.weight", candle_nn::Init::Const(1.0)).unwrap();
+    assert_eq!(stats(&gain), (1.0, 0.0, 1.0));
+    let again = pd_model::seeded_init::seeded_var_builder(&candle_nn::VarMap::new(), 7);
+    let same = candle_nn::linear(256, 512, again.pp("fc")).unwrap();
+    assert_eq!(same.weight().to_vec2::<f32>().unwrap(), layer.weight().to_vec2::<f32>().unwrap());
 }

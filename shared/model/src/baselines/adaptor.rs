@@ -22,6 +22,7 @@ use crate::fused::Linear;
 use crate::prompt_dt::{tokens_from_segments, Adaptor, Mode};
 use crate::train_diffuser::FrozenPlm;
 use crate::train_dt::{clip_grad_norm, save_tensors, varmap_tensors, DtCheckpoint, WEIGHTS_FILE};
+use crate::seeded_init::seeded_var_builder;
 use crate::ModelError;
 
 pub const METHOD: &str = "adaptor";
@@ -90,7 +91,7 @@ pub fn tune(plm_dir: &Path, task: usize, data: &Dataset, settings: &TuneSettings
     let sampler = SegmentSampler::new(checkpoint.segments, &checkpoint.state_stats, &[data], &[data])?;
     let config = AdaptorConfig { bottleneck: 16 };
     let varmap = VarMap::new();
-    let adaptors = FilmAdaptors::new(config, checkpoint.model.hidden, checkpoint.model.n_layer, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu).pp("adaptor"))?;
+    let adaptors = FilmAdaptors::new(config, checkpoint.model.hidden, checkpoint.model.n_layer, seeded_var_builder(&varmap, settings.seed).pp("adaptor"))?;
     let vars = varmap.all_vars();
     let mut opt = AdamW::new(vars.clone(), ParamsAdamW { lr: settings.lr, weight_decay: settings.weight_decay, ..Default::default() })?;
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
