@@ -1,7 +1,8 @@
 //! Collecting datasets: episodes of each (task, quality) by the behaviour
 //! policies of pd-sim, one file per pair, on every core. Resumable at file
-//! granularity: a file that exists and loads with enough episodes is kept;
-//! a file is only written (atomically) once all its episodes are in.
+//! granularity: a file that exists, loads with enough episodes and was made
+//! by the same expert is kept; a file is only written (atomically) once all
+//! its episodes are in.
 //!
 //! `medium` is placed per task: its episodes are collected with the suite's
 //! share of random steps ([`pd_sim::medium_random_share`]) and, when their
@@ -123,13 +124,16 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
     }
     let qualities = plan.qualities_collected();
     let model = RobotModel::load(plan.suite.info().robot)?;
-    // Refuse a quality the suite has no policy for before anything is written.
+    // Refuse a quality the suite has no policy for before anything is
+    // written; note which expert each quality's files come from.
+    let mut experts = Vec::new();
     if let Some(&task) = plan.tasks.first() {
         let env = Env::with_model(model.clone(), plan.suite, task)?;
         for &quality in &qualities {
-            plan.policy(&env, quality, plan.seed)?;
+            experts.push((quality, plan.policy(&env, quality, plan.seed)?.settings()["expert"].clone()));
         }
     }
+    let same_expert = |dataset: &Dataset| experts.iter().any(|(quality, expert)| *quality == dataset.quality() && dataset.metadata().generator.settings["expert"] == *expert);
     pd_sim::atomic::remove_stale_temp_files(&crate::layout::suite_dir(&plan.root, plan.suite));
     let manifest = Mutex::new(SuiteManifest::load(&plan.root, plan.suite).unwrap_or_else(|_| SuiteManifest::new(plan.suite)));
     let mut jobs = Vec::new();
@@ -138,11 +142,12 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
         for &quality in &qualities {
             let key = DatasetKey::new(plan.suite, task, quality);
             match Dataset::load(&dataset_path(&plan.root, key), Some(key)) {
-                Ok(existing) if existing.num_episodes() >= plan.episodes => {
+                Ok(existing) if existing.num_episodes() >= plan.episodes && same_expert(&existing) => {
                     lock(&manifest).record(&existing)?;
                     on_event(CollectEvent::Kept { key, episodes: plan.episodes });
                 }
-                // Missing, unreadable or too short: made anew.
+                // Missing, unreadable, too short or another expert's
+                // (`--expert`, or a newly installed one): made anew.
                 _ if quality == Quality::Medium => medium_tasks.push(task),
                 _ => jobs.push(FileJob::new(key, None, plan.episodes)),
             }

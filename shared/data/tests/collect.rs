@@ -4,7 +4,7 @@
 
 use std::sync::Mutex;
 
-use pd_data::{collect, dataset_path, share_of_the_way, CollectEvent, CollectPlan, Dataset, DatasetKey, Quality, SuiteManifest, MEDIUM_BAND};
+use pd_data::{collect, dataset_path, share_of_the_way, CollectEvent, CollectPlan, Dataset, DatasetKey, Episode, Generator, Quality, SuiteManifest, MEDIUM_BAND};
 use pd_sim::Suite;
 
 fn plan(root: &std::path::Path) -> CollectPlan {
@@ -56,6 +56,19 @@ fn collect_writes_valid_files_keeps_them_and_remakes_damaged_ones() {
     assert_eq!(kept, 3);
     assert_eq!(std::fs::read(&damaged).unwrap(), original);
     assert!(!stale.exists(), "the stale temporary file is removed");
+
+    // A complete file another expert made (here: the same episodes, labelled
+    // as MPPI's) is made anew by this run's expert.
+    let expert_path = dataset_path(&root, DatasetKey::new(Suite::Reach, 6, Quality::Expert));
+    let original = std::fs::read(&expert_path).unwrap();
+    let ours = Dataset::load(&expert_path, None).unwrap();
+    let episodes: Vec<Episode> = ours.episodes().map(|e| Episode { observations: e.observations().to_vec(), actions: e.actions().to_vec(), rewards: e.rewards().to_vec(), terminated: false, truncated: true }).collect();
+    let other = Generator { name: "mppi".into(), settings: serde_json::json!({ "expert": { "mppi": { "samples": 32 } }, "random_action_share": 0.0 }) };
+    Dataset::from_episodes(ours.key(), other, 5, &episodes).unwrap().write(&expert_path).unwrap();
+    assert_ne!(std::fs::read(&expert_path).unwrap(), original);
+    let events = run(&plan);
+    assert_eq!(events.iter().filter(|e| matches!(e, CollectEvent::Kept { .. })).count(), 3, "{events:?}");
+    assert_eq!(std::fs::read(&expert_path).unwrap(), original, "remade by the scripted expert");
     std::fs::remove_dir_all(&root).ok();
 }
 
