@@ -63,7 +63,9 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     // A tuned diffuser's cell keeps what its guided updates did; projected's are the two gradients together.
     for cell in cells(&out, "guidance") {
         let g = &cell["guidance"];
-        let (dm, dt, angle_cos) = (g["dm_norm"].as_f64().unwrap(), g["dt_norm"].as_f64().unwrap(), g["merged_dm_cosine"].as_f64().unwrap());
+        let number = |key: &str| g[key].as_f64().unwrap_or_else(|| panic!("{key}: {cell}"));
+        let (dm, dt, dt_max, angle_cos) = (number("dm_norm_median"), number("dt_norm_median"), number("dt_norm_max"), number("merged_dm_cosine"));
+        assert!(dt_max >= dt && (0.0..=1.0).contains(&number("dt_larger_share")), "{cell}");
         match cell["cell"]["guidance"].as_str().unwrap() {
             "dm" => assert!(dm > 0.0 && dt == 0.0 && (angle_cos - 1.0).abs() < 1e-9, "{cell}"),
             "dt" => assert!(dm == 0.0 && dt > 0.0, "{cell}"),
@@ -98,7 +100,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let report = pd(&["report", out_arg]);
     assert!(report.status.success(), "{}", text(&report));
     let md = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
-    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "| cheetah-vel | Prompt Diffuser | ", "| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | cosine | projection fired | update's angle to g_DM |", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
+    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "| cheetah-vel | Prompt Diffuser | ", "| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM |", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
         assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
     }
     for plot in ["guidance.png", "lambda.png", "denoising.png"] {

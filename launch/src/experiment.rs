@@ -288,28 +288,41 @@ pub struct CellResult {
     pub guidance: Option<GuidanceSummary>,
 }
 
-/// Means over a diffuser's tuning steps of what each guided update did
-/// ([`pd_model::GuidanceStats`]); a norm is 0 where the variant computes
-/// no such gradient (`dm` has no g_DT, `dt` no g_DM).
+/// What a diffuser's guided updates did over its tuning steps
+/// ([`pd_model::GuidanceStats`]). The gradient through the reverse chain
+/// spikes on some steps (by orders of magnitude on the ant and reach), so
+/// the norms are medians, with the largest g_DT beside them; a norm is 0
+/// where the variant computes no such gradient (`dm` has no g_DT, `dt` no
+/// g_DM).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GuidanceSummary {
-    pub dm_norm: f64,
-    pub dt_norm: f64,
-    /// The cosine between g_DM and g_DT.
+    pub dm_norm_median: f64,
+    pub dt_norm_median: f64,
+    pub dt_norm_max: f64,
+    /// Share of the steps where ‖g_DT‖ > ‖g_DM‖.
+    pub dt_larger_share: f64,
+    /// The mean cosine between g_DM and g_DT.
     pub cosine: f64,
     /// Share of the steps where the projection fired.
     pub projected_share: f64,
-    /// The cosine between the merged update and g_DM: 1 when the update is
-    /// the diffusion loss's alone.
+    /// The mean cosine between the merged update and g_DM: 1 when the
+    /// update is the diffusion loss's alone.
     pub merged_dm_cosine: f64,
 }
 
 impl GuidanceSummary {
     fn of(steps: &[pd_model::GuidanceStats]) -> Option<GuidanceSummary> {
         let mean = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| steps.iter().map(f).sum::<f64>() / steps.len() as f64;
+        let median = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| {
+            let mut v: Vec<f64> = steps.iter().map(f).collect();
+            v.sort_by(f64::total_cmp);
+            (v[(v.len() - 1) / 2] + v[v.len() / 2]) / 2.0
+        };
         (!steps.is_empty()).then(|| GuidanceSummary {
-            dm_norm: mean(&|s| s.dm_norm),
-            dt_norm: mean(&|s| s.dt_norm),
+            dm_norm_median: median(&|s| s.dm_norm),
+            dt_norm_median: median(&|s| s.dt_norm),
+            dt_norm_max: steps.iter().map(|s| s.dt_norm).fold(0.0, f64::max),
+            dt_larger_share: mean(&|s| f64::from(u8::from(s.dt_norm > s.dm_norm))),
             cosine: mean(&|s| s.cosine),
             projected_share: mean(&|s| f64::from(u8::from(s.projected))),
             merged_dm_cosine: mean(&|s| s.merged_dm_cosine),

@@ -345,7 +345,7 @@ fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
             let mut table = String::new();
             let same_settings: Vec<&CellResult> = updates.iter().copied().filter(|c| c.cell.guidance == Guidance::Projected && c.cell.lambda == 1.0).collect();
             if let Some((ratio, angle)) = update_table(&mut table, &same_settings) {
-                let _ = writeln!(md, "  Why: in the guidance ablation's `projected` cells (this table's settings, the same runs for the same seeds) g_DT's norm was {:.1} % of g_DM's and the merged update pointed {angle:.1}° away from g_DM, so at λ = 1 the tuning follows the diffusion loss, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n", 100.0 * ratio);
+                let _ = writeln!(md, "  Why: in the guidance ablation's `projected` cells (this table's settings, the same runs for the same seeds) the median step's g_DT was {:.1} % of g_DM in norm and the merged update pointed {angle:.1}° away from g_DM on average, so at λ = 1 the tuning mostly follows the diffusion loss, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n", 100.0 * ratio);
                 md.push_str(&table);
             }
         }
@@ -449,7 +449,7 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
     }).collect();
     let _ = writeln!(md, "\n- Projected guidance is the best variant in every suite: {} (best in {} of {} suites).\n", held(!projected_best.is_empty() && projected_best.iter().all(|&b| b)), projected_best.iter().filter(|&&b| b).count(), projected_best.len());
     if let Some((ratio, angle)) = update_table(md, cells) {
-        let _ = writeln!(md, "With `projected`, g_DT's norm is {:.1} % of g_DM's on average and the merged update points {angle:.1}° away from g_DM: at the paper's λ the diffusion loss steers the tuning, and only `dt` follows the PLM's loss alone.\n", 100.0 * ratio);
+        let _ = writeln!(md, "With `projected` the median step's g_DT is {:.1} % of g_DM in norm, and the merged update points {angle:.1}° away from g_DM on average (the steps where g_DT spikes past g_DM turn it): at the paper's λ the diffusion loss steers most steps, and only `dt` follows the PLM's loss alone.\n", 100.0 * ratio);
     }
     let path = plots.join("guidance.png");
     draw_bars(&path, "Guidance variants: normalised score minus dm's", &bars).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
@@ -458,10 +458,11 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
 }
 
 /// What the guided update did in `cells`' diffuser tunings (those that
-/// recorded it), per suite, variant and λ: the two gradients' norms, their
+/// recorded it), per suite, variant and λ: the two gradients' median norms
+/// and their ratio, the largest g_DT, how often g_DT outweighed g_DM, their
 /// cosine, how often the projection fired, and the angle between the
-/// merged update and g_DM. Returns the mean ‖g_DT‖/‖g_DM‖ and angle of the
-/// `projected` rows.
+/// merged update and g_DM (medians and means over the cells). Returns the
+/// `projected` rows' median ratio and mean angle.
 fn update_table(md: &mut String, cells: &[&CellResult]) -> Option<(f64, f64)> {
     let mut groups: BTreeMap<(usize, usize, u64), Vec<crate::experiment::GuidanceSummary>> = BTreeMap::new();
     let suites = Experiment::Table1.suites();
@@ -474,23 +475,42 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Option<(f64, f64)> {
     if groups.is_empty() {
         return None;
     }
-    md.push_str("What the guided update did (means over the tuning steps, then over the cells that recorded them; `pd tune diffuser` prints the same numbers every step):\n\n");
-    md.push_str("| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | cosine | projection fired | update's angle to g_DM |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        (v[(v.len() - 1) / 2] + v[v.len() / 2]) / 2.0
+    };
+    md.push_str("What the guided update did: per cell the median over its tuning steps of each gradient's norm (the gradient through the reverse chain spikes on some steps), the largest ‖g_DT‖, the share of steps where ‖g_DT‖ > ‖g_DM‖, the mean cosines, how often the projection fired; then the median (norms, ratio) or mean (the rest) over the cells. `pd tune diffuser` prints the per-step numbers.\n\n");
+    md.push_str("| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     let (mut ratios, mut angles) = (Vec::new(), Vec::new());
     for ((s, v, lambda), gs) in &groups {
         let mean = |f: &dyn Fn(&crate::experiment::GuidanceSummary) -> f64| gs.iter().map(f).sum::<f64>() / gs.len() as f64;
-        let (dm, dt) = (mean(&|g| g.dm_norm), mean(&|g| g.dt_norm));
-        let angle = mean(&|g| g.merged_dm_cosine.clamp(-1.0, 1.0).acos().to_degrees());
-        let (ratio, angle_text) = if dm > 0.0 { (dt / dm, format!("{angle:.1}°")) } else { (f64::NAN, "-".into()) };
-        let ratio_text = if ratio.is_finite() && dt > 0.0 { format!("{:.1} %", 100.0 * ratio) } else { "-".into() };
-        let _ = writeln!(md, "| {} | `{}` | {} | {} | {dm:.3} | {dt:.3} | {ratio_text} | {:+.3} | {:.0} % | {angle_text} |", suites[*s], Guidance::ALL[*v], f64::from_bits(*lambda), gs.len(), mean(&|g| g.cosine), 100.0 * mean(&|g| g.projected_share));
-        if Guidance::ALL[*v] == Guidance::Projected && ratio.is_finite() {
+        let both = gs.iter().all(|g| g.dm_norm_median > 0.0 && g.dt_norm_median > 0.0);
+        let ratio = both.then(|| median(gs.iter().map(|g| g.dt_norm_median / g.dm_norm_median).collect()));
+        let angle = gs.iter().all(|g| g.dm_norm_median > 0.0).then(|| mean(&|g| g.merged_dm_cosine).clamp(-1.0, 1.0).acos().to_degrees());
+        let text = |x: Option<String>| x.unwrap_or_else(|| "-".into());
+        let _ = writeln!(
+            md,
+            "| {} | `{}` | {} | {} | {:.3} | {:.3} | {} | {:.3e} | {:.0} % | {:+.3} | {:.0} % | {} |",
+            suites[*s],
+            Guidance::ALL[*v],
+            f64::from_bits(*lambda),
+            gs.len(),
+            median(gs.iter().map(|g| g.dm_norm_median).collect()),
+            median(gs.iter().map(|g| g.dt_norm_median).collect()),
+            text(ratio.map(|r| format!("{:.1} %", 100.0 * r))),
+            gs.iter().map(|g| g.dt_norm_max).fold(0.0, f64::max),
+            100.0 * mean(&|g| g.dt_larger_share),
+            mean(&|g| g.cosine),
+            100.0 * mean(&|g| g.projected_share),
+            text(angle.map(|a| format!("{a:.1}°")))
+        );
+        if let (Guidance::Projected, Some(ratio), Some(angle)) = (Guidance::ALL[*v], ratio, angle) {
             ratios.push(ratio);
             angles.push(angle);
         }
     }
     md.push('\n');
-    (!ratios.is_empty()).then(|| (mean_std(&ratios).0, mean_std(&angles).0))
+    (!ratios.is_empty()).then(|| (median(ratios), mean_std(&angles).0))
 }
 
 fn ood(md: &mut String, cells: &[&CellResult]) {
