@@ -345,7 +345,7 @@ fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
             let mut table = String::new();
             let same_settings: Vec<&CellResult> = updates.iter().copied().filter(|c| c.cell.guidance == Guidance::Projected && c.cell.lambda == 1.0).collect();
             if let Some((ratio, angle)) = update_table(&mut table, &same_settings) {
-                let _ = writeln!(md, "  Why: in the guidance ablation's `projected` cells (this table's settings, the same runs for the same seeds) the median step's g_DT was {:.1} % of g_DM in norm and the merged update pointed {angle:.1}° away from g_DM on average, so at λ = 1 the tuning mostly follows the diffusion loss, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n", 100.0 * ratio);
+                let _ = writeln!(md, "  Why: in the guidance ablation's `projected` cells (this table's settings) the median step's g_DT was {:.1} % of g_DM in norm and the merged update pointed {angle:.1}° away from g_DM on average, so at λ = 1 the tuning mostly follows the diffusion loss, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n", 100.0 * ratio);
                 md.push_str(&table);
             }
         }
