@@ -344,8 +344,9 @@ fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
             let _ = writeln!(md, "  As far as measured: Prompt Diffuser's tuned prompts score {pd:.1} against {expert:.1} for the few-shot data's own expert prompts, {versus} the prompts it learns from, and below {} ({:.1}); the probe below shows how strongly each PLM reads its prompt, which bounds every prompt method.", best.0.label(), best.1);
             let mut table = String::new();
             let same_settings: Vec<&CellResult> = updates.iter().copied().filter(|c| c.cell.guidance == Guidance::Projected && c.cell.lambda == 1.0).collect();
-            if let Some((ratio, angle)) = update_table(&mut table, &same_settings) {
-                let _ = writeln!(md, "  Why: in the guidance ablation's `projected` cells (this table's settings) the median step's g_DT was {:.1} % of g_DM in norm and the merged update pointed {angle:.1}° away from g_DM on average, so at λ = 1 the tuning mostly follows the diffusion loss, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n", 100.0 * ratio);
+            let rows = update_table(&mut table, &same_settings);
+            if !rows.is_empty() {
+                let _ = writeln!(md, "  What steered the tuning, from the guidance ablation's `projected` cells (this table's settings): the median step's ‖g_DT‖ as a share of ‖g_DM‖ (and the share of steps where g_DT outweighed g_DM) was {}. Where the share is small the update is mostly the diffusion loss's, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n", update_shares(&rows));
                 md.push_str(&table);
             }
         }
@@ -448,8 +449,9 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
         scores.map(|v| v[3] >= v.iter().copied().fold(f64::MIN, f64::max))
     }).collect();
     let _ = writeln!(md, "\n- Projected guidance is the best variant in every suite: {} (best in {} of {} suites).\n", held(!projected_best.is_empty() && projected_best.iter().all(|&b| b)), projected_best.iter().filter(|&&b| b).count(), projected_best.len());
-    if let Some((ratio, angle)) = update_table(md, cells) {
-        let _ = writeln!(md, "With `projected` the median step's g_DT is {:.1} % of g_DM in norm, and the merged update points {angle:.1}° away from g_DM on average (the steps where g_DT spikes past g_DM turn it): at the paper's λ the diffusion loss steers most steps, and only `dt` follows the PLM's loss alone.\n", 100.0 * ratio);
+    let rows = update_table(md, cells);
+    if !rows.is_empty() {
+        let _ = writeln!(md, "With `projected`, the median step's ‖g_DT‖ as a share of ‖g_DM‖ (and the share of steps where g_DT outweighed g_DM): {}. Where it is small the diffusion loss steers the tuning; `dt` follows the PLM's loss alone.\n", update_shares(&rows));
     }
     let path = plots.join("guidance.png");
     draw_bars(&path, "Guidance variants: normalised score minus dm's", &bars).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
@@ -461,9 +463,10 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
 /// recorded it), per suite, variant and λ: the two gradients' median norms
 /// and their ratio, the largest g_DT, how often g_DT outweighed g_DM, their
 /// cosine, how often the projection fired, and the angle between the
-/// merged update and g_DM (medians and means over the cells). Returns the
-/// `projected` rows' median ratio and mean angle.
-fn update_table(md: &mut String, cells: &[&CellResult]) -> Option<(f64, f64)> {
+/// merged update and g_DM (medians and means over the cells). Returns, for
+/// each suite's `projected` row, the median ratio ‖g_DT‖/‖g_DM‖ and the
+/// share of steps where g_DT outweighed g_DM.
+fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)> {
     let mut groups: BTreeMap<(usize, usize, u64), Vec<crate::experiment::GuidanceSummary>> = BTreeMap::new();
     let suites = Experiment::Table1.suites();
     for c in cells {
@@ -472,8 +475,9 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Option<(f64, f64)> {
             groups.entry((s, variant, c.cell.lambda.to_bits())).or_default().push(g);
         }
     }
+    let mut projected = Vec::new();
     if groups.is_empty() {
-        return None;
+        return projected;
     }
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
@@ -481,7 +485,6 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Option<(f64, f64)> {
     };
     md.push_str("What the guided update did: per cell the median over its tuning steps of each gradient's norm (the gradient through the reverse chain spikes on some steps), the largest ‖g_DT‖, the share of steps where ‖g_DT‖ > ‖g_DM‖, the mean cosines, how often the projection fired; then the median (norms, ratio) or mean (the rest) over the cells. `pd tune diffuser` prints the per-step numbers.\n\n");
     md.push_str("| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
-    let (mut ratios, mut angles) = (Vec::new(), Vec::new());
     for ((s, v, lambda), gs) in &groups {
         let mean = |f: &dyn Fn(&crate::experiment::GuidanceSummary) -> f64| gs.iter().map(f).sum::<f64>() / gs.len() as f64;
         let both = gs.iter().all(|g| g.dm_norm_median > 0.0 && g.dt_norm_median > 0.0);
@@ -504,13 +507,17 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Option<(f64, f64)> {
             100.0 * mean(&|g| g.projected_share),
             text(angle.map(|a| format!("{a:.1}°")))
         );
-        if let (Guidance::Projected, Some(ratio), Some(angle)) = (Guidance::ALL[*v], ratio, angle) {
-            ratios.push(ratio);
-            angles.push(angle);
+        if let (Guidance::Projected, Some(ratio)) = (Guidance::ALL[*v], ratio) {
+            projected.push((suites[*s], ratio, mean(&|g| g.dt_larger_share)));
         }
     }
     md.push('\n');
-    (!ratios.is_empty()).then(|| (median(ratios), mean_std(&angles).0))
+    projected
+}
+
+/// "cheetah-vel 34 % (7 % of steps)"-style list of [`update_table`]'s rows.
+fn update_shares(rows: &[(Suite, f64, f64)]) -> String {
+    rows.iter().map(|(suite, ratio, larger)| format!("{suite} {:.0} % ({:.0} % of its steps)", 100.0 * ratio, 100.0 * larger)).collect::<Vec<_>>().join(", ")
 }
 
 fn ood(md: &mut String, cells: &[&CellResult]) {
