@@ -168,7 +168,7 @@ fn print_medium_places(datasets: &[Dataset]) {
     println!();
     println!("medium's share of the way from random to expert (the band is {:.0}–{:.0} %):", 100.0 * MEDIUM_BAND.0, 100.0 * MEDIUM_BAND.1);
     for (suite, tasks) in places {
-        let outside: Vec<String> = tasks.iter().filter(|(_, p)| !(MEDIUM_BAND.0..=MEDIUM_BAND.1).contains(p)).map(|(t, p)| format!("task {t} at {:.0} %", 100.0 * p)).collect();
+        let outside: Vec<String> = tasks.iter().filter(|(_, p)| !pd_data::in_medium_band(*p)).map(|(t, p)| format!("task {t} at {:.0} %", 100.0 * p)).collect();
         let (low, high) = tasks.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, p)| (lo.min(p), hi.max(p)));
         let verdict = if outside.is_empty() { "all within the band".to_string() } else { format!("outside: {}", outside.join(", ")) };
         println!("{suite:<12} {} tasks, {:.0} to {:.0} %; {verdict}", tasks.len(), 100.0 * low, 100.0 * high);

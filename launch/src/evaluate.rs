@@ -77,6 +77,12 @@ pub(crate) fn mean_std(values: &[f64]) -> (f64, f64) {
     (mean, (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt())
 }
 
+/// The median (the mean of the middle two of an even count); `values` is not empty.
+pub(crate) fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    (values[(values.len() - 1) / 2] + values[values.len() / 2]) / 2.0
+}
+
 /// The mean return of `task`'s `quality` dataset under `root`, if it is there.
 fn dataset_return(config: &EvalConfig, task: usize, quality: Quality) -> Result<Option<f64>, LaunchError> {
     let key = DatasetKey::new(config.suite, task, quality);

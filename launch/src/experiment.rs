@@ -313,11 +313,7 @@ pub struct GuidanceSummary {
 impl GuidanceSummary {
     fn of(steps: &[pd_model::GuidanceStats]) -> Option<GuidanceSummary> {
         let mean = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| steps.iter().map(f).sum::<f64>() / steps.len() as f64;
-        let median = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| {
-            let mut v: Vec<f64> = steps.iter().map(f).collect();
-            v.sort_by(f64::total_cmp);
-            (v[(v.len() - 1) / 2] + v[v.len() / 2]) / 2.0
-        };
+        let median = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| crate::evaluate::median(steps.iter().map(f).collect());
         (!steps.is_empty()).then(|| GuidanceSummary {
             dm_norm_median: median(&|s| s.dm_norm),
             dt_norm_median: median(&|s| s.dt_norm),

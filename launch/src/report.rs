@@ -16,7 +16,7 @@ use pd_model::{GeneratorKind, Guidance};
 use pd_sim::Suite;
 use plotters::prelude::*;
 
-use crate::evaluate::mean_std;
+use crate::evaluate::{mean_std, median};
 use crate::experiment::{checkpoint_digest, CellResult, Experiment, Method};
 use crate::LaunchError;
 
@@ -479,10 +479,6 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
     if groups.is_empty() {
         return projected;
     }
-    let median = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        (v[(v.len() - 1) / 2] + v[v.len() / 2]) / 2.0
-    };
     md.push_str("What the guided update did: per cell the median over its tuning steps of each gradient's norm (the gradient through the reverse chain spikes on some steps), the largest ‖g_DT‖, the share of steps where ‖g_DT‖ > ‖g_DM‖, the mean cosines, how often the projection fired; then the median (norms, ratio) or mean (the rest) over the cells. `pd tune diffuser` prints the per-step numbers.\n\n");
     md.push_str("| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for ((s, v, lambda), gs) in &groups {

@@ -32,6 +32,12 @@ pub const MEDIUM_BAND: (f64, f64) = (0.3, 0.7);
 /// the band's middle is kept.
 const MEDIUM_ROUNDS: usize = 8;
 
+/// Whether a medium file `place` of the way from random to expert is in
+/// [`MEDIUM_BAND`].
+pub fn in_medium_band(place: f64) -> bool {
+    (MEDIUM_BAND.0..=MEDIUM_BAND.1).contains(&place)
+}
+
 /// How far `mean` is from `random` towards `expert` (0 at random, 1 at
 /// expert); `None` when the expert does not beat random.
 pub fn share_of_the_way(mean: f64, expert: f64, random: f64) -> Option<f64> {
@@ -181,6 +187,7 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
 
 /// Collects the medium file of every search, in rounds over all of them.
 fn collect_medium(plan: &CollectPlan, model: &std::sync::Arc<RobotModel>, mut searches: Vec<MediumSearch>, on_event: &(dyn Fn(CollectEvent) + Sync), write: &(dyn Fn(Dataset) -> Result<(), DataError> + Sync)) -> Result<(), DataError> {
+    let middle = (MEDIUM_BAND.0 + MEDIUM_BAND.1) / 2.0;
     for round in 0..MEDIUM_ROUNDS {
         let jobs: Vec<FileJob> = searches.iter().map(|s| FileJob::new(DatasetKey::new(plan.suite, s.task, Quality::Medium), Some(s.random_share), plan.episodes)).collect();
         let done = Mutex::new(Vec::new());
@@ -197,13 +204,12 @@ fn collect_medium(plan: &CollectPlan, model: &std::sync::Arc<RobotModel>, mut se
                 search.done = true;
                 continue;
             };
-            let middle = (MEDIUM_BAND.0 + MEDIUM_BAND.1) / 2.0;
             if search.nearest.as_ref().is_none_or(|(_, _, best)| (place - middle).abs() < (best - middle).abs()) {
                 search.nearest = Some((dataset, search.random_share, place));
             }
-            if (MEDIUM_BAND.0..=MEDIUM_BAND.1).contains(&place) || last_round {
+            if in_medium_band(place) || last_round {
                 let (dataset, random_share, place) = search.nearest.take().expect("just set");
-                if !(MEDIUM_BAND.0..=MEDIUM_BAND.1).contains(&place) {
+                if !in_medium_band(place) {
                     on_event(CollectEvent::MediumOutsideBand { key: dataset.key(), random_share, share_of_the_way: place });
                 }
                 write(dataset)?;
