@@ -173,6 +173,7 @@ fn killing_the_viewer_mid_run_changes_neither_the_returns_nor_the_latency_sample
 
     let mut child = Command::new(binary("pd")).arg("launch").arg(&file).arg("--json").stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let mut viewer_pid = None;
+    let mut killed = false;
     let mut log = String::new();
     for line in BufReader::new(child.stderr.take().unwrap()).lines() {
         let line = line.unwrap();
@@ -184,14 +185,16 @@ fn killing_the_viewer_mid_run_changes_neither_the_returns_nor_the_latency_sample
         if line.starts_with("pd launch: started env as pid ") {
             // SAFETY: kill(2) on the viewer's pid, a live child of the launcher.
             unsafe { libc::kill(viewer_pid.expect("the viewer starts first"), libc::SIGKILL) };
+            killed = true;
         }
     }
     let out = child.wait_with_output().unwrap();
+    assert!(killed, "the launcher's log never said it started env, so the viewer was not killed:\n{log}");
     assert!(out.status.success(), "the run failed after the viewer was killed:\n{log}");
     let with: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(with["report"]["outcome"]["outcome"], "completed", "{log}");
     let deaths = with["report"]["deaths"].as_array().unwrap();
-    assert_eq!(deaths.len(), 1, "only the viewer died: {deaths:?}");
+    assert_eq!(deaths.len(), 1, "only the viewer died: {deaths:?}\n{log}");
     assert_eq!(deaths[0]["process"], "viewer");
     assert_eq!(deaths[0]["restarted"], false);
     assert!(log.contains("the run goes on without it"), "{log}");

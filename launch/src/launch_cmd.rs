@@ -1,7 +1,6 @@
 //! `pd launch` and `pd profile`: run a launch file's processes, print what
 //! they did. The work is in the `pd_launch` library.
 
-use std::io::Write;
 use std::path::PathBuf;
 
 use clap::Args;
@@ -87,21 +86,14 @@ fn check_outcome(report: &RunReport) -> Result<(), CliError> {
     }
 }
 
-/// One line of the launcher's log on stderr, in one write: the children
-/// share that stderr, and `eprintln!` writes the text and its newline
-/// apart, so a child's output could land between them.
-fn log_line(line: &str) {
-    let _ = std::io::stderr().write_all(format!("{line}\n").as_bytes());
-}
-
 pub fn launch(args: &LaunchArgs) -> Result<(), CliError> {
     let plan = args.viewer.apply(LaunchPlan::load(&args.file)?)?;
     if args.check {
         println!("{}: valid; {}", args.file.display(), describe(&plan));
         return Ok(());
     }
-    eprintln!("pd launch: {}", describe(&plan));
-    let report = pd_launch::launch(&plan, &mut log_line)?;
+    pd_protocol::log_line(&format!("pd launch: {}", describe(&plan)));
+    let report = pd_launch::launch(&plan, &mut pd_protocol::log_line)?;
     let in_process = match (&report.outcome, plan.check_in_process) {
         (Outcome::Completed, true) => Some(pd_launch::run_in_process(&plan)?),
         _ => None,
@@ -140,9 +132,9 @@ pub fn profile(args: &ProfileArgs) -> Result<(), CliError> {
     let mut profiles = Vec::new();
     for (index, &wait) in waits.iter().enumerate() {
         let plan = plan.profiled(index, wait);
-        eprintln!("pd profile: {}", describe(&plan));
+        pd_protocol::log_line(&format!("pd profile: {}", describe(&plan)));
         let before = CpuTimes::now();
-        let report = pd_launch::launch(&plan, &mut log_line)?;
+        let report = pd_launch::launch(&plan, &mut pd_protocol::log_line)?;
         let steal = before.zip(CpuTimes::now()).and_then(|(before, after)| before.steal_share(after));
         check_outcome(&report)?;
         let profile = LatencyProfile::new(wait.to_string(), plan.tasks.len(), steal, &report.latency);

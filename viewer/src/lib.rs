@@ -111,6 +111,6 @@ fn run_when_idle() {
     let param = libc::sched_param { sched_priority: 0 };
     // SAFETY: sched_setscheduler(2) on this thread (0) with a valid sched_param.
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } != 0 {
-        eprintln!("pd-viewer: could not lower its priority to SCHED_IDLE ({}); it competes with the run for CPU", std::io::Error::last_os_error());
+        pd_protocol::log_line(&format!("pd-viewer: could not lower its priority to SCHED_IDLE ({}); it competes with the run for CPU", std::io::Error::last_os_error()));
     }
 }

@@ -96,7 +96,7 @@ fn main() -> ExitCode {
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("pd-viewer: error: {e}");
+            pd_protocol::log_line(&format!("pd-viewer: error: {e}"));
             ExitCode::FAILURE
         }
     }
@@ -118,14 +118,14 @@ fn run(args: Args) -> Result<(), ViewerError> {
             let destination = opened.destination();
             let points = pd_viewer::curves::record_curves(opened.stream(), std::io::stdin().lock())?;
             opened.close()?;
-            eprintln!("pd-viewer: recorded {points} training points to {destination}");
+            pd_protocol::log_line(&format!("pd-viewer: recorded {points} training points to {destination}"));
             Ok(())
         }
         Command::Record(r) => {
             let config = ViewerConfig { run: RunId::new(&r.run)?, suite: r.suite, tasks: r.tasks, output: r.output.output() };
             let report = pd_viewer::run(&config)?;
             let c = report.counts;
-            eprintln!(
+            pd_protocol::log_line(&format!(
                 "pd-viewer: recorded {} rollout frames, {} episode results, {} denoise frames, {} latency samples to {}; lost {} ({} in the channels, {} at the queue)",
                 c.rollout,
                 c.episodes,
@@ -135,7 +135,7 @@ fn run(args: Args) -> Result<(), ViewerError> {
                 c.lost(),
                 c.lost_in_channel,
                 c.lost_at_queue
-            );
+            ));
             Ok(())
         }
     }

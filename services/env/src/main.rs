@@ -61,7 +61,7 @@ fn main() -> ExitCode {
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("pd-env: error: {e}");
+            pd_protocol::log_line(&format!("pd-env: error: {e}"));
             ExitCode::FAILURE
         }
     }
@@ -105,7 +105,7 @@ fn run(args: Args) -> Result<(), EnvError> {
                 Some(instance) if policy != Some(instance) => {
                     if policy.is_some() {
                         let rerun = env.restart_episodes();
-                        eprintln!("pd-env: a new policy process answered at step {}: rerunning the interrupted episodes {rerun:?} (env, episode)", env.step_index());
+                        pd_protocol::log_line(&format!("pd-env: a new policy process answered at step {}: rerunning the interrupted episodes {rerun:?} (env, episode)", env.step_index()));
                     }
                     policy = Some(instance);
                     sent = observations.send_with(|o| env.write_observations(o))?;
@@ -155,7 +155,7 @@ fn run(args: Args) -> Result<(), EnvError> {
         sent = observations.send_with(|o| env.write_observations(o))?;
     }
     if let Pacing::Realtime { hz } = args.pacing {
-        eprintln!("pd-env: realtime at {hz} steps/s: {} steps, {missed} deadlines missed (the last actions were held)", env.step_index());
+        pd_protocol::log_line(&format!("pd-env: realtime at {hz} steps/s: {} steps, {missed} deadlines missed (the last actions were held)", env.step_index()));
     }
     // Until the launcher has read the results and ends the run.
     while node.wait(POLL_INTERVAL).is_ok() {}

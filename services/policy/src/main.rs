@@ -54,7 +54,7 @@ fn main() -> ExitCode {
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("pd-policy: error: {e}");
+            pd_protocol::log_line(&format!("pd-policy: error: {e}"));
             ExitCode::FAILURE
         }
     }
@@ -107,7 +107,7 @@ fn run(args: Args) -> Result<(), PolicyError> {
     let run = RunId::new(&args.run)?;
     let backend = BackendSpec { kind: args.backend, seed: args.seed, threads: args.threads, checkpoint: args.checkpoint.clone(), target_return: None }.build(args.suite)?;
     let mut core = PolicyCore::new(args.suite, args.tasks, backend)?;
-    eprintln!("pd-policy: {} backend, {} environments of {}", core.backend_name(), core.len(), args.suite);
+    pd_protocol::log_line(&format!("pd-policy: {} backend, {} environments of {}", core.backend_name(), core.len(), args.suite));
     let node = create_node(&run, "policy")?;
     let observations = Receiver::<ObservationBatch>::new(&node, &run, args.wait)?;
     let mut actions = Sender::<ActionBatch>::new(&node, &run)?;

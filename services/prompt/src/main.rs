@@ -52,7 +52,7 @@ fn main() -> ExitCode {
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("pd-prompt: error: {e}");
+            pd_protocol::log_line(&format!("pd-prompt: error: {e}"));
             ExitCode::FAILURE
         }
     }
@@ -67,7 +67,7 @@ fn run(args: Args) -> Result<(), PromptError> {
     };
     let spec = PromptSpec { source, data: args.data.clone(), quality: args.quality, seed: args.seed };
     let mut backend = spec.build();
-    eprintln!("pd-prompt: {} prompts, data from {}", spec.describe(), args.data.display());
+    pd_protocol::log_line(&format!("pd-prompt: {} prompts, data from {}", spec.describe(), args.data.display()));
     let node = create_node(&run, "prompt")?;
     let requests = Receiver::<PromptRequest>::new(&node, &run, WaitStrategy::RARE)?;
     let mut prompts = Sender::<Prompt>::new(&node, &run)?;

@@ -6,6 +6,7 @@
 //! - [`version`]: the layout fingerprint that makes two different builds refuse to talk.
 //! - [`Sender`] and [`Receiver`] ends of a channel, and the receiver's [`WaitStrategy`].
 //! - [`cleanup`]: finding and removing a run's files once it has ended.
+//! - [`log_line`]: one whole line on the stderr the launcher and its children share.
 //!
 //! A service's loop reads like iceoryx2's examples:
 //!
@@ -31,6 +32,7 @@
 mod channel;
 pub mod cleanup;
 mod error;
+mod log;
 pub mod messages;
 pub mod names;
 pub mod qos;
@@ -38,6 +40,7 @@ pub mod version;
 
 pub use channel::{LatencyLog, Received, Receiver, RunNode, Sender, WaitStrategy, create_node, reader_ready};
 pub use error::{ProtocolError, Result};
+pub use log::log_line;
 pub use messages::{
     ActionBatch, DenoiseFrame, EpisodeResult, GeneratorId, Hop, LatencySample, MAX_ACT_DIM, MAX_BODIES, MAX_ENVS,
     MAX_OBS_DIM, Message, MessageHeader, ObservationBatch, MAX_PROMPT_TOKENS, Prompt, PromptRequest, RolloutFrame,
