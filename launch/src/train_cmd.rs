@@ -15,6 +15,9 @@ use crate::viewer_args::{CurveLog, ViewerOutputArgs};
 pub enum TrainCommand {
     /// Multi-task pre-training of Prompt-DT on the training tasks' expert
     /// data, each history segment with a prompt from its own task.
+    /// Resumable: a stopped run leaves its state in --out (saved every
+    /// minute), and the same command goes on from there to the weights an
+    /// unbroken run would have.
     Dt(TrainDtArgs),
     /// Pre-train the prompt diffuser on the training tasks' prompts (the
     /// tails of their expert episodes), for a frozen Prompt-DT. By default
@@ -119,6 +122,10 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
                 println!("step {step}/{steps}: {line}");
             }
             bar.set_message(line);
+        }
+        DtEvent::Resumed { step, path } => {
+            bar.set_position(step as u64);
+            bar.println(format!("resumed at step {step} from the stopped run in {}", path.display()));
         }
         DtEvent::Saved { dir } => bar.println(format!("checkpoint -> {}", dir.display())),
     };

@@ -9,9 +9,10 @@
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Result, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::ParamsAdamW;
 use serde::{Deserialize, Serialize};
 
+use crate::adamw::AdamW;
 use crate::ModelError;
 
 /// Which gradients make the update.

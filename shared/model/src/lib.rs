@@ -10,8 +10,10 @@
 //!   the one type the trainer and the prompt service use for either model.
 //! - [`guided_update`]: its update from the diffusion and the PLM's gradients.
 //! - [`train_diffuser`]: its pre-training and fine-tuning against a frozen PLM.
+//! - [`adamw`]: the optimiser every training here uses, its state saved for resuming.
 //! - [`baselines`]: the paper's other tuning methods on the same frozen PLM.
 
+pub mod adamw;
 pub mod baselines;
 pub mod dt_policy;
 mod error;

@@ -7,14 +7,15 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{ParamsAdamW, VarBuilder, VarMap};
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality, SegmentConfig, SegmentSampler, StateStats};
 use pd_sim::Suite;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::adamw::{AdamW, AdamWState};
 use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, PromptDtConfig};
 use crate::seeded_init::seeded_var_builder;
 use crate::ModelError;
@@ -129,6 +130,8 @@ pub const CODE_VERSION: &str = concat!("pd-model ", env!("CARGO_PKG_VERSION"), "
 pub enum DtEvent {
     /// Every `report_every` steps: the mean loss since the last report.
     Progress { step: usize, steps: usize, loss: f64, grad_norm: f64, lr: f64, segments_per_s: f64 },
+    /// A stopped run's state was read back: the run goes on at `step`.
+    Resumed { step: usize, path: PathBuf },
     Saved { dir: PathBuf },
 }
 
@@ -172,9 +175,38 @@ pub struct DtTrainer<'a> {
     stats: &'a StateStats,
     sampler: SegmentSampler<'a>,
     varmap: VarMap,
+    /// The trained variables by name, in name order: the optimiser's
+    /// moments and the gradient norm's sum follow it, whatever the order
+    /// of the var map's hash.
+    vars: Vec<(String, Var)>,
     model: PromptDt,
     opt: AdamW,
     rng: ChaCha8Rng,
+    /// The step [`run`](DtTrainer::run) takes next.
+    next_step: usize,
+    /// The losses and gradient norms since the last report.
+    window: (Vec<f64>, Vec<f64>),
+}
+
+/// How often a run saves its state for resuming, at the least.
+const SAVE_EVERY: std::time::Duration = std::time::Duration::from_secs(60);
+
+/// A stopped run's file in the checkpoint's folder: weights, moments and
+/// [`StoppedRun`] in one safetensors file, whole or not at all.
+pub const STOPPED_RUN_FILE: &str = "stopped-run.safetensors";
+
+/// What a stopped run must match to go on, and where it was.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StoppedRun {
+    code_version: String,
+    training: DtTrainConfig,
+    tasks: Vec<usize>,
+    step: usize,
+    optimiser_steps: usize,
+    /// The ChaCha8 stream's word position (a u128, as text).
+    rng_word_pos: String,
+    window_losses: Vec<f64>,
+    window_norms: Vec<f64>,
 }
 
 impl<'a> DtTrainer<'a> {
@@ -200,8 +232,11 @@ impl<'a> DtTrainer<'a> {
             Some(dir) => build_on_weights(dir, Some(&mut varmap), |vb| PromptDt::new(model_config.clone(), vb))?,
             None => PromptDt::new(model_config.clone(), seeded_var_builder(&varmap, config.seed))?,
         };
-        let opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
-        Ok(DtTrainer { config: config.clone(), model_config, stats, sampler, varmap, model, opt, rng: ChaCha8Rng::seed_from_u64(config.seed) })
+        let mut vars: Vec<(String, Var)> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let opt = AdamW::new(vars.iter().map(|(_, v)| v.clone()).collect(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
+        let rng = ChaCha8Rng::seed_from_u64(config.seed);
+        Ok(DtTrainer { config: config.clone(), model_config, stats, sampler, varmap, vars, model, opt, rng, next_step: 0, window: Default::default() })
     }
 
     /// Optimisation step `step` (from 0) on a fresh batch: the loss and the gradient norm before clipping.
@@ -211,30 +246,121 @@ impl<'a> DtTrainer<'a> {
         let prompt = if self.config.prompted { Some(tokens_from_segments(&batch.prompt, &Device::Cpu)?) } else { None };
         let loss = self.model.action_loss(&history, prompt.as_ref(), None, &mut Mode::Train(&mut self.rng))?;
         let mut grads = loss.backward()?;
-        let norm = clip_grad_norm(&self.varmap.all_vars(), &mut grads, self.config.clip_norm)?;
+        let vars: Vec<Var> = self.vars.iter().map(|(_, v)| v.clone()).collect();
+        let norm = clip_grad_norm(&vars, &mut grads, self.config.clip_norm)?;
         self.opt.set_learning_rate(self.config.lr_at(step));
         self.opt.step(&grads)?;
         Ok((loss.to_scalar::<f32>()? as f64, norm))
     }
 
-    /// Runs every step of the config, reporting through `on_event`; the mean loss of the last report.
-    pub fn run(&mut self, report_every: usize, on_event: &dyn Fn(DtEvent)) -> Result<f64, ModelError> {
+    /// Runs the steps from where the trainer is up to `until` (at most the
+    /// config's), reporting through `on_event`; with `stopped_run`, saves
+    /// its state there at least every minute and when it returns, so a
+    /// later [`resume`](DtTrainer::resume) goes on from there. Gives the
+    /// mean loss of the last report window.
+    pub fn run(&mut self, until: usize, report_every: usize, stopped_run: Option<&Path>, on_event: &dyn Fn(DtEvent)) -> Result<f64, ModelError> {
         let steps = self.config.steps;
-        let (mut since, mut losses, mut norms) = (Instant::now(), Vec::new(), Vec::new());
-        for step in 0..steps {
+        let until = until.min(steps);
+        let (mut since, mut saved) = (Instant::now(), Instant::now());
+        let mut timed = self.window.0.len();
+        for step in self.next_step..until {
             let (loss, norm) = self.step(step)?;
-            losses.push(loss);
-            norms.push(norm);
+            self.window.0.push(loss);
+            self.window.1.push(norm);
+            self.next_step = step + 1;
             if (step + 1) % report_every.max(1) == 0 || step + 1 == steps {
+                let (losses, norms) = &self.window;
                 let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-                let segments_per_s = (losses.len() * self.config.batch_size) as f64 / since.elapsed().as_secs_f64();
-                on_event(DtEvent::Progress { step: step + 1, steps, loss: mean(&losses), grad_norm: mean(&norms), lr: self.config.lr_at(step), segments_per_s });
+                let segments_per_s = ((losses.len() - timed) * self.config.batch_size) as f64 / since.elapsed().as_secs_f64();
+                on_event(DtEvent::Progress { step: step + 1, steps, loss: mean(losses), grad_norm: mean(norms), lr: self.config.lr_at(step), segments_per_s });
                 if step + 1 < steps {
-                    (since, losses, norms) = (Instant::now(), Vec::new(), Vec::new());
+                    (since, timed, self.window) = (Instant::now(), 0, Default::default());
                 }
             }
+            if let Some(path) = stopped_run.filter(|_| saved.elapsed() >= SAVE_EVERY && step + 1 < until) {
+                self.save_stopped_run(path)?;
+                saved = Instant::now();
+            }
         }
-        Ok(losses.iter().sum::<f64>() / losses.len().max(1) as f64)
+        if let Some(path) = stopped_run.filter(|_| self.next_step < steps) {
+            self.save_stopped_run(path)?;
+        }
+        Ok(self.window.0.iter().sum::<f64>() / self.window.0.len().max(1) as f64)
+    }
+
+    /// The step the next [`run`](DtTrainer::run) starts from.
+    pub fn next_step(&self) -> usize {
+        self.next_step
+    }
+
+    fn stopped_run(&self) -> StoppedRun {
+        StoppedRun {
+            code_version: CODE_VERSION.to_string(),
+            training: self.config.clone(),
+            tasks: self.sampler.tasks(),
+            step: self.next_step,
+            optimiser_steps: self.opt.steps(),
+            rng_word_pos: self.rng.get_word_pos().to_string(),
+            window_losses: self.window.0.clone(),
+            window_norms: self.window.1.clone(),
+        }
+    }
+
+    fn save_stopped_run(&self, path: &Path) -> Result<(), ModelError> {
+        let optimiser = self.opt.state()?;
+        let mut tensors = std::collections::HashMap::new();
+        for ((name, var), (first, second)) in self.vars.iter().zip(optimiser.moments) {
+            tensors.insert(format!("weights/{name}"), var.as_tensor().clone());
+            tensors.insert(format!("first_moment/{name}"), first);
+            tensors.insert(format!("second_moment/{name}"), second);
+        }
+        let state = self.stopped_run();
+        let metadata = std::collections::HashMap::from([("stopped_run".to_string(), serde_json::to_string(&state).expect("plain data serialises"))]);
+        let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), Some(metadata)).map_err(|e| ModelError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() })?;
+        pd_sim::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write { path: path.to_path_buf(), source })
+    }
+
+    /// Goes on from the stopped run saved at `path` if there is one: its
+    /// weights, moments, random stream and step. `Ok(None)` when there is
+    /// no such file; an error, naming the setting that differs, when it is a
+    /// run of other settings, data or code.
+    pub fn resume(&mut self, path: &Path) -> Result<Option<usize>, ModelError> {
+        let bytes = match std::fs::read(path) {
+            Ok(bytes) => bytes,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(ModelError::Checkpoint { path: path.to_path_buf(), reason: format!("could not read it: {e}") }),
+        };
+        let bad = |reason: String| ModelError::Checkpoint { path: path.to_path_buf(), reason: format!("{reason}; delete it to start the training afresh") };
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(format!("not a stopped run's file ({e})")))?;
+        let text = header.metadata().as_ref().and_then(|m| m.get("stopped_run")).ok_or_else(|| bad("no stopped_run metadata".into()))?;
+        let state: StoppedRun = serde_json::from_str(text).map_err(|e| bad(format!("its stopped_run metadata does not parse ({e})")))?;
+        let here = self.stopped_run();
+        if state.code_version != here.code_version {
+            return Err(bad(format!("stopped by {}, this is {}", state.code_version, here.code_version)));
+        }
+        if state.training != here.training {
+            return Err(bad(format!("a run of other settings ({:?}), not these ({:?}): run it with those to go on", state.training, here.training)));
+        }
+        if state.tasks != here.tasks {
+            return Err(bad(format!("a run on tasks {:?}, not {:?}", state.tasks, here.tasks)));
+        }
+        let word_pos: u128 = state.rng_word_pos.parse().map_err(|_| bad(format!("rng_word_pos '{}' is not a number", state.rng_word_pos)))?;
+        let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
+        let tensor = |kind: &str, name: &str| tensors.get(&format!("{kind}/{name}")).cloned().ok_or_else(|| bad(format!("no tensor '{kind}/{name}'")));
+        let mut moments = Vec::with_capacity(self.vars.len());
+        for (name, var) in &self.vars {
+            let weights = tensor("weights", name)?;
+            if weights.dims() != var.dims() {
+                return Err(bad(format!("'weights/{name}' has shape {:?}, the model's is {:?}", weights.dims(), var.dims())));
+            }
+            var.set(&weights)?;
+            moments.push((tensor("first_moment", name)?, tensor("second_moment", name)?));
+        }
+        self.opt.restore(&AdamWState { steps: state.optimiser_steps, moments }).map_err(bad)?;
+        self.rng.set_word_pos(word_pos);
+        self.next_step = state.step;
+        self.window = (state.window_losses, state.window_norms);
+        Ok(Some(state.step))
     }
 
     /// Writes the current weights and `checkpoint` into `out`.
@@ -244,12 +370,19 @@ impl<'a> DtTrainer<'a> {
 }
 
 /// Trains a Prompt-DT on `datasets` (the training tasks' expert data) and
-/// writes the checkpoint into `out`.
+/// writes the checkpoint into `out`. A run stopped part-way (killed, out
+/// of time) left its state in `out/`[`STOPPED_RUN_FILE`]; the next call
+/// with the same settings goes on from there and ends with the weights
+/// an unbroken run would have.
 pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, out: &Path, report_every: usize, on_event: &dyn Fn(DtEvent)) -> Result<DtCheckpoint, ModelError> {
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let stats = StateStats::from_datasets(&refs)?;
     let mut trainer = DtTrainer::new(config, &refs, &stats)?;
-    let final_loss = trainer.run(report_every, on_event)?;
+    let stopped_run = out.join(STOPPED_RUN_FILE);
+    if let Some(step) = trainer.resume(&stopped_run)? {
+        on_event(DtEvent::Resumed { step, path: stopped_run.clone() });
+    }
+    let final_loss = trainer.run(config.steps, report_every, Some(&stopped_run), on_event)?;
     let checkpoint = DtCheckpoint {
         code_version: CODE_VERSION.to_string(),
         suite: config.suite,
@@ -264,6 +397,10 @@ pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, 
         adaptor: None,
     };
     trainer.save(&checkpoint, out)?;
+    match std::fs::remove_file(&stopped_run) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(ModelError::Write { path: stopped_run, source: e }),
+        _ => {}
+    }
     on_event(DtEvent::Saved { dir: out.to_path_buf() });
     Ok(checkpoint)
 }

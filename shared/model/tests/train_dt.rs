@@ -1,13 +1,15 @@
 //! Prompt-DT pre-training at smoke scale on the committed few-shot data: it
 //! runs, lowers the loss, writes a checkpoint that loads back with the same
-//! predictions, refuses a checkpoint of another suite or code version, and
-//! makes the same model from the same seed.
+//! predictions, refuses a checkpoint of another suite or code version,
+//! makes the same model from the same seed, and goes on after a stop to
+//! the weights of an unbroken run.
 
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use pd_data::{Dataset, SegmentSampler};
-use pd_model::{load_checkpoint, load_expert_data, tokens_from_segments, train_dt, DtTrainConfig, ModelError, Mode, Scale};
+use pd_model::train_dt::STOPPED_RUN_FILE;
+use pd_model::{load_checkpoint, load_expert_data, tokens_from_segments, train_dt, DtEvent, DtTrainConfig, DtTrainer, ModelError, Mode, Scale};
 use pd_sim::Suite;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -106,4 +108,73 @@ fn seeded_initialisers_follow_candles_distributions() {
     let again = pd_model::seeded_init::seeded_var_builder(&candle_nn::VarMap::new(), 7);
     let same = candle_nn::linear(256, 512, again.pp("fc")).unwrap();
     assert_eq!(same.weight().to_vec2::<f32>().unwrap(), layer.weight().to_vec2::<f32>().unwrap());
+}
+
+/// A run stopped at step 3 of 6 and started again ends with the bytes of
+/// an unbroken run: weights, moments, random stream and the loss window
+/// (reports every 4 steps, so the stop falls inside one) all come back.
+/// A stopped run of other settings is refused, by name.
+#[test]
+fn a_stopped_run_goes_on_to_the_weights_of_an_unbroken_one() {
+    let suite = Suite::CheetahVel;
+    let datasets = load_expert_data(&fewshot(), suite, &[2, 7]).unwrap();
+    let config = DtTrainConfig { steps: 6, ..DtTrainConfig::new(suite, Scale::Smoke, true, 5) };
+    let dir = |run: &str| std::env::temp_dir().join(format!("pd-dt-resume-{}-{run}", std::process::id()));
+    let (unbroken, resumed) = (dir("unbroken"), dir("resumed"));
+    let whole = train_dt(&config, &datasets, &fewshot(), &unbroken, 4, &|_| {}).unwrap();
+
+    let refs: Vec<&Dataset> = datasets.iter().collect();
+    let stats = pd_data::StateStats::from_datasets(&refs).unwrap();
+    std::fs::create_dir_all(&resumed).unwrap();
+    let stopped_run = resumed.join(STOPPED_RUN_FILE);
+    let mut first = DtTrainer::new(&config, &refs, &stats).unwrap();
+    first.run(3, 4, Some(&stopped_run), &|_| {}).unwrap();
+    assert!(stopped_run.is_file(), "the stop left its state");
+    drop(first);
+
+    let events = std::sync::Mutex::new(Vec::new());
+    let again = train_dt(&config, &datasets, &fewshot(), &resumed, 4, &|e| events.lock().unwrap().push(e)).unwrap();
+    let events = events.into_inner().unwrap();
+    assert!(matches!(events.first(), Some(DtEvent::Resumed { step: 3, .. })), "{events:?}");
+    let steps: Vec<usize> = events.iter().filter_map(|e| if let DtEvent::Progress { step, .. } = e { Some(*step) } else { None }).collect();
+    assert_eq!(steps, vec![4, 6], "the resumed run reports only its own steps");
+    let weights = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
+    assert!(weights(&unbroken) == weights(&resumed), "resumed weights differ from the unbroken run's");
+    assert_eq!(again.final_loss.to_bits(), whole.final_loss.to_bits(), "the last report's loss window came back whole");
+    assert!(!stopped_run.exists(), "a finished run removes its stopped state");
+
+    let mut other = DtTrainer::new(&config, &refs, &stats).unwrap();
+    other.run(2, 4, Some(&stopped_run), &|_| {}).unwrap();
+    let longer = DtTrainConfig { steps: 8, ..config.clone() };
+    let err = train_dt(&longer, &datasets, &fewshot(), &resumed, 4, &|_| {}).unwrap_err();
+    let message = err.to_string();
+    assert!(matches!(err, ModelError::Checkpoint { .. }) && message.contains(STOPPED_RUN_FILE) && message.contains("other settings") && message.contains("delete it"), "{message}");
+    assert!(stopped_run.is_file(), "a refused stopped run is kept");
+    for d in [unbroken, resumed] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}
+
+/// The optimiser is candle-nn's AdamW operation for operation (its moments
+/// are private there, ours are saved for resuming): the same weights, bit
+/// for bit, after steps with weight decay and a changing learning rate.
+#[test]
+fn adamw_updates_as_candles_does() {
+    use candle_core::{Tensor, Var};
+    use candle_nn::Optimizer;
+    let params = candle_nn::ParamsAdamW { lr: 3e-3, beta2: 0.95, weight_decay: 1e-2, ..Default::default() };
+    let start = Tensor::arange(0f32, 12.0, &Device::Cpu).unwrap().reshape((3, 4)).unwrap();
+    let (ours, theirs) = (Var::from_tensor(&start).unwrap(), Var::from_tensor(&start).unwrap());
+    let mut ours_opt = pd_model::adamw::AdamW::new(vec![ours.clone()], params.clone()).unwrap();
+    let mut theirs_opt = candle_nn::AdamW::new(vec![theirs.clone()], params).unwrap();
+    for step in 0..4 {
+        let lr = 3e-3 / (step + 1) as f64;
+        ours_opt.set_learning_rate(lr);
+        theirs_opt.set_learning_rate(lr);
+        ours_opt.step(&(ours.as_tensor().sin().unwrap().sum_all().unwrap()).backward().unwrap()).unwrap();
+        theirs_opt.step(&(theirs.as_tensor().sin().unwrap().sum_all().unwrap()).backward().unwrap()).unwrap();
+    }
+    let values = |v: &Var| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(values(&ours), values(&theirs));
+    assert_ne!(values(&ours), values(&Var::from_tensor(&start).unwrap()), "the steps moved the weights");
 }

@@ -11,13 +11,14 @@
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Init, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{Init, ParamsAdamW, VarBuilder, VarMap};
 use pd_data::{Dataset, SegmentSampler};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::{first_and_final, parameter_count, TuneReport, TuneSettings};
+use crate::adamw::AdamW;
 use crate::fused::Linear;
 use crate::prompt_dt::{tokens_from_segments, Adaptor, Mode};
 use crate::train_diffuser::FrozenPlm;

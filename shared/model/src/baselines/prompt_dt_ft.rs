@@ -32,7 +32,7 @@ pub fn tune(plm_dir: &Path, data: &Dataset, settings: &TuneSettings, out: &Path)
     let datasets = [data];
     let mut trainer = DtTrainer::from_checkpoint(&config, &datasets, &plm.state_stats, plm_dir)?;
     let losses = std::cell::RefCell::new(Vec::new());
-    trainer.run(1, &|event| {
+    trainer.run(config.steps, 1, None, &|event| {
         if let DtEvent::Progress { loss, .. } = event {
             losses.borrow_mut().push(loss);
         }

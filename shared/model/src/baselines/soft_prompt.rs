@@ -7,12 +7,13 @@
 use std::path::Path;
 
 use candle_core::{Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::ParamsAdamW;
 use pd_data::{Dataset, SegmentSampler};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::{first_and_final, initial_prompt, parameter_count, prompt_tokens, prompt_values, real_tokens, TuneReport, TuneSettings, TunedPrompt};
+use crate::adamw::AdamW;
 use crate::prompt_dt::{tokens_from_segments, Mode};
 use crate::train_diffuser::FrozenPlm;
 use crate::train_dt::clip_grad_norm;
