@@ -242,3 +242,26 @@ fn cells_made_from_other_checkpoints_are_stale() {
     assert!(md.contains("## Table 1") && md.contains("summed over them; shared models trained by the run itself, such as a pre-trained diffuser, come on top): cheetah-vel 3 min."), "{md}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A seed that a stopped run left part-done is not averaged over its few
+/// tasks beside the complete seeds: the summary leaves it out and says so.
+#[test]
+fn a_part_done_seed_is_left_out_of_the_summary() {
+    use pd_data::Quality;
+    use pd_launch::experiment::{Budget, Cell, CellResult, Experiment, Method};
+    use pd_launch::report::summarise;
+    use pd_model::{GeneratorKind, Guidance, Scale};
+    use pd_sim::Suite;
+
+    let result = |task: usize, seed: u64, mean_return: f64| {
+        let cell = Cell { experiment: Experiment::Table2, suite: Suite::CheetahVel, method: Method::PromptTuningDt, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5 };
+        CellResult { cell, budget: Budget::for_scale(Scale::Cpu), tuning: None, returns: vec![mean_return], mean_return, expert_return: None, random_return: None, normalised: None, tune_seconds: 0.0, eval_seconds: 1.0, checkpoints: None, guidance: None }
+    };
+    let cells = [result(2, 0, -40.0), result(7, 0, -60.0), result(2, 1, -10.0)];
+    let refs: Vec<&CellResult> = cells.iter().collect();
+    let summary = summarise(&refs).unwrap();
+    assert_eq!((summary.mean, summary.seeds, summary.partial_seeds, summary.cells), (-50.0, 1, 1, 2), "seed 0's two tasks only: {summary:?}");
+    let both = [result(2, 0, -40.0), result(7, 0, -60.0), result(2, 1, -10.0), result(7, 1, -30.0)];
+    let summary = summarise(&both.iter().collect::<Vec<_>>()).unwrap();
+    assert_eq!((summary.mean, summary.seeds, summary.partial_seeds), (-35.0, 2, 0), "{summary:?}");
+}

@@ -54,6 +54,8 @@ pub struct Summary {
     pub normalised: Option<f64>,
     pub normalised_std: Option<f64>,
     pub seeds: usize,
+    /// Seeds with fewer tasks than the others, left out of the numbers.
+    pub partial_seeds: usize,
     pub cells: usize,
 }
 
@@ -66,11 +68,17 @@ pub fn summarise(cells: &[&CellResult]) -> Option<Summary> {
     for c in cells {
         by_seed.entry(c.cell.seed).or_default().push(c);
     }
+    // A seed a stopped run left part-done would be averaged over fewer
+    // tasks than the others: only the seeds with the most tasks count.
+    let most = by_seed.values().map(Vec::len).max().unwrap_or(0);
+    let seeds_run = by_seed.len();
+    by_seed.retain(|_, cs| cs.len() == most);
+    let cells: Vec<&CellResult> = by_seed.values().flatten().copied().collect();
     let returns: Vec<f64> = by_seed.values().map(|cs| mean_std(&cs.iter().map(|c| c.mean_return).collect::<Vec<_>>()).0).collect();
     let normalised: Option<Vec<f64>> = by_seed.values().map(|cs| cs.iter().map(|c| c.normalised).collect::<Option<Vec<f64>>>().map(|n| mean_std(&n).0)).collect();
     let (mean, std) = mean_std(&returns);
     let n = normalised.as_deref().map(mean_std);
-    Some(Summary { mean, std, normalised: n.map(|n| n.0), normalised_std: n.map(|n| n.1), seeds: by_seed.len(), cells: cells.len() })
+    Some(Summary { mean, std, normalised: n.map(|n| n.0), normalised_std: n.map(|n| n.1), seeds: by_seed.len(), partial_seeds: seeds_run - by_seed.len(), cells: cells.len() })
 }
 
 /// The paper's numbers (mean ± std), for the cells our tables share with it.
@@ -125,17 +133,19 @@ mod paper {
 }
 
 fn ours(s: Option<Summary>) -> String {
-    match s {
-        None => "not run".into(),
+    let Some(s) = s else { return "not run".into() };
+    let text = if s.seeds < 2 {
         // One seed has no spread over seeds to give.
-        Some(s) if s.seeds < 2 => {
-            let n = s.normalised.map_or(String::new(), |n| format!(" (norm. {n:.1})"));
-            format!("{:.1}{n}, 1 seed", s.mean)
-        }
-        Some(s) => {
-            let n = s.normalised.map_or(String::new(), |n| format!(" (norm. {n:.1} ± {:.1})", s.normalised_std.unwrap_or(0.0)));
-            format!("{:.1} ± {:.1}{n}", s.mean, s.std)
-        }
+        let n = s.normalised.map_or(String::new(), |n| format!(" (norm. {n:.1})"));
+        format!("{:.1}{n}, 1 seed", s.mean)
+    } else {
+        let n = s.normalised.map_or(String::new(), |n| format!(" (norm. {n:.1} ± {:.1})", s.normalised_std.unwrap_or(0.0)));
+        format!("{:.1} ± {:.1}{n}", s.mean, s.std)
+    };
+    match s.partial_seeds {
+        0 => text,
+        1 => format!("{text} (1 part-done seed left out)"),
+        n => format!("{text} ({n} part-done seeds left out)"),
     }
 }
 
