@@ -175,10 +175,11 @@ pub struct DtTrainer<'a> {
     stats: &'a StateStats,
     sampler: SegmentSampler<'a>,
     varmap: VarMap,
-    /// The trained variables by name, in name order: the optimiser's
-    /// moments and the gradient norm's sum follow it, whatever the order
-    /// of the var map's hash.
-    vars: Vec<(String, Var)>,
+    /// The trained variables and their names, in name order: the
+    /// optimiser's moments and the gradient norm's sum follow it, whatever
+    /// the order of the var map's hash.
+    vars: Vec<Var>,
+    names: Vec<String>,
     model: PromptDt,
     opt: AdamW,
     rng: ChaCha8Rng,
@@ -232,11 +233,12 @@ impl<'a> DtTrainer<'a> {
             Some(dir) => build_on_weights(dir, Some(&mut varmap), |vb| PromptDt::new(model_config.clone(), vb))?,
             None => PromptDt::new(model_config.clone(), seeded_var_builder(&varmap, config.seed))?,
         };
-        let mut vars: Vec<(String, Var)> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let opt = AdamW::new(vars.iter().map(|(_, v)| v.clone()).collect(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
+        let mut named: Vec<(String, Var)> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        let (names, vars): (Vec<String>, Vec<Var>) = named.into_iter().unzip();
+        let opt = AdamW::new(vars.clone(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
-        Ok(DtTrainer { config: config.clone(), model_config, stats, sampler, varmap, vars, model, opt, rng, next_step: 0, window: Default::default() })
+        Ok(DtTrainer { config: config.clone(), model_config, stats, sampler, varmap, vars, names, model, opt, rng, next_step: 0, window: Default::default() })
     }
 
     /// Optimisation step `step` (from 0) on a fresh batch: the loss and the gradient norm before clipping.
@@ -246,8 +248,7 @@ impl<'a> DtTrainer<'a> {
         let prompt = if self.config.prompted { Some(tokens_from_segments(&batch.prompt, &Device::Cpu)?) } else { None };
         let loss = self.model.action_loss(&history, prompt.as_ref(), None, &mut Mode::Train(&mut self.rng))?;
         let mut grads = loss.backward()?;
-        let vars: Vec<Var> = self.vars.iter().map(|(_, v)| v.clone()).collect();
-        let norm = clip_grad_norm(&vars, &mut grads, self.config.clip_norm)?;
+        let norm = clip_grad_norm(&self.vars, &mut grads, self.config.clip_norm)?;
         self.opt.set_learning_rate(self.config.lr_at(step));
         self.opt.step(&grads)?;
         Ok((loss.to_scalar::<f32>()? as f64, norm))
@@ -288,11 +289,6 @@ impl<'a> DtTrainer<'a> {
         Ok(self.window.0.iter().sum::<f64>() / self.window.0.len().max(1) as f64)
     }
 
-    /// The step the next [`run`](DtTrainer::run) starts from.
-    pub fn next_step(&self) -> usize {
-        self.next_step
-    }
-
     fn stopped_run(&self) -> StoppedRun {
         StoppedRun {
             code_version: CODE_VERSION.to_string(),
@@ -309,15 +305,13 @@ impl<'a> DtTrainer<'a> {
     fn save_stopped_run(&self, path: &Path) -> Result<(), ModelError> {
         let optimiser = self.opt.state()?;
         let mut tensors = std::collections::HashMap::new();
-        for ((name, var), (first, second)) in self.vars.iter().zip(optimiser.moments) {
+        for ((name, var), (first, second)) in self.names.iter().zip(&self.vars).zip(optimiser.moments) {
             tensors.insert(format!("weights/{name}"), var.as_tensor().clone());
             tensors.insert(format!("first_moment/{name}"), first);
             tensors.insert(format!("second_moment/{name}"), second);
         }
-        let state = self.stopped_run();
-        let metadata = std::collections::HashMap::from([("stopped_run".to_string(), serde_json::to_string(&state).expect("plain data serialises"))]);
-        let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), Some(metadata)).map_err(|e| ModelError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() })?;
-        pd_sim::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write { path: path.to_path_buf(), source })
+        let metadata = std::collections::HashMap::from([("stopped_run".to_string(), serde_json::to_string(&self.stopped_run()).expect("plain data serialises"))]);
+        write_safetensors(&tensors, Some(metadata), path)
     }
 
     /// Goes on from the stopped run saved at `path` if there is one: its
@@ -348,7 +342,7 @@ impl<'a> DtTrainer<'a> {
         let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
         let tensor = |kind: &str, name: &str| tensors.get(&format!("{kind}/{name}")).cloned().ok_or_else(|| bad(format!("no tensor '{kind}/{name}'")));
         let mut moments = Vec::with_capacity(self.vars.len());
-        for (name, var) in &self.vars {
+        for (name, var) in self.names.iter().zip(&self.vars) {
             let weights = tensor("weights", name)?;
             if weights.dims() != var.dims() {
                 return Err(bad(format!("'weights/{name}' has shape {:?}, the model's is {:?}", weights.dims(), var.dims())));
@@ -420,10 +414,14 @@ pub(crate) fn varmap_tensors(varmap: &VarMap) -> std::collections::HashMap<Strin
 
 /// Writes `tensors` and `checkpoint` into `out`, each file whole or not at all.
 pub(crate) fn save_tensors(tensors: &std::collections::HashMap<String, Tensor>, checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelError> {
-    let weights = out.join(WEIGHTS_FILE);
-    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() })?;
-    pd_sim::atomic::write_atomically(&weights, &bytes).map_err(|source| ModelError::Write { path: weights.clone(), source })?;
+    write_safetensors(tensors, None, &out.join(WEIGHTS_FILE))?;
     write_config(checkpoint, out)
+}
+
+/// Writes `tensors` (and `metadata`, the header's strings) as safetensors at `path`, whole or not at all.
+fn write_safetensors(tensors: &std::collections::HashMap<String, Tensor>, metadata: Option<std::collections::HashMap<String, String>>, path: &Path) -> Result<(), ModelError> {
+    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), metadata).map_err(|e| ModelError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() })?;
+    pd_sim::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write { path: path.to_path_buf(), source })
 }
 
 /// Writes `checkpoint` as `out/config.json`, whole or not at all.
