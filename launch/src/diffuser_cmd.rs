@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
-use pd_model::{load_expert_data, read_diffuser_config, run_diffuser_training, DiffuserProgress, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
+use pd_model::{load_expert_data, read_diffuser_config, run_diffuser_training, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
@@ -104,7 +104,15 @@ fn run_config(args: &DiffuserRunArgs, stage: Stage, default_guidance: Guidance) 
 fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &DiffuserRunArgs, data: &Path, title: String) -> Result<(), CliError> {
     let bar = progress_bar(config.steps as u64, "steps", title.clone());
     let mut curves = CurveLog::start(&title, &args.viewer)?;
-    let mut on_progress = |p: &DiffuserProgress| {
+    let mut on_event = |event: &DiffuserEvent| {
+        let p = match event {
+            DiffuserEvent::Progress(p) => p,
+            DiffuserEvent::Resumed { step, path } => {
+                bar.set_position(*step as u64);
+                bar.println(format!("resumed at step {step} from the stopped run in {}", path.display()));
+                return;
+            }
+        };
         bar.set_position(p.step as u64);
         let g = &p.guidance;
         let mut values = vec![("g_dm_norm", g.dm_norm), ("g_dt_norm", g.dt_norm), ("cosine", g.cosine), ("projected_share", p.projected_share), ("steps_per_s", p.steps_per_s)];
@@ -121,7 +129,7 @@ fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &Dif
         bar.set_message(line);
     };
     let report_every = (config.steps / 100).max(1);
-    let checkpoint = run_diffuser_training(trainer, &args.plm, data, &args.out, report_every, &mut on_progress);
+    let checkpoint = run_diffuser_training(trainer, &args.plm, data, &args.out, report_every, &mut on_event);
     bar.finish_and_clear();
     curves.finish()?;
     let checkpoint = checkpoint?;

@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality, PROMPT_LEN};
 use pd_model::baselines::{adaptor, first_and_final, parameter_count, prompt_dt_ft, prompt_tuning_dt, soft_prompt, TuneReport, TuneSettings};
-use pd_model::{read_dt_config, run_diffuser_training, with_prompt_len, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
+use pd_model::{read_dt_config, run_diffuser_training, with_prompt_len, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
 use pd_policy::{BackendKind, BackendSpec};
 use pd_prompt::{Condition, PromptSource, PromptSpec};
 use pd_sim::Suite;
@@ -473,7 +473,11 @@ impl ExperimentConfig {
             let config = DiffuserTrainConfig { generator: kind, ..DiffuserTrainConfig::new(suite, Stage::Pretrain, self.budget.scale, Guidance::Dm, 1.0, 0) };
             let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, None).map_err(model_err)?;
             let report_every = (config.steps / 20).max(1);
-            run_diffuser_training(&mut trainer, plm_dir, root, &dir, report_every, &mut |p| {
+            run_diffuser_training(&mut trainer, plm_dir, root, &dir, report_every, &mut |event| {
+                let p = match event {
+                    DiffuserEvent::Progress(p) => p,
+                    DiffuserEvent::Resumed { step, .. } => return note(&format!("pre-training the {suite} {name}: resumed at step {step}")),
+                };
                 let loss = p.dm_loss.map_or(String::new(), |l| format!(", generative loss {l:.3}"));
                 note(&format!("pre-training the {suite} {name}: step {} of {}{loss}, {:.0} steps/s", p.step, p.steps, p.steps_per_s));
             })
@@ -602,9 +606,11 @@ impl ExperimentConfig {
                 };
                 let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
                 let (mut losses, mut steps) = (Vec::new(), Vec::new());
-                let checkpoint = run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |p| {
-                    losses.push(p.dt_loss.or(p.dm_loss).unwrap_or(f64::NAN));
-                    steps.push(p.guidance);
+                let checkpoint = run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |event| {
+                    if let DiffuserEvent::Progress(p) = event {
+                        losses.push(p.dt_loss.or(p.dm_loss).unwrap_or(f64::NAN));
+                        steps.push(p.guidance);
+                    }
                 })
                 .map_err(model_err)?;
                 *guidance = GuidanceSummary::of(&steps);

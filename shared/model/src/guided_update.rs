@@ -126,6 +126,11 @@ impl GuidedUpdate {
     }
 
     /// One step from the losses' gradient stores (`None` for a loss the variant does not use).
+    /// The optimiser, whose state a stopped run saves and puts back.
+    pub fn optimiser(&mut self) -> &mut AdamW {
+        &mut self.opt
+    }
+
     pub fn step(&mut self, dm: Option<&GradStore>, dt: Option<&GradStore>) -> Result<GuidanceStats> {
         let dm = dm.map(|g| gradients(&self.vars, g)).transpose()?.unwrap_or_default();
         let dt = dt.map(|g| gradients(&self.vars, g)).transpose()?.unwrap_or_default();

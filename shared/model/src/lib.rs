@@ -11,6 +11,7 @@
 //! - [`guided_update`]: its update from the diffusion and the PLM's gradients.
 //! - [`train_diffuser`]: its pre-training and fine-tuning against a frozen PLM.
 //! - [`adamw`]: the optimiser every training here uses, its state saved for resuming.
+//! - [`stopped_run`]: a training run's state on disk, to go on after a stop.
 //! - [`baselines`]: the paper's other tuning methods on the same frozen PLM.
 
 pub mod adamw;
@@ -25,6 +26,7 @@ pub mod prompt_diffuser;
 pub mod prompt_dt;
 pub mod prompt_vae;
 pub mod seeded_init;
+pub mod stopped_run;
 pub mod train_diffuser;
 pub mod train_dt;
 
@@ -36,4 +38,4 @@ pub use train_dt::{eval_target_return, load_checkpoint, load_expert_data, load_f
 pub use generator::{GeneratorKind, PromptGenerator};
 pub use guided_update::{merge, Guidance, GuidanceStats, GuidedUpdate};
 pub use prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling, Schedule};
-pub use train_diffuser::{load_diffuser, read_diffuser_config, run_diffuser_training, DiffuserCheckpoint, DiffuserProgress, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Stage, StepLog, DIFFUSER_VERSION};
+pub use train_diffuser::{load_diffuser, read_diffuser_config, run_diffuser_training, DiffuserCheckpoint, DiffuserEvent, DiffuserProgress, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Stage, StepLog, DIFFUSER_VERSION};

@@ -14,8 +14,9 @@
 //! update it.
 
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
-use candle_core::{Device, Tensor};
+use candle_core::{Device, Tensor, Var};
 use candle_nn::{ParamsAdamW, VarMap};
 use pd_data::{Dataset, SegmentConfig, SegmentSampler, Segments};
 use pd_sim::Suite;
@@ -28,7 +29,8 @@ use crate::guided_update::{Guidance, GuidanceStats, GuidedUpdate};
 use crate::prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptScaling};
 use crate::prompt_vae::vae_config;
 use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, Tokens};
-use crate::train_dt::{build_on_weights, load_frozen, read_json, save_checkpoint, DtCheckpoint, Scale, CONFIG_FILE};
+use crate::stopped_run::{self, named_vars, RunOf, RunState, SaveClock, STOPPED_RUN_FILE};
+use crate::train_dt::{build_on_weights, load_frozen, read_json, save_checkpoint, DtCheckpoint, DtTrainConfig, Scale, CONFIG_FILE};
 use crate::seeded_init::seeded_var_builder;
 use crate::ModelError;
 
@@ -182,8 +184,56 @@ pub struct DiffuserTrainer<'a> {
     diffuser: PromptGenerator,
     varmap: VarMap,
     scaling: PromptScaling,
+    /// The trained variables and their names, in name order (as the update holds them).
+    vars: Vec<Var>,
+    names: Vec<String>,
     update: GuidedUpdate,
     rng: ChaCha8Rng,
+    /// The step [`run`](DiffuserTrainer::run) takes next (from 0).
+    next_step: usize,
+    window: Window,
+}
+
+/// The losses and projections since the last report.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+struct Window {
+    dm_losses: Vec<f64>,
+    dt_losses: Vec<f64>,
+    projected: usize,
+}
+
+/// What a stopped run must match to go on, and where it was.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StoppedRun {
+    #[serde(flatten)]
+    run: RunOf<DiffuserTrainConfig>,
+    /// The frozen Prompt-DT's training and final loss: which PLM it tuned for.
+    plm_training: DtTrainConfig,
+    plm_final_loss: f64,
+    scaling: PromptScaling,
+    step: usize,
+    optimiser_steps: usize,
+    /// The ChaCha8 stream's position ([`stopped_run::stream_position`]).
+    rng_word_pos: String,
+    window: Window,
+}
+
+impl RunState for StoppedRun {
+    fn refusal(&self, saved: &StoppedRun) -> Option<String> {
+        if let Some(reason) = self.run.refusal(&saved.run) {
+            Some(reason)
+        } else if saved.plm_training != self.plm_training || saved.plm_final_loss.to_bits() != self.plm_final_loss.to_bits() {
+            Some("a run for another Prompt-DT: give the --plm it was started with".to_string())
+        } else if saved.scaling != self.scaling {
+            Some("a run from another starting diffuser or data (its prompt scaling differs)".to_string())
+        } else {
+            None
+        }
+    }
+
+    fn optimiser_steps(&self) -> usize {
+        self.optimiser_steps
+    }
 }
 
 impl<'a> DiffuserTrainer<'a> {
@@ -215,8 +265,10 @@ impl<'a> DiffuserTrainer<'a> {
             None => (PromptGenerator::new(model_config, seeded_var_builder(&varmap, config.seed))?, fit_scaling(plm, datasets)?),
         };
         let params = ParamsAdamW { lr: config.lr, beta1: config.betas.0, beta2: config.betas.1, weight_decay: config.weight_decay, ..Default::default() };
-        let update = GuidedUpdate::new(varmap.all_vars(), params, config.guidance, config.lambda, config.clip_norm)?;
-        Ok(DiffuserTrainer { config: config.clone(), plm, sampler, task, diffuser, varmap, scaling, update, rng: ChaCha8Rng::seed_from_u64(config.seed) })
+        let (names, vars) = named_vars(&varmap);
+        let update = GuidedUpdate::new(vars.clone(), params, config.guidance, config.lambda, config.clip_norm)?;
+        let rng = ChaCha8Rng::seed_from_u64(config.seed);
+        Ok(DiffuserTrainer { config: config.clone(), plm, sampler, task, diffuser, varmap, scaling, vars, names, update, rng, next_step: 0, window: Window::default() })
     }
 
     pub fn diffuser(&self) -> &PromptGenerator {
@@ -260,7 +312,7 @@ impl<'a> DiffuserTrainer<'a> {
             scaling: self.scaling.clone(),
             plm: plm_dir.to_path_buf(),
             training: self.config.clone(),
-            tasks: self.task.map_or_else(|| self.sampler.tasks(), |t| vec![t]),
+            tasks: self.tasks(),
             data_root: data_root.to_path_buf(),
             final_dm_loss,
             final_dt_loss,
@@ -283,27 +335,113 @@ pub struct DiffuserProgress {
     pub steps_per_s: f64,
 }
 
-/// Runs `config.steps` steps of `trainer` and saves it into `out`.
-pub fn run_diffuser_training(trainer: &mut DiffuserTrainer, plm_dir: &Path, data_root: &Path, out: &Path, report_every: usize, on_progress: &mut dyn FnMut(&DiffuserProgress)) -> Result<DiffuserCheckpoint, ModelError> {
-    let steps = trainer.config.steps;
-    let mean = |v: &[f64]| if v.is_empty() { None } else { Some(v.iter().sum::<f64>() / v.len() as f64) };
-    let (mut dm, mut dt, mut fired, mut since) = (Vec::new(), Vec::new(), 0usize, std::time::Instant::now());
-    let mut last = None;
-    for step in 1..=steps {
-        let log = trainer.step()?;
-        dm.extend(log.dm_loss);
-        dt.extend(log.dt_loss);
-        fired += usize::from(log.guidance.projected);
-        if step % report_every.max(1) == 0 || step == steps {
-            let done = dm.len().max(dt.len()).max(1);
-            let progress = DiffuserProgress { step, steps, dm_loss: mean(&dm), dt_loss: mean(&dt), guidance: log.guidance, projected_share: fired as f64 / done as f64, steps_per_s: done as f64 / since.elapsed().as_secs_f64() };
-            on_progress(&progress);
-            last = Some(progress);
-            (dm, dt, fired, since) = (Vec::new(), Vec::new(), 0, std::time::Instant::now());
+#[derive(Debug, Clone)]
+pub enum DiffuserEvent {
+    Progress(DiffuserProgress),
+    /// A stopped run's state was read back: the run goes on at `step`.
+    Resumed { step: usize, path: PathBuf },
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    if v.is_empty() {
+        None
+    } else {
+        Some(v.iter().sum::<f64>() / v.len() as f64)
+    }
+}
+
+impl DiffuserTrainer<'_> {
+    /// Runs the steps from where the trainer is up to `until` (at most the
+    /// config's), reporting every `report_every` steps; with `stopped_run`,
+    /// saves its state there at least every minute and when it returns
+    /// before the end, so a later [`resume`](DiffuserTrainer::resume) goes on from there.
+    pub fn run(&mut self, until: usize, report_every: usize, stopped_run: Option<&Path>, on_event: &mut dyn FnMut(&DiffuserEvent)) -> Result<(), ModelError> {
+        let steps = self.config.steps;
+        let (mut since, mut clock) = (Instant::now(), SaveClock::start());
+        let mut timed = 0;
+        let until = until.min(steps);
+        for step in self.next_step..until {
+            let log = self.step()?;
+            self.window.dm_losses.extend(log.dm_loss);
+            self.window.dt_losses.extend(log.dt_loss);
+            self.window.projected += usize::from(log.guidance.projected);
+            self.next_step = step + 1;
+            timed += 1;
+            if (step + 1) % report_every.max(1) == 0 || step + 1 == steps {
+                let done = self.window.dm_losses.len().max(self.window.dt_losses.len()).max(1);
+                let progress = DiffuserProgress {
+                    step: step + 1,
+                    steps,
+                    dm_loss: mean(&self.window.dm_losses),
+                    dt_loss: mean(&self.window.dt_losses),
+                    guidance: log.guidance,
+                    projected_share: self.window.projected as f64 / done as f64,
+                    steps_per_s: timed as f64 / since.elapsed().as_secs_f64(),
+                };
+                on_event(&DiffuserEvent::Progress(progress));
+                if step + 1 < steps {
+                    (since, timed, self.window) = (Instant::now(), 0, Window::default());
+                }
+            }
+            if let Some(path) = stopped_run.filter(|_| clock.due(step + 1, until, steps)) {
+                self.save_stopped_run(path)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn stopped_run(&mut self) -> StoppedRun {
+        StoppedRun {
+            run: RunOf { code_version: DIFFUSER_VERSION.to_string(), training: self.config.clone(), tasks: self.tasks() },
+            plm_training: self.plm.checkpoint.training.clone(),
+            plm_final_loss: self.plm.checkpoint.final_loss,
+            scaling: self.scaling.clone(),
+            step: self.next_step,
+            optimiser_steps: self.update.optimiser().steps(),
+            rng_word_pos: stopped_run::stream_position(&self.rng),
+            window: self.window.clone(),
         }
     }
-    let (dm_loss, dt_loss) = last.map_or((None, None), |p| (p.dm_loss, p.dt_loss));
-    trainer.save(plm_dir, data_root, out, dm_loss, dt_loss)
+
+    fn save_stopped_run(&mut self, path: &Path) -> Result<(), ModelError> {
+        let state = self.stopped_run();
+        stopped_run::save(path, &self.names, &self.vars, self.update.optimiser(), &state)
+    }
+
+    /// Goes on from the stopped run saved at `path` if there is one: its
+    /// weights, moments, random stream and step. `Ok(None)` when there is
+    /// no such file; an error, naming what differs, when it is a run of
+    /// other settings, tasks, PLM, starting point or code.
+    pub fn resume(&mut self, path: &Path) -> Result<Option<usize>, ModelError> {
+        let here = self.stopped_run();
+        let Some(saved) = stopped_run::resume(path, &self.names, &self.vars, self.update.optimiser(), &here)? else { return Ok(None) };
+        stopped_run::restore_stream(&mut self.rng, &saved.rng_word_pos, path)?;
+        self.next_step = saved.step;
+        self.window = saved.window;
+        Ok(Some(saved.step))
+    }
+
+    /// The tasks it trains on: the training tasks, or the one tuned task.
+    fn tasks(&self) -> Vec<usize> {
+        self.task.map_or_else(|| self.sampler.tasks(), |t| vec![t])
+    }
+}
+
+/// Runs `trainer` to its config's last step and saves it into `out`. A run
+/// stopped part-way left its state in `out/`[`STOPPED_RUN_FILE`]; the
+/// next call with the same settings goes on from there (reported as
+/// [`DiffuserEvent::Resumed`]) and ends with the weights an unbroken run would have.
+pub fn run_diffuser_training(trainer: &mut DiffuserTrainer, plm_dir: &Path, data_root: &Path, out: &Path, report_every: usize, on_event: &mut dyn FnMut(&DiffuserEvent)) -> Result<DiffuserCheckpoint, ModelError> {
+    let stopped_run = out.join(STOPPED_RUN_FILE);
+    if let Some(step) = trainer.resume(&stopped_run)? {
+        on_event(&DiffuserEvent::Resumed { step, path: stopped_run.clone() });
+    }
+    trainer.run(trainer.config.steps, report_every, Some(&stopped_run), on_event)?;
+    let checkpoint = trainer.save(plm_dir, data_root, out, mean(&trainer.window.dm_losses), mean(&trainer.window.dt_losses))?;
+    match std::fs::remove_file(&stopped_run) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(ModelError::Write { path: stopped_run, source: e }),
+        _ => Ok(checkpoint),
+    }
 }
 
 /// `dir`'s `config.json`, checked against the code's version and `suite`.

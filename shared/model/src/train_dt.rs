@@ -15,9 +15,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::adamw::{AdamW, AdamWState};
+use crate::adamw::AdamW;
 use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, PromptDtConfig};
 use crate::seeded_init::seeded_var_builder;
+use crate::stopped_run::{self, named_vars, RunOf, RunState, SaveClock, STOPPED_RUN_FILE};
 use crate::ModelError;
 
 /// How much training a run gets.
@@ -189,25 +190,27 @@ pub struct DtTrainer<'a> {
     window: (Vec<f64>, Vec<f64>),
 }
 
-/// How often a run saves its state for resuming, at the least.
-const SAVE_EVERY: std::time::Duration = std::time::Duration::from_secs(60);
-
-/// A stopped run's file in the checkpoint's folder: weights, moments and
-/// [`StoppedRun`] in one safetensors file, whole or not at all.
-pub const STOPPED_RUN_FILE: &str = "stopped-run.safetensors";
-
 /// What a stopped run must match to go on, and where it was.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct StoppedRun {
-    code_version: String,
-    training: DtTrainConfig,
-    tasks: Vec<usize>,
+    #[serde(flatten)]
+    run: RunOf<DtTrainConfig>,
     step: usize,
     optimiser_steps: usize,
-    /// The ChaCha8 stream's word position (a u128, as text).
+    /// The ChaCha8 stream's position ([`stopped_run::stream_position`]).
     rng_word_pos: String,
     window_losses: Vec<f64>,
     window_norms: Vec<f64>,
+}
+
+impl RunState for StoppedRun {
+    fn refusal(&self, saved: &StoppedRun) -> Option<String> {
+        self.run.refusal(&saved.run)
+    }
+
+    fn optimiser_steps(&self) -> usize {
+        self.optimiser_steps
+    }
 }
 
 impl<'a> DtTrainer<'a> {
@@ -233,9 +236,7 @@ impl<'a> DtTrainer<'a> {
             Some(dir) => build_on_weights(dir, Some(&mut varmap), |vb| PromptDt::new(model_config.clone(), vb))?,
             None => PromptDt::new(model_config.clone(), seeded_var_builder(&varmap, config.seed))?,
         };
-        let mut named: Vec<(String, Var)> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        let (names, vars): (Vec<String>, Vec<Var>) = named.into_iter().unzip();
+        let (names, vars) = named_vars(&varmap);
         let opt = AdamW::new(vars.clone(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
         Ok(DtTrainer { config: config.clone(), model_config, stats, sampler, varmap, vars, names, model, opt, rng, next_step: 0, window: Default::default() })
@@ -262,7 +263,7 @@ impl<'a> DtTrainer<'a> {
     pub fn run(&mut self, until: usize, report_every: usize, stopped_run: Option<&Path>, on_event: &dyn Fn(DtEvent)) -> Result<f64, ModelError> {
         let steps = self.config.steps;
         let until = until.min(steps);
-        let (mut since, mut saved) = (Instant::now(), Instant::now());
+        let (mut since, mut clock) = (Instant::now(), SaveClock::start());
         let mut timed = self.window.0.len();
         for step in self.next_step..until {
             let (loss, norm) = self.step(step)?;
@@ -278,40 +279,26 @@ impl<'a> DtTrainer<'a> {
                     (since, timed, self.window) = (Instant::now(), 0, Default::default());
                 }
             }
-            if let Some(path) = stopped_run.filter(|_| saved.elapsed() >= SAVE_EVERY && step + 1 < until) {
+            if let Some(path) = stopped_run.filter(|_| clock.due(step + 1, until, steps)) {
                 self.save_stopped_run(path)?;
-                saved = Instant::now();
             }
-        }
-        if let Some(path) = stopped_run.filter(|_| self.next_step < steps) {
-            self.save_stopped_run(path)?;
         }
         Ok(self.window.0.iter().sum::<f64>() / self.window.0.len().max(1) as f64)
     }
 
     fn stopped_run(&self) -> StoppedRun {
         StoppedRun {
-            code_version: CODE_VERSION.to_string(),
-            training: self.config.clone(),
-            tasks: self.sampler.tasks(),
+            run: RunOf { code_version: CODE_VERSION.to_string(), training: self.config.clone(), tasks: self.sampler.tasks() },
             step: self.next_step,
             optimiser_steps: self.opt.steps(),
-            rng_word_pos: self.rng.get_word_pos().to_string(),
+            rng_word_pos: stopped_run::stream_position(&self.rng),
             window_losses: self.window.0.clone(),
             window_norms: self.window.1.clone(),
         }
     }
 
     fn save_stopped_run(&self, path: &Path) -> Result<(), ModelError> {
-        let optimiser = self.opt.state()?;
-        let mut tensors = std::collections::HashMap::new();
-        for ((name, var), (first, second)) in self.names.iter().zip(&self.vars).zip(optimiser.moments) {
-            tensors.insert(format!("weights/{name}"), var.as_tensor().clone());
-            tensors.insert(format!("first_moment/{name}"), first);
-            tensors.insert(format!("second_moment/{name}"), second);
-        }
-        let metadata = std::collections::HashMap::from([("stopped_run".to_string(), serde_json::to_string(&self.stopped_run()).expect("plain data serialises"))]);
-        write_safetensors(&tensors, Some(metadata), path)
+        stopped_run::save(path, &self.names, &self.vars, &self.opt, &self.stopped_run())
     }
 
     /// Goes on from the stopped run saved at `path` if there is one: its
@@ -319,42 +306,12 @@ impl<'a> DtTrainer<'a> {
     /// no such file; an error, naming the setting that differs, when it is a
     /// run of other settings, data or code.
     pub fn resume(&mut self, path: &Path) -> Result<Option<usize>, ModelError> {
-        let bytes = match std::fs::read(path) {
-            Ok(bytes) => bytes,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(ModelError::Checkpoint { path: path.to_path_buf(), reason: format!("could not read it: {e}") }),
-        };
-        let bad = |reason: String| ModelError::Checkpoint { path: path.to_path_buf(), reason: format!("{reason}; delete it to start the training afresh") };
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(format!("not a stopped run's file ({e})")))?;
-        let text = header.metadata().as_ref().and_then(|m| m.get("stopped_run")).ok_or_else(|| bad("no stopped_run metadata".into()))?;
-        let state: StoppedRun = serde_json::from_str(text).map_err(|e| bad(format!("its stopped_run metadata does not parse ({e})")))?;
         let here = self.stopped_run();
-        if state.code_version != here.code_version {
-            return Err(bad(format!("stopped by {}, this is {}", state.code_version, here.code_version)));
-        }
-        if state.training != here.training {
-            return Err(bad(format!("a run of other settings ({:?}), not these ({:?}): run it with those to go on", state.training, here.training)));
-        }
-        if state.tasks != here.tasks {
-            return Err(bad(format!("a run on tasks {:?}, not {:?}", state.tasks, here.tasks)));
-        }
-        let word_pos: u128 = state.rng_word_pos.parse().map_err(|_| bad(format!("rng_word_pos '{}' is not a number", state.rng_word_pos)))?;
-        let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
-        let tensor = |kind: &str, name: &str| tensors.get(&format!("{kind}/{name}")).cloned().ok_or_else(|| bad(format!("no tensor '{kind}/{name}'")));
-        let mut moments = Vec::with_capacity(self.vars.len());
-        for (name, var) in self.names.iter().zip(&self.vars) {
-            let weights = tensor("weights", name)?;
-            if weights.dims() != var.dims() {
-                return Err(bad(format!("'weights/{name}' has shape {:?}, the model's is {:?}", weights.dims(), var.dims())));
-            }
-            var.set(&weights)?;
-            moments.push((tensor("first_moment", name)?, tensor("second_moment", name)?));
-        }
-        self.opt.restore(&AdamWState { steps: state.optimiser_steps, moments }).map_err(bad)?;
-        self.rng.set_word_pos(word_pos);
-        self.next_step = state.step;
-        self.window = (state.window_losses, state.window_norms);
-        Ok(Some(state.step))
+        let Some(saved) = stopped_run::resume(path, &self.names, &self.vars, &mut self.opt, &here)? else { return Ok(None) };
+        stopped_run::restore_stream(&mut self.rng, &saved.rng_word_pos, path)?;
+        self.next_step = saved.step;
+        self.window = (saved.window_losses, saved.window_norms);
+        Ok(Some(saved.step))
     }
 
     /// Writes the current weights and `checkpoint` into `out`.
@@ -419,7 +376,7 @@ pub(crate) fn save_tensors(tensors: &std::collections::HashMap<String, Tensor>, 
 }
 
 /// Writes `tensors` (and `metadata`, the header's strings) as safetensors at `path`, whole or not at all.
-fn write_safetensors(tensors: &std::collections::HashMap<String, Tensor>, metadata: Option<std::collections::HashMap<String, String>>, path: &Path) -> Result<(), ModelError> {
+pub(crate) fn write_safetensors(tensors: &std::collections::HashMap<String, Tensor>, metadata: Option<std::collections::HashMap<String, String>>, path: &Path) -> Result<(), ModelError> {
     let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), metadata).map_err(|e| ModelError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() })?;
     pd_sim::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write { path: path.to_path_buf(), source })
 }

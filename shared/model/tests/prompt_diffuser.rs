@@ -2,17 +2,19 @@
 //! gradient through the whole reverse chain into every ε_θ call and every
 //! parameter, the frozen PLM left bit-identical by tuning, a tiny diffuser
 //! learning a 2-D Gaussian, deterministic sampling at β = 0, the forward
-//! process against its closed form, and the min/max scaling.
+//! process against its closed form, the min/max scaling, and a stopped
+//! tuning run going on to the bytes of an unbroken one.
 
 mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
-use common::{fewshot_task2, plm_dir};
+use common::{fewshot_task2, plm_dir, repo};
 use pd_data::SegmentSampler;
 use pd_model::prompt_diffuser::gaussian;
 use pd_model::train_diffuser::fit_scaling;
-use pd_model::{merge, tokens_from_segments, DiffuserConfig, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Guidance, MinMax, Mode, PromptDiffuser, Scale, Schedule, Stage};
+use pd_model::stopped_run::STOPPED_RUN_FILE;
+use pd_model::{merge, run_diffuser_training, tokens_from_segments, DiffuserConfig, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, ModelError, FrozenPlm, Guidance, MinMax, Mode, PromptDiffuser, Scale, Schedule, Stage};
 use pd_sim::Suite;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -231,6 +233,47 @@ fn tuning_leaves_the_plm_bit_identical() {
     assert_ne!(loss_before, loss_after, "the diffuser's weights did not change");
 }
 
+
+/// A tuning run (both losses, the chain with gradients) stopped at step 3
+/// of 6 and run again goes on from its saved state to the bytes and the
+/// final losses of an unbroken run, reporting only its own steps; a stopped
+/// run of other settings is refused by name and kept.
+#[test]
+fn a_stopped_tuning_run_goes_on_to_the_weights_of_an_unbroken_one() {
+    let plm = FrozenPlm::load(&plm_dir(), Suite::CheetahVel).unwrap();
+    let data = fewshot_task2();
+    let datasets = [&data];
+    let config = DiffuserTrainConfig { steps: 6, batch_size: 4, ..DiffuserTrainConfig::new(Suite::CheetahVel, Stage::Tune, Scale::Smoke, Guidance::Projected, 1.0, 3) };
+    let trainer = |config: &DiffuserTrainConfig| DiffuserTrainer::new(config, &plm, &datasets, Some(2), None).unwrap();
+    let data_root = repo().join("data/fewshot");
+    let dir = |run: &str| std::env::temp_dir().join(format!("pd-diffuser-resume-{}-{run}", std::process::id()));
+    let (unbroken, resumed) = (dir("unbroken"), dir("resumed"));
+    let whole = run_diffuser_training(&mut trainer(&config), &plm_dir(), &data_root, &unbroken, 4, &mut |_| {}).unwrap();
+
+    let stopped_run = resumed.join(STOPPED_RUN_FILE);
+    trainer(&config).run(3, 4, Some(&stopped_run), &mut |_| {}).unwrap();
+    assert!(stopped_run.is_file(), "the stop left its state");
+    let mut events = Vec::new();
+    let again = run_diffuser_training(&mut trainer(&config), &plm_dir(), &data_root, &resumed, 4, &mut |e| events.push(e.clone())).unwrap();
+    assert!(matches!(events.first(), Some(DiffuserEvent::Resumed { step: 3, .. })), "{events:?}");
+    let steps: Vec<usize> = events.iter().filter_map(|e| if let DiffuserEvent::Progress(p) = e { Some(p.step) } else { None }).collect();
+    assert_eq!(steps, vec![4, 6], "the resumed run reports only its own steps");
+    let weights = |d: &std::path::Path| std::fs::read(d.join("model.safetensors")).unwrap();
+    assert!(weights(&unbroken) == weights(&resumed), "resumed weights differ from the unbroken run's");
+    let bits = |l: Option<f64>| l.expect("projected reports both losses").to_bits();
+    assert_eq!((bits(again.final_dm_loss), bits(again.final_dt_loss)), (bits(whole.final_dm_loss), bits(whole.final_dt_loss)), "the last report's window came back whole");
+    assert!(!stopped_run.exists(), "a finished run removes its stopped state");
+
+    trainer(&config).run(2, 4, Some(&stopped_run), &mut |_| {}).unwrap();
+    let longer = DiffuserTrainConfig { steps: 8, ..config.clone() };
+    let err = run_diffuser_training(&mut trainer(&longer), &plm_dir(), &data_root, &resumed, 4, &mut |_| {}).unwrap_err();
+    let message = err.to_string();
+    assert!(matches!(err, ModelError::Checkpoint { .. }) && message.contains(STOPPED_RUN_FILE) && message.contains("other settings") && message.contains("delete it"), "{message}");
+    assert!(stopped_run.is_file(), "a refused stopped run is kept");
+    for d in [unbroken, resumed] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}
 
 /// A diffuser over x = (state, reward) ∈ R², one token, no condition.
 fn tiny_diffuser(varmap: &VarMap, steps: usize) -> PromptDiffuser {

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use pd_data::{Dataset, SegmentSampler};
-use pd_model::train_dt::STOPPED_RUN_FILE;
+use pd_model::stopped_run::STOPPED_RUN_FILE;
 use pd_model::{load_checkpoint, load_expert_data, tokens_from_segments, train_dt, DtEvent, DtTrainConfig, DtTrainer, ModelError, Mode, Scale};
 use pd_sim::Suite;
 use rand::SeedableRng;
