@@ -64,19 +64,36 @@ pub(crate) struct RunOf<T> {
     pub tasks: Vec<usize>,
 }
 
-impl<T: PartialEq + std::fmt::Debug> RunOf<T> {
+impl<T: PartialEq + Serialize> RunOf<T> {
     /// Why the `saved` run is not this one, if it is not.
     pub(crate) fn refusal(&self, saved: &RunOf<T>) -> Option<String> {
         if saved.code_version != self.code_version {
             Some(format!("stopped by {}, this is {}", saved.code_version, self.code_version))
         } else if saved.training != self.training {
-            Some(format!("a run of other settings ({:?}), not these ({:?}): run it with those to go on", saved.training, self.training))
+            Some(format!("a run of other settings ({}): run it with those to go on", differing_fields(&saved.training, &self.training)))
         } else if saved.tasks != self.tasks {
             Some(format!("a run on tasks {:?}, not {:?}", saved.tasks, self.tasks))
         } else {
             None
         }
     }
+}
+
+/// The top-level fields where `saved` and `here` differ, as `field: saved → here`.
+fn differing_fields<T: Serialize>(saved: &T, here: &T) -> String {
+    let value = |v: &T| serde_json::to_value(v).expect("plain data serialises");
+    let (saved, here) = (value(saved), value(here));
+    let (serde_json::Value::Object(saved), serde_json::Value::Object(here)) = (&saved, &here) else { return format!("{saved} → {here}") };
+    let names: std::collections::BTreeSet<&String> = saved.keys().chain(here.keys()).collect();
+    let missing = serde_json::Value::Null;
+    names
+        .into_iter()
+        .filter_map(|name| {
+            let (was, is) = (saved.get(name).unwrap_or(&missing), here.get(name).unwrap_or(&missing));
+            (was != is).then(|| format!("{name}: {was} there, {is} here"))
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// The trained variables of `varmap` and their names, in name order: the

@@ -268,7 +268,7 @@ fn a_stopped_tuning_run_goes_on_to_the_weights_of_an_unbroken_one() {
     let longer = DiffuserTrainConfig { steps: 8, ..config.clone() };
     let err = run_diffuser_training(&mut trainer(&longer), &plm_dir(), &data_root, &resumed, 4, &mut |_| {}).unwrap_err();
     let message = err.to_string();
-    assert!(matches!(err, ModelError::Checkpoint { .. }) && message.contains(STOPPED_RUN_FILE) && message.contains("other settings") && message.contains("delete it"), "{message}");
+    assert!(matches!(err, ModelError::Checkpoint { .. }) && message.contains(STOPPED_RUN_FILE) && message.contains("other settings (steps: 6 there, 8 here)") && message.contains("delete it"), "{message}");
     assert!(stopped_run.is_file(), "a refused stopped run is kept");
     for d in [unbroken, resumed] {
         std::fs::remove_dir_all(d).unwrap();
