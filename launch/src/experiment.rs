@@ -10,7 +10,9 @@
 //! `paper` scale; at `smoke` scale they are trained in seconds from the
 //! few-shot data, so the smoke runs need nothing but the committed data.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality, PROMPT_LEN};
@@ -382,9 +384,17 @@ pub struct SuiteModels {
     pub digest: Option<String>,
     /// Where the models made for them (a generator pre-trained here, a PLM read with another K*) live.
     work: PathBuf,
-    /// Held while a cell looks for, or makes, one of those models, so cells
-    /// run side by side make each only once.
-    making: std::sync::Arc<std::sync::Mutex<()>>,
+    /// One lock per model of those, by name, held while a cell looks for or
+    /// makes it: cells run side by side make each only once, and a cell
+    /// that needs another model does not wait for it.
+    making: Arc<Mutex<HashMap<String, Arc<Mutex<()>>>>>,
+}
+
+impl SuiteModels {
+    /// The lock of the model named `model`.
+    fn making(&self, model: &str) -> Arc<Mutex<()>> {
+        self.making.lock().unwrap_or_else(|p| p.into_inner()).entry(model.to_string()).or_default().clone()
+    }
 }
 
 impl ExperimentConfig {
@@ -555,9 +565,9 @@ impl ExperimentConfig {
         let few_shot = || self.dataset(&self.data, cell.suite, cell.task, cell.data);
         let init = || self.dataset(&self.data, cell.suite, cell.task, cell.init);
         let tuned = PromptSource::Tuned { dir: work.to_path_buf() };
-        let making = || models.making.lock().unwrap_or_else(|p| p.into_inner());
         let plm = {
-            let _making = making();
+            let lock = models.making(&format!("prompt-dt-k{}", cell.prompt_len));
+            let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
             self.plm_for(cell, models)?
         };
         Ok(match cell.method {
@@ -600,7 +610,8 @@ impl ExperimentConfig {
                 let start = match (cell.generator, cell.prompt_len == PROMPT_LEN) {
                     (GeneratorKind::Diffusion, true) => models.diffuser.clone(),
                     (kind, _) => {
-                        let _making = making();
+                        let lock = models.making(&format!("{kind}-k{}", cell.prompt_len));
+                        let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
                         self.pretrained(cell.suite, kind, &plm, &[cell.task], &models.work, note)?
                     }
                 };
