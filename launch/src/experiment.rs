@@ -541,6 +541,18 @@ impl ExperimentConfig {
         Ok(result)
     }
 
+    /// Makes the models `cell` needs beyond the suite's (a PLM read with
+    /// another K*, a generator pre-trained for it), if they are not there:
+    /// what `run_cell` would make on its way, so a run can make them first,
+    /// side by side, and no cell waits for another's model.
+    pub fn prepare(&self, cell: &Cell, models: &SuiteModels, note: &dyn Fn(&str)) -> Result<(), LaunchError> {
+        let plm = self.plm_for(cell, models)?;
+        if cell.method == Method::PromptDiffuser && !cell.zero_shot {
+            self.generator_for(cell, models, &plm, note)?;
+        }
+        Ok(())
+    }
+
     /// The suite's PLM read with the cell's K*: the shared one at the
     /// paper's 5, else a copy that reads `cell.prompt_len` tokens (made once
     /// into the work folder).
@@ -548,11 +560,25 @@ impl ExperimentConfig {
         if cell.prompt_len == PROMPT_LEN {
             return Ok(models.plm.clone());
         }
+        let lock = models.making(&format!("prompt-dt-k{}", cell.prompt_len));
+        let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
         let dir = models.work.join(format!("prompt-dt-k{}", cell.prompt_len));
         if !dir.join("config.json").is_file() {
             with_prompt_len(&models.plm, cell.suite, cell.prompt_len, &dir).map_err(|e| LaunchError::Experiment { reason: format!("the {} Prompt-DT read with K* = {}: {e}", cell.suite, cell.prompt_len) })?;
         }
         Ok(dir)
+    }
+
+    /// The pre-trained generator a Prompt Diffuser `cell` tunes, for its
+    /// PLM `plm`: the suite's diffuser at the paper's K*, else one
+    /// pre-trained for the cell's generator and K* (made once into the work folder).
+    fn generator_for(&self, cell: &Cell, models: &SuiteModels, plm: &Path, note: &dyn Fn(&str)) -> Result<PathBuf, LaunchError> {
+        if cell.generator == GeneratorKind::Diffusion && cell.prompt_len == PROMPT_LEN {
+            return Ok(models.diffuser.clone());
+        }
+        let lock = models.making(&format!("{}-k{}", cell.generator, cell.prompt_len));
+        let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
+        self.pretrained(cell.suite, cell.generator, plm, &[cell.task], &models.work, note)
     }
 
     /// Runs the method's tuning into `work`: what it tuned, the policy
@@ -565,11 +591,7 @@ impl ExperimentConfig {
         let few_shot = || self.dataset(&self.data, cell.suite, cell.task, cell.data);
         let init = || self.dataset(&self.data, cell.suite, cell.task, cell.init);
         let tuned = PromptSource::Tuned { dir: work.to_path_buf() };
-        let plm = {
-            let lock = models.making(&format!("prompt-dt-k{}", cell.prompt_len));
-            let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
-            self.plm_for(cell, models)?
-        };
+        let plm = self.plm_for(cell, models)?;
         Ok(match cell.method {
             Method::PromptDtExpert => (None, plm, PromptSource::Dataset, Quality::Expert),
             Method::PromptDtRandom => (None, plm, PromptSource::Dataset, Quality::Random),
@@ -607,14 +629,7 @@ impl ExperimentConfig {
                 let refs = [&data];
                 let mut config = DiffuserTrainConfig { generator: cell.generator, ..DiffuserTrainConfig::new(cell.suite, Stage::Tune, budget.scale, cell.guidance, cell.lambda, cell.seed) };
                 (config.steps, config.batch_size) = (budget.tune_steps, budget.batch_size);
-                let start = match (cell.generator, cell.prompt_len == PROMPT_LEN) {
-                    (GeneratorKind::Diffusion, true) => models.diffuser.clone(),
-                    (kind, _) => {
-                        let lock = models.making(&format!("{kind}-k{}", cell.prompt_len));
-                        let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
-                        self.pretrained(cell.suite, kind, &plm, &[cell.task], &models.work, note)?
-                    }
-                };
+                let start = self.generator_for(cell, models, &plm, note)?;
                 let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
                 let (mut losses, mut steps) = (Vec::new(), Vec::new());
                 let checkpoint = run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |event| {

@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 use clap::Args;
-use pd_launch::experiment::{checkpoint_digest, Budget, Cell, Experiment, ExperimentConfig};
+use pd_launch::experiment::{checkpoint_digest, Budget, Cell, Experiment, ExperimentConfig, Method};
 use pd_model::Scale;
 use pd_sim::Suite;
 
@@ -120,6 +120,26 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
                 continue;
             }
         };
+        // The models the cells make on their way, first and side by side:
+        // one cell per distinct need (a cell that fails here fails again,
+        // with its reason, when it runs).
+        let need = |c: &Cell| (c.prompt_len, (c.method == Method::PromptDiffuser && !c.zero_shot).then_some(c.generator));
+        let mut needs: Vec<&Cell> = Vec::new();
+        for cell in todo {
+            if !needs.iter().any(|c| need(c) == need(cell)) {
+                needs.push(cell);
+            }
+        }
+        let next = AtomicUsize::new(0);
+        std::thread::scope(|scope| {
+            for _ in 0..jobs.min(needs.len()) {
+                scope.spawn(|| {
+                    while let Some(cell) = needs.get(next.fetch_add(1, Ordering::Relaxed)) {
+                        let _ = config.prepare(cell, &models, &note);
+                    }
+                });
+            }
+        });
         let next = AtomicUsize::new(0);
         let failed_cells = Mutex::new(Vec::new());
         std::thread::scope(|scope| {
