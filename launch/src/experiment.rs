@@ -560,9 +560,10 @@ impl ExperimentConfig {
         if cell.prompt_len == PROMPT_LEN {
             return Ok(models.plm.clone());
         }
-        let lock = models.making(&format!("prompt-dt-k{}", cell.prompt_len));
+        let name = format!("prompt-dt-k{}", cell.prompt_len);
+        let lock = models.making(&name);
         let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
-        let dir = models.work.join(format!("prompt-dt-k{}", cell.prompt_len));
+        let dir = models.work.join(name);
         if !dir.join("config.json").is_file() {
             with_prompt_len(&models.plm, cell.suite, cell.prompt_len, &dir).map_err(|e| LaunchError::Experiment { reason: format!("the {} Prompt-DT read with K* = {}: {e}", cell.suite, cell.prompt_len) })?;
         }

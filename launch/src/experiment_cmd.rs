@@ -130,34 +130,20 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
                 needs.push(cell);
             }
         }
-        let next = AtomicUsize::new(0);
-        std::thread::scope(|scope| {
-            for _ in 0..jobs.min(needs.len()) {
-                scope.spawn(|| {
-                    while let Some(cell) = needs.get(next.fetch_add(1, Ordering::Relaxed)) {
-                        let _ = config.prepare(cell, &models, &note);
-                    }
-                });
-            }
+        side_by_side(&needs, jobs, |cell| {
+            let _ = config.prepare(cell, &models, &note);
         });
-        let next = AtomicUsize::new(0);
         let failed_cells = Mutex::new(Vec::new());
-        std::thread::scope(|scope| {
-            for _ in 0..jobs.min(todo.len()) {
-                scope.spawn(|| {
-                    while let Some(cell) = todo.get(next.fetch_add(1, Ordering::Relaxed)) {
-                        bar.set_message(format!("{suite} {}", cell.id()));
-                        match config.run_cell(cell, &models, &note) {
-                            Ok(result) => {
-                                let line = format!("{suite} {}: return {:.1}{}", cell.id(), result.mean_return, result.normalised.map_or(String::new(), |n| format!(", normalised {n:.1}")));
-                                if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
-                            }
-                            Err(e) => failed_cells.lock().unwrap_or_else(|p| p.into_inner()).push(format!("{suite} {}: {e}", cell.id())),
-                        }
-                        bar.inc(1);
-                    }
-                });
+        side_by_side(todo, jobs, |cell| {
+            bar.set_message(format!("{suite} {}", cell.id()));
+            match config.run_cell(cell, &models, &note) {
+                Ok(result) => {
+                    let line = format!("{suite} {}: return {:.1}{}", cell.id(), result.mean_return, result.normalised.map_or(String::new(), |n| format!(", normalised {n:.1}")));
+                    if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
+                }
+                Err(e) => failed_cells.lock().unwrap_or_else(|p| p.into_inner()).push(format!("{suite} {}: {e}", cell.id())),
             }
+            bar.inc(1);
         });
         failed.extend(failed_cells.into_inner().unwrap_or_else(|p| p.into_inner()));
     }
@@ -168,6 +154,20 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
     } else {
         Err(CliError::Usage(format!("{}: {} of {total} cells or suites did not run:\n  {}", args.name, failed.len(), failed.join("\n  "))))
     }
+}
+
+/// `work` on every item of `items`, `jobs` threads taking the next one in turn.
+fn side_by_side<T: Sync>(items: &[T], jobs: usize, work: impl Fn(&T) + Sync) {
+    let next = AtomicUsize::new(0);
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.min(items.len()) {
+            scope.spawn(|| {
+                while let Some(item) = items.get(next.fetch_add(1, Ordering::Relaxed)) {
+                    work(item);
+                }
+            });
+        }
+    });
 }
 
 #[derive(Args)]
