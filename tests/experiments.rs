@@ -36,7 +36,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let out = tempdir("experiments");
     let out_arg = out.to_str().unwrap();
     // (experiment, suites, cells: one test task per suite at smoke scale, seed 0)
-    let runs: [(&str, &str, usize); 7] = [
+    let runs: [(&str, &str, usize); 8] = [
         ("table1", "cheetah-dir,cheetah-vel,ant-dir,reach", 4 * 9),
         ("table2", "cheetah-vel", 2 * 3 * 3),
         ("guidance", "cheetah-dir,cheetah-vel,ant-dir,reach", 4 * 4),
@@ -44,6 +44,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
         ("lambda", "cheetah-vel", 5),
         ("generator", "cheetah-vel,reach", 2 * 2),
         ("prompt-length", "cheetah-vel", 4 * 2),
+        ("tuning-length", "cheetah-vel", 1 + 3 * 2),
     ];
     for (experiment, suites, count) in runs {
         let run = pd(&["experiment", experiment, "--scale", "smoke", "--seeds", "0", "--suites", suites, "--out", out_arg]);
@@ -88,6 +89,11 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
         assert_eq!((plm["segments"]["prompt_len"].as_u64(), diffuser["model"]["prompt_len"].as_u64()), (Some(k), Some(k)));
     }
 
+    // Each tuning length is 1, 5 and 20 times smoke's 2 steps, for `dm` and `projected` both.
+    let mut lengths: Vec<(String, u64)> = cells(&out, "tuning-length").iter().filter(|c| c["cell"]["method"] == "prompt-diffuser").map(|c| (c["cell"]["guidance"].as_str().unwrap().to_string(), c["cell"]["tune_steps"].as_u64().unwrap())).collect();
+    lengths.sort();
+    assert_eq!(lengths, [("dm", 2), ("dm", 10), ("dm", 40), ("projected", 2), ("projected", 10), ("projected", 40)].map(|(g, n)| (g.to_string(), n)));
+
     let again = pd(&["experiment", "lambda", "--scale", "smoke", "--seeds", "0", "--out", out_arg]);
     assert!(again.status.success() && text(&again).contains("5 cells on cheetah-vel, 5 already done"), "{}", text(&again));
 
@@ -100,7 +106,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let report = pd(&["report", out_arg]);
     assert!(report.status.success(), "{}", text(&report));
     let md = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
-    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "| cheetah-vel | Prompt Diffuser | ", "| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM |", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
+    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "## Tuning length (cheetah-vel)", "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length: **", "| cheetah-vel | Prompt Diffuser | ", "| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM |", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
         assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
     }
     for plot in ["guidance.png", "lambda.png", "denoising.png"] {
@@ -215,7 +221,7 @@ fn cells_made_from_other_checkpoints_are_stale() {
     assert_eq!(digest(Scale::Cpu), first, "only the suite's own checkpoints count, not tuned copies below them");
 
     let config = ExperimentConfig { budget: Budget::for_scale(Scale::Cpu), data: "data/fewshot".into(), full_data: "datasets".into(), checkpoints: checkpoints.clone(), out: dir.join("results") };
-    let cell = Cell { experiment: Experiment::Table1, suite: Suite::CheetahVel, method: Method::PromptDtExpert, task: 2, seed: 0, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5 };
+    let cell = Cell { experiment: Experiment::Table1, suite: Suite::CheetahVel, method: Method::PromptDtExpert, task: 2, seed: 0, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5, tune_steps: None };
     let result = CellResult { cell: cell.clone(), budget: config.budget, tuning: None, returns: vec![-90.0], mean_return: -90.0, expert_return: Some(-30.0), random_return: Some(-300.0), normalised: Some(77.8), tune_seconds: 0.0, eval_seconds: 1.0, checkpoints: first.clone(), guidance: None };
     let path = config.result_path(&cell);
     std::fs::create_dir_all(path.parent().unwrap()).unwrap();
@@ -254,7 +260,7 @@ fn a_part_done_seed_is_left_out_of_the_summary() {
     use pd_sim::Suite;
 
     let result = |task: usize, seed: u64, mean_return: f64| {
-        let cell = Cell { experiment: Experiment::Table2, suite: Suite::CheetahVel, method: Method::PromptTuningDt, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5 };
+        let cell = Cell { experiment: Experiment::Table2, suite: Suite::CheetahVel, method: Method::PromptTuningDt, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5, tune_steps: None };
         CellResult { cell, budget: Budget::for_scale(Scale::Cpu), tuning: None, returns: vec![mean_return], mean_return, expert_return: None, random_return: None, normalised: None, tune_seconds: 0.0, eval_seconds: 1.0, checkpoints: None, guidance: None }
     };
     let cells = [result(2, 0, -40.0), result(7, 0, -60.0), result(2, 1, -10.0)];

@@ -96,10 +96,12 @@ pub enum Experiment {
     Generator,
     /// K*, the prompt's length (2, 5, 10, 40): Prompt-DT with expert prompts against Prompt Diffuser, the same frozen weights read with K* tokens.
     PromptLength,
+    /// How long the diffuser is tuned (1, 5 and 20 times the scale's steps; 20 is the paper's 2 000 at `cpu` scale): `dm` and `projected` against Prompt-DT's expert prompts, on cheetah-vel.
+    TuningLength,
 }
 
 impl Experiment {
-    pub const ALL: [Experiment; 7] = [Experiment::Table1, Experiment::Table2, Experiment::Guidance, Experiment::Ood, Experiment::Lambda, Experiment::Generator, Experiment::PromptLength];
+    pub const ALL: [Experiment; 8] = [Experiment::Table1, Experiment::Table2, Experiment::Guidance, Experiment::Ood, Experiment::Lambda, Experiment::Generator, Experiment::PromptLength, Experiment::TuningLength];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -110,6 +112,7 @@ impl Experiment {
             Experiment::Lambda => "lambda",
             Experiment::Generator => "generator",
             Experiment::PromptLength => "prompt-length",
+            Experiment::TuningLength => "tuning-length",
         }
     }
 
@@ -117,7 +120,7 @@ impl Experiment {
     pub fn suites(self) -> Vec<Suite> {
         match self {
             Experiment::Table1 | Experiment::Guidance | Experiment::Generator => vec![Suite::CheetahDir, Suite::CheetahVel, Suite::AntDir, Suite::Reach],
-            Experiment::Table2 | Experiment::Lambda => vec![Suite::CheetahVel],
+            Experiment::Table2 | Experiment::Lambda | Experiment::TuningLength => vec![Suite::CheetahVel],
             Experiment::Ood => vec![Suite::AntDirOod],
             // The paper's suite, and cheetah-vel, whose data every experiment here has.
             Experiment::PromptLength => vec![Suite::AntDirOod, Suite::CheetahVel],
@@ -130,9 +133,12 @@ impl Experiment {
     /// The prompt lengths K* of the prompt-length ablation (the paper's).
     pub const PROMPT_LENGTHS: [usize; 4] = [2, 5, 10, 40];
 
-    /// Its cells on `suite`'s `tasks` for `seeds`.
-    pub fn cells(self, suite: Suite, tasks: &[usize], seeds: &[u64]) -> Vec<Cell> {
-        let base = |method: Method, task: usize, seed: u64| Cell { experiment: self, suite, method, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: PROMPT_LEN };
+    /// The tuning lengths of the tuning-length ablation, in multiples of the budget's tuning steps.
+    pub const TUNING_FACTORS: [usize; 3] = [1, 5, 20];
+
+    /// Its cells on `suite`'s `tasks` for `seeds`, under `budget`.
+    pub fn cells(self, suite: Suite, tasks: &[usize], seeds: &[u64], budget: &Budget) -> Vec<Cell> {
+        let base = |method: Method, task: usize, seed: u64| Cell { experiment: self, suite, method, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: PROMPT_LEN, tune_steps: None };
         let mut cells = Vec::new();
         for &task in tasks {
             for &seed in seeds {
@@ -158,9 +164,20 @@ impl Experiment {
                             cells.extend([Method::PromptDtExpert, Method::PromptDiffuser].map(|method| Cell { prompt_len, ..cell(method) }));
                         }
                     }
+                    Experiment::TuningLength => {
+                        cells.push(cell(Method::PromptDtExpert));
+                        for factor in Experiment::TUNING_FACTORS {
+                            let tune_steps = Some(factor * budget.tune_steps);
+                            cells.extend([Guidance::Dm, Guidance::Projected].map(|guidance| Cell { guidance, tune_steps, ..cell(Method::PromptDiffuser) }));
+                        }
+                    }
                 }
             }
         }
+        // The longest tuning costs 20 times the shortest: a run stopped
+        // part-way leaves the shorter lengths done on every task and seed,
+        // and within a length the method (`projected`) before its ablation.
+        cells.sort_by_key(|c| (c.tune_steps, c.guidance != Guidance::Projected));
         cells
     }
 }
@@ -205,6 +222,9 @@ pub struct Cell {
     /// K*: the tokens of every prompt the cell's PLM reads (absent in cells made before the prompt-length experiment: 5).
     #[serde(default = "paper_prompt_len")]
     pub prompt_len: usize,
+    /// Tuning steps instead of the budget's (absent in every experiment but the tuning-length one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tune_steps: Option<usize>,
 }
 
 fn paper_prompt_len() -> usize {
@@ -232,6 +252,9 @@ impl Cell {
         }
         if self.experiment == Experiment::PromptLength {
             id.push_str(&format!("-k{}", self.prompt_len));
+        }
+        if let Some(steps) = self.tune_steps {
+            id.push_str(&format!("-{}-steps{steps}", self.guidance));
         }
         id
     }
@@ -588,6 +611,7 @@ impl ExperimentConfig {
     fn tune(&self, cell: &Cell, models: &SuiteModels, work: &Path, note: &dyn Fn(&str), guidance: &mut Option<GuidanceSummary>) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
         let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("{} {} task {} seed {}: {e}", cell.method.name(), cell.suite, cell.task, cell.seed) };
         let budget = &self.budget;
+        let tune_steps = cell.tune_steps.unwrap_or(budget.tune_steps);
         let settings = |steps: usize| TuneSettings { batch_size: budget.batch_size, ..TuneSettings::paper(steps, cell.seed) };
         let few_shot = || self.dataset(&self.data, cell.suite, cell.task, cell.data);
         let init = || self.dataset(&self.data, cell.suite, cell.task, cell.init);
@@ -598,7 +622,7 @@ impl ExperimentConfig {
             Method::PromptDtRandom => (None, plm, PromptSource::Dataset, Quality::Random),
             Method::MtOrl => (None, models.mt_orl.clone().map_err(|reason| LaunchError::Experiment { reason })?, PromptSource::Dataset, Quality::Expert),
             Method::SoftPrompt => {
-                let (prompt, report) = soft_prompt::tune(&plm, cell.task, &few_shot()?, &init()?, &settings(budget.tune_steps)).map_err(model_err)?;
+                let (prompt, report) = soft_prompt::tune(&plm, cell.task, &few_shot()?, &init()?, &settings(tune_steps)).map_err(model_err)?;
                 prompt.save(work).map_err(model_err)?;
                 (Some(report), plm, tuned, Quality::Expert)
             }
@@ -609,11 +633,11 @@ impl ExperimentConfig {
                 (Some(report), plm, tuned, Quality::Expert)
             }
             Method::Adaptor => {
-                let report = adaptor::tune(&plm, cell.task, &few_shot()?, &settings(budget.tune_steps), work).map_err(model_err)?;
+                let report = adaptor::tune(&plm, cell.task, &few_shot()?, &settings(tune_steps), work).map_err(model_err)?;
                 (Some(report), work.to_path_buf(), PromptSource::Dataset, Quality::Expert)
             }
             Method::PromptDtFt => {
-                let report = prompt_dt_ft::tune(&plm, &few_shot()?, &settings(budget.tune_steps), work).map_err(model_err)?;
+                let report = prompt_dt_ft::tune(&plm, &few_shot()?, &settings(tune_steps), work).map_err(model_err)?;
                 (Some(report), work.to_path_buf(), PromptSource::Dataset, Quality::Expert)
             }
             Method::PromptDtFtFull => {
@@ -629,7 +653,7 @@ impl ExperimentConfig {
                 let data = few_shot()?;
                 let refs = [&data];
                 let mut config = DiffuserTrainConfig { generator: cell.generator, ..DiffuserTrainConfig::new(cell.suite, Stage::Tune, budget.scale, cell.guidance, cell.lambda, cell.seed) };
-                (config.steps, config.batch_size) = (budget.tune_steps, budget.batch_size);
+                (config.steps, config.batch_size) = (tune_steps, budget.batch_size);
                 let start = self.generator_for(cell, models, &plm, note)?;
                 let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
                 let (mut losses, mut steps) = (Vec::new(), Vec::new());

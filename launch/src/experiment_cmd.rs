@@ -17,7 +17,7 @@ use crate::progress::progress_bar;
 
 #[derive(Args)]
 pub struct ExperimentArgs {
-    /// table1, table2, guidance, ood, lambda, generator or prompt-length.
+    /// table1, table2, guidance, ood, lambda, generator, prompt-length or tuning-length.
     name: Experiment,
     /// smoke (seconds per cell, its own tiny models: CI), cpu or paper
     /// (the committed checkpoints under --checkpoints).
@@ -82,7 +82,7 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
             tasks.truncate(1);
         }
         let digest = checkpoint_digest(&args.checkpoints, suite, scale)?;
-        let cells = args.name.cells(suite, &tasks, &args.seeds);
+        let cells = args.name.cells(suite, &tasks, &args.seeds, &config.budget);
         let todo: Vec<_> = cells.iter().filter(|c| !config.is_done(c, &digest)).cloned().collect();
         plan.push(SuitePlan { suite, tasks, digest, cells: cells.len(), todo });
     }

@@ -54,7 +54,7 @@ enum Command {
     /// with their returns-to-go zeroed.
     Probe(eval_cmd::ProbeArgs),
     /// Run one of the paper's experiments (table1, table2, guidance, ood,
-    /// lambda, generator): every method, task and seed of it as one cell, tuned on the
+    /// lambda, generator, prompt-length) or the tuning-length ablation: every method, task and seed of it as one cell, tuned on the
     /// task's few-shot data and rolled out; each cell's raw result is kept
     /// as JSON, and a finished cell is not run again.
     Experiment(experiment_cmd::ExperimentArgs),

@@ -212,6 +212,7 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
     lambda(&mut md, &of(Experiment::Lambda), &plots)?;
     generator(&mut md, &of(Experiment::Generator));
     prompt_length(&mut md, &of(Experiment::PromptLength));
+    tuning_length(&mut md, &of(Experiment::TuningLength));
     if let Some((suite, task, diffuser, data)) = &config.diffuser {
         denoising(&mut md, *suite, *task, diffuser, data, &plots)?;
     }
@@ -624,6 +625,38 @@ fn prompt_length(md: &mut String, cells: &[&CellResult]) {
     let ahead = verdicts.iter().filter(|(at_or_above, _)| *at_or_above).count();
     let gaps: Vec<&str> = verdicts.iter().map(|(_, text)| text.as_str()).collect();
     let _ = writeln!(md, "\n- Prompt Diffuser scores at or above Prompt-DT's expert prompts at every K*: {} ({ahead} of {}; Prompt Diffuser − Prompt-DT: {}).\n", held(!verdicts.is_empty() && ahead == verdicts.len()), verdicts.len(), gaps.join("; "));
+}
+
+fn tuning_length(md: &mut String, cells: &[&CellResult]) {
+    if !section(md, "Tuning length (cheetah-vel)", cells) {
+        return;
+    }
+    md.push_str("The committed pre-trained diffuser tuned for each row's steps (instead of the budget's) with the diffusion loss alone (`dm`) or with projected guidance at λ = 1, against Prompt-DT with the task's expert prompts (untuned: the same in every row).\n\n");
+    let of = |m: Method, g: Option<Guidance>, steps: Option<usize>| summarise(&cells.iter().copied().filter(|c| c.cell.method == m && g.is_none_or(|g| c.cell.guidance == g) && c.cell.tune_steps == steps).collect::<Vec<_>>());
+    let expert = of(Method::PromptDtExpert, None, None);
+    let _ = writeln!(md, "Prompt-DT with expert prompts: {}.\n", ours(expert));
+    let _ = writeln!(md, "| tuning steps | `dm` | `projected` | projected − dm | projected − expert prompts |\n|---|---|---|---|---|");
+    let steps: std::collections::BTreeSet<usize> = cells.iter().filter_map(|c| c.cell.tune_steps).collect();
+    let (mut over_dm, mut over_expert) = (Vec::new(), Vec::new());
+    for &n in &steps {
+        let (dm, projected) = (of(Method::PromptDiffuser, Some(Guidance::Dm), Some(n)), of(Method::PromptDiffuser, Some(Guidance::Projected), Some(n)));
+        let gap = |a: Option<Summary>, b: Option<Summary>, verdicts: &mut Vec<(bool, String)>| {
+            a.zip(b).map_or("-".to_string(), |(a, b)| {
+                let (gap, spread) = compare(a, b);
+                verdicts.push((gap > 0.0, format!("{n} steps: {gap:+.2} ({spread})")));
+                format!("{gap:+.2} ({spread})")
+            })
+        };
+        let (to_dm, to_expert) = (gap(projected, dm, &mut over_dm), gap(projected, expert, &mut over_expert));
+        let _ = writeln!(md, "| {n} | {} | {} | {to_dm} | {to_expert} |", ours(dm), ours(projected));
+    }
+    let claim = |verdicts: &[(bool, String)]| {
+        let ahead = verdicts.iter().filter(|(a, _)| *a).count();
+        let gaps: Vec<&str> = verdicts.iter().map(|(_, t)| t.as_str()).collect();
+        format!("{} ({ahead} of {} lengths: {})", held(!verdicts.is_empty() && ahead == verdicts.len()), verdicts.len(), gaps.join("; "))
+    };
+    let _ = writeln!(md, "\n- `projected` beats `dm` at every tuning length: {}.", claim(&over_dm));
+    let _ = writeln!(md, "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length: {}.\n", claim(&over_expert));
 }
 
 /// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.
