@@ -41,7 +41,7 @@ pub struct DiffuserRunArgs {
     /// Checkpoint folder to write (model.safetensors and config.json).
     #[arg(long)]
     out: PathBuf,
-    /// Log the training curves (L_DM, L_DT, |g_DM|, |g_DT|, their cosine,
+    /// Log the training curves (L_DM, L_DT, |g_DM|, |g_DT|, |∂L_DT/∂x⁰|, their cosine,
     /// the share of projected steps) to Rerun.
     #[command(flatten)]
     viewer: ViewerOutputArgs,
@@ -115,13 +115,13 @@ fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &Dif
         };
         bar.set_position(p.step as u64);
         let g = &p.guidance;
-        let mut values = vec![("g_dm_norm", g.dm_norm), ("g_dt_norm", g.dt_norm), ("cosine", g.cosine), ("projected_share", p.projected_share), ("steps_per_s", p.steps_per_s)];
+        let mut values = vec![("g_dm_norm", g.dm_norm), ("g_dt_norm", g.dt_norm), ("prompt_grad_norm", g.prompt_norm), ("cosine", g.cosine), ("projected_share", p.projected_share), ("steps_per_s", p.steps_per_s)];
         values.extend(p.dm_loss.map(|v| ("l_dm", v)));
         values.extend(p.dt_loss.map(|v| ("l_dt", v)));
         curves.log(p.step, &values);
         let loss = |name: &str, v: Option<f64>| v.map_or(String::new(), |v| format!("{name} {v:.4}, "));
         let g = &p.guidance;
-        let guidance = if config.guidance.uses_dt() && config.guidance.uses_dm() { format!("|g_DM| {:.3}, |g_DT| {:.3}, cos {:+.3}, projected {:.0}%, ", g.dm_norm, g.dt_norm, g.cosine, 100.0 * p.projected_share) } else { String::new() };
+        let guidance = if config.guidance.uses_dt() && config.guidance.uses_dm() { format!("|g_DM| {:.3}, |g_DT| {:.3} (|dL_DT/dx0| {:.2e}), cos {:+.3}, projected {:.0}%, ", g.dm_norm, g.dt_norm, g.prompt_norm, g.cosine, 100.0 * p.projected_share) } else { String::new() };
         let line = format!("{}{}{guidance}{:.1} steps/s", loss("L_DM", p.dm_loss), loss("L_DT", p.dt_loss), p.steps_per_s);
         if bar.is_hidden() {
             println!("step {}/{}: {line}", p.step, p.steps);

@@ -73,6 +73,11 @@ pub struct GuidanceStats {
     pub projected: bool,
     pub norm: f64,
     pub merged_dm_cosine: f64,
+    /// ‖∂L_DT/∂x⁰‖, L_DT's gradient in the sampled prompts themselves (in
+    /// the diffuser's [−1, 1] units): how hard the PLM pulls on its prompt,
+    /// so ‖g_DT‖ over it is the reverse chain's gain (0 without g_DT; set
+    /// by the trainer, which holds the prompts).
+    pub prompt_norm: f64,
 }
 
 fn dot(a: &[Tensor], b: &[Tensor]) -> Result<f64> {

@@ -16,7 +16,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{ParamsAdamW, VarMap};
 use pd_data::{Dataset, SegmentConfig, SegmentSampler, Segments};
 use pd_sim::Suite;
@@ -287,20 +287,27 @@ impl<'a> DiffuserTrainer<'a> {
         let dm = if guidance.uses_dm() { Some(self.diffuser.generative_loss(&self.scaling.x.normalise(&prompts.x0)?, &y, &mut self.rng)?) } else { None };
         let dt = if guidance.uses_dt() { Some(self.dt_loss(&batch.history, &batch.prompt, &y)?) } else { None };
         let dm_grads = dm.as_ref().map(|l| l.backward()).transpose()?;
-        let dt_grads = dt.as_ref().map(|l| l.backward()).transpose()?;
-        let stats = self.update.step(dm_grads.as_ref(), dt_grads.as_ref())?;
-        let scalar = |l: Option<Tensor>| l.map(|l| l.to_scalar::<f32>().map(f64::from)).transpose();
-        Ok(StepLog { dm_loss: scalar(dm)?, dt_loss: scalar(dt)?, guidance: stats })
+        let dt_grads = dt.as_ref().map(|(l, _)| l.backward()).transpose()?;
+        let mut stats = self.update.step(dm_grads.as_ref(), dt_grads.as_ref())?;
+        if let (Some((_, probe)), Some(grads)) = (&dt, &dt_grads) {
+            stats.prompt_norm = grads.get(probe).map_or(Ok(0.0), |g| g.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>().map(f64::from))?;
+        }
+        let scalar = |l: Option<&Tensor>| l.map(|l| l.to_scalar::<f32>().map(f64::from)).transpose();
+        Ok(StepLog { dm_loss: scalar(dm.as_ref())?, dt_loss: scalar(dt.as_ref().map(|(l, _)| l))?, guidance: stats })
     }
 
     /// L_DT: the frozen PLM's action MSE on `history` with prompts sampled
-    /// through the reverse chain (gradients kept) from the condition `y`.
-    fn dt_loss(&mut self, history: &Segments, drawn: &Segments, y: &Tensor) -> Result<Tensor, ModelError> {
-        let x0 = self.diffuser.sample(y, self.config.temperature, &mut self.rng, &mut |_, _| Ok(()))?;
+    /// through the reverse chain (gradients kept) from the condition `y`;
+    /// with a zero variable added to the sampled prompts x⁰, whose gradient
+    /// is L_DT's in x⁰ (candle's backward keeps only the variables').
+    fn dt_loss(&mut self, history: &Segments, drawn: &Segments, y: &Tensor) -> Result<(Tensor, Tensor), ModelError> {
+        let sampled = self.diffuser.sample(y, self.config.temperature, &mut self.rng, &mut |_, _| Ok(()))?;
+        let probe = Var::zeros(sampled.shape(), DType::F32, &Device::Cpu)?;
+        let x0 = (sampled + probe.as_tensor())?;
         let like = tokens_from_segments(drawn, &Device::Cpu)?;
         let prompt = self.plm.prompt_tokens(&self.scaling.x.denormalise(&x0)?, &like)?;
         let history = tokens_from_segments(history, &Device::Cpu)?;
-        Ok(self.plm.model.action_loss(&history, Some(&prompt), None, &mut Mode::Eval)?)
+        Ok((self.plm.model.action_loss(&history, Some(&prompt), None, &mut Mode::Eval)?, probe.as_tensor().clone()))
     }
 
     /// Writes the checkpoint of the current weights into `out`.

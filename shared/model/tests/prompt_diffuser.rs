@@ -140,12 +140,10 @@ fn cheetah_diffuser(plm: &FrozenPlm, steps: usize, varmap: &VarMap) -> PromptDif
 }
 
 /// L_DT's gradient reaches ε at the first (k = N) and the last (k = 1) call
-/// of the reverse chain, and every parameter of ε_θ.
-///
-/// At k = N only a few elements carry it: x̂⁰ = (x − √(1 − ᾱ_N)·ε)/√ᾱ_N
-/// is clipped to [−1, 1] and candle's clamp passes no gradient where it
-/// clips; with ᾱ_N ≈ 2·10⁻⁵ (N = 10) only 10–20 of the 8640 elements of
-/// this batch of 64 fall inside (at k = 1, ~40 %).
+/// of the reverse chain, and every parameter of ε_θ: at k = N,
+/// x̂⁰ = (x − √(1 − ᾱ_N)·ε)/√ᾱ_N (ᾱ_N ≈ 2·10⁻⁵ at N = 10) is clipped to
+/// [−1, 1] nearly everywhere, so this holds only because the clip passes
+/// its gradient straight through.
 #[test]
 fn dt_loss_reaches_every_epsilon_call_and_every_parameter() {
     let plm = FrozenPlm::load(&plm_dir(), Suite::CheetahVel).unwrap();
@@ -224,7 +222,7 @@ fn tuning_leaves_the_plm_bit_identical() {
     for _ in 0..config.steps {
         let log = trainer.step().unwrap();
         let (dm, dt) = (log.dm_loss.expect("projected uses L_DM"), log.dt_loss.expect("projected uses L_DT"));
-        assert!(dm.is_finite() && dt.is_finite() && log.guidance.dm_norm > 0.0 && log.guidance.dt_norm > 0.0, "{log:?}");
+        assert!(dm.is_finite() && dt.is_finite() && log.guidance.dm_norm > 0.0 && log.guidance.dt_norm > 0.0 && log.guidance.prompt_norm > 0.0, "{log:?}");
     }
     let loss_after = dm_loss(&trainer);
 
