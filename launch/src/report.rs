@@ -637,8 +637,15 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
     let _ = writeln!(md, "Prompt-DT with expert prompts: {}.\n", ours(expert));
     let _ = writeln!(md, "| tuning steps | `dm` | `projected` | projected − dm | projected − expert prompts |\n|---|---|---|---|---|");
     let steps: std::collections::BTreeSet<usize> = cells.iter().filter_map(|c| c.cell.tune_steps).collect();
+    let runs = cells.iter().filter(|c| c.cell.method == Method::PromptDtExpert).count();
     let (mut over_dm, mut over_expert) = (Vec::new(), Vec::new());
     for &n in &steps {
+        // A length a stopped run left part-done would be averaged over other tasks than the expert prompts'.
+        let done = |g: Guidance| cells.iter().filter(|c| c.cell.method == Method::PromptDiffuser && c.cell.guidance == g && c.cell.tune_steps == Some(n)).count();
+        if done(Guidance::Dm) < runs || done(Guidance::Projected) < runs {
+            let _ = writeln!(md, "| {n} | part-done: {} of {runs} cells | part-done: {} of {runs} cells | - | - |", done(Guidance::Dm), done(Guidance::Projected));
+            continue;
+        }
         let (dm, projected) = (of(Method::PromptDiffuser, Some(Guidance::Dm), Some(n)), of(Method::PromptDiffuser, Some(Guidance::Projected), Some(n)));
         let gap = |a: Option<Summary>, b: Option<Summary>, verdicts: &mut Vec<(bool, String)>| {
             a.zip(b).map_or("-".to_string(), |(a, b)| {
@@ -655,8 +662,8 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
         let gaps: Vec<&str> = verdicts.iter().map(|(_, t)| t.as_str()).collect();
         format!("{} ({ahead} of {} lengths: {})", held(!verdicts.is_empty() && ahead == verdicts.len()), verdicts.len(), gaps.join("; "))
     };
-    let _ = writeln!(md, "\n- `projected` beats `dm` at every tuning length: {}.", claim(&over_dm));
-    let _ = writeln!(md, "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length: {}.\n", claim(&over_expert));
+    let _ = writeln!(md, "\n- `projected` beats `dm` at every finished tuning length: {}.", claim(&over_dm));
+    let _ = writeln!(md, "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every finished tuning length: {}.\n", claim(&over_expert));
 }
 
 /// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.
