@@ -120,7 +120,6 @@ fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &Dif
         values.extend(p.dt_loss.map(|v| ("l_dt", v)));
         curves.log(p.step, &values);
         let loss = |name: &str, v: Option<f64>| v.map_or(String::new(), |v| format!("{name} {v:.4}, "));
-        let g = &p.guidance;
         let guidance = if config.guidance.uses_dt() && config.guidance.uses_dm() { format!("|g_DM| {:.3}, |g_DT| {:.3} (|dL_DT/dx0| {:.2e}), cos {:+.3}, projected {:.0}%, ", g.dm_norm, g.dt_norm, g.prompt_norm, g.cosine, 100.0 * p.projected_share) } else { String::new() };
         let line = format!("{}{}{guidance}{:.1} steps/s", loss("L_DM", p.dm_loss), loss("L_DT", p.dt_loss), p.steps_per_s);
         if bar.is_hidden() {

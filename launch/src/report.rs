@@ -622,9 +622,16 @@ fn prompt_length(md: &mut String, cells: &[&CellResult]) {
             }
         }
     }
-    let ahead = verdicts.iter().filter(|(at_or_above, _)| *at_or_above).count();
+    let (verdict, ahead, gaps) = tally(&verdicts);
+    let _ = writeln!(md, "\n- Prompt Diffuser scores at or above Prompt-DT's expert prompts at every K*: {verdict} ({ahead} of {}; Prompt Diffuser − Prompt-DT: {gaps}).\n", verdicts.len());
+}
+
+/// A claim over several comparisons, each (whether it went the claim's
+/// way, its gap in words): held or not, how many went its way, the gaps.
+fn tally(verdicts: &[(bool, String)]) -> (&'static str, usize, String) {
+    let ahead = verdicts.iter().filter(|(yes, _)| *yes).count();
     let gaps: Vec<&str> = verdicts.iter().map(|(_, text)| text.as_str()).collect();
-    let _ = writeln!(md, "\n- Prompt Diffuser scores at or above Prompt-DT's expert prompts at every K*: {} ({ahead} of {}; Prompt Diffuser − Prompt-DT: {}).\n", held(!verdicts.is_empty() && ahead == verdicts.len()), verdicts.len(), gaps.join("; "));
+    (held(!verdicts.is_empty() && ahead == verdicts.len()), ahead, gaps.join("; "))
 }
 
 fn tuning_length(md: &mut String, cells: &[&CellResult]) {
@@ -632,21 +639,21 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
         return;
     }
     md.push_str("The committed pre-trained diffuser tuned for each row's steps (instead of the budget's) with the diffusion loss alone (`dm`) or with projected guidance at λ = 1, against Prompt-DT with the task's expert prompts (untuned: the same in every row).\n\n");
-    let of = |m: Method, g: Option<Guidance>, steps: Option<usize>| summarise(&cells.iter().copied().filter(|c| c.cell.method == m && g.is_none_or(|g| c.cell.guidance == g) && c.cell.tune_steps == steps).collect::<Vec<_>>());
-    let expert = of(Method::PromptDtExpert, None, None);
+    let of = |m: Method, g: Option<Guidance>, steps: Option<usize>| cells.iter().copied().filter(|c| c.cell.method == m && g.is_none_or(|g| c.cell.guidance == g) && c.cell.tune_steps == steps).collect::<Vec<_>>();
+    let expert = summarise(&of(Method::PromptDtExpert, None, None));
     let _ = writeln!(md, "Prompt-DT with expert prompts: {}.\n", ours(expert));
     let _ = writeln!(md, "| tuning steps | `dm` | `projected` | projected − dm | projected − expert prompts |\n|---|---|---|---|---|");
     let steps: std::collections::BTreeSet<usize> = cells.iter().filter_map(|c| c.cell.tune_steps).collect();
     let runs = cells.iter().filter(|c| c.cell.method == Method::PromptDtExpert).count();
     let (mut over_dm, mut over_expert) = (Vec::new(), Vec::new());
     for &n in &steps {
+        let (dm, projected) = (of(Method::PromptDiffuser, Some(Guidance::Dm), Some(n)), of(Method::PromptDiffuser, Some(Guidance::Projected), Some(n)));
         // A length a stopped run left part-done would be averaged over other tasks than the expert prompts'.
-        let done = |g: Guidance| cells.iter().filter(|c| c.cell.method == Method::PromptDiffuser && c.cell.guidance == g && c.cell.tune_steps == Some(n)).count();
-        if done(Guidance::Dm) < runs || done(Guidance::Projected) < runs {
-            let _ = writeln!(md, "| {n} | part-done: {} of {runs} cells | part-done: {} of {runs} cells | - | - |", done(Guidance::Dm), done(Guidance::Projected));
+        if dm.len() < runs || projected.len() < runs {
+            let _ = writeln!(md, "| {n} | part-done: {} of {runs} cells | part-done: {} of {runs} cells | - | - |", dm.len(), projected.len());
             continue;
         }
-        let (dm, projected) = (of(Method::PromptDiffuser, Some(Guidance::Dm), Some(n)), of(Method::PromptDiffuser, Some(Guidance::Projected), Some(n)));
+        let (dm, projected) = (summarise(&dm), summarise(&projected));
         let gap = |a: Option<Summary>, b: Option<Summary>, verdicts: &mut Vec<(bool, String)>| {
             a.zip(b).map_or("-".to_string(), |(a, b)| {
                 let (gap, spread) = compare(a, b);
@@ -658,9 +665,8 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
         let _ = writeln!(md, "| {n} | {} | {} | {to_dm} | {to_expert} |", ours(dm), ours(projected));
     }
     let claim = |verdicts: &[(bool, String)]| {
-        let ahead = verdicts.iter().filter(|(a, _)| *a).count();
-        let gaps: Vec<&str> = verdicts.iter().map(|(_, t)| t.as_str()).collect();
-        format!("{} ({ahead} of {} lengths: {})", held(!verdicts.is_empty() && ahead == verdicts.len()), verdicts.len(), gaps.join("; "))
+        let (verdict, ahead, gaps) = tally(verdicts);
+        format!("{verdict} ({ahead} of {} lengths: {gaps})", verdicts.len())
     };
     let _ = writeln!(md, "\n- `projected` beats `dm` at every finished tuning length: {}.", claim(&over_dm));
     let _ = writeln!(md, "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every finished tuning length: {}.\n", claim(&over_expert));
