@@ -106,7 +106,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let report = pd(&["report", out_arg]);
     assert!(report.status.success(), "{}", text(&report));
     let md = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
-    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "## Tuning length (cheetah-vel)", "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every finished tuning length: **", "| cheetah-vel | Prompt Diffuser | ", "| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM |", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
+    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "## Tuning length (cheetah-vel)", "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length where `projected` is finished: **", "| cheetah-vel | Prompt Diffuser | ", "| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM |", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
         assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
     }
     for plot in ["guidance.png", "lambda.png", "denoising.png"] {
@@ -270,4 +270,43 @@ fn a_part_done_seed_is_left_out_of_the_summary() {
     let both = [result(2, 0, -40.0), result(7, 0, -60.0), result(2, 1, -10.0), result(7, 1, -30.0)];
     let summary = summarise(&both.iter().collect::<Vec<_>>()).unwrap();
     assert_eq!((summary.mean, summary.seeds, summary.partial_seeds), (-35.0, 2, 0), "{summary:?}");
+}
+
+/// A tuning length that a stopped run left with `projected` finished and
+/// `dm` part-done is compared with the expert prompts but not with `dm`,
+/// whose column shows its count alone.
+#[test]
+fn a_part_done_tuning_length_column_is_left_out_alone() {
+    use pd_data::Quality;
+    use pd_launch::experiment::{Budget, Cell, CellResult, Experiment, ExperimentConfig, Method};
+    use pd_model::{GeneratorKind, Guidance, Scale};
+    use pd_sim::Suite;
+
+    let dir = tempdir("part-done-length");
+    let config = ExperimentConfig { budget: Budget::for_scale(Scale::Smoke), data: "data/fewshot".into(), full_data: "datasets".into(), checkpoints: dir.join("checkpoints"), out: dir.join("results") };
+    let write = |method: Method, guidance: Guidance, tune_steps: Option<usize>, task: usize, mean_return: f64| {
+        let cell = Cell { experiment: Experiment::TuningLength, suite: Suite::CheetahVel, method, task, seed: 0, init: Quality::Expert, data: Quality::Expert, guidance, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5, tune_steps };
+        let result = CellResult { cell: cell.clone(), budget: config.budget, tuning: None, returns: vec![mean_return], mean_return, expert_return: None, random_return: None, normalised: None, tune_seconds: 0.0, eval_seconds: 1.0, checkpoints: None, guidance: None };
+        let path = config.result_path(&cell);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, serde_json::to_vec(&result).unwrap()).unwrap();
+    };
+    for (task, expert, tuned) in [(2, -50.0, -20.0), (7, -70.0, -40.0)] {
+        write(Method::PromptDtExpert, Guidance::Projected, None, task, expert);
+        write(Method::PromptDiffuser, Guidance::Projected, Some(10), task, tuned);
+    }
+    write(Method::PromptDiffuser, Guidance::Dm, Some(10), 2, -90.0);
+
+    let report = pd(&["report", dir.join("results").to_str().unwrap(), "--checkpoints", config.checkpoints.to_str().unwrap(), "--diffuser", "none"]);
+    assert!(report.status.success(), "{}", text(&report));
+    let md = std::fs::read_to_string(dir.join("results/REPORT.md")).unwrap();
+    let row = md.lines().find(|l| l.starts_with("| 10 |")).unwrap_or_else(|| panic!("no 10-step row:\n{md}"));
+    let columns: Vec<&str> = row.split(" | ").collect();
+    assert_eq!(columns[1], "part-done: 1 of 2 cells", "{row}");
+    assert!(columns[2].starts_with("-30.0"), "projected's mean over both tasks: {row}");
+    assert_eq!(columns[3], "-", "a part-done dm is compared with nothing: {row}");
+    assert!(columns[4].starts_with("+30.00"), "projected − expert prompts: {row}");
+    assert!(md.contains("- `projected` beats `dm` at every tuning length where both are finished: **did not hold** (0 of 0 lengths"), "{md}");
+    assert!(md.contains("expert prompts at every tuning length where `projected` is finished: **held** (1 of 1 lengths: 10 steps: +30.00"), "{md}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }

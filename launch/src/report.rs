@@ -647,13 +647,18 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
     let runs = cells.iter().filter(|c| c.cell.method == Method::PromptDtExpert).count();
     let (mut over_dm, mut over_expert) = (Vec::new(), Vec::new());
     for &n in &steps {
-        let (dm, projected) = (of(Method::PromptDiffuser, Some(Guidance::Dm), Some(n)), of(Method::PromptDiffuser, Some(Guidance::Projected), Some(n)));
-        // A length a stopped run left part-done would be averaged over other tasks than the expert prompts'.
-        if dm.len() < runs || projected.len() < runs {
-            let _ = writeln!(md, "| {n} | part-done: {} of {runs} cells | part-done: {} of {runs} cells | - | - |", dm.len(), projected.len());
-            continue;
-        }
-        let (dm, projected) = (summarise(&dm), summarise(&projected));
+        // A column a stopped run left part-done would be averaged over other tasks than the expert prompts':
+        // it is shown by its count alone and compared with nothing.
+        let column = |g: Guidance| {
+            let done = of(Method::PromptDiffuser, Some(g), Some(n));
+            if done.len() < runs {
+                (None, format!("part-done: {} of {runs} cells", done.len()))
+            } else {
+                let summary = summarise(&done);
+                (summary, ours(summary))
+            }
+        };
+        let ((dm, dm_text), (projected, projected_text)) = (column(Guidance::Dm), column(Guidance::Projected));
         let gap = |a: Option<Summary>, b: Option<Summary>, verdicts: &mut Vec<(bool, String)>| {
             a.zip(b).map_or("-".to_string(), |(a, b)| {
                 let (gap, spread) = compare(a, b);
@@ -662,14 +667,14 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
             })
         };
         let (to_dm, to_expert) = (gap(projected, dm, &mut over_dm), gap(projected, expert, &mut over_expert));
-        let _ = writeln!(md, "| {n} | {} | {} | {to_dm} | {to_expert} |", ours(dm), ours(projected));
+        let _ = writeln!(md, "| {n} | {dm_text} | {projected_text} | {to_dm} | {to_expert} |");
     }
     let claim = |verdicts: &[(bool, String)]| {
         let (verdict, ahead, gaps) = tally(verdicts);
         format!("{verdict} ({ahead} of {} lengths: {gaps})", verdicts.len())
     };
-    let _ = writeln!(md, "\n- `projected` beats `dm` at every finished tuning length: {}.", claim(&over_dm));
-    let _ = writeln!(md, "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every finished tuning length: {}.\n", claim(&over_expert));
+    let _ = writeln!(md, "\n- `projected` beats `dm` at every tuning length where both are finished: {}.", claim(&over_dm));
+    let _ = writeln!(md, "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length where `projected` is finished: {}.\n", claim(&over_expert));
 }
 
 /// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.
