@@ -433,7 +433,9 @@ fn a_tiny_diffuser_learns_a_correlated_gaussian() {
 
 
 /// β = 0: two chains from the same x^N with different rngs agree bit for
-/// bit (β = 0.5: they differ); `sample` repeats itself for the same seed,
+/// bit (β = 0.5: they differ), compared at x¹: the last step's x⁰ is the
+/// clipped prediction alone, which an untrained ε_θ can saturate at ±1
+/// whatever the noise was; `sample` repeats itself for the same seed,
 /// shows every x^k, and refuses β outside [0, 1].
 #[test]
 fn zero_temperature_is_deterministic_given_the_noise() {
@@ -444,7 +446,7 @@ fn zero_temperature_is_deterministic_given_the_noise() {
     let chain = |temperature: f64, seed: u64| {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut x = start.clone();
-        for k in (1..=20).rev() {
+        for k in (2..=20).rev() {
             let epsilon = diffuser.epsilon(&x, &y, &[k; 16]).unwrap();
             x = diffuser.denoise_step(&x, &epsilon, k, temperature, &mut rng).unwrap();
         }
