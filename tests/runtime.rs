@@ -217,6 +217,8 @@ fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
     let sent = Instant::now();
     let (status, report, stderr) = launch.finish();
     assert!(sent.elapsed() < Duration::from_secs(3), "the launcher took {:?} to stop", sent.elapsed());
+    // One SIGTERM from the launcher is enough: no child waits for a second one until it is killed.
+    assert!(!stderr.contains("did not stop within"), "a child had to be killed:\n{stderr}");
     assert!(!status.success(), "an interrupted run exits non-zero:\n{stderr}");
     assert_eq!(report["report"]["outcome"]["outcome"], "interrupted", "{report}");
     for pid in pids {

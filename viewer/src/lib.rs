@@ -72,12 +72,6 @@ pub struct ViewerReport {
 pub fn run(config: &ViewerConfig) -> Result<ViewerReport> {
     run_when_idle();
     let node = create_node(&config.run, "viewer")?;
-    // iceoryx2 installs its SIGINT/SIGTERM handler at the first wait: until
-    // then a SIGTERM kills the viewer outright, and a launcher that stops a
-    // viewer still starting (under load, at SCHED_IDLE, that takes seconds)
-    // would find a `.partial` file and no recording. So wait once before the
-    // tap's readers tell the launcher the viewer listens.
-    let mut interrupted = node.wait(Duration::ZERO).is_err();
     let mut tap = Tap::new(&node, &config.run)?;
     let opened = config.output.open(config.run.as_str(), Some(blueprint::default_blueprint(&config.tasks)))?;
     let destination = opened.destination();
@@ -93,7 +87,7 @@ pub fn run(config: &ViewerConfig) -> Result<ViewerReport> {
         })
         .map_err(ViewerError::Thread)?;
     let tapped = loop {
-        interrupted |= node.wait(Duration::ZERO).is_err();
+        let interrupted = node.wait(Duration::ZERO).is_err();
         match tap.drain(&queue) {
             Ok(0) if !interrupted => std::thread::sleep(IDLE_POLL),
             Ok(_) if !interrupted => {}

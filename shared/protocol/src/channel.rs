@@ -12,6 +12,7 @@
 //! blocks on every hop pays ~80 µs a step, one that spins ~1 µs but burns a
 //! core, and this machine has two: hence [`WaitStrategy::SpinThenBlock`].
 
+use std::cell::Cell;
 use std::ops::Deref;
 use std::time::{Duration, Instant};
 
@@ -76,23 +77,62 @@ impl std::fmt::Display for WaitStrategy {
     }
 }
 
-/// A process's iceoryx2 node of a run (what [`create_node`] makes).
-pub type RunNode = Node<ipc::Service>;
+/// A process's iceoryx2 node of a run (what [`create_node`] makes), which
+/// remembers a termination request: once SIGINT or SIGTERM has come, every
+/// later [`RunNode::wait`] says so. iceoryx2's own `Node::wait` reports a
+/// signal only once (it takes it off a process-wide flag), so a service that
+/// leaves its main loop on the signal and then waits for the launcher to end
+/// the run would wait for a second signal.
+pub struct RunNode {
+    node: Node<ipc::Service>,
+    stopped: Cell<bool>,
+}
+
+impl RunNode {
+    /// Sleeps `cycle_time`; [`ProtocolError::Interrupted`] once a SIGINT or
+    /// SIGTERM has reached the process, then at once on every later call.
+    pub fn wait(&self, cycle_time: Duration) -> Result<()> {
+        if !self.stopped.get() && self.node.wait(cycle_time).is_err() {
+            self.stopped.set(true);
+        }
+        if self.stopped.get() { Err(ProtocolError::Interrupted) } else { Ok(()) }
+    }
+}
+
+impl Deref for RunNode {
+    type Target = Node<ipc::Service>;
+
+    fn deref(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+}
 
 /// A node of the run: all its iceoryx2 files are named `<run file prefix>...`
 /// ([`RunId::file_prefix`]), so runs are apart even below the service names
 /// and a run's leftovers can be found by name.
+///
+/// It installs iceoryx2's SIGINT/SIGTERM handler before it returns, so a
+/// process that is stopped from then on sees the request at its next wait.
+/// iceoryx2 installs it lazily, at the first wait: until then a SIGTERM
+/// kills outright, and a process that opens its channels (which tells the
+/// launcher it is there) and then works a while before its first wait, such
+/// as a viewer starting at SCHED_IDLE on busy cores, could be killed
+/// before it had cleaned up (a viewer's `.partial` recording left behind).
 pub fn create_node(run_id: &RunId, node_name: &str) -> Result<RunNode> {
     // iceoryx2's defaults, not a config file: every process of a run must
     // agree on the config, and a file present for one of them would split the run.
     let mut config = Config::default();
     config.global.prefix = run_id.file_prefix_name()?;
     let name = NodeName::new(node_name).map_err(|e| ProtocolError::iceoryx(node_name, "making the node name", e))?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&name)
         .config(&config)
         .create::<ipc::Service>()
-        .map_err(|e| ProtocolError::iceoryx(node_name, "creating the node", e))
+        .map_err(|e| ProtocolError::iceoryx(node_name, "creating the node", e))?;
+    let node = RunNode { node, stopped: Cell::new(false) };
+    // The wait that installs the handler; a request it sees is kept by the node.
+    let _ = node.wait(Duration::ZERO);
+    Ok(node)
 }
 
 /// The writing end of `T`'s channel.
