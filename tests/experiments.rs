@@ -44,7 +44,7 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
         ("lambda", "cheetah-vel", 5),
         ("generator", "cheetah-vel,reach", 2 * 2),
         ("prompt-length", "cheetah-vel", 4 * 2),
-        ("tuning-length", "cheetah-vel", 1 + 3 * 2),
+        ("tuning-length", "cheetah-vel", 1 + 3 * 2 + 1),
     ];
     for (experiment, suites, count) in runs {
         let run = pd(&["experiment", experiment, "--scale", "smoke", "--seeds", "0", "--suites", suites, "--out", out_arg]);
@@ -89,10 +89,10 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
         assert_eq!((plm["segments"]["prompt_len"].as_u64(), diffuser["model"]["prompt_len"].as_u64()), (Some(k), Some(k)));
     }
 
-    // Each tuning length is 1, 5 and 20 times smoke's 2 steps, for `dm` and `projected` both.
-    let mut lengths: Vec<(String, u64)> = cells(&out, "tuning-length").iter().filter(|c| c["cell"]["method"] == "prompt-diffuser").map(|c| (c["cell"]["guidance"].as_str().unwrap().to_string(), c["cell"]["tune_steps"].as_u64().unwrap())).collect();
+    // Each tuning length is 1, 5 and 20 times smoke's 2 steps, for `dm` and `projected` both; the longest also at λ = 5.
+    let mut lengths: Vec<(String, u64, String)> = cells(&out, "tuning-length").iter().filter(|c| c["cell"]["method"] == "prompt-diffuser").map(|c| (c["cell"]["guidance"].as_str().unwrap().to_string(), c["cell"]["tune_steps"].as_u64().unwrap(), c["cell"]["lambda"].to_string())).collect();
     lengths.sort();
-    assert_eq!(lengths, [("dm", 2), ("dm", 10), ("dm", 40), ("projected", 2), ("projected", 10), ("projected", 40)].map(|(g, n)| (g.to_string(), n)));
+    assert_eq!(lengths, [("dm", 2, "1.0"), ("dm", 10, "1.0"), ("dm", 40, "1.0"), ("projected", 2, "1.0"), ("projected", 10, "1.0"), ("projected", 40, "1.0"), ("projected", 40, "5.0")].map(|(g, n, l)| (g.to_string(), n, l.to_string())));
 
     let again = pd(&["experiment", "lambda", "--scale", "smoke", "--seeds", "0", "--out", out_arg]);
     assert!(again.status.success() && text(&again).contains("5 cells on cheetah-vel, 5 already done"), "{}", text(&again));
@@ -272,41 +272,84 @@ fn a_part_done_seed_is_left_out_of_the_summary() {
     assert_eq!((summary.mean, summary.seeds, summary.partial_seeds), (-35.0, 2, 0), "{summary:?}");
 }
 
+/// Writes one tuning-length cell's result by hand, as `pd experiment` would,
+/// into `dir/results`, with its checkpoints under `dir/checkpoints`.
+fn write_tuning_cell(dir: &Path, method: pd_launch::experiment::Method, guidance: pd_model::Guidance, lambda: f64, tune_steps: Option<usize>, task: usize, mean_return: f64) {
+    use pd_data::Quality;
+    use pd_launch::experiment::{Budget, Cell, CellResult, Experiment, ExperimentConfig};
+    use pd_model::{GeneratorKind, Scale};
+    use pd_sim::Suite;
+
+    let config = ExperimentConfig { budget: Budget::for_scale(Scale::Smoke), data: "data/fewshot".into(), full_data: "datasets".into(), checkpoints: dir.join("checkpoints"), out: dir.join("results") };
+    let cell = Cell { experiment: Experiment::TuningLength, suite: Suite::CheetahVel, method, task, seed: 0, init: Quality::Expert, data: Quality::Expert, guidance, lambda, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5, tune_steps };
+    let result = CellResult { cell: cell.clone(), budget: config.budget, tuning: None, returns: vec![mean_return], mean_return, expert_return: None, random_return: None, normalised: None, tune_seconds: 0.0, eval_seconds: 1.0, checkpoints: None, guidance: None };
+    let path = config.result_path(&cell);
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(&path, serde_json::to_vec(&result).unwrap()).unwrap();
+}
+
+/// `pd report` on hand-written tuning-length cells: the report, and the
+/// cells of the row for `steps` split into its columns.
+fn tuning_length_report(dir: &Path, steps: usize) -> (String, Vec<String>) {
+    let report = pd(&["report", dir.join("results").to_str().unwrap(), "--checkpoints", dir.join("checkpoints").to_str().unwrap(), "--diffuser", "none"]);
+    assert!(report.status.success(), "{}", text(&report));
+    let md = std::fs::read_to_string(dir.join("results/REPORT.md")).unwrap();
+    let row = md.lines().find(|l| l.starts_with(&format!("| {steps} |"))).unwrap_or_else(|| panic!("no {steps}-step row:\n{md}")).to_string();
+    let columns = row.trim_end_matches(" |").split(" | ").map(str::to_string).collect();
+    (md, columns)
+}
+
 /// A tuning length that a stopped run left with `projected` finished and
 /// `dm` part-done is compared with the expert prompts but not with `dm`,
 /// whose column shows its count alone.
 #[test]
 fn a_part_done_tuning_length_column_is_left_out_alone() {
-    use pd_data::Quality;
-    use pd_launch::experiment::{Budget, Cell, CellResult, Experiment, ExperimentConfig, Method};
-    use pd_model::{GeneratorKind, Guidance, Scale};
-    use pd_sim::Suite;
+    use pd_launch::experiment::Method;
+    use pd_model::Guidance;
 
     let dir = tempdir("part-done-length");
-    let config = ExperimentConfig { budget: Budget::for_scale(Scale::Smoke), data: "data/fewshot".into(), full_data: "datasets".into(), checkpoints: dir.join("checkpoints"), out: dir.join("results") };
-    let write = |method: Method, guidance: Guidance, tune_steps: Option<usize>, task: usize, mean_return: f64| {
-        let cell = Cell { experiment: Experiment::TuningLength, suite: Suite::CheetahVel, method, task, seed: 0, init: Quality::Expert, data: Quality::Expert, guidance, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5, tune_steps };
-        let result = CellResult { cell: cell.clone(), budget: config.budget, tuning: None, returns: vec![mean_return], mean_return, expert_return: None, random_return: None, normalised: None, tune_seconds: 0.0, eval_seconds: 1.0, checkpoints: None, guidance: None };
-        let path = config.result_path(&cell);
-        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-        std::fs::write(&path, serde_json::to_vec(&result).unwrap()).unwrap();
-    };
     for (task, expert, tuned) in [(2, -50.0, -20.0), (7, -70.0, -40.0)] {
-        write(Method::PromptDtExpert, Guidance::Projected, None, task, expert);
-        write(Method::PromptDiffuser, Guidance::Projected, Some(10), task, tuned);
+        write_tuning_cell(&dir, Method::PromptDtExpert, Guidance::Projected, 1.0, None, task, expert);
+        write_tuning_cell(&dir, Method::PromptDiffuser, Guidance::Projected, 1.0, Some(10), task, tuned);
     }
-    write(Method::PromptDiffuser, Guidance::Dm, Some(10), 2, -90.0);
+    write_tuning_cell(&dir, Method::PromptDiffuser, Guidance::Dm, 1.0, Some(10), 2, -90.0);
 
-    let report = pd(&["report", dir.join("results").to_str().unwrap(), "--checkpoints", config.checkpoints.to_str().unwrap(), "--diffuser", "none"]);
-    assert!(report.status.success(), "{}", text(&report));
-    let md = std::fs::read_to_string(dir.join("results/REPORT.md")).unwrap();
-    let row = md.lines().find(|l| l.starts_with("| 10 |")).unwrap_or_else(|| panic!("no 10-step row:\n{md}"));
-    let columns: Vec<&str> = row.split(" | ").collect();
-    assert_eq!(columns[1], "part-done: 1 of 2 cells", "{row}");
-    assert!(columns[2].starts_with("-30.0"), "projected's mean over both tasks: {row}");
-    assert_eq!(columns[3], "-", "a part-done dm is compared with nothing: {row}");
-    assert!(columns[4].starts_with("+30.00"), "projected − expert prompts: {row}");
+    let (md, columns) = tuning_length_report(&dir, 10);
+    assert_eq!(columns[1], "part-done: 1 of 2 cells", "{columns:?}");
+    assert!(columns[2].starts_with("-30.0"), "projected's mean over both tasks: {columns:?}");
+    assert_eq!(columns[3], "-", "a part-done dm is compared with nothing: {columns:?}");
+    assert!(columns[4].starts_with("+30.00"), "projected − expert prompts: {columns:?}");
+    assert_eq!(columns[5], "part-done: 0 of 2 cells", "λ = 5 belongs to the longest length: {columns:?}");
     assert!(md.contains("- `projected` beats `dm` at every tuning length where both are finished: **did not hold** (0 of 0 lengths"), "{md}");
     assert!(md.contains("expert prompts at every tuning length where `projected` is finished: **held** (1 of 1 lengths: 10 steps: +30.00"), "{md}");
+    assert!(md.contains("- `projected` at λ = 5 is not finished"), "{md}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The second λ runs at the longest length only: shorter rows say so, and
+/// at the longest it is compared with `dm` and with the expert prompts.
+#[test]
+fn the_second_lambda_is_judged_at_the_longest_tuning_length() {
+    use pd_launch::experiment::Method;
+    use pd_model::Guidance;
+
+    let dir = tempdir("second-lambda");
+    for (task, expert, dm, high) in [(2, -50.0, -60.0, -30.0), (7, -70.0, -80.0, -60.0)] {
+        write_tuning_cell(&dir, Method::PromptDtExpert, Guidance::Projected, 1.0, None, task, expert);
+        for steps in [2, 40] {
+            write_tuning_cell(&dir, Method::PromptDiffuser, Guidance::Dm, 1.0, Some(steps), task, dm);
+            write_tuning_cell(&dir, Method::PromptDiffuser, Guidance::Projected, 1.0, Some(steps), task, dm);
+        }
+        write_tuning_cell(&dir, Method::PromptDiffuser, Guidance::Projected, 5.0, Some(40), task, high);
+    }
+
+    let (_, short) = tuning_length_report(&dir, 2);
+    assert_eq!(short[5..], ["not run", "-", "-"], "{short:?}");
+    let (md, longest) = tuning_length_report(&dir, 40);
+    assert!(longest[5].starts_with("-45.0"), "λ = 5's mean over both tasks: {longest:?}");
+    assert!(longest[6].starts_with("+25.00"), "λ = 5 − dm, (−45) − (−70): {longest:?}");
+    assert!(longest[7].starts_with("+15.00"), "λ = 5 − expert prompts, (−45) − (−60): {longest:?}");
+    assert!(md.contains("- At the longest tuning length, `projected` at λ = 5 beats `dm`: **held** (1 of 1 lengths: 40 steps: +25.00"), "{md}");
+    assert!(md.contains("and Prompt-DT's expert prompts: **held** (1 of 1 lengths: 40 steps: +15.00"), "{md}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -96,7 +96,7 @@ pub enum Experiment {
     Generator,
     /// K*, the prompt's length (2, 5, 10, 40): Prompt-DT with expert prompts against Prompt Diffuser, the same frozen weights read with K* tokens.
     PromptLength,
-    /// How long the diffuser is tuned (1, 5 and 20 times the scale's steps; 20 is the paper's 2 000 at `cpu` scale): `dm` and `projected` against Prompt-DT's expert prompts, on cheetah-vel.
+    /// How long the diffuser is tuned (1, 5 and 20 times the scale's steps; 20 is the paper's 2 000 at `cpu` scale): `dm` and `projected` against Prompt-DT's expert prompts, on cheetah-vel; at the longest length `projected` also at the sweep's largest λ.
     TuningLength,
 }
 
@@ -136,6 +136,17 @@ impl Experiment {
     /// The tuning lengths of the tuning-length ablation, in multiples of the budget's tuning steps.
     pub const TUNING_FACTORS: [usize; 3] = [1, 5, 20];
 
+    /// The tuning-length ablation's second λ for `projected`, at its longest
+    /// length only: the sweep's largest (DESIGN's upper bound), where the
+    /// PLM's gradient weighs most against the diffusion loss's pull towards
+    /// the few-shot prompts themselves.
+    pub const TUNING_LAMBDA: f64 = Experiment::LAMBDAS[Experiment::LAMBDAS.len() - 1];
+
+    /// The tuning-length ablation's longest tuning under `budget`.
+    pub fn longest_tuning(budget: &Budget) -> usize {
+        Experiment::TUNING_FACTORS[Experiment::TUNING_FACTORS.len() - 1] * budget.tune_steps
+    }
+
     /// Its cells on `suite`'s `tasks` for `seeds`, under `budget`.
     pub fn cells(self, suite: Suite, tasks: &[usize], seeds: &[u64], budget: &Budget) -> Vec<Cell> {
         let base = |method: Method, task: usize, seed: u64| Cell { experiment: self, suite, method, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: PROMPT_LEN, tune_steps: None };
@@ -170,14 +181,15 @@ impl Experiment {
                             let tune_steps = Some(factor * budget.tune_steps);
                             cells.extend([Guidance::Dm, Guidance::Projected].map(|guidance| Cell { guidance, tune_steps, ..cell(Method::PromptDiffuser) }));
                         }
+                        cells.push(Cell { lambda: Experiment::TUNING_LAMBDA, tune_steps: Some(Experiment::longest_tuning(budget)), ..cell(Method::PromptDiffuser) });
                     }
                 }
             }
         }
         // The longest tuning costs 20 times the shortest: a run stopped
         // part-way leaves the shorter lengths done on every task and seed,
-        // and within a length the method (`projected`) before its ablation.
-        cells.sort_by_key(|c| (c.tune_steps, c.guidance != Guidance::Projected));
+        // and within a length the method (`projected`, at λ = 1 first) before its ablation.
+        cells.sort_by_key(|c| (c.tune_steps, c.guidance != Guidance::Projected, c.lambda != 1.0));
         cells
     }
 }
@@ -254,7 +266,11 @@ impl Cell {
             id.push_str(&format!("-k{}", self.prompt_len));
         }
         if let Some(steps) = self.tune_steps {
-            id.push_str(&format!("-{}-steps{steps}", self.guidance));
+            id.push_str(&format!("-{}", self.guidance));
+            if self.lambda != 1.0 {
+                id.push_str(&format!("-lambda{}", self.lambda));
+            }
+            id.push_str(&format!("-steps{steps}"));
         }
         id
     }

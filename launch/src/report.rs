@@ -638,19 +638,21 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
     if !section(md, "Tuning length (cheetah-vel)", cells) {
         return;
     }
-    md.push_str("The committed pre-trained diffuser tuned for each row's steps (instead of the budget's) with the diffusion loss alone (`dm`) or with projected guidance at λ = 1, against Prompt-DT with the task's expert prompts (untuned: the same in every row).\n\n");
-    let of = |m: Method, g: Option<Guidance>, steps: Option<usize>| cells.iter().copied().filter(|c| c.cell.method == m && g.is_none_or(|g| c.cell.guidance == g) && c.cell.tune_steps == steps).collect::<Vec<_>>();
-    let expert = summarise(&of(Method::PromptDtExpert, None, None));
+    let high = Experiment::TUNING_LAMBDA;
+    let _ = writeln!(md, "The committed pre-trained diffuser tuned for each row's steps (instead of the budget's) with the diffusion loss alone (`dm`) or with projected guidance at λ = 1, and at the longest length also at λ = {high} (the λ sweep's largest), against Prompt-DT with the task's expert prompts (untuned: the same in every row).\n");
+    let of = |m: Method, g: Option<Guidance>, lambda: f64, steps: Option<usize>| cells.iter().copied().filter(|c| c.cell.method == m && g.is_none_or(|g| c.cell.guidance == g) && c.cell.lambda == lambda && c.cell.tune_steps == steps).collect::<Vec<_>>();
+    let expert = summarise(&of(Method::PromptDtExpert, None, 1.0, None));
     let _ = writeln!(md, "Prompt-DT with expert prompts: {}.\n", ours(expert));
-    let _ = writeln!(md, "| tuning steps | `dm` | `projected` | projected − dm | projected − expert prompts |\n|---|---|---|---|---|");
+    let _ = writeln!(md, "| tuning steps | `dm` | `projected` | projected − dm | projected − expert prompts | `projected`, λ = {high} | λ = {high} − dm | λ = {high} − expert prompts |\n|---|---|---|---|---|---|---|---|");
     let steps: std::collections::BTreeSet<usize> = cells.iter().filter_map(|c| c.cell.tune_steps).collect();
+    let longest = steps.last().copied();
     let runs = cells.iter().filter(|c| c.cell.method == Method::PromptDtExpert).count();
-    let (mut over_dm, mut over_expert) = (Vec::new(), Vec::new());
+    let (mut over_dm, mut over_expert, mut high_over_dm, mut high_over_expert) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for &n in &steps {
         // A column a stopped run left part-done would be averaged over other tasks than the expert prompts':
         // it is shown by its count alone and compared with nothing.
-        let column = |g: Guidance| {
-            let done = of(Method::PromptDiffuser, Some(g), Some(n));
+        let column = |g: Guidance, lambda: f64| {
+            let done = of(Method::PromptDiffuser, Some(g), lambda, Some(n));
             if done.len() < runs {
                 (None, format!("part-done: {} of {runs} cells", done.len()))
             } else {
@@ -658,7 +660,7 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
                 (summary, ours(summary))
             }
         };
-        let ((dm, dm_text), (projected, projected_text)) = (column(Guidance::Dm), column(Guidance::Projected));
+        let ((dm, dm_text), (projected, projected_text)) = (column(Guidance::Dm, 1.0), column(Guidance::Projected, 1.0));
         let gap = |a: Option<Summary>, b: Option<Summary>, verdicts: &mut Vec<(bool, String)>| {
             a.zip(b).map_or("-".to_string(), |(a, b)| {
                 let (gap, spread) = compare(a, b);
@@ -667,14 +669,25 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
             })
         };
         let (to_dm, to_expert) = (gap(projected, dm, &mut over_dm), gap(projected, expert, &mut over_expert));
-        let _ = writeln!(md, "| {n} | {dm_text} | {projected_text} | {to_dm} | {to_expert} |");
+        let (high_text, high_to_dm, high_to_expert) = if Some(n) == longest {
+            let (summary, text) = column(Guidance::Projected, high);
+            (text, gap(summary, dm, &mut high_over_dm), gap(summary, expert, &mut high_over_expert))
+        } else {
+            ("not run".to_string(), "-".to_string(), "-".to_string())
+        };
+        let _ = writeln!(md, "| {n} | {dm_text} | {projected_text} | {to_dm} | {to_expert} | {high_text} | {high_to_dm} | {high_to_expert} |");
     }
     let claim = |verdicts: &[(bool, String)]| {
         let (verdict, ahead, gaps) = tally(verdicts);
         format!("{verdict} ({ahead} of {} lengths: {gaps})", verdicts.len())
     };
     let _ = writeln!(md, "\n- `projected` beats `dm` at every tuning length where both are finished: {}.", claim(&over_dm));
-    let _ = writeln!(md, "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length where `projected` is finished: {}.\n", claim(&over_expert));
+    let _ = writeln!(md, "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length where `projected` is finished: {}.", claim(&over_expert));
+    if high_over_expert.is_empty() {
+        let _ = writeln!(md, "- `projected` at λ = {high} is not finished: it is judged once all its cells are.\n");
+    } else {
+        let _ = writeln!(md, "- At the longest tuning length, `projected` at λ = {high} beats `dm`: {}; and Prompt-DT's expert prompts: {}.\n", claim(&high_over_dm), claim(&high_over_expert));
+    }
 }
 
 /// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.
