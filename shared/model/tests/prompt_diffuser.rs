@@ -13,6 +13,7 @@ use common::{fewshot_task2, plm_dir, repo};
 use pd_data::SegmentSampler;
 use pd_model::prompt_diffuser::gaussian;
 use pd_model::train_diffuser::fit_scaling;
+use pd_model::seeded_init::seeded_var_builder;
 use pd_model::stopped_run::STOPPED_RUN_FILE;
 use pd_model::{merge, run_diffuser_training, tokens_from_segments, DiffuserConfig, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, ModelError, FrozenPlm, Guidance, MinMax, Mode, PromptDiffuser, Scale, Schedule, Stage};
 use pd_sim::Suite;
@@ -136,7 +137,7 @@ fn merge_projection_is_orthogonal_over_all_tensors() {
 fn cheetah_diffuser(plm: &FrozenPlm, steps: usize, varmap: &VarMap) -> PromptDiffuser {
     let info = Suite::CheetahVel.info();
     let config = DiffuserConfig { prompt_len: plm.checkpoint.segments.prompt_len, steps, ..DiffuserConfig::new(info.obs_dim, info.act_dim) };
-    PromptDiffuser::new(config, VarBuilder::from_varmap(varmap, DType::F32, &CPU)).unwrap()
+    PromptDiffuser::new(config, seeded_var_builder(varmap, 0)).unwrap()
 }
 
 /// L_DT's gradient reaches ε at the first (k = N) and the last (k = 1) call
@@ -277,7 +278,8 @@ fn a_stopped_tuning_run_goes_on_to_the_weights_of_an_unbroken_one() {
 fn tiny_diffuser(varmap: &VarMap, steps: usize) -> PromptDiffuser {
     let config = DiffuserConfig { prompt_len: 1, hidden: 64, steps, step_embedding: 16, ..DiffuserConfig::new(1, 0) };
     assert_eq!(config.token_dim(), 2);
-    PromptDiffuser::new(config, VarBuilder::from_varmap(varmap, DType::F32, &CPU)).unwrap()
+    // Seeded, as every model here: a test of a random init passes or fails every time.
+    PromptDiffuser::new(config, seeded_var_builder(varmap, 0)).unwrap()
 }
 
 const MEAN: [f64; 2] = [0.3, -0.2];

@@ -10,6 +10,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use common::{fewshot_task2, plm_dir, repo};
 use pd_data::SegmentSampler;
 use pd_model::prompt_vae::{parameters, vae_config, PromptVae};
+use pd_model::seeded_init::seeded_var_builder;
 use pd_model::train_diffuser::fit_scaling;
 use pd_model::{tokens_from_segments, DiffuserConfig, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Mode, PromptGenerator, Scale, Stage};
 use pd_sim::Suite;
@@ -48,7 +49,7 @@ fn dt_loss_reaches_every_decoder_weight_and_no_encoder_weight() {
     let scaling = fit_scaling(&plm, &datasets).unwrap();
     let info = Suite::CheetahVel.info();
     let varmap = VarMap::new();
-    let vae = PromptVae::new(vae_config(&DiffuserConfig::new(info.obs_dim, info.act_dim)), VarBuilder::from_varmap(&varmap, DType::F32, &CPU)).unwrap();
+    let vae = PromptVae::new(vae_config(&DiffuserConfig::new(info.obs_dim, info.act_dim)), seeded_var_builder(&varmap, SEED)).unwrap();
     let sampler = SegmentSampler::new(plm.checkpoint.segments, &plm.checkpoint.state_stats, &datasets, &datasets).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let batch = sampler.sample(32, &mut rng);
