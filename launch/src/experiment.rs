@@ -349,6 +349,10 @@ pub struct GuidanceSummary {
     /// The mean cosine between the merged update and g_DM: 1 when the
     /// update is the diffusion loss's alone.
     pub merged_dm_cosine: f64,
+    /// The median ‖∂L_DT/∂x⁰‖, L_DT's gradient in the sampled prompts (0
+    /// without g_DT; absent in cells made before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prompt_norm_median: Option<f64>,
 }
 
 impl GuidanceSummary {
@@ -363,6 +367,7 @@ impl GuidanceSummary {
             cosine: mean(&|s| s.cosine),
             projected_share: mean(&|s| f64::from(u8::from(s.projected))),
             merged_dm_cosine: mean(&|s| s.merged_dm_cosine),
+            prompt_norm_median: Some(median(&|s| s.prompt_norm)),
         })
     }
 }

@@ -490,17 +490,20 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
     if groups.is_empty() {
         return projected;
     }
-    md.push_str("What the guided update did: per cell the median over its tuning steps of each gradient's norm (the gradient through the reverse chain spikes on some steps), the largest ‖g_DT‖, the share of steps where ‖g_DT‖ > ‖g_DM‖, the mean cosines, how often the projection fired; then the median (norms, ratio) or mean (the rest) over the cells. `pd tune diffuser` prints the per-step numbers.\n\n");
-    md.push_str("| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    md.push_str("What the guided update did: per cell the median over its tuning steps of each gradient's norm (the gradient through the reverse chain spikes on some steps), the largest ‖g_DT‖, the share of steps where ‖g_DT‖ > ‖g_DM‖, the mean cosines, how often the projection fired, and ‖∂L_DT/∂x⁰‖, L_DT's gradient in the sampled prompts, whose ratio to ‖g_DT‖ is the reverse chain's gain (\"-\" for cells made before it was recorded); then the median (norms, ratios) or mean (the rest) over the cells. `pd tune diffuser` prints the per-step numbers.\n\n");
+    md.push_str("| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM | ‖∂L_DT/∂x⁰‖ | chain gain ‖g_DT‖/‖∂L_DT/∂x⁰‖ |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for ((s, v, lambda), gs) in &groups {
         let mean = |f: &dyn Fn(&crate::experiment::GuidanceSummary) -> f64| gs.iter().map(f).sum::<f64>() / gs.len() as f64;
         let both = gs.iter().all(|g| g.dm_norm_median > 0.0 && g.dt_norm_median > 0.0);
         let ratio = both.then(|| median(gs.iter().map(|g| g.dt_norm_median / g.dm_norm_median).collect()));
         let angle = gs.iter().all(|g| g.dm_norm_median > 0.0).then(|| mean(&|g| g.merged_dm_cosine).clamp(-1.0, 1.0).acos().to_degrees());
+        let prompt_norms: Option<Vec<f64>> = gs.iter().map(|g| g.prompt_norm_median.filter(|&n| n > 0.0)).collect();
+        let prompt_norm = prompt_norms.as_ref().map(|n| median(n.clone()));
+        let gain = prompt_norms.map(|n| median(gs.iter().zip(n).map(|(g, n)| g.dt_norm_median / n).collect()));
         let text = |x: Option<String>| x.unwrap_or_else(|| "-".into());
         let _ = writeln!(
             md,
-            "| {} | `{}` | {} | {} | {:.3} | {:.3} | {} | {:.3e} | {:.0} % | {:+.3} | {:.0} % | {} |",
+            "| {} | `{}` | {} | {} | {:.3} | {:.3} | {} | {:.3e} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} |",
             suites[*s],
             Guidance::ALL[*v],
             f64::from_bits(*lambda),
@@ -512,7 +515,9 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
             100.0 * mean(&|g| g.dt_larger_share),
             mean(&|g| g.cosine),
             100.0 * mean(&|g| g.projected_share),
-            text(angle.map(|a| format!("{a:.1}°")))
+            text(angle.map(|a| format!("{a:.1}°"))),
+            text(prompt_norm.map(|n| format!("{n:.2e}"))),
+            text(gain.map(|g| format!("{g:.3e}")))
         );
         if let (Guidance::Projected, Some(ratio)) = (Guidance::ALL[*v], ratio) {
             projected.push((suites[*s], ratio, mean(&|g| g.dt_larger_share)));
