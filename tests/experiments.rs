@@ -106,13 +106,15 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     let report = pd(&["report", out_arg]);
     assert!(report.status.success(), "{}", text(&report));
     let md = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
-    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "## Tuning length (cheetah-vel)", "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length where `projected` is finished: **", "| cheetah-vel | Prompt Diffuser | ", "| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM | ‖∂L_DT/∂x⁰‖ | chain gain ‖g_DT‖/‖∂L_DT/∂x⁰‖ |", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
+    for needle in ["## Table 1", "| Sizes (paper) | - | - | - | 0.24K (0.0018%) | 13.49K (0.098%)", "| cheetah-vel (paper) | -127.7 ± 9.9 | -43.5 ± 3.4", "## Table 2", "## Guidance ablation", "## λ sweep", "## Generator ablation", "## Prompt length K*", "## Tuning length (cheetah-vel)", "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length where `projected` is finished: **", "| cheetah-vel | Prompt Diffuser | ", "| suite | variant | λ | tuning steps | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM | ‖∂L_DT/∂x⁰‖ | chain gain ‖g_DT‖/‖∂L_DT/∂x⁰‖ |", "| suite | diffusion | VAE | diffusion − VAE |", "Prompt Diffuser has the best average normalised score of the parameter-efficient methods: **", "Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: **", "![denoising](plots/denoising.png)"] {
         assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
     }
     // The cells record L_DT's pull on the prompt, so the chain's gain is a number.
-    let update = md.lines().find(|l| l.starts_with("| cheetah-vel | `projected` | 1 |")).unwrap_or_else(|| panic!("no projected update row:\n{md}"));
+    let update = md.lines().find(|l| l.starts_with("| cheetah-vel | `projected` | 1 | 2 |")).unwrap_or_else(|| panic!("no projected update row:\n{md}"));
     let columns: Vec<&str> = update.trim_end_matches(" |").split(" | ").collect();
-    assert!(columns[12..].iter().all(|c| c.parse::<f64>().is_ok_and(|x| x > 0.0)), "{update}");
+    assert!(columns[13..].iter().all(|c| c.parse::<f64>().is_ok_and(|x| x > 0.0)), "{update}");
+    // The tuning-length section has a row per λ and length: smoke's 2 × 20 steps at λ = 5.
+    assert!(md.contains("| cheetah-vel | `projected` | 5 | 40 | 1 |"), "{md}");
     for plot in ["guidance.png", "lambda.png", "denoising.png"] {
         let bytes = std::fs::read(out.join("plots").join(plot)).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{plot} is a PNG");

@@ -471,19 +471,20 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
 }
 
 /// What the guided update did in `cells`' diffuser tunings (those that
-/// recorded it), per suite, variant and λ: the two gradients' median norms
+/// recorded it), per suite, variant, λ and tuning steps: the two gradients' median norms
 /// and their ratio, the largest g_DT, how often g_DT outweighed g_DM, their
 /// cosine, how often the projection fired, and the angle between the
 /// merged update and g_DM (medians and means over the cells). Returns, for
 /// each suite's `projected` row, the median ratio ‖g_DT‖/‖g_DM‖ and the
 /// share of steps where g_DT outweighed g_DM.
 fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)> {
-    let mut groups: BTreeMap<(usize, usize, u64), Vec<crate::experiment::GuidanceSummary>> = BTreeMap::new();
+    let mut groups: BTreeMap<(usize, usize, u64, usize), Vec<crate::experiment::GuidanceSummary>> = BTreeMap::new();
     let suites = Experiment::Table1.suites();
     for c in cells {
         if let (Some(g), Some(s)) = (c.guidance, suites.iter().position(|&s| s == c.cell.suite)) {
             let variant = Guidance::ALL.iter().position(|&v| v == c.cell.guidance).expect("a variant");
-            groups.entry((s, variant, c.cell.lambda.to_bits())).or_default().push(g);
+            let steps = c.cell.tune_steps.unwrap_or(c.budget.tune_steps);
+            groups.entry((s, variant, c.cell.lambda.to_bits(), steps)).or_default().push(g);
         }
     }
     let mut projected = Vec::new();
@@ -491,8 +492,8 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
         return projected;
     }
     md.push_str("What the guided update did: per cell the median over its tuning steps of each gradient's norm (the gradient through the reverse chain spikes on some steps), the largest ‖g_DT‖, the share of steps where ‖g_DT‖ > ‖g_DM‖, the mean cosines, how often the projection fired, and ‖∂L_DT/∂x⁰‖, L_DT's gradient in the sampled prompts, whose ratio to ‖g_DT‖ is the reverse chain's gain (\"-\" for cells made before it was recorded); then the median (norms, ratios) or mean (the rest) over the cells. `pd tune diffuser` prints the per-step numbers.\n\n");
-    md.push_str("| suite | variant | λ | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM | ‖∂L_DT/∂x⁰‖ | chain gain ‖g_DT‖/‖∂L_DT/∂x⁰‖ |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
-    for ((s, v, lambda), gs) in &groups {
+    md.push_str("| suite | variant | λ | tuning steps | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM | ‖∂L_DT/∂x⁰‖ | chain gain ‖g_DT‖/‖∂L_DT/∂x⁰‖ |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    for ((s, v, lambda, steps), gs) in &groups {
         let mean = |f: &dyn Fn(&crate::experiment::GuidanceSummary) -> f64| gs.iter().map(f).sum::<f64>() / gs.len() as f64;
         let both = gs.iter().all(|g| g.dm_norm_median > 0.0 && g.dt_norm_median > 0.0);
         let ratio = both.then(|| median(gs.iter().map(|g| g.dt_norm_median / g.dm_norm_median).collect()));
@@ -503,10 +504,11 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
         let text = |x: Option<String>| x.unwrap_or_else(|| "-".into());
         let _ = writeln!(
             md,
-            "| {} | `{}` | {} | {} | {:.3} | {:.3} | {} | {:.3e} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} |",
+            "| {} | `{}` | {} | {} | {} | {:.3} | {:.3} | {} | {:.3e} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} |",
             suites[*s],
             Guidance::ALL[*v],
             f64::from_bits(*lambda),
+            steps,
             gs.len(),
             median(gs.iter().map(|g| g.dm_norm_median).collect()),
             median(gs.iter().map(|g| g.dt_norm_median).collect()),
@@ -693,6 +695,8 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
     } else {
         let _ = writeln!(md, "- At the longest tuning length, `projected` at λ = {high} beats `dm`: {}; and Prompt-DT's expert prompts: {}.\n", claim(&high_over_dm), claim(&high_over_expert));
     }
+    // How far λ moves the update off g_DM at each length: the mechanism behind the rows above.
+    update_table(md, &cells.iter().copied().filter(|c| c.cell.method == Method::PromptDiffuser && c.cell.guidance == Guidance::Projected).collect::<Vec<_>>());
 }
 
 /// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.
