@@ -499,8 +499,8 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
         let ratio = both.then(|| median(gs.iter().map(|g| g.dt_norm_median / g.dm_norm_median).collect()));
         let angle = gs.iter().all(|g| g.dm_norm_median > 0.0).then(|| mean(&|g| g.merged_dm_cosine).clamp(-1.0, 1.0).acos().to_degrees());
         let prompt_norms: Option<Vec<f64>> = gs.iter().map(|g| g.prompt_norm_median.filter(|&n| n > 0.0)).collect();
-        let prompt_norm = prompt_norms.as_ref().map(|n| median(n.clone()));
-        let gain = prompt_norms.map(|n| median(gs.iter().zip(n).map(|(g, n)| g.dt_norm_median / n).collect()));
+        let gain = prompt_norms.as_ref().map(|n| median(gs.iter().zip(n).map(|(g, n)| g.dt_norm_median / n).collect()));
+        let prompt_norm = prompt_norms.map(median);
         let text = |x: Option<String>| x.unwrap_or_else(|| "-".into());
         let _ = writeln!(
             md,

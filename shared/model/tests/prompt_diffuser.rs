@@ -8,7 +8,7 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use common::{fewshot_task2, plm_dir, repo};
 use pd_data::SegmentSampler;
 use pd_model::prompt_diffuser::gaussian;
