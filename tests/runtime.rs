@@ -235,6 +235,8 @@ fn malformed_launch_files_are_refused_naming_the_field() {
         ("seed = 3", "seed = 3\nspeed = 2", "unknown field `speed`"),
         ("tasks = [2]", "tasks = [2, 99]", "tasks"),
         ("quality = \"expert\"", "quality = \"superb\"", "prompt.quality"),
+        ("[policy]\n", "[env]\ncpus = [4096]\n\n[policy]\n", "env.cpus"),
+        ("[policy]\n", "[policy]\ncpus = []\n", "policy.cpus"),
     ];
     let good = launch_file("malformed", &[2], "random", "");
     let out = common::pd(&["launch", "--check", good.to_str().unwrap()]);
@@ -262,4 +264,26 @@ fn two_runs_at_once_do_not_interfere() {
         assert_eq!(keys_of_json(&report), reference);
         assert!(leftovers(&report).is_empty());
     }
+}
+
+/// The CPUs `pid` may run on, as /proc lists them ("0", "0-1").
+fn allowed_cpus(pid: i32) -> String {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).unwrap().trim().to_string()
+}
+
+#[test]
+fn env_and_policy_pinned_to_one_cpu_hand_it_over_and_give_the_same_returns() {
+    let file = launch_file("one-cpu", &[7], "expert", "wait = \"yield\"");
+    let text = std::fs::read_to_string(&file).unwrap().replace("[policy]\n", "[env]\ncpus = [0]\n\n[policy]\ncpus = [0]\n");
+    std::fs::write(&file, text).unwrap();
+    let mut launch = Launch::start(&file);
+    let (prompt, policy, env) = (launch.pid_of("prompt"), launch.pid_of("policy"), launch.pid_of("env"));
+    // The expert takes ~10 ms a step over 200 steps: every process is still there.
+    assert_eq!((allowed_cpus(policy), allowed_cpus(env)), ("0".to_string(), "0".to_string()));
+    assert_eq!(allowed_cpus(prompt), allowed_cpus(std::process::id() as i32), "a process with no cpus field runs where its launcher may");
+    let (status, report, stderr) = launch.finish();
+    assert!(status.success(), "pd launch failed:\n{stderr}");
+    assert_eq!(keys_of_json(&report), in_process(&file));
+    assert!(leftovers(&report).is_empty(), "{:?}", leftovers(&report));
 }

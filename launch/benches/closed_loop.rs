@@ -2,7 +2,8 @@
 //! work (cheetah-vel, B environments, the random policy, dataset prompts):
 //!
 //! 1. **iceoryx2**: the real pd-env, pd-policy and pd-prompt processes
-//!    (`pd_launch::launch`), zero-copy shared memory, with each of [`WAITS`];
+//!    (`pd_launch::launch`), zero-copy shared memory, with each of [`WAITS`]
+//!    (the last with env and policy pinned to one CPU);
 //! 2. **crossbeam**: the same library code on two threads of one process,
 //!    boxed messages over crossbeam channels;
 //! 3. **unix socket**: two processes (this bench runs itself as the policy
@@ -28,14 +29,22 @@ use pd_protocol::{ActionBatch, Hop, Message, ObservationBatch, WaitStrategy};
 
 const HORIZON: usize = 200;
 
-/// The iceoryx2 runs' hot-path wait strategies: the default (a 50 µs spin),
-/// a spin that outlasts a 32-environment env step (so the policy is still
-/// spinning when the observations come), and blocking only.
-const WAITS: [WaitStrategy; 3] = [
-    WaitStrategy::HOT_PATH,
-    WaitStrategy::SpinThenBlock { spin: std::time::Duration::from_millis(3) },
-    WaitStrategy::Block,
+/// The iceoryx2 runs' hot-path wait strategies, and whether env and policy
+/// share one CPU: the default (a 50 µs spin), a spin that outlasts a
+/// 32-environment env step (so the policy is still spinning when the
+/// observations come), blocking only, and `yield` on one CPU (each side
+/// hands the core to the other while it waits).
+const WAITS: [(WaitStrategy, bool); 4] = [
+    (WaitStrategy::HOT_PATH, false),
+    (WaitStrategy::SpinThenBlock { spin: std::time::Duration::from_millis(3) }, false),
+    (WaitStrategy::Block, false),
+    (WaitStrategy::Yield, true),
 ];
+
+/// "`wait`", or "`wait`, one CPU".
+fn wait_label(wait: WaitStrategy, one_cpu: bool) -> String {
+    if one_cpu { format!("{wait}, one CPU") } else { wait.to_string() }
+}
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -61,8 +70,14 @@ fn main() {
         let mut runs: Vec<(String, Vec<f64>, Vec<f64>)> = Vec::new();
         for repeat in 0..repeats {
             let mut measured = Vec::new();
-            for (index, &wait) in WAITS.iter().enumerate() {
-                measured.push((format!("iceoryx2 processes, {wait}"), iceoryx2(&plan.profiled(repeat * WAITS.len() + index, wait))));
+            for (index, &(wait, one_cpu)) in WAITS.iter().enumerate() {
+                let mut run = plan.profiled(repeat * WAITS.len() + index, wait);
+                if one_cpu {
+                    // The last CPU: the first is where the kernel tends to take its interrupts.
+                    let cpu = std::thread::available_parallelism().map_or(0, |n| n.get() - 1);
+                    run.processes.iter_mut().filter(|p| p.name == "env" || p.name == "policy").for_each(|p| p.cpus = vec![cpu]);
+                }
+                measured.push((format!("iceoryx2 processes, {}", wait_label(wait, one_cpu)), iceoryx2(&run)));
             }
             measured.push(("crossbeam, one process".into(), crossbeam(&plan)));
             measured.push(("unix socket processes, serialised".into(), unix_socket(&file, &plan)));
@@ -80,8 +95,8 @@ fn main() {
             println!("{envs:>4}  {name:<38} {rt:>12.1} {step:>10.1}  {:>22.2}", rt / ours);
         }
         let (crossbeam_rt, socket_rt) = (rows[WAITS.len()].1, rows[WAITS.len() + 1].1);
-        for (wait, (_, rt, _)) in WAITS.iter().zip(&rows) {
-            println!("{envs:>4}  iceoryx2 with {wait}: unix socket / iceoryx2 = {:.2}×, crossbeam / iceoryx2 = {:.2}×", socket_rt / rt, crossbeam_rt / rt);
+        for (&(wait, one_cpu), (_, rt, _)) in WAITS.iter().zip(&rows) {
+            println!("{envs:>4}  iceoryx2 with {}: unix socket / iceoryx2 = {:.2}×, crossbeam / iceoryx2 = {:.2}×", wait_label(wait, one_cpu), socket_rt / rt, crossbeam_rt / rt);
         }
     }
     let _ = std::fs::remove_dir_all(&dir);

@@ -51,7 +51,7 @@ pub struct ProfileArgs {
     /// The launch file (TOML) to run with latency samples on.
     file: PathBuf,
     /// The hot-path wait strategies to run it with, one run each
-    /// (spin, block, spin-then-block:<µs>); default: the file's, then block.
+    /// (spin, block, yield, spin-then-block:<µs>); default: the file's, then block.
     #[arg(long, value_delimiter = ',')]
     wait: Vec<WaitStrategy>,
     /// Print the profiles as JSON instead of tables.

@@ -7,7 +7,7 @@
 //! episodes = 1                 # per environment
 //! seed = 0                     # of the resets
 //! pacing = "lockstep"          # or "realtime:20" (steps per second; a late answer holds the last action)
-//! wait = "spin-then-block:50"  # how env and policy wait on the hot path: spin, block, spin-then-block:<µs>
+//! wait = "spin-then-block:50"  # how env and policy wait on the hot path: spin, block, yield, spin-then-block:<µs>
 //! check_in_process = true      # run the same loop in one process too and compare the returns bit for bit
 //! timeout_s = 600              # the whole run
 //!
@@ -18,7 +18,8 @@
 //! [env]                        # every process: restart = "never" | "on-failure",
 //! threads = 1                  #   max_restarts (3), backoff_ms (100, doubling per restart),
 //! restart = "on-failure"       #   program (default: pd-env/pd-policy/pd-prompt next to pd),
-//!                              #   args (extra arguments)
+//!                              #   args (extra arguments), cpus (the CPUs it may run on,
+//!                              #   e.g. [1]; default: any)
 //! [policy]
 //! backend = "expert"           # random, expert, prompt-dt
 //! threads = 2
@@ -111,6 +112,7 @@ struct ViewerSection {
     program: Option<PathBuf>,
     #[serde(default)]
     args: Vec<String>,
+    cpus: Option<Vec<usize>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -153,6 +155,7 @@ struct ProcessSection {
     program: Option<PathBuf>,
     #[serde(default)]
     args: Vec<String>,
+    cpus: Option<Vec<usize>>,
 }
 
 /// A section the file leaves out: every field at its default.
@@ -238,6 +241,10 @@ pub struct ProcessPlan {
     pub restart: RestartPolicy,
     /// Whether the run stops when it dies for good (all but the viewer).
     pub essential: bool,
+    /// The CPUs it may run on (its affinity); empty: any. Env and policy on
+    /// one CPU with the `yield` wait hand the core to each other on every
+    /// hop, with no wake-up between cores (README, "Latency profiling").
+    pub cpus: Vec<usize>,
 }
 
 /// A checked launch file.
@@ -309,7 +316,7 @@ impl LaunchPlan {
             return Err(field("episodes", &0, "at least 1".into()));
         }
         let pacing = Pacing::from_str(&f.pacing).map_err(|_| field("pacing", &f.pacing, "lockstep or realtime:<steps per second>, e.g. realtime:20".into()))?;
-        let wait = WaitStrategy::from_str(&f.wait).map_err(|_| field("wait", &f.wait, "spin, block or spin-then-block:<µs>, e.g. spin-then-block:50".into()))?;
+        let wait = WaitStrategy::from_str(&f.wait).map_err(|_| field("wait", &f.wait, "spin, block, yield or spin-then-block:<µs>, e.g. spin-then-block:50".into()))?;
         if f.timeout_s == 0 {
             return Err(field("timeout_s", &0, "at least 1 (seconds)".into()));
         }
@@ -371,10 +378,10 @@ impl LaunchPlan {
             processes: Vec::new(),
         };
         if let Some(v) = &f.viewer {
-            let section = ProcessSection { restart: v.restart, max_restarts: v.max_restarts, backoff_ms: v.backoff_ms, program: v.program.clone(), args: v.args.clone(), ..ProcessSection::default() };
-            plan.processes.push(ProcessPlan { essential: false, ..process("viewer", &section, folder)? });
+            let section = ProcessSection { restart: v.restart, max_restarts: v.max_restarts, backoff_ms: v.backoff_ms, program: v.program.clone(), args: v.args.clone(), cpus: v.cpus.clone(), ..ProcessSection::default() };
+            plan.processes.push(ProcessPlan { essential: false, ..process(file, "viewer", &section, folder)? });
         }
-        plan.processes.extend([process("prompt", &f.prompt, folder)?, process("policy", &f.policy, folder)?, process("env", &f.env, folder)?]);
+        plan.processes.extend([process(file, "prompt", &f.prompt, folder)?, process(file, "policy", &f.policy, folder)?, process(file, "env", &f.env, folder)?]);
         Ok(plan)
     }
 
@@ -387,7 +394,7 @@ impl LaunchPlan {
             let existing = self.processes.iter().find(|p| p.name == "viewer").cloned();
             let viewer = match existing {
                 Some(v) => v,
-                None => ProcessPlan { essential: false, restart: RestartPolicy::Never, ..process("viewer", &ProcessSection::default(), Path::new("."))? },
+                None => ProcessPlan { essential: false, restart: RestartPolicy::Never, ..process(&self.file, "viewer", &ProcessSection::default(), Path::new("."))? },
             };
             plan.processes.insert(0, viewer);
         }
@@ -542,7 +549,25 @@ fn run_id_for(file: &Path, index: Option<usize>) -> RunId {
     RunId::new(&format!("{}{suffix}", if head.is_empty() { "run" } else { &head })).unwrap_or_else(|_| RunId::new(&format!("run{suffix}")).expect("run-<pid> is a valid run id"))
 }
 
-fn process(name: &'static str, s: &ProcessSection, folder: &Path) -> Result<ProcessPlan, LaunchError> {
+fn process(file: &Path, name: &'static str, s: &ProcessSection, folder: &Path) -> Result<ProcessPlan, LaunchError> {
+    let cpus = s.cpus.clone().unwrap_or_default();
+    // SAFETY: sysconf only reads a system setting.
+    let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+    let out_of_range = cpus.iter().find(|&&c| c >= online.min(libc::CPU_SETSIZE as usize));
+    if s.cpus.as_ref().is_some_and(Vec::is_empty) || out_of_range.is_some() {
+        let field = match name {
+            "env" => "env.cpus",
+            "policy" => "policy.cpus",
+            "prompt" => "prompt.cpus",
+            _ => "viewer.cpus",
+        };
+        return Err(LaunchError::Field {
+            path: file.to_path_buf(),
+            field,
+            value: format!("{cpus:?}"),
+            expected: format!("a non-empty list of CPU indices of this machine (0 to {}), or no cpus field to run on any", online - 1),
+        });
+    }
     let restart = match s.restart {
         Restart::Never => RestartPolicy::Never,
         Restart::OnFailure => RestartPolicy::OnFailure { max_restarts: s.max_restarts, backoff: Duration::from_millis(s.backoff_ms) },
@@ -551,7 +576,7 @@ fn process(name: &'static str, s: &ProcessSection, folder: &Path) -> Result<Proc
         Some(program) => folder.join(program),
         None => crate::service_binary(&format!("pd-{name}"))?,
     };
-    Ok(ProcessPlan { name, program, args: s.args.clone(), restart, essential: true })
+    Ok(ProcessPlan { name, program, args: s.args.clone(), restart, essential: true, cpus })
 }
 
 /// The `[viewer]` section's output as pd-viewer's flags: exactly one of

@@ -127,11 +127,22 @@ fn describe(status: ExitStatus) -> String {
 fn spawn(plan: &LaunchPlan, process: &ProcessPlan, completed: &[u32]) -> Result<Child, LaunchError> {
     let mut command = Command::new(&process.program);
     command.args(plan.arguments(process, completed)).stdin(Stdio::null());
-    // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
+    // The CPU set is made here, not in the child, where only async-signal-safe calls may run.
+    // SAFETY: an all-zero cpu_set_t is the empty set; the indices were checked below CPU_SETSIZE.
+    let cpus = (!process.cpus.is_empty()).then(|| unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        process.cpus.iter().for_each(|&cpu| libc::CPU_SET(cpu, &mut set));
+        set
+    });
+    // SAFETY: prctl and sched_setaffinity are system calls, async-signal-safe;
+    // nothing else runs between fork and exec.
     unsafe {
-        command.pre_exec(|| {
+        command.pre_exec(move || {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            Ok(())
+            match &cpus {
+                Some(set) if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), set) != 0 => Err(std::io::Error::last_os_error()),
+                _ => Ok(()),
+            }
         });
     }
     command.spawn().map_err(|source| LaunchError::Spawn { process: process.name, program: process.program.clone(), source })

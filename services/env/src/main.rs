@@ -43,7 +43,7 @@ struct Args {
     /// lockstep, or realtime:<steps per second>.
     #[arg(long, default_value = "lockstep")]
     pacing: Pacing,
-    /// How to wait for actions: spin, block or spin-then-block:<µs>.
+    /// How to wait for actions: spin, block, yield or spin-then-block:<µs>.
     #[arg(long, default_value_t = WaitStrategy::HOT_PATH)]
     wait: WaitStrategy,
     /// Threads that step the batch.

@@ -42,7 +42,7 @@ struct Args {
     /// Threads the backend may use.
     #[arg(long, default_value_t = 1)]
     threads: usize,
-    /// How to wait for observations: spin, block or spin-then-block:<µs>.
+    /// How to wait for observations: spin, block, yield or spin-then-block:<µs>.
     #[arg(long, default_value_t = WaitStrategy::HOT_PATH)]
     wait: WaitStrategy,
     /// Publish latency samples (observation transport, policy compute, prompt round trip).

@@ -38,6 +38,10 @@ pub enum WaitStrategy {
     Block,
     /// Poll for `spin`, then sleep: a quick answer costs a poll, a slow one a wake-up.
     SpinThenBlock { spin: Duration },
+    /// Poll, handing the core to any other runnable process between polls
+    /// (`sched_yield`): for processes that share one core, where the peer
+    /// can only answer while the waiter does not run.
+    Yield,
 }
 
 impl WaitStrategy {
@@ -49,7 +53,7 @@ impl WaitStrategy {
     pub const RARE: Self = Self::Block;
 }
 
-/// `spin`, `block`, or `spin-then-block:<µs>` (the spin budget in microseconds).
+/// `spin`, `block`, `yield`, or `spin-then-block:<µs>` (the spin budget in microseconds).
 impl std::str::FromStr for WaitStrategy {
     type Err = ProtocolError;
 
@@ -58,6 +62,7 @@ impl std::str::FromStr for WaitStrategy {
         match text {
             "spin" => Ok(Self::Spin),
             "block" => Ok(Self::Block),
+            "yield" => Ok(Self::Yield),
             _ => {
                 let micros = text.strip_prefix("spin-then-block:").ok_or_else(invalid)?;
                 let micros: u64 = micros.parse().map_err(|_| invalid())?;
@@ -72,6 +77,7 @@ impl std::fmt::Display for WaitStrategy {
         match self {
             Self::Spin => f.write_str("spin"),
             Self::Block => f.write_str("block"),
+            Self::Yield => f.write_str("yield"),
             Self::SpinThenBlock { spin } => write!(f, "spin-then-block:{}", spin.as_micros()),
         }
     }
@@ -301,7 +307,7 @@ impl<T: Message> Receiver<T> {
     pub fn receive(&self, timeout: Duration) -> Result<Option<Received<T>>> {
         let start = Instant::now();
         let spin = match self.strategy {
-            WaitStrategy::Spin => timeout,
+            WaitStrategy::Spin | WaitStrategy::Yield => timeout,
             WaitStrategy::Block => Duration::ZERO,
             WaitStrategy::SpinThenBlock { spin } => spin.min(timeout),
         };
@@ -314,7 +320,11 @@ impl<T: Message> Receiver<T> {
                 return Ok(None);
             }
             if elapsed < spin {
-                std::hint::spin_loop();
+                if self.strategy == WaitStrategy::Yield {
+                    std::thread::yield_now();
+                } else {
+                    std::hint::spin_loop();
+                }
                 continue;
             }
             // Collects every pending wake-up; a stale one (for a sample already

@@ -119,7 +119,7 @@ fn two_runs_do_not_cross() {
 fn every_wait_strategy_receives_and_times_out() {
     let run = TestRun::new("wait");
     let node = create_node(&run.id, "wait").unwrap();
-    for strategy in [WaitStrategy::Spin, WaitStrategy::Block, WaitStrategy::HOT_PATH] {
+    for strategy in [WaitStrategy::Spin, WaitStrategy::Block, WaitStrategy::Yield, WaitStrategy::HOT_PATH] {
         let rx = Receiver::<ObservationBatch>::new(&node, &run.id, strategy).unwrap();
         let t0 = std::time::Instant::now();
         assert!(rx.receive(Duration::from_millis(20)).unwrap().is_none());

@@ -118,7 +118,7 @@ fn hellos_rewards_wait_strategies_and_episode_seeds() {
     assert_eq!((obs.reward(0), obs.reward(1), obs.reward(2)), (Some(0.0), Some(-0.25), None));
     assert!(matches!(obs.set_reward(2, 1.0), Err(ProtocolError::OutOfRange { .. })));
 
-    for text in ["spin", "block", "spin-then-block:50"] {
+    for text in ["spin", "block", "yield", "spin-then-block:50"] {
         assert_eq!(text.parse::<WaitStrategy>().unwrap().to_string(), text);
     }
     assert_eq!("spin-then-block:50".parse::<WaitStrategy>(), Ok(WaitStrategy::HOT_PATH));
