@@ -1,8 +1,10 @@
 //! The multi-process runtime end to end: `pd launch` starts the real
 //! pd-env, pd-policy and pd-prompt processes over iceoryx2 shared memory.
 //! Determinism against the in-process run, kill -9 of each service with its
-//! restart, Ctrl-C, malformed launch files, two runs at once. Smoke-sized:
-//! one or two environments, one episode, on cheetah-vel.
+//! restart, Ctrl-C, malformed launch files, two runs at once, env and policy
+//! pinned to one CPU, the committed latency profiles. Smoke-sized: one or two
+//! environments, one episode, on cheetah-vel (the profiles: 32 environments,
+//! 1000 steps).
 
 mod common;
 
@@ -286,4 +288,27 @@ fn env_and_policy_pinned_to_one_cpu_hand_it_over_and_give_the_same_returns() {
     assert!(status.success(), "pd launch failed:\n{stderr}");
     assert_eq!(keys_of_json(&report), in_process(&file));
     assert!(leftovers(&report).is_empty(), "{:?}", leftovers(&report));
+}
+
+/// The README's `pd profile` commands, both committed profile files: a
+/// summary per wait strategy with every hop of every step sampled and
+/// ordered percentiles (timing itself is for a quiet machine to read, not
+/// for a test to assert).
+#[test]
+fn the_committed_profiles_sample_every_hop_of_every_step() {
+    for (file, waits) in [("launch/profile.toml", ["spin-then-block:3000", "block"]), ("launch/profile-one-core.toml", ["yield", "block"])] {
+        let out = common::pd(&["profile", repo_root().join(file).to_str().unwrap(), "--no-viewer", "--json"]);
+        assert!(out.status.success(), "{file}: {}", String::from_utf8_lossy(&out.stderr));
+        let profiles: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{file}: {e}"));
+        let profiles = profiles.as_array().unwrap();
+        assert_eq!(profiles.iter().map(|p| p["wait"].as_str().unwrap()).collect::<Vec<_>>(), waits, "{file}");
+        for profile in profiles {
+            for hop in ["env→policy transport", "policy compute", "policy→env transport", "env step", "step round trip"] {
+                let stats = profile["hops"].as_array().unwrap().iter().find(|h| h["hop"] == hop).unwrap_or_else(|| panic!("{file}: no {hop}"));
+                assert_eq!(stats["count"], 1000, "{file} {}: 5 episodes of 200 steps", profile["wait"]);
+                let q: Vec<f64> = ["p50_us", "p90_us", "p99_us", "max_us"].iter().map(|k| stats[k].as_f64().unwrap()).collect();
+                assert!(q[0] > 0.0 && q.windows(2).all(|w| w[0] <= w[1]), "{file} {hop}: {q:?}");
+            }
+        }
+    }
 }
