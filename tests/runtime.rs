@@ -34,6 +34,14 @@ fn launch_file(tag: &str, tasks: &[usize], backend: &str, extra: &str) -> PathBu
     path
 }
 
+/// Rewrites the launch file `file` with its first `from` replaced by `to`
+/// (a field added to a section: `"[policy]\n"` → `"[policy]\nrestart = \"never\"\n"`).
+fn edit(file: &Path, from: &str, to: &str) {
+    let text = std::fs::read_to_string(file).unwrap();
+    assert!(text.contains(from), "{from:?} not in {text}");
+    std::fs::write(file, text.replacen(from, to, 1)).unwrap();
+}
+
 /// A `pd launch FILE --json` in the background, its stderr read line by
 /// line as it comes, each line with the time it arrived.
 struct Launch {
@@ -194,8 +202,7 @@ fn kill_9_of_the_prompt_service_is_detected_and_it_is_restarted() {
 #[test]
 fn a_dead_process_with_restart_never_fails_the_run() {
     let file = launch_file("never", &[2], "expert", "");
-    let text = std::fs::read_to_string(&file).unwrap().replace("[policy]\n", "[policy]\nrestart = \"never\"\n");
-    std::fs::write(&file, text).unwrap();
+    edit(&file, "[policy]\n", "[policy]\nrestart = \"never\"\n");
     let mut launch = Launch::start(&file);
     let pid = launch.pid_of("policy");
     launch.pid_of("env");
@@ -277,8 +284,7 @@ fn allowed_cpus(pid: i32) -> String {
 #[test]
 fn env_and_policy_pinned_to_one_cpu_hand_it_over_and_give_the_same_returns() {
     let file = launch_file("one-cpu", &[7], "expert", "wait = \"yield\"");
-    let text = std::fs::read_to_string(&file).unwrap().replace("[policy]\n", "[env]\ncpus = [0]\n\n[policy]\ncpus = [0]\n");
-    std::fs::write(&file, text).unwrap();
+    edit(&file, "[policy]\n", "[env]\ncpus = [0]\n\n[policy]\ncpus = [0]\n");
     let mut launch = Launch::start(&file);
     let (prompt, policy, env) = (launch.pid_of("prompt"), launch.pid_of("policy"), launch.pid_of("env"));
     // The expert takes ~10 ms a step over 200 steps: every process is still there.

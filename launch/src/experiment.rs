@@ -244,6 +244,11 @@ fn paper_prompt_len() -> usize {
 }
 
 impl Cell {
+    /// The tuning steps it runs under `budget`: its own, else the budget's.
+    pub fn tuning_steps(&self, budget: &Budget) -> usize {
+        self.tune_steps.unwrap_or(budget.tune_steps)
+    }
+
     /// Its file name (without `.json`): every setting that tells it apart.
     pub fn id(&self) -> String {
         let mut id = format!("{}-task{:03}-seed{}", self.method.name(), self.task, self.seed);
@@ -632,7 +637,7 @@ impl ExperimentConfig {
     fn tune(&self, cell: &Cell, models: &SuiteModels, work: &Path, note: &dyn Fn(&str), guidance: &mut Option<GuidanceSummary>) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
         let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("{} {} task {} seed {}: {e}", cell.method.name(), cell.suite, cell.task, cell.seed) };
         let budget = &self.budget;
-        let tune_steps = cell.tune_steps.unwrap_or(budget.tune_steps);
+        let tune_steps = cell.tuning_steps(budget);
         let settings = |steps: usize| TuneSettings { batch_size: budget.batch_size, ..TuneSettings::paper(steps, cell.seed) };
         let few_shot = || self.dataset(&self.data, cell.suite, cell.task, cell.data);
         let init = || self.dataset(&self.data, cell.suite, cell.task, cell.init);

@@ -483,7 +483,7 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
     for c in cells {
         if let (Some(g), Some(s)) = (c.guidance, suites.iter().position(|&s| s == c.cell.suite)) {
             let variant = Guidance::ALL.iter().position(|&v| v == c.cell.guidance).expect("a variant");
-            let steps = c.cell.tune_steps.unwrap_or(c.budget.tune_steps);
+            let steps = c.cell.tuning_steps(&c.budget);
             groups.entry((s, variant, c.cell.lambda.to_bits(), steps)).or_default().push(g);
         }
     }
