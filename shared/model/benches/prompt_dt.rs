@@ -2,8 +2,10 @@
 //! batch of 1 and of 32 environments, as `DtPolicy` acts (the prompts
 //! encoded once per episode, `next_action` over K = 20 history steps each),
 //! beside the full forward pass over history and K* = 5 prompt steps that
-//! it replaces (the baseline), training throughput in segments per second
-//! at the `cpu` batch size of 128, the FLOPs of a forward pass and the
+//! it replaces (the baseline) and, on several threads, beside the batch
+//! unsplit (`next_action` splits it over the threads); training throughput
+//! in segments per second at the `cpu` batch size of 128, the FLOPs of a
+//! forward pass and the
 //! GFLOP/s each reached, beside a plain 1024³ matrix product measured in the
 //! same run (the practical ceiling of candle's matmul here).
 //!
@@ -74,6 +76,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let prompts = EncodedPrompt::stack(&rows).expect("stack");
             model.next_action(&history, Some(&prompts), None).expect("next action");
         });
+        // The batch unsplit (one part), as next_action runs it on one thread:
+        // what splitting it over the threads gains, in the same run.
+        let unsplit = median_seconds(31, || {
+            let prompts = EncodedPrompt::stack(&rows).expect("stack");
+            model.next_action_in_parts(&history, Some(&prompts), None, 1).expect("next action");
+        });
         let rate = |f: u64, t: f64| (f * batch as u64) as f64 / t / 1e9;
         println!(
             "  inference, {batch:>2} environment(s): next_action {:.2} ms per batch of actions ({:.1} GFLOP/s = {:.0} % of the matmul ceiling), full forward pass {:.2} ms ({:.1} GFLOP/s): {:.2}x faster",
@@ -84,6 +92,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             rate(flops, full),
             full / fast
         );
+        if threads > 1 && batch > 1 {
+            println!("    the batch split over {threads} threads {:.2} ms, unsplit {:.2} ms: {:.2}x faster", fast * 1e3, unsplit * 1e3, unsplit / fast);
+        }
     }
 
     let fewshot = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/fewshot");

@@ -44,11 +44,24 @@ impl Linear {
         *shape.last_mut().ok_or_else(|| candle_core::Error::Msg("a linear layer needs at least one dimension".into()))? = outputs;
         let flat = x.reshape((x.elem_count() / inputs, inputs))?;
         let y = if x.dtype() == DType::F32 {
-            flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp)?
+            flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu: false })?
         } else {
             flat.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?
         };
         y.reshape(shape)
+    }
+
+    /// `relu(x · Wᵀ + b)` in one pass, for evaluation (no backward pass): the
+    /// ReLU as candle's own would give it, without candle's element-wise
+    /// operation over the widest activation of Prompt-DT's MLP.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        if x.dtype() != DType::F32 {
+            return self.forward(x)?.relu();
+        }
+        let (outputs, inputs) = self.weight.dims2()?;
+        let mut shape = x.dims().to_vec();
+        *shape.last_mut().ok_or_else(|| candle_core::Error::Msg("a linear layer needs at least one dimension".into()))? = outputs;
+        x.reshape((x.elem_count() / inputs, inputs))?.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu: true })?.reshape(shape)
     }
 }
 
@@ -151,11 +164,14 @@ fn gradient(t: &Tensor, compute: impl FnOnce() -> Result<Vec<f32>>) -> Result<Op
     Ok(Some(Tensor::from_vec(compute()?, t.shape(), &Device::Cpu)?))
 }
 
-struct LinearOp;
+/// A linear layer, its output through a ReLU with `relu`.
+struct LinearOp {
+    relu: bool,
+}
 
 impl CustomOp3 for LinearOp {
     fn name(&self) -> &'static str {
-        "pd-linear"
+        if self.relu { "pd-linear-relu" } else { "pd-linear" }
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
@@ -168,10 +184,16 @@ impl CustomOp3 for LinearOp {
         let mut y = vec![0.0; rows * outputs];
         y.chunks_exact_mut(outputs).for_each(|row| row.copy_from_slice(b));
         matmul(&mut y, x, w, rows, inputs, outputs, false, true, true);
+        if self.relu {
+            y.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        if self.relu {
+            candle_core::bail!("the fused linear layer and ReLU is for evaluation and has no backward pass");
+        }
         let (rows, inputs) = x.dims2()?;
         let outputs = w.dim(0)?;
         let g = values(grad)?;

@@ -16,6 +16,7 @@ use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{embedding, Embedding, VarBuilder};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::fused::{LayerNorm, Linear};
@@ -83,8 +84,17 @@ pub struct Tokens {
     pub mask: Tensor,
 }
 
+impl Tokens {
+    /// Sequences `start..start + len` of the batch.
+    pub fn rows(&self, start: usize, len: usize) -> Result<Tokens> {
+        let rows = |t: &Tensor| t.narrow(0, start, len);
+        Ok(Tokens { states: rows(&self.states)?, actions: rows(&self.actions)?, returns_to_go: rows(&self.returns_to_go)?, timesteps: rows(&self.timesteps)?, mask: rows(&self.mask)? })
+    }
+}
+
 /// Per-layer modules applied to each block's output (Adaptor baseline).
-pub trait Adaptor {
+/// `Sync`: [`PromptDt::next_action`] runs parts of a batch on several threads.
+pub trait Adaptor: Sync {
     fn adapt(&self, layer: usize, hidden: &Tensor) -> Result<Tensor>;
 }
 
@@ -147,11 +157,17 @@ impl CausalSelfAttention {
     /// The queries `q` `[B, heads, Lq, d]` attending over `keys` (`Lk` of
     /// them) with `bias` `[B, 1, Lq, Lk]`: `[B, Lq, H]`.
     fn attend(&self, q: &Tensor, keys: &KeyValues, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let mixed = self.mix(q, keys, bias, mode)?;
+        mode.dropout(&self.c_proj.forward(&mixed)?, self.dropout)
+    }
+
+    /// [`CausalSelfAttention::attend`] before its output projection: the
+    /// values weighted by attention, `[B, Lq, H]`.
+    fn mix(&self, q: &Tensor, keys: &KeyValues, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
         let (b, heads, l, head) = q.dims4()?;
         let scores = (q.matmul(&keys.keys.t()?)? / (head as f64).sqrt())?.broadcast_add(bias)?;
         let weights = mode.dropout(&candle_nn::ops::softmax(&scores, D::Minus1)?, self.dropout)?;
-        let y = weights.matmul(&keys.values)?.transpose(1, 2)?.reshape((b, l, heads * head))?;
-        mode.dropout(&self.c_proj.forward(&y)?, self.dropout)
+        weights.matmul(&keys.values)?.transpose(1, 2)?.reshape((b, l, heads * head))
     }
 }
 
@@ -190,6 +206,11 @@ impl Mlp {
     fn forward(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
         mode.dropout(&self.c_proj.forward(&self.c_fc.forward(x)?.relu()?)?, self.dropout)
     }
+
+    /// [`Mlp::forward`] in evaluation, where nothing needs its gradient.
+    fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
+        self.c_proj.forward(&self.c_fc.forward_relu(x)?)
+    }
 }
 
 struct Block {
@@ -214,15 +235,28 @@ impl Block {
     /// `x` from `first_query` on (`bias` `[B, 1, Q, past + L]`), and `x`'s
     /// own keys and values.
     fn forward_after(&self, x: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<(Tensor, KeyValues)> {
+        let (queried, mixed, own) = self.attend_after(x, past, bias, first_query)?;
+        Ok((self.finish(&queried, &mixed)?, own))
+    }
+
+    /// [`Block::forward_after`] up to the attention's output projection:
+    /// the `Q` query tokens of `x`, their attention-weighted values and
+    /// `x`'s own keys and values. What remains is token by token ([`Block::finish`]).
+    fn attend_after(&self, x: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<(Tensor, Tensor, KeyValues)> {
         let (q, own) = self.attn.project(&self.ln_1.forward(x)?)?;
         let keys = match past {
             Some(past) => past.then(&own)?,
             None => own.clone(),
         };
         let queries = bias.dim(2)?;
-        let x = x.narrow(1, first_query, queries)?;
-        let x = (x + self.attn.attend(&q.narrow(2, first_query, queries)?.contiguous()?, &keys, bias, &mut Mode::Eval)?)?;
-        Ok(((&x + self.mlp.forward(&self.ln_2.forward(&x)?, &mut Mode::Eval)?)?, own))
+        let mixed = self.attn.mix(&q.narrow(2, first_query, queries)?.contiguous()?, &keys, bias, &mut Mode::Eval)?;
+        Ok((x.narrow(1, first_query, queries)?, mixed, own))
+    }
+
+    /// The block's output in evaluation for tokens `x` whose attention-weighted values are `mixed`.
+    fn finish(&self, x: &Tensor, mixed: &Tensor) -> Result<Tensor> {
+        let x = (x + self.attn.c_proj.forward(mixed)?)?;
+        &x + self.mlp.forward_eval(&self.ln_2.forward(&x)?)?
     }
 }
 
@@ -272,6 +306,11 @@ pub struct PromptDt {
 
 /// What a masked-out key adds to an attention score.
 const MASKED: f32 = -1e9;
+
+/// candle 0.11 runs an element-wise operation on at least this many values
+/// on its own thread pool (`PAR_ELEMWISE_MIN` in its CPU backend), below it
+/// on the calling thread.
+pub const CANDLE_SERIAL_ELEMENTS: usize = 64 * 1024;
 
 impl PromptDt {
     pub fn new(config: PromptDtConfig, vb: VarBuilder) -> Result<PromptDt> {
@@ -335,27 +374,79 @@ impl PromptDt {
     /// [`PromptDt::forward`] in evaluation gives it (within float rounding),
     /// from the prompt's encoding: the last layer computes only the token
     /// the action is read from.
+    ///
+    /// With several of candle's threads (`RAYON_NUM_THREADS`) the batch is
+    /// split into runs of a few consecutive environments that the threads
+    /// take in turn, so that every operation of the pass runs side by side,
+    /// not only the large products ([`PromptDt::next_action_in_parts`]).
+    /// A run stays below [`CANDLE_SERIAL_ELEMENTS`] per element-wise
+    /// operation: above it candle hands the operation to its own pool,
+    /// which takes one caller at a time, and two halves of a batch of 32
+    /// waited on each other there (0.54–0.74× the unsplit batch's speed,
+    /// against 1.4–1.5× faster in runs of two environments, measured with
+    /// `cargo bench -p pd-model --bench prompt_dt` on 2 cores).
     pub fn next_action(&self, history: &Tokens, prompt: Option<&EncodedPrompt>, adaptor: Option<&dyn Adaptor>) -> Result<Tensor> {
+        let (batch, steps) = history.mask.dims2()?;
+        let threads = candle_core::utils::get_num_threads();
+        if threads < 2 {
+            return self.next_action_in_parts(history, prompt, adaptor, 1);
+        }
+        // The widest element-wise operation left: a residual sum over the tokens (the MLP's ReLU is fused).
+        let widest = 3 * steps * self.config.hidden;
+        let per_part = (CANDLE_SERIAL_ELEMENTS / widest.max(1)).clamp(1, batch.div_ceil(threads).max(1));
+        self.next_action_in_parts(history, prompt, adaptor, batch.div_ceil(per_part))
+    }
+
+    /// [`PromptDt::next_action`] with the batch split into at most `parts`
+    /// runs of consecutive environments, side by side on rayon's threads,
+    /// each up to the last layer's attention; the rest, a few products with
+    /// one row per environment, runs on the whole batch. gemm picks its
+    /// kernel, and so the order of its sums, by the product's shape, and a
+    /// part's products have at least one environment's 20 steps of rows or
+    /// one row per matrix in every split: every action is the unsplit
+    /// batch's bit for bit, whatever the thread count.
+    pub fn next_action_in_parts(&self, history: &Tokens, prompt: Option<&EncodedPrompt>, adaptor: Option<&dyn Adaptor>, parts: usize) -> Result<Tensor> {
+        let batch = history.mask.dim(0)?;
+        let parts = parts.clamp(1, batch.max(1));
+        let (x, mixed) = if parts == 1 {
+            self.last_attention(history, prompt, adaptor)?
+        } else {
+            let split = (0..parts)
+                .into_par_iter()
+                .map(|part| {
+                    let (start, end) = (part * batch / parts, (part + 1) * batch / parts);
+                    let prompt = prompt.map(|p| p.rows(start, end - start)).transpose()?;
+                    self.last_attention(&history.rows(start, end - start)?, prompt.as_ref(), adaptor)
+                })
+                .collect::<Result<Vec<(Tensor, Tensor)>>>()?;
+            let (xs, mixed): (Vec<Tensor>, Vec<Tensor>) = split.into_iter().unzip();
+            (Tensor::cat(&xs, 0)?, Tensor::cat(&mixed, 0)?)
+        };
+        let last = self.blocks.len() - 1;
+        let x = adapted(adaptor, last, self.blocks[last].finish(&x, &mixed)?)?;
+        self.predict_action.forward(&self.ln_f.forward(&x)?.squeeze(1)?)?.tanh()
+    }
+
+    /// [`PromptDt::next_action`] up to the last layer's attention: that
+    /// layer's input at the token the action is read from, `[B, 1, H]`, and
+    /// its attention-weighted values there.
+    fn last_attention(&self, history: &Tokens, prompt: Option<&EncodedPrompt>, adaptor: Option<&dyn Adaptor>) -> Result<(Tensor, Tensor)> {
         let (stacked, mask) = self.history.forward(history)?;
-        let x = self.embed_ln.forward(&stacked)?;
+        let mut x = self.embed_ln.forward(&stacked)?;
         let tokens = x.dim(1)?;
         let (mask, prompt_len) = match prompt {
             Some(prompt) => (Tensor::cat(&[&prompt.mask, &mask], 1)?, prompt.mask.dim(1)?),
             None => (mask, 0),
         };
         let bias = attention_bias(&mask)?.narrow(2, prompt_len, tokens)?;
-        let last_state = tokens - 2;
-        let mut x = x;
-        for (layer, block) in self.blocks.iter().enumerate() {
-            let past = prompt.map(|p| &p.layers[layer]);
-            let (out, _) = if layer + 1 == self.blocks.len() {
-                block.forward_after(&x, past, &bias.narrow(2, last_state, 1)?, last_state)?
-            } else {
-                block.forward_after(&x, past, &bias, 0)?
-            };
+        let (last, blocks) = self.blocks.split_last().ok_or_else(|| candle_core::Error::Msg("Prompt-DT has no layers".into()))?;
+        for (layer, block) in blocks.iter().enumerate() {
+            let (out, _) = block.forward_after(&x, prompt.map(|p| &p.layers[layer]), &bias, 0)?;
             x = adapted(adaptor, layer, out)?;
         }
-        self.predict_action.forward(&self.ln_f.forward(&x)?.squeeze(1)?)?.tanh()
+        let last_state = tokens - 2;
+        let (x, mixed, _) = last.attend_after(&x, prompt.map(|p| &p.layers[blocks.len()]), &bias.narrow(2, last_state, 1)?, last_state)?;
+        Ok((x, mixed))
     }
 
     /// The action-prediction loss: mean squared error over unmasked steps.
@@ -376,6 +467,12 @@ pub struct EncodedPrompt {
 }
 
 impl EncodedPrompt {
+    /// Prompts `start..start + len` of the batch.
+    fn rows(&self, start: usize, len: usize) -> Result<EncodedPrompt> {
+        let layers = self.layers.iter().map(|kv| Ok(KeyValues { keys: kv.keys.narrow(0, start, len)?, values: kv.values.narrow(0, start, len)? })).collect::<Result<_>>()?;
+        Ok(EncodedPrompt { layers, mask: self.mask.narrow(0, start, len)? })
+    }
+
     /// The batch rows of `prompts` as one batch, in order.
     pub fn stack(prompts: &[&EncodedPrompt]) -> Result<EncodedPrompt> {
         let first = prompts.first().ok_or_else(|| candle_core::Error::Msg("stacking no prompts".into()))?;

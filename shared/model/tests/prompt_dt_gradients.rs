@@ -151,3 +151,26 @@ fn the_next_action_from_an_encoded_prompt_is_the_full_passs_last_action() {
     let mt_orl = flat(model.forward(&history, None, None, &mut Mode::Eval).unwrap().narrow(1, t - 1, 1).unwrap());
     close(flat(model.next_action(&history, None, None).unwrap()), mt_orl, "no prompt");
 }
+
+/// Split over threads, every environment's action is the whole batch's bit
+/// for bit: at Prompt-DT's real widths, so gemm takes the kernels it takes
+/// in use, with and without adaptors and prompt.
+#[test]
+fn the_next_action_split_over_threads_is_the_whole_batchs_bit_for_bit() {
+    let (_varmap, model) = model(PromptDtConfig::new(3, 2), DType::F32);
+    let (b, t) = (7, 20);
+    let history = tokens(b, t, 4, 0.0, DType::F32);
+    let prompt = tokens(b, 5, 1, 5.0, DType::F32);
+    for adaptor in [None, Some(&Affine as &dyn Adaptor)] {
+        let encoded = model.encode_prompt(&prompt, adaptor).unwrap();
+        for prompt in [Some(&encoded), None] {
+            let run = |parts| model.next_action_in_parts(&history, prompt, adaptor, parts).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let whole = run(1);
+            assert_eq!(whole.len(), b * 2);
+            // 7 parts: one environment each; 8 asks for more parts than there are environments.
+            for parts in [2, 3, 7, 8] {
+                assert_eq!(run(parts), whole, "{parts} parts, prompt {}, adaptor {}", prompt.is_some(), adaptor.is_some());
+            }
+        }
+    }
+}

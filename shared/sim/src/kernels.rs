@@ -6,18 +6,23 @@ use candle_core::{CpuStorage, Layout};
 use gemm::Parallelism;
 
 /// Products of at least this many multiply-adds are split over the cores
-/// (Prompt-DT's layers for one environment's 60 tokens are 1–4 million);
-/// below it, waking the workers costs about what it saves.
-const THREADED_FROM: usize = 1 << 20;
+/// (a Prompt-DT training step's are 200–630 million). Below it, waking the
+/// workers costs more than it saves: with the threshold at 2²⁰, one
+/// environment's action, whose products are 1–4 million, took 2.05–2.28 ms
+/// on 2 threads against 1.45–1.75 ms on one (`cargo bench -p pd-model
+/// --bench prompt_dt`, 2026-12-21).
+const THREADED_FROM: usize = 1 << 23;
 
 /// `dst[m, n] = a · b` (or `+=` with `accumulate`), `a` being `[m, k]`, or
 /// stored as `[k, m]` with `a_t`, and `b` `[k, n]`, or stored `[n, k]` with `b_t`.
 /// A large product runs on candle's threads (`RAYON_NUM_THREADS`); gemm
 /// splits the output, not the sums, so every value is the serial one bit for bit.
+/// On one of those threads already (a caller that split its own work over
+/// them, as `PromptDt::next_action` splits its batch) it stays on that thread.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a_t: bool, b_t: bool, accumulate: bool) {
     let parallelism = match candle_core::utils::get_num_threads() {
-        threads if threads > 1 && m * n * k >= THREADED_FROM => Parallelism::Rayon(threads),
+        threads if threads > 1 && m * n * k >= THREADED_FROM && rayon::current_thread_index().is_none() => Parallelism::Rayon(threads),
         _ => Parallelism::None,
     };
     matmul_with(parallelism, dst, a, b, m, k, n, a_t, b_t, accumulate);
