@@ -39,29 +39,28 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (outputs, inputs) = self.weight.dims2()?;
-        let mut shape = x.dims().to_vec();
-        *shape.last_mut().ok_or_else(|| candle_core::Error::Msg("a linear layer needs at least one dimension".into()))? = outputs;
-        let flat = x.reshape((x.elem_count() / inputs, inputs))?;
-        let y = if x.dtype() == DType::F32 {
-            flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu: false })?
-        } else {
-            flat.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?
-        };
-        y.reshape(shape)
+        self.forward_with(x, false)
     }
 
     /// `relu(x · Wᵀ + b)` in one pass, for evaluation (no backward pass): the
     /// ReLU as candle's own would give it, without candle's element-wise
     /// operation over the widest activation of Prompt-DT's MLP.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        if x.dtype() != DType::F32 {
-            return self.forward(x)?.relu();
-        }
+        self.forward_with(x, true)
+    }
+
+    fn forward_with(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         let (outputs, inputs) = self.weight.dims2()?;
         let mut shape = x.dims().to_vec();
         *shape.last_mut().ok_or_else(|| candle_core::Error::Msg("a linear layer needs at least one dimension".into()))? = outputs;
-        x.reshape((x.elem_count() / inputs, inputs))?.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu: true })?.reshape(shape)
+        let flat = x.reshape((x.elem_count() / inputs, inputs))?;
+        let y = if x.dtype() == DType::F32 {
+            flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu })?
+        } else {
+            let y = flat.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+            if relu { y.relu()? } else { y }
+        };
+        y.reshape(shape)
     }
 }
 
