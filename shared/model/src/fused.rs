@@ -14,7 +14,7 @@
 //! test) run the same maths written out in candle operations, and the tests
 //! compare the two paths.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Result, Shape, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor, D};
 use candle_nn::VarBuilder;
 use pd_sim::kernels::{column_sums, contiguous_f32, matmul, needs_grad};
 
@@ -42,9 +42,9 @@ impl Linear {
         self.forward_with(x, false)
     }
 
-    /// `relu(x · Wᵀ + b)` in one pass, for evaluation (no backward pass): the
-    /// ReLU as candle's own would give it, without candle's element-wise
-    /// operation over the widest activation of Prompt-DT's MLP.
+    /// `relu(x · Wᵀ + b)` in one pass each way: the ReLU as candle's own
+    /// would give it, without candle's element-wise operations (four of them
+    /// backward) over the widest activation of Prompt-DT's MLP.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
         self.forward_with(x, true)
     }
@@ -94,6 +94,265 @@ pub fn layer_norm_reference(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Resul
     let variance = centred.sqr()?.mean_keepdim(D::Minus1)?;
     let normed = centred.broadcast_div(&(variance + LAYER_NORM_EPS)?.sqrt()?)?;
     normed.broadcast_mul(weight)?.broadcast_add(bias)
+}
+
+/// Attention's mix in candle's operations: softmax(q·kᵀ/√d + bias)·v, the
+/// weights times the dropout mask `kept` (each 0 or 1/(1 − p)) if there is
+/// one, for `q` `[B, heads, Lq, d]`, `k` and `v` `[B, heads, Lk, d]` and
+/// `bias` `[B, 1, Lq, Lk]`: `[B, heads, Lq, d]`. Evaluation over cached keys
+/// and values runs it; [`self_attention`] is the fused form training takes.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, kept: Option<Vec<f32>>) -> Result<Tensor> {
+    let scores = (q.matmul(&k.t()?)? / (q.dim(3)? as f64).sqrt())?.broadcast_add(bias)?;
+    let weights = candle_nn::ops::softmax(&scores, D::Minus1)?;
+    let weights = match kept {
+        Some(mask) => (&weights * Tensor::from_vec(mask, weights.shape(), weights.device())?.to_dtype(weights.dtype())?)?,
+        None => weights,
+    };
+    weights.matmul(v)
+}
+
+/// Which tokens of a sequence a self-attention asks for: `count` of them,
+/// every `stride`-th from `first` on.
+#[derive(Debug, Clone, Copy)]
+pub struct QueryRows {
+    pub first: usize,
+    pub stride: usize,
+    pub count: usize,
+}
+
+impl QueryRows {
+    pub fn all(tokens: usize) -> QueryRows {
+        QueryRows { first: 0, stride: 1, count: tokens }
+    }
+
+    fn row(self, i: usize) -> usize {
+        self.first + i * self.stride
+    }
+}
+
+/// Self-attention's mix ([`attention`]) for the `queries` tokens of a batch
+/// whose queries, keys and values are the thirds of `qkv` `[B, L, 3H]`
+/// (a linear layer's output, the heads side by side in each third), `bias`
+/// `[B, 1, Lq, L]`: `[B, Lq, H]`, the heads side by side, as one operation
+/// with a hand-written backward pass. In candle's operations, splitting
+/// `qkv` into heads took three copies each way and three zero-padded
+/// gradients to sum, and the scores' scaling, the bias, the softmax's five
+/// steps and the dropout were each a node over the `[B, heads, Lq, L]`
+/// weights, whose backward passes also took the gradients of the constant
+/// bias and mask. Here the mix runs sequence by sequence, each sequence's
+/// rows gathered from `qkv` and its gradients written into one `[B, L, 3H]`
+/// tensor.
+pub fn self_attention(qkv: &Tensor, heads: usize, bias: &Tensor, queries: QueryRows, kept: Option<Vec<f32>>) -> Result<Tensor> {
+    let (b, l, three_h) = qkv.dims3()?;
+    let h = three_h / 3;
+    if qkv.dtype() != DType::F32 {
+        let split = |i: usize| qkv.narrow(2, i * h, h)?.reshape((b, l, heads, h / heads))?.transpose(1, 2)?.contiguous();
+        let rows = Tensor::from_vec((0..queries.count).map(|i| queries.row(i) as u32).collect::<Vec<u32>>(), queries.count, qkv.device())?;
+        let q = split(0)?.index_select(&rows, 2)?;
+        return attention(&q, &split(1)?, &split(2)?, bias, kept)?.transpose(1, 2)?.reshape((b, queries.count, h));
+    }
+    qkv.contiguous()?.apply_op1(SelfAttentionOp { heads, queries, mix: Mix::new(bias, kept)? })
+}
+
+/// What the backward pass of a mix needs besides its inputs: the bias, the
+/// dropout mask and the softmax's weights (before dropout) the forward pass
+/// computed.
+struct Mix {
+    bias: Tensor,
+    kept: Option<Vec<f32>>,
+    weights: std::sync::Mutex<Vec<f32>>,
+}
+
+/// One sequence's sizes: `queries` × `keys` weights, rows of `width`.
+#[derive(Clone, Copy)]
+struct MixDims {
+    queries: usize,
+    keys: usize,
+    width: usize,
+}
+
+impl Mix {
+    fn new(bias: &Tensor, kept: Option<Vec<f32>>) -> Result<Mix> {
+        Ok(Mix { bias: bias.contiguous()?, kept, weights: std::sync::Mutex::new(Vec::new()) })
+    }
+
+    fn weights(&self) -> Result<std::sync::MutexGuard<'_, Vec<f32>>> {
+        self.weights.lock().map_err(|_| candle_core::Error::Msg("an attention's weights were poisoned".into()))
+    }
+
+    /// Checks the bias against `batch` sequences of `dims`.
+    fn check(&self, batch: usize, dims: MixDims) -> Result<()> {
+        if self.bias.dims() != [batch, 1, dims.queries, dims.keys] {
+            candle_core::bail!("attention of {batch} × {} queries over {} keys given a bias of {:?}", dims.queries, dims.keys, self.bias.dims());
+        }
+        Ok(())
+    }
+
+    /// The forward pass of `sequences` sequences (`heads` to a batch row),
+    /// sequence `s`'s q, k and v gathered into the buffers by `gather(s, q,
+    /// k, v)`, its output handed to `scatter(s, out)`.
+    fn forward(&self, sequences: usize, heads: usize, dims: MixDims, gather: impl Fn(usize, &mut [f32], &mut [f32], &mut [f32]), mut scatter: impl FnMut(usize, &[f32])) -> Result<()> {
+        let MixDims { queries, keys, width } = dims;
+        let scale = 1.0 / (width as f32).sqrt();
+        let mut weights = vec![0.0; sequences * queries * keys];
+        let (mut q, mut k, mut v, mut out) = (vec![0.0; queries * width], vec![0.0; keys * width], vec![0.0; keys * width], vec![0.0; queries * width]);
+        with_values(&self.bias, |bias| {
+            for (s, w) in weights.chunks_exact_mut(queries * keys).enumerate() {
+                gather(s, &mut q, &mut k, &mut v);
+                matmul(w, &q, &k, queries, width, keys, false, true, false);
+                for (row, bias) in w.chunks_exact_mut(keys).zip(bias[(s / heads) * queries * keys..][..queries * keys].chunks_exact(keys)) {
+                    row.iter_mut().zip(bias).for_each(|(x, b)| *x = *x * scale + b);
+                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+                    row.iter_mut().for_each(|x| *x = (*x - max).exp());
+                    let sum: f32 = row.iter().sum();
+                    row.iter_mut().for_each(|x| *x /= sum);
+                }
+                matmul(&mut out, &self.kept_weights(w, s, dims), &v, queries, keys, width, false, false, false);
+                scatter(s, &out);
+            }
+            Ok(())
+        })?;
+        *self.weights()? = weights;
+        Ok(())
+    }
+
+    /// Sequence `s`'s weights `w` times its dropout mask, if any.
+    fn kept_weights(&self, w: &[f32], s: usize, dims: MixDims) -> Vec<f32> {
+        let size = dims.queries * dims.keys;
+        match &self.kept {
+            Some(mask) => w.iter().zip(&mask[s * size..][..size]).map(|(w, m)| w * m).collect(),
+            None => w.to_vec(),
+        }
+    }
+
+    /// The backward pass: sequence by sequence, its q, k, v and upstream
+    /// gradient `g` gathered by `gather(s, q, k, v, g)`, the gradients of
+    /// q, k and v handed to `scatter(s, gq, gk, gv)`.
+    fn backward(&self, sequences: usize, dims: MixDims, gather: impl Fn(usize, &mut [f32], &mut [f32], &mut [f32], &mut [f32]), mut scatter: impl FnMut(usize, &[f32], &[f32], &[f32])) -> Result<()> {
+        let MixDims { queries, keys, width } = dims;
+        let scale = 1.0 / (width as f32).sqrt();
+        let weights = self.weights()?;
+        let (mut q, mut k, mut v, mut g) = (vec![0.0; queries * width], vec![0.0; keys * width], vec![0.0; keys * width], vec![0.0; queries * width]);
+        let (mut gq, mut gk, mut gv, mut g_weights) = (vec![0.0; queries * width], vec![0.0; keys * width], vec![0.0; keys * width], vec![0.0; queries * keys]);
+        for s in 0..sequences {
+            gather(s, &mut q, &mut k, &mut v, &mut g);
+            let at = s * queries * keys;
+            let w = &weights[at..at + queries * keys];
+            // out = (P ⊙ M)·v: dv = (P ⊙ M)ᵀ·g, dP = (g·vᵀ) ⊙ M.
+            matmul(&mut gv, &self.kept_weights(w, s, dims), &g, keys, queries, width, true, false, false);
+            matmul(&mut g_weights, &g, &v, queries, width, keys, false, true, false);
+            if let Some(mask) = &self.kept {
+                g_weights.iter_mut().zip(&mask[at..at + queries * keys]).for_each(|(g, m)| *g *= m);
+            }
+            // Through the softmax: dS = P ⊙ (dP − Σ dP ⊙ P) per row, then the scale.
+            for (gw, p) in g_weights.chunks_exact_mut(keys).zip(w.chunks_exact(keys)) {
+                let dot: f32 = gw.iter().zip(p).map(|(g, p)| g * p).sum();
+                gw.iter_mut().zip(p).for_each(|(g, p)| *g = p * (*g - dot) * scale);
+            }
+            matmul(&mut gq, &g_weights, &k, queries, keys, width, false, false, false);
+            matmul(&mut gk, &g_weights, &q, keys, queries, width, true, false, false);
+            scatter(s, &gq, &gk, &gv);
+        }
+        Ok(())
+    }
+}
+
+struct SelfAttentionOp {
+    heads: usize,
+    queries: QueryRows,
+    mix: Mix,
+}
+
+impl SelfAttentionOp {
+    /// The batch rows, tokens, width H and one sequence's sizes of `qkv`'s shape.
+    fn dims(&self, qkv: &Shape) -> Result<(usize, usize, usize, MixDims)> {
+        let (b, l, three_h) = qkv.dims3()?;
+        let h = three_h / 3;
+        if three_h % 3 != 0 || h % self.heads != 0 || self.queries.count == 0 || self.queries.row(self.queries.count - 1) >= l {
+            candle_core::bail!("self-attention of {} heads and queries {:?} given qkv {qkv:?}", self.heads, self.queries);
+        }
+        Ok((b, l, h, MixDims { queries: self.queries.count, keys: l, width: h / self.heads }))
+    }
+
+    /// Where sequence `s`'s head starts in the first third of its batch row: (row offset, column).
+    fn at(&self, s: usize, l: usize, h: usize, width: usize) -> (usize, usize) {
+        ((s / self.heads) * l * 3 * h, (s % self.heads) * width)
+    }
+}
+
+impl CustomOp1 for SelfAttentionOp {
+    fn name(&self) -> &'static str {
+        "pd-self-attention"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let qkv = contiguous_f32(storage, layout)?;
+        let (b, l, h, dims) = self.dims(layout.shape())?;
+        self.mix.check(b, dims)?;
+        let width = dims.width;
+        let mut out = vec![0.0; b * dims.queries * h];
+        self.mix.forward(
+            b * self.heads,
+            self.heads,
+            dims,
+            |s, q, k, v| {
+                let (row, col) = self.at(s, l, h, width);
+                for (i, q) in q.chunks_exact_mut(width).enumerate() {
+                    q.copy_from_slice(&qkv[row + self.queries.row(i) * 3 * h + col..][..width]);
+                }
+                for (j, (k, v)) in k.chunks_exact_mut(width).zip(v.chunks_exact_mut(width)).enumerate() {
+                    k.copy_from_slice(&qkv[row + j * 3 * h + h + col..][..width]);
+                    v.copy_from_slice(&qkv[row + j * 3 * h + 2 * h + col..][..width]);
+                }
+            },
+            |s, o| {
+                let (batch_row, col) = ((s / self.heads) * dims.queries * h, (s % self.heads) * width);
+                for (i, o) in o.chunks_exact(width).enumerate() {
+                    out[batch_row + i * h + col..][..width].copy_from_slice(o);
+                }
+            },
+        )?;
+        Ok((CpuStorage::F32(out), Shape::from((b, dims.queries, h))))
+    }
+
+    fn bwd(&self, qkv: &Tensor, _out: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (b, l, h, dims) = self.dims(qkv.shape())?;
+        let width = dims.width;
+        let mut g_qkv = vec![0.0; b * l * 3 * h];
+        with_values(qkv, |x| {
+            with_values(grad, |g| {
+                self.mix.backward(
+                    b * self.heads,
+                    dims,
+                    |s, q, k, v, gs| {
+                        let (row, col) = self.at(s, l, h, width);
+                        for (i, q) in q.chunks_exact_mut(width).enumerate() {
+                            q.copy_from_slice(&x[row + self.queries.row(i) * 3 * h + col..][..width]);
+                        }
+                        for (j, (k, v)) in k.chunks_exact_mut(width).zip(v.chunks_exact_mut(width)).enumerate() {
+                            k.copy_from_slice(&x[row + j * 3 * h + h + col..][..width]);
+                            v.copy_from_slice(&x[row + j * 3 * h + 2 * h + col..][..width]);
+                        }
+                        let (batch_row, col) = ((s / self.heads) * dims.queries * h, (s % self.heads) * width);
+                        for (i, gs) in gs.chunks_exact_mut(width).enumerate() {
+                            gs.copy_from_slice(&g[batch_row + i * h + col..][..width]);
+                        }
+                    },
+                    |s, dq, dk, dv| {
+                        let (row, col) = self.at(s, l, h, width);
+                        for (i, dq) in dq.chunks_exact(width).enumerate() {
+                            g_qkv[row + self.queries.row(i) * 3 * h + col..][..width].copy_from_slice(dq);
+                        }
+                        for (j, (dk, dv)) in dk.chunks_exact(width).zip(dv.chunks_exact(width)).enumerate() {
+                            g_qkv[row + j * 3 * h + h + col..][..width].copy_from_slice(dk);
+                            g_qkv[row + j * 3 * h + 2 * h + col..][..width].copy_from_slice(dv);
+                        }
+                    },
+                )
+            })
+        })?;
+        gradient(qkv, || Ok(g_qkv))
+    }
 }
 
 /// Mish, x·tanh(softplus(x)), element-wise. candle's own `ops::mish` returns
@@ -147,12 +406,20 @@ impl CustomOp1 for MishOp {
     }
 
     fn bwd(&self, x: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        gradient(x, || Ok(values(x)?.iter().zip(values(grad)?).map(|(&v, g)| g * mish_slope(v)).collect()))
+        gradient(x, || with_values(x, |x| with_values(grad, |g| Ok(x.iter().zip(g).map(|(&v, g)| g * mish_slope(v)).collect()))))
     }
 }
 
-fn values(t: &Tensor) -> Result<Vec<f32>> {
-    t.flatten_all()?.to_vec1::<f32>()
+/// `f` on the f32 values of `t`: its storage itself when `t` is contiguous
+/// (a backward pass reads activations of several MB), a copy otherwise.
+fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (Storage::Cpu(cpu), Some((start, end))) = (&*storage, layout.contiguous_offsets()) {
+            return f(&cpu.as_slice::<f32>()?[start..end]);
+        }
+    }
+    f(&t.flatten_all()?.to_vec1::<f32>()?)
 }
 
 /// The gradient of `t` (shaped like it) from `compute`, if the graph wants one.
@@ -189,30 +456,38 @@ impl CustomOp3 for LinearOp {
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         if self.relu {
-            candle_core::bail!("the fused linear layer and ReLU is for evaluation and has no backward pass");
+            // Behind the ReLU, the gradient flows where the output is positive.
+            let masked: Vec<f32> = with_values(y, |y| with_values(grad, |g| Ok(g.iter().zip(y).map(|(&g, &y)| if y > 0.0 { g } else { 0.0 }).collect())))?;
+            linear_gradients(x, w, b, &masked)
+        } else {
+            with_values(grad, |g| linear_gradients(x, w, b, g))
         }
-        let (rows, inputs) = x.dims2()?;
-        let outputs = w.dim(0)?;
-        let g = values(grad)?;
-        let gx = gradient(x, || {
-            let mut gx = vec![0.0; rows * inputs];
-            matmul(&mut gx, &g, &values(w)?, rows, outputs, inputs, false, false, false);
-            Ok(gx)
-        })?;
-        let gw = gradient(w, || {
-            let mut gw = vec![0.0; outputs * inputs];
-            matmul(&mut gw, &g, &values(x)?, outputs, rows, inputs, true, false, false);
-            Ok(gw)
-        })?;
-        let gb = gradient(b, || {
-            let mut gb = vec![0.0; outputs];
-            column_sums(&g, rows, outputs, &mut gb);
-            Ok(gb)
-        })?;
-        Ok((gx, gw, gb))
     }
+}
+
+/// A linear layer's gradients of input, weight and bias (those the graph
+/// wants) from the gradient `g` of its output before any activation.
+fn linear_gradients(x: &Tensor, w: &Tensor, b: &Tensor, g: &[f32]) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let (rows, inputs) = x.dims2()?;
+    let outputs = w.dim(0)?;
+    let gx = gradient(x, || {
+        let mut gx = vec![0.0; rows * inputs];
+        with_values(w, |w| Ok(matmul(&mut gx, g, w, rows, outputs, inputs, false, false, false)))?;
+        Ok(gx)
+    })?;
+    let gw = gradient(w, || {
+        let mut gw = vec![0.0; outputs * inputs];
+        with_values(x, |x| Ok(matmul(&mut gw, g, x, outputs, rows, inputs, true, false, false)))?;
+        Ok(gw)
+    })?;
+    let gb = gradient(b, || {
+        let mut gb = vec![0.0; outputs];
+        column_sums(g, rows, outputs, &mut gb);
+        Ok(gb)
+    })?;
+    Ok((gx, gw, gb))
 }
 
 struct LayerNormOp;
@@ -247,29 +522,34 @@ impl CustomOp3 for LayerNormOp {
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (rows, width) = x.dims2()?;
-        let (xs, ws, g) = (values(x)?, values(w)?, values(grad)?);
-        let (mut gx, mut gw, mut gb) = (vec![0.0; rows * width], vec![0.0; width], vec![0.0; width]);
-        let mut normed = vec![0.0; width];
-        let mut g_normed = vec![0.0; width];
-        for ((row, g_row), gx_row) in xs.chunks_exact(width).zip(g.chunks_exact(width)).zip(gx.chunks_exact_mut(width)) {
-            let (mean, inv_std) = row_moments(row);
-            for i in 0..width {
-                normed[i] = (row[i] - mean) * inv_std;
-                g_normed[i] = g_row[i] * ws[i];
-                gw[i] += g_row[i] * normed[i];
-                gb[i] += g_row[i];
-            }
-            // dx = (dx̂ − mean(dx̂) − x̂·mean(dx̂·x̂)) / std
-            let n = width as f32;
-            let mean_g = g_normed.iter().sum::<f32>() / n;
-            let mean_gx = g_normed.iter().zip(&normed).map(|(g, x)| g * x).sum::<f32>() / n;
-            for i in 0..width {
-                gx_row[i] = (g_normed[i] - mean_g - normed[i] * mean_gx) * inv_std;
-            }
-        }
-        Ok((gradient(x, || Ok(gx))?, gradient(w, || Ok(gw))?, gradient(b, || Ok(gb))?))
+        with_values(x, |xs| with_values(w, |ws| with_values(grad, |g| layer_norm_gradients(x, w, b, xs, ws, g))))
     }
+}
+
+/// The layer norm's gradients of input, weight and bias (those the graph
+/// wants) from the values of `x`, `w` and the upstream gradient `g`.
+fn layer_norm_gradients(x: &Tensor, w: &Tensor, b: &Tensor, xs: &[f32], ws: &[f32], g: &[f32]) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let (rows, width) = x.dims2()?;
+    let (mut gx, mut gw, mut gb) = (vec![0.0; rows * width], vec![0.0; width], vec![0.0; width]);
+    let mut normed = vec![0.0; width];
+    let mut g_normed = vec![0.0; width];
+    for ((row, g_row), gx_row) in xs.chunks_exact(width).zip(g.chunks_exact(width)).zip(gx.chunks_exact_mut(width)) {
+        let (mean, inv_std) = row_moments(row);
+        for i in 0..width {
+            normed[i] = (row[i] - mean) * inv_std;
+            g_normed[i] = g_row[i] * ws[i];
+            gw[i] += g_row[i] * normed[i];
+            gb[i] += g_row[i];
+        }
+        // dx = (dx̂ − mean(dx̂) − x̂·mean(dx̂·x̂)) / std
+        let n = width as f32;
+        let mean_g = g_normed.iter().sum::<f32>() / n;
+        let mean_gx = g_normed.iter().zip(&normed).map(|(g, x)| g * x).sum::<f32>() / n;
+        for i in 0..width {
+            gx_row[i] = (g_normed[i] - mean_g - normed[i] * mean_gx) * inv_std;
+        }
+    }
+    Ok((gradient(x, || Ok(gx))?, gradient(w, || Ok(gw))?, gradient(b, || Ok(gb))?))
 }
 
 #[cfg(test)]
@@ -311,6 +591,36 @@ mod tests {
         let (gf, gr) = ((fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap(), (reference * &upstream).unwrap().sum_all().unwrap().backward().unwrap());
         for t in [x.as_tensor(), lw.as_tensor(), lb.as_tensor()] {
             assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-4, "layer norm gradient of {:?}", t.shape());
+        }
+    }
+
+    /// Fused self-attention on a `qkv` tensor against its reference path
+    /// (candle's operations on f64): 2 sequences of 9 tokens, 2 heads of
+    /// width 2, the queries every third token from the second (as the last
+    /// block asks for the state tokens), with a dropout mask.
+    #[test]
+    fn fused_self_attention_matches_candles_operations() {
+        let dev = Device::Cpu;
+        let qkv = data(2 * 9 * 12, 0.5);
+        let queries = QueryRows { first: 1, stride: 3, count: 3 };
+        let bias: Vec<f32> = (0..2 * 3 * 9).map(|i| if (i % 9) > 3 * ((i / 9) % 3) + 1 { -1e9 } else { 0.0 }).collect();
+        let upstream = data(2 * 3 * 4, 7.0);
+        let kept: Vec<f32> = (0..2 * 2 * 3 * 9).map(|i| if i % 5 == 0 { 0.0 } else { 1.25 }).collect();
+        let run = |dtype: DType| {
+            let x = Var::from_tensor(&Tensor::from_slice(&qkv, (2, 9, 12), &dev).unwrap().to_dtype(dtype).unwrap()).unwrap();
+            let bias = Tensor::from_slice(&bias, (2, 1, 3, 9), &dev).unwrap().to_dtype(dtype).unwrap();
+            let out = self_attention(&x, 2, &bias, queries, Some(kept.clone())).unwrap();
+            let upstream = Tensor::from_slice(&upstream, (2, 3, 4), &dev).unwrap().to_dtype(dtype).unwrap();
+            let grads = (&out * upstream).unwrap().sum_all().unwrap().backward().unwrap();
+            let values = |t: &Tensor| t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            [values(&out), values(grads.get(&x).unwrap())]
+        };
+        let (fused, reference) = (run(DType::F32), run(DType::F64));
+        for (what, (a, b)) in ["output", "dqkv"].iter().zip(fused.iter().zip(&reference)) {
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() < 1e-5, "{what}: {x} against {y}");
+            }
         }
     }
 

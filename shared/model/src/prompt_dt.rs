@@ -9,17 +9,17 @@
 //! for per-layer adaptor modules.
 //!
 //! candle's fused `LayerNorm` and `softmax_last_dim` drop gradients (DESIGN
-//! section 6): linear and layer-norm layers are our own fused operations
-//! with hand-written gradients (`fused.rs`), softmax is `ops::softmax`.
+//! section 6): linear and layer-norm layers and attention's softmax-weighted
+//! sum are our own fused operations with hand-written gradients (`fused.rs`).
 
-use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{embedding, Embedding, VarBuilder};
-use rand::Rng;
+use rand::RngCore;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::fused::{LayerNorm, Linear};
+use crate::fused::{attention, self_attention, LayerNorm, Linear, QueryRows};
 
 /// The model's hyper-parameters (DESIGN section 6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -41,19 +41,21 @@ impl PromptDtConfig {
     }
 
     /// Floating-point operations (a multiply-add counts 2) of one forward
-    /// pass for one sequence of `history_len` steps and `prompt_len` prompt
-    /// steps: the token embeddings, every block's projections, attention
-    /// scores and weighted sums, and the action head. Element-wise work
-    /// (layer norms, softmax, activations) is left out.
+    /// pass ([`PromptDt::forward`]) for one sequence of `history_len` steps
+    /// and `prompt_len` prompt steps: the token embeddings, every block's
+    /// projections, attention scores and weighted sums (the last block's
+    /// for the history's state tokens alone, after the keys and values of
+    /// all), and the action head. Element-wise work (layer norms, softmax,
+    /// activations) is left out.
     pub fn forward_flops(&self, history_len: usize, prompt_len: usize) -> u64 {
         let (h, inner) = (self.hidden as u64, self.n_inner as u64);
-        let steps = (history_len + prompt_len) as u64;
+        let (states, steps) = (history_len as u64, (history_len + prompt_len) as u64);
         let tokens = 3 * steps;
         let embed = 2 * steps * h * (1 + self.state_dim as u64 + self.act_dim as u64);
-        let projections = 2 * tokens * h * (3 * h + h + 2 * inner);
-        let attention = 2 * 2 * tokens * tokens * h;
-        let head = 2 * history_len as u64 * h * self.act_dim as u64;
-        embed + self.n_layer as u64 * (projections + attention) + head
+        let layer = 2 * tokens * h * (3 * h + h + 2 * inner) + 2 * 2 * tokens * tokens * h;
+        let last_layer = 2 * tokens * h * 3 * h + 2 * 2 * states * tokens * h + 2 * states * h * (h + 2 * inner);
+        let head = 2 * states * h * self.act_dim as u64;
+        embed + (self.n_layer as u64 - 1) * layer + last_layer + head
     }
 
     /// Floating-point operations of [`PromptDt::next_action`] for one
@@ -113,15 +115,24 @@ pub enum Mode<'a> {
 }
 
 impl Mode<'_> {
-    fn dropout(&mut self, x: &Tensor, p: f64) -> Result<Tensor> {
+    /// A dropout mask of `len` values at rate `p`, each 0 or 1/(1 − p); none
+    /// in evaluation or at p = 0.
+    fn dropout_mask(&mut self, len: usize, p: f64) -> Option<Vec<f32>> {
         match self {
-            Mode::Eval => Ok(x.clone()),
-            Mode::Train(_) if p == 0.0 => Ok(x.clone()),
-            Mode::Train(rng) => {
+            Mode::Train(rng) if p > 0.0 => {
                 let keep = 1.0 - p;
-                let mask: Vec<f32> = (0..x.elem_count()).map(|_| if rng.random_bool(keep) { (1.0 / keep) as f32 } else { 0.0 }).collect();
-                x * Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?
+                // One 32-bit draw per value: P(draw < keep·2³²) = keep.
+                let threshold = (keep * 4_294_967_296.0) as u64;
+                Some((0..len).map(|_| if u64::from(rng.next_u32()) < threshold { (1.0 / keep) as f32 } else { 0.0 }).collect())
             }
+            _ => None,
+        }
+    }
+
+    fn dropout(&mut self, x: &Tensor, p: f64) -> Result<Tensor> {
+        match self.dropout_mask(x.elem_count(), p) {
+            None => Ok(x.clone()),
+            Some(mask) => x * Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?,
         }
     }
 }
@@ -139,10 +150,15 @@ impl CausalSelfAttention {
         Ok(CausalSelfAttention { c_attn: Linear::new(h, 3 * h, vb.pp("c_attn"))?, c_proj: Linear::new(h, h, vb.pp("c_proj"))?, n_head: config.n_head, dropout: config.dropout })
     }
 
-    /// `bias` is `[B, 1, L, L]`: 0 where a query may attend, −∞-like elsewhere.
-    fn forward(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let (q, keys) = self.project(x)?;
-        self.attend(&q, &keys, bias, mode)
+    /// The attention output `[B, Lq, H]` for the `queries` tokens of `x`
+    /// `[B, L, H]` over all of its tokens; `bias` is `[B, 1, Lq, L]`: 0
+    /// where a query may attend, −∞-like elsewhere.
+    fn forward(&self, x: &Tensor, bias: &Tensor, queries: QueryRows, mode: &mut Mode) -> Result<Tensor> {
+        let qkv = self.c_attn.forward(x)?;
+        let (b, l, _) = qkv.dims3()?;
+        let kept = mode.dropout_mask(b * self.n_head * queries.count * l, self.dropout);
+        let mixed = self_attention(&qkv, self.n_head, bias, queries, kept)?;
+        mode.dropout(&self.c_proj.forward(&mixed)?, self.dropout)
     }
 
     /// The queries and the keys and values of `x`, each `[B, heads, L, H/heads]`.
@@ -155,19 +171,11 @@ impl CausalSelfAttention {
     }
 
     /// The queries `q` `[B, heads, Lq, d]` attending over `keys` (`Lk` of
-    /// them) with `bias` `[B, 1, Lq, Lk]`: `[B, Lq, H]`.
-    fn attend(&self, q: &Tensor, keys: &KeyValues, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let mixed = self.mix(q, keys, bias, mode)?;
-        mode.dropout(&self.c_proj.forward(&mixed)?, self.dropout)
-    }
-
-    /// [`CausalSelfAttention::attend`] before its output projection: the
-    /// values weighted by attention, `[B, Lq, H]`.
-    fn mix(&self, q: &Tensor, keys: &KeyValues, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+    /// them) with `bias` `[B, 1, Lq, Lk]`, before the output projection:
+    /// the values weighted by attention, `[B, Lq, H]`.
+    fn mix(&self, q: &Tensor, keys: &KeyValues, bias: &Tensor) -> Result<Tensor> {
         let (b, heads, l, head) = q.dims4()?;
-        let scores = (q.matmul(&keys.keys.t()?)? / (head as f64).sqrt())?.broadcast_add(bias)?;
-        let weights = mode.dropout(&candle_nn::ops::softmax(&scores, D::Minus1)?, self.dropout)?;
-        weights.matmul(&keys.values)?.transpose(1, 2)?.reshape((b, l, heads * head))
+        attention(q, &keys.keys, &keys.values, bias, None)?.transpose(1, 2)?.reshape((b, l, heads * head))
     }
 }
 
@@ -204,12 +212,7 @@ impl Mlp {
     }
 
     fn forward(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        mode.dropout(&self.c_proj.forward(&self.c_fc.forward(x)?.relu()?)?, self.dropout)
-    }
-
-    /// [`Mlp::forward`] in evaluation, where nothing needs its gradient.
-    fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
-        self.c_proj.forward(&self.c_fc.forward_relu(x)?)
+        mode.dropout(&self.c_proj.forward(&self.c_fc.forward_relu(x)?)?, self.dropout)
     }
 }
 
@@ -226,7 +229,14 @@ impl Block {
     }
 
     fn forward(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let x = (x + self.attn.forward(&self.ln_1.forward(x)?, bias, mode)?)?;
+        let x = (x + self.attn.forward(&self.ln_1.forward(x)?, bias, QueryRows::all(x.dim(1)?), mode)?)?;
+        &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
+    }
+
+    /// [`Block::forward`] for the `states` tokens of `x` alone: `[B, T, H]`.
+    fn forward_at(&self, x: &Tensor, bias: &Tensor, states: StateTokens, mode: &mut Mode) -> Result<Tensor> {
+        let mixed = self.attn.forward(&self.ln_1.forward(x)?, &states.of(bias, 2)?, states.rows(), mode)?;
+        let x = (states.of(x, 1)? + mixed)?;
         &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
     }
 
@@ -249,14 +259,36 @@ impl Block {
             None => own.clone(),
         };
         let queries = bias.dim(2)?;
-        let mixed = self.attn.mix(&q.narrow(2, first_query, queries)?.contiguous()?, &keys, bias, &mut Mode::Eval)?;
+        let mixed = self.attn.mix(&q.narrow(2, first_query, queries)?.contiguous()?, &keys, bias)?;
         Ok((x.narrow(1, first_query, queries)?, mixed, own))
     }
 
     /// The block's output in evaluation for tokens `x` whose attention-weighted values are `mixed`.
     fn finish(&self, x: &Tensor, mixed: &Tensor) -> Result<Tensor> {
         let x = (x + self.attn.c_proj.forward(mixed)?)?;
-        &x + self.mlp.forward_eval(&self.ln_2.forward(&x)?)?
+        &x + self.mlp.forward(&self.ln_2.forward(&x)?, &mut Mode::Eval)?
+    }
+}
+
+/// Where the history's state tokens lie in a sequence: `steps` of them,
+/// every third token from `first + 1` on (the prompt's `first` tokens come
+/// before the history's (R, s, a) triples).
+#[derive(Debug, Clone, Copy)]
+struct StateTokens {
+    first: usize,
+    steps: usize,
+}
+
+impl StateTokens {
+    /// The state tokens of `x` along its token dimension `dim`.
+    fn of(self, x: &Tensor, dim: usize) -> Result<Tensor> {
+        let mut triples = x.dims().to_vec();
+        triples.splice(dim..=dim, [self.steps, 3]);
+        x.narrow(dim, self.first, 3 * self.steps)?.reshape(triples)?.narrow(dim + 1, 1, 1)?.squeeze(dim + 1)
+    }
+
+    fn rows(self) -> QueryRows {
+        QueryRows { first: self.first + 1, stride: 3, count: self.steps }
     }
 }
 
@@ -331,7 +363,7 @@ impl PromptDt {
 
     /// The predicted action `[B, T, A]` at every history step.
     pub fn forward(&self, history: &Tokens, prompt: Option<&Tokens>, adaptor: Option<&dyn Adaptor>, mode: &mut Mode) -> Result<Tensor> {
-        let (b, t) = history.mask.dims2()?;
+        let t = history.mask.dim(1)?;
         let (stacked, mask) = self.history.forward(history)?;
         let stacked = self.embed_ln.forward(&stacked)?;
         let (x, mask, prompt_len) = match prompt {
@@ -344,13 +376,16 @@ impl PromptDt {
         };
         let bias = attention_bias(&mask)?;
         let mut x = mode.dropout(&x, self.config.dropout)?;
-        for (layer, block) in self.blocks.iter().enumerate() {
+        let (last, blocks) = self.blocks.split_last().ok_or_else(|| candle_core::Error::Msg("Prompt-DT has no layers".into()))?;
+        for (layer, block) in blocks.iter().enumerate() {
             x = adapted(adaptor, layer, block.forward(&x, &bias, mode)?)?;
         }
-        let x = self.ln_f.forward(&x)?;
-        let h = x.dim(2)?;
-        let state_tokens = x.narrow(1, prompt_len, 3 * t)?.reshape((b, t, 3, h))?.narrow(2, 1, 1)?.squeeze(2)?;
-        self.predict_action.forward(&state_tokens)?.tanh()
+        // Actions are read from the history's state tokens alone: the last
+        // block finishes only those (a third of its tokens, and 20 % of the
+        // pass's products at the cpu scale's lengths).
+        let states = StateTokens { first: prompt_len, steps: t };
+        let x = adapted(adaptor, blocks.len(), last.forward_at(&x, &bias, states, mode)?)?;
+        self.predict_action.forward(&self.ln_f.forward(&x)?)?.tanh()
     }
 
     /// Evaluation's half of [`PromptDt::forward`] that depends on the prompt
@@ -451,10 +486,20 @@ impl PromptDt {
 
     /// The action-prediction loss: mean squared error over unmasked steps.
     pub fn action_loss(&self, history: &Tokens, prompt: Option<&Tokens>, adaptor: Option<&dyn Adaptor>, mode: &mut Mode) -> Result<Tensor> {
+        self.action_squared_error(history, prompt, adaptor, mode)? / self.action_terms(history)?
+    }
+
+    /// [`PromptDt::action_loss`] before the mean: the squared error summed
+    /// over the unmasked steps' action dimensions.
+    pub fn action_squared_error(&self, history: &Tokens, prompt: Option<&Tokens>, adaptor: Option<&dyn Adaptor>, mode: &mut Mode) -> Result<Tensor> {
         let predicted = self.forward(history, prompt, adaptor, mode)?;
-        let mask = history.mask.unsqueeze(2)?;
-        let squared = (predicted - &history.actions)?.sqr()?.broadcast_mul(&mask)?;
-        squared.sum_all()? / (mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? * self.config.act_dim as f64).max(1.0)
+        (predicted - &history.actions)?.sqr()?.broadcast_mul(&history.mask.unsqueeze(2)?)?.sum_all()
+    }
+
+    /// How many terms [`PromptDt::action_loss`] averages over `history`'s
+    /// squared errors: unmasked steps times action dimensions (at least 1).
+    pub fn action_terms(&self, history: &Tokens) -> Result<f64> {
+        Ok((history.mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? * self.config.act_dim as f64).max(1.0))
     }
 }
 

@@ -7,16 +7,18 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{ParamsAdamW, VarBuilder, VarMap};
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality, SegmentConfig, SegmentSampler, StateStats};
 use pd_sim::Suite;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::adamw::AdamW;
-use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, PromptDtConfig};
+use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, PromptDtConfig, Tokens};
 use crate::seeded_init::seeded_var_builder;
 use crate::stopped_run::{self, named_vars, RunOf, RunState, SaveClock, STOPPED_RUN_FILE};
 use crate::ModelError;
@@ -168,6 +170,51 @@ pub(crate) fn clip_grad_norm(vars: &[candle_core::Var], grads: &mut candle_core:
     Ok(norm)
 }
 
+/// The segments of a training batch that go forward and backward together
+/// on one thread ([`loss_and_gradients`]).
+pub const SEGMENTS_PER_PART: usize = 16;
+
+/// The action loss of the batch `history` (with `prompt`) and its gradient
+/// for `vars`, data-parallel: the batch is cut into parts of
+/// [`SEGMENTS_PER_PART`] consecutive segments, each part's loss (its
+/// squared errors over the whole batch's count) goes forward and backward
+/// on one of rayon's threads with dropout drawn from a generator of its
+/// own, seeded from `rng`, and the parts' gradients are summed in order.
+/// The parts depend on the batch size alone, so a run gives the same
+/// weights on any number of threads.
+fn loss_and_gradients(model: &PromptDt, vars: &[Var], history: &Tokens, prompt: Option<&Tokens>, rng: &mut ChaCha8Rng) -> candle_core::Result<(f64, GradStore)> {
+    let segments = history.mask.dim(0)?;
+    let parts = segments.div_ceil(SEGMENTS_PER_PART).max(1);
+    let seeds: Vec<u64> = (0..parts).map(|_| rng.random()).collect();
+    let terms = model.action_terms(history)?;
+    let per_part = seeds
+        .par_iter()
+        .enumerate()
+        .map(|(part, &seed)| {
+            let (start, end) = (part * segments / parts, (part + 1) * segments / parts);
+            let prompt = prompt.map(|p| p.rows(start, end - start)).transpose()?;
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let loss = (model.action_squared_error(&history.rows(start, end - start)?, prompt.as_ref(), None, &mut Mode::Train(&mut rng))? / terms)?;
+            Ok((f64::from(loss.to_scalar::<f32>()?), loss.backward()?))
+        })
+        .collect::<candle_core::Result<Vec<(f64, GradStore)>>>()?;
+    let mut per_part = per_part.into_iter();
+    let (mut loss, mut grads) = per_part.next().ok_or_else(|| candle_core::Error::Msg("a batch of no parts".into()))?;
+    for (part_loss, part_grads) in per_part {
+        loss += part_loss;
+        for var in vars {
+            if let Some(g) = part_grads.get(var) {
+                let sum = match grads.get(var) {
+                    Some(total) => (total + g)?,
+                    None => g.clone(),
+                };
+                grads.insert(var, sum);
+            }
+        }
+    }
+    Ok((loss, grads))
+}
+
 /// One run's model, optimiser and batches: [`train_dt`] steps it to the
 /// end; the training benchmark times its steps.
 pub struct DtTrainer<'a> {
@@ -247,12 +294,11 @@ impl<'a> DtTrainer<'a> {
         let batch = self.sampler.sample(self.config.batch_size, &mut self.rng);
         let history = tokens_from_segments(&batch.history, &Device::Cpu)?;
         let prompt = if self.config.prompted { Some(tokens_from_segments(&batch.prompt, &Device::Cpu)?) } else { None };
-        let loss = self.model.action_loss(&history, prompt.as_ref(), None, &mut Mode::Train(&mut self.rng))?;
-        let mut grads = loss.backward()?;
+        let (loss, mut grads) = loss_and_gradients(&self.model, &self.vars, &history, prompt.as_ref(), &mut self.rng)?;
         let norm = clip_grad_norm(&self.vars, &mut grads, self.config.clip_norm)?;
         self.opt.set_learning_rate(self.config.lr_at(step));
         self.opt.step(&grads)?;
-        Ok((loss.to_scalar::<f32>()? as f64, norm))
+        Ok((loss, norm))
     }
 
     /// Runs the steps from where the trainer is up to `until` (at most the
@@ -458,4 +504,56 @@ pub fn load_frozen(dir: &Path, suite: Suite) -> Result<(DtCheckpoint, PromptDt),
     let checkpoint = read_dt_config(dir, suite)?;
     let model = build_on_weights(dir, None, |vb| PromptDt::new(checkpoint.model.clone(), vb))?;
     Ok((checkpoint, model))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tokens(batch: usize, steps: usize, config: &PromptDtConfig) -> Tokens {
+        let dev = Device::Cpu;
+        let mask: Vec<f32> = (0..batch * steps).map(|i| if i % steps < (i / steps) % 3 { 0.0 } else { 1.0 }).collect();
+        Tokens {
+            states: Tensor::randn(0f32, 1.0, (batch, steps, config.state_dim), &dev).unwrap(),
+            actions: Tensor::rand(-1f32, 1.0, (batch, steps, config.act_dim), &dev).unwrap(),
+            returns_to_go: Tensor::randn(0f32, 1.0, (batch, steps, 1), &dev).unwrap(),
+            timesteps: Tensor::arange(0u32, steps as u32, &dev).unwrap().unsqueeze(0).unwrap().repeat((batch, 1)).unwrap(),
+            mask: Tensor::from_vec(mask, (batch, steps), &dev).unwrap(),
+        }
+    }
+
+    /// A batch of 70 segments (parts of 23, 23 and 24), left-padded
+    /// differently, some steps masked: without dropout, the summed parts
+    /// are the whole batch's loss and gradient; with it, one thread and two
+    /// give the same values bit for bit.
+    #[test]
+    fn the_parts_gradients_sum_to_the_whole_batchs() {
+        let config = PromptDtConfig { dropout: 0.0, ..PromptDtConfig::new(5, 3) };
+        let varmap = VarMap::new();
+        let model = PromptDt::new(config.clone(), seeded_var_builder(&varmap, 3)).unwrap();
+        let (_, vars) = named_vars(&varmap);
+        let (history, prompt) = (tokens(70, 7, &config), tokens(70, 2, &config));
+        let whole = model.action_loss(&history, Some(&prompt), None, &mut Mode::Eval).unwrap();
+        let whole_grads = whole.backward().unwrap();
+        let (loss, grads) = loss_and_gradients(&model, &vars, &history, Some(&prompt), &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+        let whole = f64::from(whole.to_scalar::<f32>().unwrap());
+        assert!((loss - whole).abs() < 1e-5 * whole, "parts' loss {loss}, the whole batch's {whole}");
+        for var in &vars {
+            let (ours, theirs) = (grads.get(var).unwrap(), whole_grads.get(var).unwrap());
+            let scale = theirs.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6);
+            let diff = (ours - theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-4 * scale, "a gradient of shape {:?} differs by {diff} (largest value {scale})", var.dims());
+        }
+
+        let dropped = PromptDt::new(PromptDtConfig::new(5, 3), seeded_var_builder(&varmap, 3)).unwrap();
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| loss_and_gradients(&dropped, &vars, &history, Some(&prompt), &mut ChaCha8Rng::seed_from_u64(1)).unwrap())
+        };
+        let ((one_loss, one), (two_loss, two)) = (on(1), on(2));
+        assert_eq!(one_loss, two_loss);
+        for var in &vars {
+            assert_eq!(one.get(var).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(), two.get(var).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        }
+    }
 }

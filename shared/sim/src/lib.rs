@@ -27,6 +27,7 @@ mod replay;
 mod rollout;
 mod sac;
 mod suite;
+pub mod threads;
 
 pub use assets::{assets_dir, RobotModel};
 pub use batch::BatchEnv;
