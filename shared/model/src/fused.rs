@@ -39,26 +39,44 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with(x, false)
+        self.forward_with(x, false, None)
     }
 
     /// `relu(x · Wᵀ + b)` in one pass each way: the ReLU as candle's own
     /// would give it, without candle's element-wise operations (four of them
     /// backward) over the widest activation of Prompt-DT's MLP.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with(x, true)
+        self.forward_with(x, true, None)
     }
 
-    fn forward_with(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+    /// `(x · Wᵀ + b) ⊙ kept`, dropout on the output inside the layer's own
+    /// operation, `kept` given by [`Linear::outputs_for`]'s count of values
+    /// (each 0 or 1/(1 − p)); candle's multiplication also took the
+    /// gradient of the constant mask.
+    pub fn forward_dropped(&self, x: &Tensor, kept: Option<Vec<f32>>) -> Result<Tensor> {
+        self.forward_with(x, false, kept)
+    }
+
+    /// How many values the layer's output for `x` has.
+    pub fn outputs_for(&self, x: &Tensor) -> Result<usize> {
+        let (outputs, inputs) = self.weight.dims2()?;
+        Ok(x.elem_count() / inputs * outputs)
+    }
+
+    fn forward_with(&self, x: &Tensor, relu: bool, kept: Option<Vec<f32>>) -> Result<Tensor> {
         let (outputs, inputs) = self.weight.dims2()?;
         let mut shape = x.dims().to_vec();
         *shape.last_mut().ok_or_else(|| candle_core::Error::Msg("a linear layer needs at least one dimension".into()))? = outputs;
         let flat = x.reshape((x.elem_count() / inputs, inputs))?;
         let y = if x.dtype() == DType::F32 {
-            flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu })?
+            flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu, kept })?
         } else {
             let y = flat.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
-            if relu { y.relu()? } else { y }
+            let y = if relu { y.relu()? } else { y };
+            match kept {
+                Some(mask) => (&y * Tensor::from_vec(mask, y.shape(), y.device())?.to_dtype(y.dtype())?)?,
+                None => y,
+            }
         };
         y.reshape(shape)
     }
@@ -430,9 +448,11 @@ fn gradient(t: &Tensor, compute: impl FnOnce() -> Result<Vec<f32>>) -> Result<Op
     Ok(Some(Tensor::from_vec(compute()?, t.shape(), &Device::Cpu)?))
 }
 
-/// A linear layer, its output through a ReLU with `relu`.
+/// A linear layer, its output through a ReLU with `relu`, then times the
+/// dropout mask `kept` if there is one.
 struct LinearOp {
     relu: bool,
+    kept: Option<Vec<f32>>,
 }
 
 impl CustomOp3 for LinearOp {
@@ -453,16 +473,35 @@ impl CustomOp3 for LinearOp {
         if self.relu {
             y.iter_mut().for_each(|v| *v = v.max(0.0));
         }
+        if let Some(mask) = &self.kept {
+            if mask.len() != y.len() {
+                candle_core::bail!("a dropout mask of {} values for a linear layer's {} outputs", mask.len(), y.len());
+            }
+            y.iter_mut().zip(mask).for_each(|(v, m)| *v *= m);
+        }
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        if self.relu {
-            // Behind the ReLU, the gradient flows where the output is positive.
-            let masked: Vec<f32> = with_values(y, |y| with_values(grad, |g| Ok(g.iter().zip(y).map(|(&g, &y)| if y > 0.0 { g } else { 0.0 }).collect())))?;
-            linear_gradients(x, w, b, &masked)
-        } else {
-            with_values(grad, |g| linear_gradients(x, w, b, g))
+        match (self.relu, &self.kept) {
+            (false, None) => with_values(grad, |g| linear_gradients(x, w, b, g)),
+            (relu, kept) => {
+                // Through the mask, then behind the ReLU where the output is
+                // positive (a dropped output is 0, and so is its gradient).
+                let masked: Vec<f32> = with_values(y, |y| {
+                    with_values(grad, |g| {
+                        Ok(g.iter()
+                            .zip(y)
+                            .enumerate()
+                            .map(|(i, (&g, &y))| {
+                                let g = kept.as_ref().map_or(g, |m| g * m[i]);
+                                if relu && y <= 0.0 { 0.0 } else { g }
+                            })
+                            .collect())
+                    })
+                })?;
+                linear_gradients(x, w, b, &masked)
+            }
         }
     }
 }
@@ -577,9 +616,22 @@ mod tests {
         let fused = linear.forward(&x).unwrap();
         let reference = x.broadcast_matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
         assert!(max_diff(&fused, &reference) < 1e-5);
-        let (gf, gr) = ((fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap(), (reference * &upstream).unwrap().sum_all().unwrap().backward().unwrap());
+        let (gf, gr) = ((fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap(), (&reference * &upstream).unwrap().sum_all().unwrap().backward().unwrap());
         for t in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
             assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-5, "linear gradient of {:?}", t.shape());
+        }
+
+        let kept: Vec<f32> = (0..2 * 3 * 5).map(|i| if i % 4 == 1 { 0.0 } else { 1.25 }).collect();
+        for relu in [false, true] {
+            let op = LinearOp { relu, kept: Some(kept.clone()) };
+            let fused = x.reshape((6, 8)).unwrap().apply_op3(&w, &b, op).unwrap().reshape((2, 3, 5)).unwrap();
+            let pre = if relu { reference.relu().unwrap() } else { reference.clone() };
+            let dropped = (&pre * Tensor::from_vec(kept.clone(), (2, 3, 5), &dev).unwrap()).unwrap();
+            assert!(max_diff(&fused, &dropped) < 1e-5);
+            let (gf, gr) = ((fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap(), (dropped * &upstream).unwrap().sum_all().unwrap().backward().unwrap());
+            for t in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
+                assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-5, "dropped linear (ReLU {relu}) gradient of {:?}", t.shape());
+            }
         }
 
         let (lw, lb) = (Var::from_vec(data(8, 4.0), 8, &dev).unwrap(), Var::from_vec(data(8, 5.0), 8, &dev).unwrap());
