@@ -195,21 +195,31 @@ fn loss_and_gradients(model: &PromptDt, vars: &[Var], history: &Tokens, prompt: 
             let prompt = prompt.map(|p| p.rows(start, end - start)).transpose()?;
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let loss = (model.action_squared_error(&history.rows(start, end - start)?, prompt.as_ref(), None, &mut Mode::Train(&mut rng))? / terms)?;
-            Ok((f64::from(loss.to_scalar::<f32>()?), loss.backward()?))
+            // A store holds every node's gradient: the first part's is kept
+            // to return the sums in (candle gives no empty one), the others
+            // only for their variables'.
+            let grads = loss.backward()?;
+            let of_vars = vars.iter().map(|var| grads.get(var).cloned()).collect::<Vec<_>>();
+            Ok((f64::from(loss.to_scalar::<f32>()?), of_vars, (part == 0).then_some(grads)))
         })
-        .collect::<candle_core::Result<Vec<(f64, GradStore)>>>()?;
-    let mut per_part = per_part.into_iter();
-    let (mut loss, mut grads) = per_part.next().ok_or_else(|| candle_core::Error::Msg("a batch of no parts".into()))?;
-    for (part_loss, part_grads) in per_part {
+        .collect::<candle_core::Result<Vec<(f64, Vec<Option<Tensor>>, Option<GradStore>)>>>()?;
+    let mut loss = 0.0;
+    let mut sums: Vec<Option<Tensor>> = vec![None; vars.len()];
+    let mut store = None;
+    for (part_loss, part_grads, part_store) in per_part {
         loss += part_loss;
-        for var in vars {
-            if let Some(g) = part_grads.get(var) {
-                let sum = match grads.get(var) {
-                    Some(total) => (total + g)?,
-                    None => g.clone(),
-                };
-                grads.insert(var, sum);
-            }
+        store = store.or(part_store);
+        for (sum, g) in sums.iter_mut().zip(part_grads) {
+            *sum = match (sum.take(), g) {
+                (Some(total), Some(g)) => Some((total + g)?),
+                (total, g) => total.or(g),
+            };
+        }
+    }
+    let mut grads = store.ok_or_else(|| candle_core::Error::Msg("a batch of no parts".into()))?;
+    for (var, sum) in vars.iter().zip(sums) {
+        if let Some(sum) = sum {
+            grads.insert(var, sum);
         }
     }
     Ok((loss, grads))
