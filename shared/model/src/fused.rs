@@ -1,14 +1,16 @@
-//! Prompt-DT's linear and layer-norm layers and the diffuser's Mish as single
-//! candle operations with hand-written backward passes.
+//! Prompt-DT's linear and layer-norm layers and self-attention, and the
+//! diffuser's Mish, as single candle operations with hand-written backward
+//! passes.
 //!
 //! Built from candle's operations, a training step spent more time in the
 //! graph's bookkeeping than in matrix products: a bias or a layer-norm
 //! weight broadcast over batch and time gets its gradient through candle's
 //! strided reduction, and every intermediate tensor's gradient is allocated
 //! and summed (a profile of a batch-128 step: ~20 % reductions, ~24 %
-//! gradient sums, ~22 % matrix products). Here a linear layer is one `gemm`
-//! call forward and two backward, and a layer norm one pass over the rows
-//! each way.
+//! gradient sums, ~22 % matrix products). Here a linear layer (with its
+//! ReLU or its output's dropout) is one `gemm` call forward and two
+//! backward, a layer norm one pass over the rows each way, and
+//! self-attention's mix one operation each way.
 //!
 //! Only f32 takes the fused path; other dtypes (the f64 finite-difference
 //! test) run the same maths written out in candle operations, and the tests

@@ -9,8 +9,10 @@
 //! for per-layer adaptor modules.
 //!
 //! candle's fused `LayerNorm` and `softmax_last_dim` drop gradients (DESIGN
-//! section 6): linear and layer-norm layers and attention's softmax-weighted
-//! sum are our own fused operations with hand-written gradients (`fused.rs`).
+//! section 6): linear and layer-norm layers and, where gradients flow,
+//! self-attention's softmax-weighted sum are our own fused operations with
+//! hand-written gradients (`fused.rs`); evaluation over cached keys and
+//! values takes `ops::softmax`.
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{embedding, Embedding, VarBuilder};
@@ -387,7 +389,7 @@ impl PromptDt {
             x = adapted(adaptor, layer, block.forward(&x, &bias, mode)?)?;
         }
         // Actions are read from the history's state tokens alone: the last
-        // block finishes only those (a third of its tokens, and 20 % of the
+        // block finishes only those (a third of its tokens, and 19 % of the
         // pass's products at the cpu scale's lengths).
         let states = StateTokens { first: prompt_len, steps: t };
         let x = adapted(adaptor, blocks.len(), last.forward_at(&x, &bias, states, mode)?)?;

@@ -80,7 +80,9 @@ impl DtTrainConfig {
     pub fn new(suite: Suite, scale: Scale, prompted: bool, seed: u64) -> DtTrainConfig {
         let (steps, batch_size, warmup_steps) = match scale {
             Scale::Smoke => (20, 4, 5),
-            // 2000 steps of ~1.8 s at batch 128 on one core (`cargo bench -p pd-model --bench prompt_dt`): an hour.
+            // 2000 steps of ~1.8 s at batch 128 on one core when this was
+            // chosen (`cargo bench -p pd-model --bench prompt_dt`): an hour;
+            // the data-parallel step takes ~0.3 s on two.
             Scale::Cpu => (2_000, 128, 200),
             Scale::Paper => (50_000, 16, 10_000),
         };
