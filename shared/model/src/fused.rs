@@ -103,7 +103,7 @@ impl LayerNorm {
         }
         let width = self.weight.dim(0)?;
         let flat = x.reshape((x.elem_count() / width, width))?.contiguous()?;
-        flat.apply_op3(&self.weight, &self.bias, LayerNormOp)?.reshape(x.shape())
+        flat.apply_op3(&self.weight, &self.bias, LayerNormOp { moments: std::sync::Mutex::new(Vec::new()) })?.reshape(x.shape())
     }
 }
 
@@ -531,7 +531,16 @@ fn linear_gradients(x: &Tensor, w: &Tensor, b: &Tensor, g: &[f32]) -> Result<(Op
     Ok((gx, gw, gb))
 }
 
-struct LayerNormOp;
+struct LayerNormOp {
+    /// Each row's mean and 1/std from the forward pass, for the backward one.
+    moments: std::sync::Mutex<Vec<(f32, f32)>>,
+}
+
+impl LayerNormOp {
+    fn moments(&self) -> Result<std::sync::MutexGuard<'_, Vec<(f32, f32)>>> {
+        self.moments.lock().map_err(|_| candle_core::Error::Msg("a layer norm's moments were poisoned".into()))
+    }
+}
 
 /// The mean and 1/std of one row.
 fn row_moments(row: &[f32]) -> (f32, f32) {
@@ -553,29 +562,37 @@ impl CustomOp3 for LayerNormOp {
             candle_core::bail!("layer norm of width {} given rows of {width}", w.len());
         }
         let mut y = vec![0.0; rows * width];
+        let mut moments = Vec::with_capacity(rows);
         for (out, row) in y.chunks_exact_mut(width).zip(x.chunks_exact(width)) {
             let (mean, inv_std) = row_moments(row);
+            moments.push((mean, inv_std));
             for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(w).zip(b) {
                 *o = (v - mean) * inv_std * w + b;
             }
         }
+        *self.moments()? = moments;
         Ok((CpuStorage::F32(y), Shape::from((rows, width))))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        with_values(x, |xs| with_values(w, |ws| with_values(grad, |g| layer_norm_gradients(x, w, b, xs, ws, g))))
+        let moments = self.moments()?;
+        with_values(x, |xs| with_values(w, |ws| with_values(grad, |g| layer_norm_gradients(x, w, b, xs, ws, g, &moments))))
     }
 }
 
 /// The layer norm's gradients of input, weight and bias (those the graph
-/// wants) from the values of `x`, `w` and the upstream gradient `g`.
-fn layer_norm_gradients(x: &Tensor, w: &Tensor, b: &Tensor, xs: &[f32], ws: &[f32], g: &[f32]) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+/// wants) from the values of `x`, `w` and the upstream gradient `g`, and
+/// the rows' `moments` of the forward pass.
+#[allow(clippy::too_many_arguments)]
+fn layer_norm_gradients(x: &Tensor, w: &Tensor, b: &Tensor, xs: &[f32], ws: &[f32], g: &[f32], moments: &[(f32, f32)]) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
     let (rows, width) = x.dims2()?;
+    if moments.len() != rows {
+        candle_core::bail!("a layer norm's backward pass over {rows} rows with the moments of {}", moments.len());
+    }
     let (mut gx, mut gw, mut gb) = (vec![0.0; rows * width], vec![0.0; width], vec![0.0; width]);
     let mut normed = vec![0.0; width];
     let mut g_normed = vec![0.0; width];
-    for ((row, g_row), gx_row) in xs.chunks_exact(width).zip(g.chunks_exact(width)).zip(gx.chunks_exact_mut(width)) {
-        let (mean, inv_std) = row_moments(row);
+    for (((row, g_row), gx_row), &(mean, inv_std)) in xs.chunks_exact(width).zip(g.chunks_exact(width)).zip(gx.chunks_exact_mut(width)).zip(moments) {
         for i in 0..width {
             normed[i] = (row[i] - mean) * inv_std;
             g_normed[i] = g_row[i] * ws[i];

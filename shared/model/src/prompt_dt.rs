@@ -16,7 +16,7 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{embedding, Embedding, VarBuilder};
-use rand::RngCore;
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -125,7 +125,9 @@ impl Mode<'_> {
                 let keep = 1.0 - p;
                 // One 32-bit draw per value: P(draw < keep·2³²) = keep.
                 let threshold = (keep * 4_294_967_296.0) as u64;
-                Some((0..len).map(|_| if u64::from(rng.next_u32()) < threshold { (1.0 / keep) as f32 } else { 0.0 }).collect())
+                let mut draws = vec![0u32; len];
+                rng.fill(&mut draws[..]);
+                Some(draws.into_iter().map(|d| if u64::from(d) < threshold { (1.0 / keep) as f32 } else { 0.0 }).collect())
             }
             _ => None,
         }
