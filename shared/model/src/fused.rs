@@ -515,12 +515,18 @@ fn linear_gradients(x: &Tensor, w: &Tensor, b: &Tensor, g: &[f32]) -> Result<(Op
     let outputs = w.dim(0)?;
     let gx = gradient(x, || {
         let mut gx = vec![0.0; rows * inputs];
-        with_values(w, |w| Ok(matmul(&mut gx, g, w, rows, outputs, inputs, false, false, false)))?;
+        with_values(w, |w| {
+            matmul(&mut gx, g, w, rows, outputs, inputs, false, false, false);
+            Ok(())
+        })?;
         Ok(gx)
     })?;
     let gw = gradient(w, || {
         let mut gw = vec![0.0; outputs * inputs];
-        with_values(x, |x| Ok(matmul(&mut gw, g, x, outputs, rows, inputs, true, false, false)))?;
+        with_values(x, |x| {
+            matmul(&mut gw, g, x, outputs, rows, inputs, true, false, false);
+            Ok(())
+        })?;
         Ok(gw)
     })?;
     let gb = gradient(b, || {
