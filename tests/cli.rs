@@ -214,18 +214,28 @@ fn killed_collect_leaves_no_partial_file_and_resumes() {
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
     let first = lines.next().expect("a line").unwrap();
     assert!(first.starts_with("wrote   cheetah-dir task"), "{first}");
+    let killed = child.id();
     child.kill().unwrap();
     child.wait().unwrap();
+    let name_of = |file: &std::path::Path| file.file_name().unwrap().to_string_lossy().into_owned();
     for file in files_under(&dir) {
-        let name = file.file_name().unwrap().to_string_lossy().into_owned();
-        assert!(name.ends_with(".safetensors") && !name.starts_with('.'), "only complete files are left: {}", file.display());
+        let name = name_of(&file);
+        if name.starts_with('.') {
+            // Killed mid-write (the other thread's file being synced): the
+            // dead writer's temporary file, never a data file's name.
+            assert!(name.contains(&format!(".safetensors.tmp-{killed}-")), "only complete files and the killed writer's temporary ones are left: {}", file.display());
+            continue;
+        }
+        assert!(name.ends_with(".safetensors"), "only complete files are left: {}", file.display());
         let info = pd(&["data", "info", file.to_str().unwrap()]);
         assert!(info.status.success(), "{} is valid: {}", file.display(), stderr(&info));
     }
     let rerun = pd(&args);
     assert!(rerun.status.success(), "{}", stderr(&rerun));
     assert!(stdout(&rerun).contains("kept    cheetah-dir task"), "{}", stdout(&rerun));
-    assert_eq!(files_under(&dir).iter().filter(|f| f.extension().is_some_and(|e| e == "safetensors")).count(), 4);
+    let left = files_under(&dir);
+    assert!(left.iter().all(|f| !name_of(f).starts_with('.')), "the rerun removes the killed run's temporary files: {left:?}");
+    assert_eq!(left.iter().filter(|f| f.extension().is_some_and(|e| e == "safetensors")).count(), 4);
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -99,7 +99,7 @@ fn main() -> ExitCode {
     // quietly as other Unix tools do, and its children get SIGTERM through
     // their parent-death signal.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
-    pd_sim::threads::keep_elementwise_work_on_the_caller();
+    pd_sim::threads::settle_candle_threads();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

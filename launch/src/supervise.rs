@@ -127,6 +127,9 @@ fn describe(status: ExitStatus) -> String {
 fn spawn(plan: &LaunchPlan, process: &ProcessPlan, completed: &[u32]) -> Result<Child, LaunchError> {
     let mut command = Command::new(&process.program);
     command.args(plan.arguments(process, completed)).stdin(Stdio::null());
+    for variable in pd_sim::threads::settled_variables() {
+        command.env_remove(variable);
+    }
     // The CPU set is made here, not in the child, where only async-signal-safe calls may run.
     // SAFETY: an all-zero cpu_set_t is the empty set; the indices were checked below CPU_SETSIZE.
     let cpus = (!process.cpus.is_empty()).then(|| unsafe {

@@ -49,7 +49,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    pd_sim::threads::keep_elementwise_work_on_the_caller();
+    pd_sim::threads::settle_candle_threads();
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -469,8 +469,8 @@ impl CustomOp3 for LinearOp {
         if w_inputs != inputs || b.len() != outputs {
             candle_core::bail!("linear layer [{outputs}, {w_inputs}] with bias {} given input [{rows}, {inputs}]", b.len());
         }
-        let mut y = vec![0.0; rows * outputs];
-        y.chunks_exact_mut(outputs).for_each(|row| row.copy_from_slice(b));
+        // Every row starts as the bias, and the product is added to it.
+        let mut y = b.repeat(rows);
         matmul(&mut y, x, w, rows, inputs, outputs, false, true, true);
         if self.relu {
             y.iter_mut().for_each(|v| *v = v.max(0.0));

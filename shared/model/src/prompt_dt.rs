@@ -432,7 +432,7 @@ impl PromptDt {
     /// `cargo bench -p pd-model --bench prompt_dt` on 2 cores).
     pub fn next_action(&self, history: &Tokens, prompt: Option<&EncodedPrompt>, adaptor: Option<&dyn Adaptor>) -> Result<Tensor> {
         let (batch, steps) = history.mask.dims2()?;
-        let threads = candle_core::utils::get_num_threads();
+        let threads = pd_sim::threads::candle_threads();
         if threads < 2 {
             return self.next_action_in_parts(history, prompt, adaptor, 1);
         }

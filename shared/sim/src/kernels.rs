@@ -22,7 +22,7 @@ const THREADED_FROM: usize = 1 << 23;
 /// them, as `PromptDt::next_action` splits its batch) it stays on that thread.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a_t: bool, b_t: bool, accumulate: bool) {
-    let parallelism = match candle_core::utils::get_num_threads() {
+    let parallelism = match crate::threads::candle_threads() {
         threads if threads > 1 && m * n * k >= THREADED_FROM && rayon::current_thread_index().is_none() => Parallelism::Rayon(threads),
         _ => Parallelism::None,
     };
