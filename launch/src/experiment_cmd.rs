@@ -98,8 +98,9 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
     // A cell runs on one thread (its products are small: one thread is
     // fastest, and cells side by side want a core each), whatever --jobs
     // is, so its numbers do not depend on it; candle's products take as
-    // many threads as RAYON_NUM_THREADS says (all cores if unset).
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+    // many threads as RAYON_NUM_THREADS says (all cores if the user did
+    // not set it, as `pd` settles it at start).
+    if pd_sim::threads::settled_variables().contains(&"RAYON_NUM_THREADS") {
         // SAFETY: no other thread runs yet; the cells' and the progress bar's start below.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
     }

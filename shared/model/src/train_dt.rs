@@ -189,22 +189,25 @@ fn loss_and_gradients(model: &PromptDt, vars: &[Var], history: &Tokens, prompt: 
     let parts = segments.div_ceil(SEGMENTS_PER_PART).max(1);
     let seeds: Vec<u64> = (0..parts).map(|_| rng.random()).collect();
     let terms = model.action_terms(history)?;
-    let per_part = seeds
-        .par_iter()
-        .enumerate()
-        .map(|(part, &seed)| {
-            let (start, end) = (part * segments / parts, (part + 1) * segments / parts);
-            let prompt = prompt.map(|p| p.rows(start, end - start)).transpose()?;
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let loss = (model.action_squared_error(&history.rows(start, end - start)?, prompt.as_ref(), None, &mut Mode::Train(&mut rng))? / terms)?;
-            // A store holds every node's gradient: the first part's is kept
-            // to return the sums in (candle gives no empty one), the others
-            // only for their variables'.
-            let grads = loss.backward()?;
-            let of_vars = vars.iter().map(|var| grads.get(var).cloned()).collect::<Vec<_>>();
-            Ok((f64::from(loss.to_scalar::<f32>()?), of_vars, (part == 0).then_some(grads)))
-        })
-        .collect::<candle_core::Result<Vec<(f64, Vec<Option<Tensor>>, Option<GradStore>)>>>()?;
+    let run_part = |(part, &seed): (usize, &u64)| -> candle_core::Result<(f64, Vec<Option<Tensor>>, Option<GradStore>)> {
+        let (start, end) = (part * segments / parts, (part + 1) * segments / parts);
+        let prompt = prompt.map(|p| p.rows(start, end - start)).transpose()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let loss = (model.action_squared_error(&history.rows(start, end - start)?, prompt.as_ref(), None, &mut Mode::Train(&mut rng))? / terms)?;
+        // A store holds every node's gradient: the first part's is kept
+        // to return the sums in (candle gives no empty one), the others
+        // only for their variables'.
+        let grads = loss.backward()?;
+        let of_vars = vars.iter().map(|var| grads.get(var).cloned()).collect::<Vec<_>>();
+        Ok((f64::from(loss.to_scalar::<f32>()?), of_vars, (part == 0).then_some(grads)))
+    };
+    // On one thread (`pd experiment`'s cells, side by side) the parts run
+    // on the caller's: rayon's one worker would take every cell's in turn.
+    let per_part = if pd_sim::threads::candle_threads() > 1 {
+        seeds.par_iter().enumerate().map(run_part).collect::<candle_core::Result<Vec<_>>>()?
+    } else {
+        seeds.iter().enumerate().map(run_part).collect::<candle_core::Result<Vec<_>>>()?
+    };
     let mut loss = 0.0;
     let mut sums: Vec<Option<Tensor>> = vec![None; vars.len()];
     let mut store = None;

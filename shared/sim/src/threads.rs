@@ -36,7 +36,10 @@ pub fn candle_threads() -> usize {
 pub fn settle_candle_threads() {
     let mut settled = Vec::new();
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let threads = candle_threads().to_string();
+        // Counted here, not cached: a command may still choose its own
+        // count before the first product reads it (`pd experiment` runs a
+        // cell on one thread).
+        let threads = candle_core::utils::get_num_threads().to_string();
         // SAFETY: called at the start of `main`, before any other thread exists to read the environment.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", threads) };
         settled.push("RAYON_NUM_THREADS");
@@ -53,7 +56,8 @@ static SETTLED: OnceLock<Vec<&'static str>> = OnceLock::new();
 
 /// The variables [`settle_candle_threads`] set, the user having set none of
 /// them: a launcher takes them out of its children's environment, so that
-/// each child settles its own, under the CPUs it is pinned to.
+/// each child settles its own, under the CPUs it is pinned to, and a
+/// command may set them otherwise.
 pub fn settled_variables() -> &'static [&'static str] {
     SETTLED.get().map_or(&[], Vec::as_slice)
 }
