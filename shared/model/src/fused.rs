@@ -283,20 +283,65 @@ struct SelfAttentionOp {
     mix: Mix,
 }
 
+/// Where sequence `s` (head `s % heads` of batch row `s / heads`) has its
+/// rows in `qkv` `[B, L, 3H]` (and its gradient) and in the output
+/// `[B, Lq, H]`: offsets of each row's `width` values.
+#[derive(Clone, Copy)]
+struct HeadRows {
+    heads: usize,
+    tokens: usize,
+    hidden: usize,
+    width: usize,
+    queries: QueryRows,
+}
+
+impl HeadRows {
+    /// Token `token`'s query in `qkv`; its key and value follow at `hidden` and `2 · hidden`.
+    fn token(self, s: usize, token: usize) -> usize {
+        ((s / self.heads) * self.tokens + token) * 3 * self.hidden + (s % self.heads) * self.width
+    }
+
+    fn output(self, s: usize, i: usize) -> usize {
+        ((s / self.heads) * self.queries.count + i) * self.hidden + (s % self.heads) * self.width
+    }
+
+    /// Copies sequence `s`'s queries, keys and values out of `qkv`.
+    fn gather(self, qkv: &[f32], s: usize, q: &mut [f32], k: &mut [f32], v: &mut [f32]) {
+        let width = self.width;
+        for (i, q) in q.chunks_exact_mut(width).enumerate() {
+            q.copy_from_slice(&qkv[self.token(s, self.queries.row(i))..][..width]);
+        }
+        for (j, (k, v)) in k.chunks_exact_mut(width).zip(v.chunks_exact_mut(width)).enumerate() {
+            let at = self.token(s, j);
+            k.copy_from_slice(&qkv[at + self.hidden..][..width]);
+            v.copy_from_slice(&qkv[at + 2 * self.hidden..][..width]);
+        }
+    }
+
+    /// Writes sequence `s`'s gradients of its queries, keys and values into `g_qkv`.
+    fn scatter(self, g_qkv: &mut [f32], s: usize, dq: &[f32], dk: &[f32], dv: &[f32]) {
+        let width = self.width;
+        for (i, dq) in dq.chunks_exact(width).enumerate() {
+            g_qkv[self.token(s, self.queries.row(i))..][..width].copy_from_slice(dq);
+        }
+        for (j, (dk, dv)) in dk.chunks_exact(width).zip(dv.chunks_exact(width)).enumerate() {
+            let at = self.token(s, j);
+            g_qkv[at + self.hidden..][..width].copy_from_slice(dk);
+            g_qkv[at + 2 * self.hidden..][..width].copy_from_slice(dv);
+        }
+    }
+}
+
 impl SelfAttentionOp {
-    /// The batch rows, tokens, width H and one sequence's sizes of `qkv`'s shape.
-    fn dims(&self, qkv: &Shape) -> Result<(usize, usize, usize, MixDims)> {
+    /// The batch rows, where each sequence's rows lie, and one sequence's sizes, for `qkv`'s shape.
+    fn dims(&self, qkv: &Shape) -> Result<(usize, HeadRows, MixDims)> {
         let (b, l, three_h) = qkv.dims3()?;
         let h = three_h / 3;
         if three_h % 3 != 0 || h % self.heads != 0 || self.queries.count == 0 || self.queries.row(self.queries.count - 1) >= l {
             candle_core::bail!("self-attention of {} heads and queries {:?} given qkv {qkv:?}", self.heads, self.queries);
         }
-        Ok((b, l, h, MixDims { queries: self.queries.count, keys: l, width: h / self.heads }))
-    }
-
-    /// Where sequence `s`'s head starts in the first third of its batch row: (row offset, column).
-    fn at(&self, s: usize, l: usize, h: usize, width: usize) -> (usize, usize) {
-        ((s / self.heads) * l * 3 * h, (s % self.heads) * width)
+        let width = h / self.heads;
+        Ok((b, HeadRows { heads: self.heads, tokens: l, hidden: h, width, queries: self.queries }, MixDims { queries: self.queries.count, keys: l, width }))
     }
 }
 
@@ -307,67 +352,38 @@ impl CustomOp1 for SelfAttentionOp {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let qkv = contiguous_f32(storage, layout)?;
-        let (b, l, h, dims) = self.dims(layout.shape())?;
+        let (b, rows, dims) = self.dims(layout.shape())?;
         self.mix.check(b, dims)?;
-        let width = dims.width;
-        let mut out = vec![0.0; b * dims.queries * h];
+        let mut out = vec![0.0; b * dims.queries * rows.hidden];
         self.mix.forward(
             b * self.heads,
             self.heads,
             dims,
-            |s, q, k, v| {
-                let (row, col) = self.at(s, l, h, width);
-                for (i, q) in q.chunks_exact_mut(width).enumerate() {
-                    q.copy_from_slice(&qkv[row + self.queries.row(i) * 3 * h + col..][..width]);
-                }
-                for (j, (k, v)) in k.chunks_exact_mut(width).zip(v.chunks_exact_mut(width)).enumerate() {
-                    k.copy_from_slice(&qkv[row + j * 3 * h + h + col..][..width]);
-                    v.copy_from_slice(&qkv[row + j * 3 * h + 2 * h + col..][..width]);
-                }
-            },
+            |s, q, k, v| rows.gather(qkv, s, q, k, v),
             |s, o| {
-                let (batch_row, col) = ((s / self.heads) * dims.queries * h, (s % self.heads) * width);
-                for (i, o) in o.chunks_exact(width).enumerate() {
-                    out[batch_row + i * h + col..][..width].copy_from_slice(o);
+                for (i, o) in o.chunks_exact(rows.width).enumerate() {
+                    out[rows.output(s, i)..][..rows.width].copy_from_slice(o);
                 }
             },
         )?;
-        Ok((CpuStorage::F32(out), Shape::from((b, dims.queries, h))))
+        Ok((CpuStorage::F32(out), Shape::from((b, dims.queries, rows.hidden))))
     }
 
     fn bwd(&self, qkv: &Tensor, _out: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let (b, l, h, dims) = self.dims(qkv.shape())?;
-        let width = dims.width;
-        let mut g_qkv = vec![0.0; b * l * 3 * h];
+        let (b, rows, dims) = self.dims(qkv.shape())?;
+        let mut g_qkv = vec![0.0; b * rows.tokens * 3 * rows.hidden];
         with_values(qkv, |x| {
             with_values(grad, |g| {
                 self.mix.backward(
                     b * self.heads,
                     dims,
                     |s, q, k, v, gs| {
-                        let (row, col) = self.at(s, l, h, width);
-                        for (i, q) in q.chunks_exact_mut(width).enumerate() {
-                            q.copy_from_slice(&x[row + self.queries.row(i) * 3 * h + col..][..width]);
-                        }
-                        for (j, (k, v)) in k.chunks_exact_mut(width).zip(v.chunks_exact_mut(width)).enumerate() {
-                            k.copy_from_slice(&x[row + j * 3 * h + h + col..][..width]);
-                            v.copy_from_slice(&x[row + j * 3 * h + 2 * h + col..][..width]);
-                        }
-                        let (batch_row, col) = ((s / self.heads) * dims.queries * h, (s % self.heads) * width);
-                        for (i, gs) in gs.chunks_exact_mut(width).enumerate() {
-                            gs.copy_from_slice(&g[batch_row + i * h + col..][..width]);
+                        rows.gather(x, s, q, k, v);
+                        for (i, gs) in gs.chunks_exact_mut(rows.width).enumerate() {
+                            gs.copy_from_slice(&g[rows.output(s, i)..][..rows.width]);
                         }
                     },
-                    |s, dq, dk, dv| {
-                        let (row, col) = self.at(s, l, h, width);
-                        for (i, dq) in dq.chunks_exact(width).enumerate() {
-                            g_qkv[row + self.queries.row(i) * 3 * h + col..][..width].copy_from_slice(dq);
-                        }
-                        for (j, (dk, dv)) in dk.chunks_exact(width).zip(dv.chunks_exact(width)).enumerate() {
-                            g_qkv[row + j * 3 * h + h + col..][..width].copy_from_slice(dk);
-                            g_qkv[row + j * 3 * h + 2 * h + col..][..width].copy_from_slice(dv);
-                        }
-                    },
+                    |s, dq, dk, dv| rows.scatter(&mut g_qkv, s, dq, dk, dv),
                 )
             })
         })?;
