@@ -181,12 +181,7 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
         while let Some(result) = episodes.try_receive()? {
             results.insert((result.env, result.episode), *result);
         }
-        if let Some(latency) = &latency {
-            while let Some(sample) = latency.try_receive()? {
-                // The sample's own hop time, not `Received::latency_ns` (how late the launcher read it).
-                samples.entry(sample.hop().map_or(u8::MAX, |h| h as u8)).or_default().push(LatencySample::latency_ns(&sample));
-            }
-        }
+        drain_latency(latency.as_ref(), &mut samples)?;
         if results.len() >= expected {
             break Outcome::Completed;
         }
@@ -255,6 +250,10 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
         }
     };
     stop(&mut children, log);
+    // A hop is recorded once it ends, the policy's compute after its action
+    // is sent: the last step's sample can come after the last episode's
+    // result. Every service has stopped now, so all of them are in.
+    drain_latency(latency.as_ref(), &mut samples)?;
     drop(latency);
     drop(episodes);
     drop(node);
@@ -280,6 +279,15 @@ fn max_restarts(plan: &ProcessPlan) -> u32 {
 
 /// Stops the viewer (within [`VIEWER_GRACE`]) while the senders it reads
 /// are still there, then the others (within [`STOP_GRACE`]).
+/// Takes every latency sample waiting on the channel, by hop.
+fn drain_latency(latency: Option<&Receiver<LatencySample>>, samples: &mut BTreeMap<u8, Vec<u64>>) -> Result<(), LaunchError> {
+    while let Some(sample) = latency.map(|l| l.try_receive()).transpose()?.flatten() {
+        // The sample's own hop time, not `Received::latency_ns` (how late the launcher read it).
+        samples.entry(sample.hop().map_or(u8::MAX, |h| h as u8)).or_default().push(LatencySample::latency_ns(&sample));
+    }
+    Ok(())
+}
+
 fn stop(children: &mut [Supervised], log: &mut dyn FnMut(&str)) {
     let (observers, workers): (Vec<&mut Supervised>, Vec<&mut Supervised>) = children.iter_mut().partition(|s| !s.plan.essential);
     stop_all(observers, VIEWER_GRACE, log);
