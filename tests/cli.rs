@@ -350,22 +350,39 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
     assert!(stderr(&bad).contains("missing/config.json") && stderr(&bad).contains("pd train diffuser"), "{}", stderr(&bad));
     assert!(!dir.join("x").exists(), "a refused run writes nothing");
 
-    let eval = pd(&["eval", "--suite", "cheetah-vel", "--checkpoint", &s(&plm), "--method", "prompt-diffuser", "--diffuser", &s(&tuned), "--tasks", "2,7", "--episodes", "1", "--data", &s(&fewshot), "--json"]);
-    assert!(eval.status.success(), "{}", stderr(&eval));
-    let report: Value = serde_json::from_slice(&eval.stdout).unwrap();
-    assert!(report["prompts"].as_str().unwrap().starts_with("diffuser"), "{report}");
+    let eval_at = |flags: &[&str]| -> Value {
+        let eval = pd(&[&["eval", "--suite", "cheetah-vel", "--checkpoint", &s(&plm), "--method", "prompt-diffuser", "--diffuser", &s(&tuned), "--tasks", "2,7", "--episodes", "1", "--data", &s(&fewshot), "--json"], flags].concat());
+        assert!(eval.status.success(), "{}", stderr(&eval));
+        serde_json::from_slice(&eval.stdout).unwrap()
+    };
+    let own = eval_at(&[]);
+    assert!(own["prompts"].as_str().unwrap().starts_with("diffuser"), "{own}");
+    // The launch below samples at β = 0 (the tuned checkpoints' own is 0.5): the override reaches the service.
+    let report = eval_at(&["--temperature", "0"]);
+    assert!(report["prompts"].as_str().unwrap().ends_with("temperature 0)"), "{report}");
+    assert_ne!(report["tasks"], own["tasks"], "β = 0 gives other prompts, so other returns");
+    for (flags, expected) in [(["--temperature", "1.5"], "expected 0 ≤ β ≤ 1"), (["--temperature", "cold"], "'cold' is not a number")] {
+        let bad = pd(&[&["eval", "--suite", "cheetah-vel", "--checkpoint", &s(&plm), "--method", "prompt-diffuser", "--diffuser", &s(&tuned)], &flags[..]].concat());
+        assert!(!bad.status.success() && stderr(&bad).contains(expected), "{flags:?}: {}", stderr(&bad));
+    }
+    let bad = pd(&["eval", "--suite", "cheetah-vel", "--checkpoint", &s(&plm), "--temperature", "0"]);
+    assert!(stderr(&bad).contains("--temperature is for --method prompt-diffuser"), "{}", stderr(&bad));
     let untuned = pd(&["eval", "--suite", "cheetah-vel", "--checkpoint", &s(&plm), "--method", "prompt-diffuser", "--diffuser", &s(&tuned), "--tasks", "15", "--episodes", "1", "--data", &s(&fewshot)]);
     assert!(stderr(&untuned).contains("task015") && stderr(&untuned).contains("pd tune diffuser --task 15"), "{}", stderr(&untuned));
 
     let launch_file = dir.join("diffuser.toml");
     let toml = format!(
-        "suite = \"cheetah-vel\"\ntasks = [2, 7]\ncheck_in_process = true\n[policy]\nbackend = \"prompt-dt\"\ncheckpoint = {:?}\n[prompt]\nbackend = \"diffuser\"\ncheckpoint = {:?}\ndata = {:?}\n",
+        "suite = \"cheetah-vel\"\ntasks = [2, 7]\ncheck_in_process = true\n[policy]\nbackend = \"prompt-dt\"\ncheckpoint = {:?}\n[prompt]\nbackend = \"diffuser\"\ncheckpoint = {:?}\ndata = {:?}\ntemperature = 0.0\n",
         s(&plm),
         s(&tuned),
         s(&fewshot)
     );
     std::fs::write(&launch_file, toml).unwrap();
     assert_launch_equals_eval(&launch_file, report["tasks"].as_array().unwrap());
+    let too_hot = launch_file.with_file_name("too-hot.toml");
+    std::fs::write(&too_hot, std::fs::read_to_string(&launch_file).unwrap().replace("temperature = 0.0", "temperature = 2.0")).unwrap();
+    let refused = pd(&["launch", too_hot.to_str().unwrap(), "--check"]);
+    assert!(stderr(&refused).contains("prompt.temperature") && stderr(&refused).contains("expected 0 ≤ β ≤ 1"), "{}", stderr(&refused));
     std::fs::write(&launch_file, format!("suite = \"cheetah-vel\"\ntasks = [15]\n[prompt]\nbackend = \"diffuser\"\ncheckpoint = {:?}\ndata = {:?}\n", s(&tuned), s(&fewshot))).unwrap();
     let refused = pd(&["launch", launch_file.to_str().unwrap(), "--check"]);
     assert!(stderr(&refused).contains("prompt.checkpoint") && stderr(&refused).contains("task 15"), "{}", stderr(&refused));

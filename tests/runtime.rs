@@ -244,6 +244,7 @@ fn malformed_launch_files_are_refused_naming_the_field() {
         ("seed = 3", "seed = 3\nspeed = 2", "unknown field `speed`"),
         ("tasks = [2]", "tasks = [2, 99]", "tasks"),
         ("quality = \"expert\"", "quality = \"superb\"", "prompt.quality"),
+        ("quality = \"expert\"", "quality = \"expert\"\ntemperature = 0.0", "prompt.backend"),
         ("[policy]\n", "[env]\ncpus = [4096]\n\n[policy]\n", "env.cpus"),
         ("[policy]\n", "[policy]\ncpus = []\n", "policy.cpus"),
     ];

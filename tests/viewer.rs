@@ -72,7 +72,7 @@ fn returns(report: &Value) -> BTreeMap<(u64, u64), (u64, u32, u64)> {
 fn published_frames(task: usize) -> Vec<(u32, Vec<f32>)> {
     let data = repo_root().join("data");
     let spec = PromptSpec {
-        source: PromptSource::Diffuser { checkpoint: data.join("checkpoints/cheetah-vel/diffuser-tuned"), condition: Condition::FewShot },
+        source: PromptSource::Diffuser { checkpoint: data.join("checkpoints/cheetah-vel/diffuser-tuned"), condition: Condition::FewShot, temperature: None },
         data: data.join("fewshot"),
         quality: Quality::Expert,
         seed: 0,

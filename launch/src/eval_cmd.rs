@@ -9,7 +9,7 @@ use pd_data::Quality;
 use pd_launch::{evaluate, EvalConfig};
 use pd_model::DtCheckpoint;
 use pd_policy::{BackendKind, BackendSpec};
-use pd_prompt::{Condition, PromptSource, PromptSpec};
+use pd_prompt::{parse_temperature, Condition, PromptSource, PromptSpec};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
@@ -37,6 +37,11 @@ pub struct EvalArgs {
     /// target-return (zero-shot: y from the target return alone).
     #[arg(long, default_value = "few-shot")]
     condition: Condition,
+    /// prompt-diffuser: the reverse chain's temperature β, 0 ≤ β ≤ 1 (0:
+    /// deterministic given the starting noise; 1: plain DDPM). Default: the
+    /// one each diffuser was tuned with (its config.json).
+    #[arg(long, value_parser = parse_temperature)]
+    temperature: Option<f64>,
     /// Episodes per task and seed.
     #[arg(long, default_value_t = 10)]
     episodes: usize,
@@ -74,8 +79,9 @@ pub fn eval(args: &EvalArgs) -> Result<(), CliError> {
     check_method(&checkpoint, args)?;
     let quality = if args.method == EvalMethod::PromptDtRandom { Quality::Random } else { Quality::Expert };
     let source = match (&args.diffuser, args.method) {
-        (Some(dir), EvalMethod::PromptDiffuser) => PromptSource::Diffuser { checkpoint: dir.clone(), condition: args.condition },
+        (Some(dir), EvalMethod::PromptDiffuser) => PromptSource::Diffuser { checkpoint: dir.clone(), condition: args.condition, temperature: args.temperature },
         (Some(_), _) => return Err(CliError::Usage("--diffuser is for --method prompt-diffuser".into())),
+        (None, _) if args.temperature.is_some() => return Err(CliError::Usage("--temperature is for --method prompt-diffuser (with --diffuser)".into())),
         _ => PromptSource::Dataset,
     };
     let config = EvalConfig {

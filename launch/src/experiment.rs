@@ -672,7 +672,7 @@ impl ExperimentConfig {
                 (Some(report), work.to_path_buf(), PromptSource::Dataset, Quality::Expert)
             }
             Method::PromptDiffuser if cell.zero_shot => {
-                (None, plm, PromptSource::Diffuser { checkpoint: models.diffuser.clone(), condition: Condition::TargetReturn }, Quality::Expert)
+                (None, plm, PromptSource::Diffuser { checkpoint: models.diffuser.clone(), condition: Condition::TargetReturn, temperature: None }, Quality::Expert)
             }
             Method::PromptDiffuser => {
                 let frozen = FrozenPlm::load(&plm, cell.suite).map_err(model_err)?;
@@ -697,7 +697,7 @@ impl ExperimentConfig {
                     first_loss: first_and_final(&losses).0,
                     final_loss: checkpoint.final_dt_loss.or(checkpoint.final_dm_loss).unwrap_or(f64::NAN),
                 };
-                (Some(report), plm, PromptSource::Diffuser { checkpoint: work.to_path_buf(), condition: Condition::FewShot }, cell.init)
+                (Some(report), plm, PromptSource::Diffuser { checkpoint: work.to_path_buf(), condition: Condition::FewShot, temperature: None }, cell.init)
             }
         })
     }

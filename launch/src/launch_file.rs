@@ -33,6 +33,8 @@
 //! checkpoint = "../data/checkpoints/cheetah-vel/diffuser-tuned"  # diffuser: a `pd train
 //!                              #   diffuser` folder, or one of task<III> folders (`pd tune diffuser`)
 //! condition = "few-shot"       # diffuser: few-shot (y from a few-shot episode) or target-return
+//! temperature = 0.0            # diffuser: the reverse chain's β, 0 ≤ β ≤ 1 (default: each
+//!                              #   checkpoint's own, the one it was tuned with)
 //!
 //! [viewer]                     # optional: a pd-viewer process logs the telemetry to Rerun
 //! save = "../recordings/demo.rrd"  # one of: save (an .rrd file, relative to the launch file),
@@ -146,6 +148,7 @@ struct ProcessSection {
     data: Option<PathBuf>,
     checkpoint: Option<PathBuf>,
     condition: Option<String>,
+    temperature: Option<f64>,
     #[serde(default)]
     restart: Restart,
     #[serde(default = "three")]
@@ -174,6 +177,7 @@ impl ProcessSection {
             "quality" => self.quality.is_some(),
             "checkpoint" => self.checkpoint.is_some(),
             "condition" => self.condition.is_some(),
+            "temperature" => self.temperature.is_some(),
             _ => self.data.is_some(),
         };
         match fields.iter().find(|f| given(f)) {
@@ -320,8 +324,8 @@ impl LaunchPlan {
         if f.timeout_s == 0 {
             return Err(field("timeout_s", &0, "at least 1 (seconds)".into()));
         }
-        f.env.refuse(file, "env", &["backend", "seed", "quality", "data", "checkpoint", "condition"])?;
-        f.policy.refuse(file, "policy", &["quality", "data", "condition"])?;
+        f.env.refuse(file, "env", &["backend", "seed", "quality", "data", "checkpoint", "condition", "temperature"])?;
+        f.policy.refuse(file, "policy", &["quality", "data", "condition", "temperature"])?;
         f.prompt.refuse(file, "prompt", &["threads"])?;
         let env_threads = f.env.threads.unwrap_or(1);
         let policy_threads = f.policy.threads.unwrap_or(1);
@@ -458,10 +462,13 @@ impl LaunchPlan {
                 flag("seed", self.prompt.seed.to_string());
                 match &self.prompt.source {
                     PromptSource::Dataset => flag("quality", self.prompt.quality.to_string()),
-                    PromptSource::Diffuser { checkpoint, condition } => {
+                    PromptSource::Diffuser { checkpoint, condition, temperature } => {
                         flag("backend", "diffuser".into());
                         flag("checkpoint", checkpoint.display().to_string());
                         flag("condition", condition.to_string());
+                        if let Some(t) = temperature {
+                            flag("temperature", t.to_string());
+                        }
                     }
                     PromptSource::Tuned { dir } => {
                         flag("backend", "tuned".into());
@@ -491,8 +498,8 @@ fn prompt_spec(file: &Path, section: &ProcessSection, folder: &Path, suite: Suit
     let seed = section.seed.unwrap_or(0);
     let (source, quality) = match backend {
         "dataset" => {
-            if section.checkpoint.is_some() || section.condition.is_some() {
-                return Err(field("prompt.backend", &backend, "diffuser, to take a checkpoint or a condition".into()));
+            if section.checkpoint.is_some() || section.condition.is_some() || section.temperature.is_some() {
+                return Err(field("prompt.backend", &backend, "diffuser, to take a checkpoint, a condition or a temperature".into()));
             }
             let quality = section.quality.as_deref().unwrap_or("expert");
             (PromptSource::Dataset, Quality::from_str(quality).map_err(|_| field("prompt.quality", &quality, "expert, medium or random".into()))?)
@@ -507,9 +514,16 @@ fn prompt_spec(file: &Path, section: &ProcessSection, folder: &Path, suite: Suit
                 pd_model::read_diffuser_config(&task_dir, suite).map_err(|e| field("prompt.checkpoint", &dir.display(), format!("a diffuser for task {task} at {}: {e}", task_dir.display())))?;
             }
             let condition = section.condition.as_deref().unwrap_or("few-shot");
-            (PromptSource::Diffuser { checkpoint: dir, condition: Condition::from_str(condition).map_err(|e| field("prompt.condition", &condition, e))? }, Quality::Expert)
+            let condition = Condition::from_str(condition).map_err(|e| field("prompt.condition", &condition, e))?;
+            if let Some(t) = section.temperature {
+                pd_model::prompt_diffuser::check_temperature(t).map_err(|e| field("prompt.temperature", &t, e.to_string()))?;
+            }
+            (PromptSource::Diffuser { checkpoint: dir, condition, temperature: section.temperature }, Quality::Expert)
         }
         "tuned" => {
+            if section.condition.is_some() || section.temperature.is_some() {
+                return Err(field("prompt.backend", &backend, "diffuser, to take a condition or a temperature".into()));
+            }
             let dir = folder.join(section.checkpoint.clone().ok_or_else(|| field("prompt.checkpoint", &"(none)", "a folder of tuned prompts (`pd experiment` wrote them)".into()))?);
             for &task in tasks {
                 let task_dir = pd_prompt::task_dir(&dir, task, pd_model::baselines::PROMPT_FILE);

@@ -53,6 +53,14 @@ impl std::str::FromStr for Condition {
     }
 }
 
+/// A sampling temperature β given as text (`--temperature`): a number with
+/// 0 ≤ β ≤ 1.
+pub fn parse_temperature(text: &str) -> Result<f64, String> {
+    let value: f64 = text.parse().map_err(|_| format!("'{text}' is not a number: expected a sampling temperature β, 0 ≤ β ≤ 1"))?;
+    pd_model::prompt_diffuser::check_temperature(value).map_err(|e| e.to_string())?;
+    Ok(value)
+}
+
 /// The checkpoint folder for `task` under `dir`: `dir` itself if it is one
 /// (one diffuser for every task), else `dir/task{III}` (one tuned per task).
 pub fn diffuser_dir(dir: &Path, task: usize) -> PathBuf {
@@ -68,6 +76,8 @@ pub fn task_dir(dir: &Path, task: usize, file: &str) -> PathBuf {
 pub struct DiffuserPrompts {
     dir: PathBuf,
     condition: Condition,
+    /// β of the reverse chain; `None`: each checkpoint's own (the one it was tuned with).
+    temperature: Option<f64>,
     seed: u64,
     /// The few-shot prompts whose conditions the diffuser gets.
     few_shot: DatasetPrompts,
@@ -81,7 +91,12 @@ impl DiffuserPrompts {
     /// Table 2 ablation).
     pub fn new(dir: &Path, data: &Path, quality: Quality, condition: Condition, seed: u64) -> DiffuserPrompts {
         pd_sim::heap::keep_tensors_on_the_heap();
-        DiffuserPrompts { dir: dir.to_path_buf(), condition, seed, few_shot: DatasetPrompts::new(data, quality, seed), models: BTreeMap::new(), frame: Box::new(DenoiseFrame::zeroed()) }
+        DiffuserPrompts { dir: dir.to_path_buf(), condition, temperature: None, seed, few_shot: DatasetPrompts::new(data, quality, seed), models: BTreeMap::new(), frame: Box::new(DenoiseFrame::zeroed()) }
+    }
+
+    /// Samples at `temperature` instead of each checkpoint's own (`None` keeps those).
+    pub fn at_temperature(self, temperature: Option<f64>) -> DiffuserPrompts {
+        DiffuserPrompts { temperature, ..self }
     }
 
     fn suite(request: &PromptRequest) -> Result<Suite, PromptError> {
@@ -129,6 +144,7 @@ impl PromptBackend for DiffuserPrompts {
         let config = diffuser.config();
         let (obs_dim, act_dim, tokens) = (config.obs_dim, config.act_dim, y.len() / 2);
         let scaling = &checkpoint.scaling;
+        let temperature = self.temperature.unwrap_or(checkpoint.training.temperature);
         let y_raw = Tensor::from_vec(y.clone(), (1, tokens, 2), &Device::Cpu).map_err(pd_model::ModelError::from)?;
         let mut rng = ChaCha8Rng::seed_from_u64(pd_protocol::episode_seed(self.seed ^ 0xd1ff, request.suite as usize, request.task));
         let frame = &mut self.frame;
@@ -148,7 +164,7 @@ impl PromptBackend for DiffuserPrompts {
         let x0 = scaling
             .y
             .normalise(&y_raw)
-            .and_then(|y| diffuser.sample(&y, checkpoint.training.temperature, &mut rng, &mut publish))
+            .and_then(|y| diffuser.sample(&y, temperature, &mut rng, &mut publish))
             .and_then(|x0| scaling.x.denormalise(&x0)?.flatten_all()?.to_vec1::<f32>())
             .map_err(pd_model::ModelError::from)?;
         if let Some(e) = frame_error {

@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 
 mod diffuser;
 mod tuned;
-pub use diffuser::{diffuser_dir, task_dir, Condition, DiffuserPrompts};
+pub use diffuser::{diffuser_dir, parse_temperature, task_dir, Condition, DiffuserPrompts};
 pub use tuned::TunedPrompts;
 
 #[derive(Debug, thiserror::Error)]
@@ -90,7 +90,8 @@ pub struct PromptSpec {
 pub enum PromptSource {
     Dataset,
     /// A diffuser checkpoint folder, or a folder of `task{III}` checkpoints.
-    Diffuser { checkpoint: PathBuf, condition: Condition },
+    /// `temperature`: β of the reverse chain; `None`, the checkpoint's own.
+    Diffuser { checkpoint: PathBuf, condition: Condition, temperature: Option<f64> },
     /// A folder holding a baseline's tuned `prompt.json`, or a folder of `task{III}` ones.
     Tuned { dir: PathBuf },
 }
@@ -103,7 +104,7 @@ impl PromptSpec {
     pub fn build(&self) -> Box<dyn PromptBackend> {
         match &self.source {
             PromptSource::Dataset => Box::new(DatasetPrompts::new(&self.data, self.quality, self.seed)),
-            PromptSource::Diffuser { checkpoint, condition } => Box::new(DiffuserPrompts::new(checkpoint, &self.data, self.quality, *condition, self.seed)),
+            PromptSource::Diffuser { checkpoint, condition, temperature } => Box::new(DiffuserPrompts::new(checkpoint, &self.data, self.quality, *condition, self.seed).at_temperature(*temperature)),
             PromptSource::Tuned { dir } => Box::new(TunedPrompts::new(dir)),
         }
     }
@@ -112,7 +113,8 @@ impl PromptSpec {
     pub fn describe(&self) -> String {
         match &self.source {
             PromptSource::Dataset => format!("dataset ({})", self.quality),
-            PromptSource::Diffuser { checkpoint, condition } => format!("diffuser {} ({condition}, {})", checkpoint.display(), self.quality),
+            PromptSource::Diffuser { checkpoint, condition, temperature: None } => format!("diffuser {} ({condition}, {})", checkpoint.display(), self.quality),
+            PromptSource::Diffuser { checkpoint, condition, temperature: Some(t) } => format!("diffuser {} ({condition}, {}, temperature {t})", checkpoint.display(), self.quality),
             PromptSource::Tuned { dir } => format!("tuned {}", dir.display()),
         }
     }

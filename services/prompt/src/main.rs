@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use pd_data::Quality;
-use pd_prompt::{Condition, PromptError, PromptSource, PromptSpec};
+use pd_prompt::{parse_temperature, Condition, PromptError, PromptSource, PromptSpec};
 use pd_protocol::qos::POLL_INTERVAL;
 use pd_protocol::{DenoiseFrame, Hop, LatencyLog, Message, Prompt, PromptRequest, ProtocolError, Receiver, RunId, Sender, WaitStrategy, create_node};
 
@@ -40,6 +40,11 @@ struct Args {
     /// returns-to-go and timesteps) or target-return (the request's target alone).
     #[arg(long, default_value = "few-shot")]
     condition: Condition,
+    /// diffuser: the reverse chain's temperature β, 0 ≤ β ≤ 1 (0:
+    /// deterministic given the starting noise; 1: plain DDPM). Default: the
+    /// one each checkpoint was tuned with.
+    #[arg(long, value_parser = parse_temperature)]
+    temperature: Option<f64>,
     /// Seed of the choice of prompt episode and of the diffuser's noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -62,7 +67,7 @@ fn main() -> ExitCode {
 fn run(args: Args) -> Result<(), PromptError> {
     let run = RunId::new(&args.run)?;
     let source = match (&args.checkpoint, args.backend.as_str()) {
-        (Some(checkpoint), "diffuser") => PromptSource::Diffuser { checkpoint: checkpoint.clone(), condition: args.condition },
+        (Some(checkpoint), "diffuser") => PromptSource::Diffuser { checkpoint: checkpoint.clone(), condition: args.condition, temperature: args.temperature },
         (Some(dir), "tuned") => PromptSource::Tuned { dir: dir.clone() },
         _ => PromptSource::Dataset,
     };

@@ -53,6 +53,20 @@ fn every_reverse_step_is_a_frame_and_the_last_is_the_prompt() {
 }
 
 #[test]
+fn a_temperature_override_reaches_the_reverse_chain() {
+    let backend = || DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser-tuned"), &data("fewshot"), Quality::Expert, Condition::FewShot, 0);
+    let (own, own_frames) = answer(&mut backend(), 2).unwrap();
+    // The committed copies were tuned, and so sample by default, at β = 0.5.
+    let (half, _) = answer(&mut backend().at_temperature(Some(0.5)), 2).unwrap();
+    assert_eq!(own, half);
+    let (cold, cold_frames) = answer(&mut backend().at_temperature(Some(0.0)), 2).unwrap();
+    // The same starting noise x^100; from the first reverse step on, no noise is added.
+    assert_eq!(cold_frames[0].values(), own_frames[0].values());
+    assert_ne!(cold_frames[1].values(), own_frames[1].values());
+    assert_ne!(cold, own);
+}
+
+#[test]
 fn zero_shot_prompts_are_conditioned_on_the_target_return_alone() {
     let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser"), &data("fewshot"), Quality::Expert, Condition::TargetReturn, 0);
     let mut prompt = Prompt::zeroed();

@@ -307,7 +307,7 @@ impl PromptDiffuser {
 
 /// β multiplies the posterior variance: 0 is deterministic given x^N, below
 /// 1 is low-temperature sampling, 1 is DDPM's own.
-pub(crate) fn check_temperature(temperature: f64) -> Result<()> {
+pub fn check_temperature(temperature: f64) -> Result<()> {
     if !(0.0..=1.0).contains(&temperature) {
         candle_core::bail!("sampling temperature {temperature}: expected 0 ≤ β ≤ 1");
     }
