@@ -11,5 +11,6 @@ scripts/setup.sh --venv
 # is built once, in the release profile the demo uses too, so the
 # dependencies (candle, iceoryx2, MuJoCo's bindings) compile a single time.
 cargo build --release --workspace --bins
-cargo test --release --workspace
+# --no-fail-fast: one run reports every failing test binary, not the first.
+cargo test --release --workspace --no-fail-fast
 scripts/demo.sh
