@@ -496,10 +496,13 @@ fn prompt_spec(file: &Path, section: &ProcessSection, folder: &Path, suite: Suit
     let backend = section.backend.as_deref().unwrap_or("dataset");
     let data = folder.join(section.data.clone().unwrap_or_else(|| PathBuf::from("../data/fewshot")));
     let seed = section.seed.unwrap_or(0);
+    if matches!(backend, "dataset" | "tuned") && (section.condition.is_some() || section.temperature.is_some()) {
+        return Err(field("prompt.backend", &backend, "diffuser, to take a condition or a temperature".into()));
+    }
     let (source, quality) = match backend {
         "dataset" => {
-            if section.checkpoint.is_some() || section.condition.is_some() || section.temperature.is_some() {
-                return Err(field("prompt.backend", &backend, "diffuser, to take a checkpoint, a condition or a temperature".into()));
+            if section.checkpoint.is_some() {
+                return Err(field("prompt.backend", &backend, "diffuser or tuned, to take a checkpoint".into()));
             }
             let quality = section.quality.as_deref().unwrap_or("expert");
             (PromptSource::Dataset, Quality::from_str(quality).map_err(|_| field("prompt.quality", &quality, "expert, medium or random".into()))?)
@@ -521,9 +524,6 @@ fn prompt_spec(file: &Path, section: &ProcessSection, folder: &Path, suite: Suit
             (PromptSource::Diffuser { checkpoint: dir, condition, temperature: section.temperature }, Quality::Expert)
         }
         "tuned" => {
-            if section.condition.is_some() || section.temperature.is_some() {
-                return Err(field("prompt.backend", &backend, "diffuser, to take a condition or a temperature".into()));
-            }
             let dir = folder.join(section.checkpoint.clone().ok_or_else(|| field("prompt.checkpoint", &"(none)", "a folder of tuned prompts (`pd experiment` wrote them)".into()))?);
             for &task in tasks {
                 let task_dir = pd_prompt::task_dir(&dir, task, pd_model::baselines::PROMPT_FILE);

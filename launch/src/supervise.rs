@@ -277,8 +277,6 @@ fn max_restarts(plan: &ProcessPlan) -> u32 {
     }
 }
 
-/// Stops the viewer (within [`VIEWER_GRACE`]) while the senders it reads
-/// are still there, then the others (within [`STOP_GRACE`]).
 /// Takes every latency sample waiting on the channel, by hop.
 fn drain_latency(latency: Option<&Receiver<LatencySample>>, samples: &mut BTreeMap<u8, Vec<u64>>) -> Result<(), LaunchError> {
     while let Some(sample) = latency.map(|l| l.try_receive()).transpose()?.flatten() {
@@ -288,6 +286,8 @@ fn drain_latency(latency: Option<&Receiver<LatencySample>>, samples: &mut BTreeM
     Ok(())
 }
 
+/// Stops the viewer (within [`VIEWER_GRACE`]) while the senders it reads
+/// are still there, then the others (within [`STOP_GRACE`]).
 fn stop(children: &mut [Supervised], log: &mut dyn FnMut(&str)) {
     let (observers, workers): (Vec<&mut Supervised>, Vec<&mut Supervised>) = children.iter_mut().partition(|s| !s.plan.essential);
     stop_all(observers, VIEWER_GRACE, log);

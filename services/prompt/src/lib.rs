@@ -113,8 +113,10 @@ impl PromptSpec {
     pub fn describe(&self) -> String {
         match &self.source {
             PromptSource::Dataset => format!("dataset ({})", self.quality),
-            PromptSource::Diffuser { checkpoint, condition, temperature: None } => format!("diffuser {} ({condition}, {})", checkpoint.display(), self.quality),
-            PromptSource::Diffuser { checkpoint, condition, temperature: Some(t) } => format!("diffuser {} ({condition}, {}, temperature {t})", checkpoint.display(), self.quality),
+            PromptSource::Diffuser { checkpoint, condition, temperature } => {
+                let at = temperature.map(|t| format!(", temperature {t}")).unwrap_or_default();
+                format!("diffuser {} ({condition}, {}{at})", checkpoint.display(), self.quality)
+            }
             PromptSource::Tuned { dir } => format!("tuned {}", dir.display()),
         }
     }
