@@ -339,6 +339,15 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
     assert!(out.status.success(), "{}", stderr(&out));
     let config: Value = serde_json::from_slice(&std::fs::read(pre.join("config.json")).unwrap()).unwrap();
     assert_eq!((config["suite"].as_str(), config["training"]["guidance"].as_str(), config["model"]["steps"].as_u64()), (Some("cheetah-vel"), Some("dm"), Some(100)));
+    // Going on from a checkpoint keeps its prompt scaling (a fresh run fits it to these data), and adds the PLM's guidance.
+    let guided = dir.join("guided");
+    let out = pd(&["train", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--from", &s(&pre), "--guidance", "projected", "--scale", "smoke", "--data", &s(&fewshot), "--tasks", "2", "--out", &s(&guided)]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let went_on: Value = serde_json::from_slice(&std::fs::read(guided.join("config.json")).unwrap()).unwrap();
+    assert_eq!((went_on["training"]["guidance"].as_str(), &went_on["scaling"]), (Some("projected"), &config["scaling"]));
+    assert!(went_on["final_dt_loss"].as_f64().is_some(), "{went_on}");
+    let bad = pd(&["train", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--from", &s(&dir.join("missing")), "--data", &s(&fewshot), "--tasks", "2", "--out", &s(&dir.join("x"))]);
+    assert!(stderr(&bad).contains("missing/config.json"), "{}", stderr(&bad));
     for task in ["2", "7"] {
         let out = pd(&["tune", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--diffuser", &s(&pre), "--task", task, "--shots", "2", "--scale", "smoke", "--data", &s(&fewshot), "--out", &s(&tuned.join(format!("task{task:0>3}")))]);
         assert!(out.status.success(), "{}", stderr(&out));

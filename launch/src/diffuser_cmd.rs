@@ -62,6 +62,11 @@ pub struct TrainDiffuserArgs {
     /// `--guidance dm` then trains it by its ELBO alone).
     #[arg(long, default_value = "diffusion")]
     generator: GeneratorKind,
+    /// A `pd train diffuser` checkpoint to go on from (its weights and prompt
+    /// scaling), e.g. to add the PLM's guidance (`--guidance projected`) to a
+    /// diffuser pre-trained with the diffusion loss alone.
+    #[arg(long, value_name = "DIR")]
+    from: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -143,7 +148,7 @@ pub fn train_diffuser(args: &TrainDiffuserArgs) -> Result<(), CliError> {
     let plm = FrozenPlm::load(&args.run.plm, suite)?;
     let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
     let refs: Vec<&Dataset> = datasets.iter().collect();
-    let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, None)?;
+    let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, args.from.as_deref())?;
     train(&mut trainer, &config, &args.run, &args.data, format!("diffuser {suite} ({})", args.run.scale))
 }
 
