@@ -338,13 +338,13 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
     let out = pd(&["train", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--scale", "smoke", "--data", &s(&fewshot), "--tasks", "test", "--out", &s(&pre)]);
     assert!(out.status.success(), "{}", stderr(&out));
     let config: Value = serde_json::from_slice(&std::fs::read(pre.join("config.json")).unwrap()).unwrap();
-    assert_eq!((config["suite"].as_str(), config["training"]["guidance"].as_str(), config["model"]["steps"].as_u64()), (Some("cheetah-vel"), Some("dm"), Some(100)));
-    // Going on from a checkpoint keeps its prompt scaling (a fresh run fits it to these data), and adds the PLM's guidance.
+    assert_eq!((config["suite"].as_str(), config["training"]["guidance"].as_str(), config["model"]["steps"].as_u64(), &config["start"]), (Some("cheetah-vel"), Some("dm"), Some(100), &Value::Null));
+    // Going on from a checkpoint keeps its prompt scaling (a fresh run fits it to these data), adds the PLM's guidance, and records where it started.
     let guided = dir.join("guided");
     let out = pd(&["train", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--from", &s(&pre), "--guidance", "projected", "--scale", "smoke", "--data", &s(&fewshot), "--tasks", "2", "--out", &s(&guided)]);
     assert!(out.status.success(), "{}", stderr(&out));
     let went_on: Value = serde_json::from_slice(&std::fs::read(guided.join("config.json")).unwrap()).unwrap();
-    assert_eq!((went_on["training"]["guidance"].as_str(), &went_on["scaling"]), (Some("projected"), &config["scaling"]));
+    assert_eq!((went_on["training"]["guidance"].as_str(), &went_on["scaling"], went_on["start"].as_str()), (Some("projected"), &config["scaling"], Some(s(&pre).as_str())));
     assert!(went_on["final_dt_loss"].as_f64().is_some(), "{went_on}");
     let bad = pd(&["train", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--from", &s(&dir.join("missing")), "--data", &s(&fewshot), "--tasks", "2", "--out", &s(&dir.join("x"))]);
     assert!(stderr(&bad).contains("missing/config.json"), "{}", stderr(&bad));
@@ -353,6 +353,8 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
         assert!(out.status.success(), "{}", stderr(&out));
         assert!(stdout(&out).contains("projected guidance") && stdout(&out).contains(&format!("on tasks [{task}]")), "{}", stdout(&out));
     }
+    let tuned_config: Value = serde_json::from_slice(&std::fs::read(tuned.join("task007/config.json")).unwrap()).unwrap();
+    assert_eq!(tuned_config["start"].as_str(), Some(s(&pre).as_str()), "a tuned checkpoint names the diffuser it was tuned from");
     let bad = pd(&["tune", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--diffuser", &s(&pre), "--task", "2", "--guidance", "sideways", "--out", &s(&dir.join("x"))]);
     assert!(stderr(&bad).contains("unknown guidance 'sideways': expected dm, dt, sum or projected"), "{}", stderr(&bad));
     let bad = pd(&["tune", "diffuser", "--suite", "cheetah-vel", "--plm", &s(&plm), "--diffuser", &s(&dir.join("missing")), "--task", "2", "--data", &s(&fewshot), "--out", &s(&dir.join("x"))]);
@@ -417,24 +419,40 @@ fn probe_reports_a_loss_per_history_and_prompt_task() {
 }
 
 /// `scripts/diffuser-cheetah-vel.sh`, the README's diffuser experiment, at
-/// smoke scale on the committed few-shot data: every report written.
+/// smoke scale on the committed few-shot data: every report written; run
+/// again with `--guided-steps`, it adds the guided stage and tunes from it.
 #[test]
 fn the_diffuser_experiment_script_runs_at_smoke_scale() {
     let dir = tempdir("experiment");
     let root = common::repo_root();
     let (runs, results) = (dir.join("runs"), dir.join("results"));
-    let out = std::process::Command::new("bash")
-        .arg(root.join("scripts/diffuser-cheetah-vel.sh"))
-        .args(["--scale", "smoke", "--data", "data/fewshot", "--tasks", "test", "--episodes", "1", "--runs", runs.to_str().unwrap(), "--results", results.to_str().unwrap()])
-        .env("PD", common::binary("pd"))
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}{}", stdout(&out), stderr(&out));
-    for name in ["prompt-dt-expert", "prompt-diffuser-projected-lambda1", "prompt-diffuser-dm-lambda1"] {
-        let report: Value = serde_json::from_slice(&std::fs::read(results.join(format!("{name}.json"))).unwrap()).unwrap();
-        assert_eq!((report["seeds"].as_array().unwrap().len(), report["tasks"].as_array().unwrap().len()), (3, 5), "{name}");
-        assert!(stdout(&out).contains(name), "{}", stdout(&out));
-    }
+    let script = |extra: &[&str]| {
+        let out = std::process::Command::new("bash")
+            .arg(root.join("scripts/diffuser-cheetah-vel.sh"))
+            .args(["--scale", "smoke", "--data", "data/fewshot", "--tasks", "test", "--episodes", "1", "--runs", runs.to_str().unwrap(), "--results", results.to_str().unwrap()])
+            .args(extra)
+            .env("PD", common::binary("pd"))
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}{}", stdout(&out), stderr(&out));
+        out
+    };
+    let check = |out: &std::process::Output, names: &[&str]| {
+        for name in names {
+            let report: Value = serde_json::from_slice(&std::fs::read(results.join(format!("{name}.json"))).unwrap()).unwrap();
+            assert_eq!((report["seeds"].as_array().unwrap().len(), report["tasks"].as_array().unwrap().len()), (3, 5), "{name}");
+            assert!(stdout(out).contains(name), "{}", stdout(out));
+        }
+    };
+    check(&script(&[]), &["prompt-dt-expert", "prompt-diffuser-projected-lambda1", "prompt-diffuser-dm-lambda1"]);
     assert!(runs.join("tuned-projected-lambda1/task026/config.json").is_file());
+
+    check(&script(&["--guided-steps", "2"]), &["prompt-diffuser-guided2-projected-lambda1", "prompt-diffuser-guided2-dm-lambda1"]);
+    let start = |path: &str| -> Option<String> {
+        let config: Value = serde_json::from_slice(&std::fs::read(runs.join(path).join("config.json")).unwrap()).unwrap();
+        config["start"].as_str().map(str::to_string)
+    };
+    assert_eq!(start("diffuser-guided2-lambda1"), Some(runs.join("diffuser").to_str().unwrap().to_string()));
+    assert_eq!(start("tuned-guided2-dm-lambda1/task026"), Some(runs.join("diffuser-guided2-lambda1").to_str().unwrap().to_string()));
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -225,6 +225,11 @@ fn cells_made_from_other_checkpoints_are_stale() {
     assert_eq!(digest(Scale::Smoke), None, "smoke cells use their run's own models");
     std::fs::create_dir_all(checkpoints.join("cheetah-vel/diffuser-tuned/task002")).unwrap();
     assert_eq!(digest(Scale::Cpu), first, "only the suite's own checkpoints count, not tuned copies below them");
+    model("diffuser-guided", b"a diffuser no cell reads");
+    assert_eq!(digest(Scale::Cpu), first, "a checkpoint beside them that no cell reads does not count");
+    model("diffuser-k3", b"the generator of K* = 3");
+    assert_ne!(digest(Scale::Cpu), first, "a pre-trained generator the cells read counts");
+    std::fs::remove_dir_all(checkpoints.join("cheetah-vel/diffuser-k3")).unwrap();
 
     let config = ExperimentConfig { budget: Budget::for_scale(Scale::Cpu), data: "data/fewshot".into(), full_data: "datasets".into(), checkpoints: checkpoints.clone(), out: dir.join("results") };
     let cell = Cell { experiment: Experiment::Table1, suite: Suite::CheetahVel, method: Method::PromptDtExpert, task: 2, seed: 0, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: 5, tune_steps: None };

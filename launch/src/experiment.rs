@@ -377,11 +377,13 @@ impl GuidanceSummary {
     }
 }
 
-/// One SHA-256 (its first 16 hex digits) over the weights of every
-/// checkpoint in `<root>/<suite>/*/` (Prompt-DT, MT-ORL, the pre-trained
-/// generators) at cpu and paper scale: what a suite's cells are made from,
-/// so a cell recorded under another digest is stale. None at smoke scale,
-/// whose models are each run's own.
+/// One SHA-256 (its first 16 hex digits) over the weights of the
+/// checkpoints in `<root>/<suite>/` that cells read (Prompt-DT, MT-ORL and
+/// the pre-trained generators of [`ExperimentConfig::suite_models`]) at
+/// cpu and paper scale: what a suite's cells are made from, so a cell
+/// recorded under another digest is stale. Other folders beside them (a
+/// guided or tuned diffuser) do not count. None at smoke scale, whose
+/// models are each run's own.
 pub fn checkpoint_digest(root: &Path, suite: Suite, scale: Scale) -> Result<Option<String>, LaunchError> {
     use sha2::{Digest, Sha256};
     if scale == Scale::Smoke {
@@ -397,7 +399,7 @@ pub fn checkpoint_digest(root: &Path, suite: Suite, scale: Scale) -> Result<Opti
         .into_iter()
         .flatten()
         .filter_map(|e| e.ok().map(|e| (e.file_name(), e.path().join("model.safetensors"))))
-        .filter(|(_, p)| p.is_file())
+        .filter(|(name, p)| name.to_str().is_some_and(is_cell_model) && p.is_file())
         .collect();
     models.sort();
     let mut hasher = Sha256::new();
@@ -406,6 +408,16 @@ pub fn checkpoint_digest(root: &Path, suite: Suite, scale: Scale) -> Result<Opti
         hasher.update(std::fs::read(model).map_err(|source| LaunchError::Read { path: model.clone(), source })?);
     }
     Ok(Some(hasher.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect()))
+}
+
+/// Whether cells read the checkpoint folder `name`: `prompt-dt`, `mt-orl`,
+/// or a pre-trained generator, `diffuser` or `vae` with `-k<K*>` for a
+/// prompt length other than the paper's.
+fn is_cell_model(name: &str) -> bool {
+    let generator = |kind: &str| {
+        name.strip_prefix(kind).is_some_and(|rest| rest.is_empty() || rest.strip_prefix("-k").is_some_and(|k| !k.is_empty() && k.bytes().all(|b| b.is_ascii_digit())))
+    };
+    matches!(name, "prompt-dt" | "mt-orl") || generator("diffuser") || generator("vae")
 }
 
 /// Where a run reads and writes.

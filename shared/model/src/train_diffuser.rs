@@ -98,6 +98,11 @@ pub struct DiffuserCheckpoint {
     /// The tasks trained on: the training tasks, or the one tuned task.
     pub tasks: Vec<usize>,
     pub data_root: PathBuf,
+    /// The checkpoint whose weights it went on from (`pd tune diffuser
+    /// --diffuser`, `pd train diffuser --from`); none for a fresh model.
+    /// Checkpoints made before it was recorded read as none.
+    #[serde(default)]
+    pub start: Option<PathBuf>,
     /// The mean losses of the run's last report.
     pub final_dm_loss: Option<f64>,
     pub final_dt_loss: Option<f64>,
@@ -181,6 +186,7 @@ pub struct DiffuserTrainer<'a> {
     plm: &'a FrozenPlm,
     sampler: SegmentSampler<'a>,
     task: Option<usize>,
+    start: Option<PathBuf>,
     diffuser: PromptGenerator,
     varmap: VarMap,
     scaling: PromptScaling,
@@ -268,7 +274,7 @@ impl<'a> DiffuserTrainer<'a> {
         let (names, vars) = named_vars(&varmap);
         let update = GuidedUpdate::new(vars.clone(), params, config.guidance, config.lambda, config.clip_norm)?;
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
-        Ok(DiffuserTrainer { config: config.clone(), plm, sampler, task, diffuser, varmap, scaling, vars, names, update, rng, next_step: 0, window: Window::default() })
+        Ok(DiffuserTrainer { config: config.clone(), plm, sampler, task, start: start.map(Path::to_path_buf), diffuser, varmap, scaling, vars, names, update, rng, next_step: 0, window: Window::default() })
     }
 
     pub fn diffuser(&self) -> &PromptGenerator {
@@ -321,6 +327,7 @@ impl<'a> DiffuserTrainer<'a> {
             training: self.config.clone(),
             tasks: self.tasks(),
             data_root: data_root.to_path_buf(),
+            start: self.start.clone(),
             final_dm_loss,
             final_dt_loss,
         };
