@@ -411,13 +411,21 @@ pub fn checkpoint_digest(root: &Path, suite: Suite, scale: Scale) -> Result<Opti
 }
 
 /// Whether cells read the checkpoint folder `name`: `prompt-dt`, `mt-orl`,
-/// or a pre-trained generator, `diffuser` or `vae` with `-k<K*>` for a
-/// prompt length other than the paper's.
+/// or a pre-trained generator's [`generator_folder`] of any K*.
 fn is_cell_model(name: &str) -> bool {
-    let generator = |kind: &str| {
-        name.strip_prefix(kind).is_some_and(|rest| rest.is_empty() || rest.strip_prefix("-k").is_some_and(|k| !k.is_empty() && k.bytes().all(|b| b.is_ascii_digit())))
+    let prompt_len = name.rsplit_once("-k").and_then(|(_, k)| k.parse().ok()).unwrap_or(PROMPT_LEN);
+    matches!(name, "prompt-dt" | "mt-orl") || GeneratorKind::ALL.into_iter().any(|kind| name == generator_folder(kind, prompt_len))
+}
+
+/// The folder of a pre-trained generator of `kind` writing prompts of
+/// `prompt_len` tokens: `diffuser` (or `vae`) at the paper's K*, else one
+/// per length, `diffuser-k<K*>`.
+fn generator_folder(kind: GeneratorKind, prompt_len: usize) -> String {
+    let kind_name = match kind {
+        GeneratorKind::Diffusion => "diffuser",
+        GeneratorKind::Vae => "vae",
     };
-    matches!(name, "prompt-dt" | "mt-orl") || generator("diffuser") || generator("vae")
+    if prompt_len == PROMPT_LEN { kind_name.to_string() } else { format!("{kind_name}-k{prompt_len}") }
 }
 
 /// Where a run reads and writes.
@@ -523,13 +531,9 @@ impl ExperimentConfig {
     /// into `work` by its generative loss alone, on the training
     /// tasks' full data (at smoke scale: on `smoke_tasks`' few-shot data).
     fn pretrained(&self, suite: Suite, kind: GeneratorKind, plm_dir: &Path, smoke_tasks: &[usize], work: &Path, note: &dyn Fn(&str)) -> Result<PathBuf, LaunchError> {
-        let kind_name = match kind {
-            GeneratorKind::Diffusion => "diffuser",
-            GeneratorKind::Vae => "vae",
-        };
+        // A generator writes prompts of its PLM's K*.
         let prompt_len = read_dt_config(plm_dir, suite).map_err(|e| LaunchError::Experiment { reason: e.to_string() })?.segments.prompt_len;
-        // A generator writes prompts of its PLM's K*: one per length, the paper's 5 under the plain name.
-        let name = if prompt_len == PROMPT_LEN { kind_name.to_string() } else { format!("{kind_name}-k{prompt_len}") };
+        let name = generator_folder(kind, prompt_len);
         let committed = self.checkpoints.join(suite.name()).join(&name);
         if self.budget.scale != Scale::Smoke && committed.join("config.json").is_file() {
             return Ok(committed);
