@@ -7,7 +7,9 @@
 //! in segments per second at the `cpu` batch size of 128, the FLOPs of a
 //! forward pass and the
 //! GFLOP/s each reached, beside a plain 1024³ matrix product measured in the
-//! same run (the practical ceiling of candle's matmul here).
+//! same run (the practical ceiling of candle's matmul here) and the cores'
+//! peak rate of fused multiply-adds (the hardware's ceiling, which no
+//! product reaches).
 //!
 //! ```sh
 //! cargo bench -p pd-model --bench prompt_dt                # all cores
@@ -19,7 +21,7 @@
 
 mod common;
 
-use common::median_seconds;
+use common::{median_seconds, sorted_seconds};
 
 use std::path::Path;
 
@@ -54,6 +56,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     });
     let ceiling = 2.0 * (n as f64).powi(3) / matmul / 1e9;
     println!("  matmul {n}x{n}x{n}: {:.2} ms, {ceiling:.1} GFLOP/s (the ceiling below)", matmul * 1e3);
+    let peak = fma_peak(threads);
+    match peak {
+        Some((peak, name)) => println!("  FMA peak, {threads} thread(s) at once ({name} fused multiply-adds, no memory traffic; gemm's kernels are {name}'s here): {peak:.1} GFLOP/s; the matmul reaches {:.0} % of it", 100.0 * ceiling / peak),
+        None => println!("  FMA peak: not measured (this CPU has no FMA)"),
+    }
+    let of_peak = |gflops: f64| peak.map(|(peak, _)| format!(", {:.0} % of the FMA peak", 100.0 * gflops / peak)).unwrap_or_default();
 
     let config = PromptDtConfig::new(20, 6);
     let varmap = VarMap::new();
@@ -73,10 +81,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         // step stacks the batch's encodings and predicts.
         let encoded = (0..batch).map(|_| model.encode_prompt(&random_tokens(1, PROMPT_LEN, &config)?, None)).collect::<candle_core::Result<Vec<EncodedPrompt>>>()?;
         let rows: Vec<&EncodedPrompt> = encoded.iter().collect();
-        let fast = median_seconds(31, || {
+        // The spread beside the median: on this shared machine the same
+        // work's times move by a third within a run.
+        let fast_times = sorted_seconds(61, || {
             let prompts = EncodedPrompt::stack(&rows).expect("stack");
             model.next_action(&history, Some(&prompts), None).expect("next action");
         });
+        let fast = fast_times[fast_times.len() / 2];
         // The batch unsplit (one part), as next_action runs it on one thread:
         // what splitting it over the threads gains, in the same run.
         let unsplit = median_seconds(31, || {
@@ -85,10 +96,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         });
         let rate = |f: u64, t: f64| (f * batch as u64) as f64 / t / 1e9;
         println!(
-            "  inference, {batch:>2} environment(s): next_action {:.2} ms per batch of actions ({:.1} GFLOP/s = {:.0} % of the matmul ceiling), full forward pass {:.2} ms ({:.1} GFLOP/s): {:.2}x faster",
+            "  inference, {batch:>2} environment(s): next_action {:.2} ms per batch of actions (fastest {:.2}, 90th percentile {:.2}; {:.1} GFLOP/s = {:.0} % of the matmul ceiling{}), full forward pass {:.2} ms ({:.1} GFLOP/s): {:.2}x faster",
             fast * 1e3,
+            fast_times[0] * 1e3,
+            fast_times[fast_times.len() * 9 / 10] * 1e3,
             rate(fast_flops, fast),
             100.0 * rate(fast_flops, fast) / ceiling,
+            of_peak(rate(fast_flops, fast)),
             full * 1e3,
             rate(flops, full),
             full / fast
@@ -112,6 +126,75 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     });
     // Backward costs about twice the forward pass.
     let train_gflops = 3.0 * (flops * 128) as f64 / t / 1e9;
-    println!("  training, batch 128: {:.0} ms per step, {:.0} segments/s, ~{train_gflops:.1} GFLOP/s (3× forward) = {:.0} % of the matmul ceiling", t * 1e3, 128.0 / t, 100.0 * train_gflops / ceiling);
+    println!("  training, batch 128: {:.0} ms per step, {:.0} segments/s, ~{train_gflops:.1} GFLOP/s (3× forward) = {:.0} % of the matmul ceiling{}", t * 1e3, 128.0 / t, 100.0 * train_gflops / ceiling, of_peak(train_gflops));
     Ok(())
 }
+
+/// The best of five runs of the widest FMA loop this CPU has (AVX-512's
+/// or AVX2's: gemm picks its kernels the same way) on `threads` threads at
+/// once, in GFLOP/s summed over them, and the loop's name; `None` without
+/// FMA.
+fn fma_peak(threads: usize) -> Option<(f64, &'static str)> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        const ROUNDS: usize = 20_000_000;
+        let (chains, lanes, name): (fn(usize) -> f32, usize, &'static str) = if is_x86_feature_detected!("avx512f") {
+            // SAFETY (both): the features each loop needs were detected.
+            (|rounds| unsafe { fma_chains_512(rounds) }, 16, "AVX-512")
+        } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            (|rounds| unsafe { fma_chains_256(rounds) }, 8, "AVX2")
+        } else {
+            return None;
+        };
+        let run = || {
+            let start = std::sync::Barrier::new(threads);
+            std::thread::scope(|scope| {
+                let workers: Vec<_> = (0..threads)
+                    .map(|_| {
+                        scope.spawn(|| {
+                            start.wait();
+                            let t = std::time::Instant::now();
+                            std::hint::black_box(chains(ROUNDS));
+                            (FMA_CHAINS * lanes * 2 * ROUNDS) as f64 / t.elapsed().as_secs_f64() / 1e9
+                        })
+                    })
+                    .collect();
+                workers.into_iter().map(|w| w.join().expect("an FMA worker")).sum::<f64>()
+            })
+        };
+        (0..5).map(|_| run()).reduce(f64::max).map(|peak| (peak, name))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = threads;
+        None
+    }
+}
+
+/// Independent accumulators: more than the FMA latency (4 cycles) times
+/// the FMA units (2), so the units never wait on a result.
+const FMA_CHAINS: usize = 12;
+
+/// `$name(rounds)`: `rounds` × [`FMA_CHAINS`] fused multiply-adds of one
+/// vector width, all in registers, returning one lane of their sum so the
+/// work is kept.
+macro_rules! fma_chains {
+    ($name:ident, $feature:literal, $set1:ident, $fmadd:ident, $add:ident, $first_lane:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $feature)]
+        fn $name(rounds: usize) -> f32 {
+            use std::arch::x86_64::{$add, $first_lane, $fmadd, $set1};
+            let (scale, shift) = ($set1(0.999_999), $set1(1e-7));
+            let mut chains = [$set1(1.0); FMA_CHAINS];
+            for _ in 0..rounds {
+                for chain in chains.iter_mut() {
+                    *chain = $fmadd(*chain, scale, shift);
+                }
+            }
+            $first_lane(chains.iter().fold($set1(0.0), |sum, &chain| $add(sum, chain)))
+        }
+    };
+}
+
+fma_chains!(fma_chains_256, "avx2,fma", _mm256_set1_ps, _mm256_fmadd_ps, _mm256_add_ps, _mm256_cvtss_f32);
+fma_chains!(fma_chains_512, "avx512f", _mm512_set1_ps, _mm512_fmadd_ps, _mm512_add_ps, _mm512_cvtss_f32);

@@ -25,19 +25,41 @@ use pd_sim::kernels::{column_sums, contiguous_f32, matmul, needs_grad};
 pub struct Linear {
     weight: Tensor,
     bias: Tensor,
+    /// `Wᵀ` as `[in, out]`, kept for a frozen f32 layer (its weight is no
+    /// variable): gemm reads a product's weight in place in this layout,
+    /// where it copies `W` into its own layout on every call, about a sixth
+    /// of the time of the 60-row products of one environment's action.
+    weight_t: Option<Tensor>,
+}
+
+/// Inference reads the transposed weight for products of 2 to 255 rows
+/// with more than 256 outputs in all: there it is 1.1–3.4× faster and
+/// gemm's sums are the same bit for bit
+/// (`a_frozen_layer_gives_the_trained_layers_outputs_bit_for_bit`). gemm
+/// gives one row to its matrix-vector kernel and at most 16 × 16 outputs to
+/// a small-product kernel, both of which read `W` as stored and sum in
+/// another order; from a few hundred rows on, the copy is a small part of
+/// the product.
+fn reads_weight_in_place(rows: usize, outputs: usize) -> bool {
+    (2..256).contains(&rows) && rows * outputs > 256
 }
 
 impl Linear {
     pub fn new(inputs: usize, outputs: usize, vb: VarBuilder) -> Result<Linear> {
         let made = candle_nn::linear(inputs, outputs, vb)?;
         let bias = made.bias().cloned().ok_or_else(|| candle_core::Error::Msg("candle_nn::linear has a bias".into()))?;
-        Ok(Linear { weight: made.weight().clone(), bias })
+        Linear::with(made.weight().clone(), bias)
     }
 
     /// A layer whose fresh weights and bias are zero (it starts as the zero map).
     pub fn zeros(inputs: usize, outputs: usize, vb: VarBuilder) -> Result<Linear> {
         let zero = candle_nn::Init::Const(0.0);
-        Ok(Linear { weight: vb.get_with_hints((outputs, inputs), "weight", zero)?, bias: vb.get_with_hints(outputs, "bias", zero)? })
+        Linear::with(vb.get_with_hints((outputs, inputs), "weight", zero)?, vb.get_with_hints(outputs, "bias", zero)?)
+    }
+
+    fn with(weight: Tensor, bias: Tensor) -> Result<Linear> {
+        let weight_t = if weight.dtype() == DType::F32 && !weight.is_variable() { Some(weight.t()?.contiguous()?) } else { None };
+        Ok(Linear { weight, bias, weight_t })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -69,9 +91,14 @@ impl Linear {
         let (outputs, inputs) = self.weight.dims2()?;
         let mut shape = x.dims().to_vec();
         *shape.last_mut().ok_or_else(|| candle_core::Error::Msg("a linear layer needs at least one dimension".into()))? = outputs;
-        let flat = x.reshape((x.elem_count() / inputs, inputs))?;
+        let rows = x.elem_count() / inputs;
+        let flat = x.reshape((rows, inputs))?;
         let y = if x.dtype() == DType::F32 {
-            flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu, kept })?
+            match &self.weight_t {
+                // No gradient flows through this product: its backward pass never reads the transposed weight.
+                Some(weight_t) if reads_weight_in_place(rows, outputs) && !needs_grad(x) => flat.contiguous()?.apply_op3(weight_t, &self.bias, LinearOp { relu, kept, transposed: true })?,
+                _ => flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu, kept, transposed: false })?,
+            }
         } else {
             let y = flat.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
             let y = if relu { y.relu()? } else { y };
@@ -471,6 +498,8 @@ fn gradient(t: &Tensor, compute: impl FnOnce() -> Result<Vec<f32>>) -> Result<Op
 struct LinearOp {
     relu: bool,
     kept: Option<Vec<f32>>,
+    /// The weight is given as `Wᵀ`, `[in, out]` (a frozen layer's inference).
+    transposed: bool,
 }
 
 impl CustomOp3 for LinearOp {
@@ -481,13 +510,13 @@ impl CustomOp3 for LinearOp {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, w, b) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?, contiguous_f32(s3, l3)?);
         let (rows, inputs) = l1.shape().dims2()?;
-        let (outputs, w_inputs) = l2.shape().dims2()?;
+        let (outputs, w_inputs) = if self.transposed { let (i, o) = l2.shape().dims2()?; (o, i) } else { l2.shape().dims2()? };
         if w_inputs != inputs || b.len() != outputs {
             candle_core::bail!("linear layer [{outputs}, {w_inputs}] with bias {} given input [{rows}, {inputs}]", b.len());
         }
         // Every row starts as the bias, and the product is added to it.
         let mut y = b.repeat(rows);
-        matmul(&mut y, x, w, rows, inputs, outputs, false, true, true);
+        matmul(&mut y, x, w, rows, inputs, outputs, false, !self.transposed, true);
         if self.relu {
             y.iter_mut().for_each(|v| *v = v.max(0.0));
         }
@@ -501,6 +530,9 @@ impl CustomOp3 for LinearOp {
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        if self.transposed {
+            candle_core::bail!("a frozen linear layer's inference product has no backward pass");
+        }
         match (self.relu, &self.kept) {
             (false, None) => with_values(grad, |g| linear_gradients(x, w, b, g)),
             (relu, kept) => {
@@ -653,7 +685,7 @@ mod tests {
         let x = Var::from_vec(data(2 * 3 * 8, 0.0), (2, 3, 8), &dev).unwrap();
         let upstream = Tensor::from_vec(data(2 * 3 * 5, 3.0), (2, 3, 5), &dev).unwrap();
         let (w, b) = (Var::from_vec(data(5 * 8, 1.0), (5, 8), &dev).unwrap(), Var::from_vec(data(5, 2.0), 5, &dev).unwrap());
-        let linear = Linear { weight: w.as_tensor().clone(), bias: b.as_tensor().clone() };
+        let linear = Linear::with(w.as_tensor().clone(), b.as_tensor().clone()).unwrap();
         let fused = linear.forward(&x).unwrap();
         let reference = x.broadcast_matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
         assert!(max_diff(&fused, &reference) < 1e-5);
@@ -664,7 +696,7 @@ mod tests {
 
         let kept: Vec<f32> = (0..2 * 3 * 5).map(|i| if i % 4 == 1 { 0.0 } else { 1.25 }).collect();
         for relu in [false, true] {
-            let op = LinearOp { relu, kept: Some(kept.clone()) };
+            let op = LinearOp { relu, kept: Some(kept.clone()), transposed: false };
             let fused = x.reshape((6, 8)).unwrap().apply_op3(&w, &b, op).unwrap().reshape((2, 3, 5)).unwrap();
             let pre = if relu { reference.relu().unwrap() } else { reference.clone() };
             let dropped = (&pre * Tensor::from_vec(kept.clone(), (2, 3, 5), &dev).unwrap()).unwrap();
@@ -684,6 +716,32 @@ mod tests {
         let (gf, gr) = ((fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap(), (reference * &upstream).unwrap().sum_all().unwrap().backward().unwrap());
         for t in [x.as_tensor(), lw.as_tensor(), lb.as_tensor()] {
             assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-4, "layer norm gradient of {:?}", t.shape());
+        }
+    }
+
+    /// A frozen layer (plain tensors, as a checkpoint loads) reads its
+    /// transposed weight; its outputs are a trained layer's (variables, `W`
+    /// as stored) bit for bit, with and without the ReLU, at Prompt-DT's
+    /// and the diffuser's shapes, every row count to 79 and some beyond, on
+    /// both sides of the in-place rule. A gemm whose sums differ by layout
+    /// fails here.
+    #[test]
+    fn a_frozen_layer_gives_the_trained_layers_outputs_bit_for_bit() {
+        let dev = Device::Cpu;
+        let shapes = [(128, 384), (128, 128), (128, 512), (512, 128), (1, 128), (6, 128), (20, 128), (128, 6), (171, 256), (256, 256), (256, 135)];
+        for (inputs, outputs) in shapes {
+            let (w, b) = (data(outputs * inputs, 1.0), data(outputs, 2.0));
+            let trained = Linear::with(Var::from_vec(w.clone(), (outputs, inputs), &dev).unwrap().as_tensor().clone(), Var::from_vec(b.clone(), outputs, &dev).unwrap().as_tensor().clone()).unwrap();
+            let frozen = Linear::with(Tensor::from_vec(w, (outputs, inputs), &dev).unwrap(), Tensor::from_vec(b, outputs, &dev).unwrap()).unwrap();
+            assert!(trained.weight_t.is_none() && frozen.weight_t.is_some());
+            for rows in (1..80).chain([100, 128, 200, 255, 256, 960]) {
+                let x = Tensor::from_vec(data(rows * inputs, 3.0), (rows, inputs), &dev).unwrap();
+                for (a, b) in [(trained.forward(&x).unwrap(), frozen.forward(&x).unwrap()), (trained.forward_relu(&x).unwrap(), frozen.forward_relu(&x).unwrap())] {
+                    let (a, b) = (a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+                    let differing = a.iter().zip(&b).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+                    assert_eq!(differing, 0, "[{rows}, {inputs}] → {outputs}: {differing} of {} outputs differ", a.len());
+                }
+            }
         }
     }
 

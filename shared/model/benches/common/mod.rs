@@ -3,7 +3,13 @@
 use std::time::Instant;
 
 /// The median of `repeats` timings of `f`, in seconds, after one warm-up call.
-pub fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {
+pub fn median_seconds(repeats: usize, f: impl FnMut()) -> f64 {
+    let times = sorted_seconds(repeats, f);
+    times[times.len() / 2]
+}
+
+/// `repeats` timings of `f`, in seconds, fastest first, after one warm-up call.
+pub fn sorted_seconds(repeats: usize, mut f: impl FnMut()) -> Vec<f64> {
     f();
     let mut times: Vec<f64> = (0..repeats)
         .map(|_| {
@@ -13,5 +19,5 @@ pub fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {
         })
         .collect();
     times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    times
 }
