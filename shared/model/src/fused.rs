@@ -27,8 +27,8 @@ pub struct Linear {
     bias: Tensor,
     /// `Wᵀ` as `[in, out]`, kept for a frozen f32 layer (its weight is no
     /// variable): gemm reads a product's weight in place in this layout,
-    /// where it copies `W` into its own layout on every call, about a sixth
-    /// of the time of the 60-row products of one environment's action.
+    /// where it copies `W` into its own layout on every call (a fifth of
+    /// one environment's action in a profile).
     weight_t: Option<Tensor>,
 }
 
