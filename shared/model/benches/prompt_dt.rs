@@ -21,7 +21,7 @@
 
 mod common;
 
-use common::{median_seconds, sorted_seconds};
+use common::{median, median_seconds, sorted_seconds};
 
 use std::path::Path;
 
@@ -87,7 +87,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let prompts = EncodedPrompt::stack(&rows).expect("stack");
             model.next_action(&history, Some(&prompts), None).expect("next action");
         });
-        let fast = fast_times[fast_times.len() / 2];
+        let fast = median(&fast_times);
         // The batch unsplit (one part), as next_action runs it on one thread:
         // what splitting it over the threads gains, in the same run.
         let unsplit = median_seconds(31, || {

@@ -33,8 +33,8 @@ pub struct Linear {
 }
 
 /// Inference reads the transposed weight for products of 2 to 255 rows
-/// with more than 256 outputs in all: there it is 1.1–3.4× faster and
-/// gemm's sums are the same bit for bit
+/// with more than 256 outputs in all: there gemm skips its copy of `W` and
+/// its sums are the same bit for bit
 /// (`a_frozen_layer_gives_the_trained_layers_outputs_bit_for_bit`). gemm
 /// gives one row to its matrix-vector kernel and at most 16 × 16 outputs to
 /// a small-product kernel, both of which read `W` as stored and sum in

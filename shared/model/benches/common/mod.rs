@@ -4,8 +4,12 @@ use std::time::Instant;
 
 /// The median of `repeats` timings of `f`, in seconds, after one warm-up call.
 pub fn median_seconds(repeats: usize, f: impl FnMut()) -> f64 {
-    let times = sorted_seconds(repeats, f);
-    times[times.len() / 2]
+    median(&sorted_seconds(repeats, f))
+}
+
+/// The middle value of `sorted` (fastest first).
+pub fn median(sorted: &[f64]) -> f64 {
+    sorted[sorted.len() / 2]
 }
 
 /// `repeats` timings of `f`, in seconds, fastest first, after one warm-up call.
