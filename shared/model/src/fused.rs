@@ -1,6 +1,6 @@
-//! Prompt-DT's linear and layer-norm layers and self-attention, and the
-//! diffuser's Mish, as single candle operations with hand-written backward
-//! passes.
+//! Prompt-DT's linear and layer-norm layers, and the diffuser's Mish, as
+//! single candle operations with hand-written backward passes; and
+//! attention in candle's operations.
 //!
 //! Built from candle's operations, a training step spent more time in the
 //! graph's bookkeeping than in matrix products: a bias or a layer-norm
@@ -9,8 +9,9 @@
 //! and summed (a profile of a batch-128 step: ~20 % reductions, ~24 %
 //! gradient sums, ~22 % matrix products). Here a linear layer (with its
 //! ReLU or its output's dropout) is one `gemm` call forward and two
-//! backward, a layer norm one pass over the rows each way, and
-//! self-attention's mix one operation each way.
+//! backward, and a layer norm one pass over the rows each way. A GPT-2
+//! block in training is one operation built of the same pieces
+//! (`fused_block.rs`).
 //!
 //! Only f32 takes the fused path; other dtypes (the f64 finite-difference
 //! test) run the same maths written out in candle operations, and the tests
@@ -81,6 +82,11 @@ impl Linear {
         self.forward_with(x, false, kept)
     }
 
+    /// The weight `[out, in]` and the bias.
+    pub(crate) fn parameters(&self) -> [&Tensor; 2] {
+        [&self.weight, &self.bias]
+    }
+
     /// How many values the layer's output for `x` has.
     pub fn outputs_for(&self, x: &Tensor) -> Result<usize> {
         let (outputs, inputs) = self.weight.dims2()?;
@@ -124,13 +130,60 @@ impl LayerNorm {
         Ok(LayerNorm { weight: vb.get_with_hints(size, "weight", candle_nn::Init::Const(1.0))?, bias: vb.get_with_hints(size, "bias", candle_nn::Init::Const(0.0))? })
     }
 
+    /// The weight and the bias.
+    pub(crate) fn parameters(&self) -> [&Tensor; 2] {
+        [&self.weight, &self.bias]
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if x.dtype() != DType::F32 {
             return layer_norm_reference(x, &self.weight, &self.bias);
         }
         let width = self.weight.dim(0)?;
         let flat = x.reshape((x.elem_count() / width, width))?.contiguous()?;
-        flat.apply_op3(&self.weight, &self.bias, LayerNormOp { moments: std::sync::Mutex::new(Vec::new()) })?.reshape(x.shape())
+        let sums = RowSums::for_pass(needs_grad(x) || needs_grad(&self.weight));
+        flat.apply_op3(&self.weight, &self.bias, LayerNormOp { sums, moments: std::sync::Mutex::new(Vec::new()) })?.reshape(x.shape())
+    }
+}
+
+/// How a layer norm sums a row's values for its mean and variance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum RowSums {
+    /// One after another, as evaluation has always summed them: the
+    /// committed evaluation results come out again bit for bit.
+    InOrder,
+    /// In eight interleaved partial sums, as a vector unit adds: in order,
+    /// each add waits on the one before, and the layer norms took 5–6 % of
+    /// a training step in a profile.
+    InLanes,
+}
+
+impl RowSums {
+    /// In lanes for a pass whose gradients are taken (training, tuning),
+    /// in order for inference.
+    pub(crate) fn for_pass(with_gradients: bool) -> RowSums {
+        if with_gradients { RowSums::InLanes } else { RowSums::InOrder }
+    }
+
+    fn sum(self, values: &[f32], value: impl Fn(f32) -> f32) -> f32 {
+        match self {
+            RowSums::InOrder => values.iter().map(|&v| value(v)).sum(),
+            RowSums::InLanes => {
+                const LANES: usize = 8;
+                let mut lanes = [0.0f32; LANES];
+                let chunks = values.chunks_exact(LANES);
+                let rest = chunks.remainder();
+                for chunk in chunks {
+                    for (lane, &v) in lanes.iter_mut().zip(chunk) {
+                        *lane += value(v);
+                    }
+                }
+                for (lane, &v) in lanes.iter_mut().zip(rest) {
+                    *lane += value(v);
+                }
+                ((lanes[0] + lanes[4]) + (lanes[2] + lanes[6])) + ((lanes[1] + lanes[5]) + (lanes[3] + lanes[7]))
+            }
+        }
     }
 }
 
@@ -172,7 +225,7 @@ impl QueryRows {
         QueryRows { first: 0, stride: 1, count: tokens }
     }
 
-    fn row(self, i: usize) -> usize {
+    pub(crate) fn row(self, i: usize) -> usize {
         self.first + i * self.stride
     }
 }
@@ -180,242 +233,17 @@ impl QueryRows {
 /// Self-attention's mix ([`attention`]) for the `queries` tokens of a batch
 /// whose queries, keys and values are the thirds of `qkv` `[B, L, 3H]`
 /// (a linear layer's output, the heads side by side in each third), `bias`
-/// `[B, 1, Lq, L]`: `[B, Lq, H]`, the heads side by side, as one operation
-/// with a hand-written backward pass. In candle's operations, splitting
-/// `qkv` into heads took three copies each way and three zero-padded
-/// gradients to sum, and the scores' scaling, the bias, the softmax's five
-/// steps and the dropout were each a node over the `[B, heads, Lq, L]`
-/// weights, whose backward passes also took the gradients of the constant
-/// bias and mask. Here the mix runs sequence by sequence, each sequence's
-/// rows gathered from `qkv` and its gradients written into one `[B, L, 3H]`
-/// tensor.
+/// `[B, 1, Lq, L]`: `[B, Lq, H]`, the heads side by side, in candle's
+/// operations. A block's layers take it (`prompt_dt::Block`) for other
+/// dtypes than f32; for f32 the block is one operation (`fused_block.rs`),
+/// checked against these.
 pub fn self_attention(qkv: &Tensor, heads: usize, bias: &Tensor, queries: QueryRows, kept: Option<Vec<f32>>) -> Result<Tensor> {
     let (b, l, three_h) = qkv.dims3()?;
     let h = three_h / 3;
-    if qkv.dtype() != DType::F32 {
-        let split = |i: usize| qkv.narrow(2, i * h, h)?.reshape((b, l, heads, h / heads))?.transpose(1, 2)?.contiguous();
-        let rows = Tensor::from_vec((0..queries.count).map(|i| queries.row(i) as u32).collect::<Vec<u32>>(), queries.count, qkv.device())?;
-        let q = split(0)?.index_select(&rows, 2)?;
-        return attention(&q, &split(1)?, &split(2)?, bias, kept)?.transpose(1, 2)?.reshape((b, queries.count, h));
-    }
-    qkv.contiguous()?.apply_op1(SelfAttentionOp { heads, queries, mix: Mix::new(bias, kept)? })
-}
-
-/// What the backward pass of a mix needs besides its inputs: the bias, the
-/// dropout mask and the softmax's weights (before dropout) the forward pass
-/// computed.
-struct Mix {
-    bias: Tensor,
-    kept: Option<Vec<f32>>,
-    weights: std::sync::Mutex<Vec<f32>>,
-}
-
-/// One sequence's sizes: `queries` × `keys` weights, rows of `width`.
-#[derive(Clone, Copy)]
-struct MixDims {
-    queries: usize,
-    keys: usize,
-    width: usize,
-}
-
-impl Mix {
-    fn new(bias: &Tensor, kept: Option<Vec<f32>>) -> Result<Mix> {
-        Ok(Mix { bias: bias.contiguous()?, kept, weights: std::sync::Mutex::new(Vec::new()) })
-    }
-
-    fn weights(&self) -> Result<std::sync::MutexGuard<'_, Vec<f32>>> {
-        self.weights.lock().map_err(|_| candle_core::Error::Msg("an attention's weights were poisoned".into()))
-    }
-
-    /// Checks the bias against `batch` sequences of `dims`.
-    fn check(&self, batch: usize, dims: MixDims) -> Result<()> {
-        if self.bias.dims() != [batch, 1, dims.queries, dims.keys] {
-            candle_core::bail!("attention of {batch} × {} queries over {} keys given a bias of {:?}", dims.queries, dims.keys, self.bias.dims());
-        }
-        Ok(())
-    }
-
-    /// The forward pass of `sequences` sequences (`heads` to a batch row),
-    /// sequence `s`'s q, k and v gathered into the buffers by `gather(s, q,
-    /// k, v)`, its output handed to `scatter(s, out)`.
-    fn forward(&self, sequences: usize, heads: usize, dims: MixDims, gather: impl Fn(usize, &mut [f32], &mut [f32], &mut [f32]), mut scatter: impl FnMut(usize, &[f32])) -> Result<()> {
-        let MixDims { queries, keys, width } = dims;
-        let scale = 1.0 / (width as f32).sqrt();
-        let mut weights = vec![0.0; sequences * queries * keys];
-        let (mut q, mut k, mut v, mut out) = (vec![0.0; queries * width], vec![0.0; keys * width], vec![0.0; keys * width], vec![0.0; queries * width]);
-        with_values(&self.bias, |bias| {
-            for (s, w) in weights.chunks_exact_mut(queries * keys).enumerate() {
-                gather(s, &mut q, &mut k, &mut v);
-                matmul(w, &q, &k, queries, width, keys, false, true, false);
-                for (row, bias) in w.chunks_exact_mut(keys).zip(bias[(s / heads) * queries * keys..][..queries * keys].chunks_exact(keys)) {
-                    row.iter_mut().zip(bias).for_each(|(x, b)| *x = *x * scale + b);
-                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-                    row.iter_mut().for_each(|x| *x = (*x - max).exp());
-                    let sum: f32 = row.iter().sum();
-                    row.iter_mut().for_each(|x| *x /= sum);
-                }
-                matmul(&mut out, &self.kept_weights(w, s, dims), &v, queries, keys, width, false, false, false);
-                scatter(s, &out);
-            }
-            Ok(())
-        })?;
-        *self.weights()? = weights;
-        Ok(())
-    }
-
-    /// Sequence `s`'s weights `w` times its dropout mask, if any.
-    fn kept_weights(&self, w: &[f32], s: usize, dims: MixDims) -> Vec<f32> {
-        let size = dims.queries * dims.keys;
-        match &self.kept {
-            Some(mask) => w.iter().zip(&mask[s * size..][..size]).map(|(w, m)| w * m).collect(),
-            None => w.to_vec(),
-        }
-    }
-
-    /// The backward pass: sequence by sequence, its q, k, v and upstream
-    /// gradient `g` gathered by `gather(s, q, k, v, g)`, the gradients of
-    /// q, k and v handed to `scatter(s, gq, gk, gv)`.
-    fn backward(&self, sequences: usize, dims: MixDims, gather: impl Fn(usize, &mut [f32], &mut [f32], &mut [f32], &mut [f32]), mut scatter: impl FnMut(usize, &[f32], &[f32], &[f32])) -> Result<()> {
-        let MixDims { queries, keys, width } = dims;
-        let scale = 1.0 / (width as f32).sqrt();
-        let weights = self.weights()?;
-        let (mut q, mut k, mut v, mut g) = (vec![0.0; queries * width], vec![0.0; keys * width], vec![0.0; keys * width], vec![0.0; queries * width]);
-        let (mut gq, mut gk, mut gv, mut g_weights) = (vec![0.0; queries * width], vec![0.0; keys * width], vec![0.0; keys * width], vec![0.0; queries * keys]);
-        for s in 0..sequences {
-            gather(s, &mut q, &mut k, &mut v, &mut g);
-            let at = s * queries * keys;
-            let w = &weights[at..at + queries * keys];
-            // out = (P ⊙ M)·v: dv = (P ⊙ M)ᵀ·g, dP = (g·vᵀ) ⊙ M.
-            matmul(&mut gv, &self.kept_weights(w, s, dims), &g, keys, queries, width, true, false, false);
-            matmul(&mut g_weights, &g, &v, queries, width, keys, false, true, false);
-            if let Some(mask) = &self.kept {
-                g_weights.iter_mut().zip(&mask[at..at + queries * keys]).for_each(|(g, m)| *g *= m);
-            }
-            // Through the softmax: dS = P ⊙ (dP − Σ dP ⊙ P) per row, then the scale.
-            for (gw, p) in g_weights.chunks_exact_mut(keys).zip(w.chunks_exact(keys)) {
-                let dot: f32 = gw.iter().zip(p).map(|(g, p)| g * p).sum();
-                gw.iter_mut().zip(p).for_each(|(g, p)| *g = p * (*g - dot) * scale);
-            }
-            matmul(&mut gq, &g_weights, &k, queries, keys, width, false, false, false);
-            matmul(&mut gk, &g_weights, &q, keys, queries, width, true, false, false);
-            scatter(s, &gq, &gk, &gv);
-        }
-        Ok(())
-    }
-}
-
-struct SelfAttentionOp {
-    heads: usize,
-    queries: QueryRows,
-    mix: Mix,
-}
-
-/// Where sequence `s` (head `s % heads` of batch row `s / heads`) has its
-/// rows in `qkv` `[B, L, 3H]` (and its gradient) and in the output
-/// `[B, Lq, H]`: offsets of each row's `width` values.
-#[derive(Clone, Copy)]
-struct HeadRows {
-    heads: usize,
-    tokens: usize,
-    hidden: usize,
-    width: usize,
-    queries: QueryRows,
-}
-
-impl HeadRows {
-    /// Token `token`'s query in `qkv`; its key and value follow at `hidden` and `2 · hidden`.
-    fn token(self, s: usize, token: usize) -> usize {
-        ((s / self.heads) * self.tokens + token) * 3 * self.hidden + (s % self.heads) * self.width
-    }
-
-    fn output(self, s: usize, i: usize) -> usize {
-        ((s / self.heads) * self.queries.count + i) * self.hidden + (s % self.heads) * self.width
-    }
-
-    /// Copies sequence `s`'s queries, keys and values out of `qkv`.
-    fn gather(self, qkv: &[f32], s: usize, q: &mut [f32], k: &mut [f32], v: &mut [f32]) {
-        let width = self.width;
-        for (i, q) in q.chunks_exact_mut(width).enumerate() {
-            q.copy_from_slice(&qkv[self.token(s, self.queries.row(i))..][..width]);
-        }
-        for (j, (k, v)) in k.chunks_exact_mut(width).zip(v.chunks_exact_mut(width)).enumerate() {
-            let at = self.token(s, j);
-            k.copy_from_slice(&qkv[at + self.hidden..][..width]);
-            v.copy_from_slice(&qkv[at + 2 * self.hidden..][..width]);
-        }
-    }
-
-    /// Writes sequence `s`'s gradients of its queries, keys and values into `g_qkv`.
-    fn scatter(self, g_qkv: &mut [f32], s: usize, dq: &[f32], dk: &[f32], dv: &[f32]) {
-        let width = self.width;
-        for (i, dq) in dq.chunks_exact(width).enumerate() {
-            g_qkv[self.token(s, self.queries.row(i))..][..width].copy_from_slice(dq);
-        }
-        for (j, (dk, dv)) in dk.chunks_exact(width).zip(dv.chunks_exact(width)).enumerate() {
-            let at = self.token(s, j);
-            g_qkv[at + self.hidden..][..width].copy_from_slice(dk);
-            g_qkv[at + 2 * self.hidden..][..width].copy_from_slice(dv);
-        }
-    }
-}
-
-impl SelfAttentionOp {
-    /// The batch rows, where each sequence's rows lie, and one sequence's sizes, for `qkv`'s shape.
-    fn dims(&self, qkv: &Shape) -> Result<(usize, HeadRows, MixDims)> {
-        let (b, l, three_h) = qkv.dims3()?;
-        let h = three_h / 3;
-        if three_h % 3 != 0 || h % self.heads != 0 || self.queries.count == 0 || self.queries.row(self.queries.count - 1) >= l {
-            candle_core::bail!("self-attention of {} heads and queries {:?} given qkv {qkv:?}", self.heads, self.queries);
-        }
-        let width = h / self.heads;
-        Ok((b, HeadRows { heads: self.heads, tokens: l, hidden: h, width, queries: self.queries }, MixDims { queries: self.queries.count, keys: l, width }))
-    }
-}
-
-impl CustomOp1 for SelfAttentionOp {
-    fn name(&self) -> &'static str {
-        "pd-self-attention"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let qkv = contiguous_f32(storage, layout)?;
-        let (b, rows, dims) = self.dims(layout.shape())?;
-        self.mix.check(b, dims)?;
-        let mut out = vec![0.0; b * dims.queries * rows.hidden];
-        self.mix.forward(
-            b * self.heads,
-            self.heads,
-            dims,
-            |s, q, k, v| rows.gather(qkv, s, q, k, v),
-            |s, o| {
-                for (i, o) in o.chunks_exact(rows.width).enumerate() {
-                    out[rows.output(s, i)..][..rows.width].copy_from_slice(o);
-                }
-            },
-        )?;
-        Ok((CpuStorage::F32(out), Shape::from((b, dims.queries, rows.hidden))))
-    }
-
-    fn bwd(&self, qkv: &Tensor, _out: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let (b, rows, dims) = self.dims(qkv.shape())?;
-        let mut g_qkv = vec![0.0; b * rows.tokens * 3 * rows.hidden];
-        with_values(qkv, |x| {
-            with_values(grad, |g| {
-                self.mix.backward(
-                    b * self.heads,
-                    dims,
-                    |s, q, k, v, gs| {
-                        rows.gather(x, s, q, k, v);
-                        for (i, gs) in gs.chunks_exact_mut(rows.width).enumerate() {
-                            gs.copy_from_slice(&g[rows.output(s, i)..][..rows.width]);
-                        }
-                    },
-                    |s, dq, dk, dv| rows.scatter(&mut g_qkv, s, dq, dk, dv),
-                )
-            })
-        })?;
-        gradient(qkv, || Ok(g_qkv))
-    }
+    let split = |i: usize| qkv.narrow(2, i * h, h)?.reshape((b, l, heads, h / heads))?.transpose(1, 2)?.contiguous();
+    let rows = Tensor::from_vec((0..queries.count).map(|i| queries.row(i) as u32).collect::<Vec<u32>>(), queries.count, qkv.device())?;
+    let q = split(0)?.index_select(&rows, 2)?;
+    attention(&q, &split(1)?, &split(2)?, bias, kept)?.transpose(1, 2)?.reshape((b, queries.count, h))
 }
 
 /// Mish, x·tanh(softplus(x)), element-wise. candle's own `ops::mish` returns
@@ -475,7 +303,7 @@ impl CustomOp1 for MishOp {
 
 /// `f` on the f32 values of `t`: its storage itself when `t` is contiguous
 /// (a backward pass reads activations of several MB), a copy otherwise.
-fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+pub(crate) fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     {
         let (storage, layout) = t.storage_and_layout();
         if let (Storage::Cpu(cpu), Some((start, end))) = (&*storage, layout.contiguous_offsets()) {
@@ -514,9 +342,7 @@ impl CustomOp3 for LinearOp {
         if w_inputs != inputs || b.len() != outputs {
             candle_core::bail!("linear layer [{outputs}, {w_inputs}] with bias {} given input [{rows}, {inputs}]", b.len());
         }
-        // Every row starts as the bias, and the product is added to it.
-        let mut y = b.repeat(rows);
-        matmul(&mut y, x, w, rows, inputs, outputs, false, !self.transposed, true);
+        let mut y = linear_rows(x, w, b, rows, inputs, outputs, self.transposed);
         if self.relu {
             y.iter_mut().for_each(|v| *v = v.max(0.0));
         }
@@ -556,36 +382,58 @@ impl CustomOp3 for LinearOp {
     }
 }
 
-/// A linear layer's gradients of input, weight and bias (those the graph
-/// wants) from the gradient `g` of its output before any activation.
+/// `x · Wᵀ + b` for `rows` rows of `inputs` values, `w` as `[outputs,
+/// inputs]` or, `transposed`, as `Wᵀ` `[inputs, outputs]`.
+pub(crate) fn linear_rows(x: &[f32], w: &[f32], b: &[f32], rows: usize, inputs: usize, outputs: usize, transposed: bool) -> Vec<f32> {
+    // Every row starts as the bias, and the product is added to it.
+    let mut y = b.repeat(rows);
+    matmul(&mut y, x, w, rows, inputs, outputs, false, !transposed, true);
+    y
+}
+
+/// Which of a layer's gradients a backward pass computes.
+#[derive(Clone, Copy)]
+pub(crate) struct Wanted {
+    pub input: bool,
+    pub weight: bool,
+    pub bias: bool,
+}
+
+/// A linear layer's gradients of input, weight and bias (those `wanted`)
+/// from its input `x` `[rows, inputs]`, weight `w` `[outputs, inputs]` and
+/// the gradient `g` `[rows, outputs]` of its output before any activation.
+#[allow(clippy::type_complexity)]
+pub(crate) fn linear_backward(x: &[f32], w: &[f32], g: &[f32], rows: usize, inputs: usize, outputs: usize, wanted: Wanted) -> (Option<Vec<f32>>, Option<Vec<f32>>, Option<Vec<f32>>) {
+    let gx = wanted.input.then(|| {
+        let mut gx = vec![0.0; rows * inputs];
+        matmul(&mut gx, g, w, rows, outputs, inputs, false, false, false);
+        gx
+    });
+    let gw = wanted.weight.then(|| {
+        let mut gw = vec![0.0; outputs * inputs];
+        matmul(&mut gw, g, x, outputs, rows, inputs, true, false, false);
+        gw
+    });
+    let gb = wanted.bias.then(|| {
+        let mut gb = vec![0.0; outputs];
+        column_sums(g, rows, outputs, &mut gb);
+        gb
+    });
+    (gx, gw, gb)
+}
+
+/// [`linear_backward`] on the layer's tensors, for those the graph wants.
 fn linear_gradients(x: &Tensor, w: &Tensor, b: &Tensor, g: &[f32]) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
     let (rows, inputs) = x.dims2()?;
     let outputs = w.dim(0)?;
-    let gx = gradient(x, || {
-        let mut gx = vec![0.0; rows * inputs];
-        with_values(w, |w| {
-            matmul(&mut gx, g, w, rows, outputs, inputs, false, false, false);
-            Ok(())
-        })?;
-        Ok(gx)
-    })?;
-    let gw = gradient(w, || {
-        let mut gw = vec![0.0; outputs * inputs];
-        with_values(x, |x| {
-            matmul(&mut gw, g, x, outputs, rows, inputs, true, false, false);
-            Ok(())
-        })?;
-        Ok(gw)
-    })?;
-    let gb = gradient(b, || {
-        let mut gb = vec![0.0; outputs];
-        column_sums(g, rows, outputs, &mut gb);
-        Ok(gb)
-    })?;
-    Ok((gx, gw, gb))
+    let wanted = Wanted { input: needs_grad(x), weight: needs_grad(w), bias: needs_grad(b) };
+    let (gx, gw, gb) = with_values(x, |xs| with_values(w, |ws| Ok(linear_backward(xs, ws, g, rows, inputs, outputs, wanted))))?;
+    let tensor = |values: Option<Vec<f32>>, t: &Tensor| values.map(|v| Tensor::from_vec(v, t.shape(), &Device::Cpu)).transpose();
+    Ok((tensor(gx, x)?, tensor(gw, w)?, tensor(gb, b)?))
 }
 
 struct LayerNormOp {
+    sums: RowSums,
     /// Each row's mean and 1/std from the forward pass, for the backward one.
     moments: std::sync::Mutex<Vec<(f32, f32)>>,
 }
@@ -597,10 +445,10 @@ impl LayerNormOp {
 }
 
 /// The mean and 1/std of one row.
-fn row_moments(row: &[f32]) -> (f32, f32) {
+fn row_moments(row: &[f32], sums: RowSums) -> (f32, f32) {
     let n = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / n;
-    let variance = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let mean = sums.sum(row, |v| v) / n;
+    let variance = sums.sum(row, |v| (v - mean) * (v - mean)) / n;
     (mean, 1.0 / (variance + LAYER_NORM_EPS as f32).sqrt())
 }
 
@@ -615,53 +463,67 @@ impl CustomOp3 for LayerNormOp {
         if w.len() != width || b.len() != width {
             candle_core::bail!("layer norm of width {} given rows of {width}", w.len());
         }
-        let mut y = vec![0.0; rows * width];
-        let mut moments = Vec::with_capacity(rows);
-        for (out, row) in y.chunks_exact_mut(width).zip(x.chunks_exact(width)) {
-            let (mean, inv_std) = row_moments(row);
-            moments.push((mean, inv_std));
-            for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(w).zip(b) {
-                *o = (v - mean) * inv_std * w + b;
-            }
-        }
+        let (y, moments) = layer_norm_rows(x, w, b, self.sums);
         *self.moments()? = moments;
         Ok((CpuStorage::F32(y), Shape::from((rows, width))))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let moments = self.moments()?;
-        with_values(x, |xs| with_values(w, |ws| with_values(grad, |g| layer_norm_gradients(x, w, b, xs, ws, g, &moments))))
+        let rows = x.dim(0)?;
+        if moments.len() != rows {
+            candle_core::bail!("a layer norm's backward pass over {rows} rows with the moments of {}", moments.len());
+        }
+        let (gx, gw, gb) = with_values(x, |xs| with_values(w, |ws| with_values(grad, |g| Ok(layer_norm_backward(xs, ws, g, &moments)))))?;
+        Ok((gradient(x, || Ok(gx))?, gradient(w, || Ok(gw))?, gradient(b, || Ok(gb))?))
     }
 }
 
-/// The layer norm's gradients of input, weight and bias (those the graph
-/// wants) from the values of `x`, `w` and the upstream gradient `g`, and
-/// the rows' `moments` of the forward pass.
-#[allow(clippy::too_many_arguments)]
-fn layer_norm_gradients(x: &Tensor, w: &Tensor, b: &Tensor, xs: &[f32], ws: &[f32], g: &[f32], moments: &[(f32, f32)]) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-    let (rows, width) = x.dims2()?;
-    if moments.len() != rows {
-        candle_core::bail!("a layer norm's backward pass over {rows} rows with the moments of {}", moments.len());
+/// Layer norm of the rows of `x` (rows of `w.len()` values), their
+/// moments summed as `sums` says, and each row's mean and 1/std for the
+/// backward pass.
+pub(crate) fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], sums: RowSums) -> (Vec<f32>, Vec<(f32, f32)>) {
+    let width = w.len();
+    let mut y = vec![0.0; x.len()];
+    let mut moments = Vec::with_capacity(x.len() / width);
+    for (out, row) in y.chunks_exact_mut(width).zip(x.chunks_exact(width)) {
+        let (mean, inv_std) = row_moments(row, sums);
+        moments.push((mean, inv_std));
+        for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(w).zip(b) {
+            *o = (v - mean) * inv_std * w + b;
+        }
     }
-    let (mut gx, mut gw, mut gb) = (vec![0.0; rows * width], vec![0.0; width], vec![0.0; width]);
+    (y, moments)
+}
+
+/// The layer norm's gradients of input, weight and bias from the rows of
+/// `x`, the weight `w`, the upstream gradient `g` and the rows' `moments`
+/// of the forward pass, its row sums in lanes (only gradients take them).
+pub(crate) fn layer_norm_backward(x: &[f32], w: &[f32], g: &[f32], moments: &[(f32, f32)]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let width = w.len();
+    let (mut gx, mut gw, mut gb) = (vec![0.0; x.len()], vec![0.0; width], vec![0.0; width]);
     let mut normed = vec![0.0; width];
     let mut g_normed = vec![0.0; width];
-    for (((row, g_row), gx_row), &(mean, inv_std)) in xs.chunks_exact(width).zip(g.chunks_exact(width)).zip(gx.chunks_exact_mut(width)).zip(moments) {
+    let mut g_x_normed = vec![0.0; width];
+    for (((row, g_row), gx_row), &(mean, inv_std)) in x.chunks_exact(width).zip(g.chunks_exact(width)).zip(gx.chunks_exact_mut(width)).zip(moments) {
         for i in 0..width {
             normed[i] = (row[i] - mean) * inv_std;
-            g_normed[i] = g_row[i] * ws[i];
+            g_normed[i] = g_row[i] * w[i];
             gw[i] += g_row[i] * normed[i];
             gb[i] += g_row[i];
         }
         // dx = (dx̂ − mean(dx̂) − x̂·mean(dx̂·x̂)) / std
         let n = width as f32;
-        let mean_g = g_normed.iter().sum::<f32>() / n;
-        let mean_gx = g_normed.iter().zip(&normed).map(|(g, x)| g * x).sum::<f32>() / n;
+        let mean_g = RowSums::InLanes.sum(&g_normed, |g| g) / n;
+        for (gx, (g, x)) in g_x_normed.iter_mut().zip(g_normed.iter().zip(&normed)) {
+            *gx = g * x;
+        }
+        let mean_gx = RowSums::InLanes.sum(&g_x_normed, |v| v) / n;
         for i in 0..width {
             gx_row[i] = (g_normed[i] - mean_g - normed[i] * mean_gx) * inv_std;
         }
     }
-    Ok((gradient(x, || Ok(gx))?, gradient(w, || Ok(gw))?, gradient(b, || Ok(gb))?))
+    (gx, gw, gb)
 }
 
 #[cfg(test)]
@@ -741,36 +603,6 @@ mod tests {
                     let differing = a.iter().zip(&b).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
                     assert_eq!(differing, 0, "[{rows}, {inputs}] → {outputs}: {differing} of {} outputs differ", a.len());
                 }
-            }
-        }
-    }
-
-    /// Fused self-attention on a `qkv` tensor against its reference path
-    /// (candle's operations on f64): 2 sequences of 9 tokens, 2 heads of
-    /// width 2, the queries every third token from the second (as the last
-    /// block asks for the state tokens), with a dropout mask.
-    #[test]
-    fn fused_self_attention_matches_candles_operations() {
-        let dev = Device::Cpu;
-        let qkv = data(2 * 9 * 12, 0.5);
-        let queries = QueryRows { first: 1, stride: 3, count: 3 };
-        let bias: Vec<f32> = (0..2 * 3 * 9).map(|i| if (i % 9) > 3 * ((i / 9) % 3) + 1 { -1e9 } else { 0.0 }).collect();
-        let upstream = data(2 * 3 * 4, 7.0);
-        let kept: Vec<f32> = (0..2 * 2 * 3 * 9).map(|i| if i % 5 == 0 { 0.0 } else { 1.25 }).collect();
-        let run = |dtype: DType| {
-            let x = Var::from_tensor(&Tensor::from_slice(&qkv, (2, 9, 12), &dev).unwrap().to_dtype(dtype).unwrap()).unwrap();
-            let bias = Tensor::from_slice(&bias, (2, 1, 3, 9), &dev).unwrap().to_dtype(dtype).unwrap();
-            let out = self_attention(&x, 2, &bias, queries, Some(kept.clone())).unwrap();
-            let upstream = Tensor::from_slice(&upstream, (2, 3, 4), &dev).unwrap().to_dtype(dtype).unwrap();
-            let grads = (&out * upstream).unwrap().sum_all().unwrap().backward().unwrap();
-            let values = |t: &Tensor| t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
-            [values(&out), values(grads.get(&x).unwrap())]
-        };
-        let (fused, reference) = (run(DType::F32), run(DType::F64));
-        for (what, (a, b)) in ["output", "dqkv"].iter().zip(fused.iter().zip(&reference)) {
-            assert_eq!(a.len(), b.len());
-            for (x, y) in a.iter().zip(b) {
-                assert!((x - y).abs() < 1e-5, "{what}: {x} against {y}");
             }
         }
     }

@@ -19,6 +19,7 @@ pub mod baselines;
 pub mod dt_policy;
 mod error;
 pub mod fused;
+mod fused_block;
 pub mod generator;
 pub mod guided_update;
 pub mod probe;

@@ -21,7 +21,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::fused::{attention, self_attention, LayerNorm, Linear, QueryRows};
+use crate::fused::{attention, self_attention, LayerNorm, Linear, QueryRows, RowSums};
+use pd_sim::kernels::needs_grad;
+use crate::fused_block::{self, BlockOp};
 
 /// The model's hyper-parameters (DESIGN section 6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -239,15 +241,55 @@ impl Block {
     }
 
     fn forward(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let x = (x + self.attn.forward(&self.ln_1.forward(x)?, bias, QueryRows::all(x.dim(1)?), mode)?)?;
-        &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
+        if x.dtype() == DType::F32 {
+            return self.fused(x, bias, QueryRows::all(x.dim(1)?), mode);
+        }
+        self.forward_in_layers(x, bias, mode)
     }
 
     /// [`Block::forward`] for the `states` tokens of `x` alone: `[B, T, H]`.
     fn forward_at(&self, x: &Tensor, bias: &Tensor, states: StateTokens, mode: &mut Mode) -> Result<Tensor> {
+        if x.dtype() == DType::F32 {
+            return self.fused(x, &states.of(bias, 2)?, states.rows(), mode);
+        }
+        self.forward_at_in_layers(x, bias, states, mode)
+    }
+
+    /// [`Block::forward`] as the layers' own operations, one node of
+    /// candle's graph each: the maths [`Block::fused`] runs as one (the
+    /// path of other dtypes than f32).
+    fn forward_in_layers(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let x = (x + self.attn.forward(&self.ln_1.forward(x)?, bias, QueryRows::all(x.dim(1)?), mode)?)?;
+        &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
+    }
+
+    /// [`Block::forward_at`] as the layers' own operations.
+    fn forward_at_in_layers(&self, x: &Tensor, bias: &Tensor, states: StateTokens, mode: &mut Mode) -> Result<Tensor> {
         let mixed = self.attn.forward(&self.ln_1.forward(x)?, &states.of(bias, 2)?, states.rows(), mode)?;
         let x = (states.of(x, 1)? + mixed)?;
         &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
+    }
+
+    /// The block for the `queries` tokens of `x` as one operation
+    /// (`fused_block.rs`), `bias` `[B, 1, Lq, L]`, its dropout masks
+    /// drawn in the order the layers draw them.
+    fn fused(&self, x: &Tensor, bias: &Tensor, queries: QueryRows, mode: &mut Mode) -> Result<Tensor> {
+        let (b, l, hidden) = x.dims3()?;
+        let (attn, mlp) = (&self.attn, &self.mlp);
+        let kept_weights = mode.dropout_mask(b * attn.n_head * queries.count * l, attn.dropout);
+        let kept_attn = mode.dropout_mask(b * queries.count * hidden, attn.dropout);
+        let kept_mlp = mode.dropout_mask(b * queries.count * hidden, mlp.dropout);
+        let [ln_1, ln_1_bias] = self.ln_1.parameters();
+        let [c_attn, c_attn_bias] = attn.c_attn.parameters();
+        let [attn_proj, attn_proj_bias] = attn.c_proj.parameters();
+        let [ln_2, ln_2_bias] = self.ln_2.parameters();
+        let [c_fc, c_fc_bias] = mlp.c_fc.parameters();
+        let [mlp_proj, mlp_proj_bias] = mlp.c_proj.parameters();
+        let packed = fused_block::pack(&[ln_1, ln_1_bias, c_attn, c_attn_bias, attn_proj, attn_proj_bias, ln_2, ln_2_bias, c_fc, c_fc_bias, mlp_proj, mlp_proj_bias])?;
+        let inner = c_fc.dim(0)?;
+        let sums = RowSums::for_pass(needs_grad(x) || needs_grad(&packed));
+        let op = BlockOp::new(hidden, inner, attn.n_head, queries, bias, kept_weights, kept_attn, kept_mlp, sums)?;
+        x.contiguous()?.apply_op2(&packed, op)
     }
 
     /// Evaluation over `x` `[B, L, H]`, the tokens that follow those whose

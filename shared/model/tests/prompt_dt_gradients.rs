@@ -84,6 +84,48 @@ fn the_gradient_matches_finite_differences() {
     assert!(checked > 90, "{checked} values checked");
 }
 
+/// Training's f32 path runs each GPT-2 block as one fused operation
+/// (`fused_block.rs`: causal attention by query blocks, dropout inside);
+/// other dtypes run the block's layers in candle's operations. With the
+/// same weights and dropout masks, the f32 model's loss and every
+/// parameter's gradient are the f64 layers' within f32 rounding: over 3
+/// blocks (the last asking for the state tokens alone), 2 heads, a padded
+/// sequence and 27 tokens, several query blocks each.
+#[test]
+fn the_fused_blocks_give_the_layers_loss_and_gradients() {
+    let config = PromptDtConfig { n_layer: 3, dropout: 0.1, ..tiny_config() };
+    let (varmap64, model64) = model(config.clone(), DType::F64);
+    let (varmap32, model32) = model(config, DType::F32);
+    {
+        let (from, to) = (varmap64.data().lock().unwrap(), varmap32.data().lock().unwrap());
+        for (name, var) in to.iter() {
+            var.set(&from[name].as_tensor().to_dtype(DType::F32).unwrap()).unwrap();
+        }
+    }
+    let run = |model: &PromptDt, varmap: &VarMap, dtype: DType| {
+        let (history, prompt) = (tokens(3, 6, 2, 0.0, dtype), tokens(3, 3, 1, 5.0, dtype));
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let loss = model.action_loss(&history, Some(&prompt), None, &mut Mode::Train(&mut rng)).unwrap();
+        let grads = loss.backward().unwrap();
+        let values = |t: &Tensor| t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let vars = varmap.data().lock().unwrap();
+        let per_var: std::collections::BTreeMap<String, Vec<f64>> = vars.iter().map(|(name, var)| (name.clone(), values(grads.get(var.as_tensor()).unwrap()))).collect();
+        (values(&loss)[0], per_var)
+    };
+    let (loss32, grads32) = run(&model32, &varmap32, DType::F32);
+    let (loss64, grads64) = run(&model64, &varmap64, DType::F64);
+    assert!((loss32 - loss64).abs() <= 1e-5 * loss64.abs(), "loss: fused f32 {loss32}, layers f64 {loss64}");
+    assert_eq!(grads32.len(), grads64.len());
+    for (name, g64) in &grads64 {
+        let g32 = &grads32[name];
+        let scale = g64.iter().fold(0f64, |m, v| m.max(v.abs()));
+        assert!(scale > 0.0, "{name}'s gradient is zero");
+        for (i, (a, b)) in g32.iter().zip(g64).enumerate() {
+            assert!((a - b).abs() <= 1e-4 * scale, "{name}[{i}]: fused f32 {a}, layers f64 {b} (largest {scale})");
+        }
+    }
+}
+
 #[test]
 fn gradients_reach_the_prompt_tensors() {
     let (_varmap, model) = model(tiny_config(), DType::F32);

@@ -41,6 +41,69 @@ fn matmul_with(parallelism: Parallelism, dst: &mut [f32], a: &[f32], b: &[f32], 
     }
 }
 
+/// Where a matrix lies in a slice: element (i, j) at `offset + i·rows + j·cols`.
+#[derive(Debug, Clone, Copy)]
+pub struct Strided {
+    pub offset: usize,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl Strided {
+    /// Row-major rows of `width` values (rows apart by `width` or more), from `offset`.
+    pub fn rows(offset: usize, row_stride: usize) -> Strided {
+        Strided { offset, rows: row_stride, cols: 1 }
+    }
+
+    /// The transpose of the matrix `self` places.
+    pub fn t(self) -> Strided {
+        Strided { offset: self.offset, rows: self.cols, cols: self.rows }
+    }
+
+    /// Whether an `r × c` matrix placed so fits in `len` values.
+    fn fits(self, r: usize, c: usize, len: usize) -> bool {
+        r == 0 || c == 0 || self.offset + (r - 1) * self.rows + (c - 1) * self.cols < len
+    }
+}
+
+/// `dst = a · b` (or `+=` with `accumulate`) for `a` `[m, k]`, `b` `[k, n]`
+/// and `dst` `[m, n]` where their [`Strided`] places say, on the calling
+/// thread: an attention's small per-sequence products, read in place from a
+/// layer's output.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_strided(dst: &mut [f32], d: Strided, a: &[f32], sa: Strided, b: &[f32], sb: Strided, m: usize, k: usize, n: usize, accumulate: bool) {
+    assert!(d.fits(m, n, dst.len()) && sa.fits(m, k, a.len()) && sb.fits(k, n, b.len()), "strided matmul operands out of their slices");
+    if m == 0 || n == 0 {
+        return;
+    }
+    let stride = |s: usize| s as isize;
+    // SAFETY: every element the strides address lies in its slice (checked
+    // above); gemm writes only dst's m·n elements.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr().add(d.offset),
+            stride(d.cols),
+            stride(d.rows),
+            accumulate,
+            a.as_ptr().add(sa.offset),
+            stride(sa.cols),
+            stride(sa.rows),
+            b.as_ptr().add(sb.offset),
+            stride(sb.cols),
+            stride(sb.rows),
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
+    }
+}
+
 /// Adds the column sums of the first `n` rows of `g` (rows of `width`) to `into`.
 pub fn column_sums(g: &[f32], n: usize, width: usize, into: &mut [f32]) {
     for row in g.chunks_exact(width).take(n) {
@@ -65,6 +128,36 @@ pub fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout) -> candle_co
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A strided product against the sum written out, over views that skip
+    /// columns and rows and read a transpose in place, with and without
+    /// accumulating; a view past its slice is refused.
+    #[test]
+    fn a_strided_product_is_the_written_out_sum() {
+        let (m, k, n) = (5, 7, 3);
+        let a: Vec<f32> = (0..40 * 3).map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0).collect();
+        let b: Vec<f32> = (0..9 * 12).map(|i| ((i * 53 % 97) as f32 - 48.0) / 30.0).collect();
+        // a: rows 3·8 apart from offset 2; b: the transpose of 3 × 7 rows of 12, from offset 1.
+        let (sa, sb) = (Strided::rows(2, 24), Strided::rows(1, 12).t());
+        let d = Strided { offset: 4, rows: 9, cols: 2 };
+        for accumulate in [false, true] {
+            let start: Vec<f32> = (0..64).map(|i| i as f32 * 0.5).collect();
+            let mut dst = start.clone();
+            matmul_strided(&mut dst, d, &a, sa, &b, sb, m, k, n, accumulate);
+            for i in 0..m {
+                for j in 0..n {
+                    let sum: f32 = (0..k).map(|p| a[sa.offset + i * sa.rows + p * sa.cols] * b[sb.offset + p * sb.rows + j * sb.cols]).sum();
+                    let at = d.offset + i * d.rows + j * d.cols;
+                    let expected = sum + if accumulate { start[at] } else { 0.0 };
+                    assert!((dst[at] - expected).abs() < 1e-4, "({i}, {j}), accumulate {accumulate}: {} against {expected}", dst[at]);
+                }
+            }
+            let untouched = (0..64).filter(|&at| (0..m).all(|i| (0..n).all(|j| at != d.offset + i * d.rows + j * d.cols))).all(|at| dst[at] == start[at]);
+            assert!(untouched, "only the destination's view is written");
+        }
+        let refused = std::panic::catch_unwind(|| matmul_strided(&mut vec![0.0; 8], Strided::rows(0, 3), &a, sa, &b, sb, m, k, n, false));
+        assert!(refused.is_err(), "a destination view past its slice");
+    }
 
     /// Prompt-DT's shapes (60 tokens of width 128, inner 512, for 1 and 32
     /// environments), forward and both backward layouts, and an odd one.
