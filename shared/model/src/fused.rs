@@ -8,8 +8,7 @@
 //! strided reduction, and every intermediate tensor's gradient is allocated
 //! and summed (a profile of a batch-128 step: ~20 % reductions, ~24 %
 //! gradient sums, ~22 % matrix products). Here a linear layer (with its
-//! ReLU or its output's dropout) is one `gemm` call forward and two
-//! backward, and a layer norm one pass over the rows each way. A GPT-2
+//! ReLU) is one `gemm` call forward and two backward, and a layer norm one pass over the rows each way. A GPT-2
 //! block in training is one operation built of the same pieces
 //! (`fused_block.rs`).
 //!
@@ -64,22 +63,14 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with(x, false, None)
+        self.forward_with(x, false)
     }
 
     /// `relu(x · Wᵀ + b)` in one pass each way: the ReLU as candle's own
     /// would give it, without candle's element-wise operations (four of them
     /// backward) over the widest activation of Prompt-DT's MLP.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with(x, true, None)
-    }
-
-    /// `(x · Wᵀ + b) ⊙ kept`, dropout on the output inside the layer's own
-    /// operation, `kept` given by [`Linear::outputs_for`]'s count of values
-    /// (each 0 or 1/(1 − p)); candle's multiplication also took the
-    /// gradient of the constant mask.
-    pub fn forward_dropped(&self, x: &Tensor, kept: Option<Vec<f32>>) -> Result<Tensor> {
-        self.forward_with(x, false, kept)
+        self.forward_with(x, true)
     }
 
     /// The weight `[out, in]` and the bias.
@@ -87,13 +78,7 @@ impl Linear {
         [&self.weight, &self.bias]
     }
 
-    /// How many values the layer's output for `x` has.
-    pub fn outputs_for(&self, x: &Tensor) -> Result<usize> {
-        let (outputs, inputs) = self.weight.dims2()?;
-        Ok(x.elem_count() / inputs * outputs)
-    }
-
-    fn forward_with(&self, x: &Tensor, relu: bool, kept: Option<Vec<f32>>) -> Result<Tensor> {
+    fn forward_with(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         let (outputs, inputs) = self.weight.dims2()?;
         let mut shape = x.dims().to_vec();
         *shape.last_mut().ok_or_else(|| candle_core::Error::Msg("a linear layer needs at least one dimension".into()))? = outputs;
@@ -102,16 +87,12 @@ impl Linear {
         let y = if x.dtype() == DType::F32 {
             match &self.weight_t {
                 // No gradient flows through this product: its backward pass never reads the transposed weight.
-                Some(weight_t) if reads_weight_in_place(rows, outputs) && !needs_grad(x) => flat.contiguous()?.apply_op3(weight_t, &self.bias, LinearOp { relu, kept, transposed: true })?,
-                _ => flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu, kept, transposed: false })?,
+                Some(weight_t) if reads_weight_in_place(rows, outputs) && !needs_grad(x) => flat.contiguous()?.apply_op3(weight_t, &self.bias, LinearOp { relu, transposed: true })?,
+                _ => flat.contiguous()?.apply_op3(&self.weight, &self.bias, LinearOp { relu, transposed: false })?,
             }
         } else {
             let y = flat.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
-            let y = if relu { y.relu()? } else { y };
-            match kept {
-                Some(mask) => (&y * Tensor::from_vec(mask, y.shape(), y.device())?.to_dtype(y.dtype())?)?,
-                None => y,
-            }
+            if relu { y.relu()? } else { y }
         };
         y.reshape(shape)
     }
@@ -321,11 +302,9 @@ fn gradient(t: &Tensor, compute: impl FnOnce() -> Result<Vec<f32>>) -> Result<Op
     Ok(Some(Tensor::from_vec(compute()?, t.shape(), &Device::Cpu)?))
 }
 
-/// A linear layer, its output through a ReLU with `relu`, then times the
-/// dropout mask `kept` if there is one.
+/// A linear layer, its output through a ReLU with `relu`.
 struct LinearOp {
     relu: bool,
-    kept: Option<Vec<f32>>,
     /// The weight is given as `Wᵀ`, `[in, out]` (a frozen layer's inference).
     transposed: bool,
 }
@@ -346,12 +325,6 @@ impl CustomOp3 for LinearOp {
         if self.relu {
             y.iter_mut().for_each(|v| *v = v.max(0.0));
         }
-        if let Some(mask) = &self.kept {
-            if mask.len() != y.len() {
-                candle_core::bail!("a dropout mask of {} values for a linear layer's {} outputs", mask.len(), y.len());
-            }
-            y.iter_mut().zip(mask).for_each(|(v, m)| *v *= m);
-        }
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
 
@@ -359,26 +332,12 @@ impl CustomOp3 for LinearOp {
         if self.transposed {
             candle_core::bail!("a frozen linear layer's inference product has no backward pass");
         }
-        match (self.relu, &self.kept) {
-            (false, None) => with_values(grad, |g| linear_gradients(x, w, b, g)),
-            (relu, kept) => {
-                // Through the mask, then behind the ReLU where the output is
-                // positive (a dropped output is 0, and so is its gradient).
-                let masked: Vec<f32> = with_values(y, |y| {
-                    with_values(grad, |g| {
-                        Ok(g.iter()
-                            .zip(y)
-                            .enumerate()
-                            .map(|(i, (&g, &y))| {
-                                let g = kept.as_ref().map_or(g, |m| g * m[i]);
-                                if relu && y <= 0.0 { 0.0 } else { g }
-                            })
-                            .collect())
-                    })
-                })?;
-                linear_gradients(x, w, b, &masked)
-            }
+        if !self.relu {
+            return with_values(grad, |g| linear_gradients(x, w, b, g));
         }
+        // Behind the ReLU where the output is positive.
+        let passed: Vec<f32> = with_values(y, |y| with_values(grad, |g| Ok(g.iter().zip(y).map(|(&g, &y)| if y <= 0.0 { 0.0 } else { g }).collect())))?;
+        linear_gradients(x, w, b, &passed)
     }
 }
 
@@ -556,17 +515,12 @@ mod tests {
             assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-5, "linear gradient of {:?}", t.shape());
         }
 
-        let kept: Vec<f32> = (0..2 * 3 * 5).map(|i| if i % 4 == 1 { 0.0 } else { 1.25 }).collect();
-        for relu in [false, true] {
-            let op = LinearOp { relu, kept: Some(kept.clone()), transposed: false };
-            let fused = x.reshape((6, 8)).unwrap().apply_op3(&w, &b, op).unwrap().reshape((2, 3, 5)).unwrap();
-            let pre = if relu { reference.relu().unwrap() } else { reference.clone() };
-            let dropped = (&pre * Tensor::from_vec(kept.clone(), (2, 3, 5), &dev).unwrap()).unwrap();
-            assert!(max_diff(&fused, &dropped) < 1e-5);
-            let (gf, gr) = ((fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap(), (dropped * &upstream).unwrap().sum_all().unwrap().backward().unwrap());
-            for t in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
-                assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-5, "dropped linear (ReLU {relu}) gradient of {:?}", t.shape());
-            }
+        let fused = linear.forward_relu(&x).unwrap();
+        let relu = reference.relu().unwrap();
+        assert!(max_diff(&fused, &relu) < 1e-5);
+        let (gf, gr) = ((fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap(), (relu * &upstream).unwrap().sum_all().unwrap().backward().unwrap());
+        for t in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
+            assert!(max_diff(gf.get(t).unwrap(), gr.get(t).unwrap()) < 1e-5, "linear with ReLU: gradient of {:?}", t.shape());
         }
 
         let (lw, lb) = (Var::from_vec(data(8, 4.0), 8, &dev).unwrap(), Var::from_vec(data(8, 5.0), 8, &dev).unwrap());

@@ -135,11 +135,6 @@ impl Mode<'_> {
         }
     }
 
-    /// `linear(x)` with dropout at rate `p` on its output.
-    fn dropped(&mut self, linear: &Linear, x: &Tensor, p: f64) -> Result<Tensor> {
-        let kept = self.dropout_mask(linear.outputs_for(x)?, p);
-        linear.forward_dropped(x, kept)
-    }
 
     fn dropout(&mut self, x: &Tensor, p: f64) -> Result<Tensor> {
         match self.dropout_mask(x.elem_count(), p) {
@@ -170,7 +165,7 @@ impl CausalSelfAttention {
         let (b, l, _) = qkv.dims3()?;
         let kept = mode.dropout_mask(b * self.n_head * queries.count * l, self.dropout);
         let mixed = self_attention(&qkv, self.n_head, bias, queries, kept)?;
-        mode.dropped(&self.c_proj, &mixed, self.dropout)
+        mode.dropout(&self.c_proj.forward(&mixed)?, self.dropout)
     }
 
     /// The queries and the keys and values of `x`, each `[B, heads, L, H/heads]`.
@@ -224,7 +219,7 @@ impl Mlp {
     }
 
     fn forward(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        mode.dropped(&self.c_proj, &self.c_fc.forward_relu(x)?, self.dropout)
+        mode.dropout(&self.c_proj.forward(&self.c_fc.forward_relu(x)?)?, self.dropout)
     }
 }
 
