@@ -8,9 +8,9 @@
 //! strided reduction, and every intermediate tensor's gradient is allocated
 //! and summed (a profile of a batch-128 step: ~20 % reductions, ~24 %
 //! gradient sums, ~22 % matrix products). Here a linear layer (with its
-//! ReLU) is one `gemm` call forward and two backward, and a layer norm one pass over the rows each way. A GPT-2
-//! block in training is one operation built of the same pieces
-//! (`fused_block.rs`).
+//! ReLU) is one `gemm` call forward and two backward, and a layer norm
+//! one pass over the rows each way. A GPT-2 block in training is one
+//! operation built of the same pieces (`fused_block.rs`).
 //!
 //! Only f32 takes the fused path; other dtypes (the f64 finite-difference
 //! test) run the same maths written out in candle operations, and the tests
