@@ -18,7 +18,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor, D};
 use candle_nn::VarBuilder;
-use pd_sim::kernels::{column_sums, contiguous_f32, matmul, needs_grad};
+use pd_sim::kernels::{column_sums, contiguous_f32, matmul, needs_grad, product};
 
 /// `y = x · Wᵀ + b` over the last dimension, `W: [out, in]` (candle-nn's
 /// layout and parameter names, so checkpoints keep their tensor names).
@@ -363,16 +363,8 @@ pub(crate) struct Wanted {
 /// the gradient `g` `[rows, outputs]` of its output before any activation.
 #[allow(clippy::type_complexity)]
 pub(crate) fn linear_backward(x: &[f32], w: &[f32], g: &[f32], rows: usize, inputs: usize, outputs: usize, wanted: Wanted) -> (Option<Vec<f32>>, Option<Vec<f32>>, Option<Vec<f32>>) {
-    let gx = wanted.input.then(|| {
-        let mut gx = vec![0.0; rows * inputs];
-        matmul(&mut gx, g, w, rows, outputs, inputs, false, false, false);
-        gx
-    });
-    let gw = wanted.weight.then(|| {
-        let mut gw = vec![0.0; outputs * inputs];
-        matmul(&mut gw, g, x, outputs, rows, inputs, true, false, false);
-        gw
-    });
+    let gx = wanted.input.then(|| product(g, w, rows, outputs, inputs, false, false));
+    let gw = wanted.weight.then(|| product(g, x, outputs, rows, inputs, true, false));
     let gb = wanted.bias.then(|| {
         let mut gb = vec![0.0; outputs];
         column_sums(g, rows, outputs, &mut gb);

@@ -427,7 +427,9 @@ impl CustomOp2 for BlockOp {
                     }
                     let gp = want_p.then(|| {
                         let parts = [Some(gw_ln_1), Some(gb_ln_1), gw_attn, gb_attn, gw_attn_proj, gb_attn_proj, Some(gw_ln_2), Some(gb_ln_2), gw_fc, gb_fc, gw_mlp_proj, gb_mlp_proj];
-                        parts.into_iter().flatten().flatten().collect::<Vec<f32>>()
+                        let mut packed = Vec::with_capacity(ps.len());
+                        parts.iter().flatten().for_each(|part| packed.extend_from_slice(part));
+                        packed
                     });
                     let gx = want_x.then_some(gx);
                     Ok((gx, gp))

@@ -22,22 +22,49 @@ const THREADED_FROM: usize = 1 << 23;
 /// them, as `PromptDt::next_action` splits its batch) it stays on that thread.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a_t: bool, b_t: bool, accumulate: bool) {
-    let parallelism = match crate::threads::candle_threads() {
+    matmul_with(parallelism_for(m, k, n), dst, a, b, m, k, n, a_t, b_t, accumulate);
+}
+
+/// `a · b` as [`matmul`] gives it, into a new vector that is never
+/// zero-filled: gemm writes every value without reading the destination.
+pub fn product(a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a_t: bool, b_t: bool) -> Vec<f32> {
+    assert!(a.len() >= m * k && b.len() >= k * n, "matmul operands too short");
+    let mut dst: Vec<f32> = Vec::with_capacity(m * n);
+    // SAFETY: `dst` has room for m·n values and the operands hold theirs
+    // (checked above); gemm without accumulating writes each destination
+    // value and reads none, so all are initialised before the length is set.
+    unsafe {
+        gemm_into(parallelism_for(m, k, n), dst.as_mut_ptr(), a, b, m, k, n, a_t, b_t, false);
+        dst.set_len(m * n);
+    }
+    dst
+}
+
+/// Candle's threads for a large product, unless already on one of them.
+fn parallelism_for(m: usize, k: usize, n: usize) -> Parallelism {
+    match crate::threads::candle_threads() {
         threads if threads > 1 && m * n * k >= THREADED_FROM && rayon::current_thread_index().is_none() => Parallelism::Rayon(threads),
         _ => Parallelism::None,
-    };
-    matmul_with(parallelism, dst, a, b, m, k, n, a_t, b_t, accumulate);
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
 fn matmul_with(parallelism: Parallelism, dst: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a_t: bool, b_t: bool, accumulate: bool) {
     assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n, "matmul operands too short");
+    // SAFETY: the slices hold at least m·n, m·k and k·n values (checked above).
+    unsafe { gemm_into(parallelism, dst.as_mut_ptr(), a, b, m, k, n, a_t, b_t, accumulate) }
+}
+
+/// # Safety
+/// `dst` must have room for m·n values, initialised if `accumulate`, and
+/// `a` and `b` hold at least m·k and k·n.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_into(parallelism: Parallelism, dst: *mut f32, a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a_t: bool, b_t: bool, accumulate: bool) {
     let (a_cs, a_rs) = if a_t { (m as isize, 1) } else { (1, k as isize) };
     let (b_cs, b_rs) = if b_t { (k as isize, 1) } else { (1, n as isize) };
-    // SAFETY: the slices hold at least m·n, m·k and k·n values (checked
-    // above) and the strides address exactly those.
+    // SAFETY: the strides address exactly the m·k, k·n and m·n values the caller vouches for.
     unsafe {
-        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, accumulate, a.as_ptr(), a_cs, a_rs, b.as_ptr(), b_cs, b_rs, 1.0, 1.0, false, false, false, parallelism);
+        gemm::gemm(m, n, k, dst, 1, n as isize, accumulate, a.as_ptr(), a_cs, a_rs, b.as_ptr(), b_cs, b_rs, 1.0, 1.0, false, false, false, parallelism);
     }
 }
 
