@@ -182,7 +182,7 @@ mod tests {
             let untouched = (0..64).filter(|&at| (0..m).all(|i| (0..n).all(|j| at != d.offset + i * d.rows + j * d.cols))).all(|at| dst[at] == start[at]);
             assert!(untouched, "only the destination's view is written");
         }
-        let refused = std::panic::catch_unwind(|| matmul_strided(&mut vec![0.0; 8], Strided::rows(0, 3), &a, sa, &b, sb, m, k, n, false));
+        let refused = std::panic::catch_unwind(|| matmul_strided(&mut [0.0; 8], Strided::rows(0, 3), &a, sa, &b, sb, m, k, n, false));
         assert!(refused.is_err(), "a destination view past its slice");
     }
 
