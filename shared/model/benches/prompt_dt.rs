@@ -124,7 +124,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         trainer.step(step).expect("a training step");
         step += 1;
     });
-    // Backward costs about twice the forward pass.
+    // Backward costs about twice the forward pass (its products are twice the forward's).
     let train_gflops = 3.0 * (flops * 128) as f64 / t / 1e9;
     println!("  training, batch 128: {:.0} ms per step, {:.0} segments/s, ~{train_gflops:.1} GFLOP/s (3× forward) = {:.0} % of the matmul ceiling{}", t * 1e3, 128.0 / t, 100.0 * train_gflops / ceiling, of_peak(train_gflops));
     Ok(())

@@ -95,14 +95,25 @@ impl HeadRows {
         Strided::rows(((s / self.heads) * self.queries.count + i) * self.hidden + (s % self.heads) * self.width, self.hidden)
     }
 
-    /// The query blocks of a sequence: the first query of each, how many
-    /// it holds and how many keys (from the first) its queries see.
     fn blocks(self) -> impl Iterator<Item = (usize, usize, usize)> {
-        (0..self.queries.count).step_by(QUERY_BLOCK).map(move |i| {
-            let count = QUERY_BLOCK.min(self.queries.count - i);
-            (i, count, self.queries.row(i + count - 1) + 1)
-        })
+        query_blocks(self.queries)
     }
+}
+
+/// The query blocks of a sequence: the first query of each, how many it
+/// holds and how many keys (from the first) its queries see.
+fn query_blocks(queries: QueryRows) -> impl Iterator<Item = (usize, usize, usize)> {
+    (0..queries.count).step_by(QUERY_BLOCK).map(move |i| {
+        let count = QUERY_BLOCK.min(queries.count - i);
+        (i, count, queries.row(i + count - 1) + 1)
+    })
+}
+
+/// How many (query, key) scores the mix computes for `queries` (and as
+/// many weights it sums values by): each block's queries times the keys
+/// its queries see.
+pub(crate) fn attended_pairs(queries: QueryRows) -> usize {
+    query_blocks(queries).map(|(_, count, seen)| count * seen).sum()
 }
 
 /// Self-attention's mix, softmax(q·kᵀ/√d + bias)·v, its weights times the

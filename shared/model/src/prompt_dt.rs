@@ -47,25 +47,29 @@ impl PromptDtConfig {
     /// Floating-point operations (a multiply-add counts 2) of one forward
     /// pass ([`PromptDt::forward`]) for one sequence of `history_len` steps
     /// and `prompt_len` prompt steps: the token embeddings, every block's
-    /// projections, attention scores and weighted sums (the last block's
-    /// for the history's state tokens alone, after the keys and values of
-    /// all), and the action head. Element-wise work (layer norms, softmax,
-    /// activations) is left out.
+    /// projections, attention scores and weighted sums (as the fused block
+    /// computes them, over the keys each block of queries sees; the last
+    /// block's for the history's state tokens alone, after the keys and
+    /// values of all), and the action head. Element-wise work (layer norms,
+    /// softmax, activations) is left out.
     pub fn forward_flops(&self, history_len: usize, prompt_len: usize) -> u64 {
         let (h, inner) = (self.hidden as u64, self.n_inner as u64);
         let (states, steps) = (history_len as u64, (history_len + prompt_len) as u64);
         let tokens = 3 * steps;
+        let attended = |queries| fused_block::attended_pairs(queries) as u64;
+        let state_rows = StateTokens { first: 3 * prompt_len, steps: history_len }.rows();
         let embed = 2 * steps * h * (1 + self.state_dim as u64 + self.act_dim as u64);
-        let layer = 2 * tokens * h * (3 * h + h + 2 * inner) + 2 * 2 * tokens * tokens * h;
-        let last_layer = 2 * tokens * h * 3 * h + 2 * 2 * states * tokens * h + 2 * states * h * (h + 2 * inner);
+        let layer = 2 * tokens * h * (3 * h + h + 2 * inner) + 2 * 2 * attended(QueryRows::all(tokens as usize)) * h;
+        let last_layer = 2 * tokens * h * 3 * h + 2 * 2 * attended(state_rows) * h + 2 * states * h * (h + 2 * inner);
         let head = 2 * states * h * self.act_dim as u64;
         embed + (self.n_layer as u64 - 1) * layer + last_layer + head
     }
 
     /// Floating-point operations of [`PromptDt::next_action`] for one
     /// sequence, counted as [`PromptDtConfig::forward_flops`] counts them:
-    /// the history's tokens attend over the encoded prompt's, and the last
-    /// layer finishes only the one token the action is read from.
+    /// the history's tokens attend over all keys (candle's attention, the
+    /// encoded prompt's keys and the history's), and the last layer
+    /// finishes only the one token the action is read from.
     pub fn next_action_flops(&self, history_len: usize, prompt_len: usize) -> u64 {
         let (h, inner) = (self.hidden as u64, self.n_inner as u64);
         let tokens = 3 * history_len as u64;
