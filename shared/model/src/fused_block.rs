@@ -6,8 +6,10 @@
 //! for every node and adds each contribution into it; the last block also
 //! copied out its state tokens. Here the block is one node whose inputs are
 //! its tokens and its twelve parameters packed into one vector ([`pack`]),
-//! built of the fused layers' pieces. Its attention reads q, k and v in
-//! place and leaves out the keys causality masks, by blocks of queries
+//! built of the fused layers' pieces. It computes queries for the asking
+//! tokens alone (the last block asks for the state tokens), and its
+//! attention reads q, k and v in place and leaves out the keys causality
+//! masks, by blocks of queries
 //! (in a profile of a batch-128 training step, the attention's forward
 //! pass alone took 5 % of the step, its products a twelfth of all). The
 //! README's speed section has what these changes gained.
@@ -37,7 +39,7 @@ const EXP_IS_ZERO_BELOW: f32 = -104.0;
 
 /// eˣ, with the +0 it rounds to below [`EXP_IS_ZERO_BELOW`] given without
 /// calling `exp`: a masked key's score (its bias −1e9) took glibc's slow
-/// underflow path, 1–3 % of a training step in profiles.
+/// underflow path (0.4 % of a training step in a profile).
 fn exp_or_zero(x: f32) -> f32 {
     if x < EXP_IS_ZERO_BELOW { 0.0 } else { x.exp() }
 }
@@ -51,8 +53,9 @@ struct MixDims {
 }
 
 /// Where sequence `s` (head `s % heads` of batch row `s / heads`) has its
-/// queries, keys and values in `qkv` `[B, L, 3H]` (and their gradients in
-/// a tensor of its shape), and its output rows in `[B, Lq, H]`.
+/// queries in `q` `[B, Lq, H]` (the asking tokens' alone), its keys and
+/// values in `kv` `[B, L, 2H]` (and their gradients in tensors of those
+/// shapes), and its output rows in `[B, Lq, H]`.
 #[derive(Clone, Copy)]
 struct HeadRows {
     heads: usize,
@@ -72,27 +75,17 @@ impl HeadRows {
         Ok((HeadRows { heads, tokens: l, hidden, width, queries }, MixDims { queries: queries.count, keys: l, width }))
     }
 
-    /// Token `token`'s query in `qkv`; its key and value follow at `hidden` and `2 · hidden`.
-    fn token(self, s: usize, token: usize) -> usize {
-        ((s / self.heads) * self.tokens + token) * 3 * self.hidden + (s % self.heads) * self.width
-    }
-
-    /// Sequence `s`'s queries from its `i`-th on.
+    /// Sequence `s`'s rows from its `i`-th query on, in `q`, in the output and in their gradients.
     fn queries_from(self, s: usize, i: usize) -> Strided {
-        Strided::rows(self.token(s, self.queries.row(i)), self.queries.stride * 3 * self.hidden)
+        Strided::rows(((s / self.heads) * self.queries.count + i) * self.hidden + (s % self.heads) * self.width, self.hidden)
     }
 
     fn keys(self, s: usize) -> Strided {
-        Strided::rows(self.token(s, 0) + self.hidden, 3 * self.hidden)
+        Strided::rows((s / self.heads) * self.tokens * 2 * self.hidden + (s % self.heads) * self.width, 2 * self.hidden)
     }
 
     fn values(self, s: usize) -> Strided {
-        Strided::rows(self.token(s, 0) + 2 * self.hidden, 3 * self.hidden)
-    }
-
-    /// Sequence `s`'s output rows from its `i`-th query on.
-    fn outputs_from(self, s: usize, i: usize) -> Strided {
-        Strided::rows(((s / self.heads) * self.queries.count + i) * self.hidden + (s % self.heads) * self.width, self.hidden)
+        Strided { offset: self.keys(s).offset + self.hidden, ..self.keys(s) }
     }
 
     fn blocks(self) -> impl Iterator<Item = (usize, usize, usize)> {
@@ -166,8 +159,8 @@ impl Mix {
         }
     }
 
-    /// The mix of `sequences` sequences (`heads` to a batch row) of `qkv` into `out` `[B, Lq, H]`.
-    fn forward(&self, qkv: &[f32], sequences: usize, rows: HeadRows, dims: MixDims, out: &mut [f32]) -> Result<()> {
+    /// The mix of `sequences` sequences (`heads` to a batch row) of `q` and `kv` into `out` `[B, Lq, H]`.
+    fn forward(&self, q: &[f32], kv: &[f32], sequences: usize, rows: HeadRows, dims: MixDims, out: &mut [f32]) -> Result<()> {
         let MixDims { queries, keys, width } = dims;
         let scale = 1.0 / (width as f32).sqrt();
         let mut weights = vec![0.0; sequences * queries * keys];
@@ -178,7 +171,7 @@ impl Mix {
                 let w = &mut weights[at..at + queries * keys];
                 let bias = &bias[(s / rows.heads) * queries * keys..][..queries * keys];
                 for (first, m, seen) in rows.blocks() {
-                    matmul_strided(w, Strided::rows(first * keys, keys), qkv, rows.queries_from(s, first), qkv, rows.keys(s).t(), m, width, seen, false);
+                    matmul_strided(w, Strided::rows(first * keys, keys), q, rows.queries_from(s, first), kv, rows.keys(s).t(), m, width, seen, false);
                     for i in first..first + m {
                         let (row, bias) = (&mut w[i * keys..][..seen], &bias[i * keys..][..seen]);
                         row.iter_mut().zip(bias).for_each(|(x, b)| *x = *x * scale + b);
@@ -194,7 +187,7 @@ impl Mix {
                         }
                         None => (&w[..], Strided::rows(first * keys, keys)),
                     };
-                    matmul_strided(out, rows.outputs_from(s, first), left, place, qkv, rows.values(s), m, seen, width, false);
+                    matmul_strided(out, rows.queries_from(s, first), left, place, kv, rows.values(s), m, seen, width, false);
                 }
             }
             Ok(())
@@ -204,8 +197,9 @@ impl Mix {
     }
 
     /// The backward pass: from the gradient `g` of the output `[B, Lq, H]`,
-    /// the gradients of q, k and v added into `g_qkv` (zeros before, shaped like `qkv`).
-    fn backward(&self, qkv: &[f32], g: &[f32], sequences: usize, rows: HeadRows, dims: MixDims, g_qkv: &mut [f32]) -> Result<()> {
+    /// the gradients of `q` into `g_q` and of `kv` added into `g_kv` (zeros before, shaped like `kv`).
+    #[allow(clippy::too_many_arguments)]
+    fn backward(&self, q: &[f32], kv: &[f32], g: &[f32], sequences: usize, rows: HeadRows, dims: MixDims, g_q: &mut [f32], g_kv: &mut [f32]) -> Result<()> {
         let MixDims { queries, keys, width } = dims;
         let scale = 1.0 / (width as f32).sqrt();
         let weights = self.weights()?;
@@ -222,8 +216,8 @@ impl Mix {
                     }
                     None => (w, Strided::rows(first * keys, keys)),
                 };
-                matmul_strided(g_qkv, rows.values(s), left, place.t(), g, rows.outputs_from(s, first), seen, m, width, true);
-                matmul_strided(&mut g_weights, Strided::rows(0, seen), g, rows.outputs_from(s, first), qkv, rows.values(s).t(), m, width, seen, false);
+                matmul_strided(g_kv, rows.values(s), left, place.t(), g, rows.queries_from(s, first), seen, m, width, true);
+                matmul_strided(&mut g_weights, Strided::rows(0, seen), g, rows.queries_from(s, first), kv, rows.values(s).t(), m, width, seen, false);
                 for (r, gw) in g_weights.chunks_exact_mut(seen).take(m).enumerate() {
                     let i = first + r;
                     if let Some(mask) = &self.kept {
@@ -234,8 +228,8 @@ impl Mix {
                     let dot: f32 = gw.iter().zip(p).map(|(g, p)| g * p).sum();
                     gw.iter_mut().zip(p).for_each(|(g, p)| *g = p * (*g - dot) * scale);
                 }
-                matmul_strided(g_qkv, rows.queries_from(s, first), &g_weights, Strided::rows(0, seen), qkv, rows.keys(s), m, seen, width, false);
-                matmul_strided(g_qkv, rows.keys(s), &g_weights, Strided::rows(0, seen).t(), qkv, rows.queries_from(s, first), seen, m, width, true);
+                matmul_strided(g_q, rows.queries_from(s, first), &g_weights, Strided::rows(0, seen), kv, rows.keys(s), m, seen, width, false);
+                matmul_strided(g_kv, rows.keys(s), &g_weights, Strided::rows(0, seen).t(), q, rows.queries_from(s, first), seen, m, width, true);
             }
         }
         Ok(())
@@ -289,7 +283,10 @@ impl<'a> Parameters<'a> {
 struct Saved {
     ln_1: Vec<f32>,
     moments_1: Vec<(f32, f32)>,
-    qkv: Vec<f32>,
+    /// The asking tokens' rows of `ln_1` (`None`: all tokens ask).
+    ln_1_asking: Option<Vec<f32>>,
+    q: Vec<f32>,
+    kv: Vec<f32>,
     mixed: Vec<f32>,
     /// The query rows after the attention's residual sum.
     x1: Vec<f32>,
@@ -304,15 +301,15 @@ struct Saved {
 /// `kept_attn` and `kept_mlp` are the dropout masks on the outputs of the
 /// attention's and the MLP's projections.
 pub(crate) struct BlockOp {
-    pub hidden: usize,
-    pub inner: usize,
-    pub heads: usize,
-    pub queries: QueryRows,
+    hidden: usize,
+    inner: usize,
+    heads: usize,
+    queries: QueryRows,
     mix: Mix,
-    pub kept_attn: Option<Vec<f32>>,
-    pub kept_mlp: Option<Vec<f32>>,
+    kept_attn: Option<Vec<f32>>,
+    kept_mlp: Option<Vec<f32>>,
     /// How the layer norms sum their rows.
-    pub sums: RowSums,
+    sums: RowSums,
     saved: Mutex<Option<Saved>>,
 }
 
@@ -334,6 +331,16 @@ impl BlockOp {
         }
         let (rows, dims) = HeadRows::new(l, h, self.heads, self.queries)?;
         Ok((b, rows, dims))
+    }
+
+    /// Adds `rows` `[B·Lq, H]` into the asking rows of `into` `[B, L, H]`.
+    fn add_to_query_rows(&self, into: &mut [f32], rows: &[f32], b: usize, l: usize) {
+        let (h, q) = (self.hidden, self.queries.count);
+        for s in 0..b {
+            for i in 0..q {
+                sum_into(&mut into[(s * l + self.queries.row(i)) * h..][..h], &rows[(s * q + i) * h..][..h]);
+            }
+        }
     }
 
     /// The rows of `x` `[B, L, H]` that ask, `[B·Lq, H]`.
@@ -377,9 +384,15 @@ impl CustomOp2 for BlockOp {
         let (h, l, q) = (self.hidden, rows.tokens, dims.queries);
 
         let (ln_1, moments_1) = layer_norm_rows(x, p.ln_1.0, p.ln_1.1, self.sums);
-        let qkv = linear_rows(&ln_1, p.attn.0, p.attn.1, b * l, h, 3 * h, false);
+        // Queries for the asking tokens alone (the last block asks for a
+        // third of them), keys and values for all: c_attn's rows split.
+        let ln_1_asking = (q < l).then(|| self.query_rows(&ln_1, b, l));
+        let (w_q, w_kv) = p.attn.0.split_at(h * h);
+        let (b_q, b_kv) = p.attn.1.split_at(h);
+        let queries = linear_rows(ln_1_asking.as_ref().unwrap_or(&ln_1), w_q, b_q, b * q, h, h, false);
+        let kv = linear_rows(&ln_1, w_kv, b_kv, b * l, h, 2 * h, false);
         let mut mixed = vec![0.0; b * q * h];
-        self.mix.forward(&qkv, b * self.heads, rows, dims, &mut mixed)?;
+        self.mix.forward(&queries, &kv, b * self.heads, rows, dims, &mut mixed)?;
         let mut attended = linear_rows(&mixed, p.attn_proj.0, p.attn_proj.1, b * q, h, h, false);
         masked(&mut attended, &self.kept_attn)?;
         let mut x1 = self.query_rows(x, b, l);
@@ -392,7 +405,7 @@ impl CustomOp2 for BlockOp {
         masked(&mut out, &self.kept_mlp)?;
         sum_into(&mut out, &x1);
 
-        *self.saved()? = Some(Saved { ln_1, moments_1, qkv, mixed, x1, ln_2, moments_2, fc });
+        *self.saved()? = Some(Saved { ln_1, moments_1, ln_1_asking, q: queries, kv, mixed, x1, ln_2, moments_2, fc });
         Ok((CpuStorage::F32(out), Shape::from((b, q, h))))
     }
 
@@ -426,18 +439,20 @@ impl CustomOp2 for BlockOp {
                     masked(&mut g, &self.kept_attn)?;
                     let (g_mixed, gw_attn_proj, gb_attn_proj) = linear_backward(&saved.mixed, p.attn_proj.0, &g, b * q, h, h, weights);
                     let g_mixed = g_mixed.unwrap_or_default();
-                    let mut g_qkv = vec![0.0; b * l * 3 * h];
-                    self.mix.backward(&saved.qkv, &g_mixed, b * self.heads, rows, dims, &mut g_qkv)?;
+                    let (mut g_q, mut g_kv) = (vec![0.0; b * q * h], vec![0.0; b * l * 2 * h]);
+                    self.mix.backward(&saved.q, &saved.kv, &g_mixed, b * self.heads, rows, dims, &mut g_q, &mut g_kv)?;
                     // ln_1's weights need the gradient of its output as much as the tokens do.
-                    let (g_ln_1, gw_attn, gb_attn) = linear_backward(&saved.ln_1, p.attn.0, &g_qkv, b * l, h, 3 * h, weights);
-                    let (mut gx, gw_ln_1, gb_ln_1) = layer_norm_backward(xs, p.ln_1.0, &g_ln_1.unwrap_or_default(), &saved.moments_1);
-                    for s in 0..b {
-                        for i in 0..q {
-                            sum_into(&mut gx[(s * l + self.queries.row(i)) * h..][..h], &g_x1[(s * q + i) * h..][..h]);
-                        }
-                    }
+                    let (w_q, w_kv) = p.attn.0.split_at(h * h);
+                    let asking = saved.ln_1_asking.as_ref().unwrap_or(&saved.ln_1);
+                    let (g_asking, gw_q, gb_q) = linear_backward(asking, w_q, &g_q, b * q, h, h, weights);
+                    let (g_ln_1, gw_kv, gb_kv) = linear_backward(&saved.ln_1, w_kv, &g_kv, b * l, h, 2 * h, weights);
+                    let mut g_ln_1 = g_ln_1.unwrap_or_default();
+                    self.add_to_query_rows(&mut g_ln_1, &g_asking.unwrap_or_default(), b, l);
+                    let (mut gx, gw_ln_1, gb_ln_1) = layer_norm_backward(xs, p.ln_1.0, &g_ln_1, &saved.moments_1);
+                    self.add_to_query_rows(&mut gx, &g_x1, b, l);
                     let gp = want_p.then(|| {
-                        let parts = [Some(gw_ln_1), Some(gb_ln_1), gw_attn, gb_attn, gw_attn_proj, gb_attn_proj, Some(gw_ln_2), Some(gb_ln_2), gw_fc, gb_fc, gw_mlp_proj, gb_mlp_proj];
+                        // c_attn's weight rows and bias are the queries' first, then the keys' and values'.
+                        let parts = [Some(gw_ln_1), Some(gb_ln_1), gw_q, gw_kv, gb_q, gb_kv, gw_attn_proj, gb_attn_proj, Some(gw_ln_2), Some(gb_ln_2), gw_fc, gb_fc, gw_mlp_proj, gb_mlp_proj];
                         let mut packed = Vec::with_capacity(ps.len());
                         parts.iter().flatten().for_each(|part| packed.extend_from_slice(part));
                         packed

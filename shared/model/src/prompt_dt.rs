@@ -49,9 +49,9 @@ impl PromptDtConfig {
     /// and `prompt_len` prompt steps: the token embeddings, every block's
     /// projections, attention scores and weighted sums (as the fused block
     /// computes them, over the keys each block of queries sees; the last
-    /// block's for the history's state tokens alone, after the keys and
-    /// values of all), and the action head. Element-wise work (layer norms,
-    /// softmax, activations) is left out.
+    /// block's queries and everything after them for the history's state
+    /// tokens alone, its keys and values for all), and the action head.
+    /// Element-wise work (layer norms, softmax, activations) is left out.
     pub fn forward_flops(&self, history_len: usize, prompt_len: usize) -> u64 {
         let (h, inner) = (self.hidden as u64, self.n_inner as u64);
         let (states, steps) = (history_len as u64, (history_len + prompt_len) as u64);
@@ -60,7 +60,8 @@ impl PromptDtConfig {
         let state_rows = StateTokens { first: 3 * prompt_len, steps: history_len }.rows();
         let embed = 2 * steps * h * (1 + self.state_dim as u64 + self.act_dim as u64);
         let layer = 2 * tokens * h * (3 * h + h + 2 * inner) + 2 * 2 * attended(QueryRows::all(tokens as usize)) * h;
-        let last_layer = 2 * tokens * h * 3 * h + 2 * 2 * attended(state_rows) * h + 2 * states * h * (h + 2 * inner);
+        // The last block's queries are the state tokens'; keys and values are every token's.
+        let last_layer = 2 * tokens * h * 2 * h + 2 * states * h * h + 2 * 2 * attended(state_rows) * h + 2 * states * h * (h + 2 * inner);
         let head = 2 * states * h * self.act_dim as u64;
         embed + (self.n_layer as u64 - 1) * layer + last_layer + head
     }
