@@ -88,9 +88,6 @@ impl HeadRows {
         Strided { offset: self.keys(s).offset + self.hidden, ..self.keys(s) }
     }
 
-    fn blocks(self) -> impl Iterator<Item = (usize, usize, usize)> {
-        query_blocks(self.queries)
-    }
 }
 
 /// The query blocks of a sequence: the first query of each, how many it
@@ -149,13 +146,22 @@ impl Mix {
         })
     }
 
-    /// `m` rows of `seen` weights from `w` times those of the dropout
-    /// `mask` (both rows of `keys`) into `into`, rows of `seen`: the
-    /// weighted sum's left operand with dropout.
-    fn dropped(mask: &[f32], w: &[f32], keys: usize, m: usize, seen: usize, into: &mut [f32]) {
-        for r in 0..m {
-            let (w, mask) = (&w[r * keys..][..seen], &mask[r * keys..][..seen]);
-            into[r * seen..][..seen].iter_mut().zip(w.iter().zip(mask)).for_each(|(d, (w, m))| *d = w * m);
+    /// The weighted sum's left operand for the query block from `first`
+    /// (`m` queries seeing `seen` keys) of a sequence whose weights `w`
+    /// start at `at` of all sequences': `w`'s own rows, or with dropout
+    /// their product with the mask's, written into `dropped`; and where
+    /// the operand's rows lie.
+    #[allow(clippy::too_many_arguments)]
+    fn weights_times_mask<'a>(&self, w: &'a [f32], at: usize, first: usize, m: usize, seen: usize, keys: usize, dropped: &'a mut [f32]) -> (&'a [f32], Strided) {
+        match &self.kept {
+            Some(mask) => {
+                for r in 0..m {
+                    let (w, mask) = (&w[(first + r) * keys..][..seen], &mask[at + (first + r) * keys..][..seen]);
+                    dropped[r * seen..][..seen].iter_mut().zip(w.iter().zip(mask)).for_each(|(d, (w, m))| *d = w * m);
+                }
+                (dropped, Strided::rows(0, seen))
+            }
+            None => (w, Strided::rows(first * keys, keys)),
         }
     }
 
@@ -170,7 +176,7 @@ impl Mix {
                 let at = s * queries * keys;
                 let w = &mut weights[at..at + queries * keys];
                 let bias = &bias[(s / rows.heads) * queries * keys..][..queries * keys];
-                for (first, m, seen) in rows.blocks() {
+                for (first, m, seen) in query_blocks(rows.queries) {
                     matmul_strided(w, Strided::rows(first * keys, keys), q, rows.queries_from(s, first), kv, rows.keys(s).t(), m, width, seen, false);
                     for i in first..first + m {
                         let (row, bias) = (&mut w[i * keys..][..seen], &bias[i * keys..][..seen]);
@@ -180,13 +186,7 @@ impl Mix {
                         let sum: f32 = row.iter().sum();
                         row.iter_mut().for_each(|x| *x /= sum);
                     }
-                    let (left, place) = match &self.kept {
-                        Some(mask) => {
-                            Mix::dropped(&mask[at + first * keys..], &w[first * keys..], keys, m, seen, &mut dropped);
-                            (&dropped[..], Strided::rows(0, seen))
-                        }
-                        None => (&w[..], Strided::rows(first * keys, keys)),
-                    };
+                    let (left, place) = self.weights_times_mask(w, at, first, m, seen, keys, &mut dropped);
                     matmul_strided(out, rows.queries_from(s, first), left, place, kv, rows.values(s), m, seen, width, false);
                 }
             }
@@ -207,15 +207,9 @@ impl Mix {
         for s in 0..sequences {
             let at = s * queries * keys;
             let w = &weights[at..at + queries * keys];
-            for (first, m, seen) in rows.blocks() {
+            for (first, m, seen) in query_blocks(rows.queries) {
                 // out = (P ⊙ M)·v: dv = (P ⊙ M)ᵀ·g, dP = (g·vᵀ) ⊙ M.
-                let (left, place) = match &self.kept {
-                    Some(mask) => {
-                        Mix::dropped(&mask[at + first * keys..], &w[first * keys..], keys, m, seen, &mut dropped);
-                        (&dropped[..], Strided::rows(0, seen))
-                    }
-                    None => (w, Strided::rows(first * keys, keys)),
-                };
+                let (left, place) = self.weights_times_mask(w, at, first, m, seen, keys, &mut dropped);
                 matmul_strided(g_kv, rows.values(s), left, place.t(), g, rows.queries_from(s, first), seen, m, width, true);
                 matmul_strided(&mut g_weights, Strided::rows(0, seen), g, rows.queries_from(s, first), kv, rows.values(s).t(), m, width, seen, false);
                 for (r, gw) in g_weights.chunks_exact_mut(seen).take(m).enumerate() {

@@ -21,8 +21,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::fused::{attention, self_attention, LayerNorm, Linear, QueryRows, RowSums};
 use pd_sim::kernels::needs_grad;
+
+use crate::fused::{attention, self_attention, LayerNorm, Linear, QueryRows, RowSums};
 use crate::fused_block::{self, BlockOp};
 
 /// The model's hyper-parameters (DESIGN section 6).
@@ -139,7 +140,6 @@ impl Mode<'_> {
             _ => None,
         }
     }
-
 
     fn dropout(&mut self, x: &Tensor, p: f64) -> Result<Tensor> {
         match self.dropout_mask(x.elem_count(), p) {

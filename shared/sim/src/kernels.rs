@@ -55,16 +55,32 @@ fn matmul_with(parallelism: Parallelism, dst: &mut [f32], a: &[f32], b: &[f32], 
     unsafe { gemm_into(parallelism, dst.as_mut_ptr(), a, b, m, k, n, a_t, b_t, accumulate) }
 }
 
+/// [`gemm_placed`] for `dst` `[m, n]` row-major and `a`, `b` row-major or,
+/// with `a_t`, `b_t`, stored transposed.
+///
 /// # Safety
-/// `dst` must have room for m·n values, initialised if `accumulate`, and
-/// `a` and `b` hold at least m·k and k·n.
+/// As [`gemm_placed`]: `dst` must have room for m·n values, initialised if
+/// `accumulate`, and `a` and `b` hold at least m·k and k·n.
 #[allow(clippy::too_many_arguments)]
 unsafe fn gemm_into(parallelism: Parallelism, dst: *mut f32, a: &[f32], b: &[f32], m: usize, k: usize, n: usize, a_t: bool, b_t: bool, accumulate: bool) {
-    let (a_cs, a_rs) = if a_t { (m as isize, 1) } else { (1, k as isize) };
-    let (b_cs, b_rs) = if b_t { (k as isize, 1) } else { (1, n as isize) };
-    // SAFETY: the strides address exactly the m·k, k·n and m·n values the caller vouches for.
+    let place = |transposed: bool, rows: usize, cols: usize| if transposed { Strided::rows(0, rows).t() } else { Strided::rows(0, cols) };
+    // SAFETY: passed on from the caller.
+    unsafe { gemm_placed(parallelism, dst, Strided::rows(0, n), a, place(a_t, m, k), b, place(b_t, k, n), m, k, n, accumulate) }
+}
+
+/// gemm's `dst = a · b` (or `+=` with `accumulate`) for the places `d`,
+/// `sa` and `sb` say.
+///
+/// # Safety
+/// Every element the places address for `[m, n]`, `[m, k]` and `[k, n]`
+/// lies in `dst`'s allocation and in `a` and `b`; `dst`'s are initialised
+/// if `accumulate` (gemm reads none of them otherwise).
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_placed(parallelism: Parallelism, dst: *mut f32, d: Strided, a: &[f32], sa: Strided, b: &[f32], sb: Strided, m: usize, k: usize, n: usize, accumulate: bool) {
+    let stride = |s: usize| s as isize;
+    // SAFETY: the caller vouches for every address the places give.
     unsafe {
-        gemm::gemm(m, n, k, dst, 1, n as isize, accumulate, a.as_ptr(), a_cs, a_rs, b.as_ptr(), b_cs, b_rs, 1.0, 1.0, false, false, false, parallelism);
+        gemm::gemm(m, n, k, dst.add(d.offset), stride(d.cols), stride(d.rows), accumulate, a.as_ptr().add(sa.offset), stride(sa.cols), stride(sa.rows), b.as_ptr().add(sb.offset), stride(sb.cols), stride(sb.rows), 1.0, 1.0, false, false, false, parallelism);
     }
 }
 
@@ -77,7 +93,7 @@ pub struct Strided {
 }
 
 impl Strided {
-    /// Row-major rows of `width` values (rows apart by `width` or more), from `offset`.
+    /// Row-major rows `row_stride` values apart, from `offset`.
     pub fn rows(offset: usize, row_stride: usize) -> Strided {
         Strided { offset, rows: row_stride, cols: 1 }
     }
@@ -103,32 +119,8 @@ pub fn matmul_strided(dst: &mut [f32], d: Strided, a: &[f32], sa: Strided, b: &[
     if m == 0 || n == 0 {
         return;
     }
-    let stride = |s: usize| s as isize;
-    // SAFETY: every element the strides address lies in its slice (checked
-    // above); gemm writes only dst's m·n elements.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr().add(d.offset),
-            stride(d.cols),
-            stride(d.rows),
-            accumulate,
-            a.as_ptr().add(sa.offset),
-            stride(sa.cols),
-            stride(sa.rows),
-            b.as_ptr().add(sb.offset),
-            stride(sb.cols),
-            stride(sb.rows),
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            Parallelism::None,
-        );
-    }
+    // SAFETY: every element the places address lies in its slice (checked above).
+    unsafe { gemm_placed(Parallelism::None, dst.as_mut_ptr(), d, a, sa, b, sb, m, k, n, accumulate) }
 }
 
 /// Adds the column sums of the first `n` rows of `g` (rows of `width`) to `into`.
