@@ -97,9 +97,15 @@ fn the_fused_blocks_give_the_layers_loss_and_gradients() {
     let (varmap64, model64) = model(config.clone(), DType::F64);
     let (varmap32, model32) = model(config, DType::F32);
     {
+        // The same weights in both, made from the names' order (candle's initialisers are unseeded).
         let (from, to) = (varmap64.data().lock().unwrap(), varmap32.data().lock().unwrap());
-        for (name, var) in to.iter() {
-            var.set(&from[name].as_tensor().to_dtype(DType::F32).unwrap()).unwrap();
+        let mut names: Vec<&String> = from.keys().collect();
+        names.sort();
+        for (i, name) in names.into_iter().enumerate() {
+            let var = &from[name];
+            let weights = Tensor::from_vec(values(var.elem_count(), i as f64).iter().map(|v| 0.3 * v).collect::<Vec<f64>>(), var.shape(), &Device::Cpu).unwrap();
+            var.set(&weights).unwrap();
+            to[name].set(&weights.to_dtype(DType::F32).unwrap()).unwrap();
         }
     }
     let run = |model: &PromptDt, varmap: &VarMap, dtype: DType| {
