@@ -146,26 +146,76 @@ impl RowSums {
         if with_gradients { RowSums::InLanes } else { RowSums::InOrder }
     }
 
-    fn sum(self, values: &[f32], value: impl Fn(f32) -> f32) -> f32 {
+    /// Each row's mean and 1/std, `x` being rows of `width` values.
+    fn moments(self, x: &[f32], width: usize) -> Vec<(f32, f32)> {
+        let mut moments = Vec::with_capacity(x.len() / width);
         match self {
-            RowSums::InOrder => values.iter().map(|&v| value(v)).sum(),
+            RowSums::InOrder => {
+                let mut groups = x.chunks_exact(ROWS_AT_ONCE * width);
+                for group in groups.by_ref() {
+                    moments.extend(in_order_moments::<ROWS_AT_ONCE>(group, width));
+                }
+                for row in groups.remainder().chunks_exact(width) {
+                    moments.extend(in_order_moments::<1>(row, width));
+                }
+            }
             RowSums::InLanes => {
-                const LANES: usize = 8;
-                let mut lanes = [0.0f32; LANES];
-                let chunks = values.chunks_exact(LANES);
-                let rest = chunks.remainder();
-                for chunk in chunks {
-                    for (lane, &v) in lanes.iter_mut().zip(chunk) {
-                        *lane += value(v);
-                    }
+                let n = width as f32;
+                for row in x.chunks_exact(width) {
+                    let mean = in_lanes(row, |v| v) / n;
+                    let variance = in_lanes(row, |v| (v - mean) * (v - mean)) / n;
+                    moments.push((mean, 1.0 / (variance + LAYER_NORM_EPS as f32).sqrt()));
                 }
-                for (lane, &v) in lanes.iter_mut().zip(rest) {
-                    *lane += value(v);
-                }
-                ((lanes[0] + lanes[4]) + (lanes[2] + lanes[6])) + ((lanes[1] + lanes[5]) + (lanes[3] + lanes[7]))
             }
         }
+        moments
     }
+}
+
+/// How many rows [`RowSums::InOrder`] sums side by side.
+const ROWS_AT_ONCE: usize = 8;
+
+/// The mean and 1/std of each of the `ROWS` rows of `width` values in
+/// `group`, each row's values added one after another as `Iterator::sum`
+/// adds them (from its empty sum on), so bit for bit. One row's adds each
+/// wait on the one before; the rows' chains are independent and run side
+/// by side (the layer norms were a ninth of an action in a profile of
+/// inference, summed row by row).
+// `j` indexes all the rows' slices at once.
+#[allow(clippy::needless_range_loop)]
+fn in_order_moments<const ROWS: usize>(group: &[f32], width: usize) -> [(f32, f32); ROWS] {
+    let n = width as f32;
+    let rows: [&[f32]; ROWS] = std::array::from_fn(|r| &group[r * width..(r + 1) * width]);
+    let empty: f32 = std::iter::empty::<f32>().sum();
+    let mut sums = [empty; ROWS];
+    for j in 0..width {
+        let column: [f32; ROWS] = std::array::from_fn(|r| rows[r][j]);
+        sums = std::array::from_fn(|r| sums[r] + column[r]);
+    }
+    let means = sums.map(|sum| sum / n);
+    let mut squares = [empty; ROWS];
+    for j in 0..width {
+        let column: [f32; ROWS] = std::array::from_fn(|r| rows[r][j] - means[r]);
+        squares = std::array::from_fn(|r| squares[r] + column[r] * column[r]);
+    }
+    std::array::from_fn(|r| (means[r], 1.0 / (squares[r] / n + LAYER_NORM_EPS as f32).sqrt()))
+}
+
+/// The sum of `value` over `values` in eight interleaved partial sums ([`RowSums::InLanes`]).
+fn in_lanes(values: &[f32], value: impl Fn(f32) -> f32) -> f32 {
+    const LANES: usize = 8;
+    let mut lanes = [0.0f32; LANES];
+    let chunks = values.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        for (lane, &v) in lanes.iter_mut().zip(chunk) {
+            *lane += value(v);
+        }
+    }
+    for (lane, &v) in lanes.iter_mut().zip(rest) {
+        *lane += value(v);
+    }
+    ((lanes[0] + lanes[4]) + (lanes[2] + lanes[6])) + ((lanes[1] + lanes[5]) + (lanes[3] + lanes[7]))
 }
 
 /// Layer norm written out in differentiable candle operations (candle's
@@ -395,14 +445,6 @@ impl LayerNormOp {
     }
 }
 
-/// The mean and 1/std of one row.
-fn row_moments(row: &[f32], sums: RowSums) -> (f32, f32) {
-    let n = row.len() as f32;
-    let mean = sums.sum(row, |v| v) / n;
-    let variance = sums.sum(row, |v| (v - mean) * (v - mean)) / n;
-    (mean, 1.0 / (variance + LAYER_NORM_EPS as f32).sqrt())
-}
-
 impl CustomOp3 for LayerNormOp {
     fn name(&self) -> &'static str {
         "pd-layer-norm"
@@ -436,10 +478,8 @@ impl CustomOp3 for LayerNormOp {
 pub(crate) fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], sums: RowSums) -> (Vec<f32>, Vec<(f32, f32)>) {
     let width = w.len();
     let mut y = vec![0.0; x.len()];
-    let mut moments = Vec::with_capacity(x.len() / width);
-    for (out, row) in y.chunks_exact_mut(width).zip(x.chunks_exact(width)) {
-        let (mean, inv_std) = row_moments(row, sums);
-        moments.push((mean, inv_std));
+    let moments = sums.moments(x, width);
+    for ((out, row), &(mean, inv_std)) in y.chunks_exact_mut(width).zip(x.chunks_exact(width)).zip(&moments) {
         for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(w).zip(b) {
             *o = (v - mean) * inv_std * w + b;
         }
@@ -465,11 +505,11 @@ pub(crate) fn layer_norm_backward(x: &[f32], w: &[f32], g: &[f32], moments: &[(f
         }
         // dx = (dx̂ − mean(dx̂) − x̂·mean(dx̂·x̂)) / std
         let n = width as f32;
-        let mean_g = RowSums::InLanes.sum(&g_normed, |g| g) / n;
+        let mean_g = in_lanes(&g_normed, |g| g) / n;
         for (gx, (g, x)) in g_x_normed.iter_mut().zip(g_normed.iter().zip(&normed)) {
             *gx = g * x;
         }
-        let mean_gx = RowSums::InLanes.sum(&g_x_normed, |v| v) / n;
+        let mean_gx = in_lanes(&g_x_normed, |v| v) / n;
         for i in 0..width {
             gx_row[i] = (g_normed[i] - mean_g - normed[i] * mean_gx) * inv_std;
         }
@@ -549,6 +589,28 @@ mod tests {
                     let differing = a.iter().zip(&b).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
                     assert_eq!(differing, 0, "[{rows}, {inputs}] → {outputs}: {differing} of {} outputs differ", a.len());
                 }
+            }
+        }
+    }
+
+    /// Inference's layer-norm moments, eight rows at a time, are each row
+    /// summed alone by `Iterator::sum` bit for bit (the committed
+    /// evaluation results depend on it), for row counts with and without a
+    /// remainder and rows of zeros of either sign.
+    #[test]
+    fn in_order_moments_are_each_rows_own_sums() {
+        let width = 128;
+        for rows in [1, 7, 8, 9, 60, 75] {
+            let mut x = data(rows * width, 0.3);
+            x.iter_mut().enumerate().for_each(|(i, v)| *v *= 1.0 + (i % 13) as f32 * 40.0);
+            x[..width].fill(-0.0);
+            let moments = RowSums::InOrder.moments(&x, width);
+            assert_eq!(moments.len(), rows);
+            for (row, &(mean, inv_std)) in x.chunks_exact(width).zip(&moments) {
+                let row_mean = row.iter().sum::<f32>() / width as f32;
+                let variance = row.iter().map(|&v| (v - row_mean) * (v - row_mean)).sum::<f32>() / width as f32;
+                let row_inv_std = 1.0 / (variance + LAYER_NORM_EPS as f32).sqrt();
+                assert_eq!((mean.to_bits(), inv_std.to_bits()), (row_mean.to_bits(), row_inv_std.to_bits()), "{rows} rows");
             }
         }
     }
