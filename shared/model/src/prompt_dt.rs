@@ -240,33 +240,23 @@ impl Block {
         Ok(Block { ln_1: LayerNorm::new(config.hidden, vb.pp("ln_1"))?, attn: CausalSelfAttention::new(config, vb.pp("attn"))?, ln_2: LayerNorm::new(config.hidden, vb.pp("ln_2"))?, mlp: Mlp::new(config, vb.pp("mlp"))? })
     }
 
-    fn forward(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+    /// The block's output `[B, L, H]` for every token of `x`, or `[B, T, H]`
+    /// for the `states` tokens alone; `bias` `[B, 1, L, L]`. f32 runs it as
+    /// one operation ([`Block::fused`]), other dtypes as the layers' own
+    /// operations, one node of candle's graph each (the same maths).
+    fn forward(&self, x: &Tensor, bias: &Tensor, states: Option<StateTokens>, mode: &mut Mode) -> Result<Tensor> {
+        let (bias, queries) = match states {
+            Some(states) => (states.of(bias, 2)?, states.rows()),
+            None => (bias.clone(), QueryRows::all(x.dim(1)?)),
+        };
         if x.dtype() == DType::F32 {
-            return self.fused(x, bias, QueryRows::all(x.dim(1)?), mode);
+            return self.fused(x, &bias, queries, mode);
         }
-        self.forward_in_layers(x, bias, mode)
-    }
-
-    /// [`Block::forward`] for the `states` tokens of `x` alone: `[B, T, H]`.
-    fn forward_at(&self, x: &Tensor, bias: &Tensor, states: StateTokens, mode: &mut Mode) -> Result<Tensor> {
-        if x.dtype() == DType::F32 {
-            return self.fused(x, &states.of(bias, 2)?, states.rows(), mode);
-        }
-        self.forward_at_in_layers(x, bias, states, mode)
-    }
-
-    /// [`Block::forward`] as the layers' own operations, one node of
-    /// candle's graph each: the maths [`Block::fused`] runs as one (the
-    /// path of other dtypes than f32).
-    fn forward_in_layers(&self, x: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let x = (x + self.attn.forward(&self.ln_1.forward(x)?, bias, QueryRows::all(x.dim(1)?), mode)?)?;
-        &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
-    }
-
-    /// [`Block::forward_at`] as the layers' own operations.
-    fn forward_at_in_layers(&self, x: &Tensor, bias: &Tensor, states: StateTokens, mode: &mut Mode) -> Result<Tensor> {
-        let mixed = self.attn.forward(&self.ln_1.forward(x)?, &states.of(bias, 2)?, states.rows(), mode)?;
-        let x = (states.of(x, 1)? + mixed)?;
+        let residual = match states {
+            Some(states) => states.of(x, 1)?,
+            None => x.clone(),
+        };
+        let x = (residual + self.attn.forward(&self.ln_1.forward(x)?, &bias, queries, mode)?)?;
         &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
     }
 
@@ -430,13 +420,13 @@ impl PromptDt {
         let mut x = mode.dropout(&x, self.config.dropout)?;
         let (last, blocks) = self.blocks.split_last().ok_or_else(|| candle_core::Error::Msg("Prompt-DT has no layers".into()))?;
         for (layer, block) in blocks.iter().enumerate() {
-            x = adapted(adaptor, layer, block.forward(&x, &bias, mode)?)?;
+            x = adapted(adaptor, layer, block.forward(&x, &bias, None, mode)?)?;
         }
         // Actions are read from the history's state tokens alone: the last
         // block finishes only those (a third of its tokens, and 19 % of the
         // pass's products at the cpu scale's lengths).
         let states = StateTokens { first: prompt_len, steps: t };
-        let x = adapted(adaptor, blocks.len(), last.forward_at(&x, &bias, states, mode)?)?;
+        let x = adapted(adaptor, blocks.len(), last.forward(&x, &bias, Some(states), mode)?)?;
         self.predict_action.forward(&self.ln_f.forward(&x)?)?.tanh()
     }
 
