@@ -18,7 +18,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor, D};
 use candle_nn::VarBuilder;
-use pd_sim::kernels::{column_sums, contiguous_f32, matmul, needs_grad, product};
+use pd_sim::kernels::{column_sums, contiguous_f32, matmul, matmul_strided, needs_grad, product, Strided};
 
 /// `y = x · Wᵀ + b` over the last dimension, `W: [out, in]` (candle-nn's
 /// layout and parameter names, so checkpoints keep their tensor names).
@@ -227,12 +227,22 @@ pub fn layer_norm_reference(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Resul
     normed.broadcast_mul(weight)?.broadcast_add(bias)
 }
 
-/// Attention's mix in candle's operations: softmax(q·kᵀ/√d + bias)·v, the
-/// weights times the dropout mask `kept` (each 0 or 1/(1 − p)) if there is
-/// one, for `q` `[B, heads, Lq, d]`, `k` and `v` `[B, heads, Lk, d]` and
-/// `bias` `[B, 1, Lq, Lk]`: `[B, heads, Lq, d]`. Evaluation over cached keys
-/// and values runs it; [`self_attention`] is the fused form training takes.
+/// Attention's mix: softmax(q·kᵀ/√d + bias)·v, the weights times the
+/// dropout mask `kept` (each 0 or 1/(1 − p)) if there is one, for `q`
+/// `[B, heads, Lq, d]`, `k` and `v` `[B, heads, Lk, d]` and `bias`
+/// `[B, 1, Lq, Lk]`: `[B, heads, Lq, d]`. Evaluation over cached keys and
+/// values runs it on slices ([`attention_in_eval`]); where gradients flow,
+/// or for other dtypes, it is candle's operations ([`attention_in_candle`]).
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, kept: Option<Vec<f32>>) -> Result<Tensor> {
+    if q.dtype() == DType::F32 && kept.is_none() && ![q, k, v, bias].into_iter().any(needs_grad) {
+        return attention_in_eval(q, k, v, bias);
+    }
+    attention_in_candle(q, k, v, bias, kept)
+}
+
+/// [`attention`] in candle's operations (softmax as `candle_nn::ops::softmax`,
+/// whose gradient flows, DESIGN section 6).
+fn attention_in_candle(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, kept: Option<Vec<f32>>) -> Result<Tensor> {
     let scores = (q.matmul(&k.t()?)? / (q.dim(3)? as f64).sqrt())?.broadcast_add(bias)?;
     let weights = candle_nn::ops::softmax(&scores, D::Minus1)?;
     let weights = match kept {
@@ -240,6 +250,66 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, kept: Option
         None => weights,
     };
     weights.matmul(v)
+}
+
+/// [`attention`] where no gradient flows and nothing is dropped (f32
+/// evaluation over cached keys and values), on slices: per sequence and
+/// head, the same two gemm products and the same element-wise steps in the
+/// same order as [`attention_in_candle`]'s operations (its scaling `v · (1/√d) + 0`,
+/// the bias, the row's maximum, `exp`, its row sum `VecOps::vec_reduce_sum`
+/// and the division), so the weights and outputs are theirs bit for bit
+/// (`attention_in_eval_is_candles_bit_for_bit`), without their eight
+/// intermediate tensors and with a masked key's `exp` skipped
+/// ([`exp_or_zero`]): the attention's element-wise work was 7 % of 32
+/// environments' action in a profile, its products another 7 %.
+fn attention_in_eval(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let (b, heads, lq, d) = q.dims4()?;
+    let lk = k.dim(2)?;
+    if k.dims4()? != (b, heads, lk, d) || v.dims4()? != (b, heads, lk, d) || bias.dims4()? != (b, 1, lq, lk) {
+        candle_core::bail!("attention of queries {:?} over keys {:?} and values {:?} with a bias {:?}", q.dims(), k.dims(), v.dims(), bias.dims());
+    }
+    // As candle's `Tensor / f64`: an affine map by the reciprocal, taken in f64.
+    let scale = (1.0 / (d as f64).sqrt()) as f32;
+    let mut out = vec![0.0f32; b * heads * lq * d];
+    let mut weights = vec![0.0f32; lq * lk];
+    with_values(q, |qs| {
+        with_values(k, |ks| {
+            with_values(v, |vs| {
+                with_values(bias, |bs| {
+                    for (sequence, out) in out.chunks_exact_mut(heads * lq * d).enumerate() {
+                        let bias = &bs[sequence * lq * lk..(sequence + 1) * lq * lk];
+                        for (head, out) in out.chunks_exact_mut(lq * d).enumerate() {
+                            let at = (sequence * heads + head) * lk * d;
+                            matmul_strided(&mut weights, Strided::rows(0, lk), qs, Strided::rows((sequence * heads + head) * lq * d, d), ks, Strided::rows(at, d).t(), lq, d, lk, false);
+                            for (row, bias) in weights.chunks_exact_mut(lk).zip(bias.chunks_exact(lk)) {
+                                row.iter_mut().zip(bias).for_each(|(x, b)| *x = (*x * scale + 0.0) + b);
+                                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                                row.iter_mut().for_each(|x| *x = exp_or_zero(*x - max));
+                                let mut sum = 0.0f32;
+                                // SAFETY: `row` holds `lk` values and `sum` is one.
+                                unsafe { <f32 as candle_core::cpu::kernels::VecOps>::vec_reduce_sum(row.as_ptr(), &mut sum, lk) };
+                                row.iter_mut().for_each(|x| *x /= sum);
+                            }
+                            matmul_strided(out, Strided::rows(0, d), &weights, Strided::rows(0, lk), vs, Strided::rows(at, d), lq, lk, d, false);
+                        }
+                    }
+                    Ok(())
+                })
+            })
+        })
+    })?;
+    Tensor::from_vec(out, (b, heads, lq, d), &Device::Cpu)
+}
+
+/// Below this, eˣ rounds to +0 in f32 (e^−104 is under half the least
+/// subnormal, 2^−150).
+const EXP_IS_ZERO_BELOW: f32 = -104.0;
+
+/// eˣ, with the +0 it rounds to below [`EXP_IS_ZERO_BELOW`] given without
+/// calling `exp`: a masked key's score (its bias −1e9) took glibc's slow
+/// underflow path (0.4 % of a training step in a profile).
+pub(crate) fn exp_or_zero(x: f32) -> f32 {
+    if x < EXP_IS_ZERO_BELOW { 0.0 } else { x.exp() }
 }
 
 /// Which tokens of a sequence a self-attention asks for: `count` of them,
@@ -612,6 +682,44 @@ mod tests {
                 let row_inv_std = 1.0 / (variance + LAYER_NORM_EPS as f32).sqrt();
                 assert_eq!((mean.to_bits(), inv_std.to_bits()), (row_mean.to_bits(), row_inv_std.to_bits()), "{rows} rows");
             }
+        }
+    }
+
+    /// Skipping `exp` below the threshold gives what `exp` gives, bit for
+    /// bit, across the threshold and at a masked key's score.
+    #[test]
+    fn exp_or_zero_is_exp() {
+        let near = (0..40_000).map(|i| -120.0 + i as f32 * 0.001);
+        for x in near.chain([-1e9, -2e9, f32::MIN, 0.0, 3.5]) {
+            assert_eq!(exp_or_zero(x).to_bits(), x.exp().to_bits(), "e^{x}");
+        }
+    }
+
+    /// Evaluation's attention on slices is candle's operations' bit for bit:
+    /// Prompt-DT's shapes (60 history tokens over 15 prompt keys and
+    /// their own, the last layer's one query; 1 and 2 heads), masked keys
+    /// (left padding and causality), the bias narrowed as `next_action`
+    /// narrows it.
+    #[test]
+    fn attention_in_eval_is_candles_bit_for_bit() {
+        let dev = Device::Cpu;
+        for (b, heads, lq, lk, d) in [(1, 1, 60, 75, 128), (3, 1, 1, 75, 128), (2, 2, 9, 12, 8), (2, 1, 60, 60, 128)] {
+            let tensor = |n: usize, phase: f32, shape: (usize, usize, usize, usize)| Tensor::from_vec(data(n, phase).iter().map(|v| v * 3.0).collect::<Vec<f32>>(), shape, &dev).unwrap();
+            let q = tensor(b * heads * lq * d, 0.5, (b, heads, lq, d));
+            let k = tensor(b * heads * lk * d, 1.5, (b, heads, lk, d));
+            let v = tensor(b * heads * lk * d, 2.5, (b, heads, lk, d));
+            // Query i sees the keys up to lk − lq + i; the first sequence's first two keys are padding.
+            let bias: Vec<f32> = (0..b * (lq + 1) * lk)
+                .map(|at| {
+                    let (sequence, i, j) = (at / ((lq + 1) * lk), at / lk % (lq + 1), at % lk);
+                    if j + lq > lk + i || (sequence == 0 && j < 2) { -1e9 } else { 0.0 }
+                })
+                .collect();
+            let bias = Tensor::from_vec(bias, (b, 1, lq + 1, lk), &dev).unwrap().narrow(2, 1, lq).unwrap();
+            let (fused, candle) = (attention_in_eval(&q, &k, &v, &bias).unwrap(), attention_in_candle(&q, &k, &v, &bias, None).unwrap());
+            let (fused, candle) = (fused.flatten_all().unwrap().to_vec1::<f32>().unwrap(), candle.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let differing = fused.iter().zip(&candle).filter(|(f, c)| f.to_bits() != c.to_bits()).count();
+            assert_eq!(differing, 0, "[{b}, {heads}, {lq}] over {lk} keys of {d}: {differing} of {} differ", fused.len());
         }
     }
 

@@ -21,7 +21,7 @@ use std::sync::{Mutex, MutexGuard};
 use candle_core::{CpuStorage, CustomOp2, Device, Layout, Result, Shape, Tensor};
 use pd_sim::kernels::{contiguous_f32, matmul_strided, needs_grad, Strided};
 
-use crate::fused::{layer_norm_backward, layer_norm_rows, linear_backward, linear_rows, with_values, QueryRows, RowSums, Wanted};
+use crate::fused::{exp_or_zero, layer_norm_backward, layer_norm_rows, linear_backward, linear_rows, with_values, QueryRows, RowSums, Wanted};
 
 /// Queries that the attention's mix takes together: a block of them
 /// attends only to the keys up to its last query's token, since every
@@ -32,17 +32,6 @@ const QUERY_BLOCK: usize = 8;
 /// The most a key's bias may be for the mix to leave it out: its weight
 /// is then 0 in f32 wherever the row has a key that is not masked.
 const SKIPPED_KEY_BIAS: f32 = -1e6;
-
-/// Below this, eˣ rounds to +0 in f32 (e^−104 is under half the least
-/// subnormal, 2^−150).
-const EXP_IS_ZERO_BELOW: f32 = -104.0;
-
-/// eˣ, with the +0 it rounds to below [`EXP_IS_ZERO_BELOW`] given without
-/// calling `exp`: a masked key's score (its bias −1e9) took glibc's slow
-/// underflow path (0.4 % of a training step in a profile).
-fn exp_or_zero(x: f32) -> f32 {
-    if x < EXP_IS_ZERO_BELOW { 0.0 } else { x.exp() }
-}
 
 /// One sequence's sizes: `queries` × `keys` weights, rows of `width`.
 #[derive(Clone, Copy)]
@@ -458,20 +447,5 @@ impl CustomOp2 for BlockOp {
         })?;
         let tensor = |values: Option<Vec<f32>>, like: &Tensor| values.map(|v| Tensor::from_vec(v, like.shape(), &Device::Cpu)).transpose();
         Ok((tensor(gx, x)?, tensor(gp, packed)?))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Skipping `exp` below the threshold gives what `exp` gives, bit for
-    /// bit, across the threshold and at a masked key's score.
-    #[test]
-    fn exp_or_zero_is_exp() {
-        let near = (0..40_000).map(|i| -120.0 + i as f32 * 0.001);
-        for x in near.chain([-1e9, -2e9, f32::MIN, 0.0, 3.5]) {
-            assert_eq!(exp_or_zero(x).to_bits(), x.exp().to_bits(), "e^{x}");
-        }
     }
 }
