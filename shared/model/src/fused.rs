@@ -1,6 +1,7 @@
 //! Prompt-DT's linear and layer-norm layers, and the diffuser's Mish, as
-//! single candle operations with hand-written backward passes; and
-//! attention in candle's operations.
+//! single candle operations with hand-written backward passes; attention
+//! in candle's operations where gradients flow, and evaluation's on slices,
+//! bit for bit what candle's operations give.
 //!
 //! Built from candle's operations, a training step spent more time in the
 //! graph's bookkeeping than in matrix products: a bias or a layer-norm
@@ -268,8 +269,7 @@ fn attention_in_eval(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor) -> Resul
     if k.dims4()? != (b, heads, lk, d) || v.dims4()? != (b, heads, lk, d) || bias.dims4()? != (b, 1, lq, lk) {
         candle_core::bail!("attention of queries {:?} over keys {:?} and values {:?} with a bias {:?}", q.dims(), k.dims(), v.dims(), bias.dims());
     }
-    // As candle's `Tensor / f64`: an affine map by the reciprocal, taken in f64.
-    let scale = (1.0 / (d as f64).sqrt()) as f32;
+    let scale = score_scale(d);
     let mut out = vec![0.0f32; b * heads * lq * d];
     let mut weights = vec![0.0f32; lq * lk];
     with_values(q, |qs| {
@@ -281,15 +281,7 @@ fn attention_in_eval(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor) -> Resul
                         for (head, out) in out.chunks_exact_mut(lq * d).enumerate() {
                             let at = (sequence * heads + head) * lk * d;
                             matmul_strided(&mut weights, Strided::rows(0, lk), qs, Strided::rows((sequence * heads + head) * lq * d, d), ks, Strided::rows(at, d).t(), lq, d, lk, false);
-                            for (row, bias) in weights.chunks_exact_mut(lk).zip(bias.chunks_exact(lk)) {
-                                row.iter_mut().zip(bias).for_each(|(x, b)| *x = (*x * scale + 0.0) + b);
-                                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                                row.iter_mut().for_each(|x| *x = exp_or_zero(*x - max));
-                                let mut sum = 0.0f32;
-                                // SAFETY: `row` holds `lk` values and `sum` is one.
-                                unsafe { <f32 as candle_core::cpu::kernels::VecOps>::vec_reduce_sum(row.as_ptr(), &mut sum, lk) };
-                                row.iter_mut().for_each(|x| *x /= sum);
-                            }
+                            softmax_as_candle(&mut weights, bias, lk, scale);
                             matmul_strided(out, Strided::rows(0, d), &weights, Strided::rows(0, lk), vs, Strided::rows(at, d), lq, lk, d, false);
                         }
                     }
@@ -299,6 +291,96 @@ fn attention_in_eval(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor) -> Resul
         })
     })?;
     Tensor::from_vec(out, (b, heads, lq, d), &Device::Cpu)
+}
+
+/// Scores' scale 1/√d as candle's `Tensor / f64` applies it: an affine
+/// map by the reciprocal, taken in f64.
+fn score_scale(d: usize) -> f32 {
+    (1.0 / (d as f64).sqrt()) as f32
+}
+
+/// Rows of `keys` scores `q·kᵀ` into attention weights as
+/// [`attention_in_candle`]'s operations make them, step for step: scaled
+/// (`v · scale + 0`), plus the bias row, less the row's maximum, `exp`
+/// ([`exp_or_zero`]), over the row's sum (`VecOps::vec_reduce_sum`, candle's
+/// own).
+fn softmax_as_candle(scores: &mut [f32], bias: &[f32], keys: usize, scale: f32) {
+    for (row, bias) in scores.chunks_exact_mut(keys).zip(bias.chunks_exact(keys)) {
+        row.iter_mut().zip(bias).for_each(|(x, b)| *x = (*x * scale + 0.0) + b);
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        row.iter_mut().for_each(|x| *x = exp_or_zero(*x - max));
+        let mut sum = 0.0f32;
+        // SAFETY: `row` holds `keys` values and `sum` is one.
+        unsafe { <f32 as candle_core::cpu::kernels::VecOps>::vec_reduce_sum(row.as_ptr(), &mut sum, keys) };
+        row.iter_mut().for_each(|x| *x /= sum);
+    }
+}
+
+/// Evaluation's self-attention over cached keys: the `queries` tokens of
+/// `qkv` `[B, L, 3H]` from `first_query` on (a linear layer's output, the
+/// heads side by side in each third) attending over the `past` keys and
+/// values `[B, heads, P, d]` (a prompt's, if any) followed by `qkv`'s own
+/// L, `bias` `[B, 1, Lq, P + L]`: `[B, Lq, H]`, the heads side by side.
+/// Queries and keys are read in place, and each score product is split at
+/// the past's keys; the values are copied into one `[P + L, d]` run per
+/// sequence and head, since the weights' sum over keys must stay one
+/// product. What it gives is [`attention`]'s over the split and joined
+/// heads, bit for bit (`cached_attention_is_attention_bit_for_bit`):
+/// those copies were 7 % of 32 environments' action in a profile.
+pub fn cached_self_attention(qkv: &Tensor, heads: usize, past: Option<(&Tensor, &Tensor)>, bias: &Tensor, first_query: usize, queries: usize) -> Result<Tensor> {
+    if qkv.dtype() != DType::F32 {
+        candle_core::bail!("evaluation's attention over cached keys runs in f32, not {:?}", qkv.dtype());
+    }
+    let (b, l, three_h) = qkv.dims3()?;
+    let h = three_h / 3;
+    let d = h / heads;
+    let p = match past {
+        Some((keys, values)) => {
+            let p = keys.dim(2)?;
+            if keys.dims4()? != (b, heads, p, d) || values.dims4()? != (b, heads, p, d) {
+                candle_core::bail!("cached keys {:?} and values {:?} for {b} sequences of {heads} heads of {d}", keys.dims(), values.dims());
+            }
+            p
+        }
+        None => 0,
+    };
+    let lk = p + l;
+    if bias.dims4()? != (b, 1, queries, lk) || first_query + queries > l || heads * d != h {
+        candle_core::bail!("self-attention of {queries} queries from token {first_query} of {:?} over {p} cached keys with a bias {:?}", qkv.dims(), bias.dims());
+    }
+    let scale = score_scale(d);
+    let mut out = vec![0.0f32; b * queries * h];
+    let (mut weights, mut values) = (vec![0.0f32; queries * lk], vec![0.0f32; lk * d]);
+    let no_past = Tensor::zeros(0, DType::F32, &Device::Cpu)?;
+    let (past_keys, past_values) = past.unwrap_or((&no_past, &no_past));
+    with_values(qkv, |xs| {
+        with_values(past_keys, |pk| {
+            with_values(past_values, |pv| {
+                with_values(bias, |bs| {
+                    for sequence in 0..b {
+                        let bias = &bs[sequence * queries * lk..(sequence + 1) * queries * lk];
+                        let row = |token: usize, third: usize, head: usize| (sequence * l + token) * three_h + third * h + head * d;
+                        for head in 0..heads {
+                            let cached = (sequence * heads + head) * p * d;
+                            let q = Strided::rows(row(first_query, 0, head), three_h);
+                            if p > 0 {
+                                matmul_strided(&mut weights, Strided::rows(0, lk), xs, q, pk, Strided::rows(cached, d).t(), queries, d, p, false);
+                            }
+                            matmul_strided(&mut weights, Strided::rows(p, lk), xs, q, xs, Strided::rows(row(0, 1, head), three_h).t(), queries, d, l, false);
+                            softmax_as_candle(&mut weights, bias, lk, scale);
+                            values[..p * d].copy_from_slice(&pv[cached..cached + p * d]);
+                            for (token, value) in values[p * d..].chunks_exact_mut(d).enumerate() {
+                                value.copy_from_slice(&xs[row(token, 2, head)..row(token, 2, head) + d]);
+                            }
+                            matmul_strided(&mut out, Strided::rows(sequence * queries * h + head * d, h), &weights, Strided::rows(0, lk), &values, Strided::rows(0, d), queries, lk, d, false);
+                        }
+                    }
+                    Ok(())
+                })
+            })
+        })
+    })?;
+    Tensor::from_vec(out, (b, queries, h), &Device::Cpu)
 }
 
 /// Below this, eˣ rounds to +0 in f32 (e^−104 is under half the least
@@ -720,6 +802,39 @@ mod tests {
             let (fused, candle) = (fused.flatten_all().unwrap().to_vec1::<f32>().unwrap(), candle.flatten_all().unwrap().to_vec1::<f32>().unwrap());
             let differing = fused.iter().zip(&candle).filter(|(f, c)| f.to_bits() != c.to_bits()).count();
             assert_eq!(differing, 0, "[{b}, {heads}, {lq}] over {lk} keys of {d}: {differing} of {} differ", fused.len());
+        }
+    }
+
+    /// Evaluation's attention over a prompt's cached keys, read in place,
+    /// is [`attention_in_candle`]'s over the split heads and the keys
+    /// joined, bit for bit: Prompt-DT's shapes (60 history tokens after 15
+    /// prompt keys, and the last layer's one query), no past (MT-ORL),
+    /// two heads, padded and causal keys.
+    #[test]
+    fn cached_attention_is_attention_bit_for_bit() {
+        let dev = Device::Cpu;
+        for (b, heads, l, p, first_query, queries, h) in [(2, 1, 60, 15, 0, 60, 128), (3, 1, 60, 15, 58, 1, 128), (2, 1, 60, 0, 0, 60, 128), (2, 2, 9, 4, 3, 5, 16)] {
+            let d = h / heads;
+            let lk = p + l;
+            let values = |n: usize, phase: f32| data(n, phase).iter().map(|v| v * 3.0).collect::<Vec<f32>>();
+            let qkv = Tensor::from_vec(values(b * l * 3 * h, 0.5), (b, l, 3 * h), &dev).unwrap();
+            let (past_keys, past_values) = (Tensor::from_vec(values(b * heads * p * d, 1.5), (b, heads, p, d), &dev).unwrap(), Tensor::from_vec(values(b * heads * p * d, 2.5), (b, heads, p, d), &dev).unwrap());
+            let bias: Vec<f32> = (0..b * queries * lk)
+                .map(|at| {
+                    let (sequence, i, j) = (at / (queries * lk), at / lk % queries, at % lk);
+                    if j > p + first_query + i || (sequence == 0 && j < 2) { -1e9 } else { 0.0 }
+                })
+                .collect();
+            let bias = Tensor::from_vec(bias, (b, 1, queries, lk), &dev).unwrap();
+            let past = (p > 0).then_some((&past_keys, &past_values));
+            let cached = cached_self_attention(&qkv, heads, past, &bias, first_query, queries).unwrap();
+            let split = |i: usize| qkv.narrow(2, i * h, h).unwrap().reshape((b, l, heads, d)).unwrap().transpose(1, 2).unwrap().contiguous().unwrap();
+            let joined = |past: &Tensor, own: Tensor| if p > 0 { Tensor::cat(&[past, &own], 2).unwrap() } else { own };
+            let q = split(0).narrow(2, first_query, queries).unwrap().contiguous().unwrap();
+            let reference = attention_in_candle(&q, &joined(&past_keys, split(1)), &joined(&past_values, split(2)), &bias, None).unwrap().transpose(1, 2).unwrap().reshape((b, queries, h)).unwrap();
+            let (cached, reference) = (cached.flatten_all().unwrap().to_vec1::<f32>().unwrap(), reference.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let differing = cached.iter().zip(&reference).filter(|(c, r)| c.to_bits() != r.to_bits()).count();
+            assert_eq!(differing, 0, "{b} sequences, {heads} heads, {queries} queries from {first_query} of {l} after {p} cached: {differing} of {} differ", cached.len());
         }
     }
 

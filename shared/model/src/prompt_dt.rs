@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use pd_sim::kernels::needs_grad;
 
-use crate::fused::{attention, self_attention, LayerNorm, Linear, QueryRows, RowSums};
+use crate::fused::{attention, cached_self_attention, self_attention, LayerNorm, Linear, QueryRows, RowSums};
 use crate::fused_block::{self, BlockOp};
 
 /// The model's hyper-parameters (DESIGN section 6).
@@ -199,11 +199,6 @@ struct KeyValues {
 }
 
 impl KeyValues {
-    /// `self`'s tokens followed by `later`'s.
-    fn then(&self, later: &KeyValues) -> Result<KeyValues> {
-        Ok(KeyValues { keys: Tensor::cat(&[&self.keys, &later.keys], 2)?, values: Tensor::cat(&[&self.values, &later.values], 2)? })
-    }
-
     /// The batch rows of `caches` stacked, in order.
     fn stack_rows(caches: &[&KeyValues]) -> Result<KeyValues> {
         let keys: Vec<&Tensor> = caches.iter().map(|c| &c.keys).collect();
@@ -282,27 +277,26 @@ impl Block {
         x.contiguous()?.apply_op2(&packed, op)
     }
 
-    /// Evaluation over `x` `[B, L, H]`, the tokens that follow those whose
-    /// keys and values are `past`: the block's output for the `Q` tokens of
-    /// `x` from `first_query` on (`bias` `[B, 1, Q, past + L]`), and `x`'s
-    /// own keys and values.
-    fn forward_after(&self, x: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<(Tensor, KeyValues)> {
-        let (queried, mixed, own) = self.attend_after(x, past, bias, first_query)?;
-        Ok((self.finish(&queried, &mixed)?, own))
+    /// Evaluation over all the tokens of `x` `[B, L, H]` (a prompt, which no
+    /// cached keys precede): the block's output and `x`'s own keys and
+    /// values, `bias` `[B, 1, L, L]`.
+    fn encode(&self, x: &Tensor, bias: &Tensor) -> Result<(Tensor, KeyValues)> {
+        let (q, own) = self.attn.project(&self.ln_1.forward(x)?)?;
+        let mixed = self.attn.mix(&q, &own, bias)?;
+        Ok((self.finish(x, &mixed)?, own))
     }
 
-    /// [`Block::forward_after`] up to the attention's output projection:
-    /// the `Q` query tokens of `x`, their attention-weighted values and
-    /// `x`'s own keys and values. What remains is token by token ([`Block::finish`]).
-    fn attend_after(&self, x: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<(Tensor, Tensor, KeyValues)> {
-        let (q, own) = self.attn.project(&self.ln_1.forward(x)?)?;
-        let keys = match past {
-            Some(past) => past.then(&own)?,
-            None => own.clone(),
-        };
+    /// Evaluation over `x` `[B, L, H]`, the tokens that follow those whose
+    /// keys and values are `past`, up to the attention's output projection:
+    /// the `Q` query tokens of `x` from `first_query` on (`bias` `[B, 1, Q,
+    /// past + L]`) and their attention-weighted values, read in place from
+    /// `c_attn`'s output ([`cached_self_attention`]). What remains is token
+    /// by token ([`Block::finish`]).
+    fn attend_after(&self, x: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<(Tensor, Tensor)> {
+        let qkv = self.attn.c_attn.forward(&self.ln_1.forward(x)?)?;
         let queries = bias.dim(2)?;
-        let mixed = self.attn.mix(&q.narrow(2, first_query, queries)?.contiguous()?, &keys, bias)?;
-        Ok((x.narrow(1, first_query, queries)?, mixed, own))
+        let mixed = cached_self_attention(&qkv, self.attn.n_head, past.map(|p| (&p.keys, &p.values)), bias, first_query, queries)?;
+        Ok((x.narrow(1, first_query, queries)?, mixed))
     }
 
     /// The block's output in evaluation for tokens `x` whose attention-weighted values are `mixed`.
@@ -440,7 +434,7 @@ impl PromptDt {
         let mut x = p;
         let mut layers = Vec::with_capacity(self.blocks.len());
         for (layer, block) in self.blocks.iter().enumerate() {
-            let (out, keys) = block.forward_after(&x, None, &bias, 0)?;
+            let (out, keys) = block.encode(&x, &bias)?;
             x = adapted(adaptor, layer, out)?;
             layers.push(keys);
         }
@@ -518,11 +512,11 @@ impl PromptDt {
         let bias = attention_bias(&mask)?.narrow(2, prompt_len, tokens)?;
         let (last, blocks) = self.blocks.split_last().ok_or_else(|| candle_core::Error::Msg("Prompt-DT has no layers".into()))?;
         for (layer, block) in blocks.iter().enumerate() {
-            let (out, _) = block.forward_after(&x, prompt.map(|p| &p.layers[layer]), &bias, 0)?;
-            x = adapted(adaptor, layer, out)?;
+            let (queried, mixed) = block.attend_after(&x, prompt.map(|p| &p.layers[layer]), &bias, 0)?;
+            x = adapted(adaptor, layer, block.finish(&queried, &mixed)?)?;
         }
         let last_state = tokens - 2;
-        let (x, mixed, _) = last.attend_after(&x, prompt.map(|p| &p.layers[blocks.len()]), &bias.narrow(2, last_state, 1)?, last_state)?;
+        let (x, mixed) = last.attend_after(&x, prompt.map(|p| &p.layers[blocks.len()]), &bias.narrow(2, last_state, 1)?, last_state)?;
         Ok((x, mixed))
     }
 
