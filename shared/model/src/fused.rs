@@ -228,22 +228,13 @@ pub fn layer_norm_reference(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Resul
     normed.broadcast_mul(weight)?.broadcast_add(bias)
 }
 
-/// Attention's mix: softmax(q·kᵀ/√d + bias)·v, the weights times the
-/// dropout mask `kept` (each 0 or 1/(1 − p)) if there is one, for `q`
-/// `[B, heads, Lq, d]`, `k` and `v` `[B, heads, Lk, d]` and `bias`
-/// `[B, 1, Lq, Lk]`: `[B, heads, Lq, d]`. Evaluation over cached keys and
-/// values runs it on slices ([`attention_in_eval`]); where gradients flow,
-/// or for other dtypes, it is candle's operations ([`attention_in_candle`]).
-pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, kept: Option<Vec<f32>>) -> Result<Tensor> {
-    if q.dtype() == DType::F32 && kept.is_none() && ![q, k, v, bias].into_iter().any(needs_grad) {
-        return attention_in_eval(q, k, v, bias);
-    }
-    attention_in_candle(q, k, v, bias, kept)
-}
-
-/// [`attention`] in candle's operations (softmax as `candle_nn::ops::softmax`,
-/// whose gradient flows, DESIGN section 6).
-fn attention_in_candle(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, kept: Option<Vec<f32>>) -> Result<Tensor> {
+/// Attention's mix in candle's operations: softmax(q·kᵀ/√d + bias)·v, the
+/// weights times the dropout mask `kept` (each 0 or 1/(1 − p)) if there is
+/// one, for `q` `[B, heads, Lq, d]`, `k` and `v` `[B, heads, Lk, d]` and
+/// `bias` `[B, 1, Lq, Lk]`: `[B, heads, Lq, d]`. The layers' path of other
+/// dtypes than f32 takes it ([`self_attention`]); evaluation's attention
+/// ([`cached_self_attention`]) gives what it gives, bit for bit.
+fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, kept: Option<Vec<f32>>) -> Result<Tensor> {
     let scores = (q.matmul(&k.t()?)? / (q.dim(3)? as f64).sqrt())?.broadcast_add(bias)?;
     let weights = candle_nn::ops::softmax(&scores, D::Minus1)?;
     let weights = match kept {
@@ -253,46 +244,6 @@ fn attention_in_candle(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, kept: 
     weights.matmul(v)
 }
 
-/// [`attention`] where no gradient flows and nothing is dropped (f32
-/// evaluation over cached keys and values), on slices: per sequence and
-/// head, the same two gemm products and the same element-wise steps in the
-/// same order as [`attention_in_candle`]'s operations (its scaling `v · (1/√d) + 0`,
-/// the bias, the row's maximum, `exp`, its row sum `VecOps::vec_reduce_sum`
-/// and the division), so the weights and outputs are theirs bit for bit
-/// (`attention_in_eval_is_candles_bit_for_bit`), without their eight
-/// intermediate tensors and with a masked key's `exp` skipped
-/// ([`exp_or_zero`]): the attention's element-wise work was 7 % of 32
-/// environments' action in a profile, its products another 7 %.
-fn attention_in_eval(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    let (b, heads, lq, d) = q.dims4()?;
-    let lk = k.dim(2)?;
-    if k.dims4()? != (b, heads, lk, d) || v.dims4()? != (b, heads, lk, d) || bias.dims4()? != (b, 1, lq, lk) {
-        candle_core::bail!("attention of queries {:?} over keys {:?} and values {:?} with a bias {:?}", q.dims(), k.dims(), v.dims(), bias.dims());
-    }
-    let scale = score_scale(d);
-    let mut out = vec![0.0f32; b * heads * lq * d];
-    let mut weights = vec![0.0f32; lq * lk];
-    with_values(q, |qs| {
-        with_values(k, |ks| {
-            with_values(v, |vs| {
-                with_values(bias, |bs| {
-                    for (sequence, out) in out.chunks_exact_mut(heads * lq * d).enumerate() {
-                        let bias = &bs[sequence * lq * lk..(sequence + 1) * lq * lk];
-                        for (head, out) in out.chunks_exact_mut(lq * d).enumerate() {
-                            let at = (sequence * heads + head) * lk * d;
-                            matmul_strided(&mut weights, Strided::rows(0, lk), qs, Strided::rows((sequence * heads + head) * lq * d, d), ks, Strided::rows(at, d).t(), lq, d, lk, false);
-                            softmax_as_candle(&mut weights, bias, lk, scale);
-                            matmul_strided(out, Strided::rows(0, d), &weights, Strided::rows(0, lk), vs, Strided::rows(at, d), lq, lk, d, false);
-                        }
-                    }
-                    Ok(())
-                })
-            })
-        })
-    })?;
-    Tensor::from_vec(out, (b, heads, lq, d), &Device::Cpu)
-}
-
 /// Scores' scale 1/√d as candle's `Tensor / f64` applies it: an affine
 /// map by the reciprocal, taken in f64.
 fn score_scale(d: usize) -> f32 {
@@ -300,7 +251,7 @@ fn score_scale(d: usize) -> f32 {
 }
 
 /// Rows of `keys` scores `q·kᵀ` into attention weights as
-/// [`attention_in_candle`]'s operations make them, step for step: scaled
+/// [`attention`]'s candle operations make them, step for step: scaled
 /// (`v · scale + 0`), plus the bias row, less the row's maximum, `exp`
 /// ([`exp_or_zero`]), over the row's sum (`VecOps::vec_reduce_sum`, candle's
 /// own).
@@ -777,36 +728,8 @@ mod tests {
         }
     }
 
-    /// Evaluation's attention on slices is candle's operations' bit for bit:
-    /// Prompt-DT's shapes (60 history tokens over 15 prompt keys and
-    /// their own, the last layer's one query; 1 and 2 heads), masked keys
-    /// (left padding and causality), the bias narrowed as `next_action`
-    /// narrows it.
-    #[test]
-    fn attention_in_eval_is_candles_bit_for_bit() {
-        let dev = Device::Cpu;
-        for (b, heads, lq, lk, d) in [(1, 1, 60, 75, 128), (3, 1, 1, 75, 128), (2, 2, 9, 12, 8), (2, 1, 60, 60, 128)] {
-            let tensor = |n: usize, phase: f32, shape: (usize, usize, usize, usize)| Tensor::from_vec(data(n, phase).iter().map(|v| v * 3.0).collect::<Vec<f32>>(), shape, &dev).unwrap();
-            let q = tensor(b * heads * lq * d, 0.5, (b, heads, lq, d));
-            let k = tensor(b * heads * lk * d, 1.5, (b, heads, lk, d));
-            let v = tensor(b * heads * lk * d, 2.5, (b, heads, lk, d));
-            // Query i sees the keys up to lk − lq + i; the first sequence's first two keys are padding.
-            let bias: Vec<f32> = (0..b * (lq + 1) * lk)
-                .map(|at| {
-                    let (sequence, i, j) = (at / ((lq + 1) * lk), at / lk % (lq + 1), at % lk);
-                    if j + lq > lk + i || (sequence == 0 && j < 2) { -1e9 } else { 0.0 }
-                })
-                .collect();
-            let bias = Tensor::from_vec(bias, (b, 1, lq + 1, lk), &dev).unwrap().narrow(2, 1, lq).unwrap();
-            let (fused, candle) = (attention_in_eval(&q, &k, &v, &bias).unwrap(), attention_in_candle(&q, &k, &v, &bias, None).unwrap());
-            let (fused, candle) = (fused.flatten_all().unwrap().to_vec1::<f32>().unwrap(), candle.flatten_all().unwrap().to_vec1::<f32>().unwrap());
-            let differing = fused.iter().zip(&candle).filter(|(f, c)| f.to_bits() != c.to_bits()).count();
-            assert_eq!(differing, 0, "[{b}, {heads}, {lq}] over {lk} keys of {d}: {differing} of {} differ", fused.len());
-        }
-    }
-
     /// Evaluation's attention over a prompt's cached keys, read in place,
-    /// is [`attention_in_candle`]'s over the split heads and the keys
+    /// is [`attention`]'s over the split heads and the keys
     /// joined, bit for bit: Prompt-DT's shapes (60 history tokens after 15
     /// prompt keys, and the last layer's one query), no past (MT-ORL),
     /// two heads, padded and causal keys.
@@ -831,7 +754,7 @@ mod tests {
             let split = |i: usize| qkv.narrow(2, i * h, h).unwrap().reshape((b, l, heads, d)).unwrap().transpose(1, 2).unwrap().contiguous().unwrap();
             let joined = |past: &Tensor, own: Tensor| if p > 0 { Tensor::cat(&[past, &own], 2).unwrap() } else { own };
             let q = split(0).narrow(2, first_query, queries).unwrap().contiguous().unwrap();
-            let reference = attention_in_candle(&q, &joined(&past_keys, split(1)), &joined(&past_values, split(2)), &bias, None).unwrap().transpose(1, 2).unwrap().reshape((b, queries, h)).unwrap();
+            let reference = attention(&q, &joined(&past_keys, split(1)), &joined(&past_values, split(2)), &bias, None).unwrap().transpose(1, 2).unwrap().reshape((b, queries, h)).unwrap();
             let (cached, reference) = (cached.flatten_all().unwrap().to_vec1::<f32>().unwrap(), reference.flatten_all().unwrap().to_vec1::<f32>().unwrap());
             let differing = cached.iter().zip(&reference).filter(|(c, r)| c.to_bits() != r.to_bits()).count();
             assert_eq!(differing, 0, "{b} sequences, {heads} heads, {queries} queries from {first_query} of {l} after {p} cached: {differing} of {} differ", cached.len());

@@ -76,7 +76,6 @@ impl HeadRows {
     fn values(self, s: usize) -> Strided {
         Strided { offset: self.keys(s).offset + self.hidden, ..self.keys(s) }
     }
-
 }
 
 /// The query blocks of a sequence: the first query of each, how many it

@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use pd_sim::kernels::needs_grad;
 
-use crate::fused::{attention, cached_self_attention, self_attention, LayerNorm, Linear, QueryRows, RowSums};
+use crate::fused::{cached_self_attention, self_attention, LayerNorm, Linear, QueryRows, RowSums};
 use crate::fused_block::{self, BlockOp};
 
 /// The model's hyper-parameters (DESIGN section 6).
@@ -173,21 +173,12 @@ impl CausalSelfAttention {
         mode.dropout(&self.c_proj.forward(&mixed)?, self.dropout)
     }
 
-    /// The queries and the keys and values of `x`, each `[B, heads, L, H/heads]`.
-    fn project(&self, x: &Tensor) -> Result<(Tensor, KeyValues)> {
-        let (b, l, h) = x.dims3()?;
-        let head = h / self.n_head;
-        let qkv = self.c_attn.forward(x)?;
-        let split = |i: usize| qkv.narrow(2, i * h, h)?.reshape((b, l, self.n_head, head))?.transpose(1, 2)?.contiguous();
-        Ok((split(0)?, KeyValues { keys: split(1)?, values: split(2)? }))
-    }
-
-    /// The queries `q` `[B, heads, Lq, d]` attending over `keys` (`Lk` of
-    /// them) with `bias` `[B, 1, Lq, Lk]`, before the output projection:
-    /// the values weighted by attention, `[B, Lq, H]`.
-    fn mix(&self, q: &Tensor, keys: &KeyValues, bias: &Tensor) -> Result<Tensor> {
-        let (b, heads, l, head) = q.dims4()?;
-        attention(q, &keys.keys, &keys.values, bias, None)?.transpose(1, 2)?.reshape((b, l, heads * head))
+    /// The keys and values in `c_attn`'s output `qkv` `[B, L, 3H]`, each `[B, heads, L, H/heads]`.
+    fn keys_values(&self, qkv: &Tensor) -> Result<KeyValues> {
+        let (b, l, three_h) = qkv.dims3()?;
+        let h = three_h / 3;
+        let split = |i: usize| qkv.narrow(2, i * h, h)?.reshape((b, l, self.n_head, h / self.n_head))?.transpose(1, 2)?.contiguous();
+        Ok(KeyValues { keys: split(1)?, values: split(2)? })
     }
 }
 
@@ -281,22 +272,31 @@ impl Block {
     /// cached keys precede): the block's output and `x`'s own keys and
     /// values, `bias` `[B, 1, L, L]`.
     fn encode(&self, x: &Tensor, bias: &Tensor) -> Result<(Tensor, KeyValues)> {
-        let (q, own) = self.attn.project(&self.ln_1.forward(x)?)?;
-        let mixed = self.attn.mix(&q, &own, bias)?;
-        Ok((self.finish(x, &mixed)?, own))
+        let qkv = self.qkv(x)?;
+        let mixed = self.mix_after(&qkv, None, bias, 0)?;
+        Ok((self.finish(x, &mixed)?, self.attn.keys_values(&qkv)?))
     }
 
     /// Evaluation over `x` `[B, L, H]`, the tokens that follow those whose
     /// keys and values are `past`, up to the attention's output projection:
     /// the `Q` query tokens of `x` from `first_query` on (`bias` `[B, 1, Q,
-    /// past + L]`) and their attention-weighted values, read in place from
-    /// `c_attn`'s output ([`cached_self_attention`]). What remains is token
-    /// by token ([`Block::finish`]).
+    /// past + L]`) and their attention-weighted values. What remains is
+    /// token by token ([`Block::finish`]).
     fn attend_after(&self, x: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<(Tensor, Tensor)> {
-        let qkv = self.attn.c_attn.forward(&self.ln_1.forward(x)?)?;
-        let queries = bias.dim(2)?;
-        let mixed = cached_self_attention(&qkv, self.attn.n_head, past.map(|p| (&p.keys, &p.values)), bias, first_query, queries)?;
-        Ok((x.narrow(1, first_query, queries)?, mixed))
+        let mixed = self.mix_after(&self.qkv(x)?, past, bias, first_query)?;
+        Ok((x.narrow(1, first_query, bias.dim(2)?)?, mixed))
+    }
+
+    /// `c_attn`'s output for `x`: queries, keys and values side by side.
+    fn qkv(&self, x: &Tensor) -> Result<Tensor> {
+        self.attn.c_attn.forward(&self.ln_1.forward(x)?)
+    }
+
+    /// The attention-weighted values of `qkv`'s queries from `first_query`
+    /// on (`bias` `[B, 1, Q, past + L]`) over `past` and `qkv`'s own keys,
+    /// read in place ([`cached_self_attention`]).
+    fn mix_after(&self, qkv: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<Tensor> {
+        cached_self_attention(qkv, self.attn.n_head, past.map(|p| (&p.keys, &p.values)), bias, first_query, bias.dim(2)?)
     }
 
     /// The block's output in evaluation for tokens `x` whose attention-weighted values are `mixed`.
