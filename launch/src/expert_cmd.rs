@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
-use pd_sim::{expert_policy_path, RobotModel, Sac, SacConfig, SacEvent, SacPolicy, Suite};
+use pd_sim::{expert_history_path, expert_policy_path, install_snapshots, RobotModel, Sac, SacConfig, SacEvent, SacPolicy, Suite};
 
 use crate::error::CliError;
 use crate::progress::progress_bar;
@@ -37,6 +37,15 @@ pub struct TrainArgs {
     /// eval --policy` first.
     #[arg(long, value_name = "FILE", num_args = 0..=1)]
     install: Option<Option<PathBuf>>,
+    /// Copy the run's policy snapshots to DIR (without DIR: to the history
+    /// replay collection uses, data/experts/<expert>-history/), leaving the
+    /// installed expert as it is.
+    #[arg(long, value_name = "DIR", num_args = 0..=1)]
+    install_history: Option<Option<PathBuf>>,
+    /// Keep the policy every N steps in OUT/snapshots/ (the learner's
+    /// history that `pd collect --quality replay` rolls out).
+    #[arg(long, default_value_t = 10_000)]
+    snapshot_every: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Width of the actor's and critics' two hidden layers (the issue's
@@ -76,7 +85,10 @@ fn train(args: &TrainArgs) -> Result<(), CliError> {
     if args.hidden == 0 {
         return Err(CliError::Zero { what: "--hidden" });
     }
-    let config = SacConfig { total_steps: args.steps, seed: args.seed, hidden: args.hidden, ..SacConfig::new(suite) };
+    if args.snapshot_every == 0 {
+        return Err(CliError::Zero { what: "--snapshot-every" });
+    }
+    let config = SacConfig { total_steps: args.steps, seed: args.seed, hidden: args.hidden, snapshot_every: args.snapshot_every, ..SacConfig::new(suite) };
     let bar = progress_bar(args.steps as u64, "steps", format!("SAC {suite}"));
     let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
     let on_event = |event: SacEvent| match event {
@@ -110,6 +122,11 @@ fn train(args: &TrainArgs) -> Result<(), CliError> {
         let install = install.clone().unwrap_or_else(|| expert_policy_path(suite));
         policy.save(&install)?;
         println!("installed -> {}", install.display());
+    }
+    if let Some(history) = &args.install_history {
+        let history = history.clone().unwrap_or_else(|| expert_history_path(suite));
+        let copied = install_snapshots(&out, &history)?;
+        println!("installed {copied} snapshots -> {}", history.display());
     }
     Ok(())
 }

@@ -35,7 +35,7 @@ pub enum SimError {
     #[error("policy {policy} cannot run suite {suite}: it is the reach expert, use a random policy for the other suites")]
     PolicyNotForSuite { policy: &'static str, suite: &'static str },
 
-    #[error("unknown dataset quality '{name}': expected expert, medium or random")]
+    #[error("unknown dataset quality '{name}': expected expert, medium, random or replay")]
     UnknownQuality { name: String },
 
     #[error("invalid {what}: {value}; expected {expected}")]
@@ -44,8 +44,11 @@ pub enum SimError {
     #[error("batch has no environments: give at least one task")]
     EmptyBatch,
 
-    #[error("the expert policy of {suite}, {}, is missing: train and install it with `pd expert train --suite {suite} --install` (resumable; see the README's \"The SAC experts\")", path.display())]
+    #[error("the expert policy of {suite}, {}, is missing: train and install it with `pd expert train --suite {suite} --install` (resumable; see docs/datasets.md, \"The SAC experts\")", path.display())]
     MissingExpert { path: PathBuf, suite: &'static str },
+
+    #[error("{} holds no policy snapshots (policy-<step>.safetensors): train the expert with `pd expert train --suite <suite> --install`, which keeps them", path.display())]
+    MissingHistory { path: PathBuf },
 
     #[error("{} is not a usable SAC file: {reason}", path.display())]
     BadCheckpoint { path: PathBuf, reason: String },

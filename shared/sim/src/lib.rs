@@ -40,5 +40,5 @@ pub use bench::{bench_suite, BenchConfig, SuiteBench};
 pub use replay::{replay, ReplayStep};
 pub use rollout::{run_episodes, EpisodeResult, ScriptedPolicy};
 pub use mppi::{MppiConfig, MppiExpert};
-pub use sac::{expert_name, goal_features, EpisodeStats, Sac, SacConfig, SacEvent, SacPolicy};
-pub use policy::{expert_policy_path, medium_random_share, mppi_config, BehaviourPolicy, CheetahExpert, Quality};
+pub use sac::{expert_name, goal_features, install_snapshots, snapshot_path, snapshots, EpisodeStats, Sac, SacConfig, SacEvent, SacPolicy};
+pub use policy::{expert_history_path, expert_policy_path, medium_random_share, mppi_config, BehaviourPolicy, CheetahExpert, Quality, ReplayHistory, ReplayStage};

@@ -3,7 +3,9 @@
 //! cheetah on request; the scripted expert for reach), `medium` (at each
 //! step, with a probability set per suite and adjusted per task by
 //! collection, a uniform action instead of the expert's) and `random`
-//! (uniform actions). Gaussian noise on the expert's
+//! (uniform actions), plus `replay`, the pre-training data: a learner's
+//! history from its first to its last policy (see [`ReplayHistory`]).
+//! Gaussian noise on the expert's
 //! actions was tried for medium and rejected: its effect depends on the task
 //! (cheetah-vel kept 76 % of the way from random to expert at goal 0.225 but
 //! 43 % at goal 2.025), while the mixture lands near the middle on most tasks.
@@ -30,9 +32,11 @@ pub enum Quality {
     Expert,
     Medium,
     Random,
+    Replay,
 }
 
 impl Quality {
+    /// The three qualities of prompts and few-shot data (the paper's Table 2).
     pub const ALL: [Quality; 3] = [Quality::Expert, Quality::Medium, Quality::Random];
 
     pub fn name(self) -> &'static str {
@@ -40,6 +44,7 @@ impl Quality {
             Quality::Expert => "expert",
             Quality::Medium => "medium",
             Quality::Random => "random",
+            Quality::Replay => "replay",
         }
     }
 }
@@ -54,7 +59,7 @@ impl FromStr for Quality {
     type Err = SimError;
 
     fn from_str(name: &str) -> Result<Self, SimError> {
-        Quality::ALL.into_iter().find(|q| q.name() == name).ok_or_else(|| SimError::UnknownQuality { name: name.to_string() })
+        Quality::ALL.into_iter().chain([Quality::Replay]).find(|q| q.name() == name).ok_or_else(|| SimError::UnknownQuality { name: name.to_string() })
     }
 }
 
@@ -68,7 +73,7 @@ pub fn medium_random_share(suite: Suite) -> f64 {
         Suite::CheetahDir => 0.3,
         Suite::CheetahVel => 0.5,
         // At 0.5 the ant's medium made only 23 % of the way from random to
-        // expert; at 0.3, 40 % (README, "Where they stand").
+        // expert; at 0.3, 40 % (docs/datasets.md, "Where they stand").
         Suite::AntDir | Suite::AntDirOod => 0.3,
         Suite::Reach => 0.9,
     }
@@ -88,11 +93,20 @@ pub fn mppi_config(suite: Suite) -> MppiConfig {
 /// one: `data/experts/<expert>.safetensors` in the repository, or in the
 /// folder `PD_EXPERTS_DIR` names, with `<expert>` from [`expert_name`].
 pub fn expert_policy_path(suite: Suite) -> PathBuf {
-    let dir = match std::env::var_os("PD_EXPERTS_DIR") {
+    experts_dir().join(format!("{}.safetensors", expert_name(suite)))
+}
+
+/// The policy snapshots of the expert's training, which the `replay`
+/// datasets roll out: `<expert>-history/` beside [`expert_policy_path`].
+pub fn expert_history_path(suite: Suite) -> PathBuf {
+    experts_dir().join(format!("{}-history", expert_name(suite)))
+}
+
+fn experts_dir() -> PathBuf {
+    match std::env::var_os("PD_EXPERTS_DIR") {
         Some(dir) => PathBuf::from(dir),
         None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/experts"),
-    };
-    dir.join(format!("{}.safetensors", expert_name(suite)))
+    }
 }
 
 /// The expert behind a cheetah suite's data: the suite's trained SAC policy
@@ -107,6 +121,9 @@ pub enum CheetahExpert {
 enum Expert {
     Mppi(Box<MppiExpert>),
     Sac(Box<SacPolicy>),
+    /// A snapshot of the SAC learner, acting as it explored: actions drawn
+    /// from its Gaussian, not its mean.
+    Snapshot(Box<SacPolicy>),
     Reach { goal: [f64; 3] },
 }
 
@@ -132,6 +149,7 @@ impl BehaviourPolicy {
     pub fn with_cheetah_expert(env: &Env, quality: Quality, seed: u64, cheetah: &CheetahExpert) -> Result<BehaviourPolicy, SimError> {
         let spec = env.spec();
         let expert = match (quality, spec.params, cheetah) {
+            (Quality::Replay, _, _) => return Err(SimError::InvalidSetting { what: "quality", value: "replay".into(), expected: "a stage of a ReplayHistory (ReplayHistory::policy)" }),
             (Quality::Random, _, _) => None,
             (_, TaskParams::Goal { goal, .. }, _) => Some(Expert::Reach { goal }),
             (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }, CheetahExpert::Mppi(mppi)) => Some(Expert::Mppi(Box::new(MppiExpert::new(env, mppi.clone(), seed ^ 0x6d70_7069)?))),
@@ -140,7 +158,7 @@ impl BehaviourPolicy {
         let random_share = match quality {
             Quality::Expert => 0.0,
             Quality::Medium => medium_random_share(spec.suite),
-            Quality::Random => 1.0,
+            Quality::Random | Quality::Replay => 1.0,
         };
         Ok(BehaviourPolicy { quality, random_share, expert, act_dim: spec.act_dim, rng: ChaCha8Rng::seed_from_u64(seed) })
     }
@@ -162,6 +180,7 @@ impl BehaviourPolicy {
             None => "uniform-random",
             Some(Expert::Mppi(_)) => "mppi",
             Some(Expert::Sac(_)) => "sac",
+            Some(Expert::Snapshot(_)) => "sac-history",
             Some(Expert::Reach { .. }) => "reach-scripted",
         }
     }
@@ -172,6 +191,7 @@ impl BehaviourPolicy {
             None => serde_json::json!(null),
             Some(Expert::Mppi(mppi)) => serde_json::json!({ "mppi": mppi.config() }),
             Some(Expert::Sac(sac)) => serde_json::json!({ "sac": { "training_steps": sac.steps(), "action": "the mean of the policy" } }),
+            Some(Expert::Snapshot(sac)) => serde_json::json!({ "sac": { "training_steps": sac.steps(), "action": "drawn from the policy" } }),
             Some(Expert::Reach { .. }) => serde_json::json!("scripted reach expert: 5·(goal − hand), gripper 0"),
         };
         serde_json::json!({ "expert": expert, "random_action_share": self.random_share })
@@ -192,6 +212,7 @@ impl BehaviourPolicy {
             None => None,
             Some(Expert::Mppi(mppi)) => Some(mppi.act(env)),
             Some(Expert::Sac(sac)) => Some(sac.act(obs, &env.spec().params)?),
+            Some(Expert::Snapshot(sac)) => Some(sac.sample(obs, &env.spec().params, &mut self.rng)?),
             Some(Expert::Reach { goal }) => Some(reach_expert_action([obs[0], obs[1], obs[2]], *goal).to_vec()),
         };
         let random_step = self.rng.random_bool(self.random_share);
@@ -199,5 +220,96 @@ impl BehaviourPolicy {
             Some(action) if !random_step => action,
             _ => (0..self.act_dim).map(|_| self.rng.random_range(-1.0..1.0)).collect(),
         })
+    }
+}
+
+/// One stage of a learner's history: how the `replay` data's episodes of
+/// that stage act.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ReplayStage {
+    /// SAC's first steps: uniform random actions, before learning starts.
+    Warmup,
+    /// The SAC policy as it was after `step` steps, drawing its actions.
+    Snapshot { step: usize, path: PathBuf },
+    /// Reach's scripted expert with this share of uniform random steps
+    /// (reach has no learner: the paper keeps Meta-World's scripted policy).
+    Scripted { random_share: f64 },
+}
+
+/// The `replay` quality's behaviour: the closest affordable stand-in for
+/// the paper's "full replay buffer" of each task. The goal-conditioned SAC
+/// learns every task of a suite at once; its policy snapshots, from the
+/// random warm-up to the last, each rolled out on each task with the
+/// learner's own exploration, give every task data from near-random to
+/// expert. Episode `e` of `E` rolls out stage round(e·(S−1)/(E−1)) of the
+/// `S` stages, so the first and last stages are always in.
+#[derive(Debug, Clone)]
+pub struct ReplayHistory {
+    pub suite: Suite,
+    pub stages: Vec<ReplayStage>,
+}
+
+/// Stages of reach's scripted history: from all steps random to none.
+const REACH_REPLAY_STAGES: usize = 11;
+
+impl ReplayHistory {
+    /// The history of `suite`'s expert: the installed snapshots
+    /// ([`expert_history_path`]) after the warm-up, or reach's scripted
+    /// stages.
+    pub fn load(suite: Suite) -> Result<ReplayHistory, SimError> {
+        ReplayHistory::from_folder(suite, &expert_history_path(suite))
+    }
+
+    /// As [`ReplayHistory::load`], the snapshots read from `folder`.
+    pub fn from_folder(suite: Suite, folder: &Path) -> Result<ReplayHistory, SimError> {
+        let stages = if suite == Suite::Reach {
+            (0..REACH_REPLAY_STAGES).map(|i| ReplayStage::Scripted { random_share: 1.0 - i as f64 / (REACH_REPLAY_STAGES - 1) as f64 }).collect()
+        } else {
+            let found = crate::sac::snapshots(folder)?;
+            for (_, path) in &found {
+                SacPolicy::load(path, suite)?;
+            }
+            std::iter::once(ReplayStage::Warmup).chain(found.into_iter().map(|(step, path)| ReplayStage::Snapshot { step, path })).collect()
+        };
+        Ok(ReplayHistory { suite, stages })
+    }
+
+    /// The stage episode `episode` of `episodes` rolls out.
+    pub fn stage_of(&self, episode: usize, episodes: usize) -> usize {
+        let last = self.stages.len() - 1;
+        if episodes <= 1 {
+            return last;
+        }
+        (episode * last * 2 + (episodes - 1)) / (2 * (episodes - 1))
+    }
+
+    /// The behaviour of `stage` on `env`, its randomness from `seed`.
+    pub fn policy(&self, env: &Env, stage: usize, seed: u64) -> Result<BehaviourPolicy, SimError> {
+        let spec = env.spec();
+        let (expert, random_share) = match &self.stages[stage] {
+            ReplayStage::Warmup => (None, 1.0),
+            ReplayStage::Snapshot { path, .. } => (Some(Expert::Snapshot(Box::new(SacPolicy::load(path, spec.suite)?))), 0.0),
+            ReplayStage::Scripted { random_share } => match spec.params {
+                TaskParams::Goal { goal, .. } => (Some(Expert::Reach { goal }), *random_share),
+                _ => return Err(SimError::InvalidSetting { what: "replay stage", value: "scripted".into(), expected: "a snapshot or the warm-up outside reach" }),
+            },
+        };
+        Ok(BehaviourPolicy { quality: Quality::Replay, random_share, expert, act_dim: spec.act_dim, rng: ChaCha8Rng::seed_from_u64(seed) })
+    }
+
+    /// The whole history, for a replay file's metadata: what each stage is
+    /// and which episodes roll it out.
+    pub fn settings(&self, episodes: usize) -> serde_json::Value {
+        let stages: Vec<serde_json::Value> = self
+            .stages
+            .iter()
+            .map(|stage| match stage {
+                ReplayStage::Warmup => serde_json::json!({ "warmup": "uniform random actions, as SAC's first steps" }),
+                ReplayStage::Snapshot { step, .. } => serde_json::json!({ "sac_snapshot": { "training_steps": step, "action": "drawn from the policy" } }),
+                ReplayStage::Scripted { random_share } => serde_json::json!({ "scripted": { "random_action_share": random_share } }),
+            })
+            .collect();
+        let schedule: Vec<usize> = (0..episodes).map(|e| self.stage_of(e, episodes)).collect();
+        serde_json::json!({ "expert": { "history": stages }, "episode_stage": schedule })
     }
 }

@@ -55,6 +55,10 @@ pub struct SacConfig {
     pub buffer_size: usize,
     pub seed: u64,
     pub checkpoint_every: usize,
+    /// The policy is kept this often in `DIR/snapshots/`: the learner's
+    /// history, which the replay datasets roll out task by task.
+    #[serde(default = "default_snapshot_every")]
+    pub snapshot_every: usize,
     pub eval_every: usize,
     /// Weight w of the training-only penalty w·(1 − uprightness) per step
     /// (see [`Robot::uprightness`]): the cheetah otherwise may learn to run on its
@@ -81,10 +85,15 @@ impl SacConfig {
             buffer_size: 1_000_000,
             seed: 0,
             checkpoint_every: 25_000,
+            snapshot_every: default_snapshot_every(),
             eval_every: 20_000,
             upright_weight: if suite.info().robot == Robot::Cheetah { 1.0 } else { 0.0 },
         }
     }
+}
+
+fn default_snapshot_every() -> usize {
+    10_000
 }
 
 /// What the goal of a task looks like to the networks.
@@ -371,6 +380,52 @@ pub struct Sac {
 
 const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 const POLICY_FILE: &str = "policy.safetensors";
+const SNAPSHOT_DIR: &str = "snapshots";
+
+/// Where a run in `dir` keeps its policy as it was after `step` steps.
+pub fn snapshot_path(dir: &Path, step: usize) -> PathBuf {
+    dir.join(SNAPSHOT_DIR).join(snapshot_name(step))
+}
+
+fn snapshot_name(step: usize) -> String {
+    format!("policy-{step:07}.safetensors")
+}
+
+/// The policy snapshots in `folder` (a run's `snapshots/` or an installed
+/// history), by step; an error when there are none.
+pub fn snapshots(folder: &Path) -> Result<Vec<(usize, PathBuf)>, SimError> {
+    let missing = || SimError::MissingHistory { path: folder.to_path_buf() };
+    let entries = std::fs::read_dir(folder).map_err(|_| missing())?;
+    let mut found = Vec::new();
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let step = path.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("policy-")?.strip_suffix(".safetensors")?.parse().ok());
+        if let Some(step) = step {
+            found.push((step, path));
+        }
+    }
+    if found.is_empty() {
+        return Err(missing());
+    }
+    found.sort();
+    Ok(found)
+}
+
+/// Copies a run's snapshots into `folder`, the history the replay datasets
+/// are rolled out from; snapshots of an earlier run there are removed first,
+/// so one history never mixes two runs.
+pub fn install_snapshots(run_dir: &Path, folder: &Path) -> Result<usize, SimError> {
+    let found = snapshots(&run_dir.join(SNAPSHOT_DIR))?;
+    for (_, stale) in snapshots(folder).unwrap_or_default() {
+        std::fs::remove_file(&stale).map_err(|source| SimError::Write { path: stale, source })?;
+    }
+    for (step, path) in &found {
+        let bytes = std::fs::read(path).map_err(|e| SimError::BadCheckpoint { path: path.clone(), reason: e.to_string() })?;
+        let target = folder.join(snapshot_name(*step));
+        write_atomically(&target, &bytes).map_err(|source| SimError::Write { path: target, source })?;
+    }
+    Ok(found.len())
+}
 
 impl Sac {
     pub fn new(config: SacConfig) -> Result<Sac, SimError> {
@@ -490,6 +545,9 @@ impl Sac {
                 if self.step.is_multiple_of(self.config.eval_every) || self.step == self.config.total_steps {
                     let returns = self.evaluate(&model, &suite.test_tasks(), self.config.seed)?;
                     on_event(SacEvent::Eval { step: self.step, returns });
+                }
+                if self.step.is_multiple_of(self.config.snapshot_every) || self.step == self.config.total_steps {
+                    self.policy().save(&snapshot_path(dir, self.step))?;
                 }
                 if self.step.is_multiple_of(self.config.checkpoint_every) || self.step == self.config.total_steps {
                     let path = dir.join(CHECKPOINT_FILE);
@@ -805,20 +863,41 @@ impl SacPolicy {
         self.suite
     }
 
-    /// The action for observation `obs` in the task of `params`.
+    /// The action for observation `obs` in the task of `params`: the
+    /// policy's mean.
     pub fn act(&self, obs: &[f64], params: &TaskParams) -> Result<Vec<f64>, SimError> {
+        let mean = || self.forward(obs, params)?.narrow(1, 0, self.act_dim)?.tanh()?.flatten_all()?.to_vec1::<f32>();
+        Ok(mean().map_err(candle_error)?.into_iter().map(f64::from).collect())
+    }
+
+    /// An action drawn from the policy as the learner explored with it:
+    /// tanh of the Gaussian with the network's mean and standard deviation.
+    pub fn sample(&self, obs: &[f64], params: &TaskParams, rng: &mut ChaCha8Rng) -> Result<Vec<f64>, SimError> {
+        let out = self.forward(obs, params).and_then(|h| h.flatten_all()?.to_vec1::<f32>()).map_err(candle_error)?;
+        let (mean, raw) = out.split_at(self.act_dim);
+        let half_range = 0.5 * (LOG_STD_MAX - LOG_STD_MIN);
+        Ok(mean
+            .iter()
+            .zip(raw)
+            .map(|(&m, &r)| {
+                let log_std = LOG_STD_MIN + half_range * (f64::from(r).tanh() + 1.0);
+                (f64::from(m) + log_std.exp() * rng.sample::<f64, _>(StandardNormal)).tanh()
+            })
+            .collect())
+    }
+
+    /// The network's raw outputs, [1, 2·act_dim]: the means, then the
+    /// unsquashed log standard deviations.
+    fn forward(&self, obs: &[f64], params: &TaskParams) -> candle_core::Result<Tensor> {
         let input = network_input(obs, &goal_features(params));
-        let forward = || -> candle_core::Result<Vec<f32>> {
-            let mut h = Tensor::from_slice(&input, (1, input.len()), &Device::Cpu)?;
-            for (i, (w, b)) in self.layers.iter().enumerate() {
-                h = h.matmul(w)?.broadcast_add(b)?;
-                if i + 1 < self.layers.len() {
-                    h = h.relu()?;
-                }
+        let mut h = Tensor::from_slice(&input, (1, input.len()), &Device::Cpu)?;
+        for (i, (w, b)) in self.layers.iter().enumerate() {
+            h = h.matmul(w)?.broadcast_add(b)?;
+            if i + 1 < self.layers.len() {
+                h = h.relu()?;
             }
-            h.narrow(1, 0, self.act_dim)?.tanh()?.flatten_all()?.to_vec1()
-        };
-        Ok(forward().map_err(candle_error)?.into_iter().map(f64::from).collect())
+        }
+        Ok(h)
     }
 
     /// One episode of `task` from reset seed `seed`.

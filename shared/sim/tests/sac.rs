@@ -71,3 +71,47 @@ fn a_policy_file_is_checked_on_load() {
     assert!(err.to_string().contains("truncated.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_run_keeps_its_snapshots_and_installs_them_as_a_history() {
+    let dir = tempdir("snapshots");
+    let config = SacConfig { snapshot_every: 60, ..tiny(150) };
+    train(config, &dir).0.unwrap();
+    let found = pd_sim::snapshots(&dir.join("snapshots")).unwrap();
+    // Every 60 steps, and the last step.
+    assert_eq!(found.iter().map(|s| s.0).collect::<Vec<_>>(), [60, 120, 150]);
+    for (step, path) in &found {
+        assert_eq!(SacPolicy::load(path, Suite::AntDir).unwrap().steps(), *step);
+    }
+
+    let history = dir.join("history");
+    std::fs::create_dir_all(&history).unwrap();
+    std::fs::write(history.join("policy-0000999.safetensors"), b"an earlier run's").unwrap();
+    assert_eq!(pd_sim::install_snapshots(&dir, &history).unwrap(), 3);
+    let replay = pd_sim::ReplayHistory::from_folder(Suite::AntDir, &history).unwrap();
+    // The random warm-up, then each snapshot; the earlier run's is gone.
+    assert_eq!(replay.stages.len(), 4);
+    assert_eq!(replay.stages[0], pd_sim::ReplayStage::Warmup);
+    assert!(matches!(&replay.stages[3], pd_sim::ReplayStage::Snapshot { step: 150, .. }), "{:?}", replay.stages);
+
+    let empty = dir.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let err = pd_sim::ReplayHistory::from_folder(Suite::AntDir, &empty).unwrap_err();
+    assert!(matches!(err, SimError::MissingHistory { .. }), "{err:?}");
+    assert!(err.to_string().contains("pd expert train --suite <suite> --install"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn replay_episodes_spread_evenly_over_the_history_ends_included() {
+    let reach = pd_sim::ReplayHistory::from_folder(Suite::Reach, std::path::Path::new("unused")).unwrap();
+    assert_eq!(reach.stages.len(), 11);
+    assert_eq!(reach.stages[0], pd_sim::ReplayStage::Scripted { random_share: 1.0 });
+    assert_eq!(reach.stages[10], pd_sim::ReplayStage::Scripted { random_share: 0.0 });
+    // round(e·10/(E−1)): the first episode the all-random stage, the last the expert.
+    assert_eq!((0..5).map(|e| reach.stage_of(e, 5)).collect::<Vec<_>>(), [0, 3, 5, 8, 10]);
+    assert_eq!((0..11).map(|e| reach.stage_of(e, 11)).collect::<Vec<_>>(), (0..11).collect::<Vec<_>>());
+    // Twice as many episodes as stages: two of each.
+    assert!((0..11).all(|stage| (0..22).filter(|&e| reach.stage_of(e, 22) == stage).count() == 2));
+    assert_eq!(reach.stage_of(0, 1), 10);
+}
