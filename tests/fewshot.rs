@@ -39,13 +39,34 @@ fn committed_few_shot_data_is_complete_and_valid() {
     }
 }
 
-/// The README's collect commands reproduce the committed files byte for
+/// The committed replay samples span a learner's history: on every test
+/// task, the best and the worst episode lie at least 70 % of the way from
+/// the task's random to its expert return apart.
+#[test]
+fn committed_replay_data_spans_random_to_expert() {
+    let root = common::repo_root().join("data/fewshot");
+    for suite in [Suite::CheetahVel, Suite::Reach] {
+        for task in suite.test_tasks() {
+            let load = |quality| Dataset::load(&dataset_path(&root, DatasetKey::new(suite, task, quality)), None).unwrap_or_else(|e| panic!("{e}"));
+            let replay = load(Quality::Replay);
+            let (expert, random) = (load(Quality::Expert).metadata().returns.mean, load(Quality::Random).metadata().returns.mean);
+            let spread = pd_data::replay_spread(&replay, expert, random).unwrap();
+            assert!(spread >= 0.7, "{suite} task {task}: replay spans {spread:.2} of the expert−random gap");
+            let generator = &replay.metadata().generator;
+            assert!(generator.name.ends_with("-history"), "{}", generator.name);
+            let stages = generator.settings["episode_stage"].as_array().unwrap();
+            assert_eq!(stages.len(), replay.num_episodes(), "one stage per episode");
+        }
+    }
+}
+
+/// The collect commands of docs/datasets.md reproduce the committed files byte for
 /// byte (here the files that are quick to remake), the SAC experts' too.
 #[test]
 fn readme_collect_commands_reproduce_the_committed_files() {
     let out = common::tempdir("fewshot");
-    for (suite, quality, task) in [("reach", "expert", "6"), ("cheetah-vel", "medium", "23"), ("cheetah-dir", "expert", "1"), ("ant-dir", "medium", "6")] {
-        let run = common::pd(&["collect", "--suite", suite, "--tasks", task, "--episodes", "5", "--quality", quality, "--out", out.to_str().unwrap()]);
+    for (suite, quality, task, episodes) in [("reach", "expert", "6", "5"), ("cheetah-vel", "medium", "23", "5"), ("cheetah-dir", "expert", "1", "5"), ("ant-dir", "medium", "6", "5"), ("cheetah-vel", "replay", "7", "11"), ("reach", "replay", "9", "6")] {
+        let run = common::pd(&["collect", "--suite", suite, "--tasks", task, "--episodes", episodes, "--quality", quality, "--out", out.to_str().unwrap()]);
         assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
         let name = format!("{suite}/task{:03}-{quality}.safetensors", task.parse::<usize>().unwrap());
         let remade = std::fs::read(out.join(&name)).unwrap();
@@ -55,13 +76,13 @@ fn readme_collect_commands_reproduce_the_committed_files() {
     std::fs::remove_dir_all(&out).ok();
 }
 
-/// The README's Python snippet runs as written (from the repository root,
+/// The Python snippet of docs/datasets.md runs as written (from the repository root,
 /// on the committed data) with the venv of `scripts/setup.sh --venv`.
 #[test]
 fn readme_python_snippet_reads_a_dataset() {
     let root = common::repo_root();
-    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
-    let snippet = readme.split("```python\n").nth(1).and_then(|rest| rest.split("```").next()).expect("a python block in the README");
+    let readme = std::fs::read_to_string(root.join("docs/datasets.md")).unwrap();
+    let snippet = readme.split("```python\n").nth(1).and_then(|rest| rest.split("```").next()).expect("a python block in docs/datasets.md");
     let python = root.join(".cache/venv/bin/python");
     assert!(python.is_file(), "run scripts/setup.sh --venv");
     let out = std::process::Command::new(python).arg("-c").arg(snippet).current_dir(&root).output().unwrap();

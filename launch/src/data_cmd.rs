@@ -27,10 +27,15 @@ pub struct CollectArgs {
     /// Task indices (comma-separated), or `test`, `train` or `all`.
     #[arg(long, default_value = "all")]
     tasks: String,
-    /// Qualities (comma-separated) among expert, medium, random. Medium is
-    /// placed 30–70 % of the way from the task's random return to its
-    /// expert return (its share of random steps bisected per task when the
-    /// suite's misses), so it brings expert and random with it.
+    /// Qualities (comma-separated) among expert, medium, random and replay.
+    /// Medium is placed 30–70 % of the way from the task's random return to
+    /// its expert return (its share of random steps bisected per task when
+    /// the suite's misses), so it brings expert and random with it. Replay,
+    /// the pre-training data, rolls out the expert's training history
+    /// (data/experts/<expert>-history/, from `pd expert train
+    /// --install-history`), its episodes spread evenly from the random
+    /// warm-up to the last snapshot; reach's is its scripted expert with
+    /// 100 % down to 0 % random steps.
     #[arg(long = "quality", default_value = "expert,medium,random")]
     qualities: String,
     /// Episodes per (task, quality) file.
@@ -175,6 +180,31 @@ fn print_medium_places(datasets: &[Dataset]) {
     }
 }
 
+/// For every replay file with its task's expert and random files beside it:
+/// how much of the way from random to expert its episodes span.
+fn print_replay_spreads(datasets: &[Dataset]) {
+    let mean = |suite: Suite, task: usize, quality: Quality| datasets.iter().find(|d| (d.suite(), d.task(), d.quality()) == (suite, task, quality)).map(|d| d.metadata().returns.mean);
+    let mut spreads: std::collections::BTreeMap<&str, Vec<(usize, f64)>> = Default::default();
+    for d in datasets.iter().filter(|d| d.quality() == Quality::Replay) {
+        let (suite, task) = (d.suite(), d.task());
+        if let (Some(expert), Some(random)) = (mean(suite, task, Quality::Expert), mean(suite, task, Quality::Random))
+            && let Some(spread) = pd_data::replay_spread(d, expert, random)
+        {
+            spreads.entry(suite.name()).or_default().push((task, spread));
+        }
+    }
+    if spreads.is_empty() {
+        return;
+    }
+    println!();
+    println!("replay's spread, (best − worst episode) over (expert − random mean):");
+    for (suite, tasks) in spreads {
+        let (low, high) = tasks.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, p)| (lo.min(p), hi.max(p)));
+        let narrowest = tasks.iter().min_by(|a, b| a.1.total_cmp(&b.1)).map_or(0, |t| t.0);
+        println!("{suite:<12} {} tasks, {:.0} to {:.0} % (narrowest: task {narrowest})", tasks.len(), 100.0 * low, 100.0 * high);
+    }
+}
+
 pub fn data_info(path: &Path) -> Result<(), CliError> {
     let files = pd_data::find_datasets(path)?;
     if files.is_empty() {
@@ -198,5 +228,6 @@ pub fn data_info(path: &Path) -> Result<(), CliError> {
         println!("{:<12} {:<7} {:>6} {:>14.1}", suite, quality.name(), means.len(), means.iter().sum::<f64>() / means.len() as f64);
     }
     print_medium_places(&datasets);
+    print_replay_spreads(&datasets);
     Ok(())
 }

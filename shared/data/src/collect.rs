@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use pd_sim::{BehaviourPolicy, CheetahExpert, Env, RobotModel, Suite};
+use pd_sim::{BehaviourPolicy, CheetahExpert, Env, ReplayHistory, RobotModel, Suite};
 
 use crate::dataset::{Dataset, Episode, Generator};
 use crate::layout::{dataset_path, DatasetKey, Quality};
@@ -42,6 +42,14 @@ pub fn in_medium_band(place: f64) -> bool {
 /// expert); `None` when the expert does not beat random.
 pub fn share_of_the_way(mean: f64, expert: f64, random: f64) -> Option<f64> {
     (expert > random).then(|| (mean - random) / (expert - random))
+}
+
+/// How much of the way from the task's random to its expert return a
+/// replay file's episodes span: (best − worst) / (expert − random). A full
+/// replay buffer spans near-random to expert, so this is near 1 or above.
+pub fn replay_spread(replay: &Dataset, expert: f64, random: f64) -> Option<f64> {
+    let returns = &replay.metadata().returns;
+    (expert > random).then(|| (returns.max - returns.min) / (expert - random))
 }
 
 #[derive(Debug, Clone)]
@@ -72,7 +80,8 @@ impl CollectPlan {
     /// when medium is asked for (medium is placed between them).
     pub fn qualities_collected(&self) -> Vec<Quality> {
         let medium = self.qualities.contains(&Quality::Medium);
-        Quality::ALL.into_iter().filter(|q| self.qualities.contains(q) || (medium && *q != Quality::Medium)).collect()
+        let replay = self.qualities.contains(&Quality::Replay).then_some(Quality::Replay);
+        Quality::ALL.into_iter().filter(|q| self.qualities.contains(q) || (medium && *q != Quality::Medium)).chain(replay).collect()
     }
 }
 
@@ -130,15 +139,21 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
     }
     let qualities = plan.qualities_collected();
     let model = RobotModel::load(plan.suite.info().robot)?;
+    let history = if qualities.contains(&Quality::Replay) { Some(ReplayHistory::load(plan.suite)?) } else { None };
     // Refuse a quality the suite has no policy for before anything is
     // written; note which expert each quality's files come from.
     let mut experts = Vec::new();
     if let Some(&task) = plan.tasks.first() {
         let env = Env::with_model(model.clone(), plan.suite, task)?;
         for &quality in &qualities {
-            experts.push((quality, plan.policy(&env, quality, plan.seed)?.settings()["expert"].clone()));
+            let settings = match &history {
+                Some(history) if quality == Quality::Replay => history.settings(plan.episodes),
+                _ => plan.policy(&env, quality, plan.seed)?.settings(),
+            };
+            experts.push((quality, settings["expert"].clone()));
         }
     }
+    let work = Work { plan, model: &model, history: history.as_ref() };
     let same_expert = |dataset: &Dataset| experts.iter().any(|(quality, expert)| *quality == dataset.quality() && dataset.metadata().generator.settings["expert"] == *expert);
     pd_sim::atomic::remove_stale_temp_files(&crate::layout::suite_dir(&plan.root, plan.suite));
     let manifest = Mutex::new(SuiteManifest::load(&plan.root, plan.suite).unwrap_or_else(|_| SuiteManifest::new(plan.suite)));
@@ -165,14 +180,14 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
         on_event(CollectEvent::Written { key: dataset.key(), path, mean_return: dataset.metadata().returns.mean });
         lock(&manifest).record(&dataset)
     };
-    let mut result = run_jobs(plan, &model, &jobs, on_event, &write);
+    let mut result = run_jobs(&work, &jobs, on_event, &write);
     if result.is_ok() && !medium_tasks.is_empty() {
         let searches = medium_tasks.into_iter().map(|task| {
             // The first pass kept or wrote the task's expert and random files.
             let mean = |quality| lock(&manifest).entry(task, quality).expect("expert and random are collected with medium").mean_return;
             MediumSearch { task, random_share: pd_sim::medium_random_share(plan.suite), bounds: (0.0, 1.0), expert: mean(Quality::Expert), random: mean(Quality::Random), nearest: None, done: false }
         });
-        result = collect_medium(plan, &model, searches.collect(), on_event, &write);
+        result = collect_medium(&work, searches.collect(), on_event, &write);
     }
     // Files finished before an error are kept and listed.
     let manifest = manifest.into_inner().unwrap_or_else(|p| p.into_inner());
@@ -186,12 +201,13 @@ pub fn collect(plan: &CollectPlan, on_event: &(dyn Fn(CollectEvent) + Sync)) -> 
 }
 
 /// Collects the medium file of every search, in rounds over all of them.
-fn collect_medium(plan: &CollectPlan, model: &std::sync::Arc<RobotModel>, mut searches: Vec<MediumSearch>, on_event: &(dyn Fn(CollectEvent) + Sync), write: &(dyn Fn(Dataset) -> Result<(), DataError> + Sync)) -> Result<(), DataError> {
+fn collect_medium(work: &Work, mut searches: Vec<MediumSearch>, on_event: &(dyn Fn(CollectEvent) + Sync), write: &(dyn Fn(Dataset) -> Result<(), DataError> + Sync)) -> Result<(), DataError> {
+    let plan = work.plan;
     let middle = (MEDIUM_BAND.0 + MEDIUM_BAND.1) / 2.0;
     for round in 0..MEDIUM_ROUNDS {
         let jobs: Vec<FileJob> = searches.iter().map(|s| FileJob::new(DatasetKey::new(plan.suite, s.task, Quality::Medium), Some(s.random_share), plan.episodes)).collect();
         let done = Mutex::new(Vec::new());
-        run_jobs(plan, model, &jobs, on_event, &|dataset| {
+        run_jobs(work, &jobs, on_event, &|dataset| {
             lock(&done).push(dataset);
             Ok(())
         })?;
@@ -233,21 +249,30 @@ fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     mutex.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// What every episode of a collection reads: the plan, the robot and,
+/// for `replay` files, the learner's history.
+struct Work<'a> {
+    plan: &'a CollectPlan,
+    model: &'a std::sync::Arc<RobotModel>,
+    history: Option<&'a ReplayHistory>,
+}
+
 /// Runs every episode of `jobs` on the plan's threads; `finished` gets
 /// each file's dataset as soon as its last episode is in. The first error
 /// stops the work and is returned.
-fn run_jobs(plan: &CollectPlan, model: &std::sync::Arc<RobotModel>, jobs: &[FileJob], on_event: &(dyn Fn(CollectEvent) + Sync), finished: &(dyn Fn(Dataset) -> Result<(), DataError> + Sync)) -> Result<(), DataError> {
-    let work: Vec<(usize, usize)> = (0..jobs.len()).flat_map(|j| (0..plan.episodes).map(move |e| (j, e))).collect();
+fn run_jobs(work: &Work, jobs: &[FileJob], on_event: &(dyn Fn(CollectEvent) + Sync), finished: &(dyn Fn(Dataset) -> Result<(), DataError> + Sync)) -> Result<(), DataError> {
+    let plan = work.plan;
+    let todo: Vec<(usize, usize)> = (0..jobs.len()).flat_map(|j| (0..plan.episodes).map(move |e| (j, e))).collect();
     let next = AtomicUsize::new(0);
     let abort = AtomicBool::new(false);
     let first_error = Mutex::new(None);
     std::thread::scope(|scope| {
-        for _ in 0..plan.threads.max(1).min(work.len().max(1)) {
+        for _ in 0..plan.threads.max(1).min(todo.len().max(1)) {
             scope.spawn(|| {
                 while !abort.load(Ordering::Relaxed) {
-                    let Some(&(j, e)) = work.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
+                    let Some(&(j, e)) = todo.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
                     let job = &jobs[j];
-                    let result = run_episode(plan, model, job, episode_seed(plan.seed, job.key, e)).and_then(|(episode, generator)| {
+                    let result = run_episode(work, job, e).and_then(|(episode, generator)| {
                         let episode_return = episode.rewards.iter().map(|&r| r as f64).sum();
                         lock(&job.episodes)[e] = Some(episode);
                         on_event(CollectEvent::EpisodeDone { key: job.key, episode: e, episode_return });
@@ -278,10 +303,15 @@ fn episode_seed(seed: u64, key: DatasetKey, episode: usize) -> u64 {
     z ^ (z >> 31)
 }
 
-fn run_episode(plan: &CollectPlan, model: &std::sync::Arc<RobotModel>, job: &FileJob, seed: u64) -> Result<(Episode, Generator), DataError> {
-    let key = job.key;
-    let mut env = Env::with_model(model.clone(), key.suite, key.task)?;
-    let mut policy = plan.policy(&env, key.quality, seed)?;
+/// Episode `index` of `job`'s file.
+fn run_episode(work: &Work, job: &FileJob, index: usize) -> Result<(Episode, Generator), DataError> {
+    let (plan, key) = (work.plan, job.key);
+    let seed = episode_seed(plan.seed, key, index);
+    let mut env = Env::with_model(work.model.clone(), key.suite, key.task)?;
+    let (mut policy, replay) = match work.history {
+        Some(history) if key.quality == Quality::Replay => (history.policy(&env, history.stage_of(index, plan.episodes), seed)?, Some(history)),
+        _ => (plan.policy(&env, key.quality, seed)?, None),
+    };
     if let Some(share) = job.random_share {
         policy.set_random_share(share);
     }
@@ -302,8 +332,17 @@ fn run_episode(plan: &CollectPlan, model: &std::sync::Arc<RobotModel>, job: &Fil
         }
         debug_assert!(episode.rewards.len() < info.horizon);
     }
-    let generator = Generator { name: policy.name().to_string(), settings: policy.settings() };
+    // A replay file's generator is the whole history, whichever stage
+    // this episode rolled out.
+    let generator = match replay {
+        Some(history) => Generator { name: format!("{}-history", history_expert_name(history)), settings: history.settings(plan.episodes) },
+        None => Generator { name: policy.name().to_string(), settings: policy.settings() },
+    };
     Ok((episode, generator))
+}
+
+fn history_expert_name(history: &ReplayHistory) -> &'static str {
+    if history.suite == Suite::Reach { "reach-scripted" } else { "sac" }
 }
 
 /// Every dataset file under `path` (a file, a suite folder or a data root).

@@ -52,7 +52,7 @@ mod manifest;
 mod sampling;
 mod state_stats;
 
-pub use collect::{collect, find_datasets, in_medium_band, share_of_the_way, CollectEvent, CollectPlan, MEDIUM_BAND};
+pub use collect::{collect, find_datasets, in_medium_band, replay_spread, share_of_the_way, CollectEvent, CollectPlan, MEDIUM_BAND};
 pub use dataset::{Dataset, DatasetMetadata, Episode, Generator, ReturnsSummary, Trajectory, FORMAT_VERSION};
 pub use error::{DataError, EpisodeProblem};
 pub use layout::{dataset_file_name, dataset_path, manifest_path, suite_dir, DatasetKey, Quality};
