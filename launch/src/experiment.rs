@@ -137,7 +137,7 @@ impl Experiment {
     pub const TUNING_FACTORS: [usize; 3] = [1, 5, 20];
 
     /// The tuning-length ablation's second λ for `projected`, at its longest
-    /// length only: the sweep's largest (DESIGN's upper bound), where the
+    /// length only: the sweep's largest (the paper's upper bound), where the
     /// PLM's gradient weighs most against the diffusion loss's pull towards
     /// the few-shot prompts themselves.
     pub const TUNING_LAMBDA: f64 = Experiment::LAMBDAS[Experiment::LAMBDAS.len() - 1];
@@ -299,7 +299,7 @@ pub struct Budget {
 impl Budget {
     /// `paper`: the paper's 20 epochs × 100 steps (100 epochs for FT-Full);
     /// `cpu`: one epoch (five for FT-Full), about 10 core-minutes per task
-    /// and seed of Table 1 on the cheetah (the README gives the measured
+    /// and seed of Table 1 on the cheetah (docs/experiments.md gives the measured
     /// seconds per method); `smoke`: seconds.
     pub fn for_scale(scale: Scale) -> Budget {
         match scale {
@@ -500,11 +500,11 @@ impl ExperimentConfig {
             None => suite.name().to_string(),
         });
         if self.budget.scale == Scale::Smoke {
-            let datasets = pd_model::load_expert_data(&self.data, suite, tasks).map_err(model_err)?;
+            let data = pd_model::DtData::expert(pd_model::load_expert_data(&self.data, suite, tasks).map_err(model_err)?);
             let plm = work.join("prompt-dt");
             for (out, prompted) in [(plm.clone(), true), (work.join("mt-orl"), false)] {
                 if !out.join("config.json").is_file() {
-                    pd_model::train_dt(&DtTrainConfig::new(suite, Scale::Smoke, prompted, 0), &datasets, &self.data, &out, usize::MAX, &|_| {}).map_err(model_err)?;
+                    pd_model::train_dt(&DtTrainConfig::new(suite, Scale::Smoke, prompted, 0), &data, &self.data, &out, usize::MAX, &|_| {}).map_err(model_err)?;
                 }
             }
             let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
-use pd_model::{load_expert_data, train_dt, DtEvent, DtTrainConfig, Scale};
+use pd_model::{train_dt, DtData, DtEvent, DtTrainConfig, Scale};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
@@ -13,8 +13,9 @@ use crate::viewer_args::{CurveLog, ViewerOutputArgs};
 
 #[derive(Subcommand)]
 pub enum TrainCommand {
-    /// Multi-task pre-training of Prompt-DT on the training tasks' expert
-    /// data, each history segment with a prompt from its own task.
+    /// Multi-task pre-training of Prompt-DT on the training tasks' data
+    /// (expert or replay), each history segment with a prompt from its own
+    /// task's expert data.
     /// Resumable: a stopped run leaves its state in --out (saved every
     /// minute), and the same command goes on from there to the weights an
     /// unbroken run would have.
@@ -39,9 +40,19 @@ pub struct TrainDtArgs {
     scale: String,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Data root holding <suite>/task<III>-expert.safetensors (see `pd collect`).
+    /// Data root holding <suite>/task<III>-<quality>.safetensors (see `pd collect`).
     #[arg(long, default_value = "datasets")]
     data: PathBuf,
+    /// The history segments' data: expert, or replay (the learner's whole
+    /// history, `pd collect --quality replay`); prompts always come from
+    /// the expert files.
+    #[arg(long, default_value = "expert")]
+    quality: String,
+    /// Draw --batch-size segments from every training task at each step
+    /// (Prompt-DT's batching; the paper scale's default) instead of
+    /// --batch-size in all.
+    #[arg(long)]
+    per_task: Option<bool>,
     /// Training tasks: indices, or `train` (the suite's split), `test` or `all`.
     #[arg(long, default_value = "train")]
     tasks: String,
@@ -109,7 +120,11 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
         config.lr = lr;
     }
     config.episode_start_share = args.episode_start_share;
-    let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
+    config.history_quality = args.quality.parse()?;
+    if let Some(per_task) = args.per_task {
+        config.per_task = per_task;
+    }
+    let data = DtData::load(&args.data, &config, &parse_tasks(suite, &args.tasks)?)?;
     let name = if config.prompted { "Prompt-DT" } else { "MT-ORL" };
     let bar = progress_bar(config.steps as u64, "steps", format!("{name} {suite} ({})", args.scale));
     let curves = std::cell::RefCell::new(CurveLog::start(&format!("{name} {suite}"), &args.viewer)?);
@@ -130,7 +145,7 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
         DtEvent::Saved { dir } => bar.println(format!("checkpoint -> {}", dir.display())),
     };
     let report_every = (config.steps / 100).max(1);
-    let checkpoint = train_dt(&config, &datasets, &args.data, &args.out, report_every, &on_event);
+    let checkpoint = train_dt(&config, &data, &args.data, &args.out, report_every, &on_event);
     bar.finish_and_clear();
     curves.into_inner().finish()?;
     let checkpoint = checkpoint?;

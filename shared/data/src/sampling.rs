@@ -1,5 +1,5 @@
 //! Prompt-DT segments: the history the policy is trained on and the prompt
-//! that tells it the task, in Prompt-DT's conventions (DESIGN.md section 5).
+//! that tells it the task, in Prompt-DT's conventions (docs/design.md).
 //!
 //! * A **history** segment is `K = 20` steps from a start drawn uniformly in
 //!   its episode: steps `[start, min(start + K, T))`.
@@ -292,6 +292,16 @@ impl<'a> SegmentSampler<'a> {
     /// `batch_size` pairs, each from a task drawn uniformly.
     pub fn sample<R: Rng + ?Sized>(&self, batch_size: usize, rng: &mut R) -> SegmentBatch {
         self.sample_rows(batch_size, rng, |rng| &self.tasks[rng.random_range(0..self.tasks.len())])
+    }
+
+    /// `per_task` pairs from every task, in task order: Prompt-DT's batch,
+    /// which draws from each training task at every step.
+    pub fn sample_per_task<R: Rng + ?Sized>(&self, per_task: usize, rng: &mut R) -> SegmentBatch {
+        let mut row = 0;
+        self.sample_rows(per_task * self.tasks.len(), rng, |_| {
+            row += 1;
+            &self.tasks[(row - 1) / per_task]
+        })
     }
 
     /// `batch_size` pairs, all from `task` (fine-tuning on one task).

@@ -285,6 +285,29 @@ fn an_episode_start_share_draws_that_share_from_step_zero() {
 }
 
 #[test]
+fn per_task_batches_draw_as_many_pairs_from_every_task() {
+    let datasets = [dataset(7, Quality::Expert, 0.0, &[50]), dataset(2, Quality::Expert, 100.0, &[40, 60]), dataset(15, Quality::Expert, 200.0, &[30])];
+    let refs: Vec<&Dataset> = datasets.iter().collect();
+    let stats = identity_stats();
+    let sampler = SegmentSampler::new(SegmentConfig::for_suite(SUITE), &stats, &refs, &refs).unwrap();
+    let batch = sampler.sample_per_task(3, &mut ChaCha8Rng::seed_from_u64(4));
+    // In task order, three each.
+    assert_eq!(batch.tasks, [2, 2, 2, 7, 7, 7, 15, 15, 15]);
+    assert_eq!(batch.history.count, 9);
+    // Each pair's history and prompt come from its own task's episodes
+    // (rewards are base + t: the base tells the task).
+    for (row, &task) in batch.tasks.iter().enumerate() {
+        let base = match task {
+            2 => 100.0,
+            7 => 0.0,
+            _ => 200.0,
+        };
+        let reward = batch.prompt.rewards[row * batch.prompt.len + batch.prompt.len - 1];
+        assert!((base..base + 60.0).contains(&reward), "task {task}: prompt reward {reward}");
+    }
+}
+
+#[test]
 fn sampling_is_deterministic_for_a_seed() {
     let data = [dataset(0, Quality::Expert, 0.0, &[200, 50]), dataset(1, Quality::Expert, 100.0, &[80])];
     let stats = StateStats::from_datasets(&[&data[0], &data[1]]).unwrap();

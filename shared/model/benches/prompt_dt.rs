@@ -118,7 +118,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let stats = StateStats::from_datasets(&refs)?;
     let config = DtTrainConfig { batch_size: 128, ..DtTrainConfig::new(suite, Scale::Cpu, true, 0) };
-    let mut trainer = DtTrainer::new(&config, &refs, &stats)?;
+    let mut trainer = DtTrainer::new(&config, &refs, &refs, &stats)?;
     let mut step = 0;
     let t = median_seconds(9, || {
         trainer.step(step).expect("a training step");

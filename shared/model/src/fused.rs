@@ -220,7 +220,7 @@ fn in_lanes(values: &[f32], value: impl Fn(f32) -> f32) -> f32 {
 }
 
 /// Layer norm written out in differentiable candle operations (candle's
-/// fused layer norm drops gradients, DESIGN section 6).
+/// fused layer norm drops gradients, docs/design.md).
 pub fn layer_norm_reference(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
     let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
     let variance = centred.sqr()?.mean_keepdim(D::Minus1)?;
@@ -381,7 +381,7 @@ pub fn self_attention(qkv: &Tensor, heads: usize, bias: &Tensor, queries: QueryR
 }
 
 /// Mish, x·tanh(softplus(x)), element-wise. candle's own `ops::mish` returns
-/// NaN gradients above x ≈ 88 (DESIGN section 6). The f32 path uses one
+/// NaN gradients above x ≈ 88 (docs/design.md). The f32 path uses one
 /// exponential, e = eˣ and n = e(e + 2): tanh(ln(1 + e)) = n/(n + 2) (glibc's
 /// tanh and log1p made Mish half of a reverse step's time; per element on
 /// [−4, 4], one exponential was 6.5× faster forward and 10.6× backward,

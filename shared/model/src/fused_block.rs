@@ -12,7 +12,7 @@
 //! masks, by blocks of queries
 //! (in a profile of a batch-128 training step, the attention's forward
 //! pass alone took 5 % of the step, its products a twelfth of all). The
-//! README's speed section has what these changes gained.
+//! docs/bench/ has what these changes gained.
 //! `the_fused_blocks_give_the_layers_loss_and_gradients` checks the loss and
 //! every gradient against the layers' own operations in f64.
 

@@ -1,4 +1,4 @@
-//! The candle models of Prompt Diffuser (DESIGN section 6).
+//! The candle models of Prompt Diffuser (docs/design.md).
 //!
 //! - [`prompt_dt`]: the Prompt Decision Transformer, the frozen pre-trained
 //!   policy whose prompts the diffuser learns to write.
@@ -35,7 +35,7 @@ pub use error::ModelError;
 pub use probe::{probe_prompts, PromptProbe};
 pub use prompt_dt::{tokens_from_segments, Adaptor, EncodedPrompt, Mode, PromptDt, PromptDtConfig, Tokens};
 pub use dt_policy::{DtPolicy, Observed, PromptStep};
-pub use train_dt::{eval_target_return, load_checkpoint, load_expert_data, load_frozen, read_dt_config, train_dt, with_prompt_len, DtCheckpoint, DtEvent, DtTrainConfig, DtTrainer, Scale, CODE_VERSION};
+pub use train_dt::{eval_target_return, load_checkpoint, load_data, load_expert_data, load_frozen, DtData, read_dt_config, train_dt, with_prompt_len, DtCheckpoint, DtEvent, DtTrainConfig, DtTrainer, Scale, CODE_VERSION};
 pub use generator::{GeneratorKind, PromptGenerator};
 pub use guided_update::{merge, Guidance, GuidanceStats, GuidedUpdate};
 pub use prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling, Schedule};

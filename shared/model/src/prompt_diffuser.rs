@@ -29,7 +29,7 @@ use crate::generator::GeneratorKind;
 /// The smallest and largest number of diffusion steps a model may have.
 pub const STEPS_RANGE: std::ops::RangeInclusive<usize> = 5..=1000;
 
-/// The generator's shape (DESIGN section 6).
+/// The generator's shape (docs/design.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DiffuserConfig {
     pub obs_dim: usize,

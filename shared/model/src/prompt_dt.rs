@@ -8,8 +8,8 @@
 //! model. With no prompt the same network is MT-ORL. [`Adaptor`] is the seam
 //! for per-layer adaptor modules.
 //!
-//! candle's fused `LayerNorm` and `softmax_last_dim` drop gradients (DESIGN
-//! section 6): linear and layer-norm layers and, where gradients flow,
+//! candle's fused `LayerNorm` and `softmax_last_dim` drop gradients
+//! (docs/design.md): linear and layer-norm layers and, where gradients flow,
 //! self-attention's softmax-weighted sum are our own fused operations with
 //! hand-written gradients (`fused.rs`); evaluation over cached keys and
 //! values takes `ops::softmax`.
@@ -26,7 +26,7 @@ use pd_sim::kernels::needs_grad;
 use crate::fused::{cached_self_attention, self_attention, LayerNorm, Linear, QueryRows, RowSums};
 use crate::fused_block::{self, BlockOp};
 
-/// The model's hyper-parameters (DESIGN section 6).
+/// The model's hyper-parameters (docs/design.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PromptDtConfig {
     pub state_dim: usize,

@@ -1,8 +1,8 @@
 //! Multi-task pre-training of Prompt-DT: history segments of the training
-//! tasks' expert data, each with a prompt from the same task, action MSE,
-//! AdamW with linear warm-up and a global gradient-norm clip (DESIGN
-//! section 6). A run writes `model.safetensors` and `config.json` into its
-//! folder; [`load_checkpoint`] refuses one of another suite or code version.
+//! tasks' data (expert, or replay: a learner's whole history), each with a
+//! prompt from the same task's expert data, action MSE, AdamW with linear
+//! warm-up and a global gradient-norm clip (docs/design.md). A run writes
+//! `model.safetensors` and `config.json` into its folder; [`load_checkpoint`] refuses one of another suite or code version.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -74,6 +74,19 @@ pub struct DtTrainConfig {
     /// Prompt-DT's sampler; see `SegmentSampler::with_episode_starts`).
     #[serde(default)]
     pub episode_start_share: f64,
+    /// Prompt-DT's batching: `batch_size` segments from every training task
+    /// at each step (false: `batch_size` in all, each from a task drawn
+    /// uniformly).
+    #[serde(default)]
+    pub per_task: bool,
+    /// The quality of the history segments' data; prompts always come from
+    /// the tasks' expert data, as Prompt-DT's prompt trajectories do.
+    #[serde(default = "expert_quality")]
+    pub history_quality: Quality,
+}
+
+fn expert_quality() -> Quality {
+    Quality::Expert
 }
 
 impl DtTrainConfig {
@@ -84,9 +97,12 @@ impl DtTrainConfig {
             // chosen (`cargo bench -p pd-model --bench prompt_dt`): an hour;
             // the data-parallel step takes ~0.3 s on two.
             Scale::Cpu => (2_000, 128, 200),
+            // Prompt-DT's own recipe: 5 000 iterations of 10 steps, each a
+            // batch of 16 segments from every training task.
             Scale::Paper => (50_000, 16, 10_000),
         };
-        DtTrainConfig { suite, scale, steps, batch_size, lr: 1e-4, weight_decay: 1e-4, warmup_steps, clip_norm: 0.25, seed, prompted, episode_start_share: 0.0 }
+        let per_task = scale == Scale::Paper;
+        DtTrainConfig { suite, scale, steps, batch_size, lr: 1e-4, weight_decay: 1e-4, warmup_steps, clip_norm: 0.25, seed, prompted, episode_start_share: 0.0, per_task, history_quality: Quality::Expert }
     }
 
     /// The learning rate at `step` (counted from 0): linear warm-up, then flat.
@@ -116,7 +132,7 @@ pub struct DtCheckpoint {
     pub adaptor: Option<crate::baselines::adaptor::AdaptorConfig>,
 }
 
-/// The return-to-go an evaluation episode starts from (DESIGN section 5):
+/// The return-to-go an evaluation episode starts from (docs/design.md):
 /// cheetah-dir 1500, cheetah-vel 0, the ant 500; for reach, the best expert
 /// episode of the training data.
 pub fn eval_target_return(suite: Suite, datasets: &[Dataset]) -> f64 {
@@ -142,13 +158,50 @@ pub enum DtEvent {
 
 /// The expert datasets of `tasks` under `root`.
 pub fn load_expert_data(root: &Path, suite: Suite, tasks: &[usize]) -> Result<Vec<Dataset>, ModelError> {
+    load_data(root, suite, tasks, Quality::Expert)
+}
+
+/// The datasets of `quality` of `tasks` under `root`.
+pub fn load_data(root: &Path, suite: Suite, tasks: &[usize], quality: Quality) -> Result<Vec<Dataset>, ModelError> {
     tasks
         .iter()
         .map(|&task| {
-            let key = DatasetKey::new(suite, task, Quality::Expert);
+            let key = DatasetKey::new(suite, task, quality);
             Ok(Dataset::load(&dataset_path(root, key), Some(key))?)
         })
         .collect()
+}
+
+/// A pre-training's data: the history segments' datasets and the expert
+/// datasets its prompts come from (the same files when the history is
+/// expert data).
+pub struct DtData {
+    pub history: Vec<Dataset>,
+    /// `None`: the prompts come from `history`.
+    pub prompts: Option<Vec<Dataset>>,
+}
+
+impl DtData {
+    /// The data of `config` for `tasks` under `root`: its history quality,
+    /// with the tasks' expert data for the prompts.
+    pub fn load(root: &Path, config: &DtTrainConfig, tasks: &[usize]) -> Result<DtData, ModelError> {
+        let history = load_data(root, config.suite, tasks, config.history_quality)?;
+        let prompts = (config.history_quality != Quality::Expert).then(|| load_expert_data(root, config.suite, tasks)).transpose()?;
+        Ok(DtData { history, prompts })
+    }
+
+    /// Expert data for both history and prompts.
+    pub fn expert(datasets: Vec<Dataset>) -> DtData {
+        DtData { history: datasets, prompts: None }
+    }
+
+    pub fn history_refs(&self) -> Vec<&Dataset> {
+        self.history.iter().collect()
+    }
+
+    pub fn prompt_refs(&self) -> Vec<&Dataset> {
+        self.prompts.as_ref().unwrap_or(&self.history).iter().collect()
+    }
 }
 
 /// Global L2 norm of all gradients, scaled down to `max_norm` if above; returns the norm before clipping.
@@ -276,21 +329,23 @@ impl RunState for StoppedRun {
 }
 
 impl<'a> DtTrainer<'a> {
-    /// A fresh model for `config.suite`, the state statistics taken from `datasets`.
-    pub fn new(config: &DtTrainConfig, datasets: &'a [&'a Dataset], stats: &'a StateStats) -> Result<DtTrainer<'a>, ModelError> {
-        DtTrainer::build(config, datasets, stats, None)
+    /// A fresh model for `config.suite`: history segments from `history`,
+    /// each with a prompt from `prompts` of the same task.
+    pub fn new(config: &DtTrainConfig, history: &[&'a Dataset], prompts: &[&'a Dataset], stats: &'a StateStats) -> Result<DtTrainer<'a>, ModelError> {
+        DtTrainer::build(config, history, prompts, stats, None)
     }
 
     /// The weights of the checkpoint in `start` as trainable variables
-    /// (Prompt-DT-FT); `stats` must be that checkpoint's statistics.
-    pub fn from_checkpoint(config: &DtTrainConfig, datasets: &'a [&'a Dataset], stats: &'a StateStats, start: &Path) -> Result<DtTrainer<'a>, ModelError> {
-        DtTrainer::build(config, datasets, stats, Some(start))
+    /// (Prompt-DT-FT), history and prompts from `datasets`; `stats` must be
+    /// that checkpoint's statistics.
+    pub fn from_checkpoint(config: &DtTrainConfig, datasets: &[&'a Dataset], stats: &'a StateStats, start: &Path) -> Result<DtTrainer<'a>, ModelError> {
+        DtTrainer::build(config, datasets, datasets, stats, Some(start))
     }
 
-    fn build(config: &DtTrainConfig, datasets: &'a [&'a Dataset], stats: &'a StateStats, start: Option<&Path>) -> Result<DtTrainer<'a>, ModelError> {
+    fn build(config: &DtTrainConfig, history: &[&'a Dataset], prompts: &[&'a Dataset], stats: &'a StateStats, start: Option<&Path>) -> Result<DtTrainer<'a>, ModelError> {
         pd_sim::heap::keep_tensors_on_the_heap();
         let segments = SegmentConfig::for_suite(config.suite);
-        let sampler = SegmentSampler::new(segments, stats, datasets, datasets)?.with_episode_starts(config.episode_start_share)?;
+        let sampler = SegmentSampler::new(segments, stats, history, prompts)?.with_episode_starts(config.episode_start_share)?;
         let info = config.suite.info();
         let model_config = PromptDtConfig::new(info.obs_dim, info.act_dim);
         let mut varmap = VarMap::new();
@@ -306,7 +361,7 @@ impl<'a> DtTrainer<'a> {
 
     /// Optimisation step `step` (from 0) on a fresh batch: the loss and the gradient norm before clipping.
     pub fn step(&mut self, step: usize) -> Result<(f64, f64), ModelError> {
-        let batch = self.sampler.sample(self.config.batch_size, &mut self.rng);
+        let batch = if self.config.per_task { self.sampler.sample_per_task(self.config.batch_size, &mut self.rng) } else { self.sampler.sample(self.config.batch_size, &mut self.rng) };
         let history = tokens_from_segments(&batch.history, &Device::Cpu)?;
         let prompt = if self.config.prompted { Some(tokens_from_segments(&batch.prompt, &Device::Cpu)?) } else { None };
         let (loss, mut grads) = loss_and_gradients(&self.model, &self.vars, &history, prompt.as_ref(), &mut self.rng)?;
@@ -334,7 +389,7 @@ impl<'a> DtTrainer<'a> {
             if (step + 1) % report_every.max(1) == 0 || step + 1 == steps {
                 let (losses, norms) = &self.window;
                 let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-                let segments_per_s = ((losses.len() - timed) * self.config.batch_size) as f64 / since.elapsed().as_secs_f64();
+                let segments_per_s = ((losses.len() - timed) * self.segments_per_step()) as f64 / since.elapsed().as_secs_f64();
                 on_event(DtEvent::Progress { step: step + 1, steps, loss: mean(losses), grad_norm: mean(norms), lr: self.config.lr_at(step), segments_per_s });
                 if step + 1 < steps {
                     (since, timed, self.window) = (Instant::now(), 0, Default::default());
@@ -345,6 +400,11 @@ impl<'a> DtTrainer<'a> {
             }
         }
         Ok(self.window.0.iter().sum::<f64>() / self.window.0.len().max(1) as f64)
+    }
+
+    /// The history segments of one step's batch.
+    pub fn segments_per_step(&self) -> usize {
+        if self.config.per_task { self.config.batch_size * self.sampler.tasks().len() } else { self.config.batch_size }
     }
 
     fn stopped_run(&self) -> StoppedRun {
@@ -386,10 +446,10 @@ impl<'a> DtTrainer<'a> {
 /// of time) left its state in `out/`[`STOPPED_RUN_FILE`]; the next call
 /// with the same settings goes on from there and ends with the weights
 /// an unbroken run would have.
-pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, out: &Path, report_every: usize, on_event: &dyn Fn(DtEvent)) -> Result<DtCheckpoint, ModelError> {
-    let refs: Vec<&Dataset> = datasets.iter().collect();
-    let stats = StateStats::from_datasets(&refs)?;
-    let mut trainer = DtTrainer::new(config, &refs, &stats)?;
+pub fn train_dt(config: &DtTrainConfig, data: &DtData, data_root: &Path, out: &Path, report_every: usize, on_event: &dyn Fn(DtEvent)) -> Result<DtCheckpoint, ModelError> {
+    let (history, prompts) = (data.history_refs(), data.prompt_refs());
+    let stats = StateStats::from_datasets(&history)?;
+    let mut trainer = DtTrainer::new(config, &history, &prompts, &stats)?;
     let stopped_run = out.join(STOPPED_RUN_FILE);
     if let Some(step) = trainer.resume(&stopped_run)? {
         on_event(DtEvent::Resumed { step, path: stopped_run.clone() });
@@ -404,7 +464,7 @@ pub fn train_dt(config: &DtTrainConfig, datasets: &[Dataset], data_root: &Path, 
         state_stats: trainer.stats.clone(),
         tasks: trainer.sampler.tasks(),
         data_root: data_root.to_path_buf(),
-        target_return: eval_target_return(config.suite, datasets),
+        target_return: eval_target_return(config.suite, data.prompts.as_ref().unwrap_or(&data.history)),
         final_loss,
         adaptor: None,
     };

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use pd_data::{dataset_path, Dataset, DatasetKey, Quality, Segments};
 use pd_model::baselines::{adaptor, initial_prompt, parameter_count, prompt_dt_ft, prompt_tuning_dt, soft_prompt, TuneSettings, TunedPrompt};
-use pd_model::{load_expert_data, read_dt_config, train_dt, DtPolicy, DtTrainConfig, ModelError, Observed, Scale};
+use pd_model::{DtData, load_expert_data, read_dt_config, train_dt, DtPolicy, DtTrainConfig, ModelError, Observed, Scale};
 use pd_sim::Suite;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -27,7 +27,7 @@ fn plm(tag: &str) -> PathBuf {
     let out = temp(tag);
     let datasets = load_expert_data(&fewshot(), SUITE, &SUITE.test_tasks()).unwrap();
     let config = DtTrainConfig { steps: 3, ..DtTrainConfig::new(SUITE, Scale::Smoke, true, 0) };
-    train_dt(&config, &datasets, &fewshot(), &out, 1, &|_| {}).unwrap();
+    train_dt(&config, &DtData::expert(datasets.clone()), &fewshot(), &out, 1, &|_| {}).unwrap();
     out
 }
 

@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use pd_model::{load_expert_data, train_dt, with_prompt_len, DtPolicy, DtTrainConfig, ModelError, Observed, PromptStep, Scale};
+use pd_model::{DtData, load_expert_data, train_dt, with_prompt_len, DtPolicy, DtTrainConfig, ModelError, Observed, PromptStep, Scale};
 use pd_sim::Suite;
 
 fn fewshot() -> PathBuf {
@@ -17,7 +17,7 @@ fn checkpoint(tag: &str, prompted: bool) -> PathBuf {
     let suite = Suite::CheetahVel;
     let datasets = load_expert_data(&fewshot(), suite, &suite.test_tasks()).unwrap();
     let config = DtTrainConfig { steps: 3, ..DtTrainConfig::new(suite, Scale::Smoke, prompted, 0) };
-    train_dt(&config, &datasets, &fewshot(), &out, 1, &|_| {}).unwrap();
+    train_dt(&config, &DtData::expert(datasets.clone()), &fewshot(), &out, 1, &|_| {}).unwrap();
     out
 }
 

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use pd_data::{Dataset, SegmentSampler};
 use pd_model::stopped_run::STOPPED_RUN_FILE;
-use pd_model::{load_checkpoint, load_expert_data, tokens_from_segments, train_dt, DtEvent, DtTrainConfig, DtTrainer, ModelError, Mode, Scale};
+use pd_model::{DtData, load_checkpoint, load_expert_data, tokens_from_segments, train_dt, DtEvent, DtTrainConfig, DtTrainer, ModelError, Mode, Scale};
 use pd_sim::Suite;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -25,7 +25,7 @@ fn smoke_training_learns_saves_and_loads() {
     let datasets = load_expert_data(&fewshot(), suite, &suite.test_tasks()).unwrap();
     let config = DtTrainConfig { steps: 40, ..DtTrainConfig::new(suite, Scale::Smoke, true, 0) };
     let losses = std::sync::Mutex::new(Vec::new());
-    let checkpoint = train_dt(&config, &datasets, &fewshot(), &out, 10, &|e| {
+    let checkpoint = train_dt(&config, &DtData::expert(datasets.clone()), &fewshot(), &out, 10, &|e| {
         if let pd_model::DtEvent::Progress { loss, .. } = e {
             losses.lock().unwrap().push(loss);
         }
@@ -72,7 +72,7 @@ fn one_seed_makes_one_model() {
     let weights = |seed: u64, run: &str| {
         let out = std::env::temp_dir().join(format!("pd-dt-seed-{}-{seed}-{run}", std::process::id()));
         let config = DtTrainConfig { steps: 3, ..DtTrainConfig::new(suite, Scale::Smoke, true, seed) };
-        train_dt(&config, &datasets, &fewshot(), &out, 10, &|_| {}).unwrap();
+        train_dt(&config, &DtData::expert(datasets.clone()), &fewshot(), &out, 10, &|_| {}).unwrap();
         let bytes = std::fs::read(out.join("model.safetensors")).unwrap();
         std::fs::remove_dir_all(&out).unwrap();
         bytes
@@ -121,19 +121,19 @@ fn a_stopped_run_goes_on_to_the_weights_of_an_unbroken_one() {
     let config = DtTrainConfig { steps: 6, ..DtTrainConfig::new(suite, Scale::Smoke, true, 5) };
     let dir = |run: &str| std::env::temp_dir().join(format!("pd-dt-resume-{}-{run}", std::process::id()));
     let (unbroken, resumed) = (dir("unbroken"), dir("resumed"));
-    let whole = train_dt(&config, &datasets, &fewshot(), &unbroken, 4, &|_| {}).unwrap();
+    let whole = train_dt(&config, &DtData::expert(datasets.clone()), &fewshot(), &unbroken, 4, &|_| {}).unwrap();
 
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let stats = pd_data::StateStats::from_datasets(&refs).unwrap();
     std::fs::create_dir_all(&resumed).unwrap();
     let stopped_run = resumed.join(STOPPED_RUN_FILE);
-    let mut first = DtTrainer::new(&config, &refs, &stats).unwrap();
+    let mut first = DtTrainer::new(&config, &refs, &refs, &stats).unwrap();
     first.run(3, 4, Some(&stopped_run), &|_| {}).unwrap();
     assert!(stopped_run.is_file(), "the stop left its state");
     drop(first);
 
     let events = std::sync::Mutex::new(Vec::new());
-    let again = train_dt(&config, &datasets, &fewshot(), &resumed, 4, &|e| events.lock().unwrap().push(e)).unwrap();
+    let again = train_dt(&config, &DtData::expert(datasets.clone()), &fewshot(), &resumed, 4, &|e| events.lock().unwrap().push(e)).unwrap();
     let events = events.into_inner().unwrap();
     assert!(matches!(events.first(), Some(DtEvent::Resumed { step: 3, .. })), "{events:?}");
     let steps: Vec<usize> = events.iter().filter_map(|e| if let DtEvent::Progress { step, .. } = e { Some(*step) } else { None }).collect();
@@ -143,10 +143,10 @@ fn a_stopped_run_goes_on_to_the_weights_of_an_unbroken_one() {
     assert_eq!(again.final_loss.to_bits(), whole.final_loss.to_bits(), "the last report's loss window came back whole");
     assert!(!stopped_run.exists(), "a finished run removes its stopped state");
 
-    let mut other = DtTrainer::new(&config, &refs, &stats).unwrap();
+    let mut other = DtTrainer::new(&config, &refs, &refs, &stats).unwrap();
     other.run(2, 4, Some(&stopped_run), &|_| {}).unwrap();
     let longer = DtTrainConfig { steps: 8, ..config.clone() };
-    let err = train_dt(&longer, &datasets, &fewshot(), &resumed, 4, &|_| {}).unwrap_err();
+    let err = train_dt(&longer, &DtData::expert(datasets.clone()), &fewshot(), &resumed, 4, &|_| {}).unwrap_err();
     let message = err.to_string();
     assert!(matches!(err, ModelError::Checkpoint { .. }) && message.contains(STOPPED_RUN_FILE) && message.contains("other settings") && message.contains("delete it"), "{message}");
     assert!(stopped_run.is_file(), "a refused stopped run is kept");

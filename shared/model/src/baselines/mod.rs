@@ -1,5 +1,5 @@
 //! The paper's baselines, each tuning something of the same frozen
-//! Prompt-DT on one test task's data (DESIGN section 6). One module per
+//! Prompt-DT on one test task's data (docs/design.md). One module per
 //! method, read on its own like CleanRL's files; they share only the PLM,
 //! the data and what this module holds.
 //!
