@@ -121,13 +121,19 @@ impl DiffuserPrompts {
                 self.few_shot.generate(request, &mut |_| Ok(()), prompt)?;
                 Ok(prompt.tokens().flat_map(|t| [t.rtg, t.timestep as f32]).collect())
             }
-            Condition::TargetReturn => {
-                let horizon = Self::suite(request)?.info().horizon;
-                let per_step = request.target_return / horizon as f32;
-                Ok((horizon - prompt_len..horizon).flat_map(|t| [per_step * (horizon - t) as f32, t as f32]).collect())
-            }
+            Condition::TargetReturn => Ok(target_return_condition(Self::suite(request)?, request.target_return, prompt_len)),
         }
     }
+}
+
+/// The zero-shot y: K* × (return-to-go, timestep) over the window a
+/// full-length episode's prompt takes ([`pd_data::prompt_window`]: the
+/// timesteps every prompt the PLM learnt from had), the target return
+/// spread evenly over the horizon.
+pub fn target_return_condition(suite: Suite, target_return: f32, prompt_len: usize) -> Vec<f32> {
+    let horizon = suite.info().horizon;
+    let per_step = target_return / horizon as f32;
+    pd_data::prompt_window(horizon, prompt_len).flat_map(|t| [per_step * (horizon - t) as f32, t as f32]).collect()
 }
 
 impl PromptBackend for DiffuserPrompts {

@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 
 mod diffuser;
 mod tuned;
-pub use diffuser::{diffuser_dir, parse_temperature, task_dir, Condition, DiffuserPrompts};
+pub use diffuser::{diffuser_dir, parse_temperature, target_return_condition, task_dir, Condition, DiffuserPrompts};
 pub use tuned::TunedPrompts;
 
 #[derive(Debug, thiserror::Error)]

@@ -71,10 +71,16 @@ fn zero_shot_prompts_are_conditioned_on_the_target_return_alone() {
     let mut backend = DiffuserPrompts::new(&data("checkpoints/cheetah-vel/diffuser"), &data("fewshot"), Quality::Expert, Condition::TargetReturn, 0);
     let mut prompt = Prompt::zeroed();
     backend.generate(&PromptRequest::new(3, CHEETAH_VEL, 7, -50.0, 5, GeneratorId::Diffuser).unwrap(), &mut |_| Ok(()), &mut prompt).unwrap();
-    // −50 over the 200-step horizon: −0.25 per step, the last five steps' returns-to-go.
+    // The timesteps of every full episode's prompt, the ones the PLM was
+    // trained on: those of the task's few-shot expert prompt.
+    let mut dataset = Prompt::zeroed();
+    DatasetPrompts::new(&data("fewshot"), Quality::Expert, 0).generate(&PromptRequest::new(3, CHEETAH_VEL, 7, 0.0, 5, GeneratorId::Dataset).unwrap(), &mut |_| Ok(()), &mut dataset).unwrap();
     let tokens: Vec<_> = prompt.tokens().collect();
-    assert_eq!(tokens.iter().map(|t| t.timestep).collect::<Vec<_>>(), vec![195, 196, 197, 198, 199]);
-    assert_eq!(tokens.iter().map(|t| t.rtg).collect::<Vec<_>>(), vec![-1.25, -1.0, -0.75, -0.5, -0.25]);
+    assert_eq!(tokens.iter().map(|t| t.timestep).collect::<Vec<_>>(), dataset.tokens().map(|t| t.timestep).collect::<Vec<_>>());
+    assert_eq!(tokens.iter().map(|t| t.timestep).collect::<Vec<_>>(), vec![194, 195, 196, 197, 198]);
+    // −50 over the 200-step horizon: −0.25 per step, from each step to the end.
+    assert_eq!(tokens.iter().map(|t| t.rtg).collect::<Vec<_>>(), vec![-1.5, -1.25, -1.0, -0.75, -0.5]);
+    assert_eq!(pd_prompt::target_return_condition(pd_sim::Suite::Reach, 500.0, 5)[1], 494.0);
 }
 
 #[test]
