@@ -75,6 +75,10 @@ enum Command {
     /// Run a launch file with latency samples on and print count, p50, p90,
     /// p99 and max of every hop, once per hot-path wait strategy.
     Profile(launch_cmd::ProfileArgs),
+    /// Remove the shared-memory files of runs whose launcher is gone
+    /// (killed, or its terminal closed); every `pd launch` and `pd profile`
+    /// does this when it starts. A live run's files are never touched.
+    Clean,
 }
 
 #[derive(Subcommand)]
@@ -93,17 +97,28 @@ struct DemoArgs {
     seed: u64,
 }
 
+/// The exit status of a command whose reader left (`pd … | head`): what a
+/// shell reports for a tool killed by SIGPIPE.
+const READER_LEFT: u8 = 128 + libc::SIGPIPE as u8;
+
 fn main() -> ExitCode {
-    // Rust ignores SIGPIPE, so `pd ... | head` made the first print after
-    // the reader left panic. With the default action the launcher ends
-    // quietly as other Unix tools do, and its children get SIGTERM through
-    // their parent-death signal.
-    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    // SIGPIPE stays ignored (Rust's default): dying of it mid-run would
+    // leave the run's files behind. A closed stderr stops a run as Ctrl-C
+    // does (`pd_protocol::log_line`); stdout is only written between runs,
+    // so a closed one ends the command there, quietly.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let message = info.payload().downcast_ref::<String>().map(String::as_str).or_else(|| info.payload().downcast_ref::<&str>().copied()).unwrap_or("");
+        if message.contains("Broken pipe") {
+            std::process::exit(READER_LEFT.into());
+        }
+        default_hook(info);
+    }));
     pd_sim::threads::settle_candle_threads();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            pd_protocol::log_line(&format!("error: {e}"));
             ExitCode::FAILURE
         }
     }
@@ -124,7 +139,22 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Data(DataCommand::Info { path }) => data_cmd::data_info(&path),
         Command::Launch(args) => launch_cmd::launch(&args),
         Command::Profile(args) => launch_cmd::profile(&args),
+        Command::Clean => clean(),
     }
+}
+
+fn clean() -> Result<(), CliError> {
+    let swept = pd_protocol::cleanup::sweep_stale_runs().map_err(pd_launch::LaunchError::from)?;
+    if swept.is_empty() {
+        println!("no files of a dead run to remove");
+    }
+    for run in swept {
+        println!("run {}: {} (pid {}); removed {} files:", run.run_id, run.reason, run.pid, run.removed.len());
+        for path in run.removed {
+            println!("  {}", path.display());
+        }
+    }
+    Ok(())
 }
 
 fn demo(args: &DemoArgs) -> Result<(), CliError> {

@@ -15,7 +15,9 @@
 //! - Stopping sends SIGTERM, waits [`STOP_GRACE`], then SIGKILLs what is
 //!   left and reaps every child (no zombies); then the run's files are removed
 //!   from /dev/shm ([`pd_protocol::cleanup::remove_run_files`]).
-//! - Children get SIGTERM if the launcher itself dies (`PR_SET_PDEATHSIG`).
+//! - Children get SIGTERM if the launcher itself dies (`PR_SET_PDEATHSIG`),
+//!   and the next launcher to start removes the dead run's files (the run
+//!   is claimed, [`pd_protocol::cleanup::claim_run`]).
 //! - A viewer starts first; the others wait until its reader of the denoise
 //!   channel (the last it makes) is wholly set up (at most [`VIEWER_READY`]),
 //!   so it sees the run from its first frame, and a viewer killed later
@@ -156,8 +158,12 @@ fn spawn(plan: &LaunchPlan, process: &ProcessPlan, completed: &[u32]) -> Result<
 pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport, LaunchError> {
     let run: &RunId = &plan.run_id;
     let started = Instant::now();
+    for stale in cleanup::sweep_stale_runs()? {
+        log(&format!("pd launch: removed {} files of run {}: {} (pid {})", stale.removed.len(), stale.run_id, stale.reason, stale.pid));
+    }
     // A run id is this launcher's: anything under it is a leftover of a dead process of the same pid.
     cleanup::remove_run_files(run)?;
+    cleanup::claim_run(run)?;
     let node = create_node(run, "launcher")?;
     let episodes = Receiver::<EpisodeResult>::new(&node, run, WaitStrategy::Block)?;
     let latency = if plan.telemetry.latency { Some(Receiver::<LatencySample>::new(&node, run, WaitStrategy::Block)?) } else { None };

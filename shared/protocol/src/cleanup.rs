@@ -8,6 +8,13 @@
 //! it is meant to outlive every process. With a prefix per run it would pile
 //! up, one file per run, so the launcher calls [`remove_run_files`] when a run
 //! ends; the same call clears what a crashed run left.
+//!
+//! A launcher that dies (SIGKILL, a lost terminal) cannot clean up. So each
+//! one leaves a claim beside its run's files ([`claim_run`]: its pid and
+//! that pid's start time), and every later start sweeps the runs whose
+//! claimant is gone ([`sweep_stale_runs`]): the pid is dead, or now belongs
+//! to a process started at another time. A live run's files are never
+//! touched, whichever launch file it came from.
 
 use std::path::{Path, PathBuf};
 
@@ -51,6 +58,69 @@ pub fn remove_run_files(run_id: &RunId) -> Result<Vec<PathBuf>> {
         }
     }
     Ok(found)
+}
+
+/// The claim's name after the run's prefix: `/dev/shm/pd_<run>_launcher`.
+const CLAIM_SUFFIX: &str = "launcher";
+
+fn claim_path(run_id: &RunId) -> PathBuf {
+    Path::new(SHM_DIR).join(format!("{}{CLAIM_SUFFIX}", run_id.file_prefix()))
+}
+
+/// Marks `run_id` as this process's until its files are removed (the claim
+/// carries the run's prefix, so [`remove_run_files`] removes it too).
+pub fn claim_run(run_id: &RunId) -> Result<()> {
+    let me = std::process::id();
+    let started = start_time(me).unwrap_or(0);
+    let path = claim_path(run_id);
+    let temp = path.with_extension("tmp");
+    std::fs::write(&temp, format!("{me} {started}\n"))
+        .and_then(|()| std::fs::rename(&temp, &path))
+        .map_err(|e| ProtocolError::Iceoryx { service: run_id.to_string(), operation: "claiming the run", detail: format!("{}: {e}", path.display()) })
+}
+
+/// A run whose launcher is gone, and the files that were removed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SweptRun {
+    pub run_id: String,
+    /// The claimant's pid, and why it is gone.
+    pub pid: u32,
+    pub reason: &'static str,
+    pub removed: Vec<PathBuf>,
+}
+
+/// Removes the files of every claimed run whose launcher is gone; returns
+/// what it removed, run by run.
+pub fn sweep_stale_runs() -> Result<Vec<SweptRun>> {
+    let mut swept = Vec::new();
+    let Ok(entries) = std::fs::read_dir(SHM_DIR) else { return Ok(swept) };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(run) = name.strip_prefix("pd_").and_then(|n| n.strip_suffix(&format!("_{CLAIM_SUFFIX}"))) else { continue };
+        let Ok(run_id) = RunId::new(run) else { continue };
+        // A claim being written, or one that cannot be read: left alone.
+        let Ok(text) = std::fs::read_to_string(entry.path()) else { continue };
+        let mut fields = text.split_whitespace().map(|f| f.parse::<u64>().ok());
+        let (Some(Some(pid)), Some(Some(started))) = (fields.next(), fields.next()) else { continue };
+        let reason = match start_time(pid as u32) {
+            None => "its launcher is dead",
+            Some(now) if now != started => "its launcher's pid now belongs to another process",
+            Some(_) => continue,
+        };
+        let removed = remove_run_files(&run_id)?;
+        swept.push(SweptRun { run_id: run_id.to_string(), pid: pid as u32, reason, removed });
+    }
+    swept.sort_by(|a, b| a.run_id.cmp(&b.run_id));
+    Ok(swept)
+}
+
+/// When process `pid` started (clock ticks since boot, field 22 of
+/// `/proc/<pid>/stat`); `None` if there is no such process.
+fn start_time(pid: u32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) may hold spaces and parentheses: count from the last ')'.
+    let after_name = &stat[stat.rfind(')')? + 1..];
+    after_name.split_whitespace().nth(19)?.parse().ok()
 }
 
 fn scan(dir: &Path, prefix: &str, found: &mut Vec<PathBuf>) {
