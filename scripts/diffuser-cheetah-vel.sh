@@ -16,7 +16,7 @@
 # (--data and --tasks: the pre-training data, default datasets and the
 # training tasks; the tests run it at smoke scale on data/fewshot.) The
 # committed tuned copies were made with the settings of --scale paper
-# --lambda 5 --guided-steps 2000 (README: "The committed diffuser").
+# --lambda 5 --guided-steps 2000 (docs/prompt-diffuser.md: "The committed diffuser").
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -35,7 +35,7 @@ while [ $# -gt 0 ]; do
     *) echo "unknown argument $1 (expected --scale, --lambda, --guided-steps, --data, --tasks, --episodes, --runs or --results)" >&2; exit 2 ;;
   esac
 done
-# Small products are fastest on one thread here (DESIGN section 6).
+# Small products are fastest on one thread here (docs/design.md).
 export RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1
 # $PD: a pd binary to use instead of building one (the tests set it).
 pd="${PD:-}"

@@ -1,6 +1,6 @@
 //! `scripts/action_stats.py` on the committed few-shot data: the lag-1
 //! autocorrelations of the experts' actions within episodes are the ones the
-//! README gives (the SAC experts' between 0.1 and 0.5, reach's scripted
+//! docs/prompt-dt.md gives (the SAC experts' between 0.1 and 0.5, reach's scripted
 //! expert's near 1); a suite without data is named with the command that
 //! makes it.
 

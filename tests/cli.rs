@@ -254,7 +254,7 @@ fn assert_launch_equals_eval(launch_file: &std::path::Path, tasks: &[Value]) {
     }
 }
 
-/// The README's training commands, at the smallest sizes: `pd train dt` at
+/// The training commands of docs/prompt-dt.md, at the smallest sizes: `pd train dt` at
 /// smoke scale on the committed few-shot data, and `pd expert train` then
 /// `pd expert eval` on a few steps.
 #[test]
@@ -323,7 +323,7 @@ fn training_commands_write_checkpoints_that_load() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The README's diffuser commands at smoke scale on the committed
+/// The diffuser commands of docs/prompt-diffuser.md at smoke scale on the committed
 /// Prompt-DT and few-shot data: `pd train diffuser`, `pd tune diffuser` for
 /// two tasks into a folder of per-task checkpoints, `pd eval --method
 /// prompt-diffuser` on them, and a launched run with the diffuser backend
@@ -418,7 +418,7 @@ fn probe_reports_a_loss_per_history_and_prompt_task() {
     assert!(stderr(&zero).contains("--segments must be at least 1"), "{}", stderr(&zero));
 }
 
-/// `scripts/diffuser-cheetah-vel.sh`, the README's diffuser experiment, at
+/// `scripts/diffuser-cheetah-vel.sh`, the diffuser experiment of docs/prompt-diffuser.md, at
 /// smoke scale on the committed few-shot data: every report written; run
 /// again with `--guided-steps`, it adds the guided stage and tunes from it.
 #[test]

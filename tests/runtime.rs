@@ -297,7 +297,7 @@ fn env_and_policy_pinned_to_one_cpu_hand_it_over_and_give_the_same_returns() {
     assert!(leftovers(&report).is_empty(), "{:?}", leftovers(&report));
 }
 
-/// The README's `pd profile` commands, both committed profile files: a
+/// The `pd profile` commands of docs/runtime.md, both committed profile files: a
 /// summary per wait strategy with every hop of every step sampled and
 /// ordered percentiles (timing itself is for a quiet machine to read, not
 /// for a test to assert).

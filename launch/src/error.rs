@@ -23,7 +23,7 @@ pub enum CliError {
     Json { path: PathBuf, expected: &'static str, source: serde_json::Error },
     #[error("{0}")]
     Usage(String),
-    #[error("--lambda {value}: expected 0 to 5 (DESIGN section 6)")]
+    #[error("--lambda {value}: expected 0 to 5, the paper's range for λ")]
     Lambda { value: f64 },
     #[error("{what} must be at least 1, got 0")]
     Zero { what: &'static str },

@@ -54,7 +54,7 @@ pub struct EvalArgs {
     /// Data root of the prompts, and of the expert and random returns of the normalised score.
     #[arg(long, default_value = "data/fewshot")]
     data: PathBuf,
-    /// The return-to-go episodes start from (default: the checkpoint's, DESIGN section 5's target).
+    /// The return-to-go episodes start from (default: the checkpoint's, the suite's target in docs/design.md).
     #[arg(long, allow_negative_numbers = true)]
     target_return: Option<f64>,
     /// Threads that step the environments.

@@ -13,7 +13,7 @@ use crate::viewer_args::ViewerOutputArgs;
 #[derive(Args)]
 pub struct LaunchArgs {
     /// The launch file (TOML). Its fields: see the top of launch/demo.toml
-    /// or the README's "Multi-process runtime" section.
+    /// or docs/runtime.md.
     file: PathBuf,
     /// Only read and check the file, start nothing.
     #[arg(long)]

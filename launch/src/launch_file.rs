@@ -247,7 +247,7 @@ pub struct ProcessPlan {
     pub essential: bool,
     /// The CPUs it may run on (its affinity); empty: any. Env and policy on
     /// one CPU with the `yield` wait hand the core to each other on every
-    /// hop, with no wake-up between cores (README, "Latency profiling").
+    /// hop, with no wake-up between cores (docs/runtime.md, "Latency").
     pub cpus: Vec<usize>,
 }
 

@@ -1,4 +1,4 @@
-//! `pd-viewer`: a run's telemetry, logged to Rerun (DESIGN sections 3 and 7).
+//! `pd-viewer`: a run's telemetry, logged to Rerun (docs/design.md).
 //!
 //! - [`tap`]: the iceoryx2 side. Subscribes to the run's rollout, episode,
 //!   denoise and latency channels and copies every message into a bounded

@@ -6,7 +6,7 @@
 //! on it. A notification is kept until the listener collects it, so "no sample
 //! yet → wait on the listener" cannot miss a sample sent in between.
 //!
-//! Cost, measured on the 2-core VM (DESIGN section 7): a hop read by busy
+//! Cost, measured on the 2-core VM (docs/design.md): a hop read by busy
 //! polling costs ~0.5 µs; any blocking wake-up between processes costs
 //! ~39 µs (iceoryx2's event service and a Unix socket alike). A loop that
 //! blocks on every hop pays ~80 µs a step, one that spins ~1 µs but burns a
@@ -45,7 +45,7 @@ pub enum WaitStrategy {
 }
 
 impl WaitStrategy {
-    /// The env↔policy default (DESIGN section 7): spin a little longer than a
+    /// The env↔policy default (docs/design.md): spin a little longer than a
     /// blocking wake-up costs, so an answer that comes within that time is
     /// caught spinning, then block.
     pub const HOT_PATH: Self = Self::SpinThenBlock { spin: Duration::from_micros(50) };

@@ -1,4 +1,4 @@
-//! The messages and channels of the Prompt Diffuser runtime (DESIGN sections 3 and 7).
+//! The messages and channels of the Prompt Diffuser runtime (docs/design.md).
 //!
 //! - [`messages`]: fixed-capacity `#[repr(C)]` payloads, zero-copy over iceoryx2.
 //! - [`names`]: the run id and the service name of every channel, derived from it.

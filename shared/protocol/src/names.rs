@@ -56,7 +56,7 @@ impl std::fmt::Display for RunId {
     }
 }
 
-/// The publish-subscribe channels of the runtime (DESIGN section 3).
+/// The publish-subscribe channels of the runtime (docs/design.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Channel {
     Observations,

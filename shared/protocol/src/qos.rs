@@ -12,7 +12,7 @@
 //! buffers are sized so that lockstep (at most one batch in flight per
 //! direction) never fills them; if a reader stalls anyway, the loss shows as a
 //! gap in [`crate::MessageHeader::sequence`] and the writer never blocks on a
-//! dead or stuck peer. On telemetry it is the rule of DESIGN section 3: a slow
+//! dead or stuck peer. On telemetry it is the rule of docs/design.md: a slow
 //! viewer loses old frames and never holds up the hot path.
 
 use iceoryx2::port::publisher::Publisher;

@@ -2,7 +2,7 @@
 //! thread owns a fixed chunk of the batch for the batch's lifetime; the
 //! caller's thread steps the first chunk itself, so a step costs one hand-off
 //! per worker and no allocation. Hand-offs spin briefly before they block: a
-//! blocking wake-up costs ~40 µs on this VM (DESIGN.md section 7), as much as
+//! blocking wake-up costs ~40 µs on this VM (docs/design.md), as much as
 //! a whole cheetah step.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};

@@ -3,8 +3,8 @@
 //!
 //! Built from candle's own operations, one SAC update of 128-wide networks
 //! took ~10 ms, of which the matrix products were ~1.5 ms: the rest went to
-//! allocating, broadcasting and reducing tensors node by node (DESIGN
-//! section 6). Here the forward pass and the backward pass are each three
+//! allocating, broadcasting and reducing tensors node by node
+//! (docs/design.md). Here the forward pass and the backward pass are each three
 //! to seven calls of the same `gemm` kernels candle uses, over one flat
 //! parameter vector `[w0, b0, w1, b1, w2, b2]` (row-major `w: [in, out]`).
 

@@ -1,4 +1,4 @@
-//! Guards the typed errors of bad input (DESIGN.md §4 "Bad input"): the
+//! Guards the typed errors of bad input (docs/environments.md "Bad input"): the
 //! variant, the numbers and names in its message, and that a rejected call
 //! changes nothing.
 

@@ -1,6 +1,6 @@
 //! Guards the observation layout of each robot on hand-made states: which
 //! slice of qpos/qvel/body positions lands where, the reach frame stacking
-//! and clipping, and the zeroed reach goal slots (DESIGN.md §4).
+//! and clipping, and the zeroed reach goal slots (docs/environments.md).
 
 mod common;
 

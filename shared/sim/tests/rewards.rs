@@ -1,4 +1,4 @@
-//! Guards the reward formulas (DESIGN.md §4) against values computed here by
+//! Guards the reward formulas (docs/environments.md) against values computed here by
 //! hand from the state before and after each step: cheetah forward velocity
 //! and control cost, the ant's heading projection, healthy bonus and
 //! termination, and the reach long-tail tolerance.

@@ -1,4 +1,4 @@
-//! Guards the suite table of DESIGN.md §4: dimensions, horizons, task
+//! Guards the suite table of docs/environments.md: dimensions, horizons, task
 //! parameters, the paper's train/test splits and the fixed reach goals.
 
 mod common;
