@@ -5,7 +5,9 @@
 
 mod common;
 
-use pd_data::{dataset_path, share_of_the_way, Dataset, DatasetKey, Quality, SuiteManifest, MEDIUM_BAND};
+use pd_data::{
+    Dataset, DatasetKey, MEDIUM_BAND, Quality, SuiteManifest, dataset_path, share_of_the_way,
+};
 use pd_sim::Suite;
 
 #[test]
@@ -24,16 +26,37 @@ fn committed_few_shot_data_is_complete_and_valid() {
         for task in suite.test_tasks() {
             for &quality in qualities {
                 let key = DatasetKey::new(suite, task, quality);
-                let dataset = Dataset::load(&dataset_path(&root, key), Some(key)).unwrap_or_else(|e| panic!("{e}"));
+                let dataset = Dataset::load(&dataset_path(&root, key), Some(key))
+                    .unwrap_or_else(|e| panic!("{e}"));
                 assert_eq!(dataset.num_episodes(), 5, "{key}");
-                assert!(manifest.entry(task, quality).is_some(), "{key} is in the manifest");
+                assert!(
+                    manifest.entry(task, quality).is_some(),
+                    "{key} is in the manifest"
+                );
             }
-            let mean = |q| Dataset::load(&dataset_path(&root, DatasetKey::new(suite, task, q)), None).unwrap().metadata().returns.mean;
+            let mean = |q| {
+                Dataset::load(&dataset_path(&root, DatasetKey::new(suite, task, q)), None)
+                    .unwrap()
+                    .metadata()
+                    .returns
+                    .mean
+            };
             let means: Vec<f64> = qualities.iter().map(|&q| mean(q)).collect();
-            assert!(means.windows(2).all(|pair| pair[0] > pair[1]), "{suite} task {task}: {qualities:?} means {means:?}");
+            assert!(
+                means.windows(2).all(|pair| pair[0] > pair[1]),
+                "{suite} task {task}: {qualities:?} means {means:?}"
+            );
             if qualities.contains(&Quality::Medium) {
-                let place = share_of_the_way(mean(Quality::Medium), mean(Quality::Expert), mean(Quality::Random)).unwrap();
-                assert!((MEDIUM_BAND.0..=MEDIUM_BAND.1).contains(&place), "{suite} task {task}: medium at {place} of the way from random to expert");
+                let place = share_of_the_way(
+                    mean(Quality::Medium),
+                    mean(Quality::Expert),
+                    mean(Quality::Random),
+                )
+                .unwrap();
+                assert!(
+                    (MEDIUM_BAND.0..=MEDIUM_BAND.1).contains(&place),
+                    "{suite} task {task}: medium at {place} of the way from random to expert"
+                );
             }
         }
     }
@@ -47,11 +70,23 @@ fn committed_replay_data_spans_random_to_expert() {
     let root = common::repo_root().join("data/fewshot");
     for suite in [Suite::CheetahVel, Suite::Reach] {
         for task in suite.test_tasks() {
-            let load = |quality| Dataset::load(&dataset_path(&root, DatasetKey::new(suite, task, quality)), None).unwrap_or_else(|e| panic!("{e}"));
+            let load = |quality| {
+                Dataset::load(
+                    &dataset_path(&root, DatasetKey::new(suite, task, quality)),
+                    None,
+                )
+                .unwrap_or_else(|e| panic!("{e}"))
+            };
             let replay = load(Quality::Replay);
-            let (expert, random) = (load(Quality::Expert).metadata().returns.mean, load(Quality::Random).metadata().returns.mean);
+            let (expert, random) = (
+                load(Quality::Expert).metadata().returns.mean,
+                load(Quality::Random).metadata().returns.mean,
+            );
             let spread = pd_data::replay_spread(&replay, expert, random).unwrap();
-            assert!(spread >= 0.7, "{suite} task {task}: replay spans {spread:.2} of the expert−random gap");
+            assert!(
+                spread >= 0.7,
+                "{suite} task {task}: replay spans {spread:.2} of the expert−random gap"
+            );
             let generator = &replay.metadata().generator;
             assert!(generator.name.ends_with("-history"), "{}", generator.name);
             let stages = generator.settings["episode_stage"].as_array().unwrap();
@@ -65,13 +100,43 @@ fn committed_replay_data_spans_random_to_expert() {
 #[test]
 fn readme_collect_commands_reproduce_the_committed_files() {
     let out = common::tempdir("fewshot");
-    for (suite, quality, task, episodes) in [("reach", "expert", "6", "5"), ("cheetah-vel", "medium", "23", "5"), ("cheetah-dir", "expert", "1", "5"), ("ant-dir", "medium", "6", "5"), ("cheetah-vel", "replay", "7", "11"), ("reach", "replay", "9", "6")] {
-        let run = common::pd(&["collect", "--suite", suite, "--tasks", task, "--episodes", episodes, "--quality", quality, "--out", out.to_str().unwrap()]);
-        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
-        let name = format!("{suite}/task{:03}-{quality}.safetensors", task.parse::<usize>().unwrap());
+    for (suite, quality, task, episodes) in [
+        ("reach", "expert", "6", "5"),
+        ("cheetah-vel", "medium", "23", "5"),
+        ("cheetah-dir", "expert", "1", "5"),
+        ("ant-dir", "medium", "6", "5"),
+        ("cheetah-vel", "replay", "7", "11"),
+        ("reach", "replay", "9", "6"),
+    ] {
+        let run = common::pd(&[
+            "collect",
+            "--suite",
+            suite,
+            "--tasks",
+            task,
+            "--episodes",
+            episodes,
+            "--quality",
+            quality,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let name = format!(
+            "{suite}/task{:03}-{quality}.safetensors",
+            task.parse::<usize>().unwrap()
+        );
         let remade = std::fs::read(out.join(&name)).unwrap();
-        let committed = std::fs::read(common::repo_root().join("data/fewshot").join(&name)).unwrap();
-        assert!(remade == committed, "{name} differs from the committed file");
+        let committed =
+            std::fs::read(common::repo_root().join("data/fewshot").join(&name)).unwrap();
+        assert!(
+            remade == committed,
+            "{name} differs from the committed file"
+        );
     }
     std::fs::remove_dir_all(&out).ok();
 }
@@ -82,11 +147,24 @@ fn readme_collect_commands_reproduce_the_committed_files() {
 fn readme_python_snippet_reads_a_dataset() {
     let root = common::repo_root();
     let readme = std::fs::read_to_string(root.join("docs/datasets.md")).unwrap();
-    let snippet = readme.split("```python\n").nth(1).and_then(|rest| rest.split("```").next()).expect("a python block in docs/datasets.md");
+    let snippet = readme
+        .split("```python\n")
+        .nth(1)
+        .and_then(|rest| rest.split("```").next())
+        .expect("a python block in docs/datasets.md");
     let python = root.join(".cache/venv/bin/python");
     assert!(python.is_file(), "run scripts/setup.sh --venv");
-    let out = std::process::Command::new(python).arg("-c").arg(snippet).current_dir(&root).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new(python)
+        .arg("-c")
+        .arg(snippet)
+        .current_dir(&root)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let printed = String::from_utf8_lossy(&out.stdout);
     assert!(printed.starts_with("cheetah-vel 2 expert -"), "{printed}");
 }

@@ -65,7 +65,11 @@ impl Launch {
                 let _ = tx.send((Instant::now(), line));
             }
         });
-        Launch { child, lines, seen: Vec::new() }
+        Launch {
+            child,
+            lines,
+            seen: Vec::new(),
+        }
     }
 
     /// Waits (at most `timeout`) for a stderr line containing `needle`; returns it and when it came.
@@ -74,25 +78,38 @@ impl Launch {
             return found.clone();
         }
         let deadline = Instant::now() + timeout;
-        while let Ok(line) = self.lines.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+        while let Ok(line) = self
+            .lines
+            .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+        {
             self.seen.push(line.clone());
             if line.1.contains(needle) {
                 return line;
             }
         }
-        panic!("no line with {needle:?} within {timeout:?}; stderr so far:\n{}", self.stderr());
+        panic!(
+            "no line with {needle:?} within {timeout:?}; stderr so far:\n{}",
+            self.stderr()
+        );
     }
 
     fn stderr(&mut self) -> String {
         while let Ok(line) = self.lines.try_recv() {
             self.seen.push(line);
         }
-        self.seen.iter().map(|(_, l)| l.as_str()).collect::<Vec<_>>().join("\n")
+        self.seen
+            .iter()
+            .map(|(_, l)| l.as_str())
+            .collect::<Vec<_>>()
+            .join("\n")
     }
 
     /// The pid a process was started as ("started NAME as pid N").
     fn pid_of(&mut self, process: &str) -> i32 {
-        let (_, line) = self.wait_for(&format!("started {process} as pid"), Duration::from_secs(30));
+        let (_, line) = self.wait_for(
+            &format!("started {process} as pid"),
+            Duration::from_secs(30),
+        );
         line.rsplit(' ').next().unwrap().parse().unwrap()
     }
 
@@ -115,7 +132,13 @@ fn keys_of_json(report: &Value) -> Vec<(u64, u64, u64, u64, u64)> {
         .iter()
         .map(|r| {
             let f = |k: &str| r[k].as_u64().unwrap();
-            (f("env"), f("episode"), f("task"), f("return_bits"), f("length"))
+            (
+                f("env"),
+                f("episode"),
+                f("task"),
+                f("return_bits"),
+                f("length"),
+            )
         })
         .collect();
     keys.sort_unstable();
@@ -125,7 +148,15 @@ fn keys_of_json(report: &Value) -> Vec<(u64, u64, u64, u64, u64)> {
 fn keys_of(results: &[EpisodeResult]) -> Vec<(u64, u64, u64, u64, u64)> {
     let mut keys: Vec<_> = results
         .iter()
-        .map(|r| (r.env.into(), r.episode.into(), r.task.into(), r.episode_return.to_bits().into(), r.length.into()))
+        .map(|r| {
+            (
+                r.env.into(),
+                r.episode.into(),
+                r.task.into(),
+                r.episode_return.to_bits().into(),
+                r.length.into(),
+            )
+        })
         .collect();
     keys.sort_unstable();
     keys
@@ -153,7 +184,10 @@ fn multi_process_returns_equal_the_in_process_run_bit_for_bit() {
     assert!(status.success(), "pd launch failed:\n{stderr}");
     let multi = keys_of_json(&report);
     assert_eq!(multi.len(), 2, "{report}");
-    assert!(multi.iter().all(|k| k.4 == 200), "cheetah episodes are 200 steps: {multi:?}");
+    assert!(
+        multi.iter().all(|k| k.4 == 200),
+        "cheetah episodes are 200 steps: {multi:?}"
+    );
     assert_eq!(multi, in_process(&file));
     assert!(leftovers(&report).is_empty(), "{:?}", leftovers(&report));
 }
@@ -171,16 +205,41 @@ fn kill_and_recover(process: &str) {
     // SAFETY: SIGKILL to the service the launcher started.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
     let killed = Instant::now();
-    let (seen, line) = launch.wait_for(&format!("{process} (pid {pid}) was killed by signal 9"), Duration::from_secs(5));
-    assert!(seen.duration_since(killed) < Duration::from_secs(1), "detected after {:?}: {line}", seen.duration_since(killed));
-    launch.wait_for(&format!("restarted {process} (restart"), Duration::from_secs(10));
+    let (seen, line) = launch.wait_for(
+        &format!("{process} (pid {pid}) was killed by signal 9"),
+        Duration::from_secs(5),
+    );
+    assert!(
+        seen.duration_since(killed) < Duration::from_secs(1),
+        "detected after {:?}: {line}",
+        seen.duration_since(killed)
+    );
+    launch.wait_for(
+        &format!("restarted {process} (restart"),
+        Duration::from_secs(10),
+    );
     let (status, report, stderr) = launch.finish();
-    assert!(status.success(), "pd launch failed after the restart:\n{stderr}");
-    assert_eq!(report["report"]["deaths"].as_array().unwrap().len(), 1, "{report}");
+    assert!(
+        status.success(),
+        "pd launch failed after the restart:\n{stderr}"
+    );
+    assert_eq!(
+        report["report"]["deaths"].as_array().unwrap().len(),
+        1,
+        "{report}"
+    );
     // The env's and the policy's deaths interrupt episode 0 of env 0, which is rerun, not counted.
-    let rerun = if process == "prompt" { serde_json::json!([]) } else { serde_json::json!([[0, 0]]) };
+    let rerun = if process == "prompt" {
+        serde_json::json!([])
+    } else {
+        serde_json::json!([[0, 0]])
+    };
     assert_eq!(report["report"]["rerun"], rerun, "{report}");
-    assert_eq!(keys_of_json(&report), reference, "returns after a restart differ from the uninterrupted run's\n{stderr}");
+    assert_eq!(
+        keys_of_json(&report),
+        reference,
+        "returns after a restart differ from the uninterrupted run's\n{stderr}"
+    );
     assert!(leftovers(&report).is_empty(), "{:?}", leftovers(&report));
 }
 
@@ -210,7 +269,10 @@ fn a_dead_process_with_restart_never_fails_the_run() {
     // SAFETY: SIGKILL to the policy the launcher started.
     unsafe { libc::kill(pid, libc::SIGKILL) };
     let (status, report, stderr) = launch.finish();
-    assert!(!status.success(), "a run whose policy died unrestarted must fail:\n{stderr}");
+    assert!(
+        !status.success(),
+        "a run whose policy died unrestarted must fail:\n{stderr}"
+    );
     assert!(stderr.contains("its restart policy is never"), "{stderr}");
     assert!(leftovers(&report).is_empty());
 }
@@ -219,19 +281,38 @@ fn a_dead_process_with_restart_never_fails_the_run() {
 fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
     let file = launch_file("ctrl-c", &[2], "expert", "");
     let mut launch = Launch::start(&file);
-    let pids: Vec<i32> = ["prompt", "policy", "env"].iter().map(|p| launch.pid_of(p)).collect();
+    let pids: Vec<i32> = ["prompt", "policy", "env"]
+        .iter()
+        .map(|p| launch.pid_of(p))
+        .collect();
     thread::sleep(Duration::from_millis(500));
     // SAFETY: SIGINT to the launcher, as Ctrl-C sends it.
     unsafe { libc::kill(launch.child.id() as i32, libc::SIGINT) };
     let sent = Instant::now();
     let (status, report, stderr) = launch.finish();
-    assert!(sent.elapsed() < Duration::from_secs(3), "the launcher took {:?} to stop", sent.elapsed());
+    assert!(
+        sent.elapsed() < Duration::from_secs(3),
+        "the launcher took {:?} to stop",
+        sent.elapsed()
+    );
     // One SIGTERM from the launcher is enough: no child waits for a second one until it is killed.
-    assert!(!stderr.contains("did not stop within"), "a child had to be killed:\n{stderr}");
-    assert!(!status.success(), "an interrupted run exits non-zero:\n{stderr}");
-    assert_eq!(report["report"]["outcome"]["outcome"], "interrupted", "{report}");
+    assert!(
+        !stderr.contains("did not stop within"),
+        "a child had to be killed:\n{stderr}"
+    );
+    assert!(
+        !status.success(),
+        "an interrupted run exits non-zero:\n{stderr}"
+    );
+    assert_eq!(
+        report["report"]["outcome"]["outcome"], "interrupted",
+        "{report}"
+    );
     for pid in pids {
-        assert!(!alive(pid), "child {pid} is still there after the launcher exited");
+        assert!(
+            !alive(pid),
+            "child {pid} is still there after the launcher exited"
+        );
     }
     assert!(leftovers(&report).is_empty(), "{:?}", leftovers(&report));
 }
@@ -240,17 +321,37 @@ fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
 fn malformed_launch_files_are_refused_naming_the_field() {
     let cases = [
         ("episodes = 1", "episodes = \"two\"", "episodes"),
-        ("backend = \"random\"", "backend = \"oracle\"", "policy.backend"),
+        (
+            "backend = \"random\"",
+            "backend = \"oracle\"",
+            "policy.backend",
+        ),
         ("seed = 3", "seed = 3\nspeed = 2", "unknown field `speed`"),
         ("tasks = [2]", "tasks = [2, 99]", "tasks"),
-        ("quality = \"expert\"", "quality = \"superb\"", "prompt.quality"),
-        ("quality = \"expert\"", "quality = \"expert\"\ntemperature = 0.0", "prompt.backend"),
-        ("[policy]\n", "[env]\ncpus = [4096]\n\n[policy]\n", "env.cpus"),
+        (
+            "quality = \"expert\"",
+            "quality = \"superb\"",
+            "prompt.quality",
+        ),
+        (
+            "quality = \"expert\"",
+            "quality = \"expert\"\ntemperature = 0.0",
+            "prompt.backend",
+        ),
+        (
+            "[policy]\n",
+            "[env]\ncpus = [4096]\n\n[policy]\n",
+            "env.cpus",
+        ),
         ("[policy]\n", "[policy]\ncpus = []\n", "policy.cpus"),
     ];
     let good = launch_file("malformed", &[2], "random", "");
     let out = common::pd(&["launch", "--check", good.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     for (from, to, named) in cases {
         let text = std::fs::read_to_string(&good).unwrap();
         assert!(text.contains(from), "{from} not in {text}");
@@ -259,7 +360,10 @@ fn malformed_launch_files_are_refused_naming_the_field() {
         let out = common::pd(&["launch", "--check", bad.to_str().unwrap()]);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{to}: accepted");
-        assert!(stderr.contains(named) && stderr.contains(bad.to_str().unwrap()), "{to}: the error does not name {named} and the file:\n{stderr}");
+        assert!(
+            stderr.contains(named) && stderr.contains(bad.to_str().unwrap()),
+            "{to}: the error does not name {named} and the file:\n{stderr}"
+        );
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
 }
@@ -279,18 +383,38 @@ fn two_runs_at_once_do_not_interfere() {
 /// The CPUs `pid` may run on, as /proc lists them ("0", "0-1").
 fn allowed_cpus(pid: i32) -> String {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    status.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).unwrap().trim().to_string()
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .unwrap()
+        .trim()
+        .to_string()
 }
 
 #[test]
 fn env_and_policy_pinned_to_one_cpu_hand_it_over_and_give_the_same_returns() {
     let file = launch_file("one-cpu", &[7], "expert", "wait = \"yield\"");
-    edit(&file, "[policy]\n", "[env]\ncpus = [0]\n\n[policy]\ncpus = [0]\n");
+    edit(
+        &file,
+        "[policy]\n",
+        "[env]\ncpus = [0]\n\n[policy]\ncpus = [0]\n",
+    );
     let mut launch = Launch::start(&file);
-    let (prompt, policy, env) = (launch.pid_of("prompt"), launch.pid_of("policy"), launch.pid_of("env"));
+    let (prompt, policy, env) = (
+        launch.pid_of("prompt"),
+        launch.pid_of("policy"),
+        launch.pid_of("env"),
+    );
     // The expert takes ~10 ms a step over 200 steps: every process is still there.
-    assert_eq!((allowed_cpus(policy), allowed_cpus(env)), ("0".to_string(), "0".to_string()));
-    assert_eq!(allowed_cpus(prompt), allowed_cpus(std::process::id() as i32), "a process with no cpus field runs where its launcher may");
+    assert_eq!(
+        (allowed_cpus(policy), allowed_cpus(env)),
+        ("0".to_string(), "0".to_string())
+    );
+    assert_eq!(
+        allowed_cpus(prompt),
+        allowed_cpus(std::process::id() as i32),
+        "a process with no cpus field runs where its launcher may"
+    );
     let (status, report, stderr) = launch.finish();
     assert!(status.success(), "pd launch failed:\n{stderr}");
     assert_eq!(keys_of_json(&report), in_process(&file));
@@ -303,18 +427,59 @@ fn env_and_policy_pinned_to_one_cpu_hand_it_over_and_give_the_same_returns() {
 /// for a test to assert).
 #[test]
 fn the_committed_profiles_sample_every_hop_of_every_step() {
-    for (file, waits) in [("launch/profile.toml", ["spin-then-block:3000", "block"]), ("launch/profile-one-core.toml", ["yield", "block"])] {
-        let out = common::pd(&["profile", repo_root().join(file).to_str().unwrap(), "--no-viewer", "--json"]);
-        assert!(out.status.success(), "{file}: {}", String::from_utf8_lossy(&out.stderr));
-        let profiles: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{file}: {e}"));
+    for (file, waits) in [
+        ("launch/profile.toml", ["spin-then-block:3000", "block"]),
+        ("launch/profile-one-core.toml", ["yield", "block"]),
+    ] {
+        let out = common::pd(&[
+            "profile",
+            repo_root().join(file).to_str().unwrap(),
+            "--no-viewer",
+            "--json",
+        ]);
+        assert!(
+            out.status.success(),
+            "{file}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let profiles: Value =
+            serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{file}: {e}"));
         let profiles = profiles.as_array().unwrap();
-        assert_eq!(profiles.iter().map(|p| p["wait"].as_str().unwrap()).collect::<Vec<_>>(), waits, "{file}");
+        assert_eq!(
+            profiles
+                .iter()
+                .map(|p| p["wait"].as_str().unwrap())
+                .collect::<Vec<_>>(),
+            waits,
+            "{file}"
+        );
         for profile in profiles {
-            for hop in ["env→policy transport", "policy compute", "policy→env transport", "env step", "step round trip"] {
-                let stats = profile["hops"].as_array().unwrap().iter().find(|h| h["hop"] == hop).unwrap_or_else(|| panic!("{file}: no {hop}"));
-                assert_eq!(stats["count"], 1000, "{file} {}: 5 episodes of 200 steps", profile["wait"]);
-                let q: Vec<f64> = ["p50_us", "p90_us", "p99_us", "max_us"].iter().map(|k| stats[k].as_f64().unwrap()).collect();
-                assert!(q[0] > 0.0 && q.windows(2).all(|w| w[0] <= w[1]), "{file} {hop}: {q:?}");
+            for hop in [
+                "env→policy transport",
+                "policy compute",
+                "policy→env transport",
+                "env step",
+                "step round trip",
+            ] {
+                let stats = profile["hops"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .find(|h| h["hop"] == hop)
+                    .unwrap_or_else(|| panic!("{file}: no {hop}"));
+                assert_eq!(
+                    stats["count"], 1000,
+                    "{file} {}: 5 episodes of 200 steps",
+                    profile["wait"]
+                );
+                let q: Vec<f64> = ["p50_us", "p90_us", "p99_us", "max_us"]
+                    .iter()
+                    .map(|k| stats[k].as_f64().unwrap())
+                    .collect();
+                assert!(
+                    q[0] > 0.0 && q.windows(2).all(|w| w[0] <= w[1]),
+                    "{file} {hop}: {q:?}"
+                );
             }
         }
     }

@@ -36,32 +36,60 @@ const HORIZON: usize = 200;
 /// hands the core to the other while it waits).
 const WAITS: [(WaitStrategy, bool); 4] = [
     (WaitStrategy::HOT_PATH, false),
-    (WaitStrategy::SpinThenBlock { spin: std::time::Duration::from_millis(3) }, false),
+    (
+        WaitStrategy::SpinThenBlock {
+            spin: std::time::Duration::from_millis(3),
+        },
+        false,
+    ),
     (WaitStrategy::Block, false),
     (WaitStrategy::Yield, true),
 ];
 
 /// "`wait`", or "`wait`, one CPU".
 fn wait_label(wait: WaitStrategy, one_cpu: bool) -> String {
-    if one_cpu { format!("{wait}, one CPU") } else { wait.to_string() }
+    if one_cpu {
+        format!("{wait}, one CPU")
+    } else {
+        wait.to_string()
+    }
 }
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
+    let value = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
     if let Some(socket) = value("--uds-policy") {
         let file = PathBuf::from(value("--plan").expect("--plan with --uds-policy"));
-        uds_policy(&PathBuf::from(socket), &LaunchPlan::load(&file).expect("the bench's launch file"));
+        uds_policy(
+            &PathBuf::from(socket),
+            &LaunchPlan::load(&file).expect("the bench's launch file"),
+        );
         return;
     }
-    let batches: Vec<usize> = value("--batches").unwrap_or_else(|| "1,8,32".into()).split(',').map(|b| b.parse().expect("--batches: numbers")).collect();
+    let batches: Vec<usize> = value("--batches")
+        .unwrap_or_else(|| "1,8,32".into())
+        .split(',')
+        .map(|b| b.parse().expect("--batches: numbers"))
+        .collect();
     let steps: usize = value("--steps").map_or(2000, |s| s.parse().expect("--steps: a number"));
     let repeats: usize = value("--repeats").map_or(3, |s| s.parse().expect("--repeats: a number"));
     let dir = std::env::temp_dir().join(format!("pd-closed-loop-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    println!("closed loop env → policy → env, cheetah-vel, random policy, {steps} steps per measurement, median of {repeats} repeats");
-    println!("medians in µs; round trip = observations sent → actions received (2 transports + policy compute)");
-    println!("{:>4}  {:<38} {:>12} {:>10}  {:>22}", "B", "transport", "round trip", "env step", "round trip / first row");
+    println!(
+        "closed loop env → policy → env, cheetah-vel, random policy, {steps} steps per measurement, median of {repeats} repeats"
+    );
+    println!(
+        "medians in µs; round trip = observations sent → actions received (2 transports + policy compute)"
+    );
+    println!(
+        "{:>4}  {:<38} {:>12} {:>10}  {:>22}",
+        "B", "transport", "round trip", "env step", "round trip / first row"
+    );
     for &envs in &batches {
         let file = launch_file(&dir, envs, steps);
         let plan = LaunchPlan::load(&file).expect("the bench's launch file");
@@ -75,28 +103,51 @@ fn main() {
                 if one_cpu {
                     // The last CPU: the first is where the kernel tends to take its interrupts.
                     let cpu = std::thread::available_parallelism().map_or(0, |n| n.get() - 1);
-                    run.processes.iter_mut().filter(|p| p.name == "env" || p.name == "policy").for_each(|p| p.cpus = vec![cpu]);
+                    run.processes
+                        .iter_mut()
+                        .filter(|p| p.name == "env" || p.name == "policy")
+                        .for_each(|p| p.cpus = vec![cpu]);
                 }
-                measured.push((format!("iceoryx2 processes, {}", wait_label(wait, one_cpu)), iceoryx2(&run)));
+                measured.push((
+                    format!("iceoryx2 processes, {}", wait_label(wait, one_cpu)),
+                    iceoryx2(&run),
+                ));
             }
             measured.push(("crossbeam, one process".into(), crossbeam(&plan)));
-            measured.push(("unix socket processes, serialised".into(), unix_socket(&file, &plan)));
+            measured.push((
+                "unix socket processes, serialised".into(),
+                unix_socket(&file, &plan),
+            ));
             if runs.is_empty() {
-                runs = measured.iter().map(|(name, _)| (name.clone(), Vec::new(), Vec::new())).collect();
+                runs = measured
+                    .iter()
+                    .map(|(name, _)| (name.clone(), Vec::new(), Vec::new()))
+                    .collect();
             }
             for ((_, rts, steps), (_, (rt, step))) in runs.iter_mut().zip(measured) {
                 rts.push(rt);
                 steps.push(step);
             }
         }
-        let rows: Vec<(String, f64, f64)> = runs.into_iter().map(|(name, mut rts, mut steps)| (name, median(&mut rts), median(&mut steps))).collect();
+        let rows: Vec<(String, f64, f64)> = runs
+            .into_iter()
+            .map(|(name, mut rts, mut steps)| (name, median(&mut rts), median(&mut steps)))
+            .collect();
         let ours = rows[0].1;
         for (name, rt, step) in &rows {
-            println!("{envs:>4}  {name:<38} {rt:>12.1} {step:>10.1}  {:>22.2}", rt / ours);
+            println!(
+                "{envs:>4}  {name:<38} {rt:>12.1} {step:>10.1}  {:>22.2}",
+                rt / ours
+            );
         }
         let (crossbeam_rt, socket_rt) = (rows[WAITS.len()].1, rows[WAITS.len() + 1].1);
         for (&(wait, one_cpu), (_, rt, _)) in WAITS.iter().zip(&rows) {
-            println!("{envs:>4}  iceoryx2 with {}: unix socket / iceoryx2 = {:.2}×, crossbeam / iceoryx2 = {:.2}×", wait_label(wait, one_cpu), socket_rt / rt, crossbeam_rt / rt);
+            println!(
+                "{envs:>4}  iceoryx2 with {}: unix socket / iceoryx2 = {:.2}×, crossbeam / iceoryx2 = {:.2}×",
+                wait_label(wait, one_cpu),
+                socket_rt / rt,
+                crossbeam_rt / rt
+            );
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -121,15 +172,27 @@ fn median(values: &mut [f64]) -> f64 {
 }
 
 fn micros(samples: Option<&Vec<u64>>) -> f64 {
-    let mut values: Vec<f64> = samples.expect("latency samples of the hop").iter().map(|&ns| ns as f64 / 1000.0).collect();
+    let mut values: Vec<f64> = samples
+        .expect("latency samples of the hop")
+        .iter()
+        .map(|&ns| ns as f64 / 1000.0)
+        .collect();
     median(&mut values)
 }
 
 /// The real processes; the medians of their latency samples.
 fn iceoryx2(plan: &LaunchPlan) -> (f64, f64) {
-    let report = pd_launch::launch(plan, &mut |line| eprintln!("{line}")).expect("launching the processes");
-    assert_eq!(report.outcome, pd_launch::Outcome::Completed, "the iceoryx2 run did not complete");
-    (micros(report.latency.get(&(Hop::StepRoundTrip as u8))), micros(report.latency.get(&(Hop::EnvStep as u8))))
+    let report =
+        pd_launch::launch(plan, &mut |line| eprintln!("{line}")).expect("launching the processes");
+    assert_eq!(
+        report.outcome,
+        pd_launch::Outcome::Completed,
+        "the iceoryx2 run did not complete"
+    );
+    (
+        micros(report.latency.get(&(Hop::StepRoundTrip as u8))),
+        micros(report.latency.get(&(Hop::EnvStep as u8))),
+    )
 }
 
 /// The round trips and env steps measured by the env side, as medians in µs.
@@ -147,7 +210,10 @@ impl Timings {
 
 /// Runs the env side of the loop; `round_trip` sends the observations and
 /// returns the answering actions.
-fn env_loop(plan: &LaunchPlan, mut round_trip: impl FnMut(&ObservationBatch) -> Box<ActionBatch>) -> (f64, f64) {
+fn env_loop(
+    plan: &LaunchPlan,
+    mut round_trip: impl FnMut(&ObservationBatch) -> Box<ActionBatch>,
+) -> (f64, f64) {
     let mut env = EnvBatch::new(plan.env_config(Vec::new())).expect("the bench's environments");
     let mut observations = Box::new(ObservationBatch::zeroed());
     let mut finished = Vec::new();
@@ -157,18 +223,32 @@ fn env_loop(plan: &LaunchPlan, mut round_trip: impl FnMut(&ObservationBatch) -> 
         let sent = Instant::now();
         let actions = round_trip(&observations);
         let received = Instant::now();
-        env.step(actions.actions(), actions.act_dim(), &mut finished).unwrap();
-        timings.round_trips.push((received - sent).as_secs_f64() * 1e6);
-        timings.env_steps.push(received.elapsed().as_secs_f64() * 1e6);
+        env.step(actions.actions(), actions.act_dim(), &mut finished)
+            .unwrap();
+        timings
+            .round_trips
+            .push((received - sent).as_secs_f64() * 1e6);
+        timings
+            .env_steps
+            .push(received.elapsed().as_secs_f64() * 1e6);
     }
     timings.medians()
 }
 
 /// The policy's answer as an action batch.
-fn answer(policy: &mut pd_launch::LocalPolicy, observations: &ObservationBatch) -> Box<ActionBatch> {
+fn answer(
+    policy: &mut pd_launch::LocalPolicy,
+    observations: &ObservationBatch,
+) -> Box<ActionBatch> {
     let act_dim = policy.act_dim();
     let mut actions = Box::new(ActionBatch::zeroed());
-    actions.write(observations.step(), act_dim, policy.answer(observations).unwrap()).unwrap();
+    actions
+        .write(
+            observations.step(),
+            act_dim,
+            policy.answer(observations).unwrap(),
+        )
+        .unwrap();
     actions
 }
 
@@ -194,7 +274,9 @@ fn crossbeam(plan: &LaunchPlan) -> (f64, f64) {
 
 /// Writes one length-prefixed frame.
 fn send_frame(stream: &mut UnixStream, bytes: &[u8]) {
-    stream.write_all(&(bytes.len() as u32).to_le_bytes()).unwrap();
+    stream
+        .write_all(&(bytes.len() as u32).to_le_bytes())
+        .unwrap();
     stream.write_all(bytes).unwrap();
 }
 
@@ -221,7 +303,9 @@ fn encode_observations(o: &ObservationBatch, out: &mut Vec<u8>) {
         out.push(o.done(i).unwrap() as u8);
         out.extend_from_slice(&o.reward(i).unwrap().to_le_bytes());
     }
-    o.observations().iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+    o.observations()
+        .iter()
+        .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
 }
 
 fn decode_observations(bytes: &[u8], o: &mut ObservationBatch) {
@@ -229,12 +313,20 @@ fn decode_observations(bytes: &[u8], o: &mut ObservationBatch) {
     let step = u64::from_le_bytes(bytes[..8].try_into().unwrap());
     let (envs, obs_dim) = (u32_at(8) as usize, u32_at(12) as usize);
     let values = 16 + envs * 10;
-    let observations: Vec<f32> = bytes[values..].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+    let observations: Vec<f32> = bytes[values..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
     o.write(step, obs_dim, &observations).unwrap();
     for i in 0..envs {
         let at = 16 + i * 10;
-        o.set_episode(i, u32_at(at), bytes[at + 4] != 0, bytes[at + 5] != 0).unwrap();
-        o.set_reward(i, f32::from_le_bytes(bytes[at + 6..at + 10].try_into().unwrap())).unwrap();
+        o.set_episode(i, u32_at(at), bytes[at + 4] != 0, bytes[at + 5] != 0)
+            .unwrap();
+        o.set_reward(
+            i,
+            f32::from_le_bytes(bytes[at + 6..at + 10].try_into().unwrap()),
+        )
+        .unwrap();
     }
 }
 
@@ -242,13 +334,18 @@ fn encode_actions(a: &ActionBatch, out: &mut Vec<u8>) {
     out.clear();
     out.extend_from_slice(&a.step().to_le_bytes());
     out.extend_from_slice(&(a.act_dim() as u32).to_le_bytes());
-    a.actions().iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+    a.actions()
+        .iter()
+        .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
 }
 
 fn decode_actions(bytes: &[u8], a: &mut ActionBatch) {
     let step = u64::from_le_bytes(bytes[..8].try_into().unwrap());
     let act_dim = u32::from_le_bytes(bytes[8..12].try_into().unwrap()) as usize;
-    let actions: Vec<f32> = bytes[12..].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+    let actions: Vec<f32> = bytes[12..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
     a.write(step, act_dim, &actions).unwrap();
 }
 
@@ -259,7 +356,12 @@ fn unix_socket(file: &Path, plan: &LaunchPlan) -> (f64, f64) {
     let _ = std::fs::remove_file(&socket);
     let listener = UnixListener::bind(&socket).unwrap();
     let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--uds-policy", socket.to_str().unwrap(), "--plan", file.to_str().unwrap()])
+        .args([
+            "--uds-policy",
+            socket.to_str().unwrap(),
+            "--plan",
+            file.to_str().unwrap(),
+        ])
         .spawn()
         .unwrap();
     let (mut stream, _) = listener.accept().unwrap();
@@ -267,7 +369,10 @@ fn unix_socket(file: &Path, plan: &LaunchPlan) -> (f64, f64) {
     let medians = env_loop(plan, |observations| {
         encode_observations(observations, &mut bytes);
         send_frame(&mut stream, &bytes);
-        assert!(receive_frame(&mut stream, &mut bytes), "the socket policy hung up");
+        assert!(
+            receive_frame(&mut stream, &mut bytes),
+            "the socket policy hung up"
+        );
         let mut actions = Box::new(ActionBatch::zeroed());
         decode_actions(&bytes, &mut actions);
         actions

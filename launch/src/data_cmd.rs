@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand};
-use pd_data::{CollectEvent, CollectPlan, Dataset, Quality, MEDIUM_BAND};
+use pd_data::{CollectEvent, CollectPlan, Dataset, MEDIUM_BAND, Quality};
 use pd_sim::{CheetahExpert, Suite};
 
 use crate::error::CliError;
@@ -76,7 +76,9 @@ pub fn parse_tasks(suite: Suite, list: &str) -> Result<Vec<usize>, CliError> {
         _ => list
             .split(',')
             .map(|t| {
-                let index: usize = t.trim().parse().map_err(|_| CliError::TaskList { value: t.to_string() })?;
+                let index: usize = t.trim().parse().map_err(|_| CliError::TaskList {
+                    value: t.to_string(),
+                })?;
                 suite.check_task(index)?;
                 Ok(index)
             })
@@ -108,7 +110,11 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
     if args.episodes == 0 {
         return Err(CliError::Zero { what: "--episodes" });
     }
-    let qualities = args.qualities.split(',').map(|q| q.trim().parse::<Quality>()).collect::<Result<Vec<_>, _>>()?;
+    let qualities = args
+        .qualities
+        .split(',')
+        .map(|q| q.trim().parse::<Quality>())
+        .collect::<Result<Vec<_>, _>>()?;
     let plan = CollectPlan {
         suite,
         tasks: parse_tasks(suite, &args.tasks)?,
@@ -116,30 +122,71 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
         episodes: args.episodes,
         root: args.out.clone(),
         seed: args.seed,
-        threads: args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        threads: args
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
         cheetah_expert: cheetah_expert(suite, args)?,
     };
     let qualities = plan.qualities_collected();
     let total = (plan.tasks.len() * qualities.len() * plan.episodes) as u64;
     let names: Vec<&str> = qualities.iter().map(|q| q.name()).collect();
-    let bar = progress_bar(total, "episodes", format!("{suite}: {} tasks × {}", plan.tasks.len(), names.join(", ")));
+    let bar = progress_bar(
+        total,
+        "episodes",
+        format!("{suite}: {} tasks × {}", plan.tasks.len(), names.join(", ")),
+    );
     // A hidden bar (no terminal) prints nothing, not even its println.
-    let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
+    let say = |line: String| {
+        if bar.is_hidden() {
+            println!("{line}")
+        } else {
+            bar.println(line)
+        }
+    };
     let on_event = |event: CollectEvent| match event {
         CollectEvent::Kept { key, episodes } => {
             bar.inc(episodes as u64);
             say(format!("kept    {key} (already complete)"));
         }
-        CollectEvent::EpisodeDone { key, episode, episode_return } => {
+        CollectEvent::EpisodeDone {
+            key,
+            episode,
+            episode_return,
+        } => {
             bar.inc(1);
-            bar.set_message(format!("last: {key} episode {episode} return {episode_return:.1}"));
+            bar.set_message(format!(
+                "last: {key} episode {episode} return {episode_return:.1}"
+            ));
         }
-        CollectEvent::Written { key, path, mean_return } => say(format!("wrote   {key}: mean return {mean_return:.1} -> {}", path.display())),
-        CollectEvent::MediumRetried { key, random_share, share_of_the_way, next_random_share } => {
+        CollectEvent::Written {
+            key,
+            path,
+            mean_return,
+        } => say(format!(
+            "wrote   {key}: mean return {mean_return:.1} -> {}",
+            path.display()
+        )),
+        CollectEvent::MediumRetried {
+            key,
+            random_share,
+            share_of_the_way,
+            next_random_share,
+        } => {
             bar.inc_length(plan.episodes as u64);
-            say(format!("again   {key}: {:.0} % of the way from random to expert with {:.0} % random steps, outside {:.0}–{:.0} %; collecting it with {:.1} %", 100.0 * share_of_the_way, 100.0 * random_share, 100.0 * MEDIUM_BAND.0, 100.0 * MEDIUM_BAND.1, 100.0 * next_random_share));
+            say(format!(
+                "again   {key}: {:.0} % of the way from random to expert with {:.0} % random steps, outside {:.0}–{:.0} %; collecting it with {:.1} %",
+                100.0 * share_of_the_way,
+                100.0 * random_share,
+                100.0 * MEDIUM_BAND.0,
+                100.0 * MEDIUM_BAND.1,
+                100.0 * next_random_share
+            ));
         }
-        CollectEvent::MediumOutsideBand { key, random_share, share_of_the_way } => say(format!(
+        CollectEvent::MediumOutsideBand {
+            key,
+            random_share,
+            share_of_the_way,
+        } => say(format!(
             "warning {key}: no random share put it within {:.0}–{:.0} % of the way from random to expert; keeping {:.0} % random steps ({:.0} % of the way)",
             100.0 * MEDIUM_BAND.0,
             100.0 * MEDIUM_BAND.1,
@@ -150,19 +197,31 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
     let entries = pd_data::collect(&plan, &on_event);
     bar.finish_and_clear();
     let entries = entries?;
-    println!("{suite}: {} files in {}", entries.len(), pd_data::suite_dir(&plan.root, suite).display());
+    println!(
+        "{suite}: {} files in {}",
+        entries.len(),
+        pd_data::suite_dir(&plan.root, suite).display()
+    );
     Ok(())
 }
 
 /// Where each task's medium lands between its random and expert returns,
 /// for every task with all three files, against [`MEDIUM_BAND`].
 fn print_medium_places(datasets: &[Dataset]) {
-    let mean = |suite: Suite, task: usize, quality: Quality| datasets.iter().find(|d| (d.suite(), d.task(), d.quality()) == (suite, task, quality)).map(|d| d.metadata().returns.mean);
+    let mean = |suite: Suite, task: usize, quality: Quality| {
+        datasets
+            .iter()
+            .find(|d| (d.suite(), d.task(), d.quality()) == (suite, task, quality))
+            .map(|d| d.metadata().returns.mean)
+    };
     let mut places: std::collections::BTreeMap<&str, Vec<(usize, f64)>> = Default::default();
     for d in datasets.iter().filter(|d| d.quality() == Quality::Medium) {
         let (suite, task) = (d.suite(), d.task());
-        if let (Some(expert), Some(random)) = (mean(suite, task, Quality::Expert), mean(suite, task, Quality::Random))
-            && let Some(place) = pd_data::share_of_the_way(d.metadata().returns.mean, expert, random)
+        if let (Some(expert), Some(random)) = (
+            mean(suite, task, Quality::Expert),
+            mean(suite, task, Quality::Random),
+        ) && let Some(place) =
+            pd_data::share_of_the_way(d.metadata().returns.mean, expert, random)
         {
             places.entry(suite.name()).or_default().push((task, place));
         }
@@ -171,26 +230,57 @@ fn print_medium_places(datasets: &[Dataset]) {
         return;
     }
     println!();
-    println!("medium's share of the way from random to expert (the band is {:.0}–{:.0} %):", 100.0 * MEDIUM_BAND.0, 100.0 * MEDIUM_BAND.1);
+    println!(
+        "medium's share of the way from random to expert (the band is {:.0}–{:.0} %):",
+        100.0 * MEDIUM_BAND.0,
+        100.0 * MEDIUM_BAND.1
+    );
     for (suite, tasks) in places {
-        let outside: Vec<String> = tasks.iter().filter(|(_, p)| !pd_data::in_medium_band(*p)).map(|(t, p)| format!("task {t} at {:.0} %", 100.0 * p)).collect();
-        let (low, high) = tasks.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, p)| (lo.min(p), hi.max(p)));
-        let verdict = if outside.is_empty() { "all within the band".to_string() } else { format!("outside: {}", outside.join(", ")) };
-        println!("{suite:<12} {} tasks, {:.0} to {:.0} %; {verdict}", tasks.len(), 100.0 * low, 100.0 * high);
+        let outside: Vec<String> = tasks
+            .iter()
+            .filter(|(_, p)| !pd_data::in_medium_band(*p))
+            .map(|(t, p)| format!("task {t} at {:.0} %", 100.0 * p))
+            .collect();
+        let (low, high) = tasks
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, p)| {
+                (lo.min(p), hi.max(p))
+            });
+        let verdict = if outside.is_empty() {
+            "all within the band".to_string()
+        } else {
+            format!("outside: {}", outside.join(", "))
+        };
+        println!(
+            "{suite:<12} {} tasks, {:.0} to {:.0} %; {verdict}",
+            tasks.len(),
+            100.0 * low,
+            100.0 * high
+        );
     }
 }
 
 /// For every replay file with its task's expert and random files beside it:
 /// how much of the way from random to expert its episodes span.
 fn print_replay_spreads(datasets: &[Dataset]) {
-    let mean = |suite: Suite, task: usize, quality: Quality| datasets.iter().find(|d| (d.suite(), d.task(), d.quality()) == (suite, task, quality)).map(|d| d.metadata().returns.mean);
+    let mean = |suite: Suite, task: usize, quality: Quality| {
+        datasets
+            .iter()
+            .find(|d| (d.suite(), d.task(), d.quality()) == (suite, task, quality))
+            .map(|d| d.metadata().returns.mean)
+    };
     let mut spreads: std::collections::BTreeMap<&str, Vec<(usize, f64)>> = Default::default();
     for d in datasets.iter().filter(|d| d.quality() == Quality::Replay) {
         let (suite, task) = (d.suite(), d.task());
-        if let (Some(expert), Some(random)) = (mean(suite, task, Quality::Expert), mean(suite, task, Quality::Random))
-            && let Some(spread) = pd_data::replay_spread(d, expert, random)
+        if let (Some(expert), Some(random)) = (
+            mean(suite, task, Quality::Expert),
+            mean(suite, task, Quality::Random),
+        ) && let Some(spread) = pd_data::replay_spread(d, expert, random)
         {
-            spreads.entry(suite.name()).or_default().push((task, spread));
+            spreads
+                .entry(suite.name())
+                .or_default()
+                .push((task, spread));
         }
     }
     if spreads.is_empty() {
@@ -199,33 +289,80 @@ fn print_replay_spreads(datasets: &[Dataset]) {
     println!();
     println!("replay's spread, (best − worst episode) over (expert − random mean):");
     for (suite, tasks) in spreads {
-        let (low, high) = tasks.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, p)| (lo.min(p), hi.max(p)));
-        let narrowest = tasks.iter().min_by(|a, b| a.1.total_cmp(&b.1)).map_or(0, |t| t.0);
-        println!("{suite:<12} {} tasks, {:.0} to {:.0} % (narrowest: task {narrowest})", tasks.len(), 100.0 * low, 100.0 * high);
+        let (low, high) = tasks
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, p)| {
+                (lo.min(p), hi.max(p))
+            });
+        let narrowest = tasks
+            .iter()
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(0, |t| t.0);
+        println!(
+            "{suite:<12} {} tasks, {:.0} to {:.0} % (narrowest: task {narrowest})",
+            tasks.len(),
+            100.0 * low,
+            100.0 * high
+        );
     }
 }
 
 pub fn data_info(path: &Path) -> Result<(), CliError> {
     let files = pd_data::find_datasets(path)?;
     if files.is_empty() {
-        return Err(CliError::NoDatasets { path: path.to_path_buf() });
+        return Err(CliError::NoDatasets {
+            path: path.to_path_buf(),
+        });
     }
-    let datasets = files.iter().map(|f| Dataset::load(f, None)).collect::<Result<Vec<_>, _>>()?;
+    let datasets = files
+        .iter()
+        .map(|f| Dataset::load(f, None))
+        .collect::<Result<Vec<_>, _>>()?;
     if let [dataset] = datasets.as_slice() {
-        println!("{}", serde_json::to_string_pretty(dataset.metadata()).expect("metadata serialises"));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(dataset.metadata()).expect("metadata serialises")
+        );
         return Ok(());
     }
-    println!("{:<12} {:>4} {:<7} {:>8} {:>7} {:>10} {:>8} {:>10} {:>10}  generator", "suite", "task", "quality", "episodes", "steps", "mean", "std", "min", "max");
+    println!(
+        "{:<12} {:>4} {:<7} {:>8} {:>7} {:>10} {:>8} {:>10} {:>10}  generator",
+        "suite", "task", "quality", "episodes", "steps", "mean", "std", "min", "max"
+    );
     let mut groups: std::collections::BTreeMap<(String, Quality), Vec<f64>> = Default::default();
     for d in &datasets {
         let r = &d.metadata().returns;
-        println!("{:<12} {:>4} {:<7} {:>8} {:>7} {:>10.1} {:>8.1} {:>10.1} {:>10.1}  {}", d.suite().name(), d.task(), d.quality().name(), d.num_episodes(), d.num_steps(), r.mean, r.std, r.min, r.max, d.metadata().generator.name);
-        groups.entry((d.suite().name().to_string(), d.quality())).or_default().push(r.mean);
+        println!(
+            "{:<12} {:>4} {:<7} {:>8} {:>7} {:>10.1} {:>8.1} {:>10.1} {:>10.1}  {}",
+            d.suite().name(),
+            d.task(),
+            d.quality().name(),
+            d.num_episodes(),
+            d.num_steps(),
+            r.mean,
+            r.std,
+            r.min,
+            r.max,
+            d.metadata().generator.name
+        );
+        groups
+            .entry((d.suite().name().to_string(), d.quality()))
+            .or_default()
+            .push(r.mean);
     }
     println!();
-    println!("{:<12} {:<7} {:>6} {:>14}", "suite", "quality", "tasks", "mean of means");
+    println!(
+        "{:<12} {:<7} {:>6} {:>14}",
+        "suite", "quality", "tasks", "mean of means"
+    );
     for ((suite, quality), means) in groups {
-        println!("{:<12} {:<7} {:>6} {:>14.1}", suite, quality.name(), means.len(), means.iter().sum::<f64>() / means.len() as f64);
+        println!(
+            "{:<12} {:<7} {:>6} {:>14.1}",
+            suite,
+            quality.name(),
+            means.len(),
+            means.iter().sum::<f64>() / means.len() as f64
+        );
     }
     print_medium_places(&datasets);
     print_replay_spreads(&datasets);

@@ -5,8 +5,11 @@
 use std::path::{Path, PathBuf};
 
 use clap::Args;
-use pd_data::{dataset_path, Dataset, DatasetKey, Quality};
-use pd_model::{load_expert_data, read_diffuser_config, run_diffuser_training, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
+use pd_data::{Dataset, DatasetKey, Quality, dataset_path};
+use pd_model::{
+    DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Scale,
+    Stage, load_expert_data, read_diffuser_config, run_diffuser_training,
+};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
@@ -91,14 +94,22 @@ pub struct TuneDiffuserArgs {
 }
 
 /// The run's settings from the shared arguments, `default_guidance` where none is given.
-fn run_config(args: &DiffuserRunArgs, stage: Stage, default_guidance: Guidance) -> Result<(Suite, DiffuserTrainConfig), CliError> {
+fn run_config(
+    args: &DiffuserRunArgs,
+    stage: Stage,
+    default_guidance: Guidance,
+) -> Result<(Suite, DiffuserTrainConfig), CliError> {
     let suite: Suite = args.suite.parse()?;
     let scale: Scale = args.scale.parse()?;
-    let guidance = args.guidance.as_deref().map_or(Ok(default_guidance), str::parse)?;
+    let guidance = args
+        .guidance
+        .as_deref()
+        .map_or(Ok(default_guidance), str::parse)?;
     if !(0.0..=5.0).contains(&args.lambda) {
         return Err(CliError::Lambda { value: args.lambda });
     }
-    let mut config = DiffuserTrainConfig::new(suite, stage, scale, guidance, args.lambda, args.seed);
+    let mut config =
+        DiffuserTrainConfig::new(suite, stage, scale, guidance, args.lambda, args.seed);
     if let Some(steps) = args.steps {
         config.steps = steps.max(1);
     }
@@ -106,7 +117,13 @@ fn run_config(args: &DiffuserRunArgs, stage: Stage, default_guidance: Guidance) 
 }
 
 /// Steps the trainer with a progress bar and saves it.
-fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &DiffuserRunArgs, data: &Path, title: String) -> Result<(), CliError> {
+fn train(
+    trainer: &mut DiffuserTrainer,
+    config: &DiffuserTrainConfig,
+    args: &DiffuserRunArgs,
+    data: &Path,
+    title: String,
+) -> Result<(), CliError> {
     let bar = progress_bar(config.steps as u64, "steps", title.clone());
     let mut curves = CurveLog::start(&title, &args.viewer)?;
     let mut on_event = |event: &DiffuserEvent| {
@@ -114,31 +131,74 @@ fn train(trainer: &mut DiffuserTrainer, config: &DiffuserTrainConfig, args: &Dif
             DiffuserEvent::Progress(p) => p,
             DiffuserEvent::Resumed { step, path } => {
                 bar.set_position(*step as u64);
-                bar.println(format!("resumed at step {step} from the stopped run in {}", path.display()));
+                bar.println(format!(
+                    "resumed at step {step} from the stopped run in {}",
+                    path.display()
+                ));
                 return;
             }
         };
         bar.set_position(p.step as u64);
         let g = &p.guidance;
-        let mut values = vec![("g_dm_norm", g.dm_norm), ("g_dt_norm", g.dt_norm), ("prompt_grad_norm", g.prompt_norm), ("cosine", g.cosine), ("projected_share", p.projected_share), ("steps_per_s", p.steps_per_s)];
+        let mut values = vec![
+            ("g_dm_norm", g.dm_norm),
+            ("g_dt_norm", g.dt_norm),
+            ("prompt_grad_norm", g.prompt_norm),
+            ("cosine", g.cosine),
+            ("projected_share", p.projected_share),
+            ("steps_per_s", p.steps_per_s),
+        ];
         values.extend(p.dm_loss.map(|v| ("l_dm", v)));
         values.extend(p.dt_loss.map(|v| ("l_dt", v)));
         curves.log(p.step, &values);
-        let loss = |name: &str, v: Option<f64>| v.map_or(String::new(), |v| format!("{name} {v:.4}, "));
-        let guidance = if config.guidance.uses_dt() && config.guidance.uses_dm() { format!("|g_DM| {:.3}, |g_DT| {:.3} (|dL_DT/dx0| {:.2e}), cos {:+.3}, projected {:.0}%, ", g.dm_norm, g.dt_norm, g.prompt_norm, g.cosine, 100.0 * p.projected_share) } else { String::new() };
-        let line = format!("{}{}{guidance}{:.1} steps/s", loss("L_DM", p.dm_loss), loss("L_DT", p.dt_loss), p.steps_per_s);
+        let loss =
+            |name: &str, v: Option<f64>| v.map_or(String::new(), |v| format!("{name} {v:.4}, "));
+        let guidance = if config.guidance.uses_dt() && config.guidance.uses_dm() {
+            format!(
+                "|g_DM| {:.3}, |g_DT| {:.3} (|dL_DT/dx0| {:.2e}), cos {:+.3}, projected {:.0}%, ",
+                g.dm_norm,
+                g.dt_norm,
+                g.prompt_norm,
+                g.cosine,
+                100.0 * p.projected_share
+            )
+        } else {
+            String::new()
+        };
+        let line = format!(
+            "{}{}{guidance}{:.1} steps/s",
+            loss("L_DM", p.dm_loss),
+            loss("L_DT", p.dt_loss),
+            p.steps_per_s
+        );
         if bar.is_hidden() {
             println!("step {}/{}: {line}", p.step, p.steps);
         }
         bar.set_message(line);
     };
     let report_every = (config.steps / 100).max(1);
-    let checkpoint = run_diffuser_training(trainer, &args.plm, data, &args.out, report_every, &mut on_event);
+    let checkpoint = run_diffuser_training(
+        trainer,
+        &args.plm,
+        data,
+        &args.out,
+        report_every,
+        &mut on_event,
+    );
     bar.finish_and_clear();
     curves.finish()?;
     let checkpoint = checkpoint?;
     let loss = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
-    println!("prompt {} ({}, {} guidance) on tasks {:?}: final L_DM {}, L_DT {} -> {}", config.generator, config.suite, config.guidance, checkpoint.tasks, loss(checkpoint.final_dm_loss), loss(checkpoint.final_dt_loss), args.out.display());
+    println!(
+        "prompt {} ({}, {} guidance) on tasks {:?}: final L_DM {}, L_DT {} -> {}",
+        config.generator,
+        config.suite,
+        config.guidance,
+        checkpoint.tasks,
+        loss(checkpoint.final_dm_loss),
+        loss(checkpoint.final_dt_loss),
+        args.out.display()
+    );
     Ok(())
 }
 
@@ -149,7 +209,13 @@ pub fn train_diffuser(args: &TrainDiffuserArgs) -> Result<(), CliError> {
     let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, args.from.as_deref())?;
-    train(&mut trainer, &config, &args.run, &args.data, format!("diffuser {suite} ({})", args.run.scale))
+    train(
+        &mut trainer,
+        &config,
+        &args.run,
+        &args.data,
+        format!("diffuser {suite} ({})", args.run.scale),
+    )
 }
 
 pub fn tune_diffuser(args: &TuneDiffuserArgs) -> Result<(), CliError> {
@@ -165,6 +231,16 @@ pub fn tune_diffuser(args: &TuneDiffuserArgs) -> Result<(), CliError> {
         None => full,
     };
     let refs = [&dataset];
-    let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, Some(args.task), Some(&args.diffuser))?;
-    train(&mut trainer, &config, &args.run, &args.data, format!("tune {suite} task {} ({}, {})", args.task, config.guidance, args.run.scale))
+    let mut trainer =
+        DiffuserTrainer::new(&config, &plm, &refs, Some(args.task), Some(&args.diffuser))?;
+    train(
+        &mut trainer,
+        &config,
+        &args.run,
+        &args.data,
+        format!(
+            "tune {suite} task {} ({}, {})",
+            args.task, config.guidance, args.run.scale
+        ),
+    )
 }

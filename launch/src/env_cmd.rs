@@ -72,10 +72,16 @@ fn env_list(json: bool) -> Result<(), CliError> {
             .iter()
             .map(|s| serde_json::json!({ "info": s.info(), "train": s.train_tasks(), "test": s.test_tasks() }))
             .collect();
-        println!("{}", serde_json::to_string_pretty(&suites).expect("suite info serialises"));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&suites).expect("suite info serialises")
+        );
         return Ok(());
     }
-    println!("{:<12} {:>4} {:>4} {:>8} {:>6}  {:<40} test", "suite", "obs", "act", "horizon", "tasks", "train");
+    println!(
+        "{:<12} {:>4} {:>4} {:>8} {:>6}  {:<40} test",
+        "suite", "obs", "act", "horizon", "tasks", "train"
+    );
     for suite in Suite::ALL {
         let info = suite.info();
         println!(
@@ -101,42 +107,91 @@ fn compact(indices: &[usize]) -> String {
         while j + 1 < indices.len() && indices[j + 1] == indices[j] + 1 {
             j += 1;
         }
-        parts.push(if j > i + 1 { format!("{}-{}", indices[i], indices[j]) } else { indices[i..=j].iter().map(usize::to_string).collect::<Vec<_>>().join(",") });
+        parts.push(if j > i + 1 {
+            format!("{}-{}", indices[i], indices[j])
+        } else {
+            indices[i..=j]
+                .iter()
+                .map(usize::to_string)
+                .collect::<Vec<_>>()
+                .join(",")
+        });
         i = j + 1;
     }
     format!("[{}]", parts.join(","))
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path, expected: &'static str) -> Result<T, CliError> {
-    let text = std::fs::read_to_string(path).map_err(|source| CliError::Read { path: path.to_path_buf(), source })?;
-    serde_json::from_str(&text).map_err(|source| CliError::Json { path: path.to_path_buf(), expected, source })
+fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    expected: &'static str,
+) -> Result<T, CliError> {
+    let text = std::fs::read_to_string(path).map_err(|source| CliError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| CliError::Json {
+        path: path.to_path_buf(),
+        expected,
+        source,
+    })
 }
 
 fn env_replay(args: &ReplayArgs) -> Result<(), CliError> {
     let suite: Suite = args.suite.parse()?;
-    let state: PhysicsState = read_json(&args.state, r#"physics state JSON ({"qpos": [...], "qvel": [...]})"#)?;
+    let state: PhysicsState = read_json(
+        &args.state,
+        r#"physics state JSON ({"qpos": [...], "qvel": [...]})"#,
+    )?;
     let actions: Vec<Vec<f64>> = read_json(&args.actions, "action list JSON ([[...], ...])")?;
     let steps = pd_sim::replay(suite, args.task, &state, &actions)?;
     for step in &steps {
-        println!("{}", serde_json::to_string(step).expect("replay steps serialise"));
+        println!(
+            "{}",
+            serde_json::to_string(step).expect("replay steps serialise")
+        );
     }
     if steps.len() < actions.len() {
-        eprintln!("pd env replay: the episode ended after {} steps; the remaining {} actions were not applied", steps.len(), actions.len() - steps.len());
+        eprintln!(
+            "pd env replay: the episode ended after {} steps; the remaining {} actions were not applied",
+            steps.len(),
+            actions.len() - steps.len()
+        );
     }
     Ok(())
 }
 
 fn env_bench(args: &BenchArgs) -> Result<(), CliError> {
-    for (what, value) in [("--steps", args.steps), ("--repeats", args.repeats), ("--batch", args.batch)] {
+    for (what, value) in [
+        ("--steps", args.steps),
+        ("--repeats", args.repeats),
+        ("--batch", args.batch),
+    ] {
         if value == 0 {
             return Err(CliError::Zero { what });
         }
     }
-    let suites: Vec<Suite> = if args.suites.is_empty() { Suite::ALL.to_vec() } else { args.suites.iter().map(|s| s.parse()).collect::<Result<_, _>>()? };
-    let config = BenchConfig { steps: args.steps, repeats: args.repeats, batch: args.batch };
+    let suites: Vec<Suite> = if args.suites.is_empty() {
+        Suite::ALL.to_vec()
+    } else {
+        args.suites
+            .iter()
+            .map(|s| s.parse())
+            .collect::<Result<_, _>>()?
+    };
+    let config = BenchConfig {
+        steps: args.steps,
+        repeats: args.repeats,
+        batch: args.batch,
+    };
     if !args.json {
-        println!("median µs per environment step over {} pairs of runs of {} steps; batch of {}", config.repeats, config.steps, config.batch);
-        println!("{:<12} {:>8} {:>8} {:>12} {:>12}  {:>12} {:>15}  bare loop", "suite", "bare", "single", "batch 1 thr", "batch all", "single/bare", "1 thr/all thr");
+        println!(
+            "median µs per environment step over {} pairs of runs of {} steps; batch of {}",
+            config.repeats, config.steps, config.batch
+        );
+        println!(
+            "{:<12} {:>8} {:>8} {:>12} {:>12}  {:>12} {:>15}  bare loop",
+            "suite", "bare", "single", "batch 1 thr", "batch all", "single/bare", "1 thr/all thr"
+        );
     }
     let mut results = Vec::new();
     for suite in suites {
@@ -158,7 +213,10 @@ fn env_bench(args: &BenchArgs) -> Result<(), CliError> {
         results.push(r);
     }
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&results).expect("bench results serialise"));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&results).expect("bench results serialise")
+        );
     }
     Ok(())
 }

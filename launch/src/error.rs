@@ -13,14 +13,23 @@ pub enum CliError {
     Data(#[from] DataError),
     #[error(transparent)]
     Model(#[from] pd_model::ModelError),
-    #[error("--tasks: '{value}' is not a task index; expected indices like 2,7,15 or test, train, all")]
+    #[error(
+        "--tasks: '{value}' is not a task index; expected indices like 2,7,15 or test, train, all"
+    )]
     TaskList { value: String },
     #[error("no dataset files under {}: make some with `pd collect`", path.display())]
     NoDatasets { path: PathBuf },
     #[error("cannot read {}: {source}", path.display())]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{} is not valid {expected}: {source}", path.display())]
-    Json { path: PathBuf, expected: &'static str, source: serde_json::Error },
+    Json {
+        path: PathBuf,
+        expected: &'static str,
+        source: serde_json::Error,
+    },
     #[error("{0}")]
     Usage(String),
     #[error("--lambda {value}: expected 0 to 5, the paper's range for λ")]

@@ -6,10 +6,10 @@ use std::path::PathBuf;
 
 use clap::Args;
 use pd_data::Quality;
-use pd_launch::{evaluate, EvalConfig};
+use pd_launch::{EvalConfig, evaluate};
 use pd_model::DtCheckpoint;
 use pd_policy::{BackendKind, BackendSpec};
-use pd_prompt::{parse_temperature, Condition, PromptSource, PromptSpec};
+use pd_prompt::{Condition, PromptSource, PromptSpec, parse_temperature};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
@@ -77,18 +77,43 @@ pub fn eval(args: &EvalArgs) -> Result<(), CliError> {
     let suite: Suite = args.suite.parse()?;
     let (checkpoint, _) = pd_model::load_checkpoint(&args.checkpoint, suite)?;
     check_method(&checkpoint, args)?;
-    let quality = if args.method == EvalMethod::PromptDtRandom { Quality::Random } else { Quality::Expert };
+    let quality = if args.method == EvalMethod::PromptDtRandom {
+        Quality::Random
+    } else {
+        Quality::Expert
+    };
     let source = match (&args.diffuser, args.method) {
-        (Some(dir), EvalMethod::PromptDiffuser) => PromptSource::Diffuser { checkpoint: dir.clone(), condition: args.condition, temperature: args.temperature },
-        (Some(_), _) => return Err(CliError::Usage("--diffuser is for --method prompt-diffuser".into())),
-        (None, _) if args.temperature.is_some() => return Err(CliError::Usage("--temperature is for --method prompt-diffuser (with --diffuser)".into())),
+        (Some(dir), EvalMethod::PromptDiffuser) => PromptSource::Diffuser {
+            checkpoint: dir.clone(),
+            condition: args.condition,
+            temperature: args.temperature,
+        },
+        (Some(_), _) => {
+            return Err(CliError::Usage(
+                "--diffuser is for --method prompt-diffuser".into(),
+            ));
+        }
+        (None, _) if args.temperature.is_some() => {
+            return Err(CliError::Usage(
+                "--temperature is for --method prompt-diffuser (with --diffuser)".into(),
+            ));
+        }
         _ => PromptSource::Dataset,
     };
     let config = EvalConfig {
         suite,
         tasks: parse_tasks(suite, &args.tasks)?,
-        policy: BackendSpec { checkpoint: Some(args.checkpoint.clone()), target_return: args.target_return, ..BackendSpec::new(BackendKind::PromptDt, 0, 1) },
-        prompts: PromptSpec { source, data: args.data.clone(), quality, seed: 0 },
+        policy: BackendSpec {
+            checkpoint: Some(args.checkpoint.clone()),
+            target_return: args.target_return,
+            ..BackendSpec::new(BackendKind::PromptDt, 0, 1)
+        },
+        prompts: PromptSpec {
+            source,
+            data: args.data.clone(),
+            quality,
+            seed: 0,
+        },
         data: args.data.clone(),
         episodes: args.episodes,
         seeds: args.seeds.clone(),
@@ -99,7 +124,10 @@ pub fn eval(args: &EvalArgs) -> Result<(), CliError> {
     bar.finish_and_clear();
     let report = report?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report).expect("the report serialises"));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).expect("the report serialises")
+        );
     } else {
         print!("{}", report.table());
     }
@@ -110,10 +138,17 @@ pub fn eval(args: &EvalArgs) -> Result<(), CliError> {
 fn check_method(checkpoint: &DtCheckpoint, args: &EvalArgs) -> Result<(), CliError> {
     let mt_orl = args.method == EvalMethod::MtOrl;
     if checkpoint.training.prompted == mt_orl {
-        let (made, wanted) = if mt_orl { ("with prompts (Prompt-DT)", "--method mt-orl") } else { ("without prompts (MT-ORL)", "--method prompt-dt") };
+        let (made, wanted) = if mt_orl {
+            ("with prompts (Prompt-DT)", "--method mt-orl")
+        } else {
+            ("without prompts (MT-ORL)", "--method prompt-dt")
+        };
         return Err(CliError::Model(pd_model::ModelError::Checkpoint {
             path: args.checkpoint.clone(),
-            reason: format!("trained {made}, which the chosen method cannot use: evaluate it with the other method, or train one with `pd train dt --suite {} {wanted}`", checkpoint.suite),
+            reason: format!(
+                "trained {made}, which the chosen method cannot use: evaluate it with the other method, or train one with `pd train dt --suite {} {wanted}`",
+                checkpoint.suite
+            ),
         }));
     }
     Ok(())
@@ -150,13 +185,20 @@ pub fn probe(args: &ProbeArgs) -> Result<(), CliError> {
     }
     let (checkpoint, model) = pd_model::load_frozen(&args.checkpoint, suite)?;
     if !checkpoint.training.prompted {
-        return Err(CliError::Usage(format!("{}: an MT-ORL checkpoint has no prompt to probe", args.checkpoint.display())));
+        return Err(CliError::Usage(format!(
+            "{}: an MT-ORL checkpoint has no prompt to probe",
+            args.checkpoint.display()
+        )));
     }
-    let datasets = pd_model::load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
+    let datasets =
+        pd_model::load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
     let refs: Vec<&pd_data::Dataset> = datasets.iter().collect();
     let probe = pd_model::probe_prompts(&model, &checkpoint, &refs, args.segments, args.seed)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&probe).expect("the probe serialises"));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&probe).expect("the probe serialises")
+        );
     } else {
         print!("{}", probe.table());
     }

@@ -15,15 +15,21 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use pd_data::{dataset_path, Dataset, DatasetKey, Quality, PROMPT_LEN};
-use pd_model::baselines::{adaptor, first_and_final, parameter_count, prompt_dt_ft, prompt_tuning_dt, soft_prompt, TuneReport, TuneSettings};
-use pd_model::{read_dt_config, run_diffuser_training, with_prompt_len, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, GeneratorKind, Guidance, Scale, Stage};
+use pd_data::{Dataset, DatasetKey, PROMPT_LEN, Quality, dataset_path};
+use pd_model::baselines::{
+    TuneReport, TuneSettings, adaptor, first_and_final, parameter_count, prompt_dt_ft,
+    prompt_tuning_dt, soft_prompt,
+};
+use pd_model::{
+    DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, GeneratorKind,
+    Guidance, Scale, Stage, read_dt_config, run_diffuser_training, with_prompt_len,
+};
 use pd_policy::{BackendKind, BackendSpec};
 use pd_prompt::{Condition, PromptSource, PromptSpec};
 use pd_sim::Suite;
 use serde::{Deserialize, Serialize};
 
-use crate::{evaluate, EvalConfig, LaunchError};
+use crate::{EvalConfig, LaunchError, evaluate};
 
 /// The methods of the paper's Table 1, in its column order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -41,7 +47,17 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 9] = [Method::PromptDtRandom, Method::PromptDtExpert, Method::MtOrl, Method::SoftPrompt, Method::Adaptor, Method::PromptDtFt, Method::PromptTuningDt, Method::PromptDiffuser, Method::PromptDtFtFull];
+    pub const ALL: [Method; 9] = [
+        Method::PromptDtRandom,
+        Method::PromptDtExpert,
+        Method::MtOrl,
+        Method::SoftPrompt,
+        Method::Adaptor,
+        Method::PromptDtFt,
+        Method::PromptTuningDt,
+        Method::PromptDiffuser,
+        Method::PromptDtFtFull,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -74,7 +90,10 @@ impl Method {
 
     /// The parameter-efficient tuning methods the paper ranks Prompt Diffuser against.
     pub fn parameter_efficient(self) -> bool {
-        matches!(self, Method::SoftPrompt | Method::Adaptor | Method::PromptTuningDt)
+        matches!(
+            self,
+            Method::SoftPrompt | Method::Adaptor | Method::PromptTuningDt
+        )
     }
 }
 
@@ -101,7 +120,16 @@ pub enum Experiment {
 }
 
 impl Experiment {
-    pub const ALL: [Experiment; 8] = [Experiment::Table1, Experiment::Table2, Experiment::Guidance, Experiment::Ood, Experiment::Lambda, Experiment::Generator, Experiment::PromptLength, Experiment::TuningLength];
+    pub const ALL: [Experiment; 8] = [
+        Experiment::Table1,
+        Experiment::Table2,
+        Experiment::Guidance,
+        Experiment::Ood,
+        Experiment::Lambda,
+        Experiment::Generator,
+        Experiment::PromptLength,
+        Experiment::TuningLength,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -119,8 +147,15 @@ impl Experiment {
     /// The suites it runs on.
     pub fn suites(self) -> Vec<Suite> {
         match self {
-            Experiment::Table1 | Experiment::Guidance | Experiment::Generator => vec![Suite::CheetahDir, Suite::CheetahVel, Suite::AntDir, Suite::Reach],
-            Experiment::Table2 | Experiment::Lambda | Experiment::TuningLength => vec![Suite::CheetahVel],
+            Experiment::Table1 | Experiment::Guidance | Experiment::Generator => vec![
+                Suite::CheetahDir,
+                Suite::CheetahVel,
+                Suite::AntDir,
+                Suite::Reach,
+            ],
+            Experiment::Table2 | Experiment::Lambda | Experiment::TuningLength => {
+                vec![Suite::CheetahVel]
+            }
             Experiment::Ood => vec![Suite::AntDirOod],
             // The paper's suite, and cheetah-vel, whose data every experiment here has.
             Experiment::PromptLength => vec![Suite::AntDirOod, Suite::CheetahVel],
@@ -149,7 +184,21 @@ impl Experiment {
 
     /// Its cells on `suite`'s `tasks` for `seeds`, under `budget`.
     pub fn cells(self, suite: Suite, tasks: &[usize], seeds: &[u64], budget: &Budget) -> Vec<Cell> {
-        let base = |method: Method, task: usize, seed: u64| Cell { experiment: self, suite, method, task, seed, init: Quality::Expert, data: Quality::Expert, guidance: Guidance::Projected, lambda: 1.0, zero_shot: false, generator: GeneratorKind::Diffusion, prompt_len: PROMPT_LEN, tune_steps: None };
+        let base = |method: Method, task: usize, seed: u64| Cell {
+            experiment: self,
+            suite,
+            method,
+            task,
+            seed,
+            init: Quality::Expert,
+            data: Quality::Expert,
+            guidance: Guidance::Projected,
+            lambda: 1.0,
+            zero_shot: false,
+            generator: GeneratorKind::Diffusion,
+            prompt_len: PROMPT_LEN,
+            tune_steps: None,
+        };
         let mut cells = Vec::new();
         for &task in tasks {
             for &seed in seeds {
@@ -159,29 +208,69 @@ impl Experiment {
                     Experiment::Table2 => {
                         for method in [Method::PromptTuningDt, Method::PromptDiffuser] {
                             for init in Quality::ALL {
-                                cells.extend(Quality::ALL.map(|data| Cell { init, data, ..cell(method) }));
+                                cells.extend(Quality::ALL.map(|data| Cell {
+                                    init,
+                                    data,
+                                    ..cell(method)
+                                }));
                             }
                         }
                     }
-                    Experiment::Guidance => cells.extend(Guidance::ALL.map(|guidance| Cell { guidance, ..cell(Method::PromptDiffuser) })),
+                    Experiment::Guidance => cells.extend(Guidance::ALL.map(|guidance| Cell {
+                        guidance,
+                        ..cell(Method::PromptDiffuser)
+                    })),
                     Experiment::Ood => {
-                        cells.extend([Method::PromptDtExpert, Method::PromptTuningDt, Method::PromptDiffuser].map(cell));
-                        cells.push(Cell { zero_shot: true, ..cell(Method::PromptDiffuser) });
+                        cells.extend(
+                            [
+                                Method::PromptDtExpert,
+                                Method::PromptTuningDt,
+                                Method::PromptDiffuser,
+                            ]
+                            .map(cell),
+                        );
+                        cells.push(Cell {
+                            zero_shot: true,
+                            ..cell(Method::PromptDiffuser)
+                        });
                     }
-                    Experiment::Lambda => cells.extend(Experiment::LAMBDAS.map(|lambda| Cell { lambda, ..cell(Method::PromptDiffuser) })),
-                    Experiment::Generator => cells.extend(GeneratorKind::ALL.map(|generator| Cell { generator, ..cell(Method::PromptDiffuser) })),
+                    Experiment::Lambda => cells.extend(Experiment::LAMBDAS.map(|lambda| Cell {
+                        lambda,
+                        ..cell(Method::PromptDiffuser)
+                    })),
+                    Experiment::Generator => {
+                        cells.extend(GeneratorKind::ALL.map(|generator| Cell {
+                            generator,
+                            ..cell(Method::PromptDiffuser)
+                        }))
+                    }
                     Experiment::PromptLength => {
                         for prompt_len in Experiment::PROMPT_LENGTHS {
-                            cells.extend([Method::PromptDtExpert, Method::PromptDiffuser].map(|method| Cell { prompt_len, ..cell(method) }));
+                            cells.extend([Method::PromptDtExpert, Method::PromptDiffuser].map(
+                                |method| Cell {
+                                    prompt_len,
+                                    ..cell(method)
+                                },
+                            ));
                         }
                     }
                     Experiment::TuningLength => {
                         cells.push(cell(Method::PromptDtExpert));
                         for factor in Experiment::TUNING_FACTORS {
                             let tune_steps = Some(factor * budget.tune_steps);
-                            cells.extend([Guidance::Dm, Guidance::Projected].map(|guidance| Cell { guidance, tune_steps, ..cell(Method::PromptDiffuser) }));
+                            cells.extend([Guidance::Dm, Guidance::Projected].map(|guidance| {
+                                Cell {
+                                    guidance,
+                                    tune_steps,
+                                    ..cell(Method::PromptDiffuser)
+                                }
+                            }));
                         }
-                        cells.push(Cell { lambda: Experiment::TUNING_LAMBDA, tune_steps: Some(Experiment::longest_tuning(budget)), ..cell(Method::PromptDiffuser) });
+                        cells.push(Cell {
+                            lambda: Experiment::TUNING_LAMBDA,
+                            tune_steps: Some(Experiment::longest_tuning(budget)),
+                            ..cell(Method::PromptDiffuser)
+                        });
                     }
                 }
             }
@@ -189,7 +278,13 @@ impl Experiment {
         // The longest tuning costs 20 times the shortest: a run stopped
         // part-way leaves the shorter lengths done on every task and seed,
         // and within a length the method (`projected`, at λ = 1 first) before its ablation.
-        cells.sort_by_key(|c| (c.tune_steps, c.guidance != Guidance::Projected, c.lambda != 1.0));
+        cells.sort_by_key(|c| {
+            (
+                c.tune_steps,
+                c.guidance != Guidance::Projected,
+                c.lambda != 1.0,
+            )
+        });
         cells
     }
 }
@@ -204,10 +299,16 @@ impl std::str::FromStr for Experiment {
     type Err = String;
 
     fn from_str(name: &str) -> Result<Experiment, String> {
-        Experiment::ALL.into_iter().find(|e| e.name() == name).ok_or_else(|| {
-            let known: Vec<&str> = Experiment::ALL.iter().map(|e| e.name()).collect();
-            format!("unknown experiment '{name}': expected one of {}", known.join(", "))
-        })
+        Experiment::ALL
+            .into_iter()
+            .find(|e| e.name() == name)
+            .ok_or_else(|| {
+                let known: Vec<&str> = Experiment::ALL.iter().map(|e| e.name()).collect();
+                format!(
+                    "unknown experiment '{name}': expected one of {}",
+                    known.join(", ")
+                )
+            })
     }
 }
 
@@ -251,7 +352,12 @@ impl Cell {
 
     /// Its file name (without `.json`): every setting that tells it apart.
     pub fn id(&self) -> String {
-        let mut id = format!("{}-task{:03}-seed{}", self.method.name(), self.task, self.seed);
+        let mut id = format!(
+            "{}-task{:03}-seed{}",
+            self.method.name(),
+            self.task,
+            self.seed
+        );
         if self.experiment == Experiment::Table2 {
             id.push_str(&format!("-init-{}-data-{}", self.init, self.data));
         }
@@ -303,9 +409,30 @@ impl Budget {
     /// seconds per method); `smoke`: seconds.
     pub fn for_scale(scale: Scale) -> Budget {
         match scale {
-            Scale::Smoke => Budget { scale, episodes: 1, tune_steps: 2, full_steps: 2, rank_iterations: 2, batch_size: 4 },
-            Scale::Cpu => Budget { scale, episodes: 5, tune_steps: 100, full_steps: 500, rank_iterations: 50, batch_size: 32 },
-            Scale::Paper => Budget { scale, episodes: 10, tune_steps: 2_000, full_steps: 10_000, rank_iterations: 2_000, batch_size: 32 },
+            Scale::Smoke => Budget {
+                scale,
+                episodes: 1,
+                tune_steps: 2,
+                full_steps: 2,
+                rank_iterations: 2,
+                batch_size: 4,
+            },
+            Scale::Cpu => Budget {
+                scale,
+                episodes: 5,
+                tune_steps: 100,
+                full_steps: 500,
+                rank_iterations: 50,
+                batch_size: 32,
+            },
+            Scale::Paper => Budget {
+                scale,
+                episodes: 10,
+                tune_steps: 2_000,
+                full_steps: 10_000,
+                rank_iterations: 2_000,
+                batch_size: 32,
+            },
         }
     }
 }
@@ -362,8 +489,12 @@ pub struct GuidanceSummary {
 
 impl GuidanceSummary {
     fn of(steps: &[pd_model::GuidanceStats]) -> Option<GuidanceSummary> {
-        let mean = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| steps.iter().map(f).sum::<f64>() / steps.len() as f64;
-        let median = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| crate::evaluate::median(steps.iter().map(f).collect());
+        let mean = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| {
+            steps.iter().map(f).sum::<f64>() / steps.len() as f64
+        };
+        let median = |f: &dyn Fn(&pd_model::GuidanceStats) -> f64| {
+            crate::evaluate::median(steps.iter().map(f).collect())
+        };
         (!steps.is_empty()).then(|| GuidanceSummary {
             dm_norm_median: median(&|s| s.dm_norm),
             dt_norm_median: median(&|s| s.dt_norm),
@@ -384,7 +515,11 @@ impl GuidanceSummary {
 /// recorded under another digest is stale. Other folders beside them (a
 /// guided or tuned diffuser) do not count. None at smoke scale, whose
 /// models are each run's own.
-pub fn checkpoint_digest(root: &Path, suite: Suite, scale: Scale) -> Result<Option<String>, LaunchError> {
+pub fn checkpoint_digest(
+    root: &Path,
+    suite: Suite,
+    scale: Scale,
+) -> Result<Option<String>, LaunchError> {
     use sha2::{Digest, Sha256};
     if scale == Scale::Smoke {
         return Ok(None);
@@ -393,28 +528,50 @@ pub fn checkpoint_digest(root: &Path, suite: Suite, scale: Scale) -> Result<Opti
     // No folder: no models, a digest no cell has (the run then says what to train).
     let entries = match std::fs::read_dir(&dir) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-        entries => Some(entries.map_err(|source| LaunchError::Read { path: dir.clone(), source })?),
+        entries => Some(entries.map_err(|source| LaunchError::Read {
+            path: dir.clone(),
+            source,
+        })?),
     };
     let mut models: Vec<(std::ffi::OsString, PathBuf)> = entries
         .into_iter()
         .flatten()
-        .filter_map(|e| e.ok().map(|e| (e.file_name(), e.path().join("model.safetensors"))))
+        .filter_map(|e| {
+            e.ok()
+                .map(|e| (e.file_name(), e.path().join("model.safetensors")))
+        })
         .filter(|(name, p)| name.to_str().is_some_and(is_cell_model) && p.is_file())
         .collect();
     models.sort();
     let mut hasher = Sha256::new();
     for (name, model) in &models {
         hasher.update(name.as_encoded_bytes());
-        hasher.update(std::fs::read(model).map_err(|source| LaunchError::Read { path: model.clone(), source })?);
+        hasher.update(std::fs::read(model).map_err(|source| LaunchError::Read {
+            path: model.clone(),
+            source,
+        })?);
     }
-    Ok(Some(hasher.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect()))
+    Ok(Some(
+        hasher
+            .finalize()
+            .iter()
+            .take(8)
+            .map(|b| format!("{b:02x}"))
+            .collect(),
+    ))
 }
 
 /// Whether cells read the checkpoint folder `name`: `prompt-dt`, `mt-orl`,
 /// or a pre-trained generator's [`generator_folder`] of any K*.
 fn is_cell_model(name: &str) -> bool {
-    let prompt_len = name.rsplit_once("-k").and_then(|(_, k)| k.parse().ok()).unwrap_or(PROMPT_LEN);
-    matches!(name, "prompt-dt" | "mt-orl") || GeneratorKind::ALL.into_iter().any(|kind| name == generator_folder(kind, prompt_len))
+    let prompt_len = name
+        .rsplit_once("-k")
+        .and_then(|(_, k)| k.parse().ok())
+        .unwrap_or(PROMPT_LEN);
+    matches!(name, "prompt-dt" | "mt-orl")
+        || GeneratorKind::ALL
+            .into_iter()
+            .any(|kind| name == generator_folder(kind, prompt_len))
 }
 
 /// The folder of a pre-trained generator of `kind` writing prompts of
@@ -425,7 +582,11 @@ fn generator_folder(kind: GeneratorKind, prompt_len: usize) -> String {
         GeneratorKind::Diffusion => "diffuser",
         GeneratorKind::Vae => "vae",
     };
-    if prompt_len == PROMPT_LEN { kind_name.to_string() } else { format!("{kind_name}-k{prompt_len}") }
+    if prompt_len == PROMPT_LEN {
+        kind_name.to_string()
+    } else {
+        format!("{kind_name}-k{prompt_len}")
+    }
 }
 
 /// Where a run reads and writes.
@@ -462,13 +623,21 @@ pub struct SuiteModels {
 impl SuiteModels {
     /// The lock of the model named `model`.
     fn making(&self, model: &str) -> Arc<Mutex<()>> {
-        self.making.lock().unwrap_or_else(|p| p.into_inner()).entry(model.to_string()).or_default().clone()
+        self.making
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .entry(model.to_string())
+            .or_default()
+            .clone()
     }
 }
 
 impl ExperimentConfig {
     pub fn result_path(&self, cell: &Cell) -> PathBuf {
-        self.out.join(cell.experiment.name()).join(cell.suite.name()).join(format!("{}.json", cell.id()))
+        self.out
+            .join(cell.experiment.name())
+            .join(cell.suite.name())
+            .join(format!("{}.json", cell.id()))
     }
 
     fn work_dir(&self) -> PathBuf {
@@ -478,11 +647,19 @@ impl ExperimentConfig {
     /// Whether `cell` has a result made from the models of `digest`.
     pub fn is_done(&self, cell: &Cell, digest: &Option<String>) -> bool {
         let path = self.result_path(cell);
-        let recorded = std::fs::read_to_string(&path).ok().and_then(|text| serde_json::from_str::<CellResult>(&text).ok());
+        let recorded = std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|text| serde_json::from_str::<CellResult>(&text).ok());
         recorded.is_some_and(|r| &r.checkpoints == digest)
     }
 
-    fn dataset(&self, root: &Path, suite: Suite, task: usize, quality: Quality) -> Result<Dataset, LaunchError> {
+    fn dataset(
+        &self,
+        root: &Path,
+        suite: Suite,
+        task: usize,
+        quality: Quality,
+    ) -> Result<Dataset, LaunchError> {
         let key = DatasetKey::new(suite, task, quality);
         Ok(Dataset::load(&dataset_path(root, key), Some(key))?)
     }
@@ -492,23 +669,49 @@ impl ExperimentConfig {
     /// where the root has none; or, at smoke scale, trained in seconds on
     /// the few-shot data of `tasks`. `note` hears how a pre-training goes,
     /// every 5 % of its steps.
-    pub fn suite_models(&self, suite: Suite, tasks: &[usize], digest: Option<String>, note: &dyn Fn(&str)) -> Result<SuiteModels, LaunchError> {
-        let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: e.to_string() };
+    pub fn suite_models(
+        &self,
+        suite: Suite,
+        tasks: &[usize],
+        digest: Option<String>,
+        note: &dyn Fn(&str),
+    ) -> Result<SuiteModels, LaunchError> {
+        let model_err = |e: pd_model::ModelError| LaunchError::Experiment {
+            reason: e.to_string(),
+        };
         // Models made from other checkpoints are never reused.
         let work = self.work_dir().join(match &digest {
             Some(d) => format!("{suite}-{d}"),
             None => suite.name().to_string(),
         });
         if self.budget.scale == Scale::Smoke {
-            let data = pd_model::DtData::expert(pd_model::load_expert_data(&self.data, suite, tasks).map_err(model_err)?);
+            let data = pd_model::DtData::expert(
+                pd_model::load_expert_data(&self.data, suite, tasks).map_err(model_err)?,
+            );
             let plm = work.join("prompt-dt");
             for (out, prompted) in [(plm.clone(), true), (work.join("mt-orl"), false)] {
                 if !out.join("config.json").is_file() {
-                    pd_model::train_dt(&DtTrainConfig::new(suite, Scale::Smoke, prompted, 0), &data, &self.data, &out, usize::MAX, &|_| {}).map_err(model_err)?;
+                    pd_model::train_dt(
+                        &DtTrainConfig::new(suite, Scale::Smoke, prompted, 0),
+                        &data,
+                        &self.data,
+                        &out,
+                        usize::MAX,
+                        &|_| {},
+                    )
+                    .map_err(model_err)?;
                 }
             }
-            let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
-            return Ok(SuiteModels { plm, mt_orl: Ok(work.join("mt-orl")), diffuser, digest, work, making: Default::default() });
+            let diffuser =
+                self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
+            return Ok(SuiteModels {
+                plm,
+                mt_orl: Ok(work.join("mt-orl")),
+                diffuser,
+                digest,
+                work,
+                making: Default::default(),
+            });
         }
         let root = self.checkpoints.join(suite.name());
         let need = |name: &str, how: String| -> Result<PathBuf, LaunchError> {
@@ -516,13 +719,34 @@ impl ExperimentConfig {
             if dir.join("config.json").is_file() {
                 Ok(dir)
             } else {
-                Err(LaunchError::Experiment { reason: format!("{suite} has no {name} checkpoint at {}: make one with `{how} --out {}`", dir.display(), dir.display()) })
+                Err(LaunchError::Experiment {
+                    reason: format!(
+                        "{suite} has no {name} checkpoint at {}: make one with `{how} --out {}`",
+                        dir.display(),
+                        dir.display()
+                    ),
+                })
             }
         };
-        let plm = need("prompt-dt", format!("pd train dt --suite {suite} --scale cpu --data datasets"))?;
-        let mt_orl = need("mt-orl", format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets")).map_err(|e| e.to_string());
-        let diffuser = self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
-        Ok(SuiteModels { plm, mt_orl, diffuser, digest, work, making: Default::default() })
+        let plm = need(
+            "prompt-dt",
+            format!("pd train dt --suite {suite} --scale cpu --data datasets"),
+        )?;
+        let mt_orl = need(
+            "mt-orl",
+            format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets"),
+        )
+        .map_err(|e| e.to_string());
+        let diffuser =
+            self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
+        Ok(SuiteModels {
+            plm,
+            mt_orl,
+            diffuser,
+            digest,
+            work,
+            making: Default::default(),
+        })
     }
 
     /// The suite's pre-trained generator of `kind` (the diffuser, or the
@@ -530,9 +754,22 @@ impl ExperimentConfig {
     /// `vae`) at cpu and paper scale if it exists, else pre-trained once
     /// into `work` by its generative loss alone, on the training
     /// tasks' full data (at smoke scale: on `smoke_tasks`' few-shot data).
-    fn pretrained(&self, suite: Suite, kind: GeneratorKind, plm_dir: &Path, smoke_tasks: &[usize], work: &Path, note: &dyn Fn(&str)) -> Result<PathBuf, LaunchError> {
+    fn pretrained(
+        &self,
+        suite: Suite,
+        kind: GeneratorKind,
+        plm_dir: &Path,
+        smoke_tasks: &[usize],
+        work: &Path,
+        note: &dyn Fn(&str),
+    ) -> Result<PathBuf, LaunchError> {
         // A generator writes prompts of its PLM's K*.
-        let prompt_len = read_dt_config(plm_dir, suite).map_err(|e| LaunchError::Experiment { reason: e.to_string() })?.segments.prompt_len;
+        let prompt_len = read_dt_config(plm_dir, suite)
+            .map_err(|e| LaunchError::Experiment {
+                reason: e.to_string(),
+            })?
+            .segments
+            .prompt_len;
         let name = generator_folder(kind, prompt_len);
         let committed = self.checkpoints.join(suite.name()).join(&name);
         if self.budget.scale != Scale::Smoke && committed.join("config.json").is_file() {
@@ -540,22 +777,55 @@ impl ExperimentConfig {
         }
         let dir = work.join(&name);
         if !dir.join("config.json").is_file() {
-            let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("pre-training the {suite} {name}: {e}") };
-            let (root, tasks) = if self.budget.scale == Scale::Smoke { (&self.data, smoke_tasks.to_vec()) } else { (&self.full_data, suite.train_tasks()) };
+            let model_err = |e: pd_model::ModelError| LaunchError::Experiment {
+                reason: format!("pre-training the {suite} {name}: {e}"),
+            };
+            let (root, tasks) = if self.budget.scale == Scale::Smoke {
+                (&self.data, smoke_tasks.to_vec())
+            } else {
+                (&self.full_data, suite.train_tasks())
+            };
             let datasets = pd_model::load_expert_data(root, suite, &tasks).map_err(model_err)?;
             let plm = FrozenPlm::load(plm_dir, suite).map_err(model_err)?;
             let refs: Vec<&Dataset> = datasets.iter().collect();
-            let config = DiffuserTrainConfig { generator: kind, ..DiffuserTrainConfig::new(suite, Stage::Pretrain, self.budget.scale, Guidance::Dm, 1.0, 0) };
-            let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, None).map_err(model_err)?;
+            let config = DiffuserTrainConfig {
+                generator: kind,
+                ..DiffuserTrainConfig::new(
+                    suite,
+                    Stage::Pretrain,
+                    self.budget.scale,
+                    Guidance::Dm,
+                    1.0,
+                    0,
+                )
+            };
+            let mut trainer =
+                DiffuserTrainer::new(&config, &plm, &refs, None, None).map_err(model_err)?;
             let report_every = (config.steps / 20).max(1);
-            run_diffuser_training(&mut trainer, plm_dir, root, &dir, report_every, &mut |event| {
-                let p = match event {
-                    DiffuserEvent::Progress(p) => p,
-                    DiffuserEvent::Resumed { step, .. } => return note(&format!("pre-training the {suite} {name}: resumed at step {step}")),
-                };
-                let loss = p.dm_loss.map_or(String::new(), |l| format!(", generative loss {l:.3}"));
-                note(&format!("pre-training the {suite} {name}: step {} of {}{loss}, {:.0} steps/s", p.step, p.steps, p.steps_per_s));
-            })
+            run_diffuser_training(
+                &mut trainer,
+                plm_dir,
+                root,
+                &dir,
+                report_every,
+                &mut |event| {
+                    let p = match event {
+                        DiffuserEvent::Progress(p) => p,
+                        DiffuserEvent::Resumed { step, .. } => {
+                            return note(&format!(
+                                "pre-training the {suite} {name}: resumed at step {step}"
+                            ));
+                        }
+                    };
+                    let loss = p
+                        .dm_loss
+                        .map_or(String::new(), |l| format!(", generative loss {l:.3}"));
+                    note(&format!(
+                        "pre-training the {suite} {name}: step {} of {}{loss}, {:.0} steps/s",
+                        p.step, p.steps, p.steps_per_s
+                    ));
+                },
+            )
             .map_err(model_err)?;
         }
         Ok(dir)
@@ -563,18 +833,36 @@ impl ExperimentConfig {
 
     /// Tunes (where the method tunes) and evaluates `cell`, writes its JSON
     /// and returns it; `note` hears how a generator it pre-trains first goes.
-    pub fn run_cell(&self, cell: &Cell, models: &SuiteModels, note: &dyn Fn(&str)) -> Result<CellResult, LaunchError> {
-        let work = self.work_dir().join(cell.experiment.name()).join(cell.suite.name()).join(cell.id());
+    pub fn run_cell(
+        &self,
+        cell: &Cell,
+        models: &SuiteModels,
+        note: &dyn Fn(&str),
+    ) -> Result<CellResult, LaunchError> {
+        let work = self
+            .work_dir()
+            .join(cell.experiment.name())
+            .join(cell.suite.name())
+            .join(cell.id());
         let started = Instant::now();
         let mut guidance = None;
-        let (tuning, policy, source, quality) = self.tune(cell, models, &work, note, &mut guidance)?;
+        let (tuning, policy, source, quality) =
+            self.tune(cell, models, &work, note, &mut guidance)?;
         let tune_seconds = started.elapsed().as_secs_f64();
         let started = Instant::now();
         let config = EvalConfig {
             suite: cell.suite,
             tasks: vec![cell.task],
-            policy: BackendSpec { checkpoint: Some(policy), ..BackendSpec::new(BackendKind::PromptDt, 0, 1) },
-            prompts: PromptSpec { source, data: self.data.clone(), quality, seed: cell.seed },
+            policy: BackendSpec {
+                checkpoint: Some(policy),
+                ..BackendSpec::new(BackendKind::PromptDt, 0, 1)
+            },
+            prompts: PromptSpec {
+                source,
+                data: self.data.clone(),
+                quality,
+                seed: cell.seed,
+            },
             data: self.data.clone(),
             episodes: self.budget.episodes,
             seeds: vec![cell.seed],
@@ -599,9 +887,15 @@ impl ExperimentConfig {
         let path = self.result_path(cell);
         let mut json = serde_json::to_vec_pretty(&result).expect("plain data serialises");
         json.push(b'\n');
-        pd_sim::atomic::write_atomically(&path, &json).map_err(|source| LaunchError::Write { path: path.clone(), source })?;
+        pd_sim::atomic::write_atomically(&path, &json).map_err(|source| LaunchError::Write {
+            path: path.clone(),
+            source,
+        })?;
         if work.exists() {
-            std::fs::remove_dir_all(&work).map_err(|source| LaunchError::Write { path: work.clone(), source })?;
+            std::fs::remove_dir_all(&work).map_err(|source| LaunchError::Write {
+                path: work.clone(),
+                source,
+            })?;
         }
         Ok(result)
     }
@@ -610,7 +904,12 @@ impl ExperimentConfig {
     /// another K*, a generator pre-trained for it), if they are not there:
     /// what `run_cell` would make on its way, so a run can make them first,
     /// side by side, and no cell waits for another's model.
-    pub fn prepare(&self, cell: &Cell, models: &SuiteModels, note: &dyn Fn(&str)) -> Result<(), LaunchError> {
+    pub fn prepare(
+        &self,
+        cell: &Cell,
+        models: &SuiteModels,
+        note: &dyn Fn(&str),
+    ) -> Result<(), LaunchError> {
         let plm = self.plm_for(cell, models)?;
         if cell.method == Method::PromptDiffuser && !cell.zero_shot {
             self.generator_for(cell, models, &plm, note)?;
@@ -630,7 +929,14 @@ impl ExperimentConfig {
         let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
         let dir = models.work.join(name);
         if !dir.join("config.json").is_file() {
-            with_prompt_len(&models.plm, cell.suite, cell.prompt_len, &dir).map_err(|e| LaunchError::Experiment { reason: format!("the {} Prompt-DT read with K* = {}: {e}", cell.suite, cell.prompt_len) })?;
+            with_prompt_len(&models.plm, cell.suite, cell.prompt_len, &dir).map_err(|e| {
+                LaunchError::Experiment {
+                    reason: format!(
+                        "the {} Prompt-DT read with K* = {}: {e}",
+                        cell.suite, cell.prompt_len
+                    ),
+                }
+            })?;
         }
         Ok(dir)
     }
@@ -638,82 +944,186 @@ impl ExperimentConfig {
     /// The pre-trained generator a Prompt Diffuser `cell` tunes, for its
     /// PLM `plm`: the suite's diffuser at the paper's K*, else one
     /// pre-trained for the cell's generator and K* (made once into the work folder).
-    fn generator_for(&self, cell: &Cell, models: &SuiteModels, plm: &Path, note: &dyn Fn(&str)) -> Result<PathBuf, LaunchError> {
+    fn generator_for(
+        &self,
+        cell: &Cell,
+        models: &SuiteModels,
+        plm: &Path,
+        note: &dyn Fn(&str),
+    ) -> Result<PathBuf, LaunchError> {
         if cell.generator == GeneratorKind::Diffusion && cell.prompt_len == PROMPT_LEN {
             return Ok(models.diffuser.clone());
         }
         let lock = models.making(&format!("{}-k{}", cell.generator, cell.prompt_len));
         let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
-        self.pretrained(cell.suite, cell.generator, plm, &[cell.task], &models.work, note)
+        self.pretrained(
+            cell.suite,
+            cell.generator,
+            plm,
+            &[cell.task],
+            &models.work,
+            note,
+        )
     }
 
     /// Runs the method's tuning into `work`: what it tuned, the policy
     /// checkpoint to roll out, and where its prompts come from; a diffuser's
     /// tuning also fills `guidance`.
-    fn tune(&self, cell: &Cell, models: &SuiteModels, work: &Path, note: &dyn Fn(&str), guidance: &mut Option<GuidanceSummary>) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
-        let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("{} {} task {} seed {}: {e}", cell.method.name(), cell.suite, cell.task, cell.seed) };
+    fn tune(
+        &self,
+        cell: &Cell,
+        models: &SuiteModels,
+        work: &Path,
+        note: &dyn Fn(&str),
+        guidance: &mut Option<GuidanceSummary>,
+    ) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
+        let model_err = |e: pd_model::ModelError| LaunchError::Experiment {
+            reason: format!(
+                "{} {} task {} seed {}: {e}",
+                cell.method.name(),
+                cell.suite,
+                cell.task,
+                cell.seed
+            ),
+        };
         let budget = &self.budget;
         let tune_steps = cell.tuning_steps(budget);
-        let settings = |steps: usize| TuneSettings { batch_size: budget.batch_size, ..TuneSettings::paper(steps, cell.seed) };
+        let settings = |steps: usize| TuneSettings {
+            batch_size: budget.batch_size,
+            ..TuneSettings::paper(steps, cell.seed)
+        };
         let few_shot = || self.dataset(&self.data, cell.suite, cell.task, cell.data);
         let init = || self.dataset(&self.data, cell.suite, cell.task, cell.init);
-        let tuned = PromptSource::Tuned { dir: work.to_path_buf() };
+        let tuned = PromptSource::Tuned {
+            dir: work.to_path_buf(),
+        };
         let plm = self.plm_for(cell, models)?;
         Ok(match cell.method {
             Method::PromptDtExpert => (None, plm, PromptSource::Dataset, Quality::Expert),
             Method::PromptDtRandom => (None, plm, PromptSource::Dataset, Quality::Random),
-            Method::MtOrl => (None, models.mt_orl.clone().map_err(|reason| LaunchError::Experiment { reason })?, PromptSource::Dataset, Quality::Expert),
+            Method::MtOrl => (
+                None,
+                models
+                    .mt_orl
+                    .clone()
+                    .map_err(|reason| LaunchError::Experiment { reason })?,
+                PromptSource::Dataset,
+                Quality::Expert,
+            ),
             Method::SoftPrompt => {
-                let (prompt, report) = soft_prompt::tune(&plm, cell.task, &few_shot()?, &init()?, &settings(tune_steps)).map_err(model_err)?;
+                let (prompt, report) = soft_prompt::tune(
+                    &plm,
+                    cell.task,
+                    &few_shot()?,
+                    &init()?,
+                    &settings(tune_steps),
+                )
+                .map_err(model_err)?;
                 prompt.save(work).map_err(model_err)?;
                 (Some(report), plm, tuned, Quality::Expert)
             }
             Method::PromptTuningDt => {
-                let rank = prompt_tuning_dt::RankSettings { batch_size: budget.batch_size.min(16), ..prompt_tuning_dt::RankSettings::new(budget.rank_iterations, cell.seed) };
-                let (prompt, report) = prompt_tuning_dt::tune(&plm, cell.task, &few_shot()?, &init()?, &rank).map_err(model_err)?;
+                let rank = prompt_tuning_dt::RankSettings {
+                    batch_size: budget.batch_size.min(16),
+                    ..prompt_tuning_dt::RankSettings::new(budget.rank_iterations, cell.seed)
+                };
+                let (prompt, report) =
+                    prompt_tuning_dt::tune(&plm, cell.task, &few_shot()?, &init()?, &rank)
+                        .map_err(model_err)?;
                 prompt.save(work).map_err(model_err)?;
                 (Some(report), plm, tuned, Quality::Expert)
             }
             Method::Adaptor => {
-                let report = adaptor::tune(&plm, cell.task, &few_shot()?, &settings(tune_steps), work).map_err(model_err)?;
-                (Some(report), work.to_path_buf(), PromptSource::Dataset, Quality::Expert)
+                let report =
+                    adaptor::tune(&plm, cell.task, &few_shot()?, &settings(tune_steps), work)
+                        .map_err(model_err)?;
+                (
+                    Some(report),
+                    work.to_path_buf(),
+                    PromptSource::Dataset,
+                    Quality::Expert,
+                )
             }
             Method::PromptDtFt => {
-                let report = prompt_dt_ft::tune(&plm, &few_shot()?, &settings(tune_steps), work).map_err(model_err)?;
-                (Some(report), work.to_path_buf(), PromptSource::Dataset, Quality::Expert)
+                let report = prompt_dt_ft::tune(&plm, &few_shot()?, &settings(tune_steps), work)
+                    .map_err(model_err)?;
+                (
+                    Some(report),
+                    work.to_path_buf(),
+                    PromptSource::Dataset,
+                    Quality::Expert,
+                )
             }
             Method::PromptDtFtFull => {
                 let full = self.dataset(&self.full_data, cell.suite, cell.task, Quality::Expert)?;
-                let report = prompt_dt_ft::tune(&plm, &full, &settings(budget.full_steps), work).map_err(model_err)?;
-                (Some(report), work.to_path_buf(), PromptSource::Dataset, Quality::Expert)
+                let report = prompt_dt_ft::tune(&plm, &full, &settings(budget.full_steps), work)
+                    .map_err(model_err)?;
+                (
+                    Some(report),
+                    work.to_path_buf(),
+                    PromptSource::Dataset,
+                    Quality::Expert,
+                )
             }
-            Method::PromptDiffuser if cell.zero_shot => {
-                (None, plm, PromptSource::Diffuser { checkpoint: models.diffuser.clone(), condition: Condition::TargetReturn, temperature: None }, Quality::Expert)
-            }
+            Method::PromptDiffuser if cell.zero_shot => (
+                None,
+                plm,
+                PromptSource::Diffuser {
+                    checkpoint: models.diffuser.clone(),
+                    condition: Condition::TargetReturn,
+                    temperature: None,
+                },
+                Quality::Expert,
+            ),
             Method::PromptDiffuser => {
                 let frozen = FrozenPlm::load(&plm, cell.suite).map_err(model_err)?;
                 let data = few_shot()?;
                 let refs = [&data];
-                let mut config = DiffuserTrainConfig { generator: cell.generator, ..DiffuserTrainConfig::new(cell.suite, Stage::Tune, budget.scale, cell.guidance, cell.lambda, cell.seed) };
+                let mut config = DiffuserTrainConfig {
+                    generator: cell.generator,
+                    ..DiffuserTrainConfig::new(
+                        cell.suite,
+                        Stage::Tune,
+                        budget.scale,
+                        cell.guidance,
+                        cell.lambda,
+                        cell.seed,
+                    )
+                };
                 (config.steps, config.batch_size) = (tune_steps, budget.batch_size);
                 let start = self.generator_for(cell, models, &plm, note)?;
-                let mut trainer = DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start)).map_err(model_err)?;
+                let mut trainer =
+                    DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start))
+                        .map_err(model_err)?;
                 let (mut losses, mut steps) = (Vec::new(), Vec::new());
-                let checkpoint = run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |event| {
-                    if let DiffuserEvent::Progress(p) = event {
-                        losses.push(p.dt_loss.or(p.dm_loss).unwrap_or(f64::NAN));
-                        steps.push(p.guidance);
-                    }
-                })
-                .map_err(model_err)?;
+                let checkpoint =
+                    run_diffuser_training(&mut trainer, &plm, &self.data, work, 1, &mut |event| {
+                        if let DiffuserEvent::Progress(p) = event {
+                            losses.push(p.dt_loss.or(p.dm_loss).unwrap_or(f64::NAN));
+                            steps.push(p.guidance);
+                        }
+                    })
+                    .map_err(model_err)?;
                 *guidance = GuidanceSummary::of(&steps);
                 let report = TuneReport {
                     tuned_parameters: parameter_count(work).map_err(model_err)?,
                     plm_parameters: parameter_count(&plm).map_err(model_err)?,
                     first_loss: first_and_final(&losses).0,
-                    final_loss: checkpoint.final_dt_loss.or(checkpoint.final_dm_loss).unwrap_or(f64::NAN),
+                    final_loss: checkpoint
+                        .final_dt_loss
+                        .or(checkpoint.final_dm_loss)
+                        .unwrap_or(f64::NAN),
                 };
-                (Some(report), plm, PromptSource::Diffuser { checkpoint: work.to_path_buf(), condition: Condition::FewShot, temperature: None }, cell.init)
+                (
+                    Some(report),
+                    plm,
+                    PromptSource::Diffuser {
+                        checkpoint: work.to_path_buf(),
+                        condition: Condition::FewShot,
+                        temperature: None,
+                    },
+                    cell.init,
+                )
             }
         })
     }

@@ -3,11 +3,13 @@
 //! paper's numbers.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use clap::Args;
-use pd_launch::experiment::{checkpoint_digest, Budget, Cell, Experiment, ExperimentConfig, Method};
+use pd_launch::experiment::{
+    Budget, Cell, Experiment, ExperimentConfig, Method, checkpoint_digest,
+};
 use pd_model::Scale;
 use pd_sim::Suite;
 
@@ -68,13 +70,36 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
         return Err(CliError::Zero { what: "--seeds" });
     }
     let scale: Scale = args.scale.parse()?;
-    let suites: Vec<Suite> = if args.suites.is_empty() { args.name.suites() } else { args.suites.iter().map(|s| s.parse()).collect::<Result<_, _>>()? };
+    let suites: Vec<Suite> = if args.suites.is_empty() {
+        args.name.suites()
+    } else {
+        args.suites
+            .iter()
+            .map(|s| s.parse())
+            .collect::<Result<_, _>>()?
+    };
     if let Some(other) = suites.iter().find(|s| !args.name.suites().contains(s)) {
         let known: Vec<&str> = args.name.suites().iter().map(|s| s.name()).collect();
-        return Err(CliError::Usage(format!("{} runs on {}, not on {other}", args.name, known.join(", "))));
+        return Err(CliError::Usage(format!(
+            "{} runs on {}, not on {other}",
+            args.name,
+            known.join(", ")
+        )));
     }
-    let full_data = args.full_data.clone().unwrap_or_else(|| if scale == Scale::Smoke { args.data.clone() } else { PathBuf::from("datasets") });
-    let config = ExperimentConfig { budget: Budget::for_scale(scale), data: args.data.clone(), full_data, checkpoints: args.checkpoints.clone(), out: args.out.clone() };
+    let full_data = args.full_data.clone().unwrap_or_else(|| {
+        if scale == Scale::Smoke {
+            args.data.clone()
+        } else {
+            PathBuf::from("datasets")
+        }
+    });
+    let config = ExperimentConfig {
+        budget: Budget::for_scale(scale),
+        data: args.data.clone(),
+        full_data,
+        checkpoints: args.checkpoints.clone(),
+        out: args.out.clone(),
+    };
     let mut plan = Vec::new();
     for &suite in &suites {
         let mut tasks = parse_tasks(suite, &args.tasks)?;
@@ -83,15 +108,46 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
         }
         let digest = checkpoint_digest(&args.checkpoints, suite, scale)?;
         let cells = args.name.cells(suite, &tasks, &args.seeds, &config.budget);
-        let todo: Vec<_> = cells.iter().filter(|c| !config.is_done(c, &digest)).cloned().collect();
-        plan.push(SuitePlan { suite, tasks, digest, cells: cells.len(), todo });
+        let todo: Vec<_> = cells
+            .iter()
+            .filter(|c| !config.is_done(c, &digest))
+            .cloned()
+            .collect();
+        plan.push(SuitePlan {
+            suite,
+            tasks,
+            digest,
+            cells: cells.len(),
+            todo,
+        });
     }
     let total: usize = plan.iter().map(|p| p.cells).sum();
     let todo: usize = plan.iter().map(|p| p.todo.len()).sum();
-    let stale = plan.iter().flat_map(|p| &p.todo).filter(|c| config.result_path(c).is_file()).count();
-    let stale_note = if stale > 0 { format!("; {stale} of the rest were made from other checkpoints and run again") } else { String::new() };
-    println!("{} at {} scale: {total} cells on {}, {} already done (under {}){stale_note}", args.name, args.scale, suites.iter().map(|s| s.name()).collect::<Vec<_>>().join(", "), total - todo, args.out.display());
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let stale = plan
+        .iter()
+        .flat_map(|p| &p.todo)
+        .filter(|c| config.result_path(c).is_file())
+        .count();
+    let stale_note = if stale > 0 {
+        format!("; {stale} of the rest were made from other checkpoints and run again")
+    } else {
+        String::new()
+    };
+    println!(
+        "{} at {} scale: {total} cells on {}, {} already done (under {}){stale_note}",
+        args.name,
+        args.scale,
+        suites
+            .iter()
+            .map(|s| s.name())
+            .collect::<Vec<_>>()
+            .join(", "),
+        total - todo,
+        args.out.display()
+    );
+    let jobs = args
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     if jobs == 0 {
         return Err(CliError::Zero { what: "--jobs" });
     }
@@ -104,15 +160,32 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
         // SAFETY: no other thread runs yet; the cells' and the progress bar's start below.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
     }
-    let bar = progress_bar(total as u64, "cells", format!("{}, {jobs} at a time", args.name));
+    let bar = progress_bar(
+        total as u64,
+        "cells",
+        format!("{}, {jobs} at a time", args.name),
+    );
     bar.set_position((total - todo) as u64);
     let mut failed = Vec::new();
-    for SuitePlan { suite, tasks, digest, todo, .. } in &plan {
+    for SuitePlan {
+        suite,
+        tasks,
+        digest,
+        todo,
+        ..
+    } in &plan
+    {
         if todo.is_empty() {
             continue;
         }
         bar.set_message(format!("{suite}: preparing its models"));
-        let note = |line: &str| if bar.is_hidden() { println!("{line}") } else { bar.set_message(line.to_string()) };
+        let note = |line: &str| {
+            if bar.is_hidden() {
+                println!("{line}")
+            } else {
+                bar.set_message(line.to_string())
+            }
+        };
         let models = match config.suite_models(*suite, tasks, digest.clone(), &note) {
             Ok(models) => models,
             Err(e) => {
@@ -124,7 +197,12 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
         // The models the cells make on their way, first and side by side:
         // one cell per distinct need (a cell that fails here fails again,
         // with its reason, when it runs).
-        let need = |c: &Cell| (c.prompt_len, (c.method == Method::PromptDiffuser && !c.zero_shot).then_some(c.generator));
+        let need = |c: &Cell| {
+            (
+                c.prompt_len,
+                (c.method == Method::PromptDiffuser && !c.zero_shot).then_some(c.generator),
+            )
+        };
         let mut needs: Vec<&Cell> = Vec::new();
         for cell in todo {
             if !needs.iter().any(|c| need(c) == need(cell)) {
@@ -139,10 +217,24 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
             bar.set_message(format!("{suite} {}", cell.id()));
             match config.run_cell(cell, &models, &note) {
                 Ok(result) => {
-                    let line = format!("{suite} {}: return {:.1}{}", cell.id(), result.mean_return, result.normalised.map_or(String::new(), |n| format!(", normalised {n:.1}")));
-                    if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
+                    let line = format!(
+                        "{suite} {}: return {:.1}{}",
+                        cell.id(),
+                        result.mean_return,
+                        result
+                            .normalised
+                            .map_or(String::new(), |n| format!(", normalised {n:.1}"))
+                    );
+                    if bar.is_hidden() {
+                        println!("{line}")
+                    } else {
+                        bar.println(line)
+                    }
                 }
-                Err(e) => failed_cells.lock().unwrap_or_else(|p| p.into_inner()).push(format!("{suite} {}: {e}", cell.id())),
+                Err(e) => failed_cells
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .push(format!("{suite} {}: {e}", cell.id())),
             }
             bar.inc(1);
         });
@@ -150,10 +242,19 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
     }
     bar.finish_and_clear();
     if failed.is_empty() {
-        println!("{}: all {total} cells done; `pd report {}` writes the tables", args.name, args.out.display());
+        println!(
+            "{}: all {total} cells done; `pd report {}` writes the tables",
+            args.name,
+            args.out.display()
+        );
         Ok(())
     } else {
-        Err(CliError::Usage(format!("{}: {} of {total} cells or suites did not run:\n  {}", args.name, failed.len(), failed.join("\n  "))))
+        Err(CliError::Usage(format!(
+            "{}: {} of {total} cells or suites did not run:\n  {}",
+            args.name,
+            failed.len(),
+            failed.join("\n  ")
+        )))
     }
 }
 
@@ -198,8 +299,27 @@ pub struct ReportArgs {
 }
 
 pub fn report(args: &ReportArgs) -> Result<(), CliError> {
-    let diffuser = if args.diffuser == "none" { None } else { Some((args.diffuser_suite.parse()?, args.diffuser_task, PathBuf::from(&args.diffuser), args.data.clone())) };
-    let path = pd_launch::report::write_report(&pd_launch::report::ReportConfig { results: args.results.clone(), font: args.font.clone(), diffuser, checkpoints: args.checkpoints.clone(), data: args.data.clone() })?;
-    println!("wrote {} (plots in {})", path.display(), args.results.join("plots").display());
+    let diffuser = if args.diffuser == "none" {
+        None
+    } else {
+        Some((
+            args.diffuser_suite.parse()?,
+            args.diffuser_task,
+            PathBuf::from(&args.diffuser),
+            args.data.clone(),
+        ))
+    };
+    let path = pd_launch::report::write_report(&pd_launch::report::ReportConfig {
+        results: args.results.clone(),
+        font: args.font.clone(),
+        diffuser,
+        checkpoints: args.checkpoints.clone(),
+        data: args.data.clone(),
+    })?;
+    println!(
+        "wrote {} (plots in {})",
+        path.display(),
+        args.results.join("plots").display()
+    );
     Ok(())
 }

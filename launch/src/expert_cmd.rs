@@ -3,7 +3,10 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
-use pd_sim::{expert_history_path, expert_policy_path, install_snapshots, RobotModel, Sac, SacConfig, SacEvent, SacPolicy, Suite};
+use pd_sim::{
+    RobotModel, Sac, SacConfig, SacEvent, SacPolicy, Suite, expert_history_path,
+    expert_policy_path, install_snapshots,
+};
 
 use crate::error::CliError;
 use crate::progress::progress_bar;
@@ -86,16 +89,40 @@ fn train(args: &TrainArgs) -> Result<(), CliError> {
         return Err(CliError::Zero { what: "--hidden" });
     }
     if args.snapshot_every == 0 {
-        return Err(CliError::Zero { what: "--snapshot-every" });
+        return Err(CliError::Zero {
+            what: "--snapshot-every",
+        });
     }
-    let config = SacConfig { total_steps: args.steps, seed: args.seed, hidden: args.hidden, snapshot_every: args.snapshot_every, ..SacConfig::new(suite) };
+    let config = SacConfig {
+        total_steps: args.steps,
+        seed: args.seed,
+        hidden: args.hidden,
+        snapshot_every: args.snapshot_every,
+        ..SacConfig::new(suite)
+    };
     let bar = progress_bar(args.steps as u64, "steps", format!("SAC {suite}"));
-    let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
+    let say = |line: String| {
+        if bar.is_hidden() {
+            println!("{line}")
+        } else {
+            bar.println(line)
+        }
+    };
     let on_event = |event: SacEvent| match event {
-        SacEvent::Progress { step, steps_per_s, q_loss, actor_loss, alpha, episode_return, .. } => {
+        SacEvent::Progress {
+            step,
+            steps_per_s,
+            q_loss,
+            actor_loss,
+            alpha,
+            episode_return,
+            ..
+        } => {
             bar.set_position(step as u64);
             let ret = episode_return.map_or("-".to_string(), |r| format!("{r:.1}"));
-            let line = format!("{steps_per_s:.0} steps/s, q loss {q_loss:.3}, actor loss {actor_loss:.2}, alpha {alpha:.4}, episode return {ret}");
+            let line = format!(
+                "{steps_per_s:.0} steps/s, q loss {q_loss:.3}, actor loss {actor_loss:.2}, alpha {alpha:.4}, episode return {ret}"
+            );
             if bar.is_hidden() && step.is_multiple_of(10_000) {
                 println!("step {step}: {line}");
             }
@@ -103,28 +130,43 @@ fn train(args: &TrainArgs) -> Result<(), CliError> {
         }
         SacEvent::Eval { step, returns } => {
             let mean = returns.iter().map(|r| r.1).sum::<f64>() / returns.len() as f64;
-            let each = returns.iter().map(|(task, r)| format!("task {task}: {r:.1}")).collect::<Vec<_>>().join(", ");
+            let each = returns
+                .iter()
+                .map(|(task, r)| format!("task {task}: {r:.1}"))
+                .collect::<Vec<_>>()
+                .join(", ");
             say(format!("step {step}: test return mean {mean:.1} ({each})"));
         }
-        SacEvent::Checkpoint { step, path } => say(format!("step {step}: checkpoint {}", path.display())),
+        SacEvent::Checkpoint { step, path } => {
+            say(format!("step {step}: checkpoint {}", path.display()))
+        }
         SacEvent::Resumed { step } => {
             bar.set_position(step as u64);
             say(format!("resumed at step {step}"));
         }
     };
-    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("experts-train").join(suite.name()));
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("experts-train").join(suite.name()));
     let policy_path = Sac::train(config, &out, &on_event);
     bar.finish_and_clear();
     let policy_path = policy_path?;
     let policy = SacPolicy::load(&policy_path, suite)?;
-    println!("policy after {} steps -> {}", policy.steps(), policy_path.display());
+    println!(
+        "policy after {} steps -> {}",
+        policy.steps(),
+        policy_path.display()
+    );
     if let Some(install) = &args.install {
         let install = install.clone().unwrap_or_else(|| expert_policy_path(suite));
         policy.save(&install)?;
         println!("installed -> {}", install.display());
     }
     if let Some(history) = &args.install_history {
-        let history = history.clone().unwrap_or_else(|| expert_history_path(suite));
+        let history = history
+            .clone()
+            .unwrap_or_else(|| expert_history_path(suite));
         let copied = install_snapshots(&out, &history)?;
         println!("installed {copied} snapshots -> {}", history.display());
     }
@@ -136,19 +178,35 @@ fn eval(args: &EvalArgs) -> Result<(), CliError> {
     if args.episodes == 0 {
         return Err(CliError::Zero { what: "--episodes" });
     }
-    let policy = SacPolicy::load(&args.policy.clone().unwrap_or_else(|| expert_policy_path(suite)), suite)?;
+    let policy = SacPolicy::load(
+        &args
+            .policy
+            .clone()
+            .unwrap_or_else(|| expert_policy_path(suite)),
+        suite,
+    )?;
     let model = RobotModel::load(suite.info().robot)?;
     let mut means = Vec::new();
     for task in suite.test_tasks() {
-        let episodes = (0..args.episodes as u64).map(|seed| policy.rollout(&model, suite, task, seed)).collect::<Result<Vec<_>, _>>()?;
+        let episodes = (0..args.episodes as u64)
+            .map(|seed| policy.rollout(&model, suite, task, seed))
+            .collect::<Result<Vec<_>, _>>()?;
         let returns: Vec<f64> = episodes.iter().map(|e| e.episode_return).collect();
         let mean = returns.iter().sum::<f64>() / returns.len() as f64;
         let min = returns.iter().copied().fold(f64::INFINITY, f64::min);
         let upright = episodes.iter().map(|e| e.upright_share).sum::<f64>() / episodes.len() as f64;
         let fell = episodes.iter().filter(|e| e.terminated).count();
-        println!("{suite} task {task:>2}: mean return {mean:8.1} over {} episodes (min {min:.1}), upright {:.0} % of steps, {fell} ended early", returns.len(), 100.0 * upright);
+        println!(
+            "{suite} task {task:>2}: mean return {mean:8.1} over {} episodes (min {min:.1}), upright {:.0} % of steps, {fell} ended early",
+            returns.len(),
+            100.0 * upright
+        );
         means.push(mean);
     }
-    println!("{suite}: mean over test tasks {:.1} ({} steps of training)", means.iter().sum::<f64>() / means.len() as f64, policy.steps());
+    println!(
+        "{suite}: mean over test tasks {:.1} ({} steps of training)",
+        means.iter().sum::<f64>() / means.len() as f64,
+        policy.steps()
+    );
     Ok(())
 }

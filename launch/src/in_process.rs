@@ -21,13 +21,22 @@ pub struct LocalPolicy {
 
 impl LocalPolicy {
     pub fn new(plan: &LaunchPlan) -> Result<LocalPolicy, LaunchError> {
-        let core = PolicyCore::new(plan.suite, plan.tasks.clone(), plan.policy.build(plan.suite)?)?;
+        let core = PolicyCore::new(
+            plan.suite,
+            plan.tasks.clone(),
+            plan.policy.build(plan.suite)?,
+        )?;
         Ok(LocalPolicy::from_parts(core, plan.prompt.build()))
     }
 
     /// A policy core answered by `prompts`.
     pub fn from_parts(core: PolicyCore, prompts: Box<dyn PromptBackend>) -> LocalPolicy {
-        LocalPolicy { core, prompts, prompt: Box::new(Prompt::zeroed()), request_id: 0 }
+        LocalPolicy {
+            core,
+            prompts,
+            prompt: Box::new(Prompt::zeroed()),
+            request_id: 0,
+        }
     }
 
     pub fn act_dim(&self) -> usize {
@@ -38,7 +47,11 @@ impl LocalPolicy {
     pub fn answer(&mut self, observations: &ObservationBatch) -> Result<&[f32], LaunchError> {
         for task in self.core.missing_prompts(observations) {
             self.request_id += 1;
-            self.prompts.generate(&self.core.prompt_request(self.request_id, task)?, &mut |_| Ok(()), &mut self.prompt)?;
+            self.prompts.generate(
+                &self.core.prompt_request(self.request_id, task)?,
+                &mut |_| Ok(()),
+                &mut self.prompt,
+            )?;
             self.core.add_prompt(&self.prompt);
         }
         Ok(self.core.act(observations)?)
@@ -51,7 +64,10 @@ pub fn run_in_process(plan: &LaunchPlan) -> Result<Vec<EpisodeResult>, LaunchErr
 }
 
 /// Every episode of the environments of `env`, answered by `policy`, in the order they ended.
-pub fn run_local(env: EnvConfig, policy: &mut LocalPolicy) -> Result<Vec<EpisodeResult>, LaunchError> {
+pub fn run_local(
+    env: EnvConfig,
+    policy: &mut LocalPolicy,
+) -> Result<Vec<EpisodeResult>, LaunchError> {
     let mut env = EnvBatch::new(env)?;
     let mut observations = Box::new(ObservationBatch::zeroed());
     let mut results = Vec::new();
@@ -66,7 +82,15 @@ pub fn run_local(env: EnvConfig, policy: &mut LocalPolicy) -> Result<Vec<Episode
 /// Whether two runs ended the same episodes with bit-identical returns and
 /// lengths (in any order).
 pub fn same_returns(a: &[EpisodeResult], b: &[EpisodeResult]) -> bool {
-    let key = |r: &EpisodeResult| (r.env, r.episode, r.task, r.episode_return.to_bits(), r.length);
+    let key = |r: &EpisodeResult| {
+        (
+            r.env,
+            r.episode,
+            r.task,
+            r.episode_return.to_bits(),
+            r.length,
+        )
+    };
     let mut a: Vec<_> = a.iter().map(key).collect();
     let mut b: Vec<_> = b.iter().map(key).collect();
     a.sort_unstable();

@@ -73,15 +73,24 @@ fn describe(plan: &LaunchPlan) -> String {
         plan.prompt.describe(),
         plan.pacing,
         plan.wait,
-        plan.viewer.as_ref().map_or("none".to_string(), |flags| flags.join(" "))
+        plan.viewer
+            .as_ref()
+            .map_or("none".to_string(), |flags| flags.join(" "))
     )
 }
 
 fn check_outcome(report: &RunReport) -> Result<(), CliError> {
     match &report.outcome {
         Outcome::Completed if report.leftover_files.is_empty() => Ok(()),
-        Outcome::Completed => Err(CliError::RunFailed { what: format!("files of the run were left behind: {:?}", report.leftover_files) }),
-        Outcome::Interrupted => Err(CliError::RunFailed { what: "interrupted before every episode had ended".into() }),
+        Outcome::Completed => Err(CliError::RunFailed {
+            what: format!(
+                "files of the run were left behind: {:?}",
+                report.leftover_files
+            ),
+        }),
+        Outcome::Interrupted => Err(CliError::RunFailed {
+            what: "interrupted before every episode had ended".into(),
+        }),
         Outcome::Failed(why) => Err(CliError::RunFailed { what: why.clone() }),
     }
 }
@@ -98,22 +107,41 @@ pub fn launch(args: &LaunchArgs) -> Result<(), CliError> {
         (Outcome::Completed, true) => Some(pd_launch::run_in_process(&plan)?),
         _ => None,
     };
-    let identical = in_process.as_ref().map(|reference| pd_launch::in_process::same_returns(&report.results, reference));
+    let identical = in_process
+        .as_ref()
+        .map(|reference| pd_launch::in_process::same_returns(&report.results, reference));
     if args.json {
-        let latency = plan.telemetry.latency.then(|| LatencyProfile::new(plan.wait.to_string(), plan.tasks.len(), None, &report.latency));
+        let latency = plan.telemetry.latency.then(|| {
+            LatencyProfile::new(
+                plan.wait.to_string(),
+                plan.tasks.len(),
+                None,
+                &report.latency,
+            )
+        });
         let json = serde_json::json!({ "report": &report, "in_process_identical": identical, "latency": latency });
-        println!("{}", serde_json::to_string_pretty(&json).expect("a report serialises"));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json).expect("a report serialises")
+        );
     } else {
         print!("{}", pd_launch::supervise::summary(&plan, &report));
         match identical {
-            Some(true) => println!("in-process run of the same plan: the same returns, bit for bit"),
-            Some(false) => println!("in-process run of the same plan: DIFFERENT returns: {:?}", in_process),
+            Some(true) => {
+                println!("in-process run of the same plan: the same returns, bit for bit")
+            }
+            Some(false) => println!(
+                "in-process run of the same plan: DIFFERENT returns: {:?}",
+                in_process
+            ),
             None => {}
         }
     }
     check_outcome(&report)?;
     if identical == Some(false) {
-        return Err(CliError::RunFailed { what: "the multi-process returns differ from the in-process run's".into() });
+        return Err(CliError::RunFailed {
+            what: "the multi-process returns differ from the in-process run's".into(),
+        });
     }
     Ok(())
 }
@@ -135,16 +163,22 @@ pub fn profile(args: &ProfileArgs) -> Result<(), CliError> {
         pd_protocol::log_line(&format!("pd profile: {}", describe(&plan)));
         let before = CpuTimes::now();
         let report = pd_launch::launch(&plan, &mut pd_protocol::log_line)?;
-        let steal = before.zip(CpuTimes::now()).and_then(|(before, after)| before.steal_share(after));
+        let steal = before
+            .zip(CpuTimes::now())
+            .and_then(|(before, after)| before.steal_share(after));
         check_outcome(&report)?;
-        let profile = LatencyProfile::new(wait.to_string(), plan.tasks.len(), steal, &report.latency);
+        let profile =
+            LatencyProfile::new(wait.to_string(), plan.tasks.len(), steal, &report.latency);
         if !args.json {
             println!("{}", profile.table());
         }
         profiles.push(profile);
     }
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&profiles).expect("profiles serialise"));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&profiles).expect("profiles serialise")
+        );
     }
     Ok(())
 }

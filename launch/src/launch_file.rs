@@ -56,8 +56,8 @@ use std::time::Duration;
 use pd_data::{DatasetKey, Quality};
 use pd_env::{EnvConfig, Pacing};
 use pd_policy::{BackendKind, BackendSpec};
-use pd_prompt::{diffuser_dir, Condition, PromptSource, PromptSpec};
-use pd_protocol::{RunId, WaitStrategy, MAX_ENVS};
+use pd_prompt::{Condition, PromptSource, PromptSpec, diffuser_dir};
+use pd_protocol::{MAX_ENVS, RunId, WaitStrategy};
 use pd_sim::Suite;
 use serde::Deserialize;
 
@@ -169,7 +169,12 @@ impl Default for ProcessSection {
 }
 
 impl ProcessSection {
-    fn refuse(&self, file: &Path, section: &'static str, fields: &[&'static str]) -> Result<(), LaunchError> {
+    fn refuse(
+        &self,
+        file: &Path,
+        section: &'static str,
+        fields: &[&'static str],
+    ) -> Result<(), LaunchError> {
         let given = |name: &str| match name {
             "threads" => self.threads.is_some(),
             "backend" => self.backend.is_some(),
@@ -185,7 +190,9 @@ impl ProcessSection {
                 path: file.to_path_buf(),
                 field: section,
                 value: (*name).to_string(),
-                expected: format!("no {name} in [{section}]: see `pd launch --help` for which section takes it"),
+                expected: format!(
+                    "no {name} in [{section}]: see `pd launch --help` for which section takes it"
+                ),
             }),
             None => Ok(()),
         }
@@ -231,7 +238,10 @@ pub enum RestartPolicy {
     /// Stop the run and report the failure.
     Never,
     /// Start it again, at most `max_restarts` times, after `backoff` (doubling per restart).
-    OnFailure { max_restarts: u32, backoff: Duration },
+    OnFailure {
+        max_restarts: u32,
+        backoff: Duration,
+    },
 }
 
 /// One process of a run.
@@ -279,20 +289,32 @@ pub struct LaunchPlan {
 impl LaunchPlan {
     /// Reads and checks `file`; the run id is the file's name and this process's id.
     pub fn load(file: &Path) -> Result<LaunchPlan, LaunchError> {
-        let text = std::fs::read_to_string(file).map_err(|source| LaunchError::Read { path: file.to_path_buf(), source })?;
-        let parsed: LaunchFile = toml::from_str(&text).map_err(|e| LaunchError::Parse { path: file.to_path_buf(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(file).map_err(|source| LaunchError::Read {
+            path: file.to_path_buf(),
+            source,
+        })?;
+        let parsed: LaunchFile = toml::from_str(&text).map_err(|e| LaunchError::Parse {
+            path: file.to_path_buf(),
+            message: e.to_string(),
+        })?;
         LaunchPlan::from_file(file, parsed)
     }
 
     fn from_file(file: &Path, f: LaunchFile) -> Result<LaunchPlan, LaunchError> {
-        let field = |field: &'static str, value: &dyn std::fmt::Display, expected: String| LaunchError::Field {
-            path: file.to_path_buf(),
-            field,
-            value: value.to_string(),
-            expected,
+        let field = |field: &'static str, value: &dyn std::fmt::Display, expected: String| {
+            LaunchError::Field {
+                path: file.to_path_buf(),
+                field,
+                value: value.to_string(),
+                expected,
+            }
         };
         let suite = Suite::from_str(&f.suite).map_err(|_| {
-            field("suite", &f.suite, format!("one of {}", Suite::ALL.map(Suite::name).join(", ")))
+            field(
+                "suite",
+                &f.suite,
+                format!("one of {}", Suite::ALL.map(Suite::name).join(", ")),
+            )
         })?;
         let task_list = match &f.tasks {
             None => suite.test_tasks(),
@@ -300,7 +322,13 @@ impl LaunchPlan {
                 "test" => suite.test_tasks(),
                 "train" => suite.train_tasks(),
                 "all" => (0..suite.info().num_tasks).collect(),
-                _ => return Err(field("tasks", name, "test, train, all or a list of task indices like [2, 7]".into())),
+                _ => {
+                    return Err(field(
+                        "tasks",
+                        name,
+                        "test, train, all or a list of task indices like [2, 7]".into(),
+                    ));
+                }
             },
             Some(TaskList::Indices(list)) => list.clone(),
         };
@@ -309,54 +337,134 @@ impl LaunchPlan {
             return Err(field("tasks", &"[]", "at least one task".into()));
         }
         if let Some(bad) = task_list.iter().find(|&&t| t >= num_tasks) {
-            return Err(field("tasks", bad, format!("a task index of {suite} (0 to {})", num_tasks - 1)));
+            return Err(field(
+                "tasks",
+                bad,
+                format!("a task index of {suite} (0 to {})", num_tasks - 1),
+            ));
         }
         let envs = task_list.len() * f.envs_per_task;
         if f.envs_per_task == 0 || envs > MAX_ENVS {
-            return Err(field("envs_per_task", &f.envs_per_task, format!("1 to {} ({} tasks; at most {MAX_ENVS} environments in a batch)", MAX_ENVS / task_list.len().max(1), task_list.len())));
+            return Err(field(
+                "envs_per_task",
+                &f.envs_per_task,
+                format!(
+                    "1 to {} ({} tasks; at most {MAX_ENVS} environments in a batch)",
+                    MAX_ENVS / task_list.len().max(1),
+                    task_list.len()
+                ),
+            ));
         }
-        let tasks: Vec<usize> = task_list.iter().flat_map(|&t| std::iter::repeat_n(t, f.envs_per_task)).collect();
+        let tasks: Vec<usize> = task_list
+            .iter()
+            .flat_map(|&t| std::iter::repeat_n(t, f.envs_per_task))
+            .collect();
         if f.episodes == 0 {
             return Err(field("episodes", &0, "at least 1".into()));
         }
-        let pacing = Pacing::from_str(&f.pacing).map_err(|_| field("pacing", &f.pacing, "lockstep or realtime:<steps per second>, e.g. realtime:20".into()))?;
-        let wait = WaitStrategy::from_str(&f.wait).map_err(|_| field("wait", &f.wait, "spin, block, yield or spin-then-block:<µs>, e.g. spin-then-block:50".into()))?;
+        let pacing = Pacing::from_str(&f.pacing).map_err(|_| {
+            field(
+                "pacing",
+                &f.pacing,
+                "lockstep or realtime:<steps per second>, e.g. realtime:20".into(),
+            )
+        })?;
+        let wait = WaitStrategy::from_str(&f.wait).map_err(|_| {
+            field(
+                "wait",
+                &f.wait,
+                "spin, block, yield or spin-then-block:<µs>, e.g. spin-then-block:50".into(),
+            )
+        })?;
         if f.timeout_s == 0 {
             return Err(field("timeout_s", &0, "at least 1 (seconds)".into()));
         }
-        f.env.refuse(file, "env", &["backend", "seed", "quality", "data", "checkpoint", "condition", "temperature"])?;
-        f.policy.refuse(file, "policy", &["quality", "data", "condition", "temperature"])?;
+        f.env.refuse(
+            file,
+            "env",
+            &[
+                "backend",
+                "seed",
+                "quality",
+                "data",
+                "checkpoint",
+                "condition",
+                "temperature",
+            ],
+        )?;
+        f.policy.refuse(
+            file,
+            "policy",
+            &["quality", "data", "condition", "temperature"],
+        )?;
         f.prompt.refuse(file, "prompt", &["threads"])?;
         let env_threads = f.env.threads.unwrap_or(1);
         let policy_threads = f.policy.threads.unwrap_or(1);
-        for (name, threads) in [("env.threads", env_threads), ("policy.threads", policy_threads)] {
+        for (name, threads) in [
+            ("env.threads", env_threads),
+            ("policy.threads", policy_threads),
+        ] {
             if threads == 0 {
                 return Err(field(name, &0, "at least 1".into()));
             }
         }
         let backend = f.policy.backend.as_deref().unwrap_or("random");
-        let policy_backend = BackendKind::from_str(backend).map_err(|_| field("policy.backend", &backend, "random, expert or prompt-dt".into()))?;
+        let policy_backend = BackendKind::from_str(backend).map_err(|_| {
+            field(
+                "policy.backend",
+                &backend,
+                "random, expert or prompt-dt".into(),
+            )
+        })?;
         let sac = pd_sim::expert_policy_path(suite);
-        if policy_backend == BackendKind::Expert && matches!(suite, Suite::AntDir | Suite::AntDirOod) && !sac.is_file() {
+        if policy_backend == BackendKind::Expert
+            && matches!(suite, Suite::AntDir | Suite::AntDirOod)
+            && !sac.is_file()
+        {
             return Err(field(
                 "policy.backend",
                 &backend,
-                format!("random, or expert once the ant's trained expert is at {} (`pd expert train --suite {suite} --install` makes it)", sac.display()),
+                format!(
+                    "random, or expert once the ant's trained expert is at {} (`pd expert train --suite {suite} --install` makes it)",
+                    sac.display()
+                ),
             ));
         }
         let folder = file.parent().unwrap_or(Path::new("."));
         let checkpoint = f.policy.checkpoint.as_ref().map(|c| folder.join(c));
         match (&checkpoint, policy_backend) {
             (None, BackendKind::PromptDt) => {
-                return Err(field("policy.checkpoint", &"(none)", "a checkpoint folder for the prompt-dt backend (one `pd train dt` wrote)".into()));
+                return Err(field(
+                    "policy.checkpoint",
+                    &"(none)",
+                    "a checkpoint folder for the prompt-dt backend (one `pd train dt` wrote)"
+                        .into(),
+                ));
             }
             (Some(dir), BackendKind::PromptDt) => {
-                pd_model::load_checkpoint(dir, suite).map_err(|e| field("policy.checkpoint", &dir.display(), format!("a {suite} checkpoint folder: {e}")))?;
+                pd_model::load_checkpoint(dir, suite).map_err(|e| {
+                    field(
+                        "policy.checkpoint",
+                        &dir.display(),
+                        format!("a {suite} checkpoint folder: {e}"),
+                    )
+                })?;
             }
-            (Some(dir), _) => return Err(field("policy.checkpoint", &dir.display(), format!("no checkpoint for the {policy_backend} backend (only prompt-dt takes one)"))),
+            (Some(dir), _) => {
+                return Err(field(
+                    "policy.checkpoint",
+                    &dir.display(),
+                    format!(
+                        "no checkpoint for the {policy_backend} backend (only prompt-dt takes one)"
+                    ),
+                ));
+            }
             (None, _) => {}
         }
-        let policy = BackendSpec { checkpoint, ..BackendSpec::new(policy_backend, f.policy.seed.unwrap_or(0), policy_threads) };
+        let policy = BackendSpec {
+            checkpoint,
+            ..BackendSpec::new(policy_backend, f.policy.seed.unwrap_or(0), policy_threads)
+        };
         let prompt = prompt_spec(file, &f.prompt, folder, suite, &task_list)?;
         let viewer = match &f.viewer {
             Some(v) => Some(viewer_output(file, v, folder)?),
@@ -382,10 +490,25 @@ impl LaunchPlan {
             processes: Vec::new(),
         };
         if let Some(v) = &f.viewer {
-            let section = ProcessSection { restart: v.restart, max_restarts: v.max_restarts, backoff_ms: v.backoff_ms, program: v.program.clone(), args: v.args.clone(), cpus: v.cpus.clone(), ..ProcessSection::default() };
-            plan.processes.push(ProcessPlan { essential: false, ..process(file, "viewer", &section, folder)? });
+            let section = ProcessSection {
+                restart: v.restart,
+                max_restarts: v.max_restarts,
+                backoff_ms: v.backoff_ms,
+                program: v.program.clone(),
+                args: v.args.clone(),
+                cpus: v.cpus.clone(),
+                ..ProcessSection::default()
+            };
+            plan.processes.push(ProcessPlan {
+                essential: false,
+                ..process(file, "viewer", &section, folder)?
+            });
         }
-        plan.processes.extend([process(file, "prompt", &f.prompt, folder)?, process(file, "policy", &f.policy, folder)?, process(file, "env", &f.env, folder)?]);
+        plan.processes.extend([
+            process(file, "prompt", &f.prompt, folder)?,
+            process(file, "policy", &f.policy, folder)?,
+            process(file, "env", &f.env, folder)?,
+        ]);
         Ok(plan)
     }
 
@@ -398,7 +521,16 @@ impl LaunchPlan {
             let existing = self.processes.iter().find(|p| p.name == "viewer").cloned();
             let viewer = match existing {
                 Some(v) => v,
-                None => ProcessPlan { essential: false, restart: RestartPolicy::Never, ..process(&self.file, "viewer", &ProcessSection::default(), Path::new("."))? },
+                None => ProcessPlan {
+                    essential: false,
+                    restart: RestartPolicy::Never,
+                    ..process(
+                        &self.file,
+                        "viewer",
+                        &ProcessSection::default(),
+                        Path::new("."),
+                    )?
+                },
             };
             plan.processes.insert(0, viewer);
         }
@@ -410,19 +542,38 @@ impl LaunchPlan {
     /// launcher (`pd profile`), with its own run id, the wait strategy
     /// `wait` and latency samples on.
     pub fn profiled(&self, index: usize, wait: WaitStrategy) -> LaunchPlan {
-        LaunchPlan { run_id: run_id_for(&self.file, Some(index)), wait, telemetry: Telemetry { latency: true, ..self.telemetry }, ..self.clone() }
+        LaunchPlan {
+            run_id: run_id_for(&self.file, Some(index)),
+            wait,
+            telemetry: Telemetry {
+                latency: true,
+                ..self.telemetry
+            },
+            ..self.clone()
+        }
     }
 
     /// The environments' configuration, resuming after `completed` episodes per env.
     pub fn env_config(&self, completed: Vec<u32>) -> EnvConfig {
-        EnvConfig { suite: self.suite, tasks: self.tasks.clone(), episodes: self.episodes, seed: self.seed, completed, threads: self.env_threads }
+        EnvConfig {
+            suite: self.suite,
+            tasks: self.tasks.clone(),
+            episodes: self.episodes,
+            seed: self.seed,
+            completed,
+            threads: self.env_threads,
+        }
     }
 
     /// The command line of `process`, the env resuming after `completed` episodes per env.
     pub fn arguments(&self, process: &ProcessPlan, completed: &[u32]) -> Vec<String> {
         let list = |values: &mut dyn Iterator<Item = String>| values.collect::<Vec<_>>().join(",");
         // pd-viewer's recording is its `record` subcommand.
-        let mut args = if process.name == "viewer" { vec!["record".to_string()] } else { Vec::new() };
+        let mut args = if process.name == "viewer" {
+            vec!["record".to_string()]
+        } else {
+            Vec::new()
+        };
         args.extend(["--run".to_string(), self.run_id.to_string()]);
         let mut flag = |name: &str, value: String| {
             args.push(format!("--{name}"));
@@ -462,7 +613,11 @@ impl LaunchPlan {
                 flag("seed", self.prompt.seed.to_string());
                 match &self.prompt.source {
                     PromptSource::Dataset => flag("quality", self.prompt.quality.to_string()),
-                    PromptSource::Diffuser { checkpoint, condition, temperature } => {
+                    PromptSource::Diffuser {
+                        checkpoint,
+                        condition,
+                        temperature,
+                    } => {
                         flag("backend", "diffuser".into());
                         flag("checkpoint", checkpoint.display().to_string());
                         flag("condition", condition.to_string());
@@ -491,49 +646,129 @@ impl LaunchPlan {
 /// The `[prompt]` section, checked: the data files the prompts (or the
 /// diffuser's conditions) come from exist for every task, and a diffuser
 /// checkpoint loads for each.
-fn prompt_spec(file: &Path, section: &ProcessSection, folder: &Path, suite: Suite, tasks: &[usize]) -> Result<PromptSpec, LaunchError> {
-    let field = |name: &'static str, value: &dyn std::fmt::Display, expected: String| LaunchError::Field { path: file.to_path_buf(), field: name, value: value.to_string(), expected };
+fn prompt_spec(
+    file: &Path,
+    section: &ProcessSection,
+    folder: &Path,
+    suite: Suite,
+    tasks: &[usize],
+) -> Result<PromptSpec, LaunchError> {
+    let field =
+        |name: &'static str, value: &dyn std::fmt::Display, expected: String| LaunchError::Field {
+            path: file.to_path_buf(),
+            field: name,
+            value: value.to_string(),
+            expected,
+        };
     let backend = section.backend.as_deref().unwrap_or("dataset");
-    let data = folder.join(section.data.clone().unwrap_or_else(|| PathBuf::from("../data/fewshot")));
+    let data = folder.join(
+        section
+            .data
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("../data/fewshot")),
+    );
     let seed = section.seed.unwrap_or(0);
-    if matches!(backend, "dataset" | "tuned") && (section.condition.is_some() || section.temperature.is_some()) {
-        return Err(field("prompt.backend", &backend, "diffuser, to take a condition or a temperature".into()));
+    if matches!(backend, "dataset" | "tuned")
+        && (section.condition.is_some() || section.temperature.is_some())
+    {
+        return Err(field(
+            "prompt.backend",
+            &backend,
+            "diffuser, to take a condition or a temperature".into(),
+        ));
     }
     let (source, quality) = match backend {
         "dataset" => {
             if section.checkpoint.is_some() {
-                return Err(field("prompt.backend", &backend, "diffuser or tuned, to take a checkpoint".into()));
+                return Err(field(
+                    "prompt.backend",
+                    &backend,
+                    "diffuser or tuned, to take a checkpoint".into(),
+                ));
             }
             let quality = section.quality.as_deref().unwrap_or("expert");
-            (PromptSource::Dataset, Quality::from_str(quality).map_err(|_| field("prompt.quality", &quality, "expert, medium or random".into()))?)
+            (
+                PromptSource::Dataset,
+                Quality::from_str(quality).map_err(|_| {
+                    field(
+                        "prompt.quality",
+                        &quality,
+                        "expert, medium or random".into(),
+                    )
+                })?,
+            )
         }
         "diffuser" => {
             if section.quality.is_some() {
-                return Err(field("prompt.quality", &section.quality.as_deref().unwrap_or_default(), "none for the diffuser: its conditions come from the expert few-shot data".into()));
+                return Err(field(
+                    "prompt.quality",
+                    &section.quality.as_deref().unwrap_or_default(),
+                    "none for the diffuser: its conditions come from the expert few-shot data"
+                        .into(),
+                ));
             }
             let dir = folder.join(section.checkpoint.clone().ok_or_else(|| field("prompt.checkpoint", &"(none)", "a diffuser checkpoint folder (`pd train diffuser` or `pd tune diffuser` wrote it)".into()))?);
             for &task in tasks {
                 let task_dir = diffuser_dir(&dir, task);
-                pd_model::read_diffuser_config(&task_dir, suite).map_err(|e| field("prompt.checkpoint", &dir.display(), format!("a diffuser for task {task} at {}: {e}", task_dir.display())))?;
+                pd_model::read_diffuser_config(&task_dir, suite).map_err(|e| {
+                    field(
+                        "prompt.checkpoint",
+                        &dir.display(),
+                        format!("a diffuser for task {task} at {}: {e}", task_dir.display()),
+                    )
+                })?;
             }
             let condition = section.condition.as_deref().unwrap_or("few-shot");
-            let condition = Condition::from_str(condition).map_err(|e| field("prompt.condition", &condition, e))?;
+            let condition = Condition::from_str(condition)
+                .map_err(|e| field("prompt.condition", &condition, e))?;
             if let Some(t) = section.temperature {
-                pd_model::prompt_diffuser::check_temperature(t).map_err(|e| field("prompt.temperature", &t, e.to_string()))?;
+                pd_model::prompt_diffuser::check_temperature(t)
+                    .map_err(|e| field("prompt.temperature", &t, e.to_string()))?;
             }
-            (PromptSource::Diffuser { checkpoint: dir, condition, temperature: section.temperature }, Quality::Expert)
+            (
+                PromptSource::Diffuser {
+                    checkpoint: dir,
+                    condition,
+                    temperature: section.temperature,
+                },
+                Quality::Expert,
+            )
         }
         "tuned" => {
-            let dir = folder.join(section.checkpoint.clone().ok_or_else(|| field("prompt.checkpoint", &"(none)", "a folder of tuned prompts (`pd experiment` wrote them)".into()))?);
+            let dir = folder.join(section.checkpoint.clone().ok_or_else(|| {
+                field(
+                    "prompt.checkpoint",
+                    &"(none)",
+                    "a folder of tuned prompts (`pd experiment` wrote them)".into(),
+                )
+            })?);
             for &task in tasks {
                 let task_dir = pd_prompt::task_dir(&dir, task, pd_model::baselines::PROMPT_FILE);
-                pd_model::baselines::TunedPrompt::load(&task_dir, suite, task).map_err(|e| field("prompt.checkpoint", &dir.display(), format!("a tuned prompt for task {task} at {}: {e}", task_dir.display())))?;
+                pd_model::baselines::TunedPrompt::load(&task_dir, suite, task).map_err(|e| {
+                    field(
+                        "prompt.checkpoint",
+                        &dir.display(),
+                        format!(
+                            "a tuned prompt for task {task} at {}: {e}",
+                            task_dir.display()
+                        ),
+                    )
+                })?;
             }
             (PromptSource::Tuned { dir }, Quality::Expert)
         }
-        _ => return Err(field("prompt.backend", &backend, "dataset, diffuser or tuned".into())),
+        _ => {
+            return Err(field(
+                "prompt.backend",
+                &backend,
+                "dataset, diffuser or tuned".into(),
+            ));
+        }
     };
-    if let Some(&task) = tasks.iter().find(|&&t| !pd_data::dataset_path(&data, DatasetKey::new(suite, t, quality)).is_file()) {
+    if let Some(&task) = tasks
+        .iter()
+        .find(|&&t| !pd_data::dataset_path(&data, DatasetKey::new(suite, t, quality)).is_file())
+    {
         let key = DatasetKey::new(suite, task, quality);
         return Err(field(
             "prompt.data",
@@ -545,7 +780,12 @@ fn prompt_spec(file: &Path, section: &ProcessSection, folder: &Path, suite: Suit
             ),
         ));
     }
-    Ok(PromptSpec { source, data, quality, seed })
+    Ok(PromptSpec {
+        source,
+        data,
+        quality,
+        seed,
+    })
 }
 
 /// `<file stem>-<pid>[-<index>]`, cut to the characters and length a run id
@@ -553,21 +793,46 @@ fn prompt_spec(file: &Path, section: &ProcessSection, folder: &Path, suite: Suit
 fn run_id_for(file: &Path, index: Option<usize>) -> RunId {
     let stem = file.file_stem().and_then(|s| s.to_str()).unwrap_or("run");
     let pid = std::process::id();
-    let clean: String = stem.to_lowercase().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '-' }).collect();
+    let clean: String = stem
+        .to_lowercase()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .collect();
     let suffix = match index {
         Some(i) => format!("-{pid}-{i}"),
         None => format!("-{pid}"),
     };
     let keep = pd_protocol::names::MAX_RUN_ID_LEN - suffix.len();
-    let head: String = clean.trim_start_matches(['-', '_']).chars().take(keep).collect();
-    RunId::new(&format!("{}{suffix}", if head.is_empty() { "run" } else { &head })).unwrap_or_else(|_| RunId::new(&format!("run{suffix}")).expect("run-<pid> is a valid run id"))
+    let head: String = clean
+        .trim_start_matches(['-', '_'])
+        .chars()
+        .take(keep)
+        .collect();
+    RunId::new(&format!(
+        "{}{suffix}",
+        if head.is_empty() { "run" } else { &head }
+    ))
+    .unwrap_or_else(|_| RunId::new(&format!("run{suffix}")).expect("run-<pid> is a valid run id"))
 }
 
-fn process(file: &Path, name: &'static str, s: &ProcessSection, folder: &Path) -> Result<ProcessPlan, LaunchError> {
+fn process(
+    file: &Path,
+    name: &'static str,
+    s: &ProcessSection,
+    folder: &Path,
+) -> Result<ProcessPlan, LaunchError> {
     let cpus = s.cpus.clone().unwrap_or_default();
     // SAFETY: sysconf only reads a system setting.
     let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
-    let out_of_range = cpus.iter().find(|&&c| c >= online.min(libc::CPU_SETSIZE as usize));
+    let out_of_range = cpus
+        .iter()
+        .find(|&&c| c >= online.min(libc::CPU_SETSIZE as usize));
     if s.cpus.as_ref().is_some_and(Vec::is_empty) || out_of_range.is_some() {
         let field = match name {
             "env" => "env.cpus",
@@ -579,29 +844,54 @@ fn process(file: &Path, name: &'static str, s: &ProcessSection, folder: &Path) -
             path: file.to_path_buf(),
             field,
             value: format!("{cpus:?}"),
-            expected: format!("a non-empty list of CPU indices of this machine (0 to {}), or no cpus field to run on any", online - 1),
+            expected: format!(
+                "a non-empty list of CPU indices of this machine (0 to {}), or no cpus field to run on any",
+                online - 1
+            ),
         });
     }
     let restart = match s.restart {
         Restart::Never => RestartPolicy::Never,
-        Restart::OnFailure => RestartPolicy::OnFailure { max_restarts: s.max_restarts, backoff: Duration::from_millis(s.backoff_ms) },
+        Restart::OnFailure => RestartPolicy::OnFailure {
+            max_restarts: s.max_restarts,
+            backoff: Duration::from_millis(s.backoff_ms),
+        },
     };
     let program = match &s.program {
         Some(program) => folder.join(program),
         None => crate::service_binary(&format!("pd-{name}"))?,
     };
-    Ok(ProcessPlan { name, program, args: s.args.clone(), restart, essential: true, cpus })
+    Ok(ProcessPlan {
+        name,
+        program,
+        args: s.args.clone(),
+        restart,
+        essential: true,
+        cpus,
+    })
 }
 
 /// The `[viewer]` section's output as pd-viewer's flags: exactly one of
 /// save, spawn, connect and serve_web.
-fn viewer_output(file: &Path, v: &ViewerSection, folder: &Path) -> Result<Vec<String>, LaunchError> {
+fn viewer_output(
+    file: &Path,
+    v: &ViewerSection,
+    folder: &Path,
+) -> Result<Vec<String>, LaunchError> {
     let mut outputs = Vec::new();
     if let Some(save) = &v.save {
         if save.extension().is_none_or(|e| e != "rrd") {
-            return Err(LaunchError::Field { path: file.to_path_buf(), field: "viewer.save", value: save.display().to_string(), expected: "a file name ending in .rrd".into() });
+            return Err(LaunchError::Field {
+                path: file.to_path_buf(),
+                field: "viewer.save",
+                value: save.display().to_string(),
+                expected: "a file name ending in .rrd".into(),
+            });
         }
-        outputs.push(vec!["--save".to_string(), folder.join(save).display().to_string()]);
+        outputs.push(vec![
+            "--save".to_string(),
+            folder.join(save).display().to_string(),
+        ]);
     }
     if v.spawn {
         outputs.push(vec!["--spawn".to_string()]);

@@ -22,24 +22,36 @@ pub mod supervise;
 
 use std::path::{Path, PathBuf};
 
-pub use evaluate::{evaluate, EvalConfig, EvalReport, TaskResult};
-pub use in_process::{run_in_process, run_local, LocalPolicy};
+pub use evaluate::{EvalConfig, EvalReport, TaskResult, evaluate};
+pub use in_process::{LocalPolicy, run_in_process, run_local};
 pub use launch_file::{LaunchPlan, ProcessPlan, RestartPolicy, Telemetry};
 pub use profile::{CpuTimes, HopStats, LatencyProfile};
-pub use supervise::{launch, Outcome, RestartEvent, RunReport};
+pub use supervise::{Outcome, RestartEvent, RunReport, launch};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LaunchError {
     #[error("cannot read launch file {}: {source}", path.display())]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{}: {message}\nsee `pd launch --help` for the launch file's fields", path.display())]
     Parse { path: PathBuf, message: String },
     #[error("{}: field {field} = {value:?}: expected {expected}", path.display())]
-    Field { path: PathBuf, field: &'static str, value: String, expected: String },
+    Field {
+        path: PathBuf,
+        field: &'static str,
+        value: String,
+        expected: String,
+    },
     #[error("{} is missing: build the services with `cargo build --release --workspace --bins` (or set PD_BIN_DIR to the folder holding pd-env, pd-policy and pd-prompt)", path.display())]
     MissingBinary { path: PathBuf },
     #[error("cannot start {process} ({}): {source}", program.display())]
-    Spawn { process: &'static str, program: PathBuf, source: std::io::Error },
+    Spawn {
+        process: &'static str,
+        program: PathBuf,
+        source: std::io::Error,
+    },
     #[error(transparent)]
     Protocol(#[from] pd_protocol::ProtocolError),
     #[error(transparent)]
@@ -55,7 +67,10 @@ pub enum LaunchError {
     #[error("experiment: {reason}")]
     Experiment { reason: String },
     #[error("could not write {}: {source}", path.display())]
-    Write { path: PathBuf, source: std::io::Error },
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 /// The service binary `name`: in `$PD_BIN_DIR` if set, else next to the
@@ -67,9 +82,17 @@ pub fn service_binary(name: &str) -> Result<PathBuf, LaunchError> {
         None => {
             let exe = std::env::current_exe().unwrap_or_default();
             let dir = exe.parent().unwrap_or(Path::new(".")).to_path_buf();
-            if dir.file_name().is_some_and(|n| n == "deps") { dir.parent().unwrap_or(&dir).to_path_buf() } else { dir }
+            if dir.file_name().is_some_and(|n| n == "deps") {
+                dir.parent().unwrap_or(&dir).to_path_buf()
+            } else {
+                dir
+            }
         }
     };
     let path = folder.join(name);
-    if path.is_file() { Ok(path) } else { Err(LaunchError::MissingBinary { path }) }
+    if path.is_file() {
+        Ok(path)
+    } else {
+        Err(LaunchError::MissingBinary { path })
+    }
 }

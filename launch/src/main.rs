@@ -3,13 +3,13 @@
 mod data_cmd;
 mod diffuser_cmd;
 mod env_cmd;
+mod error;
 mod eval_cmd;
 mod experiment_cmd;
 mod expert_cmd;
-mod train_cmd;
-mod error;
 mod launch_cmd;
 mod progress;
+mod train_cmd;
 mod viewer_args;
 
 use std::process::ExitCode;
@@ -21,7 +21,11 @@ use error::CliError;
 use pd_sim::{ScriptedPolicy, Suite};
 
 #[derive(Parser)]
-#[command(name = "pd", version, about = "Prompt Diffuser: the benchmark environments, their datasets, and the tools around them")]
+#[command(
+    name = "pd",
+    version,
+    about = "Prompt Diffuser: the benchmark environments, their datasets, and the tools around them"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -108,7 +112,12 @@ fn main() -> ExitCode {
     // so a closed one ends the command there, quietly.
     let default_hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(move |info| {
-        let message = info.payload().downcast_ref::<String>().map(String::as_str).or_else(|| info.payload().downcast_ref::<&str>().copied()).unwrap_or("");
+        let message = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
         if message.contains("Broken pipe") {
             std::process::exit(READER_LEFT.into());
         }
@@ -149,7 +158,13 @@ fn clean() -> Result<(), CliError> {
         println!("no files of a dead run to remove");
     }
     for run in swept {
-        println!("run {}: {} (pid {}); removed {} files:", run.run_id, run.reason, run.pid, run.removed.len());
+        println!(
+            "run {}: {} (pid {}); removed {} files:",
+            run.run_id,
+            run.reason,
+            run.pid,
+            run.removed.len()
+        );
         for path in run.removed {
             println!("  {}", path.display());
         }
@@ -163,14 +178,23 @@ fn demo(args: &DemoArgs) -> Result<(), CliError> {
         let tasks = suite.test_tasks();
         let results = pd_sim::run_episodes(suite, &tasks, policy, args.seed)?;
         let mean = results.iter().map(|r| r.episode_return).sum::<f64>() / results.len() as f64;
-        println!("{} ({} policy, {} test tasks): mean return {:.1}", suite, policy.name(), results.len(), mean);
+        println!(
+            "{} ({} policy, {} test tasks): mean return {:.1}",
+            suite,
+            policy.name(),
+            results.len(),
+            mean
+        );
         for r in &results {
             let success = match r.first_success_step {
                 Some(step) => format!(", reached the goal at step {step}"),
                 None if r.success == Some(false) => ", never reached the goal".to_string(),
                 None => String::new(),
             };
-            println!("  task {:>2}: return {:>9.2} over {} steps{}", r.task, r.episode_return, r.steps, success);
+            println!(
+                "  task {:>2}: return {:>9.2} over {} steps{}",
+                r.task, r.episode_return, r.steps, success
+            );
         }
     }
     Ok(())

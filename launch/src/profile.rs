@@ -48,9 +48,17 @@ impl CpuTimes {
     /// The `cpu` line of a /proc/stat text: user nice system idle iowait irq softirq steal ...
     pub fn parse(stat: &str) -> Option<CpuTimes> {
         let line = stat.lines().find(|l| l.starts_with("cpu "))?;
-        let fields: Vec<u64> = line.split_whitespace().skip(1).map(str::parse).collect::<Result<_, _>>().ok()?;
+        let fields: Vec<u64> = line
+            .split_whitespace()
+            .skip(1)
+            .map(str::parse)
+            .collect::<Result<_, _>>()
+            .ok()?;
         // guest and guest_nice (fields 9 and 10) are already counted in user and nice.
-        Some(CpuTimes { total: fields.iter().take(8).sum(), steal: *fields.get(7)? })
+        Some(CpuTimes {
+            total: fields.iter().take(8).sum(),
+            steal: *fields.get(7)?,
+        })
     }
 
     /// The share of the time from `self` to `later` that was stolen.
@@ -68,7 +76,12 @@ fn percentile(sorted: &[u64], p: f64) -> u64 {
 
 impl LatencyProfile {
     /// The statistics of `samples` (nanoseconds per hop), hops in [`Hop::ALL`]'s order.
-    pub fn new(wait: String, envs: usize, cpu_steal_share: Option<f64>, samples: &BTreeMap<u8, Vec<u64>>) -> LatencyProfile {
+    pub fn new(
+        wait: String,
+        envs: usize,
+        cpu_steal_share: Option<f64>,
+        samples: &BTreeMap<u8, Vec<u64>>,
+    ) -> LatencyProfile {
         let hops = Hop::ALL
             .iter()
             .filter_map(|&hop| {
@@ -88,19 +101,39 @@ impl LatencyProfile {
                 })
             })
             .collect();
-        LatencyProfile { wait, envs, cpu_steal_share, hops }
+        LatencyProfile {
+            wait,
+            envs,
+            cpu_steal_share,
+            hops,
+        }
     }
 
     /// A text table, one row per hop.
     pub fn table(&self) -> String {
-        let mut out = format!("latency per hop, {} environments, hot-path wait {} (µs)\n", self.envs, self.wait);
+        let mut out = format!(
+            "latency per hop, {} environments, hot-path wait {} (µs)\n",
+            self.envs, self.wait
+        );
         if let Some(share) = self.cpu_steal_share {
             // Stolen time stalls whichever process was spinning: the tail percentiles show it first.
-            let _ = writeln!(out, "  CPU time stolen by the hypervisor during the run: {:.1} %", 100.0 * share);
+            let _ = writeln!(
+                out,
+                "  CPU time stolen by the hypervisor during the run: {:.1} %",
+                100.0 * share
+            );
         }
-        let _ = writeln!(out, "  {:<26} {:>8} {:>10} {:>10} {:>10} {:>10}", "hop", "count", "p50", "p90", "p99", "max");
+        let _ = writeln!(
+            out,
+            "  {:<26} {:>8} {:>10} {:>10} {:>10} {:>10}",
+            "hop", "count", "p50", "p90", "p99", "max"
+        );
         for h in &self.hops {
-            let _ = writeln!(out, "  {:<26} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1}", h.hop, h.count, h.p50_us, h.p90_us, h.p99_us, h.max_us);
+            let _ = writeln!(
+                out,
+                "  {:<26} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1}",
+                h.hop, h.count, h.p50_us, h.p90_us, h.p99_us, h.max_us
+            );
         }
         out
     }

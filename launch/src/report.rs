@@ -16,13 +16,18 @@ use pd_model::{GeneratorKind, Guidance};
 use pd_sim::Suite;
 use plotters::prelude::*;
 
-use crate::evaluate::{mean_std, median};
-use crate::experiment::{checkpoint_digest, CellResult, Experiment, Method};
 use crate::LaunchError;
+use crate::evaluate::{mean_std, median};
+use crate::experiment::{CellResult, Experiment, Method, checkpoint_digest};
 
 /// Every cell result under `dir` (`<experiment>/<suite>/<cell>.json`).
 pub fn load_results(dir: &Path) -> Result<Vec<CellResult>, LaunchError> {
-    let read_dir = |d: &Path| std::fs::read_dir(d).map_err(|source| LaunchError::Read { path: d.to_path_buf(), source });
+    let read_dir = |d: &Path| {
+        std::fs::read_dir(d).map_err(|source| LaunchError::Read {
+            path: d.to_path_buf(),
+            source,
+        })
+    };
     let mut results = Vec::new();
     for experiment in Experiment::ALL {
         let folder = dir.join(experiment.name());
@@ -30,14 +35,25 @@ pub fn load_results(dir: &Path) -> Result<Vec<CellResult>, LaunchError> {
             continue;
         }
         for suite in read_dir(&folder)? {
-            let suite = suite.map_err(|source| LaunchError::Read { path: folder.clone(), source })?.path();
+            let suite = suite
+                .map_err(|source| LaunchError::Read {
+                    path: folder.clone(),
+                    source,
+                })?
+                .path();
             if !suite.is_dir() {
                 continue;
             }
-            let mut files: Vec<PathBuf> = read_dir(&suite)?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e == "json")).collect();
+            let mut files: Vec<PathBuf> = read_dir(&suite)?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|e| e == "json"))
+                .collect();
             files.sort();
             for path in files {
-                let text = std::fs::read_to_string(&path).map_err(|source| LaunchError::Read { path: path.clone(), source })?;
+                let text = std::fs::read_to_string(&path).map_err(|source| LaunchError::Read {
+                    path: path.clone(),
+                    source,
+                })?;
                 let result: CellResult = serde_json::from_str(&text).map_err(|e| LaunchError::Parse { path: path.clone(), message: format!("not a cell result of `pd experiment`: {e}; delete it and run the experiment again") })?;
                 results.push(result);
             }
@@ -74,11 +90,30 @@ pub fn summarise(cells: &[&CellResult]) -> Option<Summary> {
     let seeds_run = by_seed.len();
     by_seed.retain(|_, cs| cs.len() == most);
     let cells: Vec<&CellResult> = by_seed.values().flatten().copied().collect();
-    let returns: Vec<f64> = by_seed.values().map(|cs| mean_std(&cs.iter().map(|c| c.mean_return).collect::<Vec<_>>()).0).collect();
-    let normalised: Option<Vec<f64>> = by_seed.values().map(|cs| cs.iter().map(|c| c.normalised).collect::<Option<Vec<f64>>>().map(|n| mean_std(&n).0)).collect();
+    let returns: Vec<f64> = by_seed
+        .values()
+        .map(|cs| mean_std(&cs.iter().map(|c| c.mean_return).collect::<Vec<_>>()).0)
+        .collect();
+    let normalised: Option<Vec<f64>> = by_seed
+        .values()
+        .map(|cs| {
+            cs.iter()
+                .map(|c| c.normalised)
+                .collect::<Option<Vec<f64>>>()
+                .map(|n| mean_std(&n).0)
+        })
+        .collect();
     let (mean, std) = mean_std(&returns);
     let n = normalised.as_deref().map(mean_std);
-    Some(Summary { mean, std, normalised: n.map(|n| n.0), normalised_std: n.map(|n| n.1), seeds: by_seed.len(), partial_seeds: seeds_run - by_seed.len(), cells: cells.len() })
+    Some(Summary {
+        mean,
+        std,
+        normalised: n.map(|n| n.0),
+        normalised_std: n.map(|n| n.1),
+        seeds: by_seed.len(),
+        partial_seeds: seeds_run - by_seed.len(),
+        cells: cells.len(),
+    })
 }
 
 /// The paper's numbers (mean ± std), for the cells our tables share with it.
@@ -88,13 +123,56 @@ mod paper {
     /// Table 1, by suite and method (the paper's column order).
     pub fn table1(suite: Suite, method: Method) -> Option<(f64, f64)> {
         let row: [(f64, f64); 9] = match suite {
-            Suite::CheetahDir => [(935.3, 2.6), (934.6, 4.4), (-46.2, 3.4), (940.2, 1.0), (875.2, 4.2), (936.9, 4.8), (941.5, 3.2), (945.3, 7.2), (950.6, 1.2)],
-            Suite::CheetahVel => [(-127.7, 9.9), (-43.5, 3.4), (-146.6, 2.1), (-41.8, 2.1), (-63.8, 6.3), (-40.1, 3.8), (-39.5, 3.7), (-35.3, 2.4), (-23.0, 1.1)],
-            Suite::AntDir => [(278.7, 38.7), (420.2, 5.1), (110.5, 2.2), (379.1, 33.7), (361.4, 5.6), (425.2, 8.6), (427.9, 4.3), (432.1, 6.7), (494.2, 2.3)],
-            Suite::Reach => [(457.2, 30.3), (469.8, 29.9), (264.1, 9.6), (448.7, 41.3), (477.9, 2.1), (478.1, 27.8), (472.5, 29.0), (555.7, 6.8), (564.7, 0.7)],
+            Suite::CheetahDir => [
+                (935.3, 2.6),
+                (934.6, 4.4),
+                (-46.2, 3.4),
+                (940.2, 1.0),
+                (875.2, 4.2),
+                (936.9, 4.8),
+                (941.5, 3.2),
+                (945.3, 7.2),
+                (950.6, 1.2),
+            ],
+            Suite::CheetahVel => [
+                (-127.7, 9.9),
+                (-43.5, 3.4),
+                (-146.6, 2.1),
+                (-41.8, 2.1),
+                (-63.8, 6.3),
+                (-40.1, 3.8),
+                (-39.5, 3.7),
+                (-35.3, 2.4),
+                (-23.0, 1.1),
+            ],
+            Suite::AntDir => [
+                (278.7, 38.7),
+                (420.2, 5.1),
+                (110.5, 2.2),
+                (379.1, 33.7),
+                (361.4, 5.6),
+                (425.2, 8.6),
+                (427.9, 4.3),
+                (432.1, 6.7),
+                (494.2, 2.3),
+            ],
+            Suite::Reach => [
+                (457.2, 30.3),
+                (469.8, 29.9),
+                (264.1, 9.6),
+                (448.7, 41.3),
+                (477.9, 2.1),
+                (478.1, 27.8),
+                (472.5, 29.0),
+                (555.7, 6.8),
+                (564.7, 0.7),
+            ],
             Suite::AntDirOod => return None,
         };
-        Method::ALL.iter().position(|&m| m == method).map(|i| row[i])
+        Method::ALL
+            .iter()
+            .position(|&m| m == method)
+            .map(|i| row[i])
     }
 
     /// Table 1's "Sizes" row.
@@ -111,8 +189,16 @@ mod paper {
     /// Table 2 (cheetah-vel): by method, prompt initialisation and dataset quality.
     pub fn table2(method: Method, init: Quality, data: Quality) -> Option<(f64, f64)> {
         let q = |q: Quality| Quality::ALL.iter().position(|&x| x == q).unwrap_or(0);
-        let ptdt = [[(-42.1, 1.3), (-49.9, 1.6), (-89.2, 5.8)], [(-41.4, 0.8), (-50.3, 1.9), (-90.3, 5.3)], [(-41.2, 0.8), (-50.4, 1.9), (-90.4, 4.8)]];
-        let pd = [[(-32.6, 1.3), (-34.2, 2.8), (-33.5, 2.0)], [(-34.2, 2.8), (-33.5, 2.0), (-34.4, 2.4)], [(-33.5, 2.0), (-33.2, 2.2), (-32.5, 1.6)]];
+        let ptdt = [
+            [(-42.1, 1.3), (-49.9, 1.6), (-89.2, 5.8)],
+            [(-41.4, 0.8), (-50.3, 1.9), (-90.3, 5.3)],
+            [(-41.2, 0.8), (-50.4, 1.9), (-90.4, 4.8)],
+        ];
+        let pd = [
+            [(-32.6, 1.3), (-34.2, 2.8), (-33.5, 2.0)],
+            [(-34.2, 2.8), (-33.5, 2.0), (-34.4, 2.4)],
+            [(-33.5, 2.0), (-33.2, 2.2), (-32.5, 1.6)],
+        ];
         match method {
             Method::PromptTuningDt => Some(ptdt[q(data)][q(init)]),
             Method::PromptDiffuser => Some(pd[q(data)][q(init)]),
@@ -136,10 +222,14 @@ fn ours(s: Option<Summary>) -> String {
     let Some(s) = s else { return "not run".into() };
     let text = if s.seeds < 2 {
         // One seed has no spread over seeds to give.
-        let n = s.normalised.map_or(String::new(), |n| format!(" (norm. {n:.1})"));
+        let n = s
+            .normalised
+            .map_or(String::new(), |n| format!(" (norm. {n:.1})"));
         format!("{:.1}{n}, 1 seed", s.mean)
     } else {
-        let n = s.normalised.map_or(String::new(), |n| format!(" (norm. {n:.1} ± {:.1})", s.normalised_std.unwrap_or(0.0)));
+        let n = s.normalised.map_or(String::new(), |n| {
+            format!(" (norm. {n:.1} ± {:.1})", s.normalised_std.unwrap_or(0.0))
+        });
         format!("{:.1} ± {:.1}{n}", s.mean, s.std)
     };
     match s.partial_seeds {
@@ -157,7 +247,12 @@ fn theirs(p: Option<(f64, f64)>) -> String {
 /// and what that is beside their spread over seeds.
 fn compare(a: Summary, b: Summary) -> (f64, &'static str) {
     let (x, y, sx, sy) = match (a.normalised, b.normalised) {
-        (Some(x), Some(y)) => (x, y, a.normalised_std.unwrap_or(0.0), b.normalised_std.unwrap_or(0.0)),
+        (Some(x), Some(y)) => (
+            x,
+            y,
+            a.normalised_std.unwrap_or(0.0),
+            b.normalised_std.unwrap_or(0.0),
+        ),
         _ => (a.mean, b.mean, a.std, b.std),
     };
     let spread = if a.seeds.min(b.seeds) < 2 {
@@ -193,17 +288,41 @@ pub struct ReportConfig {
 pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
     let loaded = load_results(&config.results)?;
     if loaded.is_empty() {
-        return Err(LaunchError::Experiment { reason: format!("{} holds no cell results: run `pd experiment NAME --out {}` first", config.results.display(), config.results.display()) });
+        return Err(LaunchError::Experiment {
+            reason: format!(
+                "{} holds no cell results: run `pd experiment NAME --out {}` first",
+                config.results.display(),
+                config.results.display()
+            ),
+        });
     }
     let (results, stale) = split_stale(loaded, &config.checkpoints)?;
-    let font = std::fs::read(&config.font).map_err(|source| LaunchError::Read { path: config.font.clone(), source })?;
-    plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(font.into_boxed_slice())).map_err(|_| LaunchError::Experiment { reason: format!("{} is not a TrueType font: run scripts/setup.sh to fetch DejaVu Sans", config.font.display()) })?;
+    let font = std::fs::read(&config.font).map_err(|source| LaunchError::Read {
+        path: config.font.clone(),
+        source,
+    })?;
+    plotters::style::register_font(
+        "sans-serif",
+        FontStyle::Normal,
+        Box::leak(font.into_boxed_slice()),
+    )
+    .map_err(|_| LaunchError::Experiment {
+        reason: format!(
+            "{} is not a TrueType font: run scripts/setup.sh to fetch DejaVu Sans",
+            config.font.display()
+        ),
+    })?;
     let plots = config.results.join("plots");
-    std::fs::create_dir_all(&plots).map_err(|source| LaunchError::Write { path: plots.clone(), source })?;
+    std::fs::create_dir_all(&plots).map_err(|source| LaunchError::Write {
+        path: plots.clone(),
+        source,
+    })?;
     let mut md = String::from("# Prompt Diffuser: the paper's experiments, run here\n\n");
     md.push_str("Written by `pd report` from the cell results beside it (`<experiment>/<suite>/<cell>.json`, one per method × task × seed × setting, made by `pd experiment`). Each entry is the mean over the suite's test tasks, then mean ± std over seeds, of the episode return, with the normalised score 100·(R − R_random)/(R_expert − R_random) against the few-shot data's expert and random returns in brackets; the paper's number for the same cell beside it. \"Held\" compares point estimates; where a claim compares two entries, the note says whether the gap exceeds the larger std over seeds.\n\n");
     stale_note(&mut md, &stale, &config.checkpoints);
-    let of = |e: Experiment| -> Vec<&CellResult> { results.iter().filter(|r| r.cell.experiment == e).collect() };
+    let of = |e: Experiment| -> Vec<&CellResult> {
+        results.iter().filter(|r| r.cell.experiment == e).collect()
+    };
     table1(&mut md, &of(Experiment::Table1), &of(Experiment::Guidance));
     probe(&mut md, &results, config)?;
     table2(&mut md, &of(Experiment::Table2));
@@ -217,22 +336,38 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
         denoising(&mut md, *suite, *task, diffuser, data, &plots)?;
     }
     let path = config.results.join("REPORT.md");
-    pd_sim::atomic::write_atomically(&path, md.as_bytes()).map_err(|source| LaunchError::Write { path: path.clone(), source })?;
+    pd_sim::atomic::write_atomically(&path, md.as_bytes()).map_err(|source| {
+        LaunchError::Write {
+            path: path.clone(),
+            source,
+        }
+    })?;
     Ok(path)
 }
 
 /// `results` split into those made from the checkpoints `checkpoints`
 /// holds now and the stale rest (made from others, or before cells
 /// recorded theirs), which no table may mix in.
-fn split_stale(results: Vec<CellResult>, checkpoints: &Path) -> Result<(Vec<CellResult>, Vec<CellResult>), LaunchError> {
+fn split_stale(
+    results: Vec<CellResult>,
+    checkpoints: &Path,
+) -> Result<(Vec<CellResult>, Vec<CellResult>), LaunchError> {
     let mut digests = BTreeMap::new();
     let (mut current, mut stale) = (Vec::new(), Vec::new());
     for r in results {
         let digest = match digests.entry((r.cell.suite.name(), r.budget.scale.name())) {
             std::collections::btree_map::Entry::Occupied(known) => known.into_mut(),
-            std::collections::btree_map::Entry::Vacant(new) => new.insert(checkpoint_digest(checkpoints, r.cell.suite, r.budget.scale)?),
+            std::collections::btree_map::Entry::Vacant(new) => new.insert(checkpoint_digest(
+                checkpoints,
+                r.cell.suite,
+                r.budget.scale,
+            )?),
         };
-        if r.checkpoints == *digest { current.push(r) } else { stale.push(r) }
+        if r.checkpoints == *digest {
+            current.push(r)
+        } else {
+            stale.push(r)
+        }
     }
     Ok((current, stale))
 }
@@ -241,18 +376,29 @@ fn split_stale(results: Vec<CellResult>, checkpoints: &Path) -> Result<(Vec<Cell
 fn stale_note(md: &mut String, stale: &[CellResult], checkpoints: &Path) {
     let mut groups: BTreeMap<(&str, &str, &str), usize> = BTreeMap::new();
     for r in stale {
-        *groups.entry((r.cell.experiment.name(), r.cell.suite.name(), r.budget.scale.name())).or_default() += 1;
+        *groups
+            .entry((
+                r.cell.experiment.name(),
+                r.cell.suite.name(),
+                r.budget.scale.name(),
+            ))
+            .or_default() += 1;
     }
     if groups.is_empty() {
         return;
     }
-    md.push_str("## Left out: stale cells
+    md.push_str(
+        "## Left out: stale cells
 
-");
+",
+    );
     let _ = writeln!(md, "These cells were made from other models than {} holds now (or before a cell recorded which), so no table below uses them:
 ", checkpoints.display());
     for ((experiment, suite, scale), n) in groups {
-        let _ = writeln!(md, "- {experiment} on {suite}: {n} cells; `pd experiment {experiment} --suites {suite} --scale {scale}` runs them again.");
+        let _ = writeln!(
+            md,
+            "- {experiment} on {suite}: {n} cells; `pd experiment {experiment} --suites {suite} --scale {scale}` runs them again."
+        );
     }
     md.push('\n');
 }
@@ -270,8 +416,22 @@ fn section(md: &mut String, title: &str, cells: &[&CellResult]) -> bool {
 fn budget_line(md: &mut String, cells: &[&CellResult]) {
     if let Some(c) = cells.first() {
         let b = c.budget;
-        let _ = writeln!(md, "Scale `{}`: {} evaluation episodes per cell; {} tuning steps of batch {} (Soft Prompt, Adaptor, Prompt-DT-FT, Prompt Diffuser), {} for Prompt-DT-FT-Full, {} Prompt-Tuning DT iterations. {} cells.\n", b.scale.name(), b.episodes, b.tune_steps, b.batch_size, b.full_steps, b.rank_iterations, cells.len());
-        let _ = writeln!(md, "Time in the cells (tuning plus evaluation, summed over them; shared models trained by the run itself, such as a pre-trained diffuser, come on top): {}.\n", cell_minutes(cells));
+        let _ = writeln!(
+            md,
+            "Scale `{}`: {} evaluation episodes per cell; {} tuning steps of batch {} (Soft Prompt, Adaptor, Prompt-DT-FT, Prompt Diffuser), {} for Prompt-DT-FT-Full, {} Prompt-Tuning DT iterations. {} cells.\n",
+            b.scale.name(),
+            b.episodes,
+            b.tune_steps,
+            b.batch_size,
+            b.full_steps,
+            b.rank_iterations,
+            cells.len()
+        );
+        let _ = writeln!(
+            md,
+            "Time in the cells (tuning plus evaluation, summed over them; shared models trained by the run itself, such as a pre-trained diffuser, come on top): {}.\n",
+            cell_minutes(cells)
+        );
     }
 }
 
@@ -285,7 +445,11 @@ fn cell_minutes(cells: &[&CellResult]) -> String {
             None => minutes.push((c.cell.suite, spent)),
         }
     }
-    minutes.iter().map(|(s, m)| format!("{s} {m:.0} min")).collect::<Vec<_>>().join(", ")
+    minutes
+        .iter()
+        .map(|(s, m)| format!("{s} {m:.0} min"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// The cells of (suite, task, seed) triples that every method found in
@@ -293,12 +457,26 @@ fn cell_minutes(cells: &[&CellResult]) -> String {
 /// over more tasks than others.
 fn complete_triples<'a>(cells: &[&'a CellResult]) -> Vec<&'a CellResult> {
     use std::collections::BTreeSet;
-    let methods = |suite: Suite| cells.iter().filter(|c| c.cell.suite == suite).map(|c| c.cell.method).collect::<BTreeSet<_>>();
+    let methods = |suite: Suite| {
+        cells
+            .iter()
+            .filter(|c| c.cell.suite == suite)
+            .map(|c| c.cell.method)
+            .collect::<BTreeSet<_>>()
+    };
     cells
         .iter()
         .copied()
         .filter(|c| {
-            let done: BTreeSet<Method> = cells.iter().filter(|o| o.cell.suite == c.cell.suite && o.cell.task == c.cell.task && o.cell.seed == c.cell.seed).map(|o| o.cell.method).collect();
+            let done: BTreeSet<Method> = cells
+                .iter()
+                .filter(|o| {
+                    o.cell.suite == c.cell.suite
+                        && o.cell.task == c.cell.task
+                        && o.cell.seed == c.cell.seed
+                })
+                .map(|o| o.cell.method)
+                .collect();
             done == methods(c.cell.suite)
         })
         .collect()
@@ -312,66 +490,183 @@ fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
     }
     let cells = &complete_triples(all);
     if cells.len() < all.len() {
-        let _ = writeln!(md, "{} cells of (task, seed) pairs that not every method has finished are left out of the table; `pd experiment table1` resumes them.\n", all.len() - cells.len());
+        let _ = writeln!(
+            md,
+            "{} cells of (task, seed) pairs that not every method has finished are left out of the table; `pd experiment table1` resumes them.\n",
+            all.len() - cells.len()
+        );
     }
-    let suites: Vec<Suite> = Experiment::Table1.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
-    let get = |suite: Suite, method: Method| summarise(&cells.iter().copied().filter(|c| c.cell.suite == suite && c.cell.method == method).collect::<Vec<_>>());
+    let suites: Vec<Suite> = Experiment::Table1
+        .suites()
+        .into_iter()
+        .filter(|s| cells.iter().any(|c| c.cell.suite == *s))
+        .collect();
+    let get = |suite: Suite, method: Method| {
+        summarise(
+            &cells
+                .iter()
+                .copied()
+                .filter(|c| c.cell.suite == suite && c.cell.method == method)
+                .collect::<Vec<_>>(),
+        )
+    };
     let _ = writeln!(md, "| | {} |", Method::ALL.map(Method::label).join(" | "));
     let _ = writeln!(md, "|---|{}", "---|".repeat(Method::ALL.len()));
     let sized = suites.first().copied();
     let size = |m: Method| {
-        cells.iter().find(|c| c.cell.method == m && Some(c.cell.suite) == sized).and_then(|c| c.tuning).map_or("-".to_string(), |t| {
-            let share = 100.0 * t.tuned_parameters as f64 / t.plm_parameters.max(1) as f64;
-            format!("{} ({share:.3}%)", t.tuned_parameters)
-        })
+        cells
+            .iter()
+            .find(|c| c.cell.method == m && Some(c.cell.suite) == sized)
+            .and_then(|c| c.tuning)
+            .map_or("-".to_string(), |t| {
+                let share = 100.0 * t.tuned_parameters as f64 / t.plm_parameters.max(1) as f64;
+                format!("{} ({share:.3}%)", t.tuned_parameters)
+            })
     };
-    let _ = writeln!(md, "| Sizes (here, {}) | {} |", sized.map_or(String::new(), |s| s.to_string()), Method::ALL.map(size).join(" | "));
-    let _ = writeln!(md, "| Sizes (paper) | {} |", Method::ALL.map(paper::size).join(" | "));
+    let _ = writeln!(
+        md,
+        "| Sizes (here, {}) | {} |",
+        sized.map_or(String::new(), |s| s.to_string()),
+        Method::ALL.map(size).join(" | ")
+    );
+    let _ = writeln!(
+        md,
+        "| Sizes (paper) | {} |",
+        Method::ALL.map(paper::size).join(" | ")
+    );
     for &suite in &suites {
         let count = cells.iter().filter(|c| c.cell.suite == suite).count();
-        let expected = suite.test_tasks().len() * Method::ALL.len() * cells.iter().filter(|c| c.cell.suite == suite).map(|c| c.cell.seed).collect::<std::collections::BTreeSet<_>>().len();
-        let _ = writeln!(md, "| {suite} (here, {count} of {expected} cells) | {} |", Method::ALL.map(|m| ours(get(suite, m))).join(" | "));
-        let _ = writeln!(md, "| {suite} (paper) | {} |", Method::ALL.map(|m| theirs(paper::table1(suite, m))).join(" | "));
+        let expected = suite.test_tasks().len()
+            * Method::ALL.len()
+            * cells
+                .iter()
+                .filter(|c| c.cell.suite == suite)
+                .map(|c| c.cell.seed)
+                .collect::<std::collections::BTreeSet<_>>()
+                .len();
+        let _ = writeln!(
+            md,
+            "| {suite} (here, {count} of {expected} cells) | {} |",
+            Method::ALL.map(|m| ours(get(suite, m))).join(" | ")
+        );
+        let _ = writeln!(
+            md,
+            "| {suite} (paper) | {} |",
+            Method::ALL
+                .map(|m| theirs(paper::table1(suite, m)))
+                .join(" | ")
+        );
     }
     let average = |m: Method| -> Option<f64> {
-        let scores: Option<Vec<f64>> = suites.iter().map(|&s| get(s, m).and_then(|x| x.normalised)).collect();
+        let scores: Option<Vec<f64>> = suites
+            .iter()
+            .map(|&s| get(s, m).and_then(|x| x.normalised))
+            .collect();
         scores.filter(|s| !s.is_empty()).map(|s| mean_std(&s).0)
     };
-    let _ = writeln!(md, "| Average normalised (here, {} suites) | {} |", suites.len(), Method::ALL.map(|m| average(m).map_or("-".into(), |a| format!("{a:.1}"))).join(" | "));
+    let _ = writeln!(
+        md,
+        "| Average normalised (here, {} suites) | {} |",
+        suites.len(),
+        Method::ALL
+            .map(|m| average(m).map_or("-".into(), |a| format!("{a:.1}")))
+            .join(" | ")
+    );
     let paper_avg = [385.9, 445.3, 45.5, 431.6, 412.7, 450.0, 450.3, 474.4, 496.6];
-    let _ = writeln!(md, "| Average return (paper, 4 suites) | {} |\n", paper_avg.map(|a| format!("{a:.1}")).join(" | "));
-    let missing: Vec<String> = Experiment::Table1.suites().into_iter().filter(|s| !suites.contains(s)).map(|s| s.to_string()).collect();
+    let _ = writeln!(
+        md,
+        "| Average return (paper, 4 suites) | {} |\n",
+        paper_avg.map(|a| format!("{a:.1}")).join(" | ")
+    );
+    let missing: Vec<String> = Experiment::Table1
+        .suites()
+        .into_iter()
+        .filter(|s| !suites.contains(s))
+        .map(|s| s.to_string())
+        .collect();
     if !missing.is_empty() {
-        let _ = writeln!(md, "Not in these results: {} (`pd experiment table1 --suites NAME` runs a suite, and names any checkpoint it lacks).\n", missing.join(", "));
+        let _ = writeln!(
+            md,
+            "Not in these results: {} (`pd experiment table1 --suites NAME` runs a suite, and names any checkpoint it lacks).\n",
+            missing.join(", ")
+        );
     }
     md.push_str("Claims of the paper:\n\n");
     let pd = average(Method::PromptDiffuser);
-    let peft: Vec<(Method, f64)> = [Method::SoftPrompt, Method::Adaptor, Method::PromptTuningDt].into_iter().filter_map(|m| average(m).map(|a| (m, a))).collect();
+    let peft: Vec<(Method, f64)> = [Method::SoftPrompt, Method::Adaptor, Method::PromptTuningDt]
+        .into_iter()
+        .filter_map(|m| average(m).map(|a| (m, a)))
+        .collect();
     if let (Some(pd), false) = (pd, peft.is_empty()) {
-        let best = peft.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1)).expect("not empty");
-        let _ = writeln!(md, "- Prompt Diffuser has the best average normalised score of the parameter-efficient methods: {} (Prompt Diffuser {pd:.1}, best other {} {:.1}).", held(pd > best.1), best.0.label(), best.1);
+        let best = peft
+            .iter()
+            .copied()
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .expect("not empty");
+        let _ = writeln!(
+            md,
+            "- Prompt Diffuser has the best average normalised score of the parameter-efficient methods: {} (Prompt Diffuser {pd:.1}, best other {} {:.1}).",
+            held(pd > best.1),
+            best.0.label(),
+            best.1
+        );
         if let (true, Some(expert)) = (pd <= best.1, average(Method::PromptDtExpert)) {
-            let versus = if pd > expert { "better than" } else { "no better than" };
-            let _ = writeln!(md, "  As far as measured: Prompt Diffuser's tuned prompts score {pd:.1} against {expert:.1} for the few-shot data's own expert prompts, {versus} the prompts it learns from, and below {} ({:.1}); the probe below shows how strongly each PLM reads its prompt, which bounds every prompt method.", best.0.label(), best.1);
+            let versus = if pd > expert {
+                "better than"
+            } else {
+                "no better than"
+            };
+            let _ = writeln!(
+                md,
+                "  As far as measured: Prompt Diffuser's tuned prompts score {pd:.1} against {expert:.1} for the few-shot data's own expert prompts, {versus} the prompts it learns from, and below {} ({:.1}); the probe below shows how strongly each PLM reads its prompt, which bounds every prompt method.",
+                best.0.label(),
+                best.1
+            );
             let mut table = String::new();
-            let same_settings: Vec<&CellResult> = updates.iter().copied().filter(|c| c.cell.guidance == Guidance::Projected && c.cell.lambda == 1.0).collect();
+            let same_settings: Vec<&CellResult> = updates
+                .iter()
+                .copied()
+                .filter(|c| c.cell.guidance == Guidance::Projected && c.cell.lambda == 1.0)
+                .collect();
             let rows = update_table(&mut table, &same_settings);
             if !rows.is_empty() {
-                let _ = writeln!(md, "  What steered the tuning, from the guidance ablation's `projected` cells (this table's settings): the median step's ‖g_DT‖ as a share of ‖g_DM‖ (and the share of steps where g_DT outweighed g_DM) was {}. Where the share is small the update is mostly the diffusion loss's, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n", update_shares(&rows));
+                let _ = writeln!(
+                    md,
+                    "  What steered the tuning, from the guidance ablation's `projected` cells (this table's settings): the median step's ‖g_DT‖ as a share of ‖g_DM‖ (and the share of steps where g_DT outweighed g_DM) was {}. Where the share is small the update is mostly the diffusion loss's, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n",
+                    update_shares(&rows)
+                );
                 md.push_str(&table);
             }
         }
     }
     if let (Some(pd), Some(full)) = (pd, average(Method::PromptDtFtFull)) {
-        let _ = writeln!(md, "- Prompt-DT-FT-Full, the upper bound, is at or above Prompt Diffuser: {} ({full:.1} against {pd:.1}).", held(full >= pd));
+        let _ = writeln!(
+            md,
+            "- Prompt-DT-FT-Full, the upper bound, is at or above Prompt Diffuser: {} ({full:.1} against {pd:.1}).",
+            held(full >= pd)
+        );
     }
-    if let (Some(e), Some(r)) = (average(Method::PromptDtExpert), average(Method::PromptDtRandom)) {
-        let _ = writeln!(md, "- Expert prompts beat random ones for Prompt-DT: {} ({e:.1} against {r:.1}).", held(e > r));
+    if let (Some(e), Some(r)) = (
+        average(Method::PromptDtExpert),
+        average(Method::PromptDtRandom),
+    ) {
+        let _ = writeln!(
+            md,
+            "- Expert prompts beat random ones for Prompt-DT: {} ({e:.1} against {r:.1}).",
+            held(e > r)
+        );
     }
     for &suite in &suites {
-        if let (Some(pd), Some(expert)) = (get(suite, Method::PromptDiffuser), get(suite, Method::PromptDtExpert)) {
+        if let (Some(pd), Some(expert)) = (
+            get(suite, Method::PromptDiffuser),
+            get(suite, Method::PromptDtExpert),
+        ) {
             let (gap, spread) = compare(pd, expert);
-            let _ = writeln!(md, "- {suite}: Prompt Diffuser beats Prompt-DT with expert prompts: {} (by {gap:+.1}; {spread}).", held(gap > 0.0));
+            let _ = writeln!(
+                md,
+                "- {suite}: Prompt Diffuser beats Prompt-DT with expert prompts: {} (by {gap:+.1}; {spread}).",
+                held(gap > 0.0)
+            );
         }
     }
     md.push('\n');
@@ -379,11 +674,21 @@ fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
 
 /// For each suite of the cpu- and paper-scale results: does its Prompt-DT
 /// read the prompt? Every prompt-tuning method can only act through it.
-fn probe(md: &mut String, results: &[CellResult], config: &ReportConfig) -> Result<(), LaunchError> {
-    let mut suites: Vec<Suite> = results.iter().filter(|r| r.budget.scale != pd_model::Scale::Smoke).map(|r| r.cell.suite).collect();
+fn probe(
+    md: &mut String,
+    results: &[CellResult],
+    config: &ReportConfig,
+) -> Result<(), LaunchError> {
+    let mut suites: Vec<Suite> = results
+        .iter()
+        .filter(|r| r.budget.scale != pd_model::Scale::Smoke)
+        .map(|r| r.cell.suite)
+        .collect();
     suites.sort_by_key(|&s| pd_env::suite_index(s));
     suites.dedup();
-    let model_err = |e: pd_model::ModelError| LaunchError::Experiment { reason: format!("probing the Prompt-DT: {e}") };
+    let model_err = |e: pd_model::ModelError| LaunchError::Experiment {
+        reason: format!("probing the Prompt-DT: {e}"),
+    };
     let mut rows = Vec::new();
     for suite in suites {
         let dir = config.checkpoints.join(suite.name()).join("prompt-dt");
@@ -391,15 +696,38 @@ fn probe(md: &mut String, results: &[CellResult], config: &ReportConfig) -> Resu
             continue;
         }
         let (checkpoint, model) = pd_model::load_frozen(&dir, suite).map_err(model_err)?;
-        let datasets = pd_model::load_expert_data(&config.data, suite, &suite.test_tasks()).map_err(model_err)?;
+        let datasets = pd_model::load_expert_data(&config.data, suite, &suite.test_tasks())
+            .map_err(model_err)?;
         let refs: Vec<&pd_data::Dataset> = datasets.iter().collect();
         let p = pd_model::probe_prompts(&model, &checkpoint, &refs, 256, 0).map_err(model_err)?;
         let n = p.tasks.len();
         let own = (0..n).map(|i| p.loss[i][i]).sum::<f64>() / n as f64;
-        let others = if n > 1 { (0..n).flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| p.loss[i][j]).sum::<f64>() / (n * (n - 1)) as f64 } else { f64::NAN };
-        let spread = (0..n).map(|i| { let row = &p.loss[i]; (row.iter().copied().fold(f64::MIN, f64::max) - row.iter().copied().fold(f64::MAX, f64::min)) / row[i] }).fold(0.0, f64::max);
-        let rtg = (0..n).map(|i| (p.rtg_zeroed[i] - p.loss[i][i]).abs() / p.loss[i][i]).fold(0.0, f64::max);
-        rows.push(format!("| {suite} | `{}` | {own:.4} | {others:.4} | {:.1}% | {:.1}% |", dir.display(), 100.0 * spread, 100.0 * rtg));
+        let others = if n > 1 {
+            (0..n)
+                .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
+                .map(|(i, j)| p.loss[i][j])
+                .sum::<f64>()
+                / (n * (n - 1)) as f64
+        } else {
+            f64::NAN
+        };
+        let spread = (0..n)
+            .map(|i| {
+                let row = &p.loss[i];
+                (row.iter().copied().fold(f64::MIN, f64::max)
+                    - row.iter().copied().fold(f64::MAX, f64::min))
+                    / row[i]
+            })
+            .fold(0.0, f64::max);
+        let rtg = (0..n)
+            .map(|i| (p.rtg_zeroed[i] - p.loss[i][i]).abs() / p.loss[i][i])
+            .fold(0.0, f64::max);
+        rows.push(format!(
+            "| {suite} | `{}` | {own:.4} | {others:.4} | {:.1}% | {:.1}% |",
+            dir.display(),
+            100.0 * spread,
+            100.0 * rtg
+        ));
     }
     if rows.is_empty() {
         return Ok(());
@@ -413,36 +741,100 @@ fn probe(md: &mut String, results: &[CellResult], config: &ReportConfig) -> Resu
 }
 
 fn table2(md: &mut String, cells: &[&CellResult]) {
-    if !section(md, "Table 2: prompt initialisation × tuning data (cheetah-vel)", cells) {
+    if !section(
+        md,
+        "Table 2: prompt initialisation × tuning data (cheetah-vel)",
+        cells,
+    ) {
         return;
     }
     md.push_str("Rows: the few-shot data tuned on. Columns: the data the initial prompt (Prompt-Tuning DT) or the condition (Prompt Diffuser) comes from.\n\n");
     let methods = [Method::PromptTuningDt, Method::PromptDiffuser];
-    let _ = writeln!(md, "| dataset | {} |", methods.iter().flat_map(|m| Quality::ALL.map(|q| format!("{} ({q} init)", m.label()))).collect::<Vec<_>>().join(" | "));
+    let _ = writeln!(
+        md,
+        "| dataset | {} |",
+        methods
+            .iter()
+            .flat_map(|m| Quality::ALL.map(|q| format!("{} ({q} init)", m.label())))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
     let _ = writeln!(md, "|---|{}", "---|".repeat(6));
-    let get = |m: Method, init: Quality, data: Quality| summarise(&cells.iter().copied().filter(|c| c.cell.method == m && c.cell.init == init && c.cell.data == data).collect::<Vec<_>>());
+    let get = |m: Method, init: Quality, data: Quality| {
+        summarise(
+            &cells
+                .iter()
+                .copied()
+                .filter(|c| c.cell.method == m && c.cell.init == init && c.cell.data == data)
+                .collect::<Vec<_>>(),
+        )
+    };
     for data in Quality::ALL {
-        let row: Vec<String> = methods.iter().flat_map(|&m| Quality::ALL.map(|init| format!("{} / paper {}", ours(get(m, init, data)), theirs(paper::table2(m, init, data))))).collect();
+        let row: Vec<String> = methods
+            .iter()
+            .flat_map(|&m| {
+                Quality::ALL.map(|init| {
+                    format!(
+                        "{} / paper {}",
+                        ours(get(m, init, data)),
+                        theirs(paper::table2(m, init, data))
+                    )
+                })
+            })
+            .collect();
         let _ = writeln!(md, "| {data} | {} |", row.join(" | "));
     }
     let spread = |m: Method| -> Option<f64> {
-        let v: Vec<f64> = Quality::ALL.iter().flat_map(|&i| Quality::ALL.map(move |d| (i, d))).filter_map(|(i, d)| get(m, i, d).map(|s| s.mean)).collect();
-        (v.len() == 9).then(|| v.iter().copied().fold(f64::MIN, f64::max) - v.iter().copied().fold(f64::MAX, f64::min))
+        let v: Vec<f64> = Quality::ALL
+            .iter()
+            .flat_map(|&i| Quality::ALL.map(move |d| (i, d)))
+            .filter_map(|(i, d)| get(m, i, d).map(|s| s.mean))
+            .collect();
+        (v.len() == 9).then(|| {
+            v.iter().copied().fold(f64::MIN, f64::max) - v.iter().copied().fold(f64::MAX, f64::min)
+        })
     };
-    if let (Some(p), Some(d)) = (spread(Method::PromptTuningDt), spread(Method::PromptDiffuser)) {
-        let _ = writeln!(md, "\n- Prompt Diffuser is less sensitive to initialisation and data than Prompt-Tuning DT (range of the nine returns): {} ({d:.1} against {p:.1}).", held(d < p));
+    if let (Some(p), Some(d)) = (
+        spread(Method::PromptTuningDt),
+        spread(Method::PromptDiffuser),
+    ) {
+        let _ = writeln!(
+            md,
+            "\n- Prompt Diffuser is less sensitive to initialisation and data than Prompt-Tuning DT (range of the nine returns): {} ({d:.1} against {p:.1}).",
+            held(d < p)
+        );
     }
     md.push('\n');
 }
 
 /// One bar per variant and suite: the normalised score minus `dm`'s.
 fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), LaunchError> {
-    if !section(md, "Guidance ablation: the four update variants, relative to `dm`", cells) {
+    if !section(
+        md,
+        "Guidance ablation: the four update variants, relative to `dm`",
+        cells,
+    ) {
         return Ok(());
     }
-    let suites: Vec<Suite> = Experiment::Guidance.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
-    let get = |s: Suite, g: Guidance| summarise(&cells.iter().copied().filter(|c| c.cell.suite == s && c.cell.guidance == g).collect::<Vec<_>>());
-    let _ = writeln!(md, "| suite | {} | projected − dm |", Guidance::ALL.map(|g| format!("`{g}`")).join(" | "));
+    let suites: Vec<Suite> = Experiment::Guidance
+        .suites()
+        .into_iter()
+        .filter(|s| cells.iter().any(|c| c.cell.suite == *s))
+        .collect();
+    let get = |s: Suite, g: Guidance| {
+        summarise(
+            &cells
+                .iter()
+                .copied()
+                .filter(|c| c.cell.suite == s && c.cell.guidance == g)
+                .collect::<Vec<_>>(),
+        )
+    };
+    let _ = writeln!(
+        md,
+        "| suite | {} | projected − dm |",
+        Guidance::ALL.map(|g| format!("`{g}`")).join(" | ")
+    );
     let _ = writeln!(md, "|---|{}---|", "---|".repeat(4));
     let mut bars = Vec::new();
     for &suite in &suites {
@@ -450,22 +842,54 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
         let row = Guidance::ALL.map(|g| ours(get(suite, g)));
         let delta = |g: Guidance| -> Option<f64> {
             let (a, b) = (get(suite, g)?, dm?);
-            Some(a.normalised.zip(b.normalised).map_or(a.mean - b.mean, |(x, y)| x - y))
+            Some(
+                a.normalised
+                    .zip(b.normalised)
+                    .map_or(a.mean - b.mean, |(x, y)| x - y),
+            )
         };
-        let _ = writeln!(md, "| {suite} | {} | {} |", row.join(" | "), delta(Guidance::Projected).map_or("-".into(), |d| format!("{d:+.2}")));
+        let _ = writeln!(
+            md,
+            "| {suite} | {} | {} |",
+            row.join(" | "),
+            delta(Guidance::Projected).map_or("-".into(), |d| format!("{d:+.2}"))
+        );
         bars.push((suite, Guidance::ALL.map(delta)));
     }
-    let projected_best: Vec<bool> = suites.iter().filter_map(|&s| {
-        let scores: Option<Vec<f64>> = Guidance::ALL.iter().map(|&g| get(s, g).map(|x| x.normalised.unwrap_or(x.mean))).collect();
-        scores.map(|v| v[3] >= v.iter().copied().fold(f64::MIN, f64::max))
-    }).collect();
-    let _ = writeln!(md, "\n- Projected guidance is the best variant in every suite: {} (best in {} of {} suites).\n", held(!projected_best.is_empty() && projected_best.iter().all(|&b| b)), projected_best.iter().filter(|&&b| b).count(), projected_best.len());
+    let projected_best: Vec<bool> = suites
+        .iter()
+        .filter_map(|&s| {
+            let scores: Option<Vec<f64>> = Guidance::ALL
+                .iter()
+                .map(|&g| get(s, g).map(|x| x.normalised.unwrap_or(x.mean)))
+                .collect();
+            scores.map(|v| v[3] >= v.iter().copied().fold(f64::MIN, f64::max))
+        })
+        .collect();
+    let _ = writeln!(
+        md,
+        "\n- Projected guidance is the best variant in every suite: {} (best in {} of {} suites).\n",
+        held(!projected_best.is_empty() && projected_best.iter().all(|&b| b)),
+        projected_best.iter().filter(|&&b| b).count(),
+        projected_best.len()
+    );
     let rows = update_table(md, cells);
     if !rows.is_empty() {
-        let _ = writeln!(md, "With `projected`, the median step's ‖g_DT‖ as a share of ‖g_DM‖ (and the share of steps where g_DT outweighed g_DM): {}. Where it is small the diffusion loss steers the tuning; `dt` follows the PLM's loss alone.\n", update_shares(&rows));
+        let _ = writeln!(
+            md,
+            "With `projected`, the median step's ‖g_DT‖ as a share of ‖g_DM‖ (and the share of steps where g_DT outweighed g_DM): {}. Where it is small the diffusion loss steers the tuning; `dt` follows the PLM's loss alone.\n",
+            update_shares(&rows)
+        );
     }
     let path = plots.join("guidance.png");
-    draw_bars(&path, "Guidance variants: normalised score minus dm's", &bars).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
+    draw_bars(
+        &path,
+        "Guidance variants: normalised score minus dm's",
+        &bars,
+    )
+    .map_err(|e| LaunchError::Experiment {
+        reason: format!("drawing {}: {e}", path.display()),
+    })?;
     md.push_str("![guidance](plots/guidance.png)\n\n");
     Ok(())
 }
@@ -478,13 +902,20 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
 /// each suite's `projected` row, the median ratio ‖g_DT‖/‖g_DM‖ and the
 /// share of steps where g_DT outweighed g_DM.
 fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)> {
-    let mut groups: BTreeMap<(usize, usize, u64, usize), Vec<crate::experiment::GuidanceSummary>> = BTreeMap::new();
+    let mut groups: BTreeMap<(usize, usize, u64, usize), Vec<crate::experiment::GuidanceSummary>> =
+        BTreeMap::new();
     let suites = Experiment::Table1.suites();
     for c in cells {
         if let (Some(g), Some(s)) = (c.guidance, suites.iter().position(|&s| s == c.cell.suite)) {
-            let variant = Guidance::ALL.iter().position(|&v| v == c.cell.guidance).expect("a variant");
+            let variant = Guidance::ALL
+                .iter()
+                .position(|&v| v == c.cell.guidance)
+                .expect("a variant");
             let steps = c.cell.tuning_steps(&c.budget);
-            groups.entry((s, variant, c.cell.lambda.to_bits(), steps)).or_default().push(g);
+            groups
+                .entry((s, variant, c.cell.lambda.to_bits(), steps))
+                .or_default()
+                .push(g);
         }
     }
     let mut projected = Vec::new();
@@ -494,12 +925,37 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
     md.push_str("What the guided update did: per cell the median over its tuning steps of each gradient's norm (the gradient through the reverse chain spikes on some steps), the largest ‖g_DT‖, the share of steps where ‖g_DT‖ > ‖g_DM‖, the mean cosines, how often the projection fired, and ‖∂L_DT/∂x⁰‖, L_DT's gradient in the sampled prompts, whose ratio to ‖g_DT‖ is the reverse chain's gain (\"-\" for cells made before it was recorded); then the median (norms, ratios) or mean (the rest) over the cells. `pd tune diffuser` prints the per-step numbers.\n\n");
     md.push_str("| suite | variant | λ | tuning steps | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM | ‖∂L_DT/∂x⁰‖ | chain gain ‖g_DT‖/‖∂L_DT/∂x⁰‖ |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for ((s, v, lambda, steps), gs) in &groups {
-        let mean = |f: &dyn Fn(&crate::experiment::GuidanceSummary) -> f64| gs.iter().map(f).sum::<f64>() / gs.len() as f64;
-        let both = gs.iter().all(|g| g.dm_norm_median > 0.0 && g.dt_norm_median > 0.0);
-        let ratio = both.then(|| median(gs.iter().map(|g| g.dt_norm_median / g.dm_norm_median).collect()));
-        let angle = gs.iter().all(|g| g.dm_norm_median > 0.0).then(|| mean(&|g| g.merged_dm_cosine).clamp(-1.0, 1.0).acos().to_degrees());
-        let prompt_norms: Option<Vec<f64>> = gs.iter().map(|g| g.prompt_norm_median.filter(|&n| n > 0.0)).collect();
-        let gain = prompt_norms.as_ref().map(|n| median(gs.iter().zip(n).map(|(g, n)| g.dt_norm_median / n).collect()));
+        let mean = |f: &dyn Fn(&crate::experiment::GuidanceSummary) -> f64| {
+            gs.iter().map(f).sum::<f64>() / gs.len() as f64
+        };
+        let both = gs
+            .iter()
+            .all(|g| g.dm_norm_median > 0.0 && g.dt_norm_median > 0.0);
+        let ratio = both.then(|| {
+            median(
+                gs.iter()
+                    .map(|g| g.dt_norm_median / g.dm_norm_median)
+                    .collect(),
+            )
+        });
+        let angle = gs.iter().all(|g| g.dm_norm_median > 0.0).then(|| {
+            mean(&|g| g.merged_dm_cosine)
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees()
+        });
+        let prompt_norms: Option<Vec<f64>> = gs
+            .iter()
+            .map(|g| g.prompt_norm_median.filter(|&n| n > 0.0))
+            .collect();
+        let gain = prompt_norms.as_ref().map(|n| {
+            median(
+                gs.iter()
+                    .zip(n)
+                    .map(|(g, n)| g.dt_norm_median / n)
+                    .collect(),
+            )
+        });
         let prompt_norm = prompt_norms.map(median);
         let text = |x: Option<String>| x.unwrap_or_else(|| "-".into());
         let _ = writeln!(
@@ -531,25 +987,71 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
 
 /// "cheetah-vel 34 % (7 % of steps)"-style list of [`update_table`]'s rows.
 fn update_shares(rows: &[(Suite, f64, f64)]) -> String {
-    rows.iter().map(|(suite, ratio, larger)| format!("{suite} {:.0} % ({:.0} % of its steps)", 100.0 * ratio, 100.0 * larger)).collect::<Vec<_>>().join(", ")
+    rows.iter()
+        .map(|(suite, ratio, larger)| {
+            format!(
+                "{suite} {:.0} % ({:.0} % of its steps)",
+                100.0 * ratio,
+                100.0 * larger
+            )
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 fn ood(md: &mut String, cells: &[&CellResult]) {
-    if !section(md, "Out of distribution (ant-dir-ood), few-shot and zero-shot", cells) {
+    if !section(
+        md,
+        "Out of distribution (ant-dir-ood), few-shot and zero-shot",
+        cells,
+    ) {
         return;
     }
     let _ = writeln!(md, "| method | setting | here | paper |\n|---|---|---|---|");
-    let get = |method: Method, zero_shot: bool| summarise(&cells.iter().copied().filter(|c| c.cell.method == method && c.cell.zero_shot == zero_shot).collect::<Vec<_>>());
-    for (method, zero_shot) in [(Method::PromptDtExpert, false), (Method::PromptTuningDt, false), (Method::PromptDiffuser, false), (Method::PromptDiffuser, true)] {
-        let _ = writeln!(md, "| {} | {} | {} | {} |", method.label(), if zero_shot { "zero-shot" } else { "few-shot" }, ours(get(method, zero_shot)), theirs(paper::ood(method, zero_shot)));
+    let get = |method: Method, zero_shot: bool| {
+        summarise(
+            &cells
+                .iter()
+                .copied()
+                .filter(|c| c.cell.method == method && c.cell.zero_shot == zero_shot)
+                .collect::<Vec<_>>(),
+        )
+    };
+    for (method, zero_shot) in [
+        (Method::PromptDtExpert, false),
+        (Method::PromptTuningDt, false),
+        (Method::PromptDiffuser, false),
+        (Method::PromptDiffuser, true),
+    ] {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} |",
+            method.label(),
+            if zero_shot { "zero-shot" } else { "few-shot" },
+            ours(get(method, zero_shot)),
+            theirs(paper::ood(method, zero_shot))
+        );
     }
     md.push('\n');
-    if let (Some(pd), Some(expert), Some(tuning)) = (get(Method::PromptDiffuser, false), get(Method::PromptDtExpert, false), get(Method::PromptTuningDt, false)) {
-        let ((over_expert, expert_spread), (over_tuning, tuning_spread)) = (compare(pd, expert), compare(pd, tuning));
-        let _ = writeln!(md, "- Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: {} (by {over_expert:+.1}, {expert_spread}; by {over_tuning:+.1}, {tuning_spread}).", held(over_expert > 0.0 && over_tuning > 0.0));
+    if let (Some(pd), Some(expert), Some(tuning)) = (
+        get(Method::PromptDiffuser, false),
+        get(Method::PromptDtExpert, false),
+        get(Method::PromptTuningDt, false),
+    ) {
+        let ((over_expert, expert_spread), (over_tuning, tuning_spread)) =
+            (compare(pd, expert), compare(pd, tuning));
+        let _ = writeln!(
+            md,
+            "- Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: {} (by {over_expert:+.1}, {expert_spread}; by {over_tuning:+.1}, {tuning_spread}).",
+            held(over_expert > 0.0 && over_tuning > 0.0)
+        );
     }
     if let Some(score) = get(Method::PromptDiffuser, true).and_then(|s| s.normalised) {
-        let _ = writeln!(md, "- Zero-shot, Prompt Diffuser's prompts do better than uniform random actions (a normalised score above 0): {} ({score:.1}).", held(score > 0.0));
+        let _ = writeln!(
+            md,
+            "- Zero-shot, Prompt Diffuser's prompts do better than uniform random actions (a normalised score above 0): {} ({score:.1}).",
+            held(score > 0.0)
+        );
     }
     md.push('\n');
 }
@@ -561,36 +1063,89 @@ fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), La
     let _ = writeln!(md, "| λ | here |\n|---|---|");
     let mut points = Vec::new();
     for lambda in Experiment::LAMBDAS {
-        let s = summarise(&cells.iter().copied().filter(|c| c.cell.lambda == lambda).collect::<Vec<_>>());
+        let s = summarise(
+            &cells
+                .iter()
+                .copied()
+                .filter(|c| c.cell.lambda == lambda)
+                .collect::<Vec<_>>(),
+        );
         let _ = writeln!(md, "| {lambda} | {} |", ours(s));
         if let Some(s) = s {
-            points.push((lambda, s.normalised.unwrap_or(s.mean), s.normalised_std.unwrap_or(s.std)));
+            points.push((
+                lambda,
+                s.normalised.unwrap_or(s.mean),
+                s.normalised_std.unwrap_or(s.std),
+            ));
         }
     }
     if let Some(best) = points.iter().max_by(|a, b| a.1.total_cmp(&b.1)) {
-        let _ = writeln!(md, "\nThe best λ here is {} (the paper uses λ = 1 throughout).\n", best.0);
+        let _ = writeln!(
+            md,
+            "\nThe best λ here is {} (the paper uses λ = 1 throughout).\n",
+            best.0
+        );
     }
     let path = plots.join("lambda.png");
-    draw_line(&path, "λ sweep: normalised score (± std over seeds)", "λ", &points).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
+    draw_line(
+        &path,
+        "λ sweep: normalised score (± std over seeds)",
+        "λ",
+        &points,
+    )
+    .map_err(|e| LaunchError::Experiment {
+        reason: format!("drawing {}: {e}", path.display()),
+    })?;
     md.push_str("![lambda](plots/lambda.png)\n\n");
     Ok(())
 }
 
 fn generator(md: &mut String, cells: &[&CellResult]) {
-    if !section(md, "Generator ablation: diffusion against a VAE of about the same size", cells) {
+    if !section(
+        md,
+        "Generator ablation: diffusion against a VAE of about the same size",
+        cells,
+    ) {
         return;
     }
     md.push_str("Both are pre-trained by their generative loss alone (L_DM, or the VAE's negative ELBO) on the training tasks and tuned with projected guidance on the task's few-shot data; the VAE's hidden width is the widest with no more weights than the diffuser's ε_θ.\n\n");
-    let suites: Vec<Suite> = Experiment::Generator.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
-    let of = |s: Suite, g: GeneratorKind| cells.iter().copied().filter(|c| c.cell.suite == s && c.cell.generator == g).collect::<Vec<_>>();
-    let size = |s: Suite, g: GeneratorKind| of(s, g).iter().find_map(|c| c.tuning.map(|t| t.tuned_parameters.to_string())).unwrap_or_else(|| "-".into());
-    let _ = writeln!(md, "| suite | diffusion | VAE | diffusion − VAE | weights (diffusion / VAE) |\n|---|---|---|---|---|");
+    let suites: Vec<Suite> = Experiment::Generator
+        .suites()
+        .into_iter()
+        .filter(|s| cells.iter().any(|c| c.cell.suite == *s))
+        .collect();
+    let of = |s: Suite, g: GeneratorKind| {
+        cells
+            .iter()
+            .copied()
+            .filter(|c| c.cell.suite == s && c.cell.generator == g)
+            .collect::<Vec<_>>()
+    };
+    let size = |s: Suite, g: GeneratorKind| {
+        of(s, g)
+            .iter()
+            .find_map(|c| c.tuning.map(|t| t.tuned_parameters.to_string()))
+            .unwrap_or_else(|| "-".into())
+    };
+    let _ = writeln!(
+        md,
+        "| suite | diffusion | VAE | diffusion − VAE | weights (diffusion / VAE) |\n|---|---|---|---|---|"
+    );
     let mut wins = Vec::new();
     for &suite in &suites {
-        let (d, v) = (summarise(&of(suite, GeneratorKind::Diffusion)), summarise(&of(suite, GeneratorKind::Vae)));
+        let (d, v) = (
+            summarise(&of(suite, GeneratorKind::Diffusion)),
+            summarise(&of(suite, GeneratorKind::Vae)),
+        );
         let gap = d.zip(v).map(|(d, v)| {
             let (a, b, spread) = match (d.normalised, v.normalised) {
-                (Some(a), Some(b)) => (a, b, d.normalised_std.unwrap_or(0.0).max(v.normalised_std.unwrap_or(0.0))),
+                (Some(a), Some(b)) => (
+                    a,
+                    b,
+                    d.normalised_std
+                        .unwrap_or(0.0)
+                        .max(v.normalised_std.unwrap_or(0.0)),
+                ),
                 _ => (d.mean, v.mean, d.std.max(v.std)),
             };
             wins.push(a > b);
@@ -603,9 +1158,23 @@ fn generator(md: &mut String, cells: &[&CellResult]) {
             };
             format!("{:+.2}{note}", a - b)
         });
-        let _ = writeln!(md, "| {suite} | {} | {} | {} | {} / {} |", ours(d), ours(v), gap.unwrap_or_else(|| "-".into()), size(suite, GeneratorKind::Diffusion), size(suite, GeneratorKind::Vae));
+        let _ = writeln!(
+            md,
+            "| {suite} | {} | {} | {} | {} / {} |",
+            ours(d),
+            ours(v),
+            gap.unwrap_or_else(|| "-".into()),
+            size(suite, GeneratorKind::Diffusion),
+            size(suite, GeneratorKind::Vae)
+        );
     }
-    let _ = writeln!(md, "\n- The diffusion generator beats the VAE in every suite: {} (in {} of {} suites).\n", held(!wins.is_empty() && wins.iter().all(|&w| w)), wins.iter().filter(|&&w| w).count(), wins.len());
+    let _ = writeln!(
+        md,
+        "\n- The diffusion generator beats the VAE in every suite: {} (in {} of {} suites).\n",
+        held(!wins.is_empty() && wins.iter().all(|&w| w)),
+        wins.iter().filter(|&&w| w).count(),
+        wins.len()
+    );
 }
 
 fn prompt_length(md: &mut String, cells: &[&CellResult]) {
@@ -614,23 +1183,56 @@ fn prompt_length(md: &mut String, cells: &[&CellResult]) {
     }
     md.push_str("The same frozen Prompt-DT (pre-trained with K* = 5; it has no positional embedding, so it reads any K*) prompted with K* tokens: expert prompts from the task's few-shot data, or Prompt Diffuser's, pre-trained and tuned for that K*.\n\n");
     let lengths = Experiment::PROMPT_LENGTHS;
-    let _ = writeln!(md, "| suite | method | {} |\n|---|---|{}", lengths.map(|k| format!("K* = {k}")).join(" | "), "---|".repeat(lengths.len()));
-    let suites: Vec<Suite> = Experiment::PromptLength.suites().into_iter().filter(|s| cells.iter().any(|c| c.cell.suite == *s)).collect();
+    let _ = writeln!(
+        md,
+        "| suite | method | {} |\n|---|---|{}",
+        lengths.map(|k| format!("K* = {k}")).join(" | "),
+        "---|".repeat(lengths.len())
+    );
+    let suites: Vec<Suite> = Experiment::PromptLength
+        .suites()
+        .into_iter()
+        .filter(|s| cells.iter().any(|c| c.cell.suite == *s))
+        .collect();
     let mut verdicts = Vec::new();
     for &suite in &suites {
-        let of = |m: Method, k: usize| summarise(&cells.iter().copied().filter(|c| c.cell.suite == suite && c.cell.method == m && c.cell.prompt_len == k).collect::<Vec<_>>());
+        let of = |m: Method, k: usize| {
+            summarise(
+                &cells
+                    .iter()
+                    .copied()
+                    .filter(|c| {
+                        c.cell.suite == suite && c.cell.method == m && c.cell.prompt_len == k
+                    })
+                    .collect::<Vec<_>>(),
+            )
+        };
         for method in [Method::PromptDtExpert, Method::PromptDiffuser] {
-            let _ = writeln!(md, "| {suite} | {} | {} |", method.label(), lengths.map(|k| ours(of(method, k))).join(" | "));
+            let _ = writeln!(
+                md,
+                "| {suite} | {} | {} |",
+                method.label(),
+                lengths.map(|k| ours(of(method, k))).join(" | ")
+            );
         }
         for k in lengths {
-            if let (Some(pd), Some(dt)) = (of(Method::PromptDiffuser, k), of(Method::PromptDtExpert, k)) {
+            if let (Some(pd), Some(dt)) =
+                (of(Method::PromptDiffuser, k), of(Method::PromptDtExpert, k))
+            {
                 let (gap, spread) = compare(pd, dt);
-                verdicts.push((gap >= 0.0, format!("{suite} K* = {k}: {gap:+.2} ({spread})")));
+                verdicts.push((
+                    gap >= 0.0,
+                    format!("{suite} K* = {k}: {gap:+.2} ({spread})"),
+                ));
             }
         }
     }
     let (verdict, ahead, gaps) = tally(&verdicts);
-    let _ = writeln!(md, "\n- Prompt Diffuser scores at or above Prompt-DT's expert prompts at every K*: {verdict} ({ahead} of {}; Prompt Diffuser − Prompt-DT: {gaps}).\n", verdicts.len());
+    let _ = writeln!(
+        md,
+        "\n- Prompt Diffuser scores at or above Prompt-DT's expert prompts at every K*: {verdict} ({ahead} of {}; Prompt Diffuser − Prompt-DT: {gaps}).\n",
+        verdicts.len()
+    );
 }
 
 /// A claim over several comparisons, each (whether it went the claim's
@@ -638,7 +1240,11 @@ fn prompt_length(md: &mut String, cells: &[&CellResult]) {
 fn tally(verdicts: &[(bool, String)]) -> (&'static str, usize, String) {
     let ahead = verdicts.iter().filter(|(yes, _)| *yes).count();
     let gaps: Vec<&str> = verdicts.iter().map(|(_, text)| text.as_str()).collect();
-    (held(!verdicts.is_empty() && ahead == verdicts.len()), ahead, gaps.join("; "))
+    (
+        held(!verdicts.is_empty() && ahead == verdicts.len()),
+        ahead,
+        gaps.join("; "),
+    )
 }
 
 fn tuning_length(md: &mut String, cells: &[&CellResult]) {
@@ -646,15 +1252,37 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
         return;
     }
     let high = Experiment::TUNING_LAMBDA;
-    let _ = writeln!(md, "The committed pre-trained diffuser tuned for each row's steps (instead of the budget's) with the diffusion loss alone (`dm`) or with projected guidance at λ = 1, and at the longest length also at λ = {high} (the λ sweep's largest), against Prompt-DT with the task's expert prompts (untuned: the same in every row).\n");
-    let of = |m: Method, g: Option<Guidance>, lambda: f64, steps: Option<usize>| cells.iter().copied().filter(|c| c.cell.method == m && g.is_none_or(|g| c.cell.guidance == g) && c.cell.lambda == lambda && c.cell.tune_steps == steps).collect::<Vec<_>>();
+    let _ = writeln!(
+        md,
+        "The committed pre-trained diffuser tuned for each row's steps (instead of the budget's) with the diffusion loss alone (`dm`) or with projected guidance at λ = 1, and at the longest length also at λ = {high} (the λ sweep's largest), against Prompt-DT with the task's expert prompts (untuned: the same in every row).\n"
+    );
+    let of = |m: Method, g: Option<Guidance>, lambda: f64, steps: Option<usize>| {
+        cells
+            .iter()
+            .copied()
+            .filter(|c| {
+                c.cell.method == m
+                    && g.is_none_or(|g| c.cell.guidance == g)
+                    && c.cell.lambda == lambda
+                    && c.cell.tune_steps == steps
+            })
+            .collect::<Vec<_>>()
+    };
     let expert = summarise(&of(Method::PromptDtExpert, None, 1.0, None));
     let _ = writeln!(md, "Prompt-DT with expert prompts: {}.\n", ours(expert));
-    let _ = writeln!(md, "| tuning steps | `dm` | `projected` | projected − dm | projected − expert prompts | `projected`, λ = {high} | λ = {high} − dm | λ = {high} − expert prompts |\n|---|---|---|---|---|---|---|---|");
-    let steps: std::collections::BTreeSet<usize> = cells.iter().filter_map(|c| c.cell.tune_steps).collect();
+    let _ = writeln!(
+        md,
+        "| tuning steps | `dm` | `projected` | projected − dm | projected − expert prompts | `projected`, λ = {high} | λ = {high} − dm | λ = {high} − expert prompts |\n|---|---|---|---|---|---|---|---|"
+    );
+    let steps: std::collections::BTreeSet<usize> =
+        cells.iter().filter_map(|c| c.cell.tune_steps).collect();
     let longest = steps.last().copied();
-    let runs = cells.iter().filter(|c| c.cell.method == Method::PromptDtExpert).count();
-    let (mut over_dm, mut over_expert, mut high_over_dm, mut high_over_expert) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let runs = cells
+        .iter()
+        .filter(|c| c.cell.method == Method::PromptDtExpert)
+        .count();
+    let (mut over_dm, mut over_expert, mut high_over_dm, mut high_over_expert) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for &n in &steps {
         // A column a stopped run left part-done would be averaged over other tasks than the expert prompts':
         // it is shown by its count alone and compared with nothing.
@@ -667,7 +1295,8 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
                 (summary, ours(summary))
             }
         };
-        let ((dm, dm_text), (projected, projected_text)) = (column(Guidance::Dm, 1.0), column(Guidance::Projected, 1.0));
+        let ((dm, dm_text), (projected, projected_text)) =
+            (column(Guidance::Dm, 1.0), column(Guidance::Projected, 1.0));
         let gap = |a: Option<Summary>, b: Option<Summary>, verdicts: &mut Vec<(bool, String)>| {
             a.zip(b).map_or("-".to_string(), |(a, b)| {
                 let (gap, spread) = compare(a, b);
@@ -675,75 +1304,189 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
                 format!("{gap:+.2} ({spread})")
             })
         };
-        let (to_dm, to_expert) = (gap(projected, dm, &mut over_dm), gap(projected, expert, &mut over_expert));
+        let (to_dm, to_expert) = (
+            gap(projected, dm, &mut over_dm),
+            gap(projected, expert, &mut over_expert),
+        );
         let (high_text, high_to_dm, high_to_expert) = if Some(n) == longest {
             let (summary, text) = column(Guidance::Projected, high);
-            (text, gap(summary, dm, &mut high_over_dm), gap(summary, expert, &mut high_over_expert))
+            (
+                text,
+                gap(summary, dm, &mut high_over_dm),
+                gap(summary, expert, &mut high_over_expert),
+            )
         } else {
             ("not run".to_string(), "-".to_string(), "-".to_string())
         };
-        let _ = writeln!(md, "| {n} | {dm_text} | {projected_text} | {to_dm} | {to_expert} | {high_text} | {high_to_dm} | {high_to_expert} |");
+        let _ = writeln!(
+            md,
+            "| {n} | {dm_text} | {projected_text} | {to_dm} | {to_expert} | {high_text} | {high_to_dm} | {high_to_expert} |"
+        );
     }
     let claim = |verdicts: &[(bool, String)]| {
         let (verdict, ahead, gaps) = tally(verdicts);
         format!("{verdict} ({ahead} of {} lengths: {gaps})", verdicts.len())
     };
-    let _ = writeln!(md, "\n- `projected` beats `dm` at every tuning length where both are finished: {}.", claim(&over_dm));
-    let _ = writeln!(md, "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length where `projected` is finished: {}.", claim(&over_expert));
+    let _ = writeln!(
+        md,
+        "\n- `projected` beats `dm` at every tuning length where both are finished: {}.",
+        claim(&over_dm)
+    );
+    let _ = writeln!(
+        md,
+        "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length where `projected` is finished: {}.",
+        claim(&over_expert)
+    );
     if high_over_expert.is_empty() {
-        let _ = writeln!(md, "- `projected` at λ = {high} is not finished: it is judged once all its cells are.\n");
+        let _ = writeln!(
+            md,
+            "- `projected` at λ = {high} is not finished: it is judged once all its cells are.\n"
+        );
     } else {
-        let _ = writeln!(md, "- At the longest tuning length, `projected` at λ = {high} beats `dm`: {}; and Prompt-DT's expert prompts: {}.\n", claim(&high_over_dm), claim(&high_over_expert));
+        let _ = writeln!(
+            md,
+            "- At the longest tuning length, `projected` at λ = {high} beats `dm`: {}; and Prompt-DT's expert prompts: {}.\n",
+            claim(&high_over_dm),
+            claim(&high_over_expert)
+        );
     }
     // How far λ moves the update off g_DM at each length: the mechanism behind the rows above.
-    update_table(md, &cells.iter().copied().filter(|c| c.cell.method == Method::PromptDiffuser && c.cell.guidance == Guidance::Projected).collect::<Vec<_>>());
+    update_table(
+        md,
+        &cells
+            .iter()
+            .copied()
+            .filter(|c| {
+                c.cell.method == Method::PromptDiffuser && c.cell.guidance == Guidance::Projected
+            })
+            .collect::<Vec<_>>(),
+    );
 }
 
 /// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.
-fn denoising(md: &mut String, suite: Suite, task: usize, diffuser: &Path, data: &Path, plots: &Path) -> Result<(), LaunchError> {
+fn denoising(
+    md: &mut String,
+    suite: Suite,
+    task: usize,
+    diffuser: &Path,
+    data: &Path,
+    plots: &Path,
+) -> Result<(), LaunchError> {
     use pd_prompt::{Condition, DiffuserPrompts, PromptBackend};
     use pd_protocol::{GeneratorId, Message, Prompt, PromptRequest};
     let mut backend = DiffuserPrompts::new(diffuser, data, Quality::Expert, Condition::FewShot, 0);
     let index = pd_env::suite_index(suite);
     let mut frames: Vec<(u32, Vec<f32>, usize)> = Vec::new();
     let mut prompt = Prompt::zeroed();
-    backend.generate(&PromptRequest::new(0, index, task as u32, 0.0, pd_data::PROMPT_LEN, GeneratorId::Diffuser)?, &mut |f| {
-        frames.push((f.k, f.values().to_vec(), f.obs_dim() + f.act_dim() + 1));
-        Ok(())
-    }, &mut prompt)?;
-    let Some(&(total, _, width)) = frames.first() else { return Ok(()) };
+    backend.generate(
+        &PromptRequest::new(
+            0,
+            index,
+            task as u32,
+            0.0,
+            pd_data::PROMPT_LEN,
+            GeneratorId::Diffuser,
+        )?,
+        &mut |f| {
+            frames.push((f.k, f.values().to_vec(), f.obs_dim() + f.act_dim() + 1));
+            Ok(())
+        },
+        &mut prompt,
+    )?;
+    let Some(&(total, _, width)) = frames.first() else {
+        return Ok(());
+    };
     let tokens = frames[0].1.len() / width;
-    let series = |column: usize| -> Vec<Vec<(f64, f64)>> { (0..tokens).map(|t| frames.iter().map(|(k, v, _)| (f64::from(total - k), f64::from(v[t * width + column]))).collect()).collect() };
+    let series = |column: usize| -> Vec<Vec<(f64, f64)>> {
+        (0..tokens)
+            .map(|t| {
+                frames
+                    .iter()
+                    .map(|(k, v, _)| (f64::from(total - k), f64::from(v[t * width + column])))
+                    .collect()
+            })
+            .collect()
+    };
     let path = plots.join("denoising.png");
-    draw_chains(&path, &format!("Denoising a {suite} task {task} prompt: reward token (top), first state value (bottom)"), &series(width - 1), &series(0)).map_err(|e| LaunchError::Experiment { reason: format!("drawing {}: {e}", path.display()) })?;
-    let _ = writeln!(md, "## The denoising process\n\nThe reverse chain of the diffuser in `{}` answering a prompt request for {suite} task {task} (seed 0): x^k de-normalised, one line per prompt token, from pure noise (step 0, k = N) to the prompt (step N = {total}).\n\n![denoising](plots/denoising.png)\n", diffuser.display());
+    draw_chains(
+        &path,
+        &format!(
+            "Denoising a {suite} task {task} prompt: reward token (top), first state value (bottom)"
+        ),
+        &series(width - 1),
+        &series(0),
+    )
+    .map_err(|e| LaunchError::Experiment {
+        reason: format!("drawing {}: {e}", path.display()),
+    })?;
+    let _ = writeln!(
+        md,
+        "## The denoising process\n\nThe reverse chain of the diffuser in `{}` answering a prompt request for {suite} task {task} (seed 0): x^k de-normalised, one line per prompt token, from pure noise (step 0, k = N) to the prompt (step N = {total}).\n\n![denoising](plots/denoising.png)\n",
+        diffuser.display()
+    );
     Ok(())
 }
 
 type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
-const PALETTE: [RGBColor; 5] = [RGBColor(31, 119, 180), RGBColor(255, 127, 14), RGBColor(44, 160, 44), RGBColor(214, 39, 40), RGBColor(148, 103, 189)];
+const PALETTE: [RGBColor; 5] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+];
 
 fn draw_bars(path: &Path, title: &str, bars: &[(Suite, [Option<f64>; 4])]) -> DrawResult {
     let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
     root.fill(&WHITE)?;
-    let values: Vec<f64> = bars.iter().flat_map(|(_, v)| v.iter().flatten().copied()).collect();
-    let (lo, hi) = (values.iter().copied().fold(0.0, f64::min), values.iter().copied().fold(0.0, f64::max));
+    let values: Vec<f64> = bars
+        .iter()
+        .flat_map(|(_, v)| v.iter().flatten().copied())
+        .collect();
+    let (lo, hi) = (
+        values.iter().copied().fold(0.0, f64::min),
+        values.iter().copied().fold(0.0, f64::max),
+    );
     let pad = ((hi - lo) * 0.15).max(0.5);
-    let mut chart = ChartBuilder::on(&root).caption(title, ("sans-serif", 22)).margin(15).x_label_area_size(40).y_label_area_size(60).build_cartesian_2d(0.0..bars.len() as f64, (lo - pad)..(hi + pad))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..bars.len() as f64, (lo - pad)..(hi + pad))?;
     let names: Vec<String> = bars.iter().map(|(s, _)| s.to_string()).collect();
-    chart.configure_mesh().disable_x_mesh().x_labels(bars.len() * 2 + 1).x_label_formatter(&|x| {
-        let i = x.floor() as usize;
-        if (x - x.floor() - 0.5).abs() < 0.26 { names.get(i).cloned().unwrap_or_default() } else { String::new() }
-    }).y_desc("normalised score − dm").draw()?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(bars.len() * 2 + 1)
+        .x_label_formatter(&|x| {
+            let i = x.floor() as usize;
+            if (x - x.floor() - 0.5).abs() < 0.26 {
+                names.get(i).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .y_desc("normalised score − dm")
+        .draw()?;
     for (g, guidance) in Guidance::ALL.iter().enumerate() {
         let color = PALETTE[g];
-        chart.draw_series(bars.iter().enumerate().filter_map(|(i, (_, v))| v[g].map(|y| {
-            let x0 = i as f64 + 0.1 + 0.2 * g as f64;
-            Rectangle::new([(x0, 0.0), (x0 + 0.18, y)], color.filled())
-        })))?.label(guidance.name()).legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], color.filled()));
+        chart
+            .draw_series(bars.iter().enumerate().filter_map(|(i, (_, v))| {
+                v[g].map(|y| {
+                    let x0 = i as f64 + 0.1 + 0.2 * g as f64;
+                    Rectangle::new([(x0, 0.0), (x0 + 0.18, y)], color.filled())
+                })
+            }))?
+            .label(guidance.name())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], color.filled()));
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
     root.present()?;
     Ok(())
 }
@@ -751,19 +1494,48 @@ fn draw_bars(path: &Path, title: &str, bars: &[(Suite, [Option<f64>; 4])]) -> Dr
 fn draw_line(path: &Path, title: &str, x_desc: &str, points: &[(f64, f64, f64)]) -> DrawResult {
     let root = BitMapBackend::new(path, (800, 450)).into_drawing_area();
     root.fill(&WHITE)?;
-    let (lo, hi) = points.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &(_, y, s)| (lo.min(y - s), hi.max(y + s)));
+    let (lo, hi) = points
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(lo, hi), &(_, y, s)| {
+            (lo.min(y - s), hi.max(y + s))
+        });
     let pad = ((hi - lo) * 0.15).max(0.5);
     let x_max = points.iter().map(|p| p.0).fold(1.0, f64::max);
-    let mut chart = ChartBuilder::on(&root).caption(title, ("sans-serif", 22)).margin(15).x_label_area_size(40).y_label_area_size(60).build_cartesian_2d(-0.2..x_max + 0.2, (lo - pad)..(hi + pad))?;
-    chart.configure_mesh().x_desc(x_desc).y_desc("normalised score").draw()?;
-    chart.draw_series(LineSeries::new(points.iter().map(|&(x, y, _)| (x, y)), PALETTE[0].stroke_width(2)))?;
-    chart.draw_series(points.iter().map(|&(x, y, _)| Circle::new((x, y), 4, PALETTE[0].filled())))?;
-    chart.draw_series(points.iter().map(|&(x, y, s)| PathElement::new(vec![(x, y - s), (x, y + s)], PALETTE[0])))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.2..x_max + 0.2, (lo - pad)..(hi + pad))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc("normalised score")
+        .draw()?;
+    chart.draw_series(LineSeries::new(
+        points.iter().map(|&(x, y, _)| (x, y)),
+        PALETTE[0].stroke_width(2),
+    ))?;
+    chart.draw_series(
+        points
+            .iter()
+            .map(|&(x, y, _)| Circle::new((x, y), 4, PALETTE[0].filled())),
+    )?;
+    chart.draw_series(
+        points
+            .iter()
+            .map(|&(x, y, s)| PathElement::new(vec![(x, y - s), (x, y + s)], PALETTE[0])),
+    )?;
     root.present()?;
     Ok(())
 }
 
-fn draw_chains(path: &Path, title: &str, top: &[Vec<(f64, f64)>], bottom: &[Vec<(f64, f64)>]) -> DrawResult {
+fn draw_chains(
+    path: &Path,
+    title: &str,
+    top: &[Vec<(f64, f64)>],
+    bottom: &[Vec<(f64, f64)>],
+) -> DrawResult {
     let root = BitMapBackend::new(path, (900, 700)).into_drawing_area();
     root.fill(&WHITE)?;
     let root = root.titled(title, ("sans-serif", 20))?;
@@ -771,12 +1543,25 @@ fn draw_chains(path: &Path, title: &str, top: &[Vec<(f64, f64)>], bottom: &[Vec<
     for (area, lines, desc) in [(&upper, top, "reward token"), (&lower, bottom, "state[0]")] {
         let all: Vec<(f64, f64)> = lines.iter().flatten().copied().collect();
         let x_max = all.iter().map(|p| p.0).fold(1.0, f64::max);
-        let (lo, hi) = all.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &(_, y)| (lo.min(y), hi.max(y)));
+        let (lo, hi) = all.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &(_, y)| {
+            (lo.min(y), hi.max(y))
+        });
         let pad = ((hi - lo) * 0.1).max(1e-3);
-        let mut chart = ChartBuilder::on(area).margin(15).x_label_area_size(35).y_label_area_size(60).build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))?;
-        chart.configure_mesh().x_desc("reverse step (N − k)").y_desc(desc).draw()?;
+        let mut chart = ChartBuilder::on(area)
+            .margin(15)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))?;
+        chart
+            .configure_mesh()
+            .x_desc("reverse step (N − k)")
+            .y_desc(desc)
+            .draw()?;
         for (t, line) in lines.iter().enumerate() {
-            chart.draw_series(LineSeries::new(line.iter().copied(), PALETTE[t % PALETTE.len()].stroke_width(2)))?;
+            chart.draw_series(LineSeries::new(
+                line.iter().copied(),
+                PALETTE[t % PALETTE.len()].stroke_width(2),
+            ))?;
         }
     }
     root.present()?;

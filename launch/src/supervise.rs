@@ -31,7 +31,10 @@ use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use pd_protocol::{DenoiseFrame, EpisodeResult, LatencySample, Receiver, RunId, WaitStrategy, cleanup, create_node, reader_ready};
+use pd_protocol::{
+    DenoiseFrame, EpisodeResult, LatencySample, Receiver, RunId, WaitStrategy, cleanup,
+    create_node, reader_ready,
+};
 use serde::Serialize;
 
 use crate::{LaunchError, LaunchPlan, ProcessPlan, RestartPolicy};
@@ -88,7 +91,10 @@ pub struct RunReport {
     pub leftover_files: Vec<PathBuf>,
 }
 
-fn serialize_results<S: serde::Serializer>(results: &[EpisodeResult], s: S) -> Result<S::Ok, S::Error> {
+fn serialize_results<S: serde::Serializer>(
+    results: &[EpisodeResult],
+    s: S,
+) -> Result<S::Ok, S::Error> {
     #[derive(Serialize)]
     struct Row {
         env: u32,
@@ -126,9 +132,15 @@ fn describe(status: ExitStatus) -> String {
     }
 }
 
-fn spawn(plan: &LaunchPlan, process: &ProcessPlan, completed: &[u32]) -> Result<Child, LaunchError> {
+fn spawn(
+    plan: &LaunchPlan,
+    process: &ProcessPlan,
+    completed: &[u32],
+) -> Result<Child, LaunchError> {
     let mut command = Command::new(&process.program);
-    command.args(plan.arguments(process, completed)).stdin(Stdio::null());
+    command
+        .args(plan.arguments(process, completed))
+        .stdin(Stdio::null());
     for variable in pd_sim::threads::settled_variables() {
         command.env_remove(variable);
     }
@@ -136,7 +148,10 @@ fn spawn(plan: &LaunchPlan, process: &ProcessPlan, completed: &[u32]) -> Result<
     // SAFETY: an all-zero cpu_set_t is the empty set; the indices were checked below CPU_SETSIZE.
     let cpus = (!process.cpus.is_empty()).then(|| unsafe {
         let mut set: libc::cpu_set_t = std::mem::zeroed();
-        process.cpus.iter().for_each(|&cpu| libc::CPU_SET(cpu, &mut set));
+        process
+            .cpus
+            .iter()
+            .for_each(|&cpu| libc::CPU_SET(cpu, &mut set));
         set
     });
     // SAFETY: prctl and sched_setaffinity are system calls, async-signal-safe;
@@ -145,12 +160,21 @@ fn spawn(plan: &LaunchPlan, process: &ProcessPlan, completed: &[u32]) -> Result<
         command.pre_exec(move || {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
             match &cpus {
-                Some(set) if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), set) != 0 => Err(std::io::Error::last_os_error()),
+                Some(set)
+                    if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), set)
+                        != 0 =>
+                {
+                    Err(std::io::Error::last_os_error())
+                }
                 _ => Ok(()),
             }
         });
     }
-    command.spawn().map_err(|source| LaunchError::Spawn { process: process.name, program: process.program.clone(), source })
+    command.spawn().map_err(|source| LaunchError::Spawn {
+        process: process.name,
+        program: process.program.clone(),
+        source,
+    })
 }
 
 /// Runs `plan` as processes until its episodes are done, it fails, or the
@@ -159,14 +183,28 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
     let run: &RunId = &plan.run_id;
     let started = Instant::now();
     for stale in cleanup::sweep_stale_runs()? {
-        log(&format!("pd launch: removed {} files of run {}: {} (pid {})", stale.removed.len(), stale.run_id, stale.reason, stale.pid));
+        log(&format!(
+            "pd launch: removed {} files of run {}: {} (pid {})",
+            stale.removed.len(),
+            stale.run_id,
+            stale.reason,
+            stale.pid
+        ));
     }
     // A run id is this launcher's: anything under it is a leftover of a dead process of the same pid.
     cleanup::remove_run_files(run)?;
     cleanup::claim_run(run)?;
     let node = create_node(run, "launcher")?;
     let episodes = Receiver::<EpisodeResult>::new(&node, run, WaitStrategy::Block)?;
-    let latency = if plan.telemetry.latency { Some(Receiver::<LatencySample>::new(&node, run, WaitStrategy::Block)?) } else { None };
+    let latency = if plan.telemetry.latency {
+        Some(Receiver::<LatencySample>::new(
+            &node,
+            run,
+            WaitStrategy::Block,
+        )?)
+    } else {
+        None
+    };
     let envs = plan.tasks.len();
     let expected = envs * plan.episodes as usize;
     let mut results: BTreeMap<(u32, u32), EpisodeResult> = BTreeMap::new();
@@ -174,9 +212,20 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
     let mut deaths = Vec::new();
     let mut rerun: Vec<(usize, u32)> = Vec::new();
     let completed = |results: &BTreeMap<(u32, u32), EpisodeResult>| -> Vec<u32> {
-        (0..envs as u32).map(|env| results.range((env, 0)..(env + 1, 0)).count() as u32).collect()
+        (0..envs as u32)
+            .map(|env| results.range((env, 0)..(env + 1, 0)).count() as u32)
+            .collect()
     };
-    let mut children: Vec<Supervised> = plan.processes.iter().map(|p| Supervised { plan: p, child: None, restarts: 0, start_at: Some(started) }).collect();
+    let mut children: Vec<Supervised> = plan
+        .processes
+        .iter()
+        .map(|p| Supervised {
+            plan: p,
+            child: None,
+            restarts: 0,
+            start_at: Some(started),
+        })
+        .collect();
     let mut viewer_waited = !plan.processes.iter().any(|p| p.name == "viewer");
 
     let outcome = 'watch: loop {
@@ -192,14 +241,25 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
             break Outcome::Completed;
         }
         if started.elapsed() > plan.timeout {
-            break Outcome::Failed(format!("the run took longer than timeout_s = {} s", plan.timeout.as_secs()));
+            break Outcome::Failed(format!(
+                "the run took longer than timeout_s = {} s",
+                plan.timeout.as_secs()
+            ));
         }
         if !viewer_waited {
-            let viewer = children.iter().find(|s| s.plan.name == "viewer").expect("a viewer is planned");
+            let viewer = children
+                .iter()
+                .find(|s| s.plan.name == "viewer")
+                .expect("a viewer is planned");
             if reader_ready::<DenoiseFrame>(&node, run) {
                 viewer_waited = true;
-            } else if (viewer.child.is_none() && viewer.start_at.is_none()) || started.elapsed() > VIEWER_READY {
-                log(&format!("pd launch: the viewer is not listening after {:.1} s; the run starts without waiting for it", started.elapsed().as_secs_f64()));
+            } else if (viewer.child.is_none() && viewer.start_at.is_none())
+                || started.elapsed() > VIEWER_READY
+            {
+                log(&format!(
+                    "pd launch: the viewer is not listening after {:.1} s; the run starts without waiting for it",
+                    started.elapsed().as_secs_f64()
+                ));
                 viewer_waited = true;
             }
         }
@@ -208,15 +268,30 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
             if s.start_at.is_some_and(|at| Instant::now() >= at) && !waits_for_viewer {
                 let child = spawn(plan, s.plan, &completed(&results))?;
                 if s.restarts > 0 {
-                    log(&format!("pd launch: restarted {} (restart {} of {}) as pid {}", s.plan.name, s.restarts, max_restarts(s.plan), child.id()));
+                    log(&format!(
+                        "pd launch: restarted {} (restart {} of {}) as pid {}",
+                        s.plan.name,
+                        s.restarts,
+                        max_restarts(s.plan),
+                        child.id()
+                    ));
                 } else {
-                    log(&format!("pd launch: started {} as pid {}", s.plan.name, child.id()));
+                    log(&format!(
+                        "pd launch: started {} as pid {}",
+                        s.plan.name,
+                        child.id()
+                    ));
                 }
                 s.child = Some(child);
                 s.start_at = None;
             }
             let Some(child) = &mut s.child else { continue };
-            let Some(status) = child.try_wait().map_err(|source| LaunchError::Spawn { process: s.plan.name, program: s.plan.program.clone(), source })? else {
+            let Some(status) = child.try_wait().map_err(|source| LaunchError::Spawn {
+                process: s.plan.name,
+                program: s.plan.program.clone(),
+                source,
+            })?
+            else {
                 continue;
             };
             let pid = child.id();
@@ -226,20 +301,35 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
             // Its iceoryx2 ports and node are the survivors' to reclaim.
             node.try_cleanup_dead_nodes();
             let restart = match s.plan.restart {
-                RestartPolicy::OnFailure { max_restarts, backoff } if s.restarts < max_restarts => Some(backoff * 2u32.saturating_pow(s.restarts)),
+                RestartPolicy::OnFailure {
+                    max_restarts,
+                    backoff,
+                } if s.restarts < max_restarts => Some(backoff * 2u32.saturating_pow(s.restarts)),
                 _ => None,
             };
-            deaths.push(RestartEvent { process: s.plan.name, pid, status: describe(status), at_s, restarted: restart.is_some() });
+            deaths.push(RestartEvent {
+                process: s.plan.name,
+                pid,
+                status: describe(status),
+                at_s,
+                restarted: restart.is_some(),
+            });
             let Some(delay) = restart else {
                 if !s.plan.essential {
-                    log(&format!("pd launch: {what} at {at_s:.3} s; the run goes on without it"));
+                    log(&format!(
+                        "pd launch: {what} at {at_s:.3} s; the run goes on without it"
+                    ));
                     continue;
                 }
                 let why = match s.plan.restart {
                     RestartPolicy::Never => "its restart policy is never".to_string(),
-                    RestartPolicy::OnFailure { max_restarts, .. } => format!("it was restarted max_restarts = {max_restarts} times already"),
+                    RestartPolicy::OnFailure { max_restarts, .. } => {
+                        format!("it was restarted max_restarts = {max_restarts} times already")
+                    }
                 };
-                log(&format!("pd launch: {what} at {at_s:.3} s; {why}: stopping the run"));
+                log(&format!(
+                    "pd launch: {what} at {at_s:.3} s; {why}: stopping the run"
+                ));
                 break 'watch Outcome::Failed(format!("{what}; {why}"));
             };
             if matches!(s.plan.name, "env" | "policy") {
@@ -252,7 +342,10 @@ pub fn launch(plan: &LaunchPlan, log: &mut dyn FnMut(&str)) -> Result<RunReport,
             }
             s.restarts += 1;
             s.start_at = Some(Instant::now() + delay);
-            log(&format!("pd launch: {what} at {at_s:.3} s; restarting it in {} ms; interrupted episodes are rerun", delay.as_millis()));
+            log(&format!(
+                "pd launch: {what} at {at_s:.3} s; restarting it in {} ms; interrupted episodes are rerun",
+                delay.as_millis()
+            ));
         }
     };
     stop(&mut children, log);
@@ -284,10 +377,16 @@ fn max_restarts(plan: &ProcessPlan) -> u32 {
 }
 
 /// Takes every latency sample waiting on the channel, by hop.
-fn drain_latency(latency: Option<&Receiver<LatencySample>>, samples: &mut BTreeMap<u8, Vec<u64>>) -> Result<(), LaunchError> {
+fn drain_latency(
+    latency: Option<&Receiver<LatencySample>>,
+    samples: &mut BTreeMap<u8, Vec<u64>>,
+) -> Result<(), LaunchError> {
     while let Some(sample) = latency.map(|l| l.try_receive()).transpose()?.flatten() {
         // The sample's own hop time, not `Received::latency_ns` (how late the launcher read it).
-        samples.entry(sample.hop().map_or(u8::MAX, |h| h as u8)).or_default().push(LatencySample::latency_ns(&sample));
+        samples
+            .entry(sample.hop().map_or(u8::MAX, |h| h as u8))
+            .or_default()
+            .push(LatencySample::latency_ns(&sample));
     }
     Ok(())
 }
@@ -295,7 +394,8 @@ fn drain_latency(latency: Option<&Receiver<LatencySample>>, samples: &mut BTreeM
 /// Stops the viewer (within [`VIEWER_GRACE`]) while the senders it reads
 /// are still there, then the others (within [`STOP_GRACE`]).
 fn stop(children: &mut [Supervised], log: &mut dyn FnMut(&str)) {
-    let (observers, workers): (Vec<&mut Supervised>, Vec<&mut Supervised>) = children.iter_mut().partition(|s| !s.plan.essential);
+    let (observers, workers): (Vec<&mut Supervised>, Vec<&mut Supervised>) =
+        children.iter_mut().partition(|s| !s.plan.essential);
     stop_all(observers, VIEWER_GRACE, log);
     stop_all(workers, STOP_GRACE, log);
 }
@@ -308,13 +408,20 @@ fn stop_all(mut children: Vec<&mut Supervised>, grace: Duration, log: &mut dyn F
     }
     let deadline = Instant::now() + grace;
     for s in children.iter_mut() {
-        let Some(mut child) = s.child.take() else { continue };
+        let Some(mut child) = s.child.take() else {
+            continue;
+        };
         loop {
             match child.try_wait() {
                 Ok(Some(_)) | Err(_) => break,
                 Ok(None) if Instant::now() < deadline => std::thread::sleep(WATCH_INTERVAL),
                 Ok(None) => {
-                    log(&format!("pd launch: {} (pid {}) did not stop within {} ms of SIGTERM; killing it", s.plan.name, child.id(), grace.as_millis()));
+                    log(&format!(
+                        "pd launch: {} (pid {}) did not stop within {} ms of SIGTERM; killing it",
+                        s.plan.name,
+                        child.id(),
+                        grace.as_millis()
+                    ));
                     let _ = child.kill();
                     let _ = child.wait();
                     break;
@@ -329,29 +436,72 @@ fn stop_all(mut children: Vec<&mut Supervised>, grace: Duration, log: &mut dyn F
 pub fn summary(plan: &LaunchPlan, report: &RunReport) -> String {
     use std::fmt::Write;
     let mut out = String::new();
-    let _ = writeln!(out, "{} episodes of {} in {:.1} s ({} processes):", report.results.len(), plan.suite, report.wall_s, plan.processes.len());
+    let _ = writeln!(
+        out,
+        "{} episodes of {} in {:.1} s ({} processes):",
+        report.results.len(),
+        plan.suite,
+        report.wall_s,
+        plan.processes.len()
+    );
     let mut per_task: BTreeMap<u32, Vec<f32>> = BTreeMap::new();
     for r in &report.results {
-        let _ = writeln!(out, "  task {:>2}  env {:>2}  episode {}  return {:>10.3}  ({} steps{})", r.task, r.env, r.episode, r.episode_return, r.length, if r.success() { ", goal reached" } else { "" });
+        let _ = writeln!(
+            out,
+            "  task {:>2}  env {:>2}  episode {}  return {:>10.3}  ({} steps{})",
+            r.task,
+            r.env,
+            r.episode,
+            r.episode_return,
+            r.length,
+            if r.success() { ", goal reached" } else { "" }
+        );
         per_task.entry(r.task).or_default().push(r.episode_return);
     }
     let _ = writeln!(out, "mean return per task:");
     for (task, returns) in &per_task {
-        let _ = writeln!(out, "  task {:>2}: {:>10.3} over {} episodes", task, returns.iter().sum::<f32>() / returns.len() as f32, returns.len());
+        let _ = writeln!(
+            out,
+            "  task {:>2}: {:>10.3} over {} episodes",
+            task,
+            returns.iter().sum::<f32>() / returns.len() as f32,
+            returns.len()
+        );
     }
     if report.deaths.is_empty() {
         let _ = writeln!(out, "no process died");
     }
     for d in &report.deaths {
-        let _ = writeln!(out, "{} (pid {}) {} at {:.3} s{}", d.process, d.pid, d.status, d.at_s, if d.restarted { ", restarted" } else { ", not restarted" });
+        let _ = writeln!(
+            out,
+            "{} (pid {}) {} at {:.3} s{}",
+            d.process,
+            d.pid,
+            d.status,
+            d.at_s,
+            if d.restarted {
+                ", restarted"
+            } else {
+                ", not restarted"
+            }
+        );
     }
     if !report.rerun.is_empty() {
-        let _ = writeln!(out, "episodes interrupted and rerun (env, episode): {:?}", report.rerun);
+        let _ = writeln!(
+            out,
+            "episodes interrupted and rerun (env, episode): {:?}",
+            report.rerun
+        );
     }
     match &report.outcome {
         Outcome::Completed => {}
         Outcome::Interrupted => {
-            let _ = writeln!(out, "interrupted: {} of {} episodes ended", report.results.len(), plan.tasks.len() * plan.episodes as usize);
+            let _ = writeln!(
+                out,
+                "interrupted: {} of {} episodes ended",
+                report.results.len(),
+                plan.tasks.len() * plan.episodes as usize
+            );
         }
         Outcome::Failed(why) => {
             let _ = writeln!(out, "failed: {why}");

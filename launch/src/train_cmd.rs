@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
-use pd_model::{train_dt, DtData, DtEvent, DtTrainConfig, Scale};
+use pd_model::{DtData, DtEvent, DtTrainConfig, Scale, train_dt};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
@@ -106,7 +106,9 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
     }
     if let Some(batch_size) = args.batch_size {
         if batch_size == 0 {
-            return Err(CliError::Zero { what: "--batch-size" });
+            return Err(CliError::Zero {
+                what: "--batch-size",
+            });
         }
         config.batch_size = batch_size;
     }
@@ -115,7 +117,9 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
     }
     if let Some(lr) = args.lr {
         if !(lr.is_finite() && lr > 0.0) {
-            return Err(CliError::Usage(format!("--lr {lr}: expected a positive learning rate such as 1e-4")));
+            return Err(CliError::Usage(format!(
+                "--lr {lr}: expected a positive learning rate such as 1e-4"
+            )));
         }
         config.lr = lr;
     }
@@ -125,14 +129,40 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
         config.per_task = per_task;
     }
     let data = DtData::load(&args.data, &config, &parse_tasks(suite, &args.tasks)?)?;
-    let name = if config.prompted { "Prompt-DT" } else { "MT-ORL" };
-    let bar = progress_bar(config.steps as u64, "steps", format!("{name} {suite} ({})", args.scale));
-    let curves = std::cell::RefCell::new(CurveLog::start(&format!("{name} {suite}"), &args.viewer)?);
+    let name = if config.prompted {
+        "Prompt-DT"
+    } else {
+        "MT-ORL"
+    };
+    let bar = progress_bar(
+        config.steps as u64,
+        "steps",
+        format!("{name} {suite} ({})", args.scale),
+    );
+    let curves =
+        std::cell::RefCell::new(CurveLog::start(&format!("{name} {suite}"), &args.viewer)?);
     let on_event = |event: DtEvent| match event {
-        DtEvent::Progress { step, steps, loss, grad_norm, lr, segments_per_s } => {
+        DtEvent::Progress {
+            step,
+            steps,
+            loss,
+            grad_norm,
+            lr,
+            segments_per_s,
+        } => {
             bar.set_position(step as u64);
-            curves.borrow_mut().log(step, &[("loss", loss), ("grad_norm", grad_norm), ("lr", lr), ("segments_per_s", segments_per_s)]);
-            let line = format!("loss {loss:.4}, grad norm {grad_norm:.3}, lr {lr:.1e}, {segments_per_s:.0} segments/s");
+            curves.borrow_mut().log(
+                step,
+                &[
+                    ("loss", loss),
+                    ("grad_norm", grad_norm),
+                    ("lr", lr),
+                    ("segments_per_s", segments_per_s),
+                ],
+            );
+            let line = format!(
+                "loss {loss:.4}, grad norm {grad_norm:.3}, lr {lr:.1e}, {segments_per_s:.0} segments/s"
+            );
             if bar.is_hidden() {
                 println!("step {step}/{steps}: {line}");
             }
@@ -140,15 +170,30 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
         }
         DtEvent::Resumed { step, path } => {
             bar.set_position(step as u64);
-            bar.println(format!("resumed at step {step} from the stopped run in {}", path.display()));
+            bar.println(format!(
+                "resumed at step {step} from the stopped run in {}",
+                path.display()
+            ));
         }
         DtEvent::Saved { dir } => bar.println(format!("checkpoint -> {}", dir.display())),
     };
     let report_every = (config.steps / 100).max(1);
-    let checkpoint = train_dt(&config, &data, &args.data, &args.out, report_every, &on_event);
+    let checkpoint = train_dt(
+        &config,
+        &data,
+        &args.data,
+        &args.out,
+        report_every,
+        &on_event,
+    );
     bar.finish_and_clear();
     curves.into_inner().finish()?;
     let checkpoint = checkpoint?;
-    println!("{name} on {} tasks of {suite}: final loss {:.4} -> {}", checkpoint.tasks.len(), checkpoint.final_loss, args.out.display());
+    println!(
+        "{name} on {} tasks of {suite}: final loss {:.4} -> {}",
+        checkpoint.tasks.len(),
+        checkpoint.final_loss,
+        args.out.display()
+    );
     Ok(())
 }

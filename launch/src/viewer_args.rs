@@ -33,7 +33,12 @@ pub struct ViewerOutputArgs {
 impl ViewerOutputArgs {
     /// pd-viewer's output flags for these, or `None` where none was given.
     pub fn flags(&self) -> Option<Vec<String>> {
-        match (&self.viewer_save, self.viewer_spawn, &self.viewer_connect, self.viewer_serve_web) {
+        match (
+            &self.viewer_save,
+            self.viewer_spawn,
+            &self.viewer_connect,
+            self.viewer_serve_web,
+        ) {
             (Some(file), ..) => Some(vec!["--save".into(), file.display().to_string()]),
             (_, true, ..) => Some(vec!["--spawn".into()]),
             (_, _, Some(url), _) => Some(vec!["--connect".into(), url.clone()]),
@@ -54,7 +59,9 @@ impl CurveLog {
     /// A log to `output`'s viewer under the recording name `name`; one that
     /// drops everything where `output` gives no viewer.
     pub fn start(name: &str, output: &ViewerOutputArgs) -> Result<CurveLog, CliError> {
-        let Some(flags) = output.flags() else { return Ok(CurveLog { child: None }) };
+        let Some(flags) = output.flags() else {
+            return Ok(CurveLog { child: None });
+        };
         let program = pd_launch::service_binary("pd-viewer")?;
         let mut child = Command::new(&program)
             .args(["curves", "--name", name])
@@ -63,13 +70,21 @@ impl CurveLog {
             .spawn()
             .map_err(|e| CliError::Usage(format!("could not start {}: {e}", program.display())))?;
         let stdin = child.stdin.take().expect("stdin was piped");
-        Ok(CurveLog { child: Some((child, stdin)) })
+        Ok(CurveLog {
+            child: Some((child, stdin)),
+        })
     }
 
     /// Sends one point: `values` at training step `step`.
     pub fn log(&mut self, step: usize, values: &[(&str, f64)]) {
-        let Some((_, stdin)) = &mut self.child else { return };
-        let values: serde_json::Map<String, serde_json::Value> = values.iter().filter(|(_, v)| v.is_finite()).map(|(k, v)| (k.to_string(), (*v).into())).collect();
+        let Some((_, stdin)) = &mut self.child else {
+            return;
+        };
+        let values: serde_json::Map<String, serde_json::Value> = values
+            .iter()
+            .filter(|(_, v)| v.is_finite())
+            .map(|(k, v)| (k.to_string(), (*v).into()))
+            .collect();
         let line = serde_json::json!({ "step": step, "values": values });
         if let Err(e) = writeln!(stdin, "{line}") {
             eprintln!("pd: the training curves' viewer stopped ({e}); training goes on without it");
@@ -79,12 +94,18 @@ impl CurveLog {
 
     /// Closes the pipe and waits for the viewer to write out the recording.
     pub fn finish(self) -> Result<(), CliError> {
-        let Some((mut child, stdin)) = self.child else { return Ok(()) };
+        let Some((mut child, stdin)) = self.child else {
+            return Ok(());
+        };
         drop(stdin);
         match child.wait() {
             Ok(status) if status.success() => Ok(()),
-            Ok(status) => Err(CliError::RunFailed { what: format!("pd-viewer curves {status}: the curves' recording is not complete") }),
-            Err(e) => Err(CliError::RunFailed { what: format!("waiting for pd-viewer curves: {e}") }),
+            Ok(status) => Err(CliError::RunFailed {
+                what: format!("pd-viewer curves {status}: the curves' recording is not complete"),
+            }),
+            Err(e) => Err(CliError::RunFailed {
+                what: format!("waiting for pd-viewer curves: {e}"),
+            }),
         }
     }
 }

@@ -14,26 +14,45 @@ pub fn repo_root() -> PathBuf {
 /// The Python of the set-up's venv (Gymnasium, safetensors).
 pub fn venv_python() -> PathBuf {
     let python = repo_root().join(".cache/venv/bin/python");
-    assert!(python.is_file(), "{} is missing: run scripts/setup.sh --venv (scripts/test.sh does)", python.display());
+    assert!(
+        python.is_file(),
+        "{} is missing: run scripts/setup.sh --venv (scripts/test.sh does)",
+        python.display()
+    );
     python
 }
 
 /// A binary of the same build as this test (target/<profile>/NAME).
 pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test binary path");
-    let path = exe.parent().and_then(Path::parent).expect("target/<profile>/deps/<test>").join(name);
-    assert!(path.is_file(), "{} is missing: build the binaries first with `cargo build --release --workspace --bins` before `cargo test --release` (scripts/test.sh does both)", path.display());
+    let path = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>/deps/<test>")
+        .join(name);
+    assert!(
+        path.is_file(),
+        "{} is missing: build the binaries first with `cargo build --release --workspace --bins` before `cargo test --release` (scripts/test.sh does both)",
+        path.display()
+    );
     path
 }
 
 /// Runs `pd` with `args`.
 pub fn pd(args: &[&str]) -> Output {
-    Command::new(binary("pd")).args(args).output().expect("running pd")
+    Command::new(binary("pd"))
+        .args(args)
+        .output()
+        .expect("running pd")
 }
 
 /// A fresh, empty temporary folder, unique to this call.
 pub fn tempdir(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pd-test-{tag}-{}-{}", std::process::id(), rand::random::<u64>()));
+    let dir = std::env::temp_dir().join(format!(
+        "pd-test-{tag}-{}-{}",
+        std::process::id(),
+        rand::random::<u64>()
+    ));
     std::fs::create_dir_all(&dir).expect("creating a temp dir");
     dir
 }

@@ -3,8 +3,8 @@
 
 use rerun::blueprint::components::PanelState;
 use rerun::blueprint::{
-    BarChartView, Blueprint, BlueprintPanel, ContainerLike, Horizontal, SelectionPanel, Spatial3DView, Tabs, TensorView, TextLogView, TimePanel,
-    TimeSeriesView, Vertical,
+    BarChartView, Blueprint, BlueprintPanel, ContainerLike, Horizontal, SelectionPanel,
+    Spatial3DView, Tabs, TensorView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 
 /// For a run whose environments run `tasks`: Rollouts (bodies in 3D beside
@@ -14,25 +14,47 @@ use rerun::blueprint::{
 /// side panels folded away and the `step` timeline selected.
 pub fn default_blueprint(tasks: &[usize]) -> Blueprint {
     // A tensor view shows one tensor: one tab per task.
-    let tensors: Vec<ContainerLike> =
-        crate::record::distinct_tasks(tasks).iter().map(|t| TensorView::new(format!("Prompt tensor x^k, task {t}")).with_origin(format!("/denoise_tokens/task{t:03}")).into()).collect();
+    let tensors: Vec<ContainerLike> = crate::record::distinct_tasks(tasks)
+        .iter()
+        .map(|t| {
+            TensorView::new(format!("Prompt tensor x^k, task {t}"))
+                .with_origin(format!("/denoise_tokens/task{t:03}"))
+                .into()
+        })
+        .collect();
     let rollouts: ContainerLike = Horizontal::new([
-        Spatial3DView::new("Rollouts").with_origin("/rollout").into(),
+        Spatial3DView::new("Rollouts")
+            .with_origin("/rollout")
+            .into(),
         Vertical::new([
-            TimeSeriesView::new("Return so far").with_origin("/rollout_return").into(),
-            TimeSeriesView::new("Reward").with_origin("/rollout_reward").into(),
-            TimeSeriesView::new("Episode returns per task").with_origin("/episodes/returns").into(),
-            TextLogView::new("Episodes").with_origin("/episodes/log").into(),
+            TimeSeriesView::new("Return so far")
+                .with_origin("/rollout_return")
+                .into(),
+            TimeSeriesView::new("Reward")
+                .with_origin("/rollout_reward")
+                .into(),
+            TimeSeriesView::new("Episode returns per task")
+                .with_origin("/episodes/returns")
+                .into(),
+            TextLogView::new("Episodes")
+                .with_origin("/episodes/log")
+                .into(),
         ])
         .into(),
     ])
     .with_name("Rollouts")
     .into();
     let denoising: ContainerLike = Horizontal::new([
-        Spatial3DView::new("Prompt poses").with_origin("/denoise").into(),
+        Spatial3DView::new("Prompt poses")
+            .with_origin("/denoise")
+            .into(),
         Vertical::new([
-            TimeSeriesView::new("Reward tokens over the chain").with_origin("/denoise_reward").into(),
-            TimeSeriesView::new("Action tokens over the chain").with_origin("/denoise_action").into(),
+            TimeSeriesView::new("Reward tokens over the chain")
+                .with_origin("/denoise_reward")
+                .into(),
+            TimeSeriesView::new("Action tokens over the chain")
+                .with_origin("/denoise_action")
+                .into(),
             Tabs::new(tensors).into(),
         ])
         .into(),
@@ -40,8 +62,12 @@ pub fn default_blueprint(tasks: &[usize]) -> Blueprint {
     .with_name("Denoising")
     .into();
     let latency: ContainerLike = Horizontal::new([
-        TimeSeriesView::new("Latency per hop (µs)").with_origin("/latency").into(),
-        BarChartView::new("Latency histograms (count per bin)").with_origin("/latency_histogram").into(),
+        TimeSeriesView::new("Latency per hop (µs)")
+            .with_origin("/latency")
+            .into(),
+        BarChartView::new("Latency histograms (count per bin)")
+            .with_origin("/latency_histogram")
+            .into(),
     ])
     .with_name("Latency")
     .into();

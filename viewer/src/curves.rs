@@ -24,11 +24,20 @@ struct CurvePoint {
 pub fn record_curves(stream: &RecordingStream, lines: impl BufRead) -> Result<u64> {
     let mut points = 0;
     for (number, line) in lines.lines().enumerate() {
-        let line = line.map_err(|source| ViewerError::File { path: "<stdin>".into(), action: "reading the curves", source })?;
+        let line = line.map_err(|source| ViewerError::File {
+            path: "<stdin>".into(),
+            action: "reading the curves",
+            source,
+        })?;
         if line.trim().is_empty() {
             continue;
         }
-        let point: CurvePoint = serde_json::from_str(&line).map_err(|e| ViewerError::CurveLine { line: number + 1, text: line.clone(), detail: e.to_string() })?;
+        let point: CurvePoint =
+            serde_json::from_str(&line).map_err(|e| ViewerError::CurveLine {
+                line: number + 1,
+                text: line.clone(),
+                detail: e.to_string(),
+            })?;
         stream.set_time_sequence("train_step", point.step);
         for (name, value) in &point.values {
             stream.log(format!("train/{name}"), &Scalars::new([*value]))?;

@@ -73,7 +73,10 @@ pub fn run(config: &ViewerConfig) -> Result<ViewerReport> {
     run_when_idle();
     let node = create_node(&config.run, "viewer")?;
     let mut tap = Tap::new(&node, &config.run)?;
-    let opened = config.output.open(config.run.as_str(), Some(blueprint::default_blueprint(&config.tasks)))?;
+    let opened = config.output.open(
+        config.run.as_str(),
+        Some(blueprint::default_blueprint(&config.tasks)),
+    )?;
     let destination = opened.destination();
     let mut recorder = Recorder::new(opened.stream().clone(), config.suite, &config.tasks)?;
     let (queue, received) = crossbeam::channel::bounded::<Telemetry>(QUEUE_CAPACITY);
@@ -96,12 +99,17 @@ pub fn run(config: &ViewerConfig) -> Result<ViewerReport> {
         }
     };
     drop(queue);
-    let recorded = recording.join().map_err(|_| ViewerError::RecorderPanicked)?;
+    let recorded = recording
+        .join()
+        .map_err(|_| ViewerError::RecorderPanicked)?;
     // A recorder that failed stops the tap too: its error is the one to tell.
     recorded?;
     tapped?;
     opened.close()?;
-    Ok(ViewerReport { counts: tap.counts(), destination })
+    Ok(ViewerReport {
+        counts: tap.counts(),
+        destination,
+    })
 }
 
 /// Moves the calling thread to SCHED_IDLE (threads it starts inherit it).
@@ -111,6 +119,9 @@ fn run_when_idle() {
     let param = libc::sched_param { sched_priority: 0 };
     // SAFETY: sched_setscheduler(2) on this thread (0) with a valid sched_param.
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } != 0 {
-        pd_protocol::log_line(&format!("pd-viewer: could not lower its priority to SCHED_IDLE ({}); it competes with the run for CPU", std::io::Error::last_os_error()));
+        pd_protocol::log_line(&format!(
+            "pd-viewer: could not lower its priority to SCHED_IDLE ({}); it competes with the run for CPU",
+            std::io::Error::last_os_error()
+        ));
     }
 }

@@ -11,7 +11,11 @@ use pd_sim::Suite;
 use pd_viewer::{Output, Recording, ViewerConfig, ViewerError};
 
 #[derive(Parser)]
-#[command(name = "pd-viewer", version, about = "Logs a Prompt Diffuser run's telemetry to Rerun, or reads a recording back")]
+#[command(
+    name = "pd-viewer",
+    version,
+    about = "Logs a Prompt Diffuser run's telemetry to Rerun, or reads a recording back"
+)]
 struct Args {
     #[command(subcommand)]
     command: Command,
@@ -87,7 +91,10 @@ impl OutputArgs {
             (Some(file), ..) => Output::Save(file),
             (_, true, _) => Output::Spawn,
             (_, _, Some(url)) => Output::Connect(url),
-            _ => Output::ServeWeb { grpc_port: self.grpc_port, web_port: self.web_port },
+            _ => Output::ServeWeb {
+                grpc_port: self.grpc_port,
+                web_port: self.web_port,
+            },
         }
     }
 }
@@ -107,7 +114,10 @@ fn run(args: Args) -> Result<(), ViewerError> {
         Command::Inspect { file, json } => {
             let recording = Recording::read(&file)?;
             if json {
-                println!("{}", serde_json::to_string(&recording).expect("a recording serialises"));
+                println!(
+                    "{}",
+                    serde_json::to_string(&recording).expect("a recording serialises")
+                );
             } else {
                 print!("{}", recording.summary());
             }
@@ -116,13 +126,21 @@ fn run(args: Args) -> Result<(), ViewerError> {
         Command::Curves { name, output } => {
             let opened = output.output().open(&name, None)?;
             let destination = opened.destination();
-            let points = pd_viewer::curves::record_curves(opened.stream(), std::io::stdin().lock())?;
+            let points =
+                pd_viewer::curves::record_curves(opened.stream(), std::io::stdin().lock())?;
             opened.close()?;
-            pd_protocol::log_line(&format!("pd-viewer: recorded {points} training points to {destination}"));
+            pd_protocol::log_line(&format!(
+                "pd-viewer: recorded {points} training points to {destination}"
+            ));
             Ok(())
         }
         Command::Record(r) => {
-            let config = ViewerConfig { run: RunId::new(&r.run)?, suite: r.suite, tasks: r.tasks, output: r.output.output() };
+            let config = ViewerConfig {
+                run: RunId::new(&r.run)?,
+                suite: r.suite,
+                tasks: r.tasks,
+                output: r.output.output(),
+            };
             let report = pd_viewer::run(&config)?;
             let c = report.counts;
             pd_protocol::log_line(&format!(

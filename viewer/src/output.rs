@@ -55,7 +55,11 @@ impl Output {
         let (stream, file, web) = match self {
             Output::Save(file) => {
                 if let Some(parent) = file.parent().filter(|p| !p.as_os_str().is_empty()) {
-                    std::fs::create_dir_all(parent).map_err(|source| ViewerError::File { path: parent.to_path_buf(), action: "creating the folder", source })?;
+                    std::fs::create_dir_all(parent).map_err(|source| ViewerError::File {
+                        path: parent.to_path_buf(),
+                        action: "creating the folder",
+                        source,
+                    })?;
                 }
                 let partial = Self::partial_path(file);
                 (builder.save(&partial)?, Some((partial, file.clone())), None)
@@ -65,13 +69,21 @@ impl Output {
                 (builder.spawn()?, None, None)
             }
             Output::Connect(url) => (builder.connect_grpc_opts(url.clone())?, None, None),
-            Output::ServeWeb { grpc_port, web_port } => {
+            Output::ServeWeb {
+                grpc_port,
+                web_port,
+            } => {
                 let pid = serve_web(*grpc_port, *web_port)?;
-                let stream = builder.connect_grpc_opts(format!("rerun+http://127.0.0.1:{grpc_port}/proxy"))?;
+                let stream = builder
+                    .connect_grpc_opts(format!("rerun+http://127.0.0.1:{grpc_port}/proxy"))?;
                 (stream, None, Some((pid, *web_port, *grpc_port)))
             }
         };
-        Ok(Opened { stream: Some(stream), file, web })
+        Ok(Opened {
+            stream: Some(stream),
+            file,
+            web,
+        })
     }
 }
 
@@ -88,13 +100,19 @@ pub struct Opened {
 
 impl Opened {
     pub fn stream(&self) -> &RecordingStream {
-        self.stream.as_ref().expect("an open recording has its stream")
+        self.stream
+            .as_ref()
+            .expect("an open recording has its stream")
     }
 
     /// Where the recording goes, as a user opens it.
     pub fn destination(&self) -> String {
         match (&self.file, &self.web) {
-            (Some((_, file)), _) => format!("{} (open it with `rerun {}`)", file.display(), file.display()),
+            (Some((_, file)), _) => format!(
+                "{} (open it with `rerun {}`)",
+                file.display(),
+                file.display()
+            ),
             (_, Some((pid, web_port, grpc_port))) => format!(
                 "http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy (the web viewer keeps serving after the run: `kill -- -{pid}` stops it and its process group)"
             ),
@@ -110,7 +128,11 @@ impl Opened {
             stream.flush_with_timeout(FLUSH_TIMEOUT)?;
         }
         if let Some((partial, file)) = self.file.take() {
-            std::fs::rename(&partial, &file).map_err(|source| ViewerError::File { path: file, action: "naming the finished recording", source })?;
+            std::fs::rename(&partial, &file).map_err(|source| ViewerError::File {
+                path: file,
+                action: "naming the finished recording",
+                source,
+            })?;
         }
         Ok(())
     }
@@ -127,10 +149,19 @@ impl Drop for Opened {
 
 /// The `rerun` command on PATH, or why there is none.
 fn find_rerun() -> Result<()> {
-    match Command::new("rerun").arg("--version").stdout(Stdio::null()).stderr(Stdio::null()).status() {
+    match Command::new("rerun")
+        .arg("--version")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+    {
         Ok(status) if status.success() => Ok(()),
-        Ok(status) => Err(ViewerError::RerunMissing { detail: format!("`rerun --version` {status}") }),
-        Err(e) => Err(ViewerError::RerunMissing { detail: e.to_string() }),
+        Ok(status) => Err(ViewerError::RerunMissing {
+            detail: format!("`rerun --version` {status}"),
+        }),
+        Err(e) => Err(ViewerError::RerunMissing {
+            detail: e.to_string(),
+        }),
     }
 }
 
@@ -141,7 +172,15 @@ fn serve_web(grpc_port: u16, web_port: u16) -> Result<u32> {
     find_rerun()?;
     let mut command = Command::new("rerun");
     command
-        .args(["--serve-web", "--bind", "127.0.0.1", "--port", &grpc_port.to_string(), "--web-viewer-port", &web_port.to_string()])
+        .args([
+            "--serve-web",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            &grpc_port.to_string(),
+            "--web-viewer-port",
+            &web_port.to_string(),
+        ])
         // Detached from this process's output too: it outlives the run, and a
         // pipe it held open would keep a reader of the run's output waiting.
         .stdin(Stdio::null())
@@ -155,12 +194,18 @@ fn serve_web(grpc_port: u16, web_port: u16) -> Result<u32> {
             Ok(())
         });
     }
-    let child = command.spawn().map_err(|e| ViewerError::RerunMissing { detail: e.to_string() })?;
+    let child = command.spawn().map_err(|e| ViewerError::RerunMissing {
+        detail: e.to_string(),
+    })?;
     let address = SocketAddr::from((Ipv4Addr::LOCALHOST, grpc_port));
     let started = Instant::now();
     while TcpStream::connect_timeout(&address, Duration::from_millis(200)).is_err() {
         if started.elapsed() > SERVE_WEB_START {
-            return Err(ViewerError::ServeWebTimeout { pid: child.id(), port: grpc_port, waited_s: SERVE_WEB_START.as_secs() });
+            return Err(ViewerError::ServeWebTimeout {
+                pid: child.id(),
+                port: grpc_port,
+                waited_s: SERVE_WEB_START.as_secs(),
+            });
         }
         std::thread::sleep(Duration::from_millis(200));
     }
@@ -173,6 +218,9 @@ mod tests {
 
     #[test]
     fn a_file_is_written_beside_its_name() {
-        assert_eq!(Output::partial_path(Path::new("out/demo.rrd")), PathBuf::from("out/demo.rrd.partial"));
+        assert_eq!(
+            Output::partial_path(Path::new("out/demo.rrd")),
+            PathBuf::from("out/demo.rrd.partial")
+        );
     }
 }

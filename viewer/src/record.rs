@@ -26,7 +26,10 @@ use std::collections::BTreeMap;
 
 use pd_protocol::{DenoiseFrame, EpisodeResult, Hop, LatencySample, RolloutFrame};
 use pd_sim::{Env, Pose, Suite, TaskParams};
-use rerun::{BarChart, LineStrip3D, LineStrips3D, Points3D, RecordingStream, Scalars, TensorBuffer, TensorData, TextLog, Transform3D};
+use rerun::{
+    BarChart, LineStrip3D, LineStrips3D, Points3D, RecordingStream, Scalars, TensorBuffer,
+    TensorData, TextLog, Transform3D,
+};
 
 use crate::{Result, Telemetry};
 
@@ -99,15 +102,30 @@ impl Recorder {
             stream.log_static(env_path(env as u32), &Transform3D::from_translation(offset))?;
             if let TaskParams::Goal { goal, .. } = suite.task(task)? {
                 let goal = [goal[0] as f32, goal[1] as f32, goal[2] as f32];
-                stream.log_static(format!("{}/goal", env_path(env as u32)), &Points3D::new([goal]).with_radii([0.02]).with_colors([[230, 60, 60]]))?;
+                stream.log_static(
+                    format!("{}/goal", env_path(env as u32)),
+                    &Points3D::new([goal])
+                        .with_radii([0.02])
+                        .with_colors([[230, 60, 60]]),
+                )?;
             }
         }
         for (i, task) in distinct_tasks(tasks).iter().enumerate() {
-            stream.log_static(format!("denoise/task{task:03}"), &Transform3D::from_translation([TASK_SPACING * i as f32, 0.0, 0.0]))?;
+            stream.log_static(
+                format!("denoise/task{task:03}"),
+                &Transform3D::from_translation([TASK_SPACING * i as f32, 0.0, 0.0]),
+            )?;
         }
         let drawer = Env::new(suite, tasks.first().copied().unwrap_or(0))?;
         let limbs = drawer.limbs();
-        Ok(Recorder { stream, suite, drawer, limbs, first_latency_ns: None, histograms: BTreeMap::new() })
+        Ok(Recorder {
+            stream,
+            suite,
+            drawer,
+            limbs,
+            first_latency_ns: None,
+            histograms: BTreeMap::new(),
+        })
     }
 
     pub fn record(&mut self, message: &Telemetry) -> Result<()> {
@@ -134,12 +152,31 @@ impl Recorder {
         let s = &self.stream;
         let path = |root: &str| episode_path(root, frame.env, frame.episode);
         s.set_time_sequence("step", i64::from(frame.step));
-        let points: Vec<[f32; 3]> = frame.body_positions().chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
-        s.log(format!("{}/bodies", path("rollout")), &Points3D::new(points.iter().copied()).with_radii([0.03]))?;
-        s.log(format!("{}/limbs", path("rollout")), &strips(&points, &self.limbs))?;
-        s.log(path("rollout_reward"), &Scalars::new([f64::from(frame.reward)]))?;
-        s.log(path("rollout_return"), &Scalars::new([f64::from(frame.return_so_far)]))?;
-        s.log(path("rollout_action"), &Scalars::new(frame.action().iter().map(|&a| f64::from(a))))?;
+        let points: Vec<[f32; 3]> = frame
+            .body_positions()
+            .chunks_exact(3)
+            .map(|p| [p[0], p[1], p[2]])
+            .collect();
+        s.log(
+            format!("{}/bodies", path("rollout")),
+            &Points3D::new(points.iter().copied()).with_radii([0.03]),
+        )?;
+        s.log(
+            format!("{}/limbs", path("rollout")),
+            &strips(&points, &self.limbs),
+        )?;
+        s.log(
+            path("rollout_reward"),
+            &Scalars::new([f64::from(frame.reward)]),
+        )?;
+        s.log(
+            path("rollout_return"),
+            &Scalars::new([f64::from(frame.return_so_far)]),
+        )?;
+        s.log(
+            path("rollout_action"),
+            &Scalars::new(frame.action().iter().map(|&a| f64::from(a))),
+        )?;
         Ok(())
     }
 
@@ -156,10 +193,20 @@ impl Recorder {
             result.episode,
             result.episode_return,
             result.length,
-            if result.success() { ", goal reached" } else { "" }
+            if result.success() {
+                ", goal reached"
+            } else {
+                ""
+            }
         );
         s.log("episodes/log", &TextLog::new(line))?;
-        s.log(format!("episodes/returns/task{:03}/env{:02}", result.task, result.env), &Scalars::new([f64::from(result.episode_return)]))?;
+        s.log(
+            format!(
+                "episodes/returns/task{:03}/env{:02}",
+                result.task, result.env
+            ),
+            &Scalars::new([f64::from(result.episode_return)]),
+        )?;
         Ok(())
     }
 
@@ -169,13 +216,31 @@ impl Recorder {
         let values = frame.values();
         let path = |root: &str| denoise_path(root, frame.task, frame.request_id);
         let s = &self.stream;
-        s.set_time_sequence("denoise_step", i64::from(frame.total_steps.saturating_sub(frame.k)));
-        let tensor = TensorData::new(vec![tokens as u64, width as u64], TensorBuffer::F32(values.to_vec().into())).with_dim_names(["token", "value"]);
+        s.set_time_sequence(
+            "denoise_step",
+            i64::from(frame.total_steps.saturating_sub(frame.k)),
+        );
+        let tensor = TensorData::new(
+            vec![tokens as u64, width as u64],
+            TensorBuffer::F32(values.to_vec().into()),
+        )
+        .with_dim_names(["token", "value"]);
         s.log(path("denoise_tokens"), &rerun::Tensor::new(tensor))?;
-        let kind = |range: std::ops::Range<usize>| -> Vec<f64> { values.chunks_exact(width).flat_map(|t| t[range.clone()].iter().map(|&v| f64::from(v))).collect() };
+        let kind = |range: std::ops::Range<usize>| -> Vec<f64> {
+            values
+                .chunks_exact(width)
+                .flat_map(|t| t[range.clone()].iter().map(|&v| f64::from(v)))
+                .collect()
+        };
         s.log(path("denoise_state"), &Scalars::new(kind(0..obs_dim)))?;
-        s.log(path("denoise_action"), &Scalars::new(kind(obs_dim..obs_dim + act_dim)))?;
-        s.log(path("denoise_reward"), &Scalars::new(kind(obs_dim + act_dim..width)))?;
+        s.log(
+            path("denoise_action"),
+            &Scalars::new(kind(obs_dim..obs_dim + act_dim)),
+        )?;
+        s.log(
+            path("denoise_reward"),
+            &Scalars::new(kind(obs_dim + act_dim..width)),
+        )?;
         s.log(path("denoise_k"), &Scalars::new([f64::from(frame.k)]))?;
         if obs_dim == self.suite.info().obs_dim {
             let mut points = Vec::new();
@@ -183,13 +248,31 @@ impl Recorder {
             for (t, token) in values.chunks_exact(width).enumerate() {
                 let obs: Vec<f64> = token[..obs_dim].iter().map(|&v| f64::from(v)).collect();
                 // Noise far from any state can be non-finite once de-normalised: that token is not drawn.
-                let Ok(Pose { points: p, limbs: l }) = self.drawer.observed_pose(&obs) else { continue };
+                let Ok(Pose {
+                    points: p,
+                    limbs: l,
+                }) = self.drawer.observed_pose(&obs)
+                else {
+                    continue;
+                };
                 let base = points.len();
                 limbs.extend(l.iter().map(|&[a, b]| [a + base, b + base]));
-                points.extend(p.iter().map(|q| [q[0] as f32, q[1] as f32 + ROW_SPACING * t as f32, q[2] as f32]));
+                points.extend(p.iter().map(|q| {
+                    [
+                        q[0] as f32,
+                        q[1] as f32 + ROW_SPACING * t as f32,
+                        q[2] as f32,
+                    ]
+                }));
             }
-            s.log(format!("{}/poses/bodies", path("denoise")), &Points3D::new(points.iter().copied()).with_radii([0.03]))?;
-            s.log(format!("{}/poses/limbs", path("denoise")), &strips(&points, &limbs))?;
+            s.log(
+                format!("{}/poses/bodies", path("denoise")),
+                &Points3D::new(points.iter().copied()).with_radii([0.03]),
+            )?;
+            s.log(
+                format!("{}/poses/limbs", path("denoise")),
+                &strips(&points, &limbs),
+            )?;
         }
         Ok(())
     }
@@ -198,9 +281,19 @@ impl Recorder {
         let Ok(hop) = sample.hop() else { return Ok(()) };
         let first = *self.first_latency_ns.get_or_insert(sample.receive_ns);
         let micros = sample.latency_ns() as f64 / 1e3;
-        self.stream.set_duration_secs("time", sample.receive_ns.saturating_sub(first) as f64 / 1e9);
-        self.stream.log(format!("latency/{}", hop_slug(hop)), &Scalars::new([micros]))?;
-        let histogram = self.histograms.entry(hop as u8).or_insert_with(|| Histogram { counts: vec![0; BINS_PER_DECADE * DECADES], since_logged: 0 });
+        self.stream
+            .set_duration_secs("time", sample.receive_ns.saturating_sub(first) as f64 / 1e9);
+        self.stream.log(
+            format!("latency/{}", hop_slug(hop)),
+            &Scalars::new([micros]),
+        )?;
+        let histogram = self
+            .histograms
+            .entry(hop as u8)
+            .or_insert_with(|| Histogram {
+                counts: vec![0; BINS_PER_DECADE * DECADES],
+                since_logged: 0,
+            });
         histogram.counts[bin(micros)] += 1;
         histogram.since_logged += 1;
         if histogram.since_logged >= HISTOGRAM_EVERY {
@@ -210,20 +303,28 @@ impl Recorder {
     }
 
     fn log_histogram(&mut self, hop: u8) -> Result<()> {
-        let (Ok(name), Some(histogram)) = (Hop::from_u8(hop), self.histograms.get_mut(&hop)) else { return Ok(()) };
+        let (Ok(name), Some(histogram)) = (Hop::from_u8(hop), self.histograms.get_mut(&hop)) else {
+            return Ok(());
+        };
         histogram.since_logged = 0;
         let counts: Vec<f64> = histogram.counts.iter().map(|&c| c as f64).collect();
         let lower_edges: Vec<f64> = (0..counts.len()).map(bin_lower_edge).collect();
         let chart = BarChart::new(counts).with_abscissa(lower_edges);
-        self.stream.log(format!("latency_histogram/{}", hop_slug(name)), &chart)?;
+        self.stream
+            .log(format!("latency_histogram/{}", hop_slug(name)), &chart)?;
         Ok(())
     }
 }
 
 /// One two-point strip per limb.
 fn strips(points: &[[f32; 3]], limbs: &[[usize; 2]]) -> LineStrips3D {
-    LineStrips3D::new(limbs.iter().filter(|l| l[0] < points.len() && l[1] < points.len()).map(|&[a, b]| LineStrip3D::from_iter([points[a], points[b]])))
-        .with_radii([0.015])
+    LineStrips3D::new(
+        limbs
+            .iter()
+            .filter(|l| l[0] < points.len() && l[1] < points.len())
+            .map(|&[a, b]| LineStrip3D::from_iter([points[a], points[b]])),
+    )
+    .with_radii([0.015])
 }
 
 /// The bin of a latency in µs: [`BINS_PER_DECADE`] log-spaced bins per decade
@@ -250,9 +351,17 @@ mod tests {
         assert_eq!(bin(1.6), 1);
         assert_eq!(bin(10.0), BINS_PER_DECADE);
         assert_eq!(bin(39.0), 7, "10^1.4 = 25.1 to 10^1.6 = 39.8");
-        assert_eq!(bin(5e7), BINS_PER_DECADE * DECADES - 1, "above 1 s: the last bin");
+        assert_eq!(
+            bin(5e7),
+            BINS_PER_DECADE * DECADES - 1,
+            "above 1 s: the last bin"
+        );
         for i in 0..BINS_PER_DECADE * DECADES {
-            assert_eq!(bin(bin_lower_edge(i) * 1.0001), i, "bin {i} starts at its lower edge");
+            assert_eq!(
+                bin(bin_lower_edge(i) * 1.0001),
+                i,
+                "bin {i} starts at its lower edge"
+            );
         }
     }
 

@@ -6,10 +6,10 @@ use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 use re_log_encoding::DecoderApp;
+use rerun::ComponentIdentifier;
 use rerun::external::arrow::array::Array;
 use rerun::external::re_log_types::{LogMsg, StoreKind};
 use rerun::log::Chunk;
-use rerun::ComponentIdentifier;
 use serde::Serialize;
 
 use crate::{Result, ViewerError};
@@ -34,11 +34,22 @@ pub struct Entity {
 
 impl Entity {
     pub fn timelines(&self) -> BTreeSet<&str> {
-        self.rows.iter().flat_map(|r| r.times.keys().map(String::as_str)).collect()
+        self.rows
+            .iter()
+            .flat_map(|r| r.times.keys().map(String::as_str))
+            .collect()
     }
 
     pub fn components(&self) -> BTreeSet<&str> {
-        self.rows.iter().flat_map(|r| r.scalars.keys().chain(r.instances.keys()).map(String::as_str)).collect()
+        self.rows
+            .iter()
+            .flat_map(|r| {
+                r.scalars
+                    .keys()
+                    .chain(r.instances.keys())
+                    .map(String::as_str)
+            })
+            .collect()
     }
 
     /// (time on `timeline`, the row's Scalars), sorted by time.
@@ -68,11 +79,25 @@ pub struct Recording {
 
 impl Recording {
     pub fn read(path: &Path) -> Result<Recording> {
-        let decode = |detail: String| ViewerError::Decode { path: path.to_path_buf(), detail };
-        let file = std::fs::File::open(path).map_err(|source| ViewerError::File { path: path.to_path_buf(), action: "opening the recording", source })?;
-        let mut recording = Recording { path: path.to_path_buf(), ..Recording::default() };
-        for message in DecoderApp::decode_eager(BufReader::new(file)).map_err(|e| decode(e.to_string()))? {
-            let LogMsg::ArrowMsg(store, arrow) = message.map_err(|e| decode(e.to_string()))? else { continue };
+        let decode = |detail: String| ViewerError::Decode {
+            path: path.to_path_buf(),
+            detail,
+        };
+        let file = std::fs::File::open(path).map_err(|source| ViewerError::File {
+            path: path.to_path_buf(),
+            action: "opening the recording",
+            source,
+        })?;
+        let mut recording = Recording {
+            path: path.to_path_buf(),
+            ..Recording::default()
+        };
+        for message in
+            DecoderApp::decode_eager(BufReader::new(file)).map_err(|e| decode(e.to_string()))?
+        {
+            let LogMsg::ArrowMsg(store, arrow) = message.map_err(|e| decode(e.to_string()))? else {
+                continue;
+            };
             if store.kind() == StoreKind::Blueprint {
                 recording.has_blueprint = true;
                 continue;
@@ -84,27 +109,54 @@ impl Recording {
     }
 
     fn add(&mut self, chunk: &Chunk) {
-        let entity = self.entities.entry(chunk.entity_path().to_string().trim_start_matches('/').to_string()).or_default();
+        let entity = self
+            .entities
+            .entry(
+                chunk
+                    .entity_path()
+                    .to_string()
+                    .trim_start_matches('/')
+                    .to_string(),
+            )
+            .or_default();
         if chunk.is_static() {
             entity.static_rows += chunk.num_rows();
             return;
         }
         let mut rows: Vec<Row> = (0..chunk.num_rows())
-            .map(|i| Row { times: chunk.timelines().iter().map(|(name, column)| (name.to_string(), column.times_raw()[i])).collect(), ..Row::default() })
+            .map(|i| Row {
+                times: chunk
+                    .timelines()
+                    .iter()
+                    .map(|(name, column)| (name.to_string(), column.times_raw()[i]))
+                    .collect(),
+                ..Row::default()
+            })
             .collect();
-        let components: Vec<ComponentIdentifier> = chunk.component_descriptors().map(|d| d.component).collect();
+        let components: Vec<ComponentIdentifier> =
+            chunk.component_descriptors().map(|d| d.component).collect();
         for component in components {
-            let Some(array) = chunk.components().get_array(component) else { continue };
+            let Some(array) = chunk.components().get_array(component) else {
+                continue;
+            };
             let nulls = array.nulls().cloned();
-            let valid_rows: Vec<usize> = (0..chunk.num_rows()).filter(|&i| nulls.as_ref().is_none_or(|n| n.is_valid(i))).collect();
+            let valid_rows: Vec<usize> = (0..chunk.num_rows())
+                .filter(|&i| nulls.as_ref().is_none_or(|n| n.is_valid(i)))
+                .collect();
             let name = component.to_string();
             let values: Vec<&[f64]> = chunk.iter_slices::<f64>(component).collect();
-            if values.len() == valid_rows.len() && array.values().data_type() == &rerun::external::arrow::datatypes::DataType::Float64 {
+            if values.len() == valid_rows.len()
+                && array.values().data_type()
+                    == &rerun::external::arrow::datatypes::DataType::Float64
+            {
                 for (&row, v) in valid_rows.iter().zip(values) {
                     rows[row].scalars.insert(name.clone(), v.to_vec());
                 }
             } else {
-                for (&row, span) in valid_rows.iter().zip(chunk.iter_component_offsets(component)) {
+                for (&row, span) in valid_rows
+                    .iter()
+                    .zip(chunk.iter_component_offsets(component))
+                {
                     rows[row].instances.insert(name.clone(), span.len);
                 }
             }
@@ -117,23 +169,50 @@ impl Recording {
     }
 
     /// Entity paths under `prefix/`.
-    pub fn under<'a>(&'a self, prefix: &'a str) -> impl Iterator<Item = (&'a str, &'a Entity)> + 'a {
-        self.entities.iter().filter(move |(p, _)| p.starts_with(prefix) && p[prefix.len()..].starts_with('/')).map(|(p, e)| (p.as_str(), e))
+    pub fn under<'a>(
+        &'a self,
+        prefix: &'a str,
+    ) -> impl Iterator<Item = (&'a str, &'a Entity)> + 'a {
+        self.entities
+            .iter()
+            .filter(move |(p, _)| p.starts_with(prefix) && p[prefix.len()..].starts_with('/'))
+            .map(|(p, e)| (p.as_str(), e))
     }
 
     /// One line per entity: its path, rows, timelines and components.
     pub fn summary(&self) -> String {
         use std::fmt::Write;
-        let mut out = format!("{}: {} entities{}\n", self.path.display(), self.entities.len(), if self.has_blueprint { ", with a blueprint" } else { "" });
+        let mut out = format!(
+            "{}: {} entities{}\n",
+            self.path.display(),
+            self.entities.len(),
+            if self.has_blueprint {
+                ", with a blueprint"
+            } else {
+                ""
+            }
+        );
         for (path, entity) in &self.entities {
-            let timelines: Vec<&str> = entity.timelines().into_iter().filter(|t| !t.starts_with("log_")).collect();
+            let timelines: Vec<&str> = entity
+                .timelines()
+                .into_iter()
+                .filter(|t| !t.starts_with("log_"))
+                .collect();
             let _ = writeln!(
                 out,
                 "  {path}: {} rows{} on [{}]: {}",
                 entity.rows.len(),
-                if entity.static_rows > 0 { format!(" + {} static", entity.static_rows) } else { String::new() },
+                if entity.static_rows > 0 {
+                    format!(" + {} static", entity.static_rows)
+                } else {
+                    String::new()
+                },
                 timelines.join(", "),
-                entity.components().into_iter().collect::<Vec<_>>().join(", ")
+                entity
+                    .components()
+                    .into_iter()
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
         }
         out

@@ -9,7 +9,10 @@
 //! dropped).
 
 use crossbeam::channel::{Sender as QueueSender, TrySendError};
-use pd_protocol::{DenoiseFrame, EpisodeResult, LatencySample, Message, Receiver, RolloutFrame, RunId, RunNode, WaitStrategy};
+use pd_protocol::{
+    DenoiseFrame, EpisodeResult, LatencySample, Message, Receiver, RolloutFrame, RunId, RunNode,
+    WaitStrategy,
+};
 use serde::Serialize;
 
 use crate::{Result, ViewerError};
@@ -96,10 +99,42 @@ impl Tap {
             let c = &mut self.counts;
             let [rollout, episodes, denoise] = &mut self.gaps;
             let before = read;
-            read += take(&self.rollout, Some(rollout), &mut c.rollout, |m| Telemetry::Rollout(Box::new(m)), queue, &mut c.lost_in_channel, &mut c.lost_at_queue)?;
-            read += take(&self.episodes, Some(episodes), &mut c.episodes, Telemetry::Episode, queue, &mut c.lost_in_channel, &mut c.lost_at_queue)?;
-            read += take(&self.denoise, Some(denoise), &mut c.denoise, |m| Telemetry::Denoise(Box::new(m)), queue, &mut c.lost_in_channel, &mut c.lost_at_queue)?;
-            read += take(&self.latency, None, &mut c.latency, Telemetry::Latency, queue, &mut c.lost_in_channel, &mut c.lost_at_queue)?;
+            read += take(
+                &self.rollout,
+                Some(rollout),
+                &mut c.rollout,
+                |m| Telemetry::Rollout(Box::new(m)),
+                queue,
+                &mut c.lost_in_channel,
+                &mut c.lost_at_queue,
+            )?;
+            read += take(
+                &self.episodes,
+                Some(episodes),
+                &mut c.episodes,
+                Telemetry::Episode,
+                queue,
+                &mut c.lost_in_channel,
+                &mut c.lost_at_queue,
+            )?;
+            read += take(
+                &self.denoise,
+                Some(denoise),
+                &mut c.denoise,
+                |m| Telemetry::Denoise(Box::new(m)),
+                queue,
+                &mut c.lost_in_channel,
+                &mut c.lost_at_queue,
+            )?;
+            read += take(
+                &self.latency,
+                None,
+                &mut c.latency,
+                Telemetry::Latency,
+                queue,
+                &mut c.lost_in_channel,
+                &mut c.lost_at_queue,
+            )?;
             if read == before {
                 return Ok(read);
             }
@@ -156,7 +191,11 @@ mod tests {
     #[test]
     fn the_messages_before_the_first_one_seen_are_lost() {
         let mut gaps = Gaps::default();
-        assert_eq!(gaps.before(40), 40, "0 to 39 were overwritten before the viewer read");
+        assert_eq!(
+            gaps.before(40),
+            40,
+            "0 to 39 were overwritten before the viewer read"
+        );
         assert_eq!(gaps.before(41), 0);
     }
 }

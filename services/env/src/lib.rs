@@ -15,7 +15,9 @@
 use std::str::FromStr;
 use std::time::Duration;
 
-use pd_protocol::{EpisodeResult, Message, ObservationBatch, ProtocolError, RolloutFrame, MAX_ENVS};
+use pd_protocol::{
+    EpisodeResult, MAX_ENVS, Message, ObservationBatch, ProtocolError, RolloutFrame,
+};
 use pd_sim::{BatchEnv, RewardTerms, SimError, Suite};
 
 #[derive(Debug, thiserror::Error)]
@@ -30,9 +32,20 @@ pub enum EnvError {
     NoEpisodes,
     #[error("completed: {got} counts for {envs} environments; give one count per environment")]
     Completed { got: usize, envs: usize },
-    #[error("action batch for step {step}: {got_envs} rows of {got_dim}, expected {envs} rows of {act_dim} ({suite})")]
-    ActionShape { step: u64, got_envs: usize, got_dim: usize, envs: usize, act_dim: usize, suite: &'static str },
-    #[error("pacing {value:?}: expected lockstep or realtime:<steps per second> (e.g. realtime:20)")]
+    #[error(
+        "action batch for step {step}: {got_envs} rows of {got_dim}, expected {envs} rows of {act_dim} ({suite})"
+    )]
+    ActionShape {
+        step: u64,
+        got_envs: usize,
+        got_dim: usize,
+        envs: usize,
+        act_dim: usize,
+        suite: &'static str,
+    },
+    #[error(
+        "pacing {value:?}: expected lockstep or realtime:<steps per second> (e.g. realtime:20)"
+    )]
     Pacing { value: String },
 }
 
@@ -60,12 +73,22 @@ impl FromStr for Pacing {
     type Err = EnvError;
 
     fn from_str(text: &str) -> Result<Self, EnvError> {
-        let invalid = || EnvError::Pacing { value: text.to_string() };
+        let invalid = || EnvError::Pacing {
+            value: text.to_string(),
+        };
         if text == "lockstep" {
             return Ok(Pacing::Lockstep);
         }
-        let hz: f64 = text.strip_prefix("realtime:").ok_or_else(invalid)?.parse().map_err(|_| invalid())?;
-        if hz.is_finite() && hz > 0.0 { Ok(Pacing::Realtime { hz }) } else { Err(invalid()) }
+        let hz: f64 = text
+            .strip_prefix("realtime:")
+            .ok_or_else(invalid)?
+            .parse()
+            .map_err(|_| invalid())?;
+        if hz.is_finite() && hz > 0.0 {
+            Ok(Pacing::Realtime { hz })
+        } else {
+            Err(invalid())
+        }
     }
 }
 
@@ -96,7 +119,10 @@ pub struct EnvConfig {
 
 /// The index of `suite` in [`Suite::ALL`]: what messages carry (the protocol does not know suites).
 pub fn suite_index(suite: Suite) -> u32 {
-    Suite::ALL.iter().position(|&s| s == suite).expect("every suite is in Suite::ALL") as u32
+    Suite::ALL
+        .iter()
+        .position(|&s| s == suite)
+        .expect("every suite is in Suite::ALL") as u32
 }
 
 /// The suite a message's suite index names.
@@ -216,7 +242,10 @@ impl EnvBatch {
     }
 
     fn write_obs32(&mut self) {
-        self.obs32.iter_mut().zip(&self.obs).for_each(|(o, &x)| *o = x as f32);
+        self.obs32
+            .iter_mut()
+            .zip(&self.obs)
+            .for_each(|(o, &x)| *o = x as f32);
     }
 
     /// Writes the current observations, with each env's episode, flags and last reward.
@@ -232,7 +261,12 @@ impl EnvBatch {
     /// Steps every environment with its row of `actions` (`act_dim` values
     /// each, answering [`EnvBatch::step_index`]) and appends the episodes
     /// that ended to `finished`.
-    pub fn step(&mut self, actions: &[f32], act_dim: usize, finished: &mut Vec<EpisodeResult>) -> Result<(), EnvError> {
+    pub fn step(
+        &mut self,
+        actions: &[f32],
+        act_dim: usize,
+        finished: &mut Vec<EpisodeResult>,
+    ) -> Result<(), EnvError> {
         if act_dim != self.act_dim || actions.len() != self.len() * self.act_dim {
             return Err(EnvError::ActionShape {
                 step: self.step,
@@ -243,7 +277,10 @@ impl EnvBatch {
                 suite: self.config.suite.name(),
             });
         }
-        self.actions.iter_mut().zip(actions).for_each(|(a, &x)| *a = f64::from(x));
+        self.actions
+            .iter_mut()
+            .zip(actions)
+            .for_each(|(a, &x)| *a = f64::from(x));
         let outcomes = self.batch.step(&self.actions, &mut self.obs)?;
         self.step += 1;
         if let Some(frames) = &mut self.frames {
@@ -313,7 +350,13 @@ impl EnvBatch {
         frame.reward = self.rewards[i];
         frame.return_so_far = self.returns[i] as f32;
         frame.set_action(action)?;
-        let positions: Vec<f32> = self.batch.with_env(i, |env| env.body_positions().iter().flatten().map(|&x| x as f32).collect());
+        let positions: Vec<f32> = self.batch.with_env(i, |env| {
+            env.body_positions()
+                .iter()
+                .flatten()
+                .map(|&x| x as f32)
+                .collect()
+        });
         frame.set_body_positions(&positions)?;
         Ok(frame)
     }

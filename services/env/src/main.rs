@@ -12,8 +12,8 @@ use clap::Parser;
 use pd_env::{EnvBatch, EnvConfig, EnvError, Pacing};
 use pd_protocol::qos::POLL_INTERVAL;
 use pd_protocol::{
-    ActionBatch, EpisodeResult, Hop, LatencyLog, Message, MessageHeader, ObservationBatch, ProtocolError, Receiver,
-    RolloutFrame, RunId, Sender, WaitStrategy, create_node, monotonic_ns,
+    ActionBatch, EpisodeResult, Hop, LatencyLog, Message, MessageHeader, ObservationBatch,
+    ProtocolError, Receiver, RolloutFrame, RunId, Sender, WaitStrategy, create_node, monotonic_ns,
 };
 use pd_sim::Suite;
 
@@ -85,7 +85,11 @@ fn run(args: Args) -> Result<(), EnvError> {
     let mut observations = Sender::<ObservationBatch>::new(&node, &run)?;
     let actions = Receiver::<ActionBatch>::new(&node, &run, args.wait)?;
     let mut episodes = Sender::<EpisodeResult>::new(&node, &run)?;
-    let mut rollout = if args.rollout { Some(Sender::<RolloutFrame>::new(&node, &run)?) } else { None };
+    let mut rollout = if args.rollout {
+        Some(Sender::<RolloutFrame>::new(&node, &run)?)
+    } else {
+        None
+    };
     let mut latency = LatencyLog::new(&node, &run, args.latency)?;
 
     let mut policy: Option<u64> = None;
@@ -95,7 +99,10 @@ fn run(args: Args) -> Result<(), EnvError> {
     let mut missed = 0u64;
     let mut deadline: Option<Instant> = None;
     while !env.is_finished() && node.wait(Duration::ZERO).is_ok() {
-        let timeout = deadline.map_or(POLL_INTERVAL, |d| d.saturating_duration_since(Instant::now()).min(POLL_INTERVAL));
+        let timeout = deadline.map_or(POLL_INTERVAL, |d| {
+            d.saturating_duration_since(Instant::now())
+                .min(POLL_INTERVAL)
+        });
         let received = match actions.receive(timeout) {
             Err(ProtocolError::Interrupted) => break,
             received => received?,
@@ -105,7 +112,10 @@ fn run(args: Args) -> Result<(), EnvError> {
                 Some(instance) if policy != Some(instance) => {
                     if policy.is_some() {
                         let rerun = env.restart_episodes();
-                        pd_protocol::log_line(&format!("pd-env: a new policy process answered at step {}: rerunning the interrupted episodes {rerun:?} (env, episode)", env.step_index()));
+                        pd_protocol::log_line(&format!(
+                            "pd-env: a new policy process answered at step {}: rerunning the interrupted episodes {rerun:?} (env, episode)",
+                            env.step_index()
+                        ));
                     }
                     policy = Some(instance);
                     sent = observations.send_with(|o| env.write_observations(o))?;
@@ -120,8 +130,18 @@ fn run(args: Args) -> Result<(), EnvError> {
             None => None,
         };
         if let Some(a) = &answer {
-            latency.record(Hop::Actions, a.header().sequence, a.header().send_time_ns, a.receive_ns)?;
-            latency.record(Hop::StepRoundTrip, sent.sequence, sent.send_time_ns, a.receive_ns)?;
+            latency.record(
+                Hop::Actions,
+                a.header().sequence,
+                a.header().send_time_ns,
+                a.receive_ns,
+            )?;
+            latency.record(
+                Hop::StepRoundTrip,
+                sent.sequence,
+                sent.send_time_ns,
+                a.receive_ns,
+            )?;
         }
         let step_started = monotonic_ns();
         match (&answer, deadline) {
@@ -155,7 +175,10 @@ fn run(args: Args) -> Result<(), EnvError> {
         sent = observations.send_with(|o| env.write_observations(o))?;
     }
     if let Pacing::Realtime { hz } = args.pacing {
-        pd_protocol::log_line(&format!("pd-env: realtime at {hz} steps/s: {} steps, {missed} deadlines missed (the last actions were held)", env.step_index()));
+        pd_protocol::log_line(&format!(
+            "pd-env: realtime at {hz} steps/s: {} steps, {missed} deadlines missed (the last actions were held)",
+            env.step_index()
+        ));
     }
     // Until the launcher has read the results and ends the run.
     while node.wait(POLL_INTERVAL).is_ok() {}

@@ -22,7 +22,9 @@ use std::str::FromStr;
 use pd_env::suite_index;
 use pd_model::{DtPolicy, ModelError, Observed, PromptStep};
 use pd_protocol::{GeneratorId, ObservationBatch, Prompt, PromptRequest, ProtocolError};
-use pd_sim::{mppi_config, BehaviourPolicy, CheetahExpert, Env, PhysicsState, Quality, Robot, SimError, Suite};
+use pd_sim::{
+    BehaviourPolicy, CheetahExpert, Env, PhysicsState, Quality, Robot, SimError, Suite, mppi_config,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -36,13 +38,28 @@ pub enum PolicyError {
     Model(#[from] ModelError),
     #[error("policy backend {value:?}: expected random, expert or prompt-dt")]
     UnknownBackend { value: String },
-    #[error("the prompt-dt backend needs a checkpoint (a folder from `pd train dt`): pass --checkpoint DIR, or set policy.checkpoint in the launch file")]
+    #[error(
+        "the prompt-dt backend needs a checkpoint (a folder from `pd train dt`): pass --checkpoint DIR, or set policy.checkpoint in the launch file"
+    )]
     NoCheckpoint,
-    #[error("observation batch of step {step}: {got} environments of {got_dim} values, expected {envs} of {obs_dim} ({suite})")]
-    ObservationShape { step: u64, got: usize, got_dim: usize, envs: usize, obs_dim: usize, suite: &'static str },
-    #[error("an environment of task {task} asks for an action before its episode started: the batch must begin with episode starts")]
+    #[error(
+        "observation batch of step {step}: {got} environments of {got_dim} values, expected {envs} of {obs_dim} ({suite})"
+    )]
+    ObservationShape {
+        step: u64,
+        got: usize,
+        got_dim: usize,
+        envs: usize,
+        obs_dim: usize,
+        suite: &'static str,
+    },
+    #[error(
+        "an environment of task {task} asks for an action before its episode started: the batch must begin with episode starts"
+    )]
     NotStarted { task: usize },
-    #[error("environment {env} (task {task}) starts an episode but no prompt for task {task} has arrived")]
+    #[error(
+        "environment {env} (task {task}) starts an episode but no prompt for task {task} has arrived"
+    )]
     NoPrompt { env: usize, task: usize },
 }
 
@@ -117,7 +134,13 @@ pub struct BackendSpec {
 impl BackendSpec {
     /// A backend without a checkpoint (random or expert).
     pub fn new(kind: BackendKind, seed: u64, threads: usize) -> BackendSpec {
-        BackendSpec { kind, seed, threads, checkpoint: None, target_return: None }
+        BackendSpec {
+            kind,
+            seed,
+            threads,
+            checkpoint: None,
+            target_return: None,
+        }
     }
 
     /// The backend for `suite`.
@@ -126,7 +149,12 @@ impl BackendSpec {
             BackendKind::Random => Box::new(RandomBackend::new(suite, self.seed)),
             BackendKind::Expert => Box::new(ExpertBackend::new(suite, self.seed, self.threads)),
             BackendKind::PromptDt => {
-                let mut backend = PromptDtBackend::load(self.checkpoint.as_deref().ok_or(PolicyError::NoCheckpoint)?, suite)?;
+                let mut backend = PromptDtBackend::load(
+                    self.checkpoint
+                        .as_deref()
+                        .ok_or(PolicyError::NoCheckpoint)?,
+                    suite,
+                )?;
                 if let Some(target) = self.target_return {
                     backend.policy.set_target_return(target);
                 }
@@ -144,7 +172,9 @@ impl FromStr for BackendKind {
             "random" => Ok(BackendKind::Random),
             "expert" => Ok(BackendKind::Expert),
             "prompt-dt" => Ok(BackendKind::PromptDt),
-            _ => Err(PolicyError::UnknownBackend { value: name.to_string() }),
+            _ => Err(PolicyError::UnknownBackend {
+                value: name.to_string(),
+            }),
         }
     }
 }
@@ -167,7 +197,11 @@ pub struct PolicyCore {
 
 impl PolicyCore {
     /// A policy for environments running `tasks` (one entry per environment) of `suite`.
-    pub fn new(suite: Suite, tasks: Vec<usize>, backend: Box<dyn PolicyBackend>) -> Result<PolicyCore, PolicyError> {
+    pub fn new(
+        suite: Suite,
+        tasks: Vec<usize>,
+        backend: Box<dyn PolicyBackend>,
+    ) -> Result<PolicyCore, PolicyError> {
         for &task in &tasks {
             suite.check_task(task)?;
         }
@@ -184,7 +218,14 @@ impl PolicyCore {
                 prompt: <Prompt as pd_protocol::Message>::zeroed(),
             })
             .collect();
-        Ok(PolicyCore { suite, actions: vec![0.0; tasks.len() * info.act_dim], tasks, backend, contexts, prompts: BTreeMap::new() })
+        Ok(PolicyCore {
+            suite,
+            actions: vec![0.0; tasks.len() * info.act_dim],
+            tasks,
+            backend,
+            contexts,
+            prompts: BTreeMap::new(),
+        })
     }
 
     pub fn backend_name(&self) -> &'static str {
@@ -208,7 +249,9 @@ impl PolicyCore {
     /// whose prompt is not cached yet, ascending, each once.
     pub fn missing_prompts(&self, batch: &ObservationBatch) -> Vec<usize> {
         let mut tasks: Vec<usize> = (0..batch.num_envs().min(self.tasks.len()))
-            .filter(|&i| batch.episode_start(i) == Some(true) && !self.prompts.contains_key(&self.tasks[i]))
+            .filter(|&i| {
+                batch.episode_start(i) == Some(true) && !self.prompts.contains_key(&self.tasks[i])
+            })
             .map(|i| self.tasks[i])
             .collect();
         tasks.dedup();
@@ -219,9 +262,20 @@ impl PolicyCore {
 
     /// The request for `task`'s prompt, with the backend's target return (0
     /// without one) and prompt length.
-    pub fn prompt_request(&self, request_id: u64, task: usize) -> Result<PromptRequest, PolicyError> {
+    pub fn prompt_request(
+        &self,
+        request_id: u64,
+        task: usize,
+    ) -> Result<PromptRequest, PolicyError> {
         let target = self.backend.target_return().unwrap_or(0.0) as f32;
-        Ok(PromptRequest::new(request_id, suite_index(self.suite), task as u32, target, self.backend.prompt_len(), GeneratorId::Dataset)?)
+        Ok(PromptRequest::new(
+            request_id,
+            suite_index(self.suite),
+            task as u32,
+            target,
+            self.backend.prompt_len(),
+            GeneratorId::Dataset,
+        )?)
     }
 
     /// Caches a prompt; returns whether it was one this policy asked for (its suite).
@@ -250,11 +304,16 @@ impl PolicyCore {
         for i in 0..self.tasks.len() {
             let start = batch.episode_start(i) == Some(true);
             let context = &mut self.contexts[i];
-            context.observation.copy_from_slice(batch.observation(i).unwrap_or_default());
+            context
+                .observation
+                .copy_from_slice(batch.observation(i).unwrap_or_default());
             context.reward = batch.reward(i).unwrap_or_default();
             if start {
                 let task = context.task;
-                context.prompt = *self.prompts.get(&task).ok_or(PolicyError::NoPrompt { env: i, task })?;
+                context.prompt = *self
+                    .prompts
+                    .get(&task)
+                    .ok_or(PolicyError::NoPrompt { env: i, task })?;
                 context.episode = batch.episode(i).unwrap_or_default();
                 context.timestep = 0;
                 context.return_so_far = 0.0;
@@ -278,7 +337,11 @@ pub struct RandomBackend {
 
 impl RandomBackend {
     pub fn new(suite: Suite, seed: u64) -> RandomBackend {
-        RandomBackend { seed, act_dim: suite.info().act_dim, rngs: Vec::new() }
+        RandomBackend {
+            seed,
+            act_dim: suite.info().act_dim,
+            rngs: Vec::new(),
+        }
     }
 }
 
@@ -289,15 +352,23 @@ impl PolicyBackend for RandomBackend {
 
     fn start_episode(&mut self, env: usize, context: &EnvContext) -> Result<(), PolicyError> {
         if self.rngs.len() <= env {
-            self.rngs.resize_with(env + 1, || ChaCha8Rng::seed_from_u64(0));
+            self.rngs
+                .resize_with(env + 1, || ChaCha8Rng::seed_from_u64(0));
         }
-        self.rngs[env] = ChaCha8Rng::seed_from_u64(pd_protocol::episode_seed(self.seed, env, context.episode));
+        self.rngs[env] =
+            ChaCha8Rng::seed_from_u64(pd_protocol::episode_seed(self.seed, env, context.episode));
         Ok(())
     }
 
     fn act(&mut self, contexts: &[EnvContext], actions: &mut [f32]) -> Result<(), PolicyError> {
-        for (rng, row) in self.rngs.iter_mut().zip(actions.chunks_mut(self.act_dim)).take(contexts.len()) {
-            row.iter_mut().for_each(|a| *a = rng.random_range(-1.0..1.0));
+        for (rng, row) in self
+            .rngs
+            .iter_mut()
+            .zip(actions.chunks_mut(self.act_dim))
+            .take(contexts.len())
+        {
+            row.iter_mut()
+                .for_each(|a| *a = rng.random_range(-1.0..1.0));
         }
         Ok(())
     }
@@ -329,7 +400,12 @@ struct Expert {
 
 impl ExpertBackend {
     pub fn new(suite: Suite, seed: u64, threads: usize) -> ExpertBackend {
-        ExpertBackend { suite, seed, threads: threads.max(1), experts: Vec::new() }
+        ExpertBackend {
+            suite,
+            seed,
+            threads: threads.max(1),
+            experts: Vec::new(),
+        }
     }
 }
 
@@ -339,15 +415,27 @@ fn state_from_observation(suite: Suite, obs: &[f64]) -> Option<PhysicsState> {
         Robot::Cheetah => {
             let (positions, rest) = obs.split_at(8);
             let (velocities, torso) = rest.split_at(9);
-            Some(PhysicsState { qpos: [&[torso[0]], positions].concat(), qvel: velocities.to_vec(), mocap_pos: Vec::new() })
+            Some(PhysicsState {
+                qpos: [&[torso[0]], positions].concat(),
+                qvel: velocities.to_vec(),
+                mocap_pos: Vec::new(),
+            })
         }
         Robot::Ant | Robot::Sawyer => None,
     }
 }
 
 impl Expert {
-    fn act(&mut self, suite: Suite, context: &EnvContext, out: &mut [f32]) -> Result<(), PolicyError> {
-        self.obs.iter_mut().zip(&context.observation).for_each(|(o, &x)| *o = f64::from(x));
+    fn act(
+        &mut self,
+        suite: Suite,
+        context: &EnvContext,
+        out: &mut [f32],
+    ) -> Result<(), PolicyError> {
+        self.obs
+            .iter_mut()
+            .zip(&context.observation)
+            .for_each(|(o, &x)| *o = f64::from(x));
         if let Some(state) = state_from_observation(suite, &self.obs) {
             self.mirror.set_state(&state)?;
         }
@@ -371,8 +459,17 @@ impl PolicyBackend for ExpertBackend {
             _ => Env::new(self.suite, context.task)?,
         };
         let planner = CheetahExpert::Mppi(mppi_config(self.suite));
-        let policy = BehaviourPolicy::with_cheetah_expert(&mirror, Quality::Expert, pd_protocol::episode_seed(self.seed, env, context.episode), &planner)?;
-        self.experts[env] = Some(Expert { obs: vec![0.0; mirror.spec().obs_dim], mirror, policy });
+        let policy = BehaviourPolicy::with_cheetah_expert(
+            &mirror,
+            Quality::Expert,
+            pd_protocol::episode_seed(self.seed, env, context.episode),
+            &planner,
+        )?;
+        self.experts[env] = Some(Expert {
+            obs: vec![0.0; mirror.spec().obs_dim],
+            mirror,
+            policy,
+        });
         Ok(())
     }
 
@@ -388,15 +485,24 @@ impl PolicyBackend for ExpertBackend {
                 .zip(actions.chunks_mut(per_thread * act_dim))
                 .map(|((experts, contexts), actions)| {
                     scope.spawn(move || {
-                        for ((expert, context), out) in experts.iter_mut().zip(contexts).zip(actions.chunks_mut(act_dim)) {
-                            let expert = expert.as_mut().ok_or(PolicyError::NotStarted { task: context.task })?;
+                        for ((expert, context), out) in experts
+                            .iter_mut()
+                            .zip(contexts)
+                            .zip(actions.chunks_mut(act_dim))
+                        {
+                            let expert = expert
+                                .as_mut()
+                                .ok_or(PolicyError::NotStarted { task: context.task })?;
                             expert.act(suite, context, out)?;
                         }
                         Ok::<(), PolicyError>(())
                     })
                 })
                 .collect();
-            jobs.into_iter().try_for_each(|job| job.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
+            jobs.into_iter().try_for_each(|job| {
+                job.join()
+                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+            })
         })
     }
 }
@@ -411,18 +517,33 @@ pub struct PromptDtBackend {
 impl PromptDtBackend {
     /// The checkpoint in `dir`, which must be one for `suite`.
     pub fn load(dir: &Path, suite: Suite) -> Result<PromptDtBackend, PolicyError> {
-        Ok(PromptDtBackend { policy: DtPolicy::load(dir, suite)? })
+        Ok(PromptDtBackend {
+            policy: DtPolicy::load(dir, suite)?,
+        })
     }
 }
 
 impl PolicyBackend for PromptDtBackend {
     fn name(&self) -> &'static str {
-        if self.policy.prompted() { "prompt-dt" } else { "prompt-dt (mt-orl checkpoint, no prompts)" }
+        if self.policy.prompted() {
+            "prompt-dt"
+        } else {
+            "prompt-dt (mt-orl checkpoint, no prompts)"
+        }
     }
 
     fn start_episode(&mut self, env: usize, context: &EnvContext) -> Result<(), PolicyError> {
         let prompt = if self.policy.prompted() {
-            let steps: Vec<PromptStep> = context.prompt.tokens().map(|t| PromptStep { return_to_go: t.rtg, timestep: t.timestep, state: t.state, action: t.action }).collect();
+            let steps: Vec<PromptStep> = context
+                .prompt
+                .tokens()
+                .map(|t| PromptStep {
+                    return_to_go: t.rtg,
+                    timestep: t.timestep,
+                    state: t.state,
+                    action: t.action,
+                })
+                .collect();
             Some(self.policy.prompt_segments(&steps)?)
         } else {
             None
@@ -431,7 +552,14 @@ impl PolicyBackend for PromptDtBackend {
     }
 
     fn act(&mut self, contexts: &[EnvContext], actions: &mut [f32]) -> Result<(), PolicyError> {
-        let observed: Vec<Observed> = contexts.iter().map(|c| Observed { observation: &c.observation, reward: c.reward, episode_start: c.timestep == 0 }).collect();
+        let observed: Vec<Observed> = contexts
+            .iter()
+            .map(|c| Observed {
+                observation: &c.observation,
+                reward: c.reward,
+                episode_start: c.timestep == 0,
+            })
+            .collect();
         Ok(self.policy.act(&observed, actions)?)
     }
 

@@ -11,8 +11,8 @@ use clap::Parser;
 use pd_policy::{BackendKind, BackendSpec, PolicyCore, PolicyError};
 use pd_protocol::qos::{POLL_INTERVAL, RETRY_INTERVAL};
 use pd_protocol::{
-    ActionBatch, Hop, LatencyLog, Message, MessageHeader, ObservationBatch, Prompt, PromptRequest, ProtocolError, Receiver,
-    RunId, RunNode, Sender, WaitStrategy, create_node, monotonic_ns,
+    ActionBatch, Hop, LatencyLog, Message, MessageHeader, ObservationBatch, Prompt, PromptRequest,
+    ProtocolError, Receiver, RunId, RunNode, Sender, WaitStrategy, create_node, monotonic_ns,
 };
 use pd_sim::Suite;
 
@@ -72,11 +72,24 @@ impl PromptClient {
     /// Asks for the prompts of `tasks` until all have come, asking again every
     /// [`RETRY_INTERVAL`] (a prompt service that starts or restarts late
     /// misses an ask). `false` when a termination request came first.
-    fn fetch(&mut self, core: &mut PolicyCore, tasks: &[usize], latency: &mut LatencyLog, node: &RunNode) -> Result<bool, PolicyError> {
+    fn fetch(
+        &mut self,
+        core: &mut PolicyCore,
+        tasks: &[usize],
+        latency: &mut LatencyLog,
+        node: &RunNode,
+    ) -> Result<bool, PolicyError> {
         let mut pending: BTreeMap<u64, (usize, MessageHeader)> = BTreeMap::new();
         for &task in tasks {
             self.next_id += 1;
-            pending.insert(self.next_id, (task, self.requests.send(&core.prompt_request(self.next_id, task)?)?));
+            pending.insert(
+                self.next_id,
+                (
+                    task,
+                    self.requests
+                        .send(&core.prompt_request(self.next_id, task)?)?,
+                ),
+            );
         }
         let mut asked = Instant::now();
         while !pending.is_empty() {
@@ -95,8 +108,18 @@ impl PromptClient {
             };
             let Some(prompt) = received else { continue };
             if let Some((_, sent)) = pending.remove(&prompt.request_id) {
-                latency.record(Hop::Prompt, prompt.header().sequence, prompt.header().send_time_ns, prompt.receive_ns)?;
-                latency.record(Hop::PromptRoundTrip, sent.sequence, sent.send_time_ns, prompt.receive_ns)?;
+                latency.record(
+                    Hop::Prompt,
+                    prompt.header().sequence,
+                    prompt.header().send_time_ns,
+                    prompt.receive_ns,
+                )?;
+                latency.record(
+                    Hop::PromptRoundTrip,
+                    sent.sequence,
+                    sent.send_time_ns,
+                    prompt.receive_ns,
+                )?;
                 core.add_prompt(&prompt);
             }
         }
@@ -106,9 +129,21 @@ impl PromptClient {
 
 fn run(args: Args) -> Result<(), PolicyError> {
     let run = RunId::new(&args.run)?;
-    let backend = BackendSpec { kind: args.backend, seed: args.seed, threads: args.threads, checkpoint: args.checkpoint.clone(), target_return: None }.build(args.suite)?;
+    let backend = BackendSpec {
+        kind: args.backend,
+        seed: args.seed,
+        threads: args.threads,
+        checkpoint: args.checkpoint.clone(),
+        target_return: None,
+    }
+    .build(args.suite)?;
     let mut core = PolicyCore::new(args.suite, args.tasks, backend)?;
-    pd_protocol::log_line(&format!("pd-policy: {} backend, {} environments of {}", core.backend_name(), core.len(), args.suite));
+    pd_protocol::log_line(&format!(
+        "pd-policy: {} backend, {} environments of {}",
+        core.backend_name(),
+        core.len(),
+        args.suite
+    ));
     let node = create_node(&run, "policy")?;
     let observations = Receiver::<ObservationBatch>::new(&node, &run, args.wait)?;
     let mut actions = Sender::<ActionBatch>::new(&node, &run)?;
@@ -136,7 +171,12 @@ fn run(args: Args) -> Result<(), PolicyError> {
         };
         let Some(batch) = received else { continue };
         last_heard = Instant::now();
-        latency.record(Hop::Observations, batch.header().sequence, batch.header().send_time_ns, batch.receive_ns)?;
+        latency.record(
+            Hop::Observations,
+            batch.header().sequence,
+            batch.header().send_time_ns,
+            batch.receive_ns,
+        )?;
         let missing = core.missing_prompts(&batch);
         if !missing.is_empty() && !prompts.fetch(&mut core, &missing, &mut latency, &node)? {
             break;
@@ -144,7 +184,12 @@ fn run(args: Args) -> Result<(), PolicyError> {
         let act_dim = core.act_dim();
         let answer = core.act(&batch)?;
         let sent = actions.send_with(|a| a.write(batch.step(), act_dim, answer))?;
-        latency.record(Hop::PolicyCompute, batch.header().sequence, batch.receive_ns, sent.send_time_ns)?;
+        latency.record(
+            Hop::PolicyCompute,
+            batch.header().sequence,
+            batch.receive_ns,
+            sent.send_time_ns,
+        )?;
     }
     Ok(())
 }

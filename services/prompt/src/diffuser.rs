@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use pd_data::Quality;
 use pd_env::suite_from_index;
-use pd_model::{load_diffuser, DiffuserCheckpoint, GeneratorKind, PromptGenerator};
+use pd_model::{DiffuserCheckpoint, GeneratorKind, PromptGenerator, load_diffuser};
 use pd_protocol::{DenoiseFrame, GeneratorId, Message, Prompt, PromptRequest, ProtocolError};
 use pd_sim::Suite;
 use rand::SeedableRng;
@@ -48,7 +48,9 @@ impl std::str::FromStr for Condition {
         match name {
             "few-shot" => Ok(Condition::FewShot),
             "target-return" => Ok(Condition::TargetReturn),
-            _ => Err(format!("unknown condition '{name}': expected few-shot or target-return")),
+            _ => Err(format!(
+                "unknown condition '{name}': expected few-shot or target-return"
+            )),
         }
     }
 }
@@ -56,7 +58,9 @@ impl std::str::FromStr for Condition {
 /// A sampling temperature β given as text (`--temperature`): a number with
 /// 0 ≤ β ≤ 1.
 pub fn parse_temperature(text: &str) -> Result<f64, String> {
-    let value: f64 = text.parse().map_err(|_| format!("'{text}' is not a number: expected a sampling temperature β, 0 ≤ β ≤ 1"))?;
+    let value: f64 = text.parse().map_err(|_| {
+        format!("'{text}' is not a number: expected a sampling temperature β, 0 ≤ β ≤ 1")
+    })?;
     pd_model::prompt_diffuser::check_temperature(value).map_err(|e| e.to_string())?;
     Ok(value)
 }
@@ -69,7 +73,11 @@ pub fn diffuser_dir(dir: &Path, task: usize) -> PathBuf {
 
 /// `dir` itself if it holds `file` (one for every task), else `dir/task{III}`.
 pub fn task_dir(dir: &Path, task: usize, file: &str) -> PathBuf {
-    if dir.join(file).is_file() { dir.to_path_buf() } else { dir.join(format!("task{task:03}")) }
+    if dir.join(file).is_file() {
+        dir.to_path_buf()
+    } else {
+        dir.join(format!("task{task:03}"))
+    }
 }
 
 /// Prompts by the diffusers under one folder.
@@ -89,18 +97,38 @@ impl DiffuserPrompts {
     /// Diffusers from `dir` (see [`diffuser_dir`]), few-shot conditions from
     /// the `quality` data under `data` (expert, except in the paper's
     /// Table 2 ablation).
-    pub fn new(dir: &Path, data: &Path, quality: Quality, condition: Condition, seed: u64) -> DiffuserPrompts {
+    pub fn new(
+        dir: &Path,
+        data: &Path,
+        quality: Quality,
+        condition: Condition,
+        seed: u64,
+    ) -> DiffuserPrompts {
         pd_sim::heap::keep_tensors_on_the_heap();
-        DiffuserPrompts { dir: dir.to_path_buf(), condition, temperature: None, seed, few_shot: DatasetPrompts::new(data, quality, seed), models: BTreeMap::new(), frame: Box::new(DenoiseFrame::zeroed()) }
+        DiffuserPrompts {
+            dir: dir.to_path_buf(),
+            condition,
+            temperature: None,
+            seed,
+            few_shot: DatasetPrompts::new(data, quality, seed),
+            models: BTreeMap::new(),
+            frame: Box::new(DenoiseFrame::zeroed()),
+        }
     }
 
     /// Samples at `temperature` instead of each checkpoint's own (`None` keeps those).
     pub fn at_temperature(self, temperature: Option<f64>) -> DiffuserPrompts {
-        DiffuserPrompts { temperature, ..self }
+        DiffuserPrompts {
+            temperature,
+            ..self
+        }
     }
 
     fn suite(request: &PromptRequest) -> Result<Suite, PromptError> {
-        suite_from_index(request.suite).ok_or(PromptError::UnknownSuite { request_id: request.request_id, index: request.suite })
+        suite_from_index(request.suite).ok_or(PromptError::UnknownSuite {
+            request_id: request.request_id,
+            index: request.suite,
+        })
     }
 
     /// Loads (once) the diffuser of the request's task.
@@ -108,20 +136,36 @@ impl DiffuserPrompts {
         let suite = Self::suite(request)?;
         if !self.models.contains_key(&(request.suite, request.task)) {
             let dir = diffuser_dir(&self.dir, request.task as usize);
-            let loaded = load_diffuser(&dir, suite).map_err(|source| PromptError::Diffuser { dir: dir.clone(), task: request.task, source: Box::new(source) })?;
+            let loaded = load_diffuser(&dir, suite).map_err(|source| PromptError::Diffuser {
+                dir: dir.clone(),
+                task: request.task,
+                source: Box::new(source),
+            })?;
             self.models.insert((request.suite, request.task), loaded);
         }
         Ok(())
     }
 
     /// y, raw: K* × (return-to-go, timestep).
-    fn condition(&mut self, request: &PromptRequest, prompt: &mut Prompt, prompt_len: usize) -> Result<Vec<f32>, PromptError> {
+    fn condition(
+        &mut self,
+        request: &PromptRequest,
+        prompt: &mut Prompt,
+        prompt_len: usize,
+    ) -> Result<Vec<f32>, PromptError> {
         match self.condition {
             Condition::FewShot => {
                 self.few_shot.generate(request, &mut |_| Ok(()), prompt)?;
-                Ok(prompt.tokens().flat_map(|t| [t.rtg, t.timestep as f32]).collect())
+                Ok(prompt
+                    .tokens()
+                    .flat_map(|t| [t.rtg, t.timestep as f32])
+                    .collect())
             }
-            Condition::TargetReturn => Ok(target_return_condition(Self::suite(request)?, request.target_return, prompt_len)),
+            Condition::TargetReturn => Ok(target_return_condition(
+                Self::suite(request)?,
+                request.target_return,
+                prompt_len,
+            )),
         }
     }
 }
@@ -133,7 +177,9 @@ impl DiffuserPrompts {
 pub fn target_return_condition(suite: Suite, target_return: f32, prompt_len: usize) -> Vec<f32> {
     let horizon = suite.info().horizon;
     let per_step = target_return / horizon as f32;
-    pd_data::prompt_window(horizon, prompt_len).flat_map(|t| [per_step * (horizon - t) as f32, t as f32]).collect()
+    pd_data::prompt_window(horizon, prompt_len)
+        .flat_map(|t| [per_step * (horizon - t) as f32, t as f32])
+        .collect()
 }
 
 impl PromptBackend for DiffuserPrompts {
@@ -141,9 +187,17 @@ impl PromptBackend for DiffuserPrompts {
         "diffuser"
     }
 
-    fn generate(&mut self, request: &PromptRequest, on_frame: &mut dyn FnMut(&DenoiseFrame) -> Result<(), ProtocolError>, prompt: &mut Prompt) -> Result<(), PromptError> {
+    fn generate(
+        &mut self,
+        request: &PromptRequest,
+        on_frame: &mut dyn FnMut(&DenoiseFrame) -> Result<(), ProtocolError>,
+        prompt: &mut Prompt,
+    ) -> Result<(), PromptError> {
         self.load(request)?;
-        let prompt_len = self.models[&(request.suite, request.task)].1.config().prompt_len;
+        let prompt_len = self.models[&(request.suite, request.task)]
+            .1
+            .config()
+            .prompt_len;
         PromptError::check_length(request, prompt_len, "diffuser")?;
         let y = self.condition(request, prompt, prompt_len)?;
         let (checkpoint, diffuser) = &self.models[&(request.suite, request.task)];
@@ -151,8 +205,13 @@ impl PromptBackend for DiffuserPrompts {
         let (obs_dim, act_dim, tokens) = (config.obs_dim, config.act_dim, y.len() / 2);
         let scaling = &checkpoint.scaling;
         let temperature = self.temperature.unwrap_or(checkpoint.training.temperature);
-        let y_raw = Tensor::from_vec(y.clone(), (1, tokens, 2), &Device::Cpu).map_err(pd_model::ModelError::from)?;
-        let mut rng = ChaCha8Rng::seed_from_u64(pd_protocol::episode_seed(self.seed ^ 0xd1ff, request.suite as usize, request.task));
+        let y_raw = Tensor::from_vec(y.clone(), (1, tokens, 2), &Device::Cpu)
+            .map_err(pd_model::ModelError::from)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(pd_protocol::episode_seed(
+            self.seed ^ 0xd1ff,
+            request.suite as usize,
+            request.task,
+        ));
         let frame = &mut self.frame;
         // A frame that cannot be published stops the answer, but after the chain: candle's callback carries candle errors only.
         let mut frame_error: Option<ProtocolError> = None;
@@ -163,7 +222,10 @@ impl PromptBackend for DiffuserPrompts {
             frame.k = k as u32;
             frame.total_steps = diffuser.chain_steps() as u32;
             if frame_error.is_none() {
-                frame_error = frame.write(obs_dim, act_dim, &values).and_then(|()| on_frame(frame)).err();
+                frame_error = frame
+                    .write(obs_dim, act_dim, &values)
+                    .and_then(|()| on_frame(frame))
+                    .err();
             }
             Ok(())
         };
@@ -180,10 +242,22 @@ impl PromptBackend for DiffuserPrompts {
             GeneratorKind::Diffusion => GeneratorId::Diffuser,
             GeneratorKind::Vae => GeneratorId::Vae,
         };
-        prompt.reset(request.request_id, request.suite, request.task, generator, obs_dim, act_dim)?;
+        prompt.reset(
+            request.request_id,
+            request.suite,
+            request.task,
+            generator,
+            obs_dim,
+            act_dim,
+        )?;
         let width = obs_dim + act_dim + 1;
         for (token, c) in x0.chunks_exact(width).zip(y.chunks_exact(2)) {
-            prompt.push_token(c[0], &token[..obs_dim], &token[obs_dim..obs_dim + act_dim], c[1] as u32)?;
+            prompt.push_token(
+                c[0],
+                &token[..obs_dim],
+                &token[obs_dim..obs_dim + act_dim],
+                c[1] as u32,
+            )?;
         }
         Ok(())
     }

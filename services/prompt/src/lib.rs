@@ -15,7 +15,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use pd_data::{Dataset, DatasetKey, DataError, Quality, SegmentConfig, Segments, StateStats, HISTORY_LEN};
+use pd_data::{
+    DataError, Dataset, DatasetKey, HISTORY_LEN, Quality, SegmentConfig, Segments, StateStats,
+};
 use pd_env::suite_from_index;
 use pd_protocol::{DenoiseFrame, GeneratorId, Prompt, PromptRequest, ProtocolError};
 use pd_sim::Suite;
@@ -24,7 +26,9 @@ use rand_chacha::ChaCha8Rng;
 
 mod diffuser;
 mod tuned;
-pub use diffuser::{diffuser_dir, parse_temperature, target_return_condition, task_dir, Condition, DiffuserPrompts};
+pub use diffuser::{
+    Condition, DiffuserPrompts, diffuser_dir, parse_temperature, target_return_condition, task_dir,
+};
 pub use tuned::TunedPrompts;
 
 #[derive(Debug, thiserror::Error)]
@@ -39,20 +43,50 @@ pub enum PromptError {
     #[error(transparent)]
     Model(Box<pd_model::ModelError>),
     #[error("the diffuser for task {task} ({}): {source}; tune one with `pd tune diffuser --task {task} --out {}`", dir.display(), dir.display())]
-    Diffuser { dir: PathBuf, task: u32, source: Box<pd_model::ModelError> },
+    Diffuser {
+        dir: PathBuf,
+        task: u32,
+        source: Box<pd_model::ModelError>,
+    },
     #[error("the tuned prompt for task {task} ({}): {source}", dir.display())]
-    Tuned { dir: PathBuf, task: u32, source: Box<pd_model::ModelError> },
+    Tuned {
+        dir: PathBuf,
+        task: u32,
+        source: Box<pd_model::ModelError>,
+    },
     #[error("{key}: the dataset has no episodes to take a prompt from")]
     NoEpisodes { key: DatasetKey },
-    #[error("prompt request {request_id} asks for {asked} tokens, but the {source_name} for task {task} makes prompts of {made}: use a Prompt-DT checkpoint whose segments.prompt_len is {made}, or a {source_name} made for {asked}")]
-    PromptLength { request_id: u64, task: u32, asked: usize, made: usize, source_name: &'static str },
+    #[error(
+        "prompt request {request_id} asks for {asked} tokens, but the {source_name} for task {task} makes prompts of {made}: use a Prompt-DT checkpoint whose segments.prompt_len is {made}, or a {source_name} made for {asked}"
+    )]
+    PromptLength {
+        request_id: u64,
+        task: u32,
+        asked: usize,
+        made: usize,
+        source_name: &'static str,
+    },
 }
 
 impl PromptError {
     /// Refuses `request` unless it asks for the `made` tokens its answer, from `source_name`, has.
-    pub(crate) fn check_length(request: &PromptRequest, made: usize, source_name: &'static str) -> Result<(), PromptError> {
+    pub(crate) fn check_length(
+        request: &PromptRequest,
+        made: usize,
+        source_name: &'static str,
+    ) -> Result<(), PromptError> {
         let asked = request.prompt_len()?;
-        if asked == made { Ok(()) } else { Err(PromptError::PromptLength { request_id: request.request_id, task: request.task, asked, made, source_name }) }
+        if asked == made {
+            Ok(())
+        } else {
+            Err(PromptError::PromptLength {
+                request_id: request.request_id,
+                task: request.task,
+                asked,
+                made,
+                source_name,
+            })
+        }
     }
 }
 
@@ -91,20 +125,40 @@ pub enum PromptSource {
     Dataset,
     /// A diffuser checkpoint folder, or a folder of `task{III}` checkpoints.
     /// `temperature`: β of the reverse chain; `None`, the checkpoint's own.
-    Diffuser { checkpoint: PathBuf, condition: Condition, temperature: Option<f64> },
+    Diffuser {
+        checkpoint: PathBuf,
+        condition: Condition,
+        temperature: Option<f64>,
+    },
     /// A folder holding a baseline's tuned `prompt.json`, or a folder of `task{III}` ones.
-    Tuned { dir: PathBuf },
+    Tuned {
+        dir: PathBuf,
+    },
 }
 
 impl PromptSpec {
     pub fn dataset(data: &Path, quality: Quality, seed: u64) -> PromptSpec {
-        PromptSpec { source: PromptSource::Dataset, data: data.to_path_buf(), quality, seed }
+        PromptSpec {
+            source: PromptSource::Dataset,
+            data: data.to_path_buf(),
+            quality,
+            seed,
+        }
     }
 
     pub fn build(&self) -> Box<dyn PromptBackend> {
         match &self.source {
-            PromptSource::Dataset => Box::new(DatasetPrompts::new(&self.data, self.quality, self.seed)),
-            PromptSource::Diffuser { checkpoint, condition, temperature } => Box::new(DiffuserPrompts::new(checkpoint, &self.data, self.quality, *condition, self.seed).at_temperature(*temperature)),
+            PromptSource::Dataset => {
+                Box::new(DatasetPrompts::new(&self.data, self.quality, self.seed))
+            }
+            PromptSource::Diffuser {
+                checkpoint,
+                condition,
+                temperature,
+            } => Box::new(
+                DiffuserPrompts::new(checkpoint, &self.data, self.quality, *condition, self.seed)
+                    .at_temperature(*temperature),
+            ),
             PromptSource::Tuned { dir } => Box::new(TunedPrompts::new(dir)),
         }
     }
@@ -113,9 +167,19 @@ impl PromptSpec {
     pub fn describe(&self) -> String {
         match &self.source {
             PromptSource::Dataset => format!("dataset ({})", self.quality),
-            PromptSource::Diffuser { checkpoint, condition, temperature } => {
-                let at = temperature.map(|t| format!(", temperature {t}")).unwrap_or_default();
-                format!("diffuser {} ({condition}, {}{at})", checkpoint.display(), self.quality)
+            PromptSource::Diffuser {
+                checkpoint,
+                condition,
+                temperature,
+            } => {
+                let at = temperature
+                    .map(|t| format!(", temperature {t}"))
+                    .unwrap_or_default();
+                format!(
+                    "diffuser {} ({condition}, {}{at})",
+                    checkpoint.display(),
+                    self.quality
+                )
             }
             PromptSource::Tuned { dir } => format!("tuned {}", dir.display()),
         }
@@ -134,11 +198,19 @@ pub struct DatasetPrompts {
 
 impl DatasetPrompts {
     pub fn new(root: &Path, quality: Quality, seed: u64) -> DatasetPrompts {
-        DatasetPrompts { root: root.to_path_buf(), quality, seed, datasets: BTreeMap::new() }
+        DatasetPrompts {
+            root: root.to_path_buf(),
+            quality,
+            seed,
+            datasets: BTreeMap::new(),
+        }
     }
 
     fn dataset(&mut self, request: &PromptRequest) -> Result<&Dataset, PromptError> {
-        let suite = suite_from_index(request.suite).ok_or(PromptError::UnknownSuite { request_id: request.request_id, index: request.suite })?;
+        let suite = suite_from_index(request.suite).ok_or(PromptError::UnknownSuite {
+            request_id: request.request_id,
+            index: request.suite,
+        })?;
         let key = DatasetKey::new(suite, request.task as usize, self.quality);
         if !self.datasets.contains_key(&(request.suite, request.task)) {
             let dataset = Dataset::load(&pd_data::dataset_path(&self.root, key), Some(key))?;
@@ -163,13 +235,30 @@ impl PromptBackend for DatasetPrompts {
         let dataset = self.dataset(request)?;
         let key = dataset.key();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let episode = dataset.episode(rng.random_range(0..dataset.num_episodes().max(1))).ok_or(PromptError::NoEpisodes { key })?;
+        let episode = dataset
+            .episode(rng.random_range(0..dataset.num_episodes().max(1)))
+            .ok_or(PromptError::NoEpisodes { key })?;
         let (obs_dim, act_dim) = (episode.obs_dim(), episode.act_dim());
         // The identity normalisation and scale 1: the raw values, cut and padded by pd-data's rule.
-        let raw = StateStats { suite: key.suite, mean: vec![0.0; obs_dim], std: vec![1.0; obs_dim] };
-        let config = SegmentConfig { history_len: HISTORY_LEN, prompt_len: request.prompt_len()?, rtg_scale: 1.0 };
+        let raw = StateStats {
+            suite: key.suite,
+            mean: vec![0.0; obs_dim],
+            std: vec![1.0; obs_dim],
+        };
+        let config = SegmentConfig {
+            history_len: HISTORY_LEN,
+            prompt_len: request.prompt_len()?,
+            rtg_scale: 1.0,
+        };
         let tokens = Segments::prompt(&episode, &raw, &config)?;
-        prompt.reset(request.request_id, request.suite, request.task, GeneratorId::Dataset, obs_dim, act_dim)?;
+        prompt.reset(
+            request.request_id,
+            request.suite,
+            request.task,
+            GeneratorId::Dataset,
+            obs_dim,
+            act_dim,
+        )?;
         for t in (0..tokens.len).filter(|&t| tokens.mask[t] > 0.0) {
             prompt.push_token(
                 tokens.returns_to_go[t],

@@ -8,9 +8,12 @@ use std::time::Duration;
 
 use clap::Parser;
 use pd_data::Quality;
-use pd_prompt::{parse_temperature, Condition, PromptError, PromptSource, PromptSpec};
+use pd_prompt::{Condition, PromptError, PromptSource, PromptSpec, parse_temperature};
 use pd_protocol::qos::POLL_INTERVAL;
-use pd_protocol::{DenoiseFrame, Hop, LatencyLog, Message, Prompt, PromptRequest, ProtocolError, Receiver, RunId, Sender, WaitStrategy, create_node};
+use pd_protocol::{
+    DenoiseFrame, Hop, LatencyLog, Message, Prompt, PromptRequest, ProtocolError, Receiver, RunId,
+    Sender, WaitStrategy, create_node,
+};
 
 /// Answers the prompt requests of one run of the Prompt Diffuser runtime.
 /// Normally started by `pd launch`, which passes these arguments.
@@ -34,7 +37,11 @@ struct Args {
     /// diffuser: a `pd train diffuser` checkpoint, or a folder of
     /// task<III> checkpoints (`pd tune diffuser`); tuned: a folder holding
     /// prompt.json, or task<III> folders of them (`pd experiment`).
-    #[arg(long, required_if_eq("backend", "diffuser"), required_if_eq("backend", "tuned"))]
+    #[arg(
+        long,
+        required_if_eq("backend", "diffuser"),
+        required_if_eq("backend", "tuned")
+    )]
     checkpoint: Option<PathBuf>,
     /// diffuser: few-shot (the condition from a few-shot expert episode's
     /// returns-to-go and timesteps) or target-return (the request's target alone).
@@ -67,13 +74,26 @@ fn main() -> ExitCode {
 fn run(args: Args) -> Result<(), PromptError> {
     let run = RunId::new(&args.run)?;
     let source = match (&args.checkpoint, args.backend.as_str()) {
-        (Some(checkpoint), "diffuser") => PromptSource::Diffuser { checkpoint: checkpoint.clone(), condition: args.condition, temperature: args.temperature },
+        (Some(checkpoint), "diffuser") => PromptSource::Diffuser {
+            checkpoint: checkpoint.clone(),
+            condition: args.condition,
+            temperature: args.temperature,
+        },
         (Some(dir), "tuned") => PromptSource::Tuned { dir: dir.clone() },
         _ => PromptSource::Dataset,
     };
-    let spec = PromptSpec { source, data: args.data.clone(), quality: args.quality, seed: args.seed };
+    let spec = PromptSpec {
+        source,
+        data: args.data.clone(),
+        quality: args.quality,
+        seed: args.seed,
+    };
     let mut backend = spec.build();
-    pd_protocol::log_line(&format!("pd-prompt: {} prompts, data from {}", spec.describe(), args.data.display()));
+    pd_protocol::log_line(&format!(
+        "pd-prompt: {} prompts, data from {}",
+        spec.describe(),
+        args.data.display()
+    ));
     let node = create_node(&run, "prompt")?;
     let requests = Receiver::<PromptRequest>::new(&node, &run, WaitStrategy::RARE)?;
     let mut prompts = Sender::<Prompt>::new(&node, &run)?;
@@ -86,8 +106,17 @@ fn run(args: Args) -> Result<(), PromptError> {
             received => received?,
         };
         let Some(request) = received else { continue };
-        latency.record(Hop::PromptRequest, request.header().sequence, request.header().send_time_ns, request.receive_ns)?;
-        backend.generate(&request, &mut |frame| denoise.send(frame).map(|_| ()), &mut prompt)?;
+        latency.record(
+            Hop::PromptRequest,
+            request.header().sequence,
+            request.header().send_time_ns,
+            request.receive_ns,
+        )?;
+        backend.generate(
+            &request,
+            &mut |frame| denoise.send(frame).map(|_| ()),
+            &mut prompt,
+        )?;
         prompts.send(&prompt)?;
     }
     Ok(())

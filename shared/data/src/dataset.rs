@@ -46,8 +46,17 @@ impl ReturnsSummary {
         let mean = per_episode.iter().sum::<f64>() / count;
         let std = (per_episode.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / count).sqrt();
         let min = per_episode.iter().copied().fold(f64::INFINITY, f64::min);
-        let max = per_episode.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        Some(ReturnsSummary { mean, std, min, max, per_episode })
+        let max = per_episode
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
+        Some(ReturnsSummary {
+            mean,
+            std,
+            min,
+            max,
+            per_episode,
+        })
     }
 }
 
@@ -136,7 +145,8 @@ impl<'a> Trajectory<'a> {
 
     /// The observation of step `t`; `None` past the end.
     pub fn observation(&self, t: usize) -> Option<&'a [f32]> {
-        self.observations.get(t * self.obs_dim..(t + 1) * self.obs_dim)
+        self.observations
+            .get(t * self.obs_dim..(t + 1) * self.obs_dim)
     }
 
     /// The action of step `t`; `None` past the end.
@@ -174,10 +184,19 @@ impl Dataset {
     /// Checks the episodes against the suite and builds the dataset and its
     /// returns summary. Every episode must have 1 to `horizon` steps, rows of
     /// the suite's widths and finite values.
-    pub fn from_episodes(key: DatasetKey, generator: Generator, seed: u64, episodes: &[Episode]) -> Result<Dataset, DataError> {
+    pub fn from_episodes(
+        key: DatasetKey,
+        generator: Generator,
+        seed: u64,
+        episodes: &[Episode],
+    ) -> Result<Dataset, DataError> {
         let info = key.suite.info();
         let task_params = task_params_json(key.suite.task(key.task)?);
-        let invalid = |episode: usize, problem: EpisodeProblem| DataError::InvalidEpisode { key, episode, problem };
+        let invalid = |episode: usize, problem: EpisodeProblem| DataError::InvalidEpisode {
+            key,
+            episode,
+            problem,
+        };
         let steps: usize = episodes.iter().map(|e| e.rewards.len()).sum();
         let mut dataset = Dataset {
             metadata: DatasetMetadata {
@@ -189,7 +208,13 @@ impl Dataset {
                 generator,
                 seed,
                 episodes: episodes.len(),
-                returns: ReturnsSummary { mean: 0.0, std: 0.0, min: 0.0, max: 0.0, per_episode: Vec::new() },
+                returns: ReturnsSummary {
+                    mean: 0.0,
+                    std: 0.0,
+                    min: 0.0,
+                    max: 0.0,
+                    per_episode: Vec::new(),
+                },
             },
             observations: Vec::with_capacity(steps * info.obs_dim),
             actions: Vec::with_capacity(steps * info.act_dim),
@@ -204,13 +229,28 @@ impl Dataset {
                 return Err(invalid(index, EpisodeProblem::Empty));
             }
             if len > info.horizon {
-                return Err(invalid(index, EpisodeProblem::LongerThanHorizon { len, horizon: info.horizon }));
+                return Err(invalid(
+                    index,
+                    EpisodeProblem::LongerThanHorizon {
+                        len,
+                        horizon: info.horizon,
+                    },
+                ));
             }
-            for (field, values, width) in
-                [("observations", &episode.observations, info.obs_dim), ("actions", &episode.actions, info.act_dim)]
-            {
+            for (field, values, width) in [
+                ("observations", &episode.observations, info.obs_dim),
+                ("actions", &episode.actions, info.act_dim),
+            ] {
                 if values.len() != len * width {
-                    return Err(invalid(index, EpisodeProblem::WrongSize { field, found: values.len(), steps: len, width }));
+                    return Err(invalid(
+                        index,
+                        EpisodeProblem::WrongSize {
+                            field,
+                            found: values.len(),
+                            steps: len,
+                            width,
+                        },
+                    ));
                 }
             }
             for (field, values, width) in [
@@ -219,10 +259,20 @@ impl Dataset {
                 ("rewards", &episode.rewards, 1),
             ] {
                 if let Some((at, value)) = first_non_finite(values) {
-                    return Err(invalid(index, EpisodeProblem::NonFinite { field, step: at / width, column: (width > 1).then_some(at % width), value }));
+                    return Err(invalid(
+                        index,
+                        EpisodeProblem::NonFinite {
+                            field,
+                            step: at / width,
+                            column: (width > 1).then_some(at % width),
+                            value,
+                        },
+                    ));
                 }
             }
-            dataset.observations.extend_from_slice(&episode.observations);
+            dataset
+                .observations
+                .extend_from_slice(&episode.observations);
             dataset.actions.extend_from_slice(&episode.actions);
             dataset.rewards.extend_from_slice(&episode.rewards);
             dataset.terminals.extend(std::iter::repeat_n(0, len - 1));
@@ -231,7 +281,9 @@ impl Dataset {
             dataset.timeouts.push(u8::from(episode.truncated));
             dataset.episode_ends.push(dataset.rewards.len());
         }
-        dataset.metadata.returns = dataset.returns_from_rewards().ok_or(DataError::NoEpisodes { key })?;
+        dataset.metadata.returns = dataset
+            .returns_from_rewards()
+            .ok_or(DataError::NoEpisodes { key })?;
         Ok(dataset)
     }
 
@@ -303,7 +355,11 @@ impl Dataset {
     /// Episode `index`; `None` past the last.
     pub fn episode(&self, index: usize) -> Option<Trajectory<'_>> {
         let end = *self.episode_ends.get(index)?;
-        let start = if index == 0 { 0 } else { self.episode_ends[index - 1] };
+        let start = if index == 0 {
+            0
+        } else {
+            self.episode_ends[index - 1]
+        };
         let (obs_dim, act_dim) = (self.obs_dim(), self.act_dim());
         Some(Trajectory {
             observations: &self.observations[start * obs_dim..end * obs_dim],
@@ -316,7 +372,10 @@ impl Dataset {
 
     /// Every episode in order.
     pub fn episodes(&self) -> impl ExactSizeIterator<Item = Trajectory<'_>> + '_ {
-        (0..self.num_episodes()).map(|index| self.episode(index).expect("index is below the episode count"))
+        (0..self.num_episodes()).map(|index| {
+            self.episode(index)
+                .expect("index is below the episode count")
+        })
     }
 
     /// The same dataset cut to its first `n` episodes (fewer shots of
@@ -334,7 +393,12 @@ impl Dataset {
                 truncated: self.timeouts[end - 1] != 0,
             })
             .collect();
-        Dataset::from_episodes(self.key(), self.metadata.generator.clone(), self.metadata.seed, &episodes)
+        Dataset::from_episodes(
+            self.key(),
+            self.metadata.generator.clone(),
+            self.metadata.seed,
+            &episodes,
+        )
     }
 
     /// The returns summary the rewards give; `None` without episodes.
@@ -345,5 +409,9 @@ impl Dataset {
 
 /// The flat index and value of the first NaN or infinity.
 pub(crate) fn first_non_finite(values: &[f32]) -> Option<(usize, f32)> {
-    values.iter().copied().enumerate().find(|(_, v)| !v.is_finite())
+    values
+        .iter()
+        .copied()
+        .enumerate()
+        .find(|(_, v)| !v.is_finite())
 }

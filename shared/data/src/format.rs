@@ -10,13 +10,15 @@ use std::io;
 use std::path::{Path, PathBuf};
 
 use pd_sim::SuiteInfo;
-use safetensors::tensor::{Metadata, TensorInfo, TensorView};
 use safetensors::Dtype;
+use safetensors::tensor::{Metadata, TensorInfo, TensorView};
 
-use pd_sim::atomic::write_atomically;
-use crate::dataset::{first_non_finite, task_params_json, Dataset, DatasetMetadata, ReturnsSummary, FORMAT_VERSION};
-use crate::layout::{regenerate_advice, DatasetKey};
 use crate::DataError;
+use crate::dataset::{
+    Dataset, DatasetMetadata, FORMAT_VERSION, ReturnsSummary, first_non_finite, task_params_json,
+};
+use crate::layout::{DatasetKey, regenerate_advice};
+use pd_sim::atomic::write_atomically;
 
 /// The `__metadata__` key that holds the dataset's JSON.
 const METADATA_KEY: &str = "pd";
@@ -52,23 +54,53 @@ impl Dataset {
         let (steps, episodes) = (self.num_steps(), self.num_episodes());
         let ends: Vec<i64> = self.episode_ends.iter().map(|&end| end as i64).collect();
         let buffers: [(&str, Dtype, Vec<usize>, Vec<u8>); 6] = [
-            ("observations", Dtype::F32, vec![steps, obs_dim], le_bytes(&self.observations, f32::to_le_bytes)),
-            ("actions", Dtype::F32, vec![steps, act_dim], le_bytes(&self.actions, f32::to_le_bytes)),
-            ("rewards", Dtype::F32, vec![steps], le_bytes(&self.rewards, f32::to_le_bytes)),
+            (
+                "observations",
+                Dtype::F32,
+                vec![steps, obs_dim],
+                le_bytes(&self.observations, f32::to_le_bytes),
+            ),
+            (
+                "actions",
+                Dtype::F32,
+                vec![steps, act_dim],
+                le_bytes(&self.actions, f32::to_le_bytes),
+            ),
+            (
+                "rewards",
+                Dtype::F32,
+                vec![steps],
+                le_bytes(&self.rewards, f32::to_le_bytes),
+            ),
             ("terminals", Dtype::U8, vec![steps], self.terminals.clone()),
             ("timeouts", Dtype::U8, vec![steps], self.timeouts.clone()),
-            ("episode_ends", Dtype::I64, vec![episodes], le_bytes(&ends, i64::to_le_bytes)),
+            (
+                "episode_ends",
+                Dtype::I64,
+                vec![episodes],
+                le_bytes(&ends, i64::to_le_bytes),
+            ),
         ];
-        let encode_error = |reason: String| DataError::Encode { path: path.to_path_buf(), reason };
+        let encode_error = |reason: String| DataError::Encode {
+            path: path.to_path_buf(),
+            reason,
+        };
         let views = buffers
             .iter()
-            .map(|(name, dtype, shape, bytes)| Ok((*name, TensorView::new(*dtype, shape.clone(), bytes)?)))
+            .map(|(name, dtype, shape, bytes)| {
+                Ok((*name, TensorView::new(*dtype, shape.clone(), bytes)?))
+            })
             .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
             .map_err(|e| encode_error(e.to_string()))?;
-        let json = serde_json::to_string(&self.metadata).map_err(|e| encode_error(e.to_string()))?;
+        let json =
+            serde_json::to_string(&self.metadata).map_err(|e| encode_error(e.to_string()))?;
         let header_metadata = HashMap::from([(METADATA_KEY.to_string(), json)]);
-        let bytes = safetensors::serialize(views, Some(header_metadata)).map_err(|e| encode_error(e.to_string()))?;
-        write_atomically(path, &bytes).map_err(|source| DataError::Write { path: path.to_path_buf(), source })
+        let bytes = safetensors::serialize(views, Some(header_metadata))
+            .map_err(|e| encode_error(e.to_string()))?;
+        write_atomically(path, &bytes).map_err(|source| DataError::Write {
+            path: path.to_path_buf(),
+            source,
+        })
     }
 
     /// Loads and checks a dataset file. With `expected`, the file must hold
@@ -79,10 +111,19 @@ impl Dataset {
         // The advice names what the file should hold: what the caller expects,
         // else what its path says, else (once read) what its metadata says.
         let known_key = expected.or_else(|| DatasetKey::from_path(path));
-        let mut check = FileCheck { path: path.to_path_buf(), fix: regenerate_advice(known_key) };
+        let mut check = FileCheck {
+            path: path.to_path_buf(),
+            fix: regenerate_advice(known_key),
+        };
         let bytes = fs::read(path).map_err(|source| match source.kind() {
-            io::ErrorKind::NotFound => DataError::MissingFile { path: check.path.clone(), fix: check.fix.clone() },
-            _ => DataError::Read { path: check.path.clone(), source },
+            io::ErrorKind::NotFound => DataError::MissingFile {
+                path: check.path.clone(),
+                fix: check.fix.clone(),
+            },
+            _ => DataError::Read {
+                path: check.path.clone(),
+                source,
+            },
         })?;
         let (header, data) = check.container(&bytes)?;
         let metadata = check.metadata(&header)?;
@@ -97,10 +138,17 @@ impl Dataset {
         check.tensor_names(&header)?;
         let steps = check.layout(&header, info)?;
         let tensor = |name: &str| {
-            let (start, end) = header.info(name).expect("tensor_names checked every tensor is present").data_offsets;
+            let (start, end) = header
+                .info(name)
+                .expect("tensor_names checked every tensor is present")
+                .data_offsets;
             &data[start..end]
         };
-        let episode_ends = check.episode_ends(&from_le_bytes(tensor("episode_ends"), i64::from_le_bytes), steps, info)?;
+        let episode_ends = check.episode_ends(
+            &from_le_bytes(tensor("episode_ends"), i64::from_le_bytes),
+            steps,
+            info,
+        )?;
         let dataset = Dataset {
             observations: from_le_bytes(tensor("observations"), f32::from_le_bytes),
             actions: from_le_bytes(tensor("actions"), f32::from_le_bytes),
@@ -136,13 +184,19 @@ impl FileCheck {
             needed_bytes,
             fix: self.fix.clone(),
         };
-        let not_safetensors = |reason: String| DataError::NotSafetensors { path: self.path.clone(), reason, fix: self.fix.clone() };
+        let not_safetensors = |reason: String| DataError::NotSafetensors {
+            path: self.path.clone(),
+            reason,
+            fix: self.fix.clone(),
+        };
         let Some(length_bytes) = bytes.first_chunk::<HEADER_LEN_BYTES>() else {
             return Err(truncated(HEADER_LEN_BYTES as u64));
         };
         let header_len = u64::from_le_bytes(*length_bytes);
         if header_len > MAX_HEADER_BYTES {
-            return Err(not_safetensors(format!("it starts with a header length of {header_len} bytes, over safetensors' limit of {MAX_HEADER_BYTES}")));
+            return Err(not_safetensors(format!(
+                "it starts with a header length of {header_len} bytes, over safetensors' limit of {MAX_HEADER_BYTES}"
+            )));
         }
         let header_end = HEADER_LEN_BYTES as u64 + header_len;
         if header_end > bytes.len() as u64 {
@@ -157,7 +211,10 @@ impl FileCheck {
             return Err(truncated((header_end + data_len) as u64));
         }
         if data.len() > data_len {
-            return Err(not_safetensors(format!("{} bytes follow the last tensor, expected none", data.len() - data_len)));
+            return Err(not_safetensors(format!(
+                "{} bytes follow the last tensor, expected none",
+                data.len() - data_len
+            )));
         }
         Ok((header, data))
     }
@@ -165,17 +222,36 @@ impl FileCheck {
     /// Reads the `"pd"` metadata, checking the format version before the rest
     /// so an old file is reported as old, not as malformed.
     fn metadata(&self, header: &Metadata) -> Result<DatasetMetadata, DataError> {
-        let bad_json = |reason: String| DataError::BadMetadataJson { path: self.path.clone(), reason, fix: self.fix.clone() };
+        let bad_json = |reason: String| DataError::BadMetadataJson {
+            path: self.path.clone(),
+            reason,
+            fix: self.fix.clone(),
+        };
         let json = header
             .metadata()
             .as_ref()
             .and_then(|m| m.get(METADATA_KEY))
-            .ok_or_else(|| DataError::MissingMetadata { path: self.path.clone(), fix: self.fix.clone() })?;
-        let value: serde_json::Value = serde_json::from_str(json).map_err(|e| bad_json(e.to_string()))?;
-        let version = value.get("format_version").ok_or_else(|| bad_json("there is no field `format_version`".to_string()))?;
-        let found = version.as_u64().ok_or_else(|| bad_json(format!("format_version is {version}, expected an unsigned integer")))?;
+            .ok_or_else(|| DataError::MissingMetadata {
+                path: self.path.clone(),
+                fix: self.fix.clone(),
+            })?;
+        let value: serde_json::Value =
+            serde_json::from_str(json).map_err(|e| bad_json(e.to_string()))?;
+        let version = value
+            .get("format_version")
+            .ok_or_else(|| bad_json("there is no field `format_version`".to_string()))?;
+        let found = version.as_u64().ok_or_else(|| {
+            bad_json(format!(
+                "format_version is {version}, expected an unsigned integer"
+            ))
+        })?;
         if found != u64::from(FORMAT_VERSION) {
-            return Err(DataError::WrongVersion { path: self.path.clone(), found, supported: FORMAT_VERSION, fix: self.fix.clone() });
+            return Err(DataError::WrongVersion {
+                path: self.path.clone(),
+                found,
+                supported: FORMAT_VERSION,
+                fix: self.fix.clone(),
+            });
         }
         serde_json::from_value(value).map_err(|e| bad_json(e.to_string()))
     }
@@ -185,31 +261,52 @@ impl FileCheck {
         let fields = [
             ("suite", found.suite.to_string(), expected.suite.to_string()),
             ("task", found.task.to_string(), expected.task.to_string()),
-            ("quality", found.quality.to_string(), expected.quality.to_string()),
+            (
+                "quality",
+                found.quality.to_string(),
+                expected.quality.to_string(),
+            ),
         ];
-        match fields.into_iter().find(|(_, found, expected)| found != expected) {
-            Some((field, found, expected)) => {
-                Err(DataError::NotExpectedDataset { path: self.path.clone(), field, found, expected, fix: self.fix.clone() })
-            }
+        match fields
+            .into_iter()
+            .find(|(_, found, expected)| found != expected)
+        {
+            Some((field, found, expected)) => Err(DataError::NotExpectedDataset {
+                path: self.path.clone(),
+                field,
+                found,
+                expected,
+                fix: self.fix.clone(),
+            }),
             None => Ok(()),
         }
     }
 
     fn task_matches_suite(&self, metadata: &DatasetMetadata) -> Result<(), DataError> {
-        let mismatch = |field: &'static str, found: String, expected: String| DataError::MetadataDisagreesWithSuite {
-            path: self.path.clone(),
-            field,
-            found,
-            expected,
-            fix: self.fix.clone(),
+        let mismatch = |field: &'static str, found: String, expected: String| {
+            DataError::MetadataDisagreesWithSuite {
+                path: self.path.clone(),
+                field,
+                found,
+                expected,
+                fix: self.fix.clone(),
+            }
         };
         let suite = metadata.suite;
-        let params = suite
-            .task(metadata.task)
-            .map_err(|_| mismatch("task", metadata.task.to_string(), format!("a task of {suite}: 0 to {}", suite.info().num_tasks - 1)))?;
+        let params = suite.task(metadata.task).map_err(|_| {
+            mismatch(
+                "task",
+                metadata.task.to_string(),
+                format!("a task of {suite}: 0 to {}", suite.info().num_tasks - 1),
+            )
+        })?;
         let params = task_params_json(params);
         if metadata.task_params != params {
-            return Err(mismatch("task_params", metadata.task_params.to_string(), format!("{params} for {suite} task {}", metadata.task)));
+            return Err(mismatch(
+                "task_params",
+                metadata.task_params.to_string(),
+                format!("{params} for {suite} task {}", metadata.task),
+            ));
         }
         Ok(())
     }
@@ -217,11 +314,26 @@ impl FileCheck {
     fn tensor_names(&self, header: &Metadata) -> Result<(), DataError> {
         let mut names: Vec<String> = header.tensors().into_keys().collect();
         names.sort();
-        if let Some(name) = names.into_iter().find(|n| !TENSORS.iter().any(|(known, ..)| known == n)) {
-            return Err(DataError::UnexpectedTensor { path: self.path.clone(), name, fix: self.fix.clone() });
+        if let Some(name) = names
+            .into_iter()
+            .find(|n| !TENSORS.iter().any(|(known, ..)| known == n))
+        {
+            return Err(DataError::UnexpectedTensor {
+                path: self.path.clone(),
+                name,
+                fix: self.fix.clone(),
+            });
         }
-        match TENSORS.into_iter().map(|(name, ..)| name).find(|name| header.info(name).is_none()) {
-            Some(name) => Err(DataError::MissingTensor { path: self.path.clone(), name, fix: self.fix.clone() }),
+        match TENSORS
+            .into_iter()
+            .map(|(name, ..)| name)
+            .find(|name| header.info(name).is_none())
+        {
+            Some(name) => Err(DataError::MissingTensor {
+                path: self.path.clone(),
+                name,
+                fix: self.fix.clone(),
+            }),
             None => Ok(()),
         }
     }
@@ -229,7 +341,11 @@ impl FileCheck {
     /// Checks every tensor's dtype and shape against the suite; returns N,
     /// the step count (the length of `rewards`).
     fn layout(&self, header: &Metadata, info: &SuiteInfo) -> Result<usize, DataError> {
-        let tensor = |name: &str| -> &TensorInfo { header.info(name).expect("tensor_names checked every tensor is present") };
+        let tensor = |name: &str| -> &TensorInfo {
+            header
+                .info(name)
+                .expect("tensor_names checked every tensor is present")
+        };
         for (name, expected, expected_name) in TENSORS {
             let found = tensor(name).dtype;
             if found != expected {
@@ -251,14 +367,41 @@ impl FileCheck {
         };
         let steps = match tensor("rewards").shape.as_slice() {
             &[steps] => steps,
-            _ => return Err(wrong_shape("rewards", "[N], one reward per step".to_string())),
+            _ => {
+                return Err(wrong_shape(
+                    "rewards",
+                    "[N], one reward per step".to_string(),
+                ));
+            }
         };
         let suite = info.name;
         for (name, expected, what) in [
-            ("observations", vec![steps, info.obs_dim], format!("(N = {steps} steps as in rewards, {} = the {suite} obs_dim)", info.obs_dim)),
-            ("actions", vec![steps, info.act_dim], format!("(N = {steps} steps as in rewards, {} = the {suite} act_dim)", info.act_dim)),
-            ("terminals", vec![steps], format!("(N = {steps} steps as in rewards)")),
-            ("timeouts", vec![steps], format!("(N = {steps} steps as in rewards)")),
+            (
+                "observations",
+                vec![steps, info.obs_dim],
+                format!(
+                    "(N = {steps} steps as in rewards, {} = the {suite} obs_dim)",
+                    info.obs_dim
+                ),
+            ),
+            (
+                "actions",
+                vec![steps, info.act_dim],
+                format!(
+                    "(N = {steps} steps as in rewards, {} = the {suite} act_dim)",
+                    info.act_dim
+                ),
+            ),
+            (
+                "terminals",
+                vec![steps],
+                format!("(N = {steps} steps as in rewards)"),
+            ),
+            (
+                "timeouts",
+                vec![steps],
+                format!("(N = {steps} steps as in rewards)"),
+            ),
         ] {
             if tensor(name).shape != expected {
                 return Err(wrong_shape(name, format!("{expected:?} {what}")));
@@ -266,50 +409,99 @@ impl FileCheck {
         }
         match tensor("episode_ends").shape.as_slice() {
             &[episodes] if episodes >= 1 => Ok(steps),
-            _ => Err(wrong_shape("episode_ends", "[E], one end per episode, with at least one episode".to_string())),
+            _ => Err(wrong_shape(
+                "episode_ends",
+                "[E], one end per episode, with at least one episode".to_string(),
+            )),
         }
     }
 
     /// Checks the episode boundaries and lengths; returns them as indices.
-    fn episode_ends(&self, ends: &[i64], steps: usize, info: &SuiteInfo) -> Result<Vec<usize>, DataError> {
-        let bad = |index: usize, found: i64, expected: String| DataError::BadEpisodeEnds { path: self.path.clone(), index, found, expected, fix: self.fix.clone() };
+    fn episode_ends(
+        &self,
+        ends: &[i64],
+        steps: usize,
+        info: &SuiteInfo,
+    ) -> Result<Vec<usize>, DataError> {
+        let bad = |index: usize, found: i64, expected: String| DataError::BadEpisodeEnds {
+            path: self.path.clone(),
+            index,
+            found,
+            expected,
+            fix: self.fix.clone(),
+        };
         let mut previous = 0usize;
         let mut checked = Vec::with_capacity(ends.len());
         for (index, &end) in ends.iter().enumerate() {
             if end <= previous as i64 {
                 let expected = match index {
                     0 => "at least 1 (an episode has at least one step)".to_string(),
-                    _ => format!("more than episode_ends[{}] = {previous} (strictly increasing)", index - 1),
+                    _ => format!(
+                        "more than episode_ends[{}] = {previous} (strictly increasing)",
+                        index - 1
+                    ),
                 };
                 return Err(bad(index, end, expected));
             }
             if end > steps as i64 {
-                return Err(bad(index, end, format!("at most N = {steps}, the step count")));
+                return Err(bad(
+                    index,
+                    end,
+                    format!("at most N = {steps}, the step count"),
+                ));
             }
             let end = end as usize;
             let len = end - previous;
             if len > info.horizon {
-                return Err(DataError::EpisodeTooLong { path: self.path.clone(), episode: index, len, horizon: info.horizon, fix: self.fix.clone() });
+                return Err(DataError::EpisodeTooLong {
+                    path: self.path.clone(),
+                    episode: index,
+                    len,
+                    horizon: info.horizon,
+                    fix: self.fix.clone(),
+                });
             }
             checked.push(end);
             previous = end;
         }
         if previous != steps {
-            return Err(bad(ends.len() - 1, previous as i64, format!("N = {steps}, the step count (the last episode ends with the data)")));
+            return Err(bad(
+                ends.len() - 1,
+                previous as i64,
+                format!("N = {steps}, the step count (the last episode ends with the data)"),
+            ));
         }
         Ok(checked)
     }
 
     /// A flag is 0 or 1, and 1 only on the last step of an episode.
-    fn flags(&self, tensor: &'static str, flags: &[u8], episode_ends: &[usize]) -> Result<(), DataError> {
+    fn flags(
+        &self,
+        tensor: &'static str,
+        flags: &[u8],
+        episode_ends: &[usize],
+    ) -> Result<(), DataError> {
         for (step, &found) in flags.iter().enumerate() {
             if found > 1 {
-                return Err(DataError::BadFlag { path: self.path.clone(), tensor, step, found, fix: self.fix.clone() });
+                return Err(DataError::BadFlag {
+                    path: self.path.clone(),
+                    tensor,
+                    step,
+                    found,
+                    fix: self.fix.clone(),
+                });
             }
             let episode = episode_ends.partition_point(|&end| end <= step);
             let last_step = episode_ends[episode] - 1;
             if found == 1 && step != last_step {
-                return Err(DataError::FlagBeforeEpisodeEnd { path: self.path.clone(), tensor, step, episode, last_step, fix: self.fix.clone() });
+                return Err(DataError::FlagBeforeEpisodeEnd {
+                    path: self.path.clone(),
+                    tensor,
+                    step,
+                    episode,
+                    last_step,
+                    fix: self.fix.clone(),
+                });
             }
         }
         Ok(())
@@ -333,24 +525,51 @@ impl FileCheck {
     fn returns(&self, dataset: &Dataset) -> Result<(), DataError> {
         let stated = &dataset.metadata.returns;
         let episodes = dataset.num_episodes();
-        let disagrees = |field: &'static str, found: usize| DataError::MetadataDisagreesWithArrays {
-            path: self.path.clone(),
-            field,
-            found: found.to_string(),
-            expected: format!("{episodes} (the episodes in episode_ends)"),
-            fix: self.fix.clone(),
-        };
+        let disagrees =
+            |field: &'static str, found: usize| DataError::MetadataDisagreesWithArrays {
+                path: self.path.clone(),
+                field,
+                found: found.to_string(),
+                expected: format!("{episodes} (the episodes in episode_ends)"),
+                fix: self.fix.clone(),
+            };
         if dataset.metadata.episodes != episodes {
             return Err(disagrees("episodes", dataset.metadata.episodes));
         }
         if stated.per_episode.len() != episodes {
-            return Err(disagrees("returns.per_episode (its length)", stated.per_episode.len()));
+            return Err(disagrees(
+                "returns.per_episode (its length)",
+                stated.per_episode.len(),
+            ));
         }
-        let computed: ReturnsSummary = dataset.returns_from_rewards().expect("episode_ends checked there is at least one episode");
-        let fields = [("mean".to_string(), stated.mean, computed.mean), ("std".to_string(), stated.std, computed.std), ("min".to_string(), stated.min, computed.min), ("max".to_string(), stated.max, computed.max)];
-        let per_episode = stated.per_episode.iter().zip(&computed.per_episode).enumerate().map(|(i, (&found, &computed))| (format!("per_episode[{i}]"), found, computed));
-        match fields.into_iter().chain(per_episode).find(|(_, found, computed)| (found - computed).abs() > RETURNS_TOLERANCE * computed.abs().max(1.0)) {
-            Some((field, found, computed)) => Err(DataError::ReturnsMismatch { path: self.path.clone(), field, found, computed, fix: self.fix.clone() }),
+        let computed: ReturnsSummary = dataset
+            .returns_from_rewards()
+            .expect("episode_ends checked there is at least one episode");
+        let fields = [
+            ("mean".to_string(), stated.mean, computed.mean),
+            ("std".to_string(), stated.std, computed.std),
+            ("min".to_string(), stated.min, computed.min),
+            ("max".to_string(), stated.max, computed.max),
+        ];
+        let per_episode = stated
+            .per_episode
+            .iter()
+            .zip(&computed.per_episode)
+            .enumerate()
+            .map(|(i, (&found, &computed))| (format!("per_episode[{i}]"), found, computed));
+        match fields
+            .into_iter()
+            .chain(per_episode)
+            .find(|(_, found, computed)| {
+                (found - computed).abs() > RETURNS_TOLERANCE * computed.abs().max(1.0)
+            }) {
+            Some((field, found, computed)) => Err(DataError::ReturnsMismatch {
+                path: self.path.clone(),
+                field,
+                found,
+                computed,
+                fix: self.fix.clone(),
+            }),
             None => Ok(()),
         }
     }
@@ -361,5 +580,8 @@ fn le_bytes<T: Copy, const W: usize>(values: &[T], to_bytes: fn(T) -> [u8; W]) -
 }
 
 fn from_le_bytes<T, const W: usize>(bytes: &[u8], from_bytes: fn([u8; W]) -> T) -> Vec<T> {
-    bytes.chunks_exact(W).map(|chunk| from_bytes(chunk.try_into().expect("chunks_exact yields W bytes"))).collect()
+    bytes
+        .chunks_exact(W)
+        .map(|chunk| from_bytes(chunk.try_into().expect("chunks_exact yields W bytes")))
+        .collect()
 }

@@ -25,12 +25,19 @@ pub struct DatasetKey {
 
 impl DatasetKey {
     pub fn new(suite: Suite, task: usize, quality: Quality) -> DatasetKey {
-        DatasetKey { suite, task, quality }
+        DatasetKey {
+            suite,
+            task,
+            quality,
+        }
     }
 
     /// The command that writes this dataset again.
     pub fn collect_command(&self) -> String {
-        format!("pd collect --suite {} --tasks {} --quality {}", self.suite, self.task, self.quality)
+        format!(
+            "pd collect --suite {} --tasks {} --quality {}",
+            self.suite, self.task, self.quality
+        )
     }
 
     /// Reads the key back from a path laid out as [`dataset_path`] lays it
@@ -39,7 +46,11 @@ impl DatasetKey {
         let suite: Suite = path.parent()?.file_name()?.to_str()?.parse().ok()?;
         let stem = path.file_name()?.to_str()?.strip_suffix(".safetensors")?;
         let (task, quality) = stem.strip_prefix("task")?.split_once('-')?;
-        Some(DatasetKey { suite, task: task.parse().ok()?, quality: quality.parse().ok()? })
+        Some(DatasetKey {
+            suite,
+            task: task.parse().ok()?,
+            quality: quality.parse().ok()?,
+        })
     }
 }
 

@@ -52,13 +52,18 @@ mod manifest;
 mod sampling;
 mod state_stats;
 
-pub use collect::{collect, find_datasets, in_medium_band, replay_spread, share_of_the_way, CollectEvent, CollectPlan, MEDIUM_BAND};
-pub use dataset::{Dataset, DatasetMetadata, Episode, Generator, ReturnsSummary, Trajectory, FORMAT_VERSION};
+pub use collect::{
+    CollectEvent, CollectPlan, MEDIUM_BAND, collect, find_datasets, in_medium_band, replay_spread,
+    share_of_the_way,
+};
+pub use dataset::{
+    Dataset, DatasetMetadata, Episode, FORMAT_VERSION, Generator, ReturnsSummary, Trajectory,
+};
 pub use error::{DataError, EpisodeProblem};
-pub use layout::{dataset_file_name, dataset_path, manifest_path, suite_dir, DatasetKey, Quality};
+pub use layout::{DatasetKey, Quality, dataset_file_name, dataset_path, manifest_path, suite_dir};
 pub use manifest::{ManifestEntry, SuiteManifest};
 pub use sampling::{
-    history_window, prompt_window, rtg_scale, SegmentBatch, SegmentConfig, SegmentSampler, Segments, HISTORY_LEN, PAD_ACTION,
-    PROMPT_LEN,
+    HISTORY_LEN, PAD_ACTION, PROMPT_LEN, SegmentBatch, SegmentConfig, SegmentSampler, Segments,
+    history_window, prompt_window, rtg_scale,
 };
-pub use state_stats::{StateStats, STD_FLOOR};
+pub use state_stats::{STD_FLOOR, StateStats};

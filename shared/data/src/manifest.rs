@@ -9,10 +9,10 @@ use std::path::{Path, PathBuf};
 use pd_sim::Suite;
 use serde::{Deserialize, Serialize};
 
-use pd_sim::atomic::write_atomically;
 use crate::dataset::FORMAT_VERSION;
-use crate::layout::{dataset_file_name, manifest_path, Quality};
+use crate::layout::{Quality, dataset_file_name, manifest_path};
 use crate::{DataError, Dataset};
+use pd_sim::atomic::write_atomically;
 
 /// One dataset file of the suite.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,46 +47,80 @@ pub struct SuiteManifest {
 
 impl SuiteManifest {
     pub fn new(suite: Suite) -> SuiteManifest {
-        SuiteManifest { format_version: FORMAT_VERSION, suite, files: Vec::new() }
+        SuiteManifest {
+            format_version: FORMAT_VERSION,
+            suite,
+            files: Vec::new(),
+        }
     }
 
     /// Adds the dataset's entry, replacing any earlier one of the same task
     /// and quality.
     pub fn record(&mut self, dataset: &Dataset) -> Result<(), DataError> {
         if dataset.suite() != self.suite {
-            return Err(DataError::MixedSuites { what: "suite manifest", expected: self.suite, found: dataset.suite() });
+            return Err(DataError::MixedSuites {
+                what: "suite manifest",
+                expected: self.suite,
+                found: dataset.suite(),
+            });
         }
         let entry = ManifestEntry::of(dataset);
-        self.files.retain(|e| (e.task, e.quality) != (entry.task, entry.quality));
+        self.files
+            .retain(|e| (e.task, e.quality) != (entry.task, entry.quality));
         self.files.push(entry);
         self.files.sort_by_key(|e| (e.task, e.quality));
         Ok(())
     }
 
     pub fn entry(&self, task: usize, quality: Quality) -> Option<&ManifestEntry> {
-        self.files.iter().find(|e| e.task == task && e.quality == quality)
+        self.files
+            .iter()
+            .find(|e| e.task == task && e.quality == quality)
     }
 
     /// Writes `{root}/{suite}/manifest.json` atomically; returns its path.
     pub fn write(&self, root: &Path) -> Result<PathBuf, DataError> {
         let path = manifest_path(root, self.suite);
-        let mut json = serde_json::to_vec_pretty(self).map_err(|e| DataError::Encode { path: path.clone(), reason: e.to_string() })?;
+        let mut json = serde_json::to_vec_pretty(self).map_err(|e| DataError::Encode {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
         json.push(b'\n');
-        write_atomically(&path, &json).map_err(|source| DataError::Write { path: path.clone(), source })?;
+        write_atomically(&path, &json).map_err(|source| DataError::Write {
+            path: path.clone(),
+            source,
+        })?;
         Ok(path)
     }
 
     /// Reads and checks `{root}/{suite}/manifest.json`.
     pub fn load(root: &Path, suite: Suite) -> Result<SuiteManifest, DataError> {
         let path = manifest_path(root, suite);
-        let bad = |reason: String| DataError::BadManifest { path: path.clone(), suite, reason };
+        let bad = |reason: String| DataError::BadManifest {
+            path: path.clone(),
+            suite,
+            reason,
+        };
         let text = fs::read_to_string(&path).map_err(|source| match source.kind() {
-            io::ErrorKind::NotFound => DataError::MissingManifest { path: path.clone(), suite },
-            _ => DataError::Read { path: path.clone(), source },
+            io::ErrorKind::NotFound => DataError::MissingManifest {
+                path: path.clone(),
+                suite,
+            },
+            _ => DataError::Read {
+                path: path.clone(),
+                source,
+            },
         })?;
-        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-        let version = value.get("format_version").ok_or_else(|| bad("there is no field `format_version`".to_string()))?;
-        let found = version.as_u64().ok_or_else(|| bad(format!("format_version is {version}, expected an unsigned integer")))?;
+        let value: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let version = value
+            .get("format_version")
+            .ok_or_else(|| bad("there is no field `format_version`".to_string()))?;
+        let found = version.as_u64().ok_or_else(|| {
+            bad(format!(
+                "format_version is {version}, expected an unsigned integer"
+            ))
+        })?;
         if found != u64::from(FORMAT_VERSION) {
             return Err(DataError::WrongVersion {
                 path: path.clone(),
@@ -95,20 +129,37 @@ impl SuiteManifest {
                 fix: format!("regenerate the suite with `pd collect --suite {suite}`"),
             });
         }
-        let manifest: SuiteManifest = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
+        let manifest: SuiteManifest =
+            serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
         if manifest.suite != suite {
-            return Err(bad(format!("suite is {}, expected {suite} (the folder it is in)", manifest.suite)));
+            return Err(bad(format!(
+                "suite is {}, expected {suite} (the folder it is in)",
+                manifest.suite
+            )));
         }
         for (index, entry) in manifest.files.iter().enumerate() {
             if suite.check_task(entry.task).is_err() {
-                return Err(bad(format!("files[{index}].task is {}, expected a task of {suite}: 0 to {}", entry.task, suite.info().num_tasks - 1)));
+                return Err(bad(format!(
+                    "files[{index}].task is {}, expected a task of {suite}: 0 to {}",
+                    entry.task,
+                    suite.info().num_tasks - 1
+                )));
             }
             let file = dataset_file_name(entry.task, entry.quality);
             if entry.file != file {
-                return Err(bad(format!("files[{index}].file is {:?}, expected {file:?} for task {} ({})", entry.file, entry.task, entry.quality)));
+                return Err(bad(format!(
+                    "files[{index}].file is {:?}, expected {file:?} for task {} ({})",
+                    entry.file, entry.task, entry.quality
+                )));
             }
-            if manifest.files[..index].iter().any(|e| (e.task, e.quality) == (entry.task, entry.quality)) {
-                return Err(bad(format!("files[{index}] lists task {} ({}) a second time", entry.task, entry.quality)));
+            if manifest.files[..index]
+                .iter()
+                .any(|e| (e.task, e.quality) == (entry.task, entry.quality))
+            {
+                return Err(bad(format!(
+                    "files[{index}] lists task {} ({}) a second time",
+                    entry.task, entry.quality
+                )));
             }
         }
         Ok(manifest)

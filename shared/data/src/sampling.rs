@@ -54,19 +54,29 @@ pub struct SegmentConfig {
 impl SegmentConfig {
     /// K = 20, K* = 5 and the suite's [`rtg_scale`].
     pub fn for_suite(suite: Suite) -> SegmentConfig {
-        SegmentConfig { history_len: HISTORY_LEN, prompt_len: PROMPT_LEN, rtg_scale: rtg_scale(suite) }
+        SegmentConfig {
+            history_len: HISTORY_LEN,
+            prompt_len: PROMPT_LEN,
+            rtg_scale: rtg_scale(suite),
+        }
     }
 
     /// K and K* at least 1, the return-to-go scale finite and positive.
     pub fn check(&self) -> Result<(), DataError> {
         if self.history_len == 0 {
-            return Err(DataError::ZeroLength { what: "history_len (K)" });
+            return Err(DataError::ZeroLength {
+                what: "history_len (K)",
+            });
         }
         if self.prompt_len == 0 {
-            return Err(DataError::ZeroLength { what: "prompt_len (K*)" });
+            return Err(DataError::ZeroLength {
+                what: "prompt_len (K*)",
+            });
         }
         if !(self.rtg_scale.is_finite() && self.rtg_scale > 0.0) {
-            return Err(DataError::BadRtgScale { found: self.rtg_scale });
+            return Err(DataError::BadRtgScale {
+                found: self.rtg_scale,
+            });
         }
         Ok(())
     }
@@ -107,21 +117,45 @@ pub struct Segments {
 
 impl Segments {
     /// The history segment of `traj` starting at step `start`.
-    pub fn history(traj: &Trajectory<'_>, start: usize, stats: &StateStats, config: &SegmentConfig) -> Result<Segments, DataError> {
+    pub fn history(
+        traj: &Trajectory<'_>,
+        start: usize,
+        stats: &StateStats,
+        config: &SegmentConfig,
+    ) -> Result<Segments, DataError> {
         check_inputs(traj, stats, config)?;
         if start >= traj.len() {
-            return Err(DataError::StartPastEnd { start, len: traj.len() });
+            return Err(DataError::StartPastEnd {
+                start,
+                len: traj.len(),
+            });
         }
         let mut segments = Segments::padded(1, config.history_len, traj.obs_dim(), traj.act_dim());
-        segments.fill(0, traj, history_window(traj.len(), start, config.history_len), stats, config.rtg_scale);
+        segments.fill(
+            0,
+            traj,
+            history_window(traj.len(), start, config.history_len),
+            stats,
+            config.rtg_scale,
+        );
         Ok(segments)
     }
 
     /// The prompt taken from the tail of `traj`.
-    pub fn prompt(traj: &Trajectory<'_>, stats: &StateStats, config: &SegmentConfig) -> Result<Segments, DataError> {
+    pub fn prompt(
+        traj: &Trajectory<'_>,
+        stats: &StateStats,
+        config: &SegmentConfig,
+    ) -> Result<Segments, DataError> {
         check_inputs(traj, stats, config)?;
         let mut segments = Segments::padded(1, config.prompt_len, traj.obs_dim(), traj.act_dim());
-        segments.fill(0, traj, prompt_window(traj.len(), config.prompt_len), stats, config.rtg_scale);
+        segments.fill(
+            0,
+            traj,
+            prompt_window(traj.len(), config.prompt_len),
+            stats,
+            config.rtg_scale,
+        );
         Ok(segments)
     }
 
@@ -145,9 +179,17 @@ impl Segments {
 
     /// The rows of `parts` in order, as one set; all share `len` and the widths.
     pub fn concat(parts: &[&Segments]) -> Segments {
-        let mut out = Segments::padded(0, parts.first().map_or(0, |p| p.len), parts.first().map_or(0, |p| p.obs_dim), parts.first().map_or(0, |p| p.act_dim));
+        let mut out = Segments::padded(
+            0,
+            parts.first().map_or(0, |p| p.len),
+            parts.first().map_or(0, |p| p.obs_dim),
+            parts.first().map_or(0, |p| p.act_dim),
+        );
         for part in parts {
-            debug_assert_eq!((part.len, part.obs_dim, part.act_dim), (out.len, out.obs_dim, out.act_dim));
+            debug_assert_eq!(
+                (part.len, part.obs_dim, part.act_dim),
+                (out.len, out.obs_dim, out.act_dim)
+            );
             out.count += part.count;
             out.states.extend_from_slice(&part.states);
             out.actions.extend_from_slice(&part.actions);
@@ -162,7 +204,14 @@ impl Segments {
     /// Writes the steps `window` of `traj` right-aligned into segment `row`,
     /// whose padding is already in place. The window lies inside the
     /// episode and holds at most `self.len` steps.
-    fn fill(&mut self, row: usize, traj: &Trajectory<'_>, window: Range<usize>, stats: &StateStats, rtg_scale: f32) {
+    fn fill(
+        &mut self,
+        row: usize,
+        traj: &Trajectory<'_>,
+        window: Range<usize>,
+        stats: &StateStats,
+        rtg_scale: f32,
+    ) {
         let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
         let first = row * self.len + (self.len - window.len());
         let rewards = traj.rewards();
@@ -171,8 +220,12 @@ impl Segments {
         for (offset, t) in window.clone().enumerate().rev() {
             return_to_go += f64::from(rewards[t]);
             let k = first + offset;
-            stats.apply(&traj.observations()[t * obs_dim..(t + 1) * obs_dim], &mut self.states[k * obs_dim..(k + 1) * obs_dim]);
-            self.actions[k * act_dim..(k + 1) * act_dim].copy_from_slice(&traj.actions()[t * act_dim..(t + 1) * act_dim]);
+            stats.apply(
+                &traj.observations()[t * obs_dim..(t + 1) * obs_dim],
+                &mut self.states[k * obs_dim..(k + 1) * obs_dim],
+            );
+            self.actions[k * act_dim..(k + 1) * act_dim]
+                .copy_from_slice(&traj.actions()[t * act_dim..(t + 1) * act_dim]);
             self.rewards[k] = rewards[t];
             self.returns_to_go[k] = (return_to_go / f64::from(rtg_scale)) as f32;
             // Episodes are at most the horizon (≤ 500) long: it fits.
@@ -182,7 +235,11 @@ impl Segments {
     }
 }
 
-fn check_inputs(traj: &Trajectory<'_>, stats: &StateStats, config: &SegmentConfig) -> Result<(), DataError> {
+fn check_inputs(
+    traj: &Trajectory<'_>,
+    stats: &StateStats,
+    config: &SegmentConfig,
+) -> Result<(), DataError> {
     config.check()?;
     stats.check_widths()?;
     stats.check_width("trajectory state", traj.obs_dim())
@@ -230,24 +287,39 @@ pub struct SegmentSampler<'a> {
 impl<'a> SegmentSampler<'a> {
     /// Every task with history data must have prompt episodes; prompt
     /// datasets of other tasks are not used.
-    pub fn new(config: SegmentConfig, stats: &'a StateStats, history: &[&'a Dataset], prompts: &[&'a Dataset]) -> Result<SegmentSampler<'a>, DataError> {
+    pub fn new(
+        config: SegmentConfig,
+        stats: &'a StateStats,
+        history: &[&'a Dataset],
+        prompts: &[&'a Dataset],
+    ) -> Result<SegmentSampler<'a>, DataError> {
         config.check()?;
         let suite = history.first().ok_or(DataError::NoHistoryDatasets)?.suite();
         if let Some(other) = history.iter().chain(prompts).find(|d| d.suite() != suite) {
-            return Err(DataError::MixedSuites { what: "segment sampler", expected: suite, found: other.suite() });
+            return Err(DataError::MixedSuites {
+                what: "segment sampler",
+                expected: suite,
+                found: other.suite(),
+            });
         }
         if stats.suite != suite {
-            return Err(DataError::MixedSuites { what: "segment sampler's state statistics", expected: suite, found: stats.suite });
+            return Err(DataError::MixedSuites {
+                what: "segment sampler's state statistics",
+                expected: suite,
+                found: stats.suite,
+            });
         }
         stats.check_widths()?;
         let mut by_task: BTreeMap<usize, TaskEpisodes<'a>> = BTreeMap::new();
         for dataset in history {
-            let entry = by_task.entry(dataset.task()).or_insert_with(|| TaskEpisodes {
-                task: dataset.task(),
-                history: Vec::new(),
-                history_ends: Vec::new(),
-                prompts: Vec::new(),
-            });
+            let entry = by_task
+                .entry(dataset.task())
+                .or_insert_with(|| TaskEpisodes {
+                    task: dataset.task(),
+                    history: Vec::new(),
+                    history_ends: Vec::new(),
+                    prompts: Vec::new(),
+                });
             for traj in dataset.episodes() {
                 let end = entry.history_ends.last().copied().unwrap_or(0) + traj.len();
                 entry.history.push(traj);
@@ -260,9 +332,18 @@ impl<'a> SegmentSampler<'a> {
             }
         }
         if let Some(entry) = by_task.values().find(|e| e.prompts.is_empty()) {
-            return Err(DataError::NoPromptEpisodes { suite, task: entry.task });
+            return Err(DataError::NoPromptEpisodes {
+                suite,
+                task: entry.task,
+            });
         }
-        Ok(SegmentSampler { suite, config, stats, tasks: by_task.into_values().collect(), episode_start_share: 0.0 })
+        Ok(SegmentSampler {
+            suite,
+            config,
+            stats,
+            tasks: by_task.into_values().collect(),
+            episode_start_share: 0.0,
+        })
     }
 
     /// Draws this share (0 to 1) of the history segments from the first K
@@ -273,7 +354,10 @@ impl<'a> SegmentSampler<'a> {
         if !(0.0..=1.0).contains(&share) {
             return Err(DataError::BadEpisodeStartShare { found: share });
         }
-        Ok(SegmentSampler { episode_start_share: share, ..self })
+        Ok(SegmentSampler {
+            episode_start_share: share,
+            ..self
+        })
     }
 
     pub fn suite(&self) -> Suite {
@@ -291,7 +375,9 @@ impl<'a> SegmentSampler<'a> {
 
     /// `batch_size` pairs, each from a task drawn uniformly.
     pub fn sample<R: Rng + ?Sized>(&self, batch_size: usize, rng: &mut R) -> SegmentBatch {
-        self.sample_rows(batch_size, rng, |rng| &self.tasks[rng.random_range(0..self.tasks.len())])
+        self.sample_rows(batch_size, rng, |rng| {
+            &self.tasks[rng.random_range(0..self.tasks.len())]
+        })
     }
 
     /// `per_task` pairs from every task, in task order: Prompt-DT's batch,
@@ -305,12 +391,19 @@ impl<'a> SegmentSampler<'a> {
     }
 
     /// `batch_size` pairs, all from `task` (fine-tuning on one task).
-    pub fn sample_task<R: Rng + ?Sized>(&self, task: usize, batch_size: usize, rng: &mut R) -> Result<SegmentBatch, DataError> {
-        let episodes = self
-            .tasks
-            .iter()
-            .find(|t| t.task == task)
-            .ok_or_else(|| DataError::UnknownSamplerTask { suite: self.suite, task, known: self.tasks() })?;
+    pub fn sample_task<R: Rng + ?Sized>(
+        &self,
+        task: usize,
+        batch_size: usize,
+        rng: &mut R,
+    ) -> Result<SegmentBatch, DataError> {
+        let episodes = self.tasks.iter().find(|t| t.task == task).ok_or_else(|| {
+            DataError::UnknownSamplerTask {
+                suite: self.suite,
+                task,
+                known: self.tasks(),
+            }
+        })?;
         Ok(self.sample_rows(batch_size, rng, |_| episodes))
     }
 
@@ -323,19 +416,51 @@ impl<'a> SegmentSampler<'a> {
         let info = self.suite.info();
         let mut batch = SegmentBatch {
             tasks: Vec::with_capacity(batch_size),
-            history: Segments::padded(batch_size, self.config.history_len, info.obs_dim, info.act_dim),
-            prompt: Segments::padded(batch_size, self.config.prompt_len, info.obs_dim, info.act_dim),
+            history: Segments::padded(
+                batch_size,
+                self.config.history_len,
+                info.obs_dim,
+                info.act_dim,
+            ),
+            prompt: Segments::padded(
+                batch_size,
+                self.config.prompt_len,
+                info.obs_dim,
+                info.act_dim,
+            ),
         };
         for row in 0..batch_size {
             let task = choose_task(rng);
-            let step = rng.random_range(0..*task.history_ends.last().expect("a task has at least one episode"));
+            let step = rng.random_range(
+                0..*task
+                    .history_ends
+                    .last()
+                    .expect("a task has at least one episode"),
+            );
             let episode = task.history_ends.partition_point(|&end| end <= step);
             let traj = &task.history[episode];
             // The step's offset in its episode, which starts at end − len.
-            let start = if self.episode_start_share > 0.0 && rng.random_bool(self.episode_start_share) { 0 } else { step + traj.len() - task.history_ends[episode] };
-            batch.history.fill(row, traj, history_window(traj.len(), start, self.config.history_len), self.stats, self.config.rtg_scale);
+            let start =
+                if self.episode_start_share > 0.0 && rng.random_bool(self.episode_start_share) {
+                    0
+                } else {
+                    step + traj.len() - task.history_ends[episode]
+                };
+            batch.history.fill(
+                row,
+                traj,
+                history_window(traj.len(), start, self.config.history_len),
+                self.stats,
+                self.config.rtg_scale,
+            );
             let prompt = &task.prompts[rng.random_range(0..task.prompts.len())];
-            batch.prompt.fill(row, prompt, prompt_window(prompt.len(), self.config.prompt_len), self.stats, self.config.rtg_scale);
+            batch.prompt.fill(
+                row,
+                prompt,
+                prompt_window(prompt.len(), self.config.prompt_len),
+                self.stats,
+                self.config.rtg_scale,
+            );
             batch.tasks.push(task.task);
         }
         batch

@@ -29,28 +29,45 @@ impl StateStats {
     pub fn from_datasets(datasets: &[&Dataset]) -> Result<StateStats, DataError> {
         let suite = datasets.first().ok_or(DataError::NoStates)?.suite();
         if let Some(other) = datasets.iter().find(|d| d.suite() != suite) {
-            return Err(DataError::MixedSuites { what: "state statistics", expected: suite, found: other.suite() });
+            return Err(DataError::MixedSuites {
+                what: "state statistics",
+                expected: suite,
+                found: other.suite(),
+            });
         }
         let obs_dim = suite.info().obs_dim;
         let steps: usize = datasets.iter().map(|d| d.num_steps()).sum();
         if steps == 0 {
             return Err(DataError::NoStates);
         }
-        let rows = || datasets.iter().flat_map(|d| d.observations().chunks_exact(obs_dim));
+        let rows = || {
+            datasets
+                .iter()
+                .flat_map(|d| d.observations().chunks_exact(obs_dim))
+        };
         // Two passes in f64: a million steps of f32 sums would lose digits.
         let mut mean = vec![0.0f64; obs_dim];
         for row in rows() {
-            mean.iter_mut().zip(row).for_each(|(m, &x)| *m += f64::from(x));
+            mean.iter_mut()
+                .zip(row)
+                .for_each(|(m, &x)| *m += f64::from(x));
         }
         mean.iter_mut().for_each(|m| *m /= steps as f64);
         let mut variance = vec![0.0f64; obs_dim];
         for row in rows() {
-            variance.iter_mut().zip(row).zip(&mean).for_each(|((v, &x), m)| *v += (f64::from(x) - m).powi(2));
+            variance
+                .iter_mut()
+                .zip(row)
+                .zip(&mean)
+                .for_each(|((v, &x), m)| *v += (f64::from(x) - m).powi(2));
         }
         Ok(StateStats {
             suite,
             mean: mean.iter().map(|&m| m as f32).collect(),
-            std: variance.iter().map(|&v| ((v / steps as f64).sqrt() as f32).max(STD_FLOOR)).collect(),
+            std: variance
+                .iter()
+                .map(|&v| ((v / steps as f64).sqrt() as f32).max(STD_FLOOR))
+                .collect(),
         })
     }
 
@@ -83,7 +100,16 @@ impl StateStats {
 
     pub(crate) fn check_width(&self, what: &'static str, found: usize) -> Result<(), DataError> {
         let expected = self.obs_dim();
-        if found == expected { Ok(()) } else { Err(DataError::StateWidth { what, suite: self.suite, found, expected }) }
+        if found == expected {
+            Ok(())
+        } else {
+            Err(DataError::StateWidth {
+                what,
+                suite: self.suite,
+                found,
+                expected,
+            })
+        }
     }
 
     /// The normalisation itself; callers have checked both widths.

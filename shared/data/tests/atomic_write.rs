@@ -8,11 +8,14 @@ use std::os::unix::fs::PermissionsExt;
 use std::path::Path;
 
 use common::{episode, generator, sample_dataset, sample_key, scratch_dir};
-use pd_data::{dataset_path, DataError, Dataset};
+use pd_data::{DataError, Dataset, dataset_path};
 use pd_sim::Suite;
 
 fn names_in(dir: &Path) -> Vec<String> {
-    let mut names: Vec<String> = fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut names: Vec<String> = fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     names.sort();
     names
 }
@@ -22,9 +25,15 @@ fn success_leaves_only_the_target() {
     let dir = scratch_dir("atomic-success");
     let path = dataset_path(&dir, sample_key());
     sample_dataset().write(&path).unwrap();
-    assert_eq!(names_in(path.parent().unwrap()), vec!["task003-expert.safetensors"]);
+    assert_eq!(
+        names_in(path.parent().unwrap()),
+        vec!["task003-expert.safetensors"]
+    );
     sample_dataset().write(&path).unwrap();
-    assert_eq!(names_in(path.parent().unwrap()), vec!["task003-expert.safetensors"]);
+    assert_eq!(
+        names_in(path.parent().unwrap()),
+        vec!["task003-expert.safetensors"]
+    );
 }
 
 #[test]
@@ -36,16 +45,29 @@ fn a_directory_in_the_way_is_left_alone() {
 
     let error = sample_dataset().write(&path).unwrap_err();
     assert!(matches!(error, DataError::Write { .. }), "{error:?}");
-    assert!(error.to_string().contains("in-the-way.safetensors"), "{error}");
+    assert!(
+        error.to_string().contains("in-the-way.safetensors"),
+        "{error}"
+    );
     assert_eq!(fs::read_to_string(path.join("keep.txt")).unwrap(), "kept");
-    assert_eq!(names_in(&dir), vec!["in-the-way.safetensors"], "a temporary file was left behind");
+    assert_eq!(
+        names_in(&dir),
+        vec!["in-the-way.safetensors"],
+        "a temporary file was left behind"
+    );
 }
 
 #[test]
 fn a_read_only_folder_keeps_the_old_file() {
     let dir = scratch_dir("atomic-read-only");
     let path = dir.join("data.safetensors");
-    let old = Dataset::from_episodes(sample_key(), generator(), 1, &[episode(Suite::CheetahVel, 3, 0.0, false, false)]).unwrap();
+    let old = Dataset::from_episodes(
+        sample_key(),
+        generator(),
+        1,
+        &[episode(Suite::CheetahVel, 3, 0.0, false, false)],
+    )
+    .unwrap();
     old.write(&path).unwrap();
     let old_bytes = fs::read(&path).unwrap();
 
@@ -72,8 +94,13 @@ fn a_read_only_folder_keeps_the_old_file() {
 fn a_parent_that_is_a_file_fails_cleanly() {
     let dir = scratch_dir("atomic-parent-file");
     fs::write(dir.join("cheetah-vel"), "not a folder").unwrap();
-    let error = sample_dataset().write(&dataset_path(&dir, sample_key())).unwrap_err();
+    let error = sample_dataset()
+        .write(&dataset_path(&dir, sample_key()))
+        .unwrap_err();
     assert!(matches!(error, DataError::Write { .. }), "{error:?}");
-    assert_eq!(fs::read_to_string(dir.join("cheetah-vel")).unwrap(), "not a folder");
+    assert_eq!(
+        fs::read_to_string(dir.join("cheetah-vel")).unwrap(),
+        "not a folder"
+    );
     assert_eq!(names_in(&dir), vec!["cheetah-vel"]);
 }

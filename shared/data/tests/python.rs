@@ -32,7 +32,11 @@ print(json.dumps({
 
 fn venv_python() -> PathBuf {
     let python = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.cache/venv/bin/python");
-    assert!(python.exists(), "{} is missing: run `scripts/setup.sh --venv` to make the Python venv", python.display());
+    assert!(
+        python.exists(),
+        "{} is missing: run `scripts/setup.sh --venv` to make the Python venv",
+        python.display()
+    );
     python
 }
 
@@ -44,7 +48,12 @@ fn python_reads_a_written_file() {
     let path = dataset_path(&dir, sample_key());
     dataset.write(&path).unwrap();
 
-    let output = Command::new(&python).arg("-c").arg(READ_WITH_NUMPY).arg(&path).output().unwrap();
+    let output = Command::new(&python)
+        .arg("-c")
+        .arg(READ_WITH_NUMPY)
+        .arg(&path)
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
         !stderr.contains("No module named 'safetensors'"),
@@ -72,8 +81,17 @@ fn python_reads_a_written_file() {
     let reward_sum: f64 = dataset.rewards().iter().map(|&r| f64::from(r)).sum();
     assert!((read["reward_sum"].as_f64().unwrap() - reward_sum).abs() < 1e-9);
     let observation_sum: f64 = dataset.observations().iter().map(|&o| f64::from(o)).sum();
-    assert!((read["observation_sum"].as_f64().unwrap() - observation_sum).abs() < 1e-6 * observation_sum.abs());
-    assert_eq!(read["episode_ends"], serde_json::json!(dataset.episode_ends()));
+    assert!(
+        (read["observation_sum"].as_f64().unwrap() - observation_sum).abs()
+            < 1e-6 * observation_sum.abs()
+    );
+    assert_eq!(
+        read["episode_ends"],
+        serde_json::json!(dataset.episode_ends())
+    );
     assert_eq!(read["timeouts_at"], serde_json::json!([199]));
-    assert_eq!(read["metadata"], serde_json::to_value(dataset.metadata()).unwrap());
+    assert_eq!(
+        read["metadata"],
+        serde_json::to_value(dataset.metadata()).unwrap()
+    );
 }

@@ -25,7 +25,10 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use pd_data::Dataset;
 use pd_model::prompt_diffuser::gaussian;
-use pd_model::{DiffuserConfig, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Guidance, PromptDiffuser, Scale, Stage};
+use pd_model::{
+    DiffuserConfig, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Guidance, PromptDiffuser,
+    Scale, Stage,
+};
 use pd_sim::Suite;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -39,9 +42,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     pd_sim::threads::settle_candle_threads();
     pd_sim::heap::keep_tensors_on_the_heap();
     let threads = candle_core::utils::get_num_threads();
-    println!("Prompt Diffuser speed, cheetah-vel shapes (K* = 5 tokens of 27 values, hidden 256, N = 100), candle on {threads} thread(s) (RAYON_NUM_THREADS); medians");
+    println!(
+        "Prompt Diffuser speed, cheetah-vel shapes (K* = 5 tokens of 27 values, hidden 256, N = 100), candle on {threads} thread(s) (RAYON_NUM_THREADS); medians"
+    );
     if threads != 1 {
-        println!("  (small products are faster on 1 thread: run with RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1)");
+        println!(
+            "  (small products are faster on 1 thread: run with RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1)"
+        );
     }
     let dev = Device::Cpu;
     let suite = Suite::CheetahVel;
@@ -51,25 +58,63 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     // (a) Generation, the weights as plain tensors (what load_diffuser gives).
     let varmap = VarMap::new();
-    let tracked = PromptDiffuser::new(config.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
-    let tensors: HashMap<String, Tensor> = varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
-    let diffuser = PromptDiffuser::new(config.clone(), VarBuilder::from_tensors(tensors, DType::F32, &dev))?;
+    let tracked = PromptDiffuser::new(
+        config.clone(),
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+    )?;
+    let tensors: HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .expect("the var map is not poisoned")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    let diffuser = PromptDiffuser::new(
+        config.clone(),
+        VarBuilder::from_tensors(tensors, DType::F32, &dev),
+    )?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let condition = |rng: &mut ChaCha8Rng, batch: usize| -> candle_core::Result<Tensor> { gaussian(rng, &[batch, config.prompt_len, DiffuserConfig::CONDITION_DIM], &dev)?.clamp(-1.0, 1.0) };
-    let temperature = 0.5;
-    let mut generate = |model: &PromptDiffuser, batch: usize, repeats: usize| -> candle_core::Result<f64> {
-        let y = condition(&mut rng, batch)?;
-        Ok(median_seconds(repeats, || {
-            model.sample(&y, temperature, &mut rng, &mut |_, _| Ok(())).expect("sampling");
-        }))
+    let condition = |rng: &mut ChaCha8Rng, batch: usize| -> candle_core::Result<Tensor> {
+        gaussian(
+            rng,
+            &[batch, config.prompt_len, DiffuserConfig::CONDITION_DIM],
+            &dev,
+        )?
+        .clamp(-1.0, 1.0)
     };
+    let temperature = 0.5;
+    let mut generate =
+        |model: &PromptDiffuser, batch: usize, repeats: usize| -> candle_core::Result<f64> {
+            let y = condition(&mut rng, batch)?;
+            Ok(median_seconds(repeats, || {
+                model
+                    .sample(&y, temperature, &mut rng, &mut |_, _| Ok(()))
+                    .expect("sampling");
+            }))
+        };
     let one = generate(&diffuser, 1, 51)?;
     let batch = generate(&diffuser, 32, 11)?;
     let one_tracked = generate(&tracked, 1, 51)?;
     let batch_tracked = generate(&tracked, 32, 11)?;
-    println!("  generation, 1 prompt: {:.2} ms (bar: ≤ 5 ms per prompt: {}), {:.1} µs per reverse step", one * 1e3, if one <= 5e-3 { "met" } else { "MISSED" }, one / steps as f64 * 1e6);
-    println!("  generation, 32 prompts: {:.2} ms per batch, {:.2} ms per prompt, {:.1} µs per reverse step; B=32/B=1 = {:.1}×", batch * 1e3, batch / 32.0 * 1e3, batch / steps as f64 * 1e6, batch / one);
-    println!("  generation, 1 prompt, the weights as tracked Vars (training's chain, no backward): {:.2} ms = {:.2}× plain tensors; 32 prompts {:.2} ms (L_DT's forward chain)", one_tracked * 1e3, one_tracked / one, batch_tracked * 1e3);
+    println!(
+        "  generation, 1 prompt: {:.2} ms (bar: ≤ 5 ms per prompt: {}), {:.1} µs per reverse step",
+        one * 1e3,
+        if one <= 5e-3 { "met" } else { "MISSED" },
+        one / steps as f64 * 1e6
+    );
+    println!(
+        "  generation, 32 prompts: {:.2} ms per batch, {:.2} ms per prompt, {:.1} µs per reverse step; B=32/B=1 = {:.1}×",
+        batch * 1e3,
+        batch / 32.0 * 1e3,
+        batch / steps as f64 * 1e6,
+        batch / one
+    );
+    println!(
+        "  generation, 1 prompt, the weights as tracked Vars (training's chain, no backward): {:.2} ms = {:.2}× plain tensors; 32 prompts {:.2} ms (L_DT's forward chain)",
+        one_tracked * 1e3,
+        one_tracked / one,
+        batch_tracked * 1e3
+    );
 
     // Where one reverse step goes, B = 1 and B = 32.
     for b in [1usize, 32] {
@@ -81,7 +126,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             diffuser.epsilon(&x, &y, &k).expect("epsilon");
         });
         let t_step = micros(20, || {
-            diffuser.denoise_step(&x, &epsilon, 50, temperature, &mut rng).expect("denoise step");
+            diffuser
+                .denoise_step(&x, &epsilon, 50, temperature, &mut rng)
+                .expect("denoise step");
         });
         let hidden = gaussian(&mut rng, &[b, config.hidden], &dev)?;
         let t_mish = micros(20, || {
@@ -107,7 +154,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // (b) One guided tuning step against the committed Prompt-DT.
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let plm = FrozenPlm::load(&root.join("data/checkpoints/cheetah-vel/prompt-dt"), suite)?;
-    let data = Dataset::load(&root.join("data/fewshot/cheetah-vel/task002-expert.safetensors"), None)?;
+    let data = Dataset::load(
+        &root.join("data/fewshot/cheetah-vel/task002-expert.safetensors"),
+        None,
+    )?;
     let datasets = [&data];
     let step_time = |guidance: Guidance| -> Result<f64, pd_model::ModelError> {
         let config = DiffuserTrainConfig::new(suite, Stage::Tune, Scale::Cpu, guidance, 1.0, 0);
@@ -120,7 +170,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let projected = step_time(Guidance::Projected)?;
     let dm = step_time(Guidance::Dm)?;
-    println!("  tuning step, batch 32, guidance projected (L_DM + L_DT through 100 steps and the PLM): {:.0} ms (bar: ≤ 1 s per guided step: {})", projected * 1e3, if projected <= 1.0 { "met" } else { "MISSED" });
-    println!("  tuning step, batch 32, guidance dm (L_DM only): {:.2} ms; projected/dm = {:.0}×", dm * 1e3, projected / dm);
+    println!(
+        "  tuning step, batch 32, guidance projected (L_DM + L_DT through 100 steps and the PLM): {:.0} ms (bar: ≤ 1 s per guided step: {})",
+        projected * 1e3,
+        if projected <= 1.0 { "met" } else { "MISSED" }
+    );
+    println!(
+        "  tuning step, batch 32, guidance dm (L_DM only): {:.2} ms; projected/dm = {:.0}×",
+        dm * 1e3,
+        projected / dm
+    );
     Ok(())
 }

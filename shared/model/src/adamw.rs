@@ -35,9 +35,19 @@ impl AdamW {
         let vars = vars
             .into_iter()
             .filter(|var| var.dtype().is_float())
-            .map(|var| Ok(Moments { first: Var::zeros(var.shape(), var.dtype(), var.device())?, second: Var::zeros(var.shape(), var.dtype(), var.device())?, var }))
+            .map(|var| {
+                Ok(Moments {
+                    first: Var::zeros(var.shape(), var.dtype(), var.device())?,
+                    second: Var::zeros(var.shape(), var.dtype(), var.device())?,
+                    var,
+                })
+            })
             .collect::<Result<Vec<_>>>()?;
-        Ok(AdamW { vars, step_t: 0, params })
+        Ok(AdamW {
+            vars,
+            step_t: 0,
+            params,
+        })
     }
 
     /// The updates taken so far.
@@ -52,7 +62,13 @@ impl AdamW {
     /// One update of every variable `grads` holds a gradient for.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.step_t += 1;
-        let ParamsAdamW { lr, beta1, beta2, eps, weight_decay } = self.params;
+        let ParamsAdamW {
+            lr,
+            beta1,
+            beta2,
+            eps,
+            weight_decay,
+        } = self.params;
         let scale_m = 1.0 / (1.0 - beta1.powi(self.step_t as i32));
         let scale_v = 1.0 / (1.0 - beta2.powi(self.step_t as i32));
         for Moments { var, first, second } in &self.vars {
@@ -69,19 +85,35 @@ impl AdamW {
     }
 
     pub fn state(&self) -> Result<AdamWState> {
-        let moments = self.vars.iter().map(|m| Ok((m.first.as_tensor().copy()?, m.second.as_tensor().copy()?))).collect::<Result<_>>()?;
-        Ok(AdamWState { steps: self.step_t, moments })
+        let moments = self
+            .vars
+            .iter()
+            .map(|m| Ok((m.first.as_tensor().copy()?, m.second.as_tensor().copy()?)))
+            .collect::<Result<_>>()?;
+        Ok(AdamWState {
+            steps: self.step_t,
+            moments,
+        })
     }
 
     /// Puts back a [`state`](AdamW::state) of an optimiser over variables of
     /// the same shapes, in the same order; says which one does not fit.
     pub fn restore(&mut self, state: &AdamWState) -> std::result::Result<(), String> {
         if state.moments.len() != self.vars.len() {
-            return Err(format!("{} variables' moments for an optimiser over {}", state.moments.len(), self.vars.len()));
+            return Err(format!(
+                "{} variables' moments for an optimiser over {}",
+                state.moments.len(),
+                self.vars.len()
+            ));
         }
         for (i, (m, (first, second))) in self.vars.iter().zip(&state.moments).enumerate() {
             if first.dims() != m.var.dims() || second.dims() != m.var.dims() {
-                return Err(format!("variable {i}: moments of shape {:?} and {:?} for a variable of shape {:?}", first.dims(), second.dims(), m.var.dims()));
+                return Err(format!(
+                    "variable {i}: moments of shape {:?} and {:?} for a variable of shape {:?}",
+                    first.dims(),
+                    second.dims(),
+                    m.var.dims()
+                ));
             }
             m.first.set(first).map_err(|e| e.to_string())?;
             m.second.set(second).map_err(|e| e.to_string())?;

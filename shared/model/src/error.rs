@@ -15,11 +15,18 @@ pub enum ModelError {
     #[error("checkpoint {}: {reason}", path.display())]
     Checkpoint { path: PathBuf, reason: String },
     #[error("{what}: {found} values, expected {expected}")]
-    Width { what: &'static str, found: usize, expected: usize },
+    Width {
+        what: &'static str,
+        found: usize,
+        expected: usize,
+    },
     #[error("prompt: {reason}")]
     Prompt { reason: String },
     #[error("could not write {}: {source}", path.display())]
-    Write { path: PathBuf, source: std::io::Error },
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 impl From<candle_core::Error> for ModelError {

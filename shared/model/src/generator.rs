@@ -12,7 +12,9 @@ use crate::prompt_diffuser::{DiffuserConfig, PromptDiffuser};
 use crate::prompt_vae::PromptVae;
 
 /// Which model writes the prompts.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum GeneratorKind {
     /// The conditional DDPM (Prompt Diffuser).
@@ -43,7 +45,10 @@ impl std::str::FromStr for GeneratorKind {
     type Err = String;
 
     fn from_str(name: &str) -> std::result::Result<GeneratorKind, String> {
-        GeneratorKind::ALL.into_iter().find(|g| g.name() == name).ok_or_else(|| format!("unknown generator '{name}': expected diffusion or vae"))
+        GeneratorKind::ALL
+            .into_iter()
+            .find(|g| g.name() == name)
+            .ok_or_else(|| format!("unknown generator '{name}': expected diffusion or vae"))
     }
 }
 
@@ -57,7 +62,9 @@ impl PromptGenerator {
     /// The kind `config.generator` names.
     pub fn new(config: DiffuserConfig, vb: VarBuilder) -> Result<PromptGenerator> {
         Ok(match config.generator {
-            GeneratorKind::Diffusion => PromptGenerator::Diffusion(PromptDiffuser::new(config, vb)?),
+            GeneratorKind::Diffusion => {
+                PromptGenerator::Diffusion(PromptDiffuser::new(config, vb)?)
+            }
             GeneratorKind::Vae => PromptGenerator::Vae(PromptVae::new(config, vb)?),
         })
     }
@@ -78,7 +85,13 @@ impl PromptGenerator {
     }
 
     /// Scaled prompts for scaled `y`; `on_step(k, x^k)` sees every step of the chain (the VAE has one, k = 0).
-    pub fn sample(&self, y: &Tensor, temperature: f64, rng: &mut impl Rng, on_step: &mut dyn FnMut(usize, &Tensor) -> Result<()>) -> Result<Tensor> {
+    pub fn sample(
+        &self,
+        y: &Tensor,
+        temperature: f64,
+        rng: &mut impl Rng,
+        on_step: &mut dyn FnMut(usize, &Tensor) -> Result<()>,
+    ) -> Result<Tensor> {
         match self {
             PromptGenerator::Diffusion(d) => d.sample(y, temperature, rng, on_step),
             PromptGenerator::Vae(v) => v.sample(y, temperature, rng, on_step),

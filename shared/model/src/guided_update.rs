@@ -12,8 +12,8 @@ use candle_core::{DType, Result, Tensor, Var};
 use candle_nn::ParamsAdamW;
 use serde::{Deserialize, Serialize};
 
-use crate::adamw::AdamW;
 use crate::ModelError;
+use crate::adamw::AdamW;
 
 /// Which gradients make the update.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -26,7 +26,12 @@ pub enum Guidance {
 }
 
 impl Guidance {
-    pub const ALL: [Guidance; 4] = [Guidance::Dm, Guidance::Dt, Guidance::Sum, Guidance::Projected];
+    pub const ALL: [Guidance; 4] = [
+        Guidance::Dm,
+        Guidance::Dt,
+        Guidance::Sum,
+        Guidance::Projected,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -58,7 +63,12 @@ impl std::str::FromStr for Guidance {
     type Err = ModelError;
 
     fn from_str(name: &str) -> std::result::Result<Guidance, ModelError> {
-        Guidance::ALL.into_iter().find(|g| g.name() == name).ok_or_else(|| ModelError::UnknownGuidance { name: name.to_string() })
+        Guidance::ALL
+            .into_iter()
+            .find(|g| g.name() == name)
+            .ok_or_else(|| ModelError::UnknownGuidance {
+                name: name.to_string(),
+            })
     }
 }
 
@@ -81,39 +91,73 @@ pub struct GuidanceStats {
 }
 
 fn dot(a: &[Tensor], b: &[Tensor]) -> Result<f64> {
-    a.iter().zip(b).try_fold(0.0, |sum, (x, y)| Ok(sum + (x * y)?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?))
+    a.iter().zip(b).try_fold(0.0, |sum, (x, y)| {
+        Ok(sum
+            + (x * y)?
+                .sum_all()?
+                .to_dtype(DType::F64)?
+                .to_scalar::<f64>()?)
+    })
 }
 
 /// The merged gradient, one tensor per parameter, from `dm` and `dt` (either
 /// may be absent where the variant does not use it: it counts as zero).
-pub fn merge(dm: &[Tensor], dt: &[Tensor], guidance: Guidance, lambda: f64) -> Result<(Vec<Tensor>, GuidanceStats)> {
+pub fn merge(
+    dm: &[Tensor],
+    dt: &[Tensor],
+    guidance: Guidance,
+    lambda: f64,
+) -> Result<(Vec<Tensor>, GuidanceStats)> {
     if matches!(guidance, Guidance::Sum | Guidance::Projected) && dm.len() != dt.len() {
-        candle_core::bail!("{guidance} guidance needs both gradients: {} and {} parameter tensors", dm.len(), dt.len());
+        candle_core::bail!(
+            "{guidance} guidance needs both gradients: {} and {} parameter tensors",
+            dm.len(),
+            dt.len()
+        );
     }
     let (dm_sq, dt_sq) = (dot(dm, dm)?, dot(dt, dt)?);
-    let cross = if dm.is_empty() || dt.is_empty() { 0.0 } else { dot(dm, dt)? };
-    let mut stats = GuidanceStats { dm_norm: dm_sq.sqrt(), dt_norm: dt_sq.sqrt(), cosine: cross / (dm_sq.sqrt() * dt_sq.sqrt()).max(f64::MIN_POSITIVE), ..Default::default() };
+    let cross = if dm.is_empty() || dt.is_empty() {
+        0.0
+    } else {
+        dot(dm, dt)?
+    };
+    let mut stats = GuidanceStats {
+        dm_norm: dm_sq.sqrt(),
+        dt_norm: dt_sq.sqrt(),
+        cosine: cross / (dm_sq.sqrt() * dt_sq.sqrt()).max(f64::MIN_POSITIVE),
+        ..Default::default()
+    };
     let merged: Vec<Tensor> = match guidance {
         Guidance::Dm => dm.to_vec(),
         Guidance::Dt => dt.to_vec(),
-        Guidance::Sum => dm.iter().zip(dt).map(|(m, t)| m + (t * lambda)?).collect::<Result<_>>()?,
+        Guidance::Sum => dm
+            .iter()
+            .zip(dt)
+            .map(|(m, t)| m + (t * lambda)?)
+            .collect::<Result<_>>()?,
         Guidance::Projected => {
             stats.projected = cross < 0.0;
             // The component of g_DT along g_DM, removed only when the two disagree.
             let along = if stats.projected { cross / dm_sq } else { 0.0 };
-            dm.iter().zip(dt).map(|(m, t)| m + ((t - (m * along)?)? * lambda)?).collect::<Result<_>>()?
+            dm.iter()
+                .zip(dt)
+                .map(|(m, t)| m + ((t - (m * along)?)? * lambda)?)
+                .collect::<Result<_>>()?
         }
     };
     stats.norm = dot(&merged, &merged)?.sqrt();
     if !dm.is_empty() {
-        stats.merged_dm_cosine = dot(&merged, dm)? / (stats.norm * stats.dm_norm).max(f64::MIN_POSITIVE);
+        stats.merged_dm_cosine =
+            dot(&merged, dm)? / (stats.norm * stats.dm_norm).max(f64::MIN_POSITIVE);
     }
     Ok((merged, stats))
 }
 
 /// Each var's gradient in `grads`, zeros where the loss did not reach it.
 pub fn gradients(vars: &[Var], grads: &GradStore) -> Result<Vec<Tensor>> {
-    vars.iter().map(|v| grads.get(v).cloned().map_or_else(|| v.zeros_like(), Ok)).collect()
+    vars.iter()
+        .map(|v| grads.get(v).cloned().map_or_else(|| v.zeros_like(), Ok))
+        .collect()
 }
 
 /// AdamW on ε_θ's parameters, fed merged gradients.
@@ -126,8 +170,20 @@ pub struct GuidedUpdate {
 }
 
 impl GuidedUpdate {
-    pub fn new(vars: Vec<Var>, params: ParamsAdamW, guidance: Guidance, lambda: f64, clip_norm: f64) -> Result<GuidedUpdate> {
-        Ok(GuidedUpdate { opt: AdamW::new(vars.clone(), params)?, vars, guidance, lambda, clip_norm })
+    pub fn new(
+        vars: Vec<Var>,
+        params: ParamsAdamW,
+        guidance: Guidance,
+        lambda: f64,
+        clip_norm: f64,
+    ) -> Result<GuidedUpdate> {
+        Ok(GuidedUpdate {
+            opt: AdamW::new(vars.clone(), params)?,
+            vars,
+            guidance,
+            lambda,
+            clip_norm,
+        })
     }
 
     /// One step from the losses' gradient stores (`None` for a loss the variant does not use).
@@ -136,11 +192,25 @@ impl GuidedUpdate {
         &mut self.opt
     }
 
-    pub fn step(&mut self, dm: Option<&GradStore>, dt: Option<&GradStore>) -> Result<GuidanceStats> {
-        let dm = dm.map(|g| gradients(&self.vars, g)).transpose()?.unwrap_or_default();
-        let dt = dt.map(|g| gradients(&self.vars, g)).transpose()?.unwrap_or_default();
+    pub fn step(
+        &mut self,
+        dm: Option<&GradStore>,
+        dt: Option<&GradStore>,
+    ) -> Result<GuidanceStats> {
+        let dm = dm
+            .map(|g| gradients(&self.vars, g))
+            .transpose()?
+            .unwrap_or_default();
+        let dt = dt
+            .map(|g| gradients(&self.vars, g))
+            .transpose()?
+            .unwrap_or_default();
         let (merged, stats) = merge(&dm, &dt, self.guidance, self.lambda)?;
-        let scale = if stats.norm > self.clip_norm { self.clip_norm / (stats.norm + 1e-6) } else { 1.0 };
+        let scale = if stats.norm > self.clip_norm {
+            self.clip_norm / (stats.norm + 1e-6)
+        } else {
+            1.0
+        };
         // AdamW reads gradients from a GradStore: one from a backward pass, refilled with the merged values.
         let mut store = Tensor::zeros((), DType::F32, &candle_core::Device::Cpu)?.backward()?;
         for (var, g) in self.vars.iter().zip(merged) {

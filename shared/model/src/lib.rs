@@ -31,12 +31,24 @@ pub mod stopped_run;
 pub mod train_diffuser;
 pub mod train_dt;
 
-pub use error::ModelError;
-pub use probe::{probe_prompts, PromptProbe};
-pub use prompt_dt::{tokens_from_segments, Adaptor, EncodedPrompt, Mode, PromptDt, PromptDtConfig, Tokens};
 pub use dt_policy::{DtPolicy, Observed, PromptStep};
-pub use train_dt::{eval_target_return, load_checkpoint, load_data, load_expert_data, load_frozen, DtData, read_dt_config, train_dt, with_prompt_len, DtCheckpoint, DtEvent, DtTrainConfig, DtTrainer, Scale, CODE_VERSION};
+pub use error::ModelError;
 pub use generator::{GeneratorKind, PromptGenerator};
-pub use guided_update::{merge, Guidance, GuidanceStats, GuidedUpdate};
-pub use prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling, Schedule};
-pub use train_diffuser::{load_diffuser, read_diffuser_config, run_diffuser_training, DiffuserCheckpoint, DiffuserEvent, DiffuserProgress, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Stage, StepLog, DIFFUSER_VERSION};
+pub use guided_update::{Guidance, GuidanceStats, GuidedUpdate, merge};
+pub use probe::{PromptProbe, probe_prompts};
+pub use prompt_diffuser::{
+    DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling, Schedule,
+};
+pub use prompt_dt::{
+    Adaptor, EncodedPrompt, Mode, PromptDt, PromptDtConfig, Tokens, tokens_from_segments,
+};
+pub use train_diffuser::{
+    DIFFUSER_VERSION, DiffuserCheckpoint, DiffuserEvent, DiffuserProgress, DiffuserTrainConfig,
+    DiffuserTrainer, FrozenPlm, Stage, StepLog, load_diffuser, read_diffuser_config,
+    run_diffuser_training,
+};
+pub use train_dt::{
+    CODE_VERSION, DtCheckpoint, DtData, DtEvent, DtTrainConfig, DtTrainer, Scale,
+    eval_target_return, load_checkpoint, load_data, load_expert_data, load_frozen, read_dt_config,
+    train_dt, with_prompt_len,
+};

@@ -10,9 +10,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt};
-use crate::train_dt::DtCheckpoint;
 use crate::ModelError;
+use crate::prompt_dt::{Mode, PromptDt, tokens_from_segments};
+use crate::train_dt::DtCheckpoint;
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PromptProbe {
@@ -24,30 +24,63 @@ pub struct PromptProbe {
 }
 
 /// The probe on `segments` history segments per task of `datasets` (one task each).
-pub fn probe_prompts(model: &PromptDt, checkpoint: &DtCheckpoint, datasets: &[&Dataset], segments: usize, seed: u64) -> Result<PromptProbe, ModelError> {
-    let sampler = SegmentSampler::new(checkpoint.segments, &checkpoint.state_stats, datasets, datasets)?;
+pub fn probe_prompts(
+    model: &PromptDt,
+    checkpoint: &DtCheckpoint,
+    datasets: &[&Dataset],
+    segments: usize,
+    seed: u64,
+) -> Result<PromptProbe, ModelError> {
+    let sampler = SegmentSampler::new(
+        checkpoint.segments,
+        &checkpoint.state_stats,
+        datasets,
+        datasets,
+    )?;
     let tasks = sampler.tasks();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let batches = tasks.iter().map(|&t| sampler.sample_task(t, segments, &mut rng)).collect::<Result<Vec<_>, _>>()?;
-    let loss_of = |history: &pd_data::Segments, prompt: &pd_data::Segments| -> Result<f64, ModelError> {
-        let (h, p) = (tokens_from_segments(history, &Device::Cpu)?, tokens_from_segments(prompt, &Device::Cpu)?);
-        Ok(f64::from(model.action_loss(&h, Some(&p), None, &mut Mode::Eval)?.to_scalar::<f32>()?))
-    };
+    let batches = tasks
+        .iter()
+        .map(|&t| sampler.sample_task(t, segments, &mut rng))
+        .collect::<Result<Vec<_>, _>>()?;
+    let loss_of =
+        |history: &pd_data::Segments, prompt: &pd_data::Segments| -> Result<f64, ModelError> {
+            let (h, p) = (
+                tokens_from_segments(history, &Device::Cpu)?,
+                tokens_from_segments(prompt, &Device::Cpu)?,
+            );
+            Ok(f64::from(
+                model
+                    .action_loss(&h, Some(&p), None, &mut Mode::Eval)?
+                    .to_scalar::<f32>()?,
+            ))
+        };
     let mut loss = Vec::new();
     let mut rtg_zeroed = Vec::new();
     for own in &batches {
-        loss.push(batches.iter().map(|other| loss_of(&own.history, &other.prompt)).collect::<Result<Vec<_>, _>>()?);
+        loss.push(
+            batches
+                .iter()
+                .map(|other| loss_of(&own.history, &other.prompt))
+                .collect::<Result<Vec<_>, _>>()?,
+        );
         let mut zeroed = own.history.clone();
         zeroed.returns_to_go.fill(0.0);
         rtg_zeroed.push(loss_of(&zeroed, &own.prompt)?);
     }
-    Ok(PromptProbe { tasks, loss, rtg_zeroed })
+    Ok(PromptProbe {
+        tasks,
+        loss,
+        rtg_zeroed,
+    })
 }
 
 impl PromptProbe {
     pub fn table(&self) -> String {
         use std::fmt::Write;
-        let mut out = String::from("action MSE: history task (rows) × prompt task (columns), and with the history's returns-to-go zeroed\n");
+        let mut out = String::from(
+            "action MSE: history task (rows) × prompt task (columns), and with the history's returns-to-go zeroed\n",
+        );
         let _ = write!(out, "{:>8}", "");
         for p in &self.tasks {
             let _ = write!(out, " {p:>8}");

@@ -23,7 +23,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::fused::{mish, Linear};
+use crate::fused::{Linear, mish};
 use crate::generator::GeneratorKind;
 
 /// The smallest and largest number of diffusion steps a model may have.
@@ -49,13 +49,25 @@ pub struct DiffuserConfig {
 impl DiffuserConfig {
     /// K* = 5 tokens, 256 hidden, N = 100 steps.
     pub fn new(obs_dim: usize, act_dim: usize) -> DiffuserConfig {
-        DiffuserConfig { obs_dim, act_dim, prompt_len: pd_data::PROMPT_LEN, hidden: 256, steps: 100, step_embedding: 32, generator: GeneratorKind::Diffusion }
+        DiffuserConfig {
+            obs_dim,
+            act_dim,
+            prompt_len: pd_data::PROMPT_LEN,
+            hidden: 256,
+            steps: 100,
+            step_embedding: 32,
+            generator: GeneratorKind::Diffusion,
+        }
     }
 
     /// The number of weights of ε_θ.
     pub fn parameters(&self) -> usize {
         let linear = |inputs: usize, outputs: usize| inputs * outputs + outputs;
-        linear(self.x_len() + self.y_len() + self.step_embedding, self.hidden) + linear(self.hidden, self.hidden) + linear(self.hidden, self.x_len())
+        linear(
+            self.x_len() + self.y_len() + self.step_embedding,
+            self.hidden,
+        ) + linear(self.hidden, self.hidden)
+            + linear(self.hidden, self.x_len())
     }
 
     /// Values per token of x⁰: state, action, reward.
@@ -91,13 +103,23 @@ const MAX_BETA: f64 = 0.999;
 impl Schedule {
     /// ᾱ(t) = cos²((t/N + s)/(1 + s)·π/2) / ᾱ(0), β_k = min(1 − ᾱ(k)/ᾱ(k − 1), 0.999).
     pub fn cosine(steps: usize) -> Schedule {
-        let f = |k: usize| ((k as f64 / steps as f64 + COSINE_OFFSET) / (1.0 + COSINE_OFFSET) * std::f64::consts::FRAC_PI_2).cos().powi(2);
-        let betas: Vec<f64> = (1..=steps).map(|k| (1.0 - f(k) / f(k - 1)).min(MAX_BETA)).collect();
+        let f = |k: usize| {
+            ((k as f64 / steps as f64 + COSINE_OFFSET) / (1.0 + COSINE_OFFSET)
+                * std::f64::consts::FRAC_PI_2)
+                .cos()
+                .powi(2)
+        };
+        let betas: Vec<f64> = (1..=steps)
+            .map(|k| (1.0 - f(k) / f(k - 1)).min(MAX_BETA))
+            .collect();
         let alpha_bars = betas.iter().scan(1.0, |product, beta| {
             *product *= 1.0 - beta;
             Some(*product)
         });
-        Schedule { alpha_bars: alpha_bars.collect(), betas }
+        Schedule {
+            alpha_bars: alpha_bars.collect(),
+            betas,
+        }
     }
 
     pub fn steps(&self) -> usize {
@@ -112,7 +134,11 @@ impl Schedule {
     /// The posterior q(x^{k−1} | x^k, x⁰) = N(c₀·x⁰ + c_k·x^k, σ²): (c₀, c_k, σ²).
     pub fn posterior(&self, k: usize) -> (f64, f64, f64) {
         let (beta, bar, bar_prev) = (self.betas[k - 1], self.alpha_bar(k), self.alpha_bar(k - 1));
-        (beta * bar_prev.sqrt() / (1.0 - bar), (1.0 - bar_prev) * (1.0 - beta).sqrt() / (1.0 - bar), beta * (1.0 - bar_prev) / (1.0 - bar))
+        (
+            beta * bar_prev.sqrt() / (1.0 - bar),
+            (1.0 - bar_prev) * (1.0 - beta).sqrt() / (1.0 - bar),
+            beta * (1.0 - bar_prev) / (1.0 - bar),
+        )
     }
 }
 
@@ -126,7 +152,10 @@ pub struct MinMax {
 impl MinMax {
     /// The ranges of `rows` (each `width` values).
     pub fn fit(rows: &[f32], width: usize) -> MinMax {
-        let mut scaler = MinMax { min: vec![f32::INFINITY; width], max: vec![f32::NEG_INFINITY; width] };
+        let mut scaler = MinMax {
+            min: vec![f32::INFINITY; width],
+            max: vec![f32::NEG_INFINITY; width],
+        };
         for row in rows.chunks_exact(width) {
             for (i, &v) in row.iter().enumerate() {
                 scaler.min[i] = scaler.min[i].min(v);
@@ -140,9 +169,23 @@ impl MinMax {
     /// `floor_zero`, 1 where the range is 0, so dividing by it is safe).
     fn affine(&self, device: &Device, floor_zero: bool) -> Result<(Tensor, Tensor)> {
         let width = self.min.len();
-        let centre: Vec<f32> = self.min.iter().zip(&self.max).map(|(lo, hi)| (hi + lo) / 2.0).collect();
-        let half: Vec<f32> = self.min.iter().zip(&self.max).map(|(lo, hi)| (hi - lo) / 2.0).map(|h| if floor_zero && h == 0.0 { 1.0 } else { h }).collect();
-        Ok((Tensor::from_vec(centre, (1, 1, width), device)?, Tensor::from_vec(half, (1, 1, width), device)?))
+        let centre: Vec<f32> = self
+            .min
+            .iter()
+            .zip(&self.max)
+            .map(|(lo, hi)| (hi + lo) / 2.0)
+            .collect();
+        let half: Vec<f32> = self
+            .min
+            .iter()
+            .zip(&self.max)
+            .map(|(lo, hi)| (hi - lo) / 2.0)
+            .map(|h| if floor_zero && h == 0.0 { 1.0 } else { h })
+            .collect();
+        Ok((
+            Tensor::from_vec(centre, (1, 1, width), device)?,
+            Tensor::from_vec(half, (1, 1, width), device)?,
+        ))
     }
 
     /// `raw [B, T, width]` scaled to [−1, 1].
@@ -224,7 +267,12 @@ const CLIP_X0: f64 = 1.0;
 impl PromptDiffuser {
     pub fn new(config: DiffuserConfig, vb: VarBuilder) -> Result<PromptDiffuser> {
         if !STEPS_RANGE.contains(&config.steps) {
-            candle_core::bail!("{} diffusion steps: expected {} to {}", config.steps, STEPS_RANGE.start(), STEPS_RANGE.end());
+            candle_core::bail!(
+                "{} diffusion steps: expected {} to {}",
+                config.steps,
+                STEPS_RANGE.start(),
+                STEPS_RANGE.end()
+            );
         }
         let half = config.step_embedding / 2;
         let embeddings: Vec<f32> = (1..=config.steps)
@@ -236,8 +284,19 @@ impl PromptDiffuser {
             })
             .collect();
         let step_embeddings = Tensor::from_vec(embeddings, (config.steps, 2 * half), vb.device())?;
-        let model = NoiseModel::new(&DiffuserConfig { step_embedding: 2 * half, ..config.clone() }, vb)?;
-        Ok(PromptDiffuser { schedule: Schedule::cosine(config.steps), config, step_embeddings, model })
+        let model = NoiseModel::new(
+            &DiffuserConfig {
+                step_embedding: 2 * half,
+                ..config.clone()
+            },
+            vb,
+        )?;
+        Ok(PromptDiffuser {
+            schedule: Schedule::cosine(config.steps),
+            config,
+            step_embeddings,
+            model,
+        })
     }
 
     pub fn config(&self) -> &DiffuserConfig {
@@ -252,7 +311,9 @@ impl PromptDiffuser {
     pub fn epsilon(&self, x: &Tensor, y: &Tensor, steps: &[usize]) -> Result<Tensor> {
         let b = x.dim(0)?;
         let rows: Vec<u32> = steps.iter().map(|&k| (k - 1) as u32).collect();
-        let embedding = self.step_embeddings.index_select(&Tensor::from_vec(rows, b, x.device())?, 0)?;
+        let embedding = self
+            .step_embeddings
+            .index_select(&Tensor::from_vec(rows, b, x.device())?, 0)?;
         let input = Tensor::cat(&[&x.flatten_from(1)?, &y.flatten_from(1)?, &embedding], 1)?;
         self.model.forward(&input)?.reshape(x.shape())
     }
@@ -260,15 +321,23 @@ impl PromptDiffuser {
     /// x^k = √ᾱ_k·x⁰ + √(1 − ᾱ_k)·ε, per row.
     pub fn noised(&self, x0: &Tensor, steps: &[usize], noise: &Tensor) -> Result<Tensor> {
         let b = x0.dim(0)?;
-        let signal: Vec<f32> = steps.iter().map(|&k| self.schedule.alpha_bar(k).sqrt() as f32).collect();
-        let spread: Vec<f32> = steps.iter().map(|&k| (1.0 - self.schedule.alpha_bar(k)).sqrt() as f32).collect();
+        let signal: Vec<f32> = steps
+            .iter()
+            .map(|&k| self.schedule.alpha_bar(k).sqrt() as f32)
+            .collect();
+        let spread: Vec<f32> = steps
+            .iter()
+            .map(|&k| (1.0 - self.schedule.alpha_bar(k)).sqrt() as f32)
+            .collect();
         let column = |v: Vec<f32>| Tensor::from_vec(v, (b, 1, 1), x0.device());
         x0.broadcast_mul(&column(signal)?)? + noise.broadcast_mul(&column(spread)?)?
     }
 
     /// L_DM: the noise-prediction MSE at a step drawn uniformly per row, `x0` and `y` scaled.
     pub fn dm_loss(&self, x0: &Tensor, y: &Tensor, rng: &mut impl Rng) -> Result<Tensor> {
-        let steps: Vec<usize> = (0..x0.dim(0)?).map(|_| rng.random_range(1..=self.config.steps)).collect();
+        let steps: Vec<usize> = (0..x0.dim(0)?)
+            .map(|_| rng.random_range(1..=self.config.steps))
+            .collect();
         let noise = gaussian(rng, x0.dims(), x0.device())?;
         let predicted = self.epsilon(&self.noised(x0, &steps, &noise)?, y, &steps)?;
         (predicted - noise)?.sqr()?.mean_all()
@@ -276,10 +345,20 @@ impl PromptDiffuser {
 
     /// x⁰ (scaled) from x^N ~ N(0, I) by the reverse chain, conditioned on
     /// `y [B, K*, 2]` (scaled). `on_step(k, x^k)` sees x^N first and x⁰ last.
-    pub fn sample(&self, y: &Tensor, temperature: f64, rng: &mut impl Rng, on_step: &mut dyn FnMut(usize, &Tensor) -> Result<()>) -> Result<Tensor> {
+    pub fn sample(
+        &self,
+        y: &Tensor,
+        temperature: f64,
+        rng: &mut impl Rng,
+        on_step: &mut dyn FnMut(usize, &Tensor) -> Result<()>,
+    ) -> Result<Tensor> {
         check_temperature(temperature)?;
         let b = y.dim(0)?;
-        let mut x = gaussian(rng, &[b, self.config.prompt_len, self.config.token_dim()], y.device())?;
+        let mut x = gaussian(
+            rng,
+            &[b, self.config.prompt_len, self.config.token_dim()],
+            y.device(),
+        )?;
         on_step(self.config.steps, &x)?;
         for k in (1..=self.config.steps).rev() {
             let epsilon = self.epsilon(&x, y, &vec![k; b])?;
@@ -292,7 +371,14 @@ impl PromptDiffuser {
     /// x^{k−1} from x^k and ε_θ's prediction for it: the posterior mean
     /// given the clipped x̂⁰, plus the posterior noise (variance times
     /// `temperature`) unless k = 1.
-    pub fn denoise_step(&self, x: &Tensor, epsilon: &Tensor, k: usize, temperature: f64, rng: &mut impl Rng) -> Result<Tensor> {
+    pub fn denoise_step(
+        &self,
+        x: &Tensor,
+        epsilon: &Tensor,
+        k: usize,
+        temperature: f64,
+        rng: &mut impl Rng,
+    ) -> Result<Tensor> {
         let bar = self.schedule.alpha_bar(k);
         let raw = ((x * (1.0 / bar).sqrt())? - (epsilon * (1.0 / bar - 1.0).sqrt())?)?;
         let x0 = (&raw + (raw.clamp(-CLIP_X0, CLIP_X0)? - &raw)?.detach())?;

@@ -15,7 +15,7 @@
 //! values takes `ops::softmax`.
 
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{embedding, Embedding, VarBuilder};
+use candle_nn::{Embedding, VarBuilder, embedding};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use pd_sim::kernels::needs_grad;
 
-use crate::fused::{cached_self_attention, self_attention, LayerNorm, Linear, QueryRows, RowSums};
+use crate::fused::{LayerNorm, Linear, QueryRows, RowSums, cached_self_attention, self_attention};
 use crate::fused_block::{self, BlockOp};
 
 /// The model's hyper-parameters (docs/design.md).
@@ -42,7 +42,16 @@ pub struct PromptDtConfig {
 
 impl PromptDtConfig {
     pub fn new(state_dim: usize, act_dim: usize) -> PromptDtConfig {
-        PromptDtConfig { state_dim, act_dim, hidden: 128, n_layer: 3, n_head: 1, n_inner: 512, dropout: 0.1, max_ep_len: 1000 }
+        PromptDtConfig {
+            state_dim,
+            act_dim,
+            hidden: 128,
+            n_layer: 3,
+            n_head: 1,
+            n_inner: 512,
+            dropout: 0.1,
+            max_ep_len: 1000,
+        }
     }
 
     /// Floating-point operations (a multiply-add counts 2) of one forward
@@ -58,11 +67,19 @@ impl PromptDtConfig {
         let (states, steps) = (history_len as u64, (history_len + prompt_len) as u64);
         let tokens = 3 * steps;
         let attended = |queries| fused_block::attended_pairs(queries) as u64;
-        let state_rows = StateTokens { first: 3 * prompt_len, steps: history_len }.rows();
+        let state_rows = StateTokens {
+            first: 3 * prompt_len,
+            steps: history_len,
+        }
+        .rows();
         let embed = 2 * steps * h * (1 + self.state_dim as u64 + self.act_dim as u64);
-        let layer = 2 * tokens * h * (3 * h + h + 2 * inner) + 2 * 2 * attended(QueryRows::all(tokens as usize)) * h;
+        let layer = 2 * tokens * h * (3 * h + h + 2 * inner)
+            + 2 * 2 * attended(QueryRows::all(tokens as usize)) * h;
         // The last block's queries are the state tokens'; keys and values are every token's.
-        let last_layer = 2 * tokens * h * 2 * h + 2 * states * h * h + 2 * 2 * attended(state_rows) * h + 2 * states * h * (h + 2 * inner);
+        let last_layer = 2 * tokens * h * 2 * h
+            + 2 * states * h * h
+            + 2 * 2 * attended(state_rows) * h
+            + 2 * states * h * (h + 2 * inner);
         let head = 2 * states * h * self.act_dim as u64;
         embed + (self.n_layer as u64 - 1) * layer + last_layer + head
     }
@@ -100,7 +117,13 @@ impl Tokens {
     /// Sequences `start..start + len` of the batch.
     pub fn rows(&self, start: usize, len: usize) -> Result<Tokens> {
         let rows = |t: &Tensor| t.narrow(0, start, len);
-        Ok(Tokens { states: rows(&self.states)?, actions: rows(&self.actions)?, returns_to_go: rows(&self.returns_to_go)?, timesteps: rows(&self.timesteps)?, mask: rows(&self.mask)? })
+        Ok(Tokens {
+            states: rows(&self.states)?,
+            actions: rows(&self.actions)?,
+            returns_to_go: rows(&self.returns_to_go)?,
+            timesteps: rows(&self.timesteps)?,
+            mask: rows(&self.mask)?,
+        })
     }
 }
 
@@ -135,7 +158,18 @@ impl Mode<'_> {
                 let threshold = (keep * 4_294_967_296.0) as u64;
                 let mut draws = vec![0u32; len];
                 rng.fill(&mut draws[..]);
-                Some(draws.into_iter().map(|d| if u64::from(d) < threshold { (1.0 / keep) as f32 } else { 0.0 }).collect())
+                Some(
+                    draws
+                        .into_iter()
+                        .map(|d| {
+                            if u64::from(d) < threshold {
+                                (1.0 / keep) as f32
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect(),
+                )
             }
             _ => None,
         }
@@ -159,13 +193,24 @@ struct CausalSelfAttention {
 impl CausalSelfAttention {
     fn new(config: &PromptDtConfig, vb: VarBuilder) -> Result<CausalSelfAttention> {
         let h = config.hidden;
-        Ok(CausalSelfAttention { c_attn: Linear::new(h, 3 * h, vb.pp("c_attn"))?, c_proj: Linear::new(h, h, vb.pp("c_proj"))?, n_head: config.n_head, dropout: config.dropout })
+        Ok(CausalSelfAttention {
+            c_attn: Linear::new(h, 3 * h, vb.pp("c_attn"))?,
+            c_proj: Linear::new(h, h, vb.pp("c_proj"))?,
+            n_head: config.n_head,
+            dropout: config.dropout,
+        })
     }
 
     /// The attention output `[B, Lq, H]` for the `queries` tokens of `x`
     /// `[B, L, H]` over all of its tokens; `bias` is `[B, 1, Lq, L]`: 0
     /// where a query may attend, −∞-like elsewhere.
-    fn forward(&self, x: &Tensor, bias: &Tensor, queries: QueryRows, mode: &mut Mode) -> Result<Tensor> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        bias: &Tensor,
+        queries: QueryRows,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
         let qkv = self.c_attn.forward(x)?;
         let (b, l, _) = qkv.dims3()?;
         let kept = mode.dropout_mask(b * self.n_head * queries.count * l, self.dropout);
@@ -177,8 +222,16 @@ impl CausalSelfAttention {
     fn keys_values(&self, qkv: &Tensor) -> Result<KeyValues> {
         let (b, l, three_h) = qkv.dims3()?;
         let h = three_h / 3;
-        let split = |i: usize| qkv.narrow(2, i * h, h)?.reshape((b, l, self.n_head, h / self.n_head))?.transpose(1, 2)?.contiguous();
-        Ok(KeyValues { keys: split(1)?, values: split(2)? })
+        let split = |i: usize| {
+            qkv.narrow(2, i * h, h)?
+                .reshape((b, l, self.n_head, h / self.n_head))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        Ok(KeyValues {
+            keys: split(1)?,
+            values: split(2)?,
+        })
     }
 }
 
@@ -194,7 +247,10 @@ impl KeyValues {
     fn stack_rows(caches: &[&KeyValues]) -> Result<KeyValues> {
         let keys: Vec<&Tensor> = caches.iter().map(|c| &c.keys).collect();
         let values: Vec<&Tensor> = caches.iter().map(|c| &c.values).collect();
-        Ok(KeyValues { keys: Tensor::cat(&keys, 0)?, values: Tensor::cat(&values, 0)? })
+        Ok(KeyValues {
+            keys: Tensor::cat(&keys, 0)?,
+            values: Tensor::cat(&values, 0)?,
+        })
     }
 }
 
@@ -206,11 +262,18 @@ struct Mlp {
 
 impl Mlp {
     fn new(config: &PromptDtConfig, vb: VarBuilder) -> Result<Mlp> {
-        Ok(Mlp { c_fc: Linear::new(config.hidden, config.n_inner, vb.pp("c_fc"))?, c_proj: Linear::new(config.n_inner, config.hidden, vb.pp("c_proj"))?, dropout: config.dropout })
+        Ok(Mlp {
+            c_fc: Linear::new(config.hidden, config.n_inner, vb.pp("c_fc"))?,
+            c_proj: Linear::new(config.n_inner, config.hidden, vb.pp("c_proj"))?,
+            dropout: config.dropout,
+        })
     }
 
     fn forward(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        mode.dropout(&self.c_proj.forward(&self.c_fc.forward_relu(x)?)?, self.dropout)
+        mode.dropout(
+            &self.c_proj.forward(&self.c_fc.forward_relu(x)?)?,
+            self.dropout,
+        )
     }
 }
 
@@ -223,14 +286,25 @@ struct Block {
 
 impl Block {
     fn new(config: &PromptDtConfig, vb: VarBuilder) -> Result<Block> {
-        Ok(Block { ln_1: LayerNorm::new(config.hidden, vb.pp("ln_1"))?, attn: CausalSelfAttention::new(config, vb.pp("attn"))?, ln_2: LayerNorm::new(config.hidden, vb.pp("ln_2"))?, mlp: Mlp::new(config, vb.pp("mlp"))? })
+        Ok(Block {
+            ln_1: LayerNorm::new(config.hidden, vb.pp("ln_1"))?,
+            attn: CausalSelfAttention::new(config, vb.pp("attn"))?,
+            ln_2: LayerNorm::new(config.hidden, vb.pp("ln_2"))?,
+            mlp: Mlp::new(config, vb.pp("mlp"))?,
+        })
     }
 
     /// The block's output `[B, L, H]` for every token of `x`, or `[B, T, H]`
     /// for the `states` tokens alone; `bias` `[B, 1, L, L]`. f32 runs it as
     /// one operation ([`Block::fused`]), other dtypes as the layers' own
     /// operations, one node of candle's graph each (the same maths).
-    fn forward(&self, x: &Tensor, bias: &Tensor, states: Option<StateTokens>, mode: &mut Mode) -> Result<Tensor> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        bias: &Tensor,
+        states: Option<StateTokens>,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
         let (bias, queries) = match states {
             Some(states) => (states.of(bias, 2)?, states.rows()),
             None => (bias.clone(), QueryRows::all(x.dim(1)?)),
@@ -242,14 +316,23 @@ impl Block {
             Some(states) => states.of(x, 1)?,
             None => x.clone(),
         };
-        let x = (residual + self.attn.forward(&self.ln_1.forward(x)?, &bias, queries, mode)?)?;
+        let x = (residual
+            + self
+                .attn
+                .forward(&self.ln_1.forward(x)?, &bias, queries, mode)?)?;
         &x + self.mlp.forward(&self.ln_2.forward(&x)?, mode)?
     }
 
     /// The block for the `queries` tokens of `x` as one operation
     /// (`fused_block.rs`), `bias` `[B, 1, Lq, L]`, its dropout masks
     /// drawn in the order the layers draw them.
-    fn fused(&self, x: &Tensor, bias: &Tensor, queries: QueryRows, mode: &mut Mode) -> Result<Tensor> {
+    fn fused(
+        &self,
+        x: &Tensor,
+        bias: &Tensor,
+        queries: QueryRows,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
         let (b, l, hidden) = x.dims3()?;
         let (attn, mlp) = (&self.attn, &self.mlp);
         let kept_weights = mode.dropout_mask(b * attn.n_head * queries.count * l, attn.dropout);
@@ -261,10 +344,33 @@ impl Block {
         let [ln_2, ln_2_bias] = self.ln_2.parameters();
         let [c_fc, c_fc_bias] = mlp.c_fc.parameters();
         let [mlp_proj, mlp_proj_bias] = mlp.c_proj.parameters();
-        let packed = fused_block::pack(&[ln_1, ln_1_bias, c_attn, c_attn_bias, attn_proj, attn_proj_bias, ln_2, ln_2_bias, c_fc, c_fc_bias, mlp_proj, mlp_proj_bias])?;
+        let packed = fused_block::pack(&[
+            ln_1,
+            ln_1_bias,
+            c_attn,
+            c_attn_bias,
+            attn_proj,
+            attn_proj_bias,
+            ln_2,
+            ln_2_bias,
+            c_fc,
+            c_fc_bias,
+            mlp_proj,
+            mlp_proj_bias,
+        ])?;
         let inner = c_fc.dim(0)?;
         let sums = RowSums::for_pass(needs_grad(x) || needs_grad(&packed));
-        let op = BlockOp::new(hidden, inner, attn.n_head, queries, bias, kept_weights, kept_attn, kept_mlp, sums)?;
+        let op = BlockOp::new(
+            hidden,
+            inner,
+            attn.n_head,
+            queries,
+            bias,
+            kept_weights,
+            kept_attn,
+            kept_mlp,
+            sums,
+        )?;
         x.contiguous()?.apply_op2(&packed, op)
     }
 
@@ -282,7 +388,13 @@ impl Block {
     /// the `Q` query tokens of `x` from `first_query` on (`bias` `[B, 1, Q,
     /// past + L]`) and their attention-weighted values. What remains is
     /// token by token ([`Block::finish`]).
-    fn attend_after(&self, x: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<(Tensor, Tensor)> {
+    fn attend_after(
+        &self,
+        x: &Tensor,
+        past: Option<&KeyValues>,
+        bias: &Tensor,
+        first_query: usize,
+    ) -> Result<(Tensor, Tensor)> {
         let mixed = self.mix_after(&self.qkv(x)?, past, bias, first_query)?;
         Ok((x.narrow(1, first_query, bias.dim(2)?)?, mixed))
     }
@@ -295,8 +407,21 @@ impl Block {
     /// The attention-weighted values of `qkv`'s queries from `first_query`
     /// on (`bias` `[B, 1, Q, past + L]`) over `past` and `qkv`'s own keys,
     /// read in place ([`cached_self_attention`]).
-    fn mix_after(&self, qkv: &Tensor, past: Option<&KeyValues>, bias: &Tensor, first_query: usize) -> Result<Tensor> {
-        cached_self_attention(qkv, self.attn.n_head, past.map(|p| (&p.keys, &p.values)), bias, first_query, bias.dim(2)?)
+    fn mix_after(
+        &self,
+        qkv: &Tensor,
+        past: Option<&KeyValues>,
+        bias: &Tensor,
+        first_query: usize,
+    ) -> Result<Tensor> {
+        cached_self_attention(
+            qkv,
+            self.attn.n_head,
+            past.map(|p| (&p.keys, &p.values)),
+            bias,
+            first_query,
+            bias.dim(2)?,
+        )
     }
 
     /// The block's output in evaluation for tokens `x` whose attention-weighted values are `mixed`.
@@ -320,11 +445,18 @@ impl StateTokens {
     fn of(self, x: &Tensor, dim: usize) -> Result<Tensor> {
         let mut triples = x.dims().to_vec();
         triples.splice(dim..=dim, [self.steps, 3]);
-        x.narrow(dim, self.first, 3 * self.steps)?.reshape(triples)?.narrow(dim + 1, 1, 1)?.squeeze(dim + 1)
+        x.narrow(dim, self.first, 3 * self.steps)?
+            .reshape(triples)?
+            .narrow(dim + 1, 1, 1)?
+            .squeeze(dim + 1)
     }
 
     fn rows(self) -> QueryRows {
-        QueryRows { first: self.first + 1, stride: 3, count: self.steps }
+        QueryRows {
+            first: self.first + 1,
+            stride: 3,
+            count: self.steps,
+        }
     }
 }
 
@@ -356,7 +488,8 @@ impl TokenEmbeddings {
         let a = (self.action.forward(&tokens.actions)? + &time)?;
         let h = r.dim(2)?;
         let stacked = Tensor::stack(&[r, s, a], 2)?.reshape((b, 3 * t, h))?;
-        let mask = Tensor::stack(&[&tokens.mask, &tokens.mask, &tokens.mask], 2)?.reshape((b, 3 * t))?;
+        let mask =
+            Tensor::stack(&[&tokens.mask, &tokens.mask, &tokens.mask], 2)?.reshape((b, 3 * t))?;
         Ok((stacked, mask))
     }
 }
@@ -386,7 +519,9 @@ impl PromptDt {
             history: TokenEmbeddings::new(&config, vb.pp("embed"))?,
             prompt: TokenEmbeddings::new(&config, vb.pp("prompt_embed"))?,
             embed_ln: LayerNorm::new(config.hidden, vb.pp("embed_ln"))?,
-            blocks: (0..config.n_layer).map(|i| Block::new(&config, vb.pp(format!("h.{i}")))).collect::<Result<_>>()?,
+            blocks: (0..config.n_layer)
+                .map(|i| Block::new(&config, vb.pp(format!("h.{i}"))))
+                .collect::<Result<_>>()?,
             ln_f: LayerNorm::new(config.hidden, vb.pp("ln_f"))?,
             predict_action: Linear::new(config.hidden, config.act_dim, vb.pp("predict_action"))?,
             config,
@@ -398,7 +533,13 @@ impl PromptDt {
     }
 
     /// The predicted action `[B, T, A]` at every history step.
-    pub fn forward(&self, history: &Tokens, prompt: Option<&Tokens>, adaptor: Option<&dyn Adaptor>, mode: &mut Mode) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        history: &Tokens,
+        prompt: Option<&Tokens>,
+        adaptor: Option<&dyn Adaptor>,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
         let t = history.mask.dim(1)?;
         let (stacked, mask) = self.history.forward(history)?;
         let stacked = self.embed_ln.forward(&stacked)?;
@@ -406,21 +547,35 @@ impl PromptDt {
             Some(prompt) => {
                 let (p, p_mask) = self.prompt.forward(prompt)?;
                 let prompt_len = p.dim(1)?;
-                (Tensor::cat(&[&p, &stacked], 1)?, Tensor::cat(&[&p_mask, &mask], 1)?, prompt_len)
+                (
+                    Tensor::cat(&[&p, &stacked], 1)?,
+                    Tensor::cat(&[&p_mask, &mask], 1)?,
+                    prompt_len,
+                )
             }
             None => (stacked, mask, 0),
         };
         let bias = attention_bias(&mask)?;
         let mut x = mode.dropout(&x, self.config.dropout)?;
-        let (last, blocks) = self.blocks.split_last().ok_or_else(|| candle_core::Error::Msg("Prompt-DT has no layers".into()))?;
+        let (last, blocks) = self
+            .blocks
+            .split_last()
+            .ok_or_else(|| candle_core::Error::Msg("Prompt-DT has no layers".into()))?;
         for (layer, block) in blocks.iter().enumerate() {
             x = adapted(adaptor, layer, block.forward(&x, &bias, None, mode)?)?;
         }
         // Actions are read from the history's state tokens alone: the last
         // block finishes only those (a third of its tokens, and 19 % of the
         // pass's products at the cpu scale's lengths).
-        let states = StateTokens { first: prompt_len, steps: t };
-        let x = adapted(adaptor, blocks.len(), last.forward(&x, &bias, Some(states), mode)?)?;
+        let states = StateTokens {
+            first: prompt_len,
+            steps: t,
+        };
+        let x = adapted(
+            adaptor,
+            blocks.len(),
+            last.forward(&x, &bias, Some(states), mode)?,
+        )?;
         self.predict_action.forward(&self.ln_f.forward(&x)?)?.tanh()
     }
 
@@ -428,7 +583,11 @@ impl PromptDt {
     /// alone: the prompt's keys and values at every layer. Attention is
     /// causal and the prompt comes first, so its tokens never see the
     /// history; an episode's prompt is encoded once, not at every step.
-    pub fn encode_prompt(&self, prompt: &Tokens, adaptor: Option<&dyn Adaptor>) -> Result<EncodedPrompt> {
+    pub fn encode_prompt(
+        &self,
+        prompt: &Tokens,
+        adaptor: Option<&dyn Adaptor>,
+    ) -> Result<EncodedPrompt> {
         let (p, mask) = self.prompt.forward(prompt)?;
         let bias = attention_bias(&mask)?;
         let mut x = p;
@@ -456,7 +615,12 @@ impl PromptDt {
     /// waited on each other there (0.54–0.74× the unsplit batch's speed,
     /// against 1.4–1.5× faster in runs of two environments, measured with
     /// `cargo bench -p pd-model --bench prompt_dt` on 2 cores).
-    pub fn next_action(&self, history: &Tokens, prompt: Option<&EncodedPrompt>, adaptor: Option<&dyn Adaptor>) -> Result<Tensor> {
+    pub fn next_action(
+        &self,
+        history: &Tokens,
+        prompt: Option<&EncodedPrompt>,
+        adaptor: Option<&dyn Adaptor>,
+    ) -> Result<Tensor> {
         let (batch, steps) = history.mask.dims2()?;
         let threads = pd_sim::threads::candle_threads();
         if threads < 2 {
@@ -464,7 +628,8 @@ impl PromptDt {
         }
         // The widest element-wise operation left: a residual sum over the tokens (the MLP's ReLU is fused).
         let widest = 3 * steps * self.config.hidden;
-        let per_part = (CANDLE_SERIAL_ELEMENTS / widest.max(1)).clamp(1, batch.div_ceil(threads).max(1));
+        let per_part =
+            (CANDLE_SERIAL_ELEMENTS / widest.max(1)).clamp(1, batch.div_ceil(threads).max(1));
         self.next_action_in_parts(history, prompt, adaptor, batch.div_ceil(per_part))
     }
 
@@ -476,7 +641,13 @@ impl PromptDt {
     /// part's products have at least one environment's 20 steps of rows or
     /// one row per matrix in every split: every action is the unsplit
     /// batch's bit for bit, whatever the thread count.
-    pub fn next_action_in_parts(&self, history: &Tokens, prompt: Option<&EncodedPrompt>, adaptor: Option<&dyn Adaptor>, parts: usize) -> Result<Tensor> {
+    pub fn next_action_in_parts(
+        &self,
+        history: &Tokens,
+        prompt: Option<&EncodedPrompt>,
+        adaptor: Option<&dyn Adaptor>,
+        parts: usize,
+    ) -> Result<Tensor> {
         let batch = history.mask.dim(0)?;
         let parts = parts.clamp(1, batch.max(1));
         let (x, mixed) = if parts == 1 {
@@ -487,7 +658,11 @@ impl PromptDt {
                 .map(|part| {
                     let (start, end) = (part * batch / parts, (part + 1) * batch / parts);
                     let prompt = prompt.map(|p| p.rows(start, end - start)).transpose()?;
-                    self.last_attention(&history.rows(start, end - start)?, prompt.as_ref(), adaptor)
+                    self.last_attention(
+                        &history.rows(start, end - start)?,
+                        prompt.as_ref(),
+                        adaptor,
+                    )
                 })
                 .collect::<Result<Vec<(Tensor, Tensor)>>>()?;
             let (xs, mixed): (Vec<Tensor>, Vec<Tensor>) = split.into_iter().unzip();
@@ -495,13 +670,20 @@ impl PromptDt {
         };
         let last = self.blocks.len() - 1;
         let x = adapted(adaptor, last, self.blocks[last].finish(&x, &mixed)?)?;
-        self.predict_action.forward(&self.ln_f.forward(&x)?.squeeze(1)?)?.tanh()
+        self.predict_action
+            .forward(&self.ln_f.forward(&x)?.squeeze(1)?)?
+            .tanh()
     }
 
     /// [`PromptDt::next_action`] up to the last layer's attention: that
     /// layer's input at the token the action is read from, `[B, 1, H]`, and
     /// its attention-weighted values there.
-    fn last_attention(&self, history: &Tokens, prompt: Option<&EncodedPrompt>, adaptor: Option<&dyn Adaptor>) -> Result<(Tensor, Tensor)> {
+    fn last_attention(
+        &self,
+        history: &Tokens,
+        prompt: Option<&EncodedPrompt>,
+        adaptor: Option<&dyn Adaptor>,
+    ) -> Result<(Tensor, Tensor)> {
         let (stacked, mask) = self.history.forward(history)?;
         let mut x = self.embed_ln.forward(&stacked)?;
         let tokens = x.dim(1)?;
@@ -510,32 +692,62 @@ impl PromptDt {
             None => (mask, 0),
         };
         let bias = attention_bias(&mask)?.narrow(2, prompt_len, tokens)?;
-        let (last, blocks) = self.blocks.split_last().ok_or_else(|| candle_core::Error::Msg("Prompt-DT has no layers".into()))?;
+        let (last, blocks) = self
+            .blocks
+            .split_last()
+            .ok_or_else(|| candle_core::Error::Msg("Prompt-DT has no layers".into()))?;
         for (layer, block) in blocks.iter().enumerate() {
-            let (queried, mixed) = block.attend_after(&x, prompt.map(|p| &p.layers[layer]), &bias, 0)?;
+            let (queried, mixed) =
+                block.attend_after(&x, prompt.map(|p| &p.layers[layer]), &bias, 0)?;
             x = adapted(adaptor, layer, block.finish(&queried, &mixed)?)?;
         }
         let last_state = tokens - 2;
-        let (x, mixed) = last.attend_after(&x, prompt.map(|p| &p.layers[blocks.len()]), &bias.narrow(2, last_state, 1)?, last_state)?;
+        let (x, mixed) = last.attend_after(
+            &x,
+            prompt.map(|p| &p.layers[blocks.len()]),
+            &bias.narrow(2, last_state, 1)?,
+            last_state,
+        )?;
         Ok((x, mixed))
     }
 
     /// The action-prediction loss: mean squared error over unmasked steps.
-    pub fn action_loss(&self, history: &Tokens, prompt: Option<&Tokens>, adaptor: Option<&dyn Adaptor>, mode: &mut Mode) -> Result<Tensor> {
+    pub fn action_loss(
+        &self,
+        history: &Tokens,
+        prompt: Option<&Tokens>,
+        adaptor: Option<&dyn Adaptor>,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
         self.action_squared_error(history, prompt, adaptor, mode)? / self.action_terms(history)?
     }
 
     /// [`PromptDt::action_loss`] before the mean: the squared error summed
     /// over the unmasked steps' action dimensions.
-    pub fn action_squared_error(&self, history: &Tokens, prompt: Option<&Tokens>, adaptor: Option<&dyn Adaptor>, mode: &mut Mode) -> Result<Tensor> {
+    pub fn action_squared_error(
+        &self,
+        history: &Tokens,
+        prompt: Option<&Tokens>,
+        adaptor: Option<&dyn Adaptor>,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
         let predicted = self.forward(history, prompt, adaptor, mode)?;
-        (predicted - &history.actions)?.sqr()?.broadcast_mul(&history.mask.unsqueeze(2)?)?.sum_all()
+        (predicted - &history.actions)?
+            .sqr()?
+            .broadcast_mul(&history.mask.unsqueeze(2)?)?
+            .sum_all()
     }
 
     /// How many terms [`PromptDt::action_loss`] averages over `history`'s
     /// squared errors: unmasked steps times action dimensions (at least 1).
     pub fn action_terms(&self, history: &Tokens) -> Result<f64> {
-        Ok((history.mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? * self.config.act_dim as f64).max(1.0))
+        Ok((history
+            .mask
+            .sum_all()?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()?
+            * self.config.act_dim as f64)
+            .max(1.0))
     }
 }
 
@@ -550,25 +762,50 @@ pub struct EncodedPrompt {
 impl EncodedPrompt {
     /// Prompts `start..start + len` of the batch.
     fn rows(&self, start: usize, len: usize) -> Result<EncodedPrompt> {
-        let layers = self.layers.iter().map(|kv| Ok(KeyValues { keys: kv.keys.narrow(0, start, len)?, values: kv.values.narrow(0, start, len)? })).collect::<Result<_>>()?;
-        Ok(EncodedPrompt { layers, mask: self.mask.narrow(0, start, len)? })
+        let layers = self
+            .layers
+            .iter()
+            .map(|kv| {
+                Ok(KeyValues {
+                    keys: kv.keys.narrow(0, start, len)?,
+                    values: kv.values.narrow(0, start, len)?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(EncodedPrompt {
+            layers,
+            mask: self.mask.narrow(0, start, len)?,
+        })
     }
 
     /// The batch rows of `prompts` as one batch, in order.
     pub fn stack(prompts: &[&EncodedPrompt]) -> Result<EncodedPrompt> {
-        let first = prompts.first().ok_or_else(|| candle_core::Error::Msg("stacking no prompts".into()))?;
-        let layers = (0..first.layers.len()).map(|layer| KeyValues::stack_rows(&prompts.iter().map(|p| &p.layers[layer]).collect::<Vec<_>>())).collect::<Result<_>>()?;
+        let first = prompts
+            .first()
+            .ok_or_else(|| candle_core::Error::Msg("stacking no prompts".into()))?;
+        let layers = (0..first.layers.len())
+            .map(|layer| {
+                KeyValues::stack_rows(&prompts.iter().map(|p| &p.layers[layer]).collect::<Vec<_>>())
+            })
+            .collect::<Result<_>>()?;
         let masks: Vec<&Tensor> = prompts.iter().map(|p| &p.mask).collect();
-        Ok(EncodedPrompt { layers, mask: Tensor::cat(&masks, 0)? })
+        Ok(EncodedPrompt {
+            layers,
+            mask: Tensor::cat(&masks, 0)?,
+        })
     }
 }
 
 /// Causal attention that also skips padded keys: `[B, 1, L, L]`.
 fn attention_bias(mask: &Tensor) -> Result<Tensor> {
     let (b, l) = mask.dims2()?;
-    let causal: Vec<f32> = (0..l * l).map(|i| if i % l <= i / l { 0.0 } else { MASKED }).collect();
+    let causal: Vec<f32> = (0..l * l)
+        .map(|i| if i % l <= i / l { 0.0 } else { MASKED })
+        .collect();
     let causal = Tensor::from_vec(causal, (1, 1, l, l), mask.device())?.to_dtype(mask.dtype())?;
-    let keys = mask.affine(-(MASKED as f64), MASKED as f64)?.reshape((b, 1, 1, l))?;
+    let keys = mask
+        .affine(-(MASKED as f64), MASKED as f64)?
+        .reshape((b, 1, 1, l))?;
     causal.broadcast_add(&keys)?.clamp(MASKED, 0.0)
 }
 

@@ -17,7 +17,14 @@ use rand_distr::StandardNormal;
 /// A builder whose new variables go into `varmap`, drawn as candle's
 /// initialisers say from streams keyed by `seed` and their names.
 pub fn seeded_var_builder(varmap: &VarMap, seed: u64) -> VarBuilder<'static> {
-    VarBuilder::from_backend(Box::new(SeededInit { varmap: varmap.clone(), seed }), DType::F32, Device::Cpu)
+    VarBuilder::from_backend(
+        Box::new(SeededInit {
+            varmap: varmap.clone(),
+            seed,
+        }),
+        DType::F32,
+        Device::Cpu,
+    )
 }
 
 struct SeededInit {
@@ -27,19 +34,30 @@ struct SeededInit {
 
 /// FNV-1a over the name: a stream key that no Rust version changes.
 fn name_key(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
 }
 
 /// `shape`'s values under `init`, drawn from `rng` (candle's formulas).
 fn draw(init: Init, shape: &Shape, rng: &mut ChaCha8Rng) -> Vec<f64> {
     let n = shape.elem_count();
-    let normal = |rng: &mut ChaCha8Rng, mean: f64, std: f64| (0..n).map(|_| mean + std * rng.sample::<f64, _>(StandardNormal)).collect();
-    let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| (0..n).map(|_| rng.random_range(lo..up)).collect();
+    let normal = |rng: &mut ChaCha8Rng, mean: f64, std: f64| {
+        (0..n)
+            .map(|_| mean + std * rng.sample::<f64, _>(StandardNormal))
+            .collect()
+    };
+    let uniform =
+        |rng: &mut ChaCha8Rng, lo: f64, up: f64| (0..n).map(|_| rng.random_range(lo..up)).collect();
     match init {
         Init::Const(value) => vec![value; n],
         Init::Randn { mean, stdev } => normal(rng, mean, stdev),
         Init::Uniform { lo, up } => uniform(rng, lo, up),
-        Init::Kaiming { dist, fan, non_linearity } => {
+        Init::Kaiming {
+            dist,
+            fan,
+            non_linearity,
+        } => {
             let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
             match dist {
                 NormalOrUniform::Uniform => uniform(rng, -(3f64.sqrt() * std), 3f64.sqrt() * std),
@@ -50,16 +68,27 @@ fn draw(init: Init, shape: &Shape, rng: &mut ChaCha8Rng) -> Vec<f64> {
 }
 
 impl SimpleBackend for SeededInit {
-    fn get(&self, shape: Shape, name: &str, init: Init, dtype: DType, device: &Device) -> Result<Tensor> {
+    fn get(
+        &self,
+        shape: Shape,
+        name: &str,
+        init: Init,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Tensor> {
         let mut vars = self.varmap.data().lock().unwrap_or_else(|p| p.into_inner());
         if let Some(var) = vars.get(name) {
             if var.shape() != &shape {
-                candle_core::bail!("variable {name} has shape {:?}, asked for {shape:?}", var.shape());
+                candle_core::bail!(
+                    "variable {name} has shape {:?}, asked for {shape:?}",
+                    var.shape()
+                );
             }
             return Ok(var.as_tensor().clone());
         }
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ name_key(name));
-        let values = Tensor::from_vec(draw(init, &shape, &mut rng), shape, device)?.to_dtype(dtype)?;
+        let values =
+            Tensor::from_vec(draw(init, &shape, &mut rng), shape, device)?.to_dtype(dtype)?;
         let var = Var::from_tensor(&values)?;
         vars.insert(name.to_string(), var.clone());
         Ok(var.as_tensor().clone())
@@ -70,6 +99,10 @@ impl SimpleBackend for SeededInit {
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.varmap.data().lock().unwrap_or_else(|p| p.into_inner()).contains_key(name)
+        self.varmap
+            .data()
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .contains_key(name)
     }
 }

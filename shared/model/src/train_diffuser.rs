@@ -24,18 +24,25 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::ModelError;
 use crate::generator::{GeneratorKind, PromptGenerator};
 use crate::guided_update::{Guidance, GuidanceStats, GuidedUpdate};
 use crate::prompt_diffuser::{DiffuserConfig, MinMax, PromptBatch, PromptScaling};
+use crate::prompt_dt::{Mode, PromptDt, Tokens, tokens_from_segments};
 use crate::prompt_vae::vae_config;
-use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, Tokens};
-use crate::stopped_run::{self, named_vars, RunOf, RunState, SaveClock, STOPPED_RUN_FILE};
-use crate::train_dt::{build_on_weights, load_frozen, read_json, save_checkpoint, DtCheckpoint, DtTrainConfig, Scale, CONFIG_FILE};
 use crate::seeded_init::seeded_var_builder;
-use crate::ModelError;
+use crate::stopped_run::{self, RunOf, RunState, STOPPED_RUN_FILE, SaveClock, named_vars};
+use crate::train_dt::{
+    CONFIG_FILE, DtCheckpoint, DtTrainConfig, Scale, build_on_weights, load_frozen, read_json,
+    save_checkpoint,
+};
 
 /// The version that must match between the code and a diffuser checkpoint.
-pub const DIFFUSER_VERSION: &str = concat!("pd-model ", env!("CARGO_PKG_VERSION"), " prompt-diffuser v1");
+pub const DIFFUSER_VERSION: &str = concat!(
+    "pd-model ",
+    env!("CARGO_PKG_VERSION"),
+    " prompt-diffuser v1"
+);
 
 /// Pre-training (all training tasks) or fine-tuning (one test task).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -73,7 +80,14 @@ impl DiffuserTrainConfig {
     /// lr 1e-4, betas (0.9, 0.95), clip 0.25, wd 1e-4) at `paper` scale;
     /// `cpu` tunes for 2 epochs. Pre-training is 100 000 steps at both
     /// (~6 min of L_DM alone on one core here; the paper gives no budget).
-    pub fn new(suite: Suite, stage: Stage, scale: Scale, guidance: Guidance, lambda: f64, seed: u64) -> DiffuserTrainConfig {
+    pub fn new(
+        suite: Suite,
+        stage: Stage,
+        scale: Scale,
+        guidance: Guidance,
+        lambda: f64,
+        seed: u64,
+    ) -> DiffuserTrainConfig {
         let steps = match (stage, scale) {
             (_, Scale::Smoke) => 4,
             (Stage::Tune, Scale::Cpu) => 200,
@@ -81,7 +95,22 @@ impl DiffuserTrainConfig {
             (Stage::Pretrain, Scale::Cpu | Scale::Paper) => 100_000,
         };
         let batch_size = if scale == Scale::Smoke { 4 } else { 32 };
-        DiffuserTrainConfig { suite, stage, scale, steps, batch_size, lr: 1e-4, betas: (0.9, 0.95), weight_decay: 1e-4, clip_norm: 0.25, guidance, lambda, temperature: 0.5, seed, generator: GeneratorKind::Diffusion }
+        DiffuserTrainConfig {
+            suite,
+            stage,
+            scale,
+            steps,
+            batch_size,
+            lr: 1e-4,
+            betas: (0.9, 0.95),
+            weight_decay: 1e-4,
+            clip_norm: 0.25,
+            guidance,
+            lambda,
+            temperature: 0.5,
+            seed,
+            generator: GeneratorKind::Diffusion,
+        }
     }
 }
 
@@ -126,7 +155,10 @@ impl FrozenPlm {
     pub fn load(dir: &Path, suite: Suite) -> Result<FrozenPlm, ModelError> {
         let (checkpoint, model) = load_frozen(dir, suite)?;
         if !checkpoint.training.prompted {
-            return Err(ModelError::Checkpoint { path: dir.join(CONFIG_FILE), reason: "an MT-ORL model takes no prompt: give a Prompt-DT checkpoint".into() });
+            return Err(ModelError::Checkpoint {
+                path: dir.join(CONFIG_FILE),
+                reason: "an MT-ORL model takes no prompt: give a Prompt-DT checkpoint".into(),
+            });
         }
         Ok(FrozenPlm { checkpoint, model })
     }
@@ -141,13 +173,21 @@ impl FrozenPlm {
         let mut x = Vec::with_capacity(steps * (obs_dim + act_dim + 1));
         let mut y = Vec::with_capacity(steps * DiffuserConfig::CONDITION_DIM);
         for k in 0..steps {
-            x.extend(prompt.states[k * obs_dim..(k + 1) * obs_dim].iter().zip(stats.mean.iter().zip(&stats.std)).map(|(s, (m, d))| s * d + m));
+            x.extend(
+                prompt.states[k * obs_dim..(k + 1) * obs_dim]
+                    .iter()
+                    .zip(stats.mean.iter().zip(&stats.std))
+                    .map(|(s, (m, d))| s * d + m),
+            );
             x.extend_from_slice(&prompt.actions[k * act_dim..(k + 1) * act_dim]);
             x.push(prompt.rewards[k]);
             y.extend([prompt.returns_to_go[k] * scale, prompt.timesteps[k] as f32]);
         }
         let dims = |width: usize| (prompt.count, prompt.len, width);
-        Ok(PromptBatch { x0: Tensor::from_vec(x, dims(obs_dim + act_dim + 1), &Device::Cpu)?, y: Tensor::from_vec(y, dims(DiffuserConfig::CONDITION_DIM), &Device::Cpu)? })
+        Ok(PromptBatch {
+            x0: Tensor::from_vec(x, dims(obs_dim + act_dim + 1), &Device::Cpu)?,
+            y: Tensor::from_vec(y, dims(DiffuserConfig::CONDITION_DIM), &Device::Cpu)?,
+        })
     }
 
     /// The PLM's prompt tokens for generated raw prompts `x0 [B, K*, D]`
@@ -160,7 +200,10 @@ impl FrozenPlm {
         let mean = Tensor::from_slice(&stats.mean, (1, 1, obs_dim), &Device::Cpu)?;
         let std = Tensor::from_slice(&stats.std, (1, 1, obs_dim), &Device::Cpu)?;
         Ok(Tokens {
-            states: x0.narrow(2, 0, obs_dim)?.broadcast_sub(&mean)?.broadcast_div(&std)?,
+            states: x0
+                .narrow(2, 0, obs_dim)?
+                .broadcast_sub(&mean)?
+                .broadcast_div(&std)?,
             actions: x0.narrow(2, obs_dim, act_dim)?,
             returns_to_go: like.returns_to_go.clone(),
             timesteps: like.timesteps.clone(),
@@ -173,11 +216,20 @@ impl FrozenPlm {
 /// sees) in `datasets`.
 pub fn fit_scaling(plm: &FrozenPlm, datasets: &[&Dataset]) -> Result<PromptScaling, ModelError> {
     let config = plm.checkpoint.segments;
-    let tails: Vec<Segments> = datasets.iter().flat_map(|d| d.episodes()).map(|e| Segments::prompt(&e, &plm.checkpoint.state_stats, &config)).collect::<Result<_, _>>()?;
+    let tails: Vec<Segments> = datasets
+        .iter()
+        .flat_map(|d| d.episodes())
+        .map(|e| Segments::prompt(&e, &plm.checkpoint.state_stats, &config))
+        .collect::<Result<_, _>>()?;
     let batch = plm.raw_prompts(&Segments::concat(&tails.iter().collect::<Vec<_>>()))?;
-    let rows = |t: &Tensor| -> Result<(Vec<f32>, usize), ModelError> { Ok((t.flatten_all()?.to_vec1()?, t.dim(2)?)) };
+    let rows = |t: &Tensor| -> Result<(Vec<f32>, usize), ModelError> {
+        Ok((t.flatten_all()?.to_vec1()?, t.dim(2)?))
+    };
     let ((x, x_width), (y, y_width)) = (rows(&batch.x0)?, rows(&batch.y)?);
-    Ok(PromptScaling { x: MinMax::fit(&x, x_width), y: MinMax::fit(&y, y_width) })
+    Ok(PromptScaling {
+        x: MinMax::fit(&x, x_width),
+        y: MinMax::fit(&y, y_width),
+    })
 }
 
 /// A run's diffuser, optimiser, frozen PLM and batches.
@@ -228,10 +280,15 @@ impl RunState for StoppedRun {
     fn refusal(&self, saved: &StoppedRun) -> Option<String> {
         if let Some(reason) = self.run.refusal(&saved.run) {
             Some(reason)
-        } else if saved.plm_training != self.plm_training || saved.plm_final_loss.to_bits() != self.plm_final_loss.to_bits() {
+        } else if saved.plm_training != self.plm_training
+            || saved.plm_final_loss.to_bits() != self.plm_final_loss.to_bits()
+        {
             Some("a run for another Prompt-DT: give the --plm it was started with".to_string())
         } else if saved.scaling != self.scaling {
-            Some("a run from another starting diffuser or data (its prompt scaling differs)".to_string())
+            Some(
+                "a run from another starting diffuser or data (its prompt scaling differs)"
+                    .to_string(),
+            )
         } else {
             None
         }
@@ -246,13 +303,23 @@ impl<'a> DiffuserTrainer<'a> {
     /// A trainer on `datasets` (history and prompts), fine-tuning one `task`
     /// or pre-training on all; `start` is a checkpoint to continue from
     /// (its weights and scaling), or a fresh model scaled to the data.
-    pub fn new(config: &DiffuserTrainConfig, plm: &'a FrozenPlm, datasets: &'a [&'a Dataset], task: Option<usize>, start: Option<&Path>) -> Result<DiffuserTrainer<'a>, ModelError> {
+    pub fn new(
+        config: &DiffuserTrainConfig,
+        plm: &'a FrozenPlm,
+        datasets: &'a [&'a Dataset],
+        task: Option<usize>,
+        start: Option<&Path>,
+    ) -> Result<DiffuserTrainer<'a>, ModelError> {
         pd_sim::heap::keep_tensors_on_the_heap();
         let segments: SegmentConfig = plm.checkpoint.segments;
-        let sampler = SegmentSampler::new(segments, &plm.checkpoint.state_stats, datasets, datasets)?;
+        let sampler =
+            SegmentSampler::new(segments, &plm.checkpoint.state_stats, datasets, datasets)?;
         let info = config.suite.info();
         let mut varmap = VarMap::new();
-        let diffusion = DiffuserConfig { prompt_len: segments.prompt_len, ..DiffuserConfig::new(info.obs_dim, info.act_dim) };
+        let diffusion = DiffuserConfig {
+            prompt_len: segments.prompt_len,
+            ..DiffuserConfig::new(info.obs_dim, info.act_dim)
+        };
         let model_config = match config.generator {
             GeneratorKind::Diffusion => diffusion,
             GeneratorKind::Vae => vae_config(&diffusion),
@@ -261,20 +328,67 @@ impl<'a> DiffuserTrainer<'a> {
             Some(dir) => {
                 let checkpoint = read_diffuser_config(dir, config.suite)?;
                 if checkpoint.model.generator != config.generator {
-                    return Err(ModelError::Checkpoint { path: dir.join(CONFIG_FILE), reason: format!("a {} generator, and the run asks for {}: start from a {} checkpoint", checkpoint.model.generator, config.generator, config.generator) });
+                    return Err(ModelError::Checkpoint {
+                        path: dir.join(CONFIG_FILE),
+                        reason: format!(
+                            "a {} generator, and the run asks for {}: start from a {} checkpoint",
+                            checkpoint.model.generator, config.generator, config.generator
+                        ),
+                    });
                 }
                 if checkpoint.model.prompt_len != segments.prompt_len {
-                    return Err(ModelError::Checkpoint { path: dir.join(CONFIG_FILE), reason: format!("makes prompts of {} tokens, and the Prompt-DT reads {}: start from a diffuser pre-trained for this Prompt-DT", checkpoint.model.prompt_len, segments.prompt_len) });
+                    return Err(ModelError::Checkpoint {
+                        path: dir.join(CONFIG_FILE),
+                        reason: format!(
+                            "makes prompts of {} tokens, and the Prompt-DT reads {}: start from a diffuser pre-trained for this Prompt-DT",
+                            checkpoint.model.prompt_len, segments.prompt_len
+                        ),
+                    });
                 }
-                (build_on_weights(dir, Some(&mut varmap), |vb| PromptGenerator::new(checkpoint.model.clone(), vb))?, checkpoint.scaling)
+                (
+                    build_on_weights(dir, Some(&mut varmap), |vb| {
+                        PromptGenerator::new(checkpoint.model.clone(), vb)
+                    })?,
+                    checkpoint.scaling,
+                )
             }
-            None => (PromptGenerator::new(model_config, seeded_var_builder(&varmap, config.seed))?, fit_scaling(plm, datasets)?),
+            None => (
+                PromptGenerator::new(model_config, seeded_var_builder(&varmap, config.seed))?,
+                fit_scaling(plm, datasets)?,
+            ),
         };
-        let params = ParamsAdamW { lr: config.lr, beta1: config.betas.0, beta2: config.betas.1, weight_decay: config.weight_decay, ..Default::default() };
+        let params = ParamsAdamW {
+            lr: config.lr,
+            beta1: config.betas.0,
+            beta2: config.betas.1,
+            weight_decay: config.weight_decay,
+            ..Default::default()
+        };
         let (names, vars) = named_vars(&varmap);
-        let update = GuidedUpdate::new(vars.clone(), params, config.guidance, config.lambda, config.clip_norm)?;
+        let update = GuidedUpdate::new(
+            vars.clone(),
+            params,
+            config.guidance,
+            config.lambda,
+            config.clip_norm,
+        )?;
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
-        Ok(DiffuserTrainer { config: config.clone(), plm, sampler, task, start: start.map(Path::to_path_buf), diffuser, varmap, scaling, vars, names, update, rng, next_step: 0, window: Window::default() })
+        Ok(DiffuserTrainer {
+            config: config.clone(),
+            plm,
+            sampler,
+            task,
+            start: start.map(Path::to_path_buf),
+            diffuser,
+            varmap,
+            scaling,
+            vars,
+            names,
+            update,
+            rng,
+            next_step: 0,
+            window: Window::default(),
+        })
     }
 
     pub fn diffuser(&self) -> &PromptGenerator {
@@ -284,40 +398,89 @@ impl<'a> DiffuserTrainer<'a> {
     /// One guided update on a fresh batch.
     pub fn step(&mut self) -> Result<StepLog, ModelError> {
         let batch = match self.task {
-            Some(task) => self.sampler.sample_task(task, self.config.batch_size, &mut self.rng)?,
+            Some(task) => self
+                .sampler
+                .sample_task(task, self.config.batch_size, &mut self.rng)?,
             None => self.sampler.sample(self.config.batch_size, &mut self.rng),
         };
         let prompts = self.plm.raw_prompts(&batch.prompt)?;
         let y = self.scaling.y.normalise(&prompts.y)?;
         let guidance = self.config.guidance;
-        let dm = if guidance.uses_dm() { Some(self.diffuser.generative_loss(&self.scaling.x.normalise(&prompts.x0)?, &y, &mut self.rng)?) } else { None };
-        let dt = if guidance.uses_dt() { Some(self.dt_loss(&batch.history, &batch.prompt, &y)?) } else { None };
+        let dm = if guidance.uses_dm() {
+            Some(self.diffuser.generative_loss(
+                &self.scaling.x.normalise(&prompts.x0)?,
+                &y,
+                &mut self.rng,
+            )?)
+        } else {
+            None
+        };
+        let dt = if guidance.uses_dt() {
+            Some(self.dt_loss(&batch.history, &batch.prompt, &y)?)
+        } else {
+            None
+        };
         let dm_grads = dm.as_ref().map(|l| l.backward()).transpose()?;
         let dt_grads = dt.as_ref().map(|(l, _)| l.backward()).transpose()?;
         let mut stats = self.update.step(dm_grads.as_ref(), dt_grads.as_ref())?;
         if let (Some((_, probe)), Some(grads)) = (&dt, &dt_grads) {
-            stats.prompt_norm = grads.get(probe).map_or(Ok(0.0), |g| g.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>().map(f64::from))?;
+            stats.prompt_norm = grads.get(probe).map_or(Ok(0.0), |g| {
+                g.sqr()?
+                    .sum_all()?
+                    .sqrt()?
+                    .to_scalar::<f32>()
+                    .map(f64::from)
+            })?;
         }
-        let scalar = |l: Option<&Tensor>| l.map(|l| l.to_scalar::<f32>().map(f64::from)).transpose();
-        Ok(StepLog { dm_loss: scalar(dm.as_ref())?, dt_loss: scalar(dt.as_ref().map(|(l, _)| l))?, guidance: stats })
+        let scalar =
+            |l: Option<&Tensor>| l.map(|l| l.to_scalar::<f32>().map(f64::from)).transpose();
+        Ok(StepLog {
+            dm_loss: scalar(dm.as_ref())?,
+            dt_loss: scalar(dt.as_ref().map(|(l, _)| l))?,
+            guidance: stats,
+        })
     }
 
     /// L_DT: the frozen PLM's action MSE on `history` with prompts sampled
     /// through the reverse chain (gradients kept) from the condition `y`;
     /// with a zero variable added to the sampled prompts x⁰, whose gradient
     /// is L_DT's in x⁰ (candle's backward keeps only the variables').
-    fn dt_loss(&mut self, history: &Segments, drawn: &Segments, y: &Tensor) -> Result<(Tensor, Tensor), ModelError> {
-        let sampled = self.diffuser.sample(y, self.config.temperature, &mut self.rng, &mut |_, _| Ok(()))?;
+    fn dt_loss(
+        &mut self,
+        history: &Segments,
+        drawn: &Segments,
+        y: &Tensor,
+    ) -> Result<(Tensor, Tensor), ModelError> {
+        let sampled = self.diffuser.sample(
+            y,
+            self.config.temperature,
+            &mut self.rng,
+            &mut |_, _| Ok(()),
+        )?;
         let probe = Var::zeros(sampled.shape(), DType::F32, &Device::Cpu)?;
         let x0 = (sampled + probe.as_tensor())?;
         let like = tokens_from_segments(drawn, &Device::Cpu)?;
-        let prompt = self.plm.prompt_tokens(&self.scaling.x.denormalise(&x0)?, &like)?;
+        let prompt = self
+            .plm
+            .prompt_tokens(&self.scaling.x.denormalise(&x0)?, &like)?;
         let history = tokens_from_segments(history, &Device::Cpu)?;
-        Ok((self.plm.model.action_loss(&history, Some(&prompt), None, &mut Mode::Eval)?, probe.as_tensor().clone()))
+        Ok((
+            self.plm
+                .model
+                .action_loss(&history, Some(&prompt), None, &mut Mode::Eval)?,
+            probe.as_tensor().clone(),
+        ))
     }
 
     /// Writes the checkpoint of the current weights into `out`.
-    pub fn save(&self, plm_dir: &Path, data_root: &Path, out: &Path, final_dm_loss: Option<f64>, final_dt_loss: Option<f64>) -> Result<DiffuserCheckpoint, ModelError> {
+    pub fn save(
+        &self,
+        plm_dir: &Path,
+        data_root: &Path,
+        out: &Path,
+        final_dm_loss: Option<f64>,
+        final_dt_loss: Option<f64>,
+    ) -> Result<DiffuserCheckpoint, ModelError> {
         let checkpoint = DiffuserCheckpoint {
             code_version: DIFFUSER_VERSION.to_string(),
             suite: self.config.suite,
@@ -353,7 +516,10 @@ pub struct DiffuserProgress {
 pub enum DiffuserEvent {
     Progress(DiffuserProgress),
     /// A stopped run's state was read back: the run goes on at `step`.
-    Resumed { step: usize, path: PathBuf },
+    Resumed {
+        step: usize,
+        path: PathBuf,
+    },
 }
 
 fn mean(v: &[f64]) -> Option<f64> {
@@ -369,7 +535,13 @@ impl DiffuserTrainer<'_> {
     /// config's), reporting every `report_every` steps; with `stopped_run`,
     /// saves its state there at least every minute and when it returns
     /// before the end, so a later [`resume`](DiffuserTrainer::resume) goes on from there.
-    pub fn run(&mut self, until: usize, report_every: usize, stopped_run: Option<&Path>, on_event: &mut dyn FnMut(&DiffuserEvent)) -> Result<(), ModelError> {
+    pub fn run(
+        &mut self,
+        until: usize,
+        report_every: usize,
+        stopped_run: Option<&Path>,
+        on_event: &mut dyn FnMut(&DiffuserEvent),
+    ) -> Result<(), ModelError> {
         let steps = self.config.steps;
         let (mut since, mut clock) = (Instant::now(), SaveClock::start());
         let mut timed = 0;
@@ -382,7 +554,12 @@ impl DiffuserTrainer<'_> {
             self.next_step = step + 1;
             timed += 1;
             if (step + 1) % report_every.max(1) == 0 || step + 1 == steps {
-                let done = self.window.dm_losses.len().max(self.window.dt_losses.len()).max(1);
+                let done = self
+                    .window
+                    .dm_losses
+                    .len()
+                    .max(self.window.dt_losses.len())
+                    .max(1);
                 let progress = DiffuserProgress {
                     step: step + 1,
                     steps,
@@ -406,7 +583,11 @@ impl DiffuserTrainer<'_> {
 
     fn stopped_run(&mut self) -> StoppedRun {
         StoppedRun {
-            run: RunOf { code_version: DIFFUSER_VERSION.to_string(), training: self.config.clone(), tasks: self.tasks() },
+            run: RunOf {
+                code_version: DIFFUSER_VERSION.to_string(),
+                training: self.config.clone(),
+                tasks: self.tasks(),
+            },
             plm_training: self.plm.checkpoint.training.clone(),
             plm_final_loss: self.plm.checkpoint.final_loss,
             scaling: self.scaling.clone(),
@@ -419,7 +600,13 @@ impl DiffuserTrainer<'_> {
 
     fn save_stopped_run(&mut self, path: &Path) -> Result<(), ModelError> {
         let state = self.stopped_run();
-        stopped_run::save(path, &self.names, &self.vars, self.update.optimiser(), &state)
+        stopped_run::save(
+            path,
+            &self.names,
+            &self.vars,
+            self.update.optimiser(),
+            &state,
+        )
     }
 
     /// Goes on from the stopped run saved at `path` if there is one: its
@@ -428,7 +615,16 @@ impl DiffuserTrainer<'_> {
     /// other settings, tasks, PLM, starting point or code.
     pub fn resume(&mut self, path: &Path) -> Result<Option<usize>, ModelError> {
         let here = self.stopped_run();
-        let Some(saved) = stopped_run::resume(path, &self.names, &self.vars, self.update.optimiser(), &here)? else { return Ok(None) };
+        let Some(saved) = stopped_run::resume(
+            path,
+            &self.names,
+            &self.vars,
+            self.update.optimiser(),
+            &here,
+        )?
+        else {
+            return Ok(None);
+        };
         stopped_run::restore_stream(&mut self.rng, &saved.rng_word_pos, path)?;
         self.next_step = saved.step;
         self.window = saved.window;
@@ -445,15 +641,39 @@ impl DiffuserTrainer<'_> {
 /// stopped part-way left its state in `out/`[`STOPPED_RUN_FILE`]; the
 /// next call with the same settings goes on from there (reported as
 /// [`DiffuserEvent::Resumed`]) and ends with the weights an unbroken run would have.
-pub fn run_diffuser_training(trainer: &mut DiffuserTrainer, plm_dir: &Path, data_root: &Path, out: &Path, report_every: usize, on_event: &mut dyn FnMut(&DiffuserEvent)) -> Result<DiffuserCheckpoint, ModelError> {
+pub fn run_diffuser_training(
+    trainer: &mut DiffuserTrainer,
+    plm_dir: &Path,
+    data_root: &Path,
+    out: &Path,
+    report_every: usize,
+    on_event: &mut dyn FnMut(&DiffuserEvent),
+) -> Result<DiffuserCheckpoint, ModelError> {
     let stopped_run = out.join(STOPPED_RUN_FILE);
     if let Some(step) = trainer.resume(&stopped_run)? {
-        on_event(&DiffuserEvent::Resumed { step, path: stopped_run.clone() });
+        on_event(&DiffuserEvent::Resumed {
+            step,
+            path: stopped_run.clone(),
+        });
     }
-    trainer.run(trainer.config.steps, report_every, Some(&stopped_run), on_event)?;
-    let checkpoint = trainer.save(plm_dir, data_root, out, mean(&trainer.window.dm_losses), mean(&trainer.window.dt_losses))?;
+    trainer.run(
+        trainer.config.steps,
+        report_every,
+        Some(&stopped_run),
+        on_event,
+    )?;
+    let checkpoint = trainer.save(
+        plm_dir,
+        data_root,
+        out,
+        mean(&trainer.window.dm_losses),
+        mean(&trainer.window.dt_losses),
+    )?;
     match std::fs::remove_file(&stopped_run) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(ModelError::Write { path: stopped_run, source: e }),
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(ModelError::Write {
+            path: stopped_run,
+            source: e,
+        }),
         _ => Ok(checkpoint),
     }
 }
@@ -461,19 +681,36 @@ pub fn run_diffuser_training(trainer: &mut DiffuserTrainer, plm_dir: &Path, data
 /// `dir`'s `config.json`, checked against the code's version and `suite`.
 pub fn read_diffuser_config(dir: &Path, suite: Suite) -> Result<DiffuserCheckpoint, ModelError> {
     let path = dir.join(CONFIG_FILE);
-    let checkpoint: DiffuserCheckpoint = read_json(&path, &format!("train one with `pd train diffuser --suite {suite}`"))?;
+    let checkpoint: DiffuserCheckpoint = read_json(
+        &path,
+        &format!("train one with `pd train diffuser --suite {suite}`"),
+    )?;
     if checkpoint.code_version != DIFFUSER_VERSION {
-        return Err(ModelError::Checkpoint { path, reason: format!("made by {}, this is {DIFFUSER_VERSION}: retrain with `pd train diffuser --suite {suite}`", checkpoint.code_version) });
+        return Err(ModelError::Checkpoint {
+            path,
+            reason: format!(
+                "made by {}, this is {DIFFUSER_VERSION}: retrain with `pd train diffuser --suite {suite}`",
+                checkpoint.code_version
+            ),
+        });
     }
     if checkpoint.suite != suite {
-        return Err(ModelError::Checkpoint { path, reason: format!("a {} diffuser, not one for {suite}", checkpoint.suite) });
+        return Err(ModelError::Checkpoint {
+            path,
+            reason: format!("a {} diffuser, not one for {suite}", checkpoint.suite),
+        });
     }
     Ok(checkpoint)
 }
 
 /// A diffuser checkpoint for generation (plain tensors, no gradients).
-pub fn load_diffuser(dir: &Path, suite: Suite) -> Result<(DiffuserCheckpoint, PromptGenerator), ModelError> {
+pub fn load_diffuser(
+    dir: &Path,
+    suite: Suite,
+) -> Result<(DiffuserCheckpoint, PromptGenerator), ModelError> {
     let checkpoint = read_diffuser_config(dir, suite)?;
-    let diffuser = build_on_weights(dir, None, |vb| PromptGenerator::new(checkpoint.model.clone(), vb))?;
+    let diffuser = build_on_weights(dir, None, |vb| {
+        PromptGenerator::new(checkpoint.model.clone(), vb)
+    })?;
     Ok((checkpoint, diffuser))
 }

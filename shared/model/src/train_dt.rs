@@ -10,18 +10,20 @@ use std::time::Instant;
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{ParamsAdamW, VarBuilder, VarMap};
-use pd_data::{dataset_path, Dataset, DatasetKey, Quality, SegmentConfig, SegmentSampler, StateStats};
+use pd_data::{
+    Dataset, DatasetKey, Quality, SegmentConfig, SegmentSampler, StateStats, dataset_path,
+};
 use pd_sim::Suite;
 use rand::{Rng, SeedableRng};
-use rayon::prelude::*;
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::adamw::AdamW;
-use crate::prompt_dt::{tokens_from_segments, Mode, PromptDt, PromptDtConfig, Tokens};
-use crate::seeded_init::seeded_var_builder;
-use crate::stopped_run::{self, named_vars, RunOf, RunState, SaveClock, STOPPED_RUN_FILE};
 use crate::ModelError;
+use crate::adamw::AdamW;
+use crate::prompt_dt::{Mode, PromptDt, PromptDtConfig, Tokens, tokens_from_segments};
+use crate::seeded_init::seeded_var_builder;
+use crate::stopped_run::{self, RunOf, RunState, STOPPED_RUN_FILE, SaveClock, named_vars};
 
 /// How much training a run gets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -52,7 +54,12 @@ impl std::str::FromStr for Scale {
     type Err = ModelError;
 
     fn from_str(name: &str) -> Result<Scale, ModelError> {
-        Scale::ALL.into_iter().find(|s| s.name() == name).ok_or_else(|| ModelError::UnknownScale { name: name.to_string() })
+        Scale::ALL
+            .into_iter()
+            .find(|s| s.name() == name)
+            .ok_or_else(|| ModelError::UnknownScale {
+                name: name.to_string(),
+            })
     }
 }
 
@@ -102,7 +109,21 @@ impl DtTrainConfig {
             Scale::Paper => (50_000, 16, 10_000),
         };
         let per_task = scale == Scale::Paper;
-        DtTrainConfig { suite, scale, steps, batch_size, lr: 1e-4, weight_decay: 1e-4, warmup_steps, clip_norm: 0.25, seed, prompted, episode_start_share: 0.0, per_task, history_quality: Quality::Expert }
+        DtTrainConfig {
+            suite,
+            scale,
+            steps,
+            batch_size,
+            lr: 1e-4,
+            weight_decay: 1e-4,
+            warmup_steps,
+            clip_norm: 0.25,
+            seed,
+            prompted,
+            episode_start_share: 0.0,
+            per_task,
+            history_quality: Quality::Expert,
+        }
     }
 
     /// The learning rate at `step` (counted from 0): linear warm-up, then flat.
@@ -140,7 +161,10 @@ pub fn eval_target_return(suite: Suite, datasets: &[Dataset]) -> f64 {
         Suite::CheetahDir => 1500.0,
         Suite::CheetahVel => 0.0,
         Suite::AntDir | Suite::AntDirOod => 500.0,
-        Suite::Reach => datasets.iter().flat_map(|d| d.episodes().map(|e| e.episode_return())).fold(f64::NEG_INFINITY, f64::max),
+        Suite::Reach => datasets
+            .iter()
+            .flat_map(|d| d.episodes().map(|e| e.episode_return()))
+            .fold(f64::NEG_INFINITY, f64::max),
     }
 }
 
@@ -150,19 +174,40 @@ pub const CODE_VERSION: &str = concat!("pd-model ", env!("CARGO_PKG_VERSION"), "
 #[derive(Debug, Clone)]
 pub enum DtEvent {
     /// Every `report_every` steps: the mean loss since the last report.
-    Progress { step: usize, steps: usize, loss: f64, grad_norm: f64, lr: f64, segments_per_s: f64 },
+    Progress {
+        step: usize,
+        steps: usize,
+        loss: f64,
+        grad_norm: f64,
+        lr: f64,
+        segments_per_s: f64,
+    },
     /// A stopped run's state was read back: the run goes on at `step`.
-    Resumed { step: usize, path: PathBuf },
-    Saved { dir: PathBuf },
+    Resumed {
+        step: usize,
+        path: PathBuf,
+    },
+    Saved {
+        dir: PathBuf,
+    },
 }
 
 /// The expert datasets of `tasks` under `root`.
-pub fn load_expert_data(root: &Path, suite: Suite, tasks: &[usize]) -> Result<Vec<Dataset>, ModelError> {
+pub fn load_expert_data(
+    root: &Path,
+    suite: Suite,
+    tasks: &[usize],
+) -> Result<Vec<Dataset>, ModelError> {
     load_data(root, suite, tasks, Quality::Expert)
 }
 
 /// The datasets of `quality` of `tasks` under `root`.
-pub fn load_data(root: &Path, suite: Suite, tasks: &[usize], quality: Quality) -> Result<Vec<Dataset>, ModelError> {
+pub fn load_data(
+    root: &Path,
+    suite: Suite,
+    tasks: &[usize],
+    quality: Quality,
+) -> Result<Vec<Dataset>, ModelError> {
     tasks
         .iter()
         .map(|&task| {
@@ -184,15 +229,24 @@ pub struct DtData {
 impl DtData {
     /// The data of `config` for `tasks` under `root`: its history quality,
     /// with the tasks' expert data for the prompts.
-    pub fn load(root: &Path, config: &DtTrainConfig, tasks: &[usize]) -> Result<DtData, ModelError> {
+    pub fn load(
+        root: &Path,
+        config: &DtTrainConfig,
+        tasks: &[usize],
+    ) -> Result<DtData, ModelError> {
         let history = load_data(root, config.suite, tasks, config.history_quality)?;
-        let prompts = (config.history_quality != Quality::Expert).then(|| load_expert_data(root, config.suite, tasks)).transpose()?;
+        let prompts = (config.history_quality != Quality::Expert)
+            .then(|| load_expert_data(root, config.suite, tasks))
+            .transpose()?;
         Ok(DtData { history, prompts })
     }
 
     /// Expert data for both history and prompts.
     pub fn expert(datasets: Vec<Dataset>) -> DtData {
-        DtData { history: datasets, prompts: None }
+        DtData {
+            history: datasets,
+            prompts: None,
+        }
     }
 
     pub fn history_refs(&self) -> Vec<&Dataset> {
@@ -200,16 +254,28 @@ impl DtData {
     }
 
     pub fn prompt_refs(&self) -> Vec<&Dataset> {
-        self.prompts.as_ref().unwrap_or(&self.history).iter().collect()
+        self.prompts
+            .as_ref()
+            .unwrap_or(&self.history)
+            .iter()
+            .collect()
     }
 }
 
 /// Global L2 norm of all gradients, scaled down to `max_norm` if above; returns the norm before clipping.
-pub(crate) fn clip_grad_norm(vars: &[candle_core::Var], grads: &mut candle_core::backprop::GradStore, max_norm: f64) -> candle_core::Result<f64> {
+pub(crate) fn clip_grad_norm(
+    vars: &[candle_core::Var],
+    grads: &mut candle_core::backprop::GradStore,
+    max_norm: f64,
+) -> candle_core::Result<f64> {
     let mut total = 0.0f64;
     for var in vars {
         if let Some(g) = grads.get(var) {
-            total += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+            total += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(DType::F64)?
+                .to_scalar::<f64>()?;
         }
     }
     let norm = total.sqrt();
@@ -237,7 +303,13 @@ pub const SEGMENTS_PER_PART: usize = 16;
 /// own, seeded from `rng`, and the parts' gradients are summed in order.
 /// The parts depend on the batch size alone, so a run gives the same
 /// weights on any number of threads.
-fn loss_and_gradients(model: &PromptDt, vars: &[Var], history: &Tokens, prompt: Option<&Tokens>, rng: &mut ChaCha8Rng) -> candle_core::Result<(f64, GradStore)> {
+fn loss_and_gradients(
+    model: &PromptDt,
+    vars: &[Var],
+    history: &Tokens,
+    prompt: Option<&Tokens>,
+    rng: &mut ChaCha8Rng,
+) -> candle_core::Result<(f64, GradStore)> {
     let segments = history.mask.dim(0)?;
     let parts = segments.div_ceil(SEGMENTS_PER_PART).max(1);
     let seeds: Vec<u64> = (0..parts).map(|_| rng.random()).collect();
@@ -257,9 +329,17 @@ fn loss_and_gradients(model: &PromptDt, vars: &[Var], history: &Tokens, prompt: 
     // On one thread (`pd experiment`'s cells, side by side) the parts run
     // on the caller's: rayon's one worker would take every cell's in turn.
     let per_part = if pd_sim::threads::candle_threads() > 1 {
-        seeds.par_iter().enumerate().map(run_part).collect::<candle_core::Result<Vec<_>>>()?
+        seeds
+            .par_iter()
+            .enumerate()
+            .map(run_part)
+            .collect::<candle_core::Result<Vec<_>>>()?
     } else {
-        seeds.iter().enumerate().map(run_part).collect::<candle_core::Result<Vec<_>>>()?
+        seeds
+            .iter()
+            .enumerate()
+            .map(run_part)
+            .collect::<candle_core::Result<Vec<_>>>()?
     };
     let mut loss = 0.0;
     let mut sums: Vec<Option<Tensor>> = vec![None; vars.len()];
@@ -331,40 +411,97 @@ impl RunState for StoppedRun {
 impl<'a> DtTrainer<'a> {
     /// A fresh model for `config.suite`: history segments from `history`,
     /// each with a prompt from `prompts` of the same task.
-    pub fn new(config: &DtTrainConfig, history: &[&'a Dataset], prompts: &[&'a Dataset], stats: &'a StateStats) -> Result<DtTrainer<'a>, ModelError> {
+    pub fn new(
+        config: &DtTrainConfig,
+        history: &[&'a Dataset],
+        prompts: &[&'a Dataset],
+        stats: &'a StateStats,
+    ) -> Result<DtTrainer<'a>, ModelError> {
         DtTrainer::build(config, history, prompts, stats, None)
     }
 
     /// The weights of the checkpoint in `start` as trainable variables
     /// (Prompt-DT-FT), history and prompts from `datasets`; `stats` must be
     /// that checkpoint's statistics.
-    pub fn from_checkpoint(config: &DtTrainConfig, datasets: &[&'a Dataset], stats: &'a StateStats, start: &Path) -> Result<DtTrainer<'a>, ModelError> {
+    pub fn from_checkpoint(
+        config: &DtTrainConfig,
+        datasets: &[&'a Dataset],
+        stats: &'a StateStats,
+        start: &Path,
+    ) -> Result<DtTrainer<'a>, ModelError> {
         DtTrainer::build(config, datasets, datasets, stats, Some(start))
     }
 
-    fn build(config: &DtTrainConfig, history: &[&'a Dataset], prompts: &[&'a Dataset], stats: &'a StateStats, start: Option<&Path>) -> Result<DtTrainer<'a>, ModelError> {
+    fn build(
+        config: &DtTrainConfig,
+        history: &[&'a Dataset],
+        prompts: &[&'a Dataset],
+        stats: &'a StateStats,
+        start: Option<&Path>,
+    ) -> Result<DtTrainer<'a>, ModelError> {
         pd_sim::heap::keep_tensors_on_the_heap();
         let segments = SegmentConfig::for_suite(config.suite);
-        let sampler = SegmentSampler::new(segments, stats, history, prompts)?.with_episode_starts(config.episode_start_share)?;
+        let sampler = SegmentSampler::new(segments, stats, history, prompts)?
+            .with_episode_starts(config.episode_start_share)?;
         let info = config.suite.info();
         let model_config = PromptDtConfig::new(info.obs_dim, info.act_dim);
         let mut varmap = VarMap::new();
         let model = match start {
-            Some(dir) => build_on_weights(dir, Some(&mut varmap), |vb| PromptDt::new(model_config.clone(), vb))?,
-            None => PromptDt::new(model_config.clone(), seeded_var_builder(&varmap, config.seed))?,
+            Some(dir) => build_on_weights(dir, Some(&mut varmap), |vb| {
+                PromptDt::new(model_config.clone(), vb)
+            })?,
+            None => PromptDt::new(
+                model_config.clone(),
+                seeded_var_builder(&varmap, config.seed),
+            )?,
         };
         let (names, vars) = named_vars(&varmap);
-        let opt = AdamW::new(vars.clone(), ParamsAdamW { lr: config.lr_at(0), weight_decay: config.weight_decay, ..Default::default() })?;
+        let opt = AdamW::new(
+            vars.clone(),
+            ParamsAdamW {
+                lr: config.lr_at(0),
+                weight_decay: config.weight_decay,
+                ..Default::default()
+            },
+        )?;
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
-        Ok(DtTrainer { config: config.clone(), model_config, stats, sampler, varmap, vars, names, model, opt, rng, next_step: 0, window: Default::default() })
+        Ok(DtTrainer {
+            config: config.clone(),
+            model_config,
+            stats,
+            sampler,
+            varmap,
+            vars,
+            names,
+            model,
+            opt,
+            rng,
+            next_step: 0,
+            window: Default::default(),
+        })
     }
 
     /// Optimisation step `step` (from 0) on a fresh batch: the loss and the gradient norm before clipping.
     pub fn step(&mut self, step: usize) -> Result<(f64, f64), ModelError> {
-        let batch = if self.config.per_task { self.sampler.sample_per_task(self.config.batch_size, &mut self.rng) } else { self.sampler.sample(self.config.batch_size, &mut self.rng) };
+        let batch = if self.config.per_task {
+            self.sampler
+                .sample_per_task(self.config.batch_size, &mut self.rng)
+        } else {
+            self.sampler.sample(self.config.batch_size, &mut self.rng)
+        };
         let history = tokens_from_segments(&batch.history, &Device::Cpu)?;
-        let prompt = if self.config.prompted { Some(tokens_from_segments(&batch.prompt, &Device::Cpu)?) } else { None };
-        let (loss, mut grads) = loss_and_gradients(&self.model, &self.vars, &history, prompt.as_ref(), &mut self.rng)?;
+        let prompt = if self.config.prompted {
+            Some(tokens_from_segments(&batch.prompt, &Device::Cpu)?)
+        } else {
+            None
+        };
+        let (loss, mut grads) = loss_and_gradients(
+            &self.model,
+            &self.vars,
+            &history,
+            prompt.as_ref(),
+            &mut self.rng,
+        )?;
         let norm = clip_grad_norm(&self.vars, &mut grads, self.config.clip_norm)?;
         self.opt.set_learning_rate(self.config.lr_at(step));
         self.opt.step(&grads)?;
@@ -376,7 +513,13 @@ impl<'a> DtTrainer<'a> {
     /// its state there at least every minute and when it returns, so a
     /// later [`resume`](DtTrainer::resume) goes on from there. Gives the
     /// mean loss of the last report window.
-    pub fn run(&mut self, until: usize, report_every: usize, stopped_run: Option<&Path>, on_event: &dyn Fn(DtEvent)) -> Result<f64, ModelError> {
+    pub fn run(
+        &mut self,
+        until: usize,
+        report_every: usize,
+        stopped_run: Option<&Path>,
+        on_event: &dyn Fn(DtEvent),
+    ) -> Result<f64, ModelError> {
         let steps = self.config.steps;
         let until = until.min(steps);
         let (mut since, mut clock) = (Instant::now(), SaveClock::start());
@@ -389,8 +532,16 @@ impl<'a> DtTrainer<'a> {
             if (step + 1) % report_every.max(1) == 0 || step + 1 == steps {
                 let (losses, norms) = &self.window;
                 let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-                let segments_per_s = ((losses.len() - timed) * self.segments_per_step()) as f64 / since.elapsed().as_secs_f64();
-                on_event(DtEvent::Progress { step: step + 1, steps, loss: mean(losses), grad_norm: mean(norms), lr: self.config.lr_at(step), segments_per_s });
+                let segments_per_s = ((losses.len() - timed) * self.segments_per_step()) as f64
+                    / since.elapsed().as_secs_f64();
+                on_event(DtEvent::Progress {
+                    step: step + 1,
+                    steps,
+                    loss: mean(losses),
+                    grad_norm: mean(norms),
+                    lr: self.config.lr_at(step),
+                    segments_per_s,
+                });
                 if step + 1 < steps {
                     (since, timed, self.window) = (Instant::now(), 0, Default::default());
                 }
@@ -404,12 +555,20 @@ impl<'a> DtTrainer<'a> {
 
     /// The history segments of one step's batch.
     pub fn segments_per_step(&self) -> usize {
-        if self.config.per_task { self.config.batch_size * self.sampler.tasks().len() } else { self.config.batch_size }
+        if self.config.per_task {
+            self.config.batch_size * self.sampler.tasks().len()
+        } else {
+            self.config.batch_size
+        }
     }
 
     fn stopped_run(&self) -> StoppedRun {
         StoppedRun {
-            run: RunOf { code_version: CODE_VERSION.to_string(), training: self.config.clone(), tasks: self.sampler.tasks() },
+            run: RunOf {
+                code_version: CODE_VERSION.to_string(),
+                training: self.config.clone(),
+                tasks: self.sampler.tasks(),
+            },
             step: self.next_step,
             optimiser_steps: self.opt.steps(),
             rng_word_pos: stopped_run::stream_position(&self.rng),
@@ -419,7 +578,13 @@ impl<'a> DtTrainer<'a> {
     }
 
     fn save_stopped_run(&self, path: &Path) -> Result<(), ModelError> {
-        stopped_run::save(path, &self.names, &self.vars, &self.opt, &self.stopped_run())
+        stopped_run::save(
+            path,
+            &self.names,
+            &self.vars,
+            &self.opt,
+            &self.stopped_run(),
+        )
     }
 
     /// Goes on from the stopped run saved at `path` if there is one: its
@@ -428,7 +593,10 @@ impl<'a> DtTrainer<'a> {
     /// run of other settings, data or code.
     pub fn resume(&mut self, path: &Path) -> Result<Option<usize>, ModelError> {
         let here = self.stopped_run();
-        let Some(saved) = stopped_run::resume(path, &self.names, &self.vars, &mut self.opt, &here)? else { return Ok(None) };
+        let Some(saved) = stopped_run::resume(path, &self.names, &self.vars, &mut self.opt, &here)?
+        else {
+            return Ok(None);
+        };
         stopped_run::restore_stream(&mut self.rng, &saved.rng_word_pos, path)?;
         self.next_step = saved.step;
         self.window = (saved.window_losses, saved.window_norms);
@@ -446,13 +614,23 @@ impl<'a> DtTrainer<'a> {
 /// of time) left its state in `out/`[`STOPPED_RUN_FILE`]; the next call
 /// with the same settings goes on from there and ends with the weights
 /// an unbroken run would have.
-pub fn train_dt(config: &DtTrainConfig, data: &DtData, data_root: &Path, out: &Path, report_every: usize, on_event: &dyn Fn(DtEvent)) -> Result<DtCheckpoint, ModelError> {
+pub fn train_dt(
+    config: &DtTrainConfig,
+    data: &DtData,
+    data_root: &Path,
+    out: &Path,
+    report_every: usize,
+    on_event: &dyn Fn(DtEvent),
+) -> Result<DtCheckpoint, ModelError> {
     let (history, prompts) = (data.history_refs(), data.prompt_refs());
     let stats = StateStats::from_datasets(&history)?;
     let mut trainer = DtTrainer::new(config, &history, &prompts, &stats)?;
     let stopped_run = out.join(STOPPED_RUN_FILE);
     if let Some(step) = trainer.resume(&stopped_run)? {
-        on_event(DtEvent::Resumed { step, path: stopped_run.clone() });
+        on_event(DtEvent::Resumed {
+            step,
+            path: stopped_run.clone(),
+        });
     }
     let final_loss = trainer.run(config.steps, report_every, Some(&stopped_run), on_event)?;
     let checkpoint = DtCheckpoint {
@@ -464,16 +642,26 @@ pub fn train_dt(config: &DtTrainConfig, data: &DtData, data_root: &Path, out: &P
         state_stats: trainer.stats.clone(),
         tasks: trainer.sampler.tasks(),
         data_root: data_root.to_path_buf(),
-        target_return: eval_target_return(config.suite, data.prompts.as_ref().unwrap_or(&data.history)),
+        target_return: eval_target_return(
+            config.suite,
+            data.prompts.as_ref().unwrap_or(&data.history),
+        ),
         final_loss,
         adaptor: None,
     };
     trainer.save(&checkpoint, out)?;
     match std::fs::remove_file(&stopped_run) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(ModelError::Write { path: stopped_run, source: e }),
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(ModelError::Write {
+                path: stopped_run,
+                source: e,
+            });
+        }
         _ => {}
     }
-    on_event(DtEvent::Saved { dir: out.to_path_buf() });
+    on_event(DtEvent::Saved {
+        dir: out.to_path_buf(),
+    });
     Ok(checkpoint)
 }
 
@@ -481,25 +669,50 @@ pub(crate) const WEIGHTS_FILE: &str = "model.safetensors";
 pub(crate) const CONFIG_FILE: &str = "config.json";
 
 /// Writes `varmap`'s tensors and `checkpoint` into `out`, each file whole or not at all.
-pub(crate) fn save_checkpoint(varmap: &VarMap, checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelError> {
+pub(crate) fn save_checkpoint(
+    varmap: &VarMap,
+    checkpoint: &impl Serialize,
+    out: &Path,
+) -> Result<(), ModelError> {
     save_tensors(&varmap_tensors(varmap), checkpoint, out)
 }
 
 /// The tensors of `varmap` by name.
 pub(crate) fn varmap_tensors(varmap: &VarMap) -> std::collections::HashMap<String, Tensor> {
-    varmap.data().lock().expect("the var map is not poisoned").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
+    varmap
+        .data()
+        .lock()
+        .expect("the var map is not poisoned")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect()
 }
 
 /// Writes `tensors` and `checkpoint` into `out`, each file whole or not at all.
-pub(crate) fn save_tensors(tensors: &std::collections::HashMap<String, Tensor>, checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelError> {
+pub(crate) fn save_tensors(
+    tensors: &std::collections::HashMap<String, Tensor>,
+    checkpoint: &impl Serialize,
+    out: &Path,
+) -> Result<(), ModelError> {
     write_safetensors(tensors, None, &out.join(WEIGHTS_FILE))?;
     write_config(checkpoint, out)
 }
 
 /// Writes `tensors` (and `metadata`, the header's strings) as safetensors at `path`, whole or not at all.
-pub(crate) fn write_safetensors(tensors: &std::collections::HashMap<String, Tensor>, metadata: Option<std::collections::HashMap<String, String>>, path: &Path) -> Result<(), ModelError> {
-    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), metadata).map_err(|e| ModelError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() })?;
-    pd_sim::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write { path: path.to_path_buf(), source })
+pub(crate) fn write_safetensors(
+    tensors: &std::collections::HashMap<String, Tensor>,
+    metadata: Option<std::collections::HashMap<String, String>>,
+    path: &Path,
+) -> Result<(), ModelError> {
+    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), metadata)
+        .map_err(|e| ModelError::Checkpoint {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+    pd_sim::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// Writes `checkpoint` as `out/config.json`, whole or not at all.
@@ -507,24 +720,48 @@ fn write_config(checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelErro
     let config = out.join(CONFIG_FILE);
     let mut json = serde_json::to_vec_pretty(checkpoint).expect("plain data serialises");
     json.push(b'\n');
-    pd_sim::atomic::write_atomically(&config, &json).map_err(|source| ModelError::Write { path: config, source })
+    pd_sim::atomic::write_atomically(&config, &json).map_err(|source| ModelError::Write {
+        path: config,
+        source,
+    })
 }
 
 /// The JSON at `path`; `hint` says what to run when it is missing.
-pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path, hint: &str) -> Result<T, ModelError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ModelError::Checkpoint { path: path.to_path_buf(), reason: format!("{e}: {hint}") })?;
-    serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() })
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    hint: &str,
+) -> Result<T, ModelError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ModelError::Checkpoint {
+        path: path.to_path_buf(),
+        reason: format!("{e}: {hint}"),
+    })?;
+    serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
 }
 
 /// `dir`'s `config.json`, checked against the code's version and `suite`.
 pub fn read_dt_config(dir: &Path, suite: Suite) -> Result<DtCheckpoint, ModelError> {
     let config_path = dir.join(CONFIG_FILE);
-    let checkpoint: DtCheckpoint = read_json(&config_path, &format!("train one with `pd train dt --suite {suite}`"))?;
+    let checkpoint: DtCheckpoint = read_json(
+        &config_path,
+        &format!("train one with `pd train dt --suite {suite}`"),
+    )?;
     if checkpoint.code_version != CODE_VERSION {
-        return Err(ModelError::Checkpoint { path: config_path, reason: format!("made by {}, this is {CODE_VERSION}: retrain with `pd train dt --suite {suite}`", checkpoint.code_version) });
+        return Err(ModelError::Checkpoint {
+            path: config_path,
+            reason: format!(
+                "made by {}, this is {CODE_VERSION}: retrain with `pd train dt --suite {suite}`",
+                checkpoint.code_version
+            ),
+        });
     }
     if checkpoint.suite != suite {
-        return Err(ModelError::Checkpoint { path: config_path, reason: format!("a {} model, not one for {suite}", checkpoint.suite) });
+        return Err(ModelError::Checkpoint {
+            path: config_path,
+            reason: format!("a {} model, not one for {suite}", checkpoint.suite),
+        });
     }
     Ok(checkpoint)
 }
@@ -535,13 +772,24 @@ pub fn read_dt_config(dir: &Path, suite: Suite) -> Result<DtCheckpoint, ModelErr
 /// so every reader of the copy (the policy, the diffuser's trainer, the
 /// baselines) asks for and builds prompts of that length. The prompt-length
 /// ablation tunes and evaluates on such copies.
-pub fn with_prompt_len(dir: &Path, suite: Suite, prompt_len: usize, out: &Path) -> Result<DtCheckpoint, ModelError> {
+pub fn with_prompt_len(
+    dir: &Path,
+    suite: Suite,
+    prompt_len: usize,
+    out: &Path,
+) -> Result<DtCheckpoint, ModelError> {
     let mut checkpoint = read_dt_config(dir, suite)?;
     checkpoint.segments.prompt_len = prompt_len;
     checkpoint.segments.check()?;
     let (from, to) = (dir.join(WEIGHTS_FILE), out.join(WEIGHTS_FILE));
-    let weights = std::fs::read(&from).map_err(|e| ModelError::Checkpoint { path: from.clone(), reason: e.to_string() })?;
-    pd_sim::atomic::write_atomically(&to, &weights).map_err(|source| ModelError::Write { path: to.clone(), source })?;
+    let weights = std::fs::read(&from).map_err(|e| ModelError::Checkpoint {
+        path: from.clone(),
+        reason: e.to_string(),
+    })?;
+    pd_sim::atomic::write_atomically(&to, &weights).map_err(|source| ModelError::Write {
+        path: to.clone(),
+        source,
+    })?;
     write_config(&checkpoint, out)?;
     Ok(checkpoint)
 }
@@ -549,9 +797,16 @@ pub fn with_prompt_len(dir: &Path, suite: Suite, prompt_len: usize, out: &Path) 
 /// A model built by `build` on the weights in `dir`: as variables of
 /// `varmap` (trainable), or with no var map as plain tensors (frozen: no
 /// gradient is ever computed for them).
-pub(crate) fn build_on_weights<M>(dir: &Path, varmap: Option<&mut VarMap>, build: impl FnOnce(VarBuilder) -> candle_core::Result<M>) -> Result<M, ModelError> {
+pub(crate) fn build_on_weights<M>(
+    dir: &Path,
+    varmap: Option<&mut VarMap>,
+    build: impl FnOnce(VarBuilder) -> candle_core::Result<M>,
+) -> Result<M, ModelError> {
     let weights = dir.join(WEIGHTS_FILE);
-    let bad = |e: candle_core::Error| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() };
+    let bad = |e: candle_core::Error| ModelError::Checkpoint {
+        path: weights.clone(),
+        reason: e.to_string(),
+    };
     match varmap {
         Some(varmap) => {
             let model = build(VarBuilder::from_varmap(varmap, DType::F32, &Device::Cpu))?;
@@ -569,7 +824,9 @@ pub(crate) fn build_on_weights<M>(dir: &Path, varmap: Option<&mut VarMap>, build
 /// trainable variables of the returned model.
 pub fn load_checkpoint(dir: &Path, suite: Suite) -> Result<(DtCheckpoint, PromptDt), ModelError> {
     let checkpoint = read_dt_config(dir, suite)?;
-    let model = build_on_weights(dir, Some(&mut VarMap::new()), |vb| PromptDt::new(checkpoint.model.clone(), vb))?;
+    let model = build_on_weights(dir, Some(&mut VarMap::new()), |vb| {
+        PromptDt::new(checkpoint.model.clone(), vb)
+    })?;
     Ok((checkpoint, model))
 }
 
@@ -587,12 +844,25 @@ mod tests {
 
     fn tokens(batch: usize, steps: usize, config: &PromptDtConfig) -> Tokens {
         let dev = Device::Cpu;
-        let mask: Vec<f32> = (0..batch * steps).map(|i| if i % steps < (i / steps) % 3 { 0.0 } else { 1.0 }).collect();
+        let mask: Vec<f32> = (0..batch * steps)
+            .map(|i| {
+                if i % steps < (i / steps) % 3 {
+                    0.0
+                } else {
+                    1.0
+                }
+            })
+            .collect();
         Tokens {
             states: Tensor::randn(0f32, 1.0, (batch, steps, config.state_dim), &dev).unwrap(),
             actions: Tensor::rand(-1f32, 1.0, (batch, steps, config.act_dim), &dev).unwrap(),
             returns_to_go: Tensor::randn(0f32, 1.0, (batch, steps, 1), &dev).unwrap(),
-            timesteps: Tensor::arange(0u32, steps as u32, &dev).unwrap().unsqueeze(0).unwrap().repeat((batch, 1)).unwrap(),
+            timesteps: Tensor::arange(0u32, steps as u32, &dev)
+                .unwrap()
+                .unsqueeze(0)
+                .unwrap()
+                .repeat((batch, 1))
+                .unwrap(),
             mask: Tensor::from_vec(mask, (batch, steps), &dev).unwrap(),
         }
     }
@@ -603,32 +873,91 @@ mod tests {
     /// give the same values bit for bit.
     #[test]
     fn the_parts_gradients_sum_to_the_whole_batchs() {
-        let config = PromptDtConfig { dropout: 0.0, ..PromptDtConfig::new(5, 3) };
+        let config = PromptDtConfig {
+            dropout: 0.0,
+            ..PromptDtConfig::new(5, 3)
+        };
         let varmap = VarMap::new();
         let model = PromptDt::new(config.clone(), seeded_var_builder(&varmap, 3)).unwrap();
         let (_, vars) = named_vars(&varmap);
         let (history, prompt) = (tokens(70, 7, &config), tokens(70, 2, &config));
-        let whole = model.action_loss(&history, Some(&prompt), None, &mut Mode::Eval).unwrap();
+        let whole = model
+            .action_loss(&history, Some(&prompt), None, &mut Mode::Eval)
+            .unwrap();
         let whole_grads = whole.backward().unwrap();
-        let (loss, grads) = loss_and_gradients(&model, &vars, &history, Some(&prompt), &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+        let (loss, grads) = loss_and_gradients(
+            &model,
+            &vars,
+            &history,
+            Some(&prompt),
+            &mut ChaCha8Rng::seed_from_u64(0),
+        )
+        .unwrap();
         let whole = f64::from(whole.to_scalar::<f32>().unwrap());
-        assert!((loss - whole).abs() < 1e-5 * whole, "parts' loss {loss}, the whole batch's {whole}");
+        assert!(
+            (loss - whole).abs() < 1e-5 * whole,
+            "parts' loss {loss}, the whole batch's {whole}"
+        );
         for var in &vars {
             let (ours, theirs) = (grads.get(var).unwrap(), whole_grads.get(var).unwrap());
-            let scale = theirs.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6);
-            let diff = (ours - theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(diff <= 1e-4 * scale, "a gradient of shape {:?} differs by {diff} (largest value {scale})", var.dims());
+            let scale = theirs
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                .max(1e-6);
+            let diff = (ours - theirs)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                diff <= 1e-4 * scale,
+                "a gradient of shape {:?} differs by {diff} (largest value {scale})",
+                var.dims()
+            );
         }
 
-        let dropped = PromptDt::new(PromptDtConfig::new(5, 3), seeded_var_builder(&varmap, 3)).unwrap();
+        let dropped =
+            PromptDt::new(PromptDtConfig::new(5, 3), seeded_var_builder(&varmap, 3)).unwrap();
         let on = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            pool.install(|| loss_and_gradients(&dropped, &vars, &history, Some(&prompt), &mut ChaCha8Rng::seed_from_u64(1)).unwrap())
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                loss_and_gradients(
+                    &dropped,
+                    &vars,
+                    &history,
+                    Some(&prompt),
+                    &mut ChaCha8Rng::seed_from_u64(1),
+                )
+                .unwrap()
+            })
         };
         let ((one_loss, one), (two_loss, two)) = (on(1), on(2));
         assert_eq!(one_loss, two_loss);
         for var in &vars {
-            assert_eq!(one.get(var).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(), two.get(var).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            assert_eq!(
+                one.get(var)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
+                two.get(var)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            );
         }
     }
 }

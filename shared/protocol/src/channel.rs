@@ -26,8 +26,8 @@ use iceoryx2::sample::Sample;
 use crate::error::{ProtocolError, Result};
 use crate::messages::{Hop, LatencySample, Message, MessageHeader};
 use crate::monotonic_ns;
-use crate::qos::{self, EventService, PubSubService};
 use crate::names::RunId;
+use crate::qos::{self, EventService, PubSubService};
 
 /// How a receiver waits for the next sample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -48,7 +48,9 @@ impl WaitStrategy {
     /// The env↔policy default (docs/design.md): spin a little longer than a
     /// blocking wake-up costs, so an answer that comes within that time is
     /// caught spinning, then block.
-    pub const HOT_PATH: Self = Self::SpinThenBlock { spin: Duration::from_micros(50) };
+    pub const HOT_PATH: Self = Self::SpinThenBlock {
+        spin: Duration::from_micros(50),
+    };
     /// Rare traffic (prompts, telemetry): never spin.
     pub const RARE: Self = Self::Block;
 }
@@ -58,7 +60,9 @@ impl std::str::FromStr for WaitStrategy {
     type Err = ProtocolError;
 
     fn from_str(text: &str) -> Result<Self> {
-        let invalid = || ProtocolError::InvalidWaitStrategy { value: text.to_string() };
+        let invalid = || ProtocolError::InvalidWaitStrategy {
+            value: text.to_string(),
+        };
         match text {
             "spin" => Ok(Self::Spin),
             "block" => Ok(Self::Block),
@@ -66,7 +70,9 @@ impl std::str::FromStr for WaitStrategy {
             _ => {
                 let micros = text.strip_prefix("spin-then-block:").ok_or_else(invalid)?;
                 let micros: u64 = micros.parse().map_err(|_| invalid())?;
-                Ok(Self::SpinThenBlock { spin: Duration::from_micros(micros) })
+                Ok(Self::SpinThenBlock {
+                    spin: Duration::from_micros(micros),
+                })
             }
         }
     }
@@ -101,7 +107,11 @@ impl RunNode {
         if !self.stopped.get() && self.node.wait(cycle_time).is_err() {
             self.stopped.set(true);
         }
-        if self.stopped.get() { Err(ProtocolError::Interrupted) } else { Ok(()) }
+        if self.stopped.get() {
+            Err(ProtocolError::Interrupted)
+        } else {
+            Ok(())
+        }
     }
 }
 
@@ -129,13 +139,17 @@ pub fn create_node(run_id: &RunId, node_name: &str) -> Result<RunNode> {
     // agree on the config, and a file present for one of them would split the run.
     let mut config = Config::default();
     config.global.prefix = run_id.file_prefix_name()?;
-    let name = NodeName::new(node_name).map_err(|e| ProtocolError::iceoryx(node_name, "making the node name", e))?;
+    let name = NodeName::new(node_name)
+        .map_err(|e| ProtocolError::iceoryx(node_name, "making the node name", e))?;
     let node = NodeBuilder::new()
         .name(&name)
         .config(&config)
         .create::<ipc::Service>()
         .map_err(|e| ProtocolError::iceoryx(node_name, "creating the node", e))?;
-    let node = RunNode { node, stopped: Cell::new(false) };
+    let node = RunNode {
+        node,
+        stopped: Cell::new(false),
+    };
     // The wait that installs the handler; a request it sees is kept by the node.
     let _ = node.wait(Duration::ZERO);
     Ok(node)
@@ -169,14 +183,24 @@ impl<T: Message> Sender<T> {
             .notifier_builder()
             .create()
             .map_err(|e| ProtocolError::iceoryx(&name, "creating the wake-up notifier", e))?;
-        Ok(Self { name, service, publisher, _wake: wake, notifier, next_sequence: 0 })
+        Ok(Self {
+            name,
+            service,
+            publisher,
+            _wake: wake,
+            notifier,
+            next_sequence: 0,
+        })
     }
 
     /// Loans a zeroed message in shared memory, lets `fill` write it in place,
     /// stamps the header, sends and wakes the receivers. If `fill` fails,
     /// nothing is sent and its error is returned.
     pub fn send_with(&mut self, fill: impl FnOnce(&mut T) -> Result<()>) -> Result<MessageHeader> {
-        let mut sample = self.publisher.loan_uninit().map_err(|e| ProtocolError::iceoryx(&self.name, "loaning a sample", e))?;
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| ProtocolError::iceoryx(&self.name, "loaning a sample", e))?;
         // SAFETY: `Message` guarantees all-zero bytes are a valid `T`.
         let mut sample = unsafe {
             sample.payload_mut().as_mut_ptr().write_bytes(0, 1);
@@ -188,7 +212,10 @@ impl<T: Message> Sender<T> {
 
     /// Copies `message` into shared memory, stamps the header, sends and wakes.
     pub fn send(&mut self, message: &T) -> Result<MessageHeader> {
-        let sample = self.publisher.loan_uninit().map_err(|e| ProtocolError::iceoryx(&self.name, "loaning a sample", e))?;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| ProtocolError::iceoryx(&self.name, "loaning a sample", e))?;
         self.stamp_and_send(sample.write_payload(*message))
     }
 
@@ -196,20 +223,36 @@ impl<T: Message> Sender<T> {
     /// in batches (latency samples), where a wake-up per message would only
     /// cost the sender a system call on the hot path.
     pub fn send_quietly(&mut self, message: &T) -> Result<MessageHeader> {
-        let sample = self.publisher.loan_uninit().map_err(|e| ProtocolError::iceoryx(&self.name, "loaning a sample", e))?;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| ProtocolError::iceoryx(&self.name, "loaning a sample", e))?;
         self.stamp_and_publish(sample.write_payload(*message))
     }
 
-    fn stamp_and_send(&mut self, sample: iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>) -> Result<MessageHeader> {
+    fn stamp_and_send(
+        &mut self,
+        sample: iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>,
+    ) -> Result<MessageHeader> {
         let header = self.stamp_and_publish(sample)?;
-        self.notifier.notify().map_err(|e| ProtocolError::iceoryx(&self.name, "waking the receivers", e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| ProtocolError::iceoryx(&self.name, "waking the receivers", e))?;
         Ok(header)
     }
 
-    fn stamp_and_publish(&mut self, mut sample: iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>) -> Result<MessageHeader> {
-        let header = MessageHeader { sequence: self.next_sequence, send_time_ns: monotonic_ns() };
+    fn stamp_and_publish(
+        &mut self,
+        mut sample: iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>,
+    ) -> Result<MessageHeader> {
+        let header = MessageHeader {
+            sequence: self.next_sequence,
+            send_time_ns: monotonic_ns(),
+        };
         *sample.payload_mut().header_mut() = header;
-        sample.send().map_err(|e| ProtocolError::iceoryx(&self.name, "sending", e))?;
+        sample
+            .send()
+            .map_err(|e| ProtocolError::iceoryx(&self.name, "sending", e))?;
         self.next_sequence += 1;
         Ok(header)
     }
@@ -230,8 +273,11 @@ impl<T: Message> Sender<T> {
 /// process with no port on the channel: the launcher waits with it for the
 /// viewer. A service another process is still creating reads as not ready.
 pub fn reader_ready<T: Message>(node: &Node<ipc::Service>, run_id: &RunId) -> bool {
-    let subscribed = qos::open_or_create::<T>(node, run_id).is_ok_and(|s| s.dynamic_config().number_of_subscribers() > 0);
-    subscribed && qos::open_or_create_wake_event(node, run_id, T::CHANNEL).is_ok_and(|e| e.dynamic_config().number_of_listeners() > 0)
+    let subscribed = qos::open_or_create::<T>(node, run_id)
+        .is_ok_and(|s| s.dynamic_config().number_of_subscribers() > 0);
+    subscribed
+        && qos::open_or_create_wake_event(node, run_id, T::CHANNEL)
+            .is_ok_and(|e| e.dynamic_config().number_of_listeners() > 0)
 }
 
 /// Publishes [`LatencySample`]s when profiling is on, and does nothing
@@ -240,13 +286,19 @@ pub struct LatencyLog(Option<Sender<LatencySample>>);
 
 impl LatencyLog {
     pub fn new(node: &Node<ipc::Service>, run_id: &RunId, enabled: bool) -> Result<Self> {
-        Ok(Self(if enabled { Some(Sender::new(node, run_id)?) } else { None }))
+        Ok(Self(if enabled {
+            Some(Sender::new(node, run_id)?)
+        } else {
+            None
+        }))
     }
 
     /// Records that `hop` of message `sequence` began at `start_ns` and ended at `end_ns`.
     pub fn record(&mut self, hop: Hop, sequence: u64, start_ns: u64, end_ns: u64) -> Result<()> {
         match &mut self.0 {
-            Some(sender) => sender.send_quietly(&LatencySample::new(hop, sequence, start_ns, end_ns)).map(|_| ()),
+            Some(sender) => sender
+                .send_quietly(&LatencySample::new(hop, sequence, start_ns, end_ns))
+                .map(|_| ()),
             None => Ok(()),
         }
     }
@@ -293,13 +345,26 @@ impl<T: Message> Receiver<T> {
             .listener_builder()
             .create()
             .map_err(|e| ProtocolError::iceoryx(&name, "creating the wake-up listener", e))?;
-        Ok(Self { name, _service: service, subscriber, _wake: wake, listener, strategy })
+        Ok(Self {
+            name,
+            _service: service,
+            subscriber,
+            _wake: wake,
+            listener,
+            strategy,
+        })
     }
 
     /// The next sample if one is there, without waiting.
     pub fn try_receive(&self) -> Result<Option<Received<T>>> {
-        let sample = self.subscriber.receive().map_err(|e| ProtocolError::iceoryx(&self.name, "receiving", e))?;
-        Ok(sample.map(|sample| Received { sample, receive_ns: monotonic_ns() }))
+        let sample = self
+            .subscriber
+            .receive()
+            .map_err(|e| ProtocolError::iceoryx(&self.name, "receiving", e))?;
+        Ok(sample.map(|sample| Received {
+            sample,
+            receive_ns: monotonic_ns(),
+        }))
     }
 
     /// The next sample, waiting at most `timeout` with the receiver's strategy;
@@ -329,10 +394,14 @@ impl<T: Message> Receiver<T> {
             }
             // Collects every pending wake-up; a stale one (for a sample already
             // read while spinning) only costs one more empty `try_receive`.
-            self.listener.timed_wait(|_| {}, timeout - elapsed).map_err(|e| match e {
-                iceoryx2::port::listener::ListenerWaitError::InterruptSignal => ProtocolError::Interrupted,
-                e => ProtocolError::iceoryx(&self.name, "waiting for a wake-up", e),
-            })?;
+            self.listener
+                .timed_wait(|_| {}, timeout - elapsed)
+                .map_err(|e| match e {
+                    iceoryx2::port::listener::ListenerWaitError::InterruptSignal => {
+                        ProtocolError::Interrupted
+                    }
+                    e => ProtocolError::iceoryx(&self.name, "waiting for a wake-up", e),
+                })?;
         }
     }
 

@@ -44,7 +44,11 @@ pub fn run_files(run_id: &RunId) -> Vec<PathBuf> {
 pub fn remove_run_files(run_id: &RunId) -> Result<Vec<PathBuf>> {
     let found = run_files(run_id);
     for path in &found {
-        let removed = if path.is_dir() { std::fs::remove_dir_all(path) } else { std::fs::remove_file(path) };
+        let removed = if path.is_dir() {
+            std::fs::remove_dir_all(path)
+        } else {
+            std::fs::remove_file(path)
+        };
         match removed {
             Ok(()) => {}
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
@@ -76,7 +80,11 @@ pub fn claim_run(run_id: &RunId) -> Result<()> {
     let temp = path.with_extension("tmp");
     std::fs::write(&temp, format!("{me} {started}\n"))
         .and_then(|()| std::fs::rename(&temp, &path))
-        .map_err(|e| ProtocolError::Iceoryx { service: run_id.to_string(), operation: "claiming the run", detail: format!("{}: {e}", path.display()) })
+        .map_err(|e| ProtocolError::Iceoryx {
+            service: run_id.to_string(),
+            operation: "claiming the run",
+            detail: format!("{}: {e}", path.display()),
+        })
 }
 
 /// A run whose launcher is gone, and the files that were removed.
@@ -93,22 +101,40 @@ pub struct SweptRun {
 /// what it removed, run by run.
 pub fn sweep_stale_runs() -> Result<Vec<SweptRun>> {
     let mut swept = Vec::new();
-    let Ok(entries) = std::fs::read_dir(SHM_DIR) else { return Ok(swept) };
+    let Ok(entries) = std::fs::read_dir(SHM_DIR) else {
+        return Ok(swept);
+    };
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
-        let Some(run) = name.strip_prefix("pd_").and_then(|n| n.strip_suffix(&format!("_{CLAIM_SUFFIX}"))) else { continue };
-        let Ok(run_id) = RunId::new(run) else { continue };
+        let Some(run) = name
+            .strip_prefix("pd_")
+            .and_then(|n| n.strip_suffix(&format!("_{CLAIM_SUFFIX}")))
+        else {
+            continue;
+        };
+        let Ok(run_id) = RunId::new(run) else {
+            continue;
+        };
         // A claim being written, or one that cannot be read: left alone.
-        let Ok(text) = std::fs::read_to_string(entry.path()) else { continue };
+        let Ok(text) = std::fs::read_to_string(entry.path()) else {
+            continue;
+        };
         let mut fields = text.split_whitespace().map(|f| f.parse::<u64>().ok());
-        let (Some(Some(pid)), Some(Some(started))) = (fields.next(), fields.next()) else { continue };
+        let (Some(Some(pid)), Some(Some(started))) = (fields.next(), fields.next()) else {
+            continue;
+        };
         let reason = match start_time(pid as u32) {
             None => "its launcher is dead",
             Some(now) if now != started => "its launcher's pid now belongs to another process",
             Some(_) => continue,
         };
         let removed = remove_run_files(&run_id)?;
-        swept.push(SweptRun { run_id: run_id.to_string(), pid: pid as u32, reason, removed });
+        swept.push(SweptRun {
+            run_id: run_id.to_string(),
+            pid: pid as u32,
+            reason,
+            removed,
+        });
     }
     swept.sort_by(|a, b| a.run_id.cmp(&b.run_id));
     Ok(swept)
@@ -124,7 +150,9 @@ fn start_time(pid: u32) -> Option<u64> {
 }
 
 fn scan(dir: &Path, prefix: &str, found: &mut Vec<PathBuf>) {
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
     for entry in entries.flatten() {
         let path = entry.path();
         if entry.file_name().to_string_lossy().starts_with(prefix) {

@@ -9,13 +9,21 @@ pub enum ProtocolError {
     InvalidRunId { run_id: String, reason: String },
 
     #[error("{what}: {len} exceeds the capacity of {capacity}")]
-    Capacity { what: &'static str, len: usize, capacity: usize },
+    Capacity {
+        what: &'static str,
+        len: usize,
+        capacity: usize,
+    },
 
     #[error("{what}: {detail}")]
     Shape { what: &'static str, detail: String },
 
     #[error("{what}: index {index} is out of range (length {len})")]
-    OutOfRange { what: &'static str, index: usize, len: usize },
+    OutOfRange {
+        what: &'static str,
+        index: usize,
+        len: usize,
+    },
 
     #[error("{what}: unknown value {value}")]
     UnknownValue { what: &'static str, value: u32 },
@@ -33,9 +41,15 @@ pub enum ProtocolError {
     IncompatibleQos { service: String, detail: String },
 
     #[error("{service}: {operation} failed: {detail}")]
-    Iceoryx { service: String, operation: &'static str, detail: String },
+    Iceoryx {
+        service: String,
+        operation: &'static str,
+        detail: String,
+    },
 
-    #[error("wait strategy {value:?}: expected spin, block or spin-then-block:<microseconds> (e.g. spin-then-block:50)")]
+    #[error(
+        "wait strategy {value:?}: expected spin, block or spin-then-block:<microseconds> (e.g. spin-then-block:50)"
+    )]
     InvalidWaitStrategy { value: String },
 
     #[error("interrupted by a termination signal")]
@@ -43,8 +57,16 @@ pub enum ProtocolError {
 }
 
 impl ProtocolError {
-    pub(crate) fn iceoryx(service: &str, operation: &'static str, detail: impl std::fmt::Debug) -> Self {
-        Self::Iceoryx { service: service.to_string(), operation, detail: format!("{detail:?}") }
+    pub(crate) fn iceoryx(
+        service: &str,
+        operation: &'static str,
+        detail: impl std::fmt::Debug,
+    ) -> Self {
+        Self::Iceoryx {
+            service: service.to_string(),
+            operation,
+            detail: format!("{detail:?}"),
+        }
     }
 }
 

@@ -38,13 +38,15 @@ pub mod names;
 pub mod qos;
 pub mod version;
 
-pub use channel::{LatencyLog, Received, Receiver, RunNode, Sender, WaitStrategy, create_node, reader_ready};
+pub use channel::{
+    LatencyLog, Received, Receiver, RunNode, Sender, WaitStrategy, create_node, reader_ready,
+};
 pub use error::{ProtocolError, Result};
 pub use log::log_line;
 pub use messages::{
-    ActionBatch, DenoiseFrame, EpisodeResult, GeneratorId, Hop, LatencySample, MAX_ACT_DIM, MAX_BODIES, MAX_ENVS,
-    MAX_OBS_DIM, Message, MessageHeader, ObservationBatch, MAX_PROMPT_TOKENS, Prompt, PromptRequest, RolloutFrame,
-    TokenView,
+    ActionBatch, DenoiseFrame, EpisodeResult, GeneratorId, Hop, LatencySample, MAX_ACT_DIM,
+    MAX_BODIES, MAX_ENVS, MAX_OBS_DIM, MAX_PROMPT_TOKENS, Message, MessageHeader, ObservationBatch,
+    Prompt, PromptRequest, RolloutFrame, TokenView,
 };
 pub use names::{Channel, RunId};
 pub use version::{LAYOUT_REVISION, PROTOCOL_FINGERPRINT};
@@ -54,7 +56,9 @@ pub use version::{LAYOUT_REVISION, PROTOCOL_FINGERPRINT};
 /// randomness with it, so an episode rerun after a restart replays exactly
 /// what an uninterrupted run plays (SplitMix64 finaliser over the three).
 pub fn episode_seed(seed: u64, env: usize, episode: u32) -> u64 {
-    let mut z = seed ^ (env as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ u64::from(episode).wrapping_mul(0xc2b2_ae3d_27d4_eb4f);
+    let mut z = seed
+        ^ (env as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ u64::from(episode).wrapping_mul(0xc2b2_ae3d_27d4_eb4f);
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
@@ -64,7 +68,10 @@ pub fn episode_seed(seed: u64, env: usize, episode: u32) -> u64 {
 /// so a send time stamped in one process is comparable with a receive time
 /// read in another (`std::time::Instant` cannot be turned into such a number).
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     debug_assert_eq!(rc, 0, "clock_gettime(CLOCK_MONOTONIC) failed");

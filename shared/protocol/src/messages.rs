@@ -59,26 +59,53 @@ pub struct MessageHeader {
     pub sequence: u64,
     pub send_time_ns: u64,
 }
-layout_hash!(MessageHeader { sequence, send_time_ns });
+layout_hash!(MessageHeader {
+    sequence,
+    send_time_ns
+});
 
 fn check_capacity(what: &'static str, len: usize, capacity: usize) -> Result<()> {
-    if len > capacity { Err(ProtocolError::Capacity { what, len, capacity }) } else { Ok(()) }
+    if len > capacity {
+        Err(ProtocolError::Capacity {
+            what,
+            len,
+            capacity,
+        })
+    } else {
+        Ok(())
+    }
 }
 
 fn check_index(what: &'static str, index: usize, len: usize) -> Result<()> {
-    if index >= len { Err(ProtocolError::OutOfRange { what, index, len }) } else { Ok(()) }
+    if index >= len {
+        Err(ProtocolError::OutOfRange { what, index, len })
+    } else {
+        Ok(())
+    }
 }
 
 /// Rows of `width` values packed in `values`: how many, or why not.
-fn rows(what: &'static str, values: &[f32], width: usize, width_capacity: usize, max_rows: usize) -> Result<usize> {
+fn rows(
+    what: &'static str,
+    values: &[f32],
+    width: usize,
+    width_capacity: usize,
+    max_rows: usize,
+) -> Result<usize> {
     check_capacity(what, width, width_capacity)?;
     if width == 0 {
-        return Err(ProtocolError::Shape { what, detail: "the width of a row is 0".into() });
+        return Err(ProtocolError::Shape {
+            what,
+            detail: "the width of a row is 0".into(),
+        });
     }
     if !values.len().is_multiple_of(width) {
         return Err(ProtocolError::Shape {
             what,
-            detail: format!("{} values are not a whole number of rows of {width}", values.len()),
+            detail: format!(
+                "{} values are not a whole number of rows of {width}",
+                values.len()
+            ),
         });
     }
     let n = values.len() / width;
@@ -122,14 +149,30 @@ pub struct ObservationBatch {
     /// `num_envs` rows of `obs_dim` values, packed.
     observations: [f32; MAX_ENVS * MAX_OBS_DIM],
 }
-zero_copy_message!(ObservationBatch { header, step, num_envs, obs_dim, episode, episode_start, done, reward, observations });
+zero_copy_message!(ObservationBatch {
+    header,
+    step,
+    num_envs,
+    obs_dim,
+    episode,
+    episode_start,
+    done,
+    reward,
+    observations
+});
 impl_message!(ObservationBatch, Channel::Observations);
 
 impl ObservationBatch {
     /// Sets the step and the observations (`obs_dim` values per env, packed);
     /// the per-env flags are cleared to "not started, not done, episode 0, reward 0".
     pub fn write(&mut self, step: u64, obs_dim: usize, observations: &[f32]) -> Result<()> {
-        let n = rows("observation batch", observations, obs_dim, MAX_OBS_DIM, MAX_ENVS)?;
+        let n = rows(
+            "observation batch",
+            observations,
+            obs_dim,
+            MAX_OBS_DIM,
+            MAX_ENVS,
+        )?;
         self.step = step;
         self.num_envs = n as u32;
         self.obs_dim = obs_dim as u32;
@@ -142,7 +185,13 @@ impl ObservationBatch {
     }
 
     /// Sets env `env`'s episode index and flags.
-    pub fn set_episode(&mut self, env: usize, episode: u32, episode_start: bool, done: bool) -> Result<()> {
+    pub fn set_episode(
+        &mut self,
+        env: usize,
+        episode: u32,
+        episode_start: bool,
+        done: bool,
+    ) -> Result<()> {
         check_index("observation batch env", env, self.num_envs())?;
         self.episode[env] = episode;
         self.episode_start[env] = episode_start as u8;
@@ -171,7 +220,8 @@ impl ObservationBatch {
         &self.observations[..self.num_envs() * self.obs_dim()]
     }
     pub fn observation(&self, env: usize) -> Option<&[f32]> {
-        (env < self.num_envs()).then(|| &self.observations()[env * self.obs_dim()..(env + 1) * self.obs_dim()])
+        (env < self.num_envs())
+            .then(|| &self.observations()[env * self.obs_dim()..(env + 1) * self.obs_dim()])
     }
     pub fn episode(&self, env: usize) -> Option<u32> {
         (env < self.num_envs()).then(|| self.episode[env])
@@ -204,7 +254,13 @@ pub struct ActionBatch {
     /// `num_envs` rows of `act_dim` values, packed.
     actions: [f32; MAX_ENVS * MAX_ACT_DIM],
 }
-zero_copy_message!(ActionBatch { header, step, num_envs, act_dim, actions });
+zero_copy_message!(ActionBatch {
+    header,
+    step,
+    num_envs,
+    act_dim,
+    actions
+});
 impl_message!(ActionBatch, Channel::Actions);
 
 impl ActionBatch {
@@ -240,7 +296,8 @@ impl ActionBatch {
         &self.actions[..self.num_envs() * self.act_dim()]
     }
     pub fn action(&self, env: usize) -> Option<&[f32]> {
-        (env < self.num_envs()).then(|| &self.actions()[env * self.act_dim()..(env + 1) * self.act_dim()])
+        (env < self.num_envs())
+            .then(|| &self.actions()[env * self.act_dim()..(env + 1) * self.act_dim()])
     }
 }
 
@@ -265,7 +322,10 @@ impl GeneratorId {
             1 => Ok(Self::Diffuser),
             2 => Ok(Self::Tuned),
             3 => Ok(Self::Vae),
-            v => Err(ProtocolError::UnknownValue { what: "generator id", value: v as u32 }),
+            v => Err(ProtocolError::UnknownValue {
+                what: "generator id",
+                value: v as u32,
+            }),
         }
     }
 }
@@ -288,13 +348,37 @@ pub struct PromptRequest {
     generator: u8,
     _pad: [u8; 7],
 }
-zero_copy_message!(PromptRequest { header, request_id, task, suite, target_return, prompt_len, generator, _pad });
+zero_copy_message!(PromptRequest {
+    header,
+    request_id,
+    task,
+    suite,
+    target_return,
+    prompt_len,
+    generator,
+    _pad
+});
 impl_message!(PromptRequest, Channel::PromptRequests);
 
 impl PromptRequest {
     /// Refuses a `prompt_len` of 0 or over [`MAX_PROMPT_TOKENS`].
-    pub fn new(request_id: u64, suite: u32, task: u32, target_return: f32, prompt_len: usize, generator: GeneratorId) -> Result<Self> {
-        let request = Self { request_id, suite, task, target_return, prompt_len: prompt_len.min(u32::MAX as usize) as u32, generator: generator as u8, ..Self::zeroed() };
+    pub fn new(
+        request_id: u64,
+        suite: u32,
+        task: u32,
+        target_return: f32,
+        prompt_len: usize,
+        generator: GeneratorId,
+    ) -> Result<Self> {
+        let request = Self {
+            request_id,
+            suite,
+            task,
+            target_return,
+            prompt_len: prompt_len.min(u32::MAX as usize) as u32,
+            generator: generator as u8,
+            ..Self::zeroed()
+        };
         request.prompt_len().map(|_| request)
     }
     pub fn generator(&self) -> Result<GeneratorId> {
@@ -303,7 +387,10 @@ impl PromptRequest {
     /// K*, or why a peer's value is not one.
     pub fn prompt_len(&self) -> Result<usize> {
         match self.prompt_len as usize {
-            0 => Err(ProtocolError::UnknownValue { what: "prompt length (K*, at least 1)", value: 0 }),
+            0 => Err(ProtocolError::UnknownValue {
+                what: "prompt length (K*, at least 1)",
+                value: 0,
+            }),
             len => check_capacity("prompt length (K*)", len, MAX_PROMPT_TOKENS).map(|()| len),
         }
     }
@@ -319,7 +406,12 @@ pub struct PromptToken {
     state: [f32; MAX_OBS_DIM],
     action: [f32; MAX_ACT_DIM],
 }
-layout_hash!(PromptToken { rtg, timestep, state, action });
+layout_hash!(PromptToken {
+    rtg,
+    timestep,
+    state,
+    action
+});
 
 /// A token of a received prompt, cut to the prompt's dimensions.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -345,7 +437,18 @@ pub struct Prompt {
     _pad: [u8; 3],
     tokens: [PromptToken; MAX_PROMPT_TOKENS],
 }
-zero_copy_message!(Prompt { header, request_id, suite, task, obs_dim, act_dim, num_tokens, generator, _pad, tokens });
+zero_copy_message!(Prompt {
+    header,
+    request_id,
+    suite,
+    task,
+    obs_dim,
+    act_dim,
+    num_tokens,
+    generator,
+    _pad,
+    tokens
+});
 impl_message!(Prompt, Channel::Prompts);
 
 impl Prompt {
@@ -374,12 +477,24 @@ impl Prompt {
     }
 
     /// Appends a token; `state` and `action` must have the prompt's dimensions.
-    pub fn push_token(&mut self, rtg: f32, state: &[f32], action: &[f32], timestep: u32) -> Result<()> {
+    pub fn push_token(
+        &mut self,
+        rtg: f32,
+        state: &[f32],
+        action: &[f32],
+        timestep: u32,
+    ) -> Result<()> {
         let n = self.num_tokens();
         check_capacity("prompt tokens", n + 1, MAX_PROMPT_TOKENS)?;
-        for (what, got, want) in [("prompt token state", state.len(), self.obs_dim()), ("prompt token action", action.len(), self.act_dim())] {
+        for (what, got, want) in [
+            ("prompt token state", state.len(), self.obs_dim()),
+            ("prompt token action", action.len(), self.act_dim()),
+        ] {
             if got != want {
-                return Err(ProtocolError::Shape { what, detail: format!("has {got} values, the prompt's dimension is {want}") });
+                return Err(ProtocolError::Shape {
+                    what,
+                    detail: format!("has {got} values, the prompt's dimension is {want}"),
+                });
             }
         }
         let token = &mut self.tokens[n];
@@ -406,7 +521,12 @@ impl Prompt {
     pub fn token(&self, i: usize) -> Option<TokenView<'_>> {
         (i < self.num_tokens()).then(|| {
             let t = &self.tokens[i];
-            TokenView { rtg: t.rtg, timestep: t.timestep, state: &t.state[..self.obs_dim()], action: &t.action[..self.act_dim()] }
+            TokenView {
+                rtg: t.rtg,
+                timestep: t.timestep,
+                state: &t.state[..self.obs_dim()],
+                action: &t.action[..self.act_dim()],
+            }
         })
     }
     pub fn tokens(&self) -> impl Iterator<Item = TokenView<'_>> {
@@ -433,7 +553,18 @@ pub struct RolloutFrame {
     body_positions: [f32; MAX_BODIES * 3],
 }
 zero_copy_message!(RolloutFrame {
-    header, env, suite, task, episode, step, reward, return_so_far, act_dim, action, num_bodies, body_positions
+    header,
+    env,
+    suite,
+    task,
+    episode,
+    step,
+    reward,
+    return_so_far,
+    act_dim,
+    action,
+    num_bodies,
+    body_positions
 });
 impl_message!(RolloutFrame, Channel::Rollout);
 
@@ -476,7 +607,17 @@ pub struct EpisodeResult {
     success: u8,
     _pad: [u8; 7],
 }
-zero_copy_message!(EpisodeResult { header, env, suite, task, episode, episode_return, length, success, _pad });
+zero_copy_message!(EpisodeResult {
+    header,
+    env,
+    suite,
+    task,
+    episode,
+    episode_return,
+    length,
+    success,
+    _pad
+});
 impl_message!(EpisodeResult, Channel::Episodes);
 
 impl EpisodeResult {
@@ -506,7 +647,17 @@ pub struct DenoiseFrame {
     /// `num_tokens` rows of (state, action, reward), each `obs_dim + act_dim + 1` values, packed.
     values: [f32; MAX_PROMPT_TOKENS * DENOISE_TOKEN_CAPACITY],
 }
-zero_copy_message!(DenoiseFrame { header, request_id, task, k, total_steps, obs_dim, act_dim, num_tokens, values });
+zero_copy_message!(DenoiseFrame {
+    header,
+    request_id,
+    task,
+    k,
+    total_steps,
+    obs_dim,
+    act_dim,
+    num_tokens,
+    values
+});
 impl_message!(DenoiseFrame, Channel::Denoise);
 
 impl DenoiseFrame {
@@ -514,7 +665,13 @@ impl DenoiseFrame {
     pub fn write(&mut self, obs_dim: usize, act_dim: usize, values: &[f32]) -> Result<()> {
         check_capacity("denoise frame obs_dim", obs_dim, MAX_OBS_DIM)?;
         check_capacity("denoise frame act_dim", act_dim, MAX_ACT_DIM)?;
-        let n = rows("denoise frame", values, obs_dim + act_dim + 1, DENOISE_TOKEN_CAPACITY, MAX_PROMPT_TOKENS)?;
+        let n = rows(
+            "denoise frame",
+            values,
+            obs_dim + act_dim + 1,
+            DENOISE_TOKEN_CAPACITY,
+            MAX_PROMPT_TOKENS,
+        )?;
         self.obs_dim = obs_dim as u32;
         self.act_dim = act_dim as u32;
         self.num_tokens = n as u32;
@@ -593,7 +750,12 @@ impl Hop {
             5 => Self::PolicyCompute,
             6 => Self::EnvStep,
             7 => Self::PromptRoundTrip,
-            v => return Err(ProtocolError::UnknownValue { what: "hop id", value: v as u32 }),
+            v => {
+                return Err(ProtocolError::UnknownValue {
+                    what: "hop id",
+                    value: v as u32,
+                });
+            }
         })
     }
 }
@@ -610,12 +772,25 @@ pub struct LatencySample {
     hop: u8,
     _pad: [u8; 7],
 }
-zero_copy_message!(LatencySample { header, message_sequence, send_ns, receive_ns, hop, _pad });
+zero_copy_message!(LatencySample {
+    header,
+    message_sequence,
+    send_ns,
+    receive_ns,
+    hop,
+    _pad
+});
 impl_message!(LatencySample, Channel::Latency);
 
 impl LatencySample {
     pub fn new(hop: Hop, message_sequence: u64, send_ns: u64, receive_ns: u64) -> Self {
-        Self { message_sequence, send_ns, receive_ns, hop: hop as u8, ..Self::zeroed() }
+        Self {
+            message_sequence,
+            send_ns,
+            receive_ns,
+            hop: hop as u8,
+            ..Self::zeroed()
+        }
     }
     pub fn hop(&self) -> Result<Hop> {
         Hop::from_u8(self.hop)

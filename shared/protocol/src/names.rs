@@ -18,15 +18,28 @@ pub struct RunId(String);
 
 impl RunId {
     pub fn new(run_id: &str) -> Result<Self> {
-        let invalid = |reason: String| Err(ProtocolError::InvalidRunId { run_id: run_id.to_string(), reason });
+        let invalid = |reason: String| {
+            Err(ProtocolError::InvalidRunId {
+                run_id: run_id.to_string(),
+                reason,
+            })
+        };
         if run_id.is_empty() {
             return invalid("is empty; use 1 to 32 of a-z, 0-9, '-', '_'".into());
         }
         if run_id.len() > MAX_RUN_ID_LEN {
-            return invalid(format!("has {} characters, at most {MAX_RUN_ID_LEN} are allowed", run_id.len()));
+            return invalid(format!(
+                "has {} characters, at most {MAX_RUN_ID_LEN} are allowed",
+                run_id.len()
+            ));
         }
-        if let Some(c) = run_id.chars().find(|c| !matches!(c, 'a'..='z' | '0'..='9' | '-' | '_')) {
-            return invalid(format!("contains {c:?}; only a-z, 0-9, '-' and '_' are allowed"));
+        if let Some(c) = run_id
+            .chars()
+            .find(|c| !matches!(c, 'a'..='z' | '0'..='9' | '-' | '_'))
+        {
+            return invalid(format!(
+                "contains {c:?}; only a-z, 0-9, '-' and '_' are allowed"
+            ));
         }
         if !run_id.starts_with(|c: char| c.is_ascii_alphanumeric()) {
             return invalid("must start with a letter or a digit".into());
@@ -97,7 +110,10 @@ impl Channel {
 
     /// Whether the channel is telemetry (may have no reader; must never hold up the hot path).
     pub const fn is_telemetry(self) -> bool {
-        matches!(self, Self::Rollout | Self::Episodes | Self::Denoise | Self::Latency)
+        matches!(
+            self,
+            Self::Rollout | Self::Episodes | Self::Denoise | Self::Latency
+        )
     }
 
     /// `pd/<run_id>/<path>`: the publish-subscribe service.

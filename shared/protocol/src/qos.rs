@@ -18,7 +18,9 @@
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use iceoryx2::service::builder::publish_subscribe::{PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
 use crate::error::{ProtocolError, Result};
@@ -131,11 +133,16 @@ impl Channel {
     pub const fn qos(self) -> PubSubQos {
         match self {
             Self::Observations | Self::Actions => channel(HOT_BUFFER, HOT_HISTORY, HOT_BORROWED),
-            Self::PromptRequests | Self::Prompts => channel(PROMPT_BUFFER, PROMPT_HISTORY, HOT_BORROWED),
+            Self::PromptRequests | Self::Prompts => {
+                channel(PROMPT_BUFFER, PROMPT_HISTORY, HOT_BORROWED)
+            }
             Self::Rollout => channel(ROLLOUT_BUFFER, 0, TELEMETRY_BORROWED),
             Self::Episodes => channel(EPISODES_BUFFER, EPISODES_HISTORY, TELEMETRY_BORROWED),
             Self::Denoise => channel(DENOISE_BUFFER, 0, TELEMETRY_BORROWED),
-            Self::Latency => PubSubQos { max_publishers: LATENCY_PUBLISHERS, ..channel(LATENCY_BUFFER, 0, TELEMETRY_BORROWED) },
+            Self::Latency => PubSubQos {
+                max_publishers: LATENCY_PUBLISHERS,
+                ..channel(LATENCY_BUFFER, 0, TELEMETRY_BORROWED)
+            },
         }
     }
 }
@@ -144,7 +151,10 @@ pub type PubSubService<T> = publish_subscribe::PortFactory<ipc::Service, T, ()>;
 pub type EventService = event::PortFactory<ipc::Service>;
 
 /// Opens `T`'s channel of the run, creating it with its QoS if it does not exist.
-pub fn open_or_create<T: Message>(node: &Node<ipc::Service>, run_id: &RunId) -> Result<PubSubService<T>> {
+pub fn open_or_create<T: Message>(
+    node: &Node<ipc::Service>,
+    run_id: &RunId,
+) -> Result<PubSubService<T>> {
     let name = T::CHANNEL.service_name(run_id);
     let qos = T::CHANNEL.qos();
     node.service_builder(&iceoryx_service_name(&name)?)
@@ -161,7 +171,11 @@ pub fn open_or_create<T: Message>(node: &Node<ipc::Service>, run_id: &RunId) -> 
 }
 
 /// Opens the wake-up event service of `channel`, creating it if needed.
-pub fn open_or_create_wake_event(node: &Node<ipc::Service>, run_id: &RunId, channel: Channel) -> Result<EventService> {
+pub fn open_or_create_wake_event(
+    node: &Node<ipc::Service>,
+    run_id: &RunId,
+    channel: Channel,
+) -> Result<EventService> {
     let name = channel.wake_event_name(run_id);
     let qos = channel.qos();
     node.service_builder(&iceoryx_service_name(&name)?)
@@ -177,10 +191,15 @@ pub fn open_or_create_wake_event(node: &Node<ipc::Service>, run_id: &RunId, chan
         .disable_notifier_dead_event()
         .disable_deadline()
         .open_or_create()
-        .map_err(|e| ProtocolError::iceoryx(&name, "opening or creating the wake-up event service", e))
+        .map_err(|e| {
+            ProtocolError::iceoryx(&name, "opening or creating the wake-up event service", e)
+        })
 }
 
-pub(crate) fn create_publisher<T: Message>(service: &PubSubService<T>, name: &str) -> Result<Publisher<ipc::Service, T, ()>> {
+pub(crate) fn create_publisher<T: Message>(
+    service: &PubSubService<T>,
+    name: &str,
+) -> Result<Publisher<ipc::Service, T, ()>> {
     service
         .publisher_builder()
         .max_loaned_samples(T::CHANNEL.qos().publisher_max_loaned_samples)
@@ -188,7 +207,10 @@ pub(crate) fn create_publisher<T: Message>(service: &PubSubService<T>, name: &st
         .map_err(|e| ProtocolError::iceoryx(name, "creating a publisher", e))
 }
 
-pub(crate) fn create_subscriber<T: Message>(service: &PubSubService<T>, name: &str) -> Result<Subscriber<ipc::Service, T, ()>> {
+pub(crate) fn create_subscriber<T: Message>(
+    service: &PubSubService<T>,
+    name: &str,
+) -> Result<Subscriber<ipc::Service, T, ()>> {
     service
         .subscriber_builder()
         .buffer_size(T::CHANNEL.qos().subscriber_max_buffer_size)
@@ -202,13 +224,18 @@ fn open_error<T: Message>(service: &str, e: PublishSubscribeOpenOrCreateError) -
         service: service.to_string(),
         this_build: format!("{} of {} bytes", type_name_of::<T>(), size_of::<T>()),
     };
-    let qos = |detail: &str| ProtocolError::IncompatibleQos { service: service.to_string(), detail: detail.to_string() };
+    let qos = |detail: &str| ProtocolError::IncompatibleQos {
+        service: service.to_string(),
+        detail: detail.to_string(),
+    };
     match e {
         PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(o) => match o {
             O::IncompatibleTypes | O::VersionMismatch => incompatible(),
             O::DoesNotSupportRequestedMinBufferSize => qos("subscriber buffer size"),
             O::DoesNotSupportRequestedMinHistorySize => qos("history size"),
-            O::DoesNotSupportRequestedMinSubscriberBorrowedSamples => qos("borrowed samples per subscriber"),
+            O::DoesNotSupportRequestedMinSubscriberBorrowedSamples => {
+                qos("borrowed samples per subscriber")
+            }
             O::DoesNotSupportRequestedAmountOfPublishers => qos("number of publishers"),
             O::DoesNotSupportRequestedAmountOfSubscribers => qos("number of subscribers"),
             O::DoesNotSupportRequestedAmountOfNodes => qos("number of nodes"),

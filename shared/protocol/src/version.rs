@@ -12,8 +12,8 @@
 //! [`crate::ProtocolError::IncompatibleBuild`].
 
 use crate::messages::{
-    ActionBatch, DenoiseFrame, EpisodeResult, LatencySample, MessageHeader, ObservationBatch, Prompt,
-    PromptRequest, PromptToken, RolloutFrame,
+    ActionBatch, DenoiseFrame, EpisodeResult, LatencySample, MessageHeader, ObservationBatch,
+    Prompt, PromptRequest, PromptToken, RolloutFrame,
 };
 
 /// Bump when a field keeps its name, offset and type but changes meaning
@@ -72,7 +72,11 @@ pub(crate) const fn versioned_name<const N: usize>(base: &str, fingerprint: u64)
     let mut d = 0;
     while d < 16 {
         let nibble = ((fingerprint >> (60 - 4 * d)) & 0xf) as u8;
-        out[b.len() + d] = if nibble < 10 { b'0' + nibble } else { b'a' + nibble - 10 };
+        out[b.len() + d] = if nibble < 10 {
+            b'0' + nibble
+        } else {
+            b'a' + nibble - 10
+        };
         d += 1;
     }
     out

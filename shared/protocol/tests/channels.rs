@@ -19,7 +19,10 @@ fn round_trip<T: Message + PartialEq>(run: &TestRun, message: T) {
     for sequence in 0..3 {
         let header = sender.send(&message).unwrap();
         assert_eq!(header.sequence, sequence);
-        let received = receiver.receive(TIMEOUT).unwrap().expect("no sample within the timeout");
+        let received = receiver
+            .receive(TIMEOUT)
+            .unwrap()
+            .expect("no sample within the timeout");
         let mut expected = message;
         *expected.header_mut() = header;
         assert_eq!(*received, expected);
@@ -40,7 +43,10 @@ fn observation_batch_round_trip() {
     // The getters see what was written.
     assert_eq!(m.observations(), &values[..]);
     assert_eq!(m.observation(1), Some(&values[27..54]));
-    assert_eq!((m.episode(1), m.episode_start(1), m.done(2)), (Some(7), Some(true), Some(true)));
+    assert_eq!(
+        (m.episode(1), m.episode_start(1), m.done(2)),
+        (Some(7), Some(true), Some(true))
+    );
 }
 
 #[test]
@@ -49,24 +55,39 @@ fn action_batch_round_trip() {
     let mut m = ActionBatch::zeroed();
     let values: Vec<f32> = (0..MAX_ENVS * MAX_ACT_DIM).map(|i| -(i as f32)).collect();
     m.write(9, MAX_ACT_DIM, &values).unwrap();
-    assert_eq!(m.action(MAX_ENVS - 1), Some(&values[(MAX_ENVS - 1) * MAX_ACT_DIM..]));
+    assert_eq!(
+        m.action(MAX_ENVS - 1),
+        Some(&values[(MAX_ENVS - 1) * MAX_ACT_DIM..])
+    );
     round_trip(&run, m);
 }
 
 #[test]
 fn prompt_request_and_prompt_round_trip() {
     let run = TestRun::new("prompt");
-    round_trip(&run, PromptRequest::new(5, 2, 17, 812.5, 5, GeneratorId::Diffuser).unwrap());
+    round_trip(
+        &run,
+        PromptRequest::new(5, 2, 17, 812.5, 5, GeneratorId::Diffuser).unwrap(),
+    );
 
     let mut p = Prompt::zeroed();
     p.reset(5, 2, 17, GeneratorId::Dataset, 20, 6).unwrap();
     for t in 0..MAX_PROMPT_TOKENS {
         let state: Vec<f32> = (0..20).map(|i| (t * 100 + i) as f32).collect();
-        p.push_token(100.0 - t as f32, &state, &[t as f32; 6], t as u32).unwrap();
+        p.push_token(100.0 - t as f32, &state, &[t as f32; 6], t as u32)
+            .unwrap();
     }
     assert_eq!(p.generator(), Ok(GeneratorId::Dataset));
     let third = p.token(2).unwrap();
-    assert_eq!((third.rtg, third.timestep, third.state[1], third.action.len()), (98.0, 2, 201.0, 6));
+    assert_eq!(
+        (
+            third.rtg,
+            third.timestep,
+            third.state[1],
+            third.action.len()
+        ),
+        (98.0, 2, 201.0, 6)
+    );
     round_trip(&run, p);
 }
 
@@ -80,7 +101,9 @@ fn telemetry_round_trip() {
     frame.reward = -0.25;
     frame.return_so_far = 33.0;
     frame.set_action(&[0.1, 0.2, 0.3, 0.4]).unwrap();
-    frame.set_body_positions(&(0..13 * 3).map(|i| i as f32).collect::<Vec<_>>()).unwrap();
+    frame
+        .set_body_positions(&(0..13 * 3).map(|i| i as f32).collect::<Vec<_>>())
+        .unwrap();
     round_trip(&run, frame);
 
     let mut episode = EpisodeResult::zeroed();
@@ -95,10 +118,21 @@ fn telemetry_round_trip() {
     denoise.request_id = 5;
     denoise.k = 17;
     denoise.total_steps = 100;
-    denoise.write(39, 4, &(0..MAX_PROMPT_TOKENS * 44).map(|i| i as f32).collect::<Vec<_>>()).unwrap();
+    denoise
+        .write(
+            39,
+            4,
+            &(0..MAX_PROMPT_TOKENS * 44)
+                .map(|i| i as f32)
+                .collect::<Vec<_>>(),
+        )
+        .unwrap();
     round_trip(&run, denoise);
 
-    round_trip(&run, LatencySample::new(Hop::StepRoundTrip, 12, 1_000, 81_000));
+    round_trip(
+        &run,
+        LatencySample::new(Hop::StepRoundTrip, 12, 1_000, 81_000),
+    );
     run.assert_clean_after_drop();
 }
 
@@ -119,7 +153,12 @@ fn two_runs_do_not_cross() {
 fn every_wait_strategy_receives_and_times_out() {
     let run = TestRun::new("wait");
     let node = create_node(&run.id, "wait").unwrap();
-    for strategy in [WaitStrategy::Spin, WaitStrategy::Block, WaitStrategy::Yield, WaitStrategy::HOT_PATH] {
+    for strategy in [
+        WaitStrategy::Spin,
+        WaitStrategy::Block,
+        WaitStrategy::Yield,
+        WaitStrategy::HOT_PATH,
+    ] {
         let rx = Receiver::<ObservationBatch>::new(&node, &run.id, strategy).unwrap();
         let t0 = std::time::Instant::now();
         assert!(rx.receive(Duration::from_millis(20)).unwrap().is_none());
@@ -137,7 +176,11 @@ fn every_wait_strategy_receives_and_times_out() {
             });
             let got = rx.receive(TIMEOUT).unwrap();
             received.wait();
-            assert_eq!(got.expect("a sample").observations(), &[7.0], "{strategy:?}");
+            assert_eq!(
+                got.expect("a sample").observations(),
+                &[7.0],
+                "{strategy:?}"
+            );
         });
     }
 }
@@ -152,7 +195,10 @@ fn sender_counts_subscribers_and_refuses_a_failed_fill() {
     assert_eq!(tx.subscribers(), 1);
     let err = tx.send_with(|m| m.write(0, 9, &[0.0; 9])).unwrap_err();
     assert!(matches!(err, ProtocolError::Capacity { .. }));
-    assert!(rx.try_receive().unwrap().is_none(), "a failed fill sends nothing");
+    assert!(
+        rx.try_receive().unwrap().is_none(),
+        "a failed fill sends nothing"
+    );
     assert_eq!(tx.send_with(|m| m.write(0, 1, &[0.0])).unwrap().sequence, 0);
 }
 
@@ -181,7 +227,10 @@ unsafe impl ZeroCopySend for OtherRevisionObservationBatch {
     }
 }
 
-fn create_foreign<T: core::fmt::Debug + ZeroCopySend>(node: &Node<ipc::Service>, run: &RunId) -> qos::PubSubService<T> {
+fn create_foreign<T: core::fmt::Debug + ZeroCopySend>(
+    node: &Node<ipc::Service>,
+    run: &RunId,
+) -> qos::PubSubService<T> {
     let qos = Channel::Observations.qos();
     let name = ServiceName::new(&Channel::Observations.service_name(run)).unwrap();
     node.service_builder(&name)
@@ -203,9 +252,15 @@ fn assert_refused(run: &TestRun, node: &Node<ipc::Service>) {
         Err(e) => e,
     };
     let service = Channel::Observations.service_name(&run.id);
-    assert!(matches!(&err, ProtocolError::IncompatibleBuild { service: s, .. } if *s == service), "{err:?}");
+    assert!(
+        matches!(&err, ProtocolError::IncompatibleBuild { service: s, .. } if *s == service),
+        "{err:?}"
+    );
     let text = err.to_string();
-    assert!(text.contains("built from different protocol layouts") && text.contains("rebuild both"), "{text}");
+    assert!(
+        text.contains("built from different protocol layouts") && text.contains("rebuild both"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -234,8 +289,13 @@ fn smaller_qos_is_refused_with_a_clear_error() {
         .enable_safe_overflow(true)
         .create()
         .unwrap();
-    let err = Sender::<ActionBatch>::new(&node, &run.id).err().expect("opened a service with a smaller buffer");
-    assert!(matches!(err, ProtocolError::IncompatibleQos { .. }), "{err:?}");
+    let err = Sender::<ActionBatch>::new(&node, &run.id)
+        .err()
+        .expect("opened a service with a smaller buffer");
+    assert!(
+        matches!(err, ProtocolError::IncompatibleQos { .. }),
+        "{err:?}"
+    );
 }
 
 #[test]
@@ -248,7 +308,10 @@ fn nothing_of_the_run_is_left_after_drop() {
         tx.send(&Prompt::zeroed()).unwrap();
         let _sample = rx.receive(TIMEOUT).unwrap().unwrap();
         // The run's files exist while it lives, under its own prefix ...
-        assert!(!run.leftovers().is_empty(), "no files carry the run's prefix: the residue check would prove nothing");
+        assert!(
+            !run.leftovers().is_empty(),
+            "no files carry the run's prefix: the residue check would prove nothing"
+        );
     }
     // ... and none once everything is dropped.
     run.assert_clean_after_drop();

@@ -20,7 +20,10 @@ fn a_termination_before_the_first_wait_is_seen_by_every_wait() {
     // SAFETY: raise(3) delivers the signal to this thread before it returns.
     assert_eq!(unsafe { libc::raise(libc::SIGTERM) }, 0);
     for _ in 0..3 {
-        assert!(matches!(node.wait(Duration::from_millis(1)), Err(ProtocolError::Interrupted)));
+        assert!(matches!(
+            node.wait(Duration::from_millis(1)),
+            Err(ProtocolError::Interrupted)
+        ));
     }
     drop(node);
     run.assert_clean_after_drop();

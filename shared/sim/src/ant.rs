@@ -1,6 +1,6 @@
 //! Ant (ant-dir, ant-dir-ood): observation, reward terms and termination.
 
-use crate::env::{Physics, RewardTerms, FRAME_SKIP};
+use crate::env::{FRAME_SKIP, Physics, RewardTerms};
 
 pub const CTRL_COST_WEIGHT: f64 = 0.5;
 pub const CONTACT_COST_WEIGHT: f64 = 0.5e-3;
@@ -39,7 +39,13 @@ pub(crate) fn step(p: &mut Physics, action: &[f64], theta: f64) -> (RewardTerms,
     let after = p.data.xpos()[torso];
     let dt = p.model.mj.opt().timestep * FRAME_SKIP as f64;
     let velocity = [(after[0] - before[0]) / dt, (after[1] - before[1]) / dt];
-    let contact: f64 = p.data.cfrc_ext().iter().flatten().map(|f| f.clamp(-1.0, 1.0).powi(2)).sum();
+    let contact: f64 = p
+        .data
+        .cfrc_ext()
+        .iter()
+        .flatten()
+        .map(|f| f.clamp(-1.0, 1.0).powi(2))
+        .sum();
     let healthy = is_healthy(p);
     let terms = RewardTerms::Ant {
         forward_reward: velocity[0] * theta.cos() + velocity[1] * theta.sin(),

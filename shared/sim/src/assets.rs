@@ -7,8 +7,8 @@ use std::sync::Arc;
 
 use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
-use crate::suite::Robot;
 use crate::SimError;
+use crate::suite::Robot;
 
 /// The folder the model files are read from.
 pub fn assets_dir() -> PathBuf {
@@ -70,7 +70,8 @@ unsafe extern "C" fn warn_unless_known(message: *const std::ffi::c_char) {
 fn install_warning_filter() {
     static INSTALL: std::sync::Once = std::sync::Once::new();
     // SAFETY: written once, before any model is loaded by this crate, under a Once.
-    INSTALL.call_once(|| unsafe { mujoco_rs::mujoco_c::mju_user_warning = Some(warn_unless_known) });
+    INSTALL
+        .call_once(|| unsafe { mujoco_rs::mujoco_c::mju_user_warning = Some(warn_unless_known) });
 }
 
 impl RobotModel {
@@ -80,11 +81,26 @@ impl RobotModel {
         if !path.is_file() {
             return Err(SimError::MissingModel { path });
         }
-        let mut mj = MjModel::from_xml(&path).map_err(|e| SimError::ModelLoad { path: path.clone(), message: format!("{e:?}") })?;
+        let mut mj = MjModel::from_xml(&path).map_err(|e| SimError::ModelLoad {
+            path: path.clone(),
+            message: format!("{e:?}"),
+        })?;
         let lookup = |mj: &MjModel, kind: MjtObjBase, name: &str| {
-            mj.name_to_id(kind, name).ok_or_else(|| SimError::ModelLoad { path: path.clone(), message: format!("the model has no {kind:?} named '{name}'") })
+            mj.name_to_id(kind, name)
+                .ok_or_else(|| SimError::ModelLoad {
+                    path: path.clone(),
+                    message: format!("the model has no {kind:?} named '{name}'"),
+                })
         };
-        let main_body = lookup(&mj, MjtObjBase::mjOBJ_BODY, if robot == Robot::Sawyer { "hand" } else { "torso" })?;
+        let main_body = lookup(
+            &mj,
+            MjtObjBase::mjOBJ_BODY,
+            if robot == Robot::Sawyer {
+                "hand"
+            } else {
+                "torso"
+            },
+        )?;
         let sawyer = if robot == Robot::Sawyer {
             let mocap_body = lookup(&mj, MjtObjBase::mjOBJ_BODY, "mocap")?;
             let object_joint = lookup(&mj, MjtObjBase::mjOBJ_JOINT, "objjoint")?;
@@ -116,7 +132,20 @@ impl RobotModel {
             None
         };
         let nbody = mj.ffi().nbody as usize;
-        let body_names = (1..nbody).map(|id| mj.id_to_name(MjtObjBase::mjOBJ_BODY, id).unwrap_or("").to_string()).collect();
-        Ok(Arc::new(RobotModel { robot, path, mj: Arc::new(mj), body_names, main_body, sawyer }))
+        let body_names = (1..nbody)
+            .map(|id| {
+                mj.id_to_name(MjtObjBase::mjOBJ_BODY, id)
+                    .unwrap_or("")
+                    .to_string()
+            })
+            .collect();
+        Ok(Arc::new(RobotModel {
+            robot,
+            path,
+            mj: Arc::new(mj),
+            body_names,
+            main_body,
+            sawyer,
+        }))
     }
 }

@@ -38,13 +38,20 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> io::Result<()> {
 }
 
 fn temp_path(dir: &Path, target: &Path) -> PathBuf {
-    let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = target
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let mut stem_end = name.len().min(TEMP_NAME_STEM_MAX);
     while !name.is_char_boundary(stem_end) {
         stem_end -= 1;
     }
     let count = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    dir.join(format!(".{}.tmp-{}-{count}", &name[..stem_end], std::process::id()))
+    dir.join(format!(
+        ".{}.tmp-{}-{count}",
+        &name[..stem_end],
+        std::process::id()
+    ))
 }
 
 fn write_synced(temp: &Path, bytes: &[u8]) -> io::Result<()> {
@@ -56,11 +63,15 @@ fn write_synced(temp: &Path, bytes: &[u8]) -> io::Result<()> {
 /// Removes the temporary files that writers killed mid-write left in `dir`
 /// (those whose process is gone); returns how many. A missing folder has none.
 pub fn remove_stale_temp_files(dir: &Path) -> usize {
-    let Ok(entries) = fs::read_dir(dir) else { return 0 };
+    let Ok(entries) = fs::read_dir(dir) else {
+        return 0;
+    };
     let mut removed = 0;
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
-        let Some(pid) = temp_file_pid(&name) else { continue };
+        let Some(pid) = temp_file_pid(&name) else {
+            continue;
+        };
         let alive = Path::new("/proc").join(pid.to_string()).exists();
         if !alive && fs::remove_file(entry.path()).is_ok() {
             removed += 1;

@@ -61,10 +61,10 @@ struct HandOff {
     shutdown: AtomicBool,
 }
 
-use crate::assets::RobotModel;
-use crate::env::{check_vector, Env, EnvSpec, Outcome};
-use crate::suite::Suite;
 use crate::SimError;
+use crate::assets::RobotModel;
+use crate::env::{Env, EnvSpec, Outcome, check_vector};
+use crate::suite::Suite;
 
 #[derive(Debug)]
 struct Chunk {
@@ -79,7 +79,10 @@ impl Chunk {
         self.outcomes.clear();
         for (i, env) in self.envs.iter_mut().enumerate() {
             let outcome = env
-                .step_into(&self.actions[i * act_dim..(i + 1) * act_dim], &mut self.obs[i * obs_dim..(i + 1) * obs_dim])
+                .step_into(
+                    &self.actions[i * act_dim..(i + 1) * act_dim],
+                    &mut self.obs[i * obs_dim..(i + 1) * obs_dim],
+                )
                 .expect("batch inputs are validated before the chunks are stepped");
             self.outcomes.push(outcome);
         }
@@ -115,7 +118,11 @@ impl BatchEnv {
         BatchEnv::with_threads(suite, tasks, threads)
     }
 
-    pub fn with_threads(suite: Suite, tasks: &[usize], threads: usize) -> Result<BatchEnv, SimError> {
+    pub fn with_threads(
+        suite: Suite,
+        tasks: &[usize],
+        threads: usize,
+    ) -> Result<BatchEnv, SimError> {
         if tasks.is_empty() {
             return Err(SimError::EmptyBatch);
         }
@@ -128,12 +135,31 @@ impl BatchEnv {
         let offsets: Vec<usize> = (0..=threads).map(|k| k * tasks.len() / threads).collect();
         let mut chunks = Vec::with_capacity(threads);
         for k in 0..threads {
-            let envs = tasks[offsets[k]..offsets[k + 1]].iter().map(|&t| Env::with_model(model.clone(), suite, t)).collect::<Result<Vec<_>, _>>()?;
+            let envs = tasks[offsets[k]..offsets[k + 1]]
+                .iter()
+                .map(|&t| Env::with_model(model.clone(), suite, t))
+                .collect::<Result<Vec<_>, _>>()?;
             let n = envs.len();
-            chunks.push(Arc::new(Mutex::new(Chunk { envs, actions: vec![0.0; n * info.act_dim], obs: vec![0.0; n * info.obs_dim], outcomes: Vec::with_capacity(n) })));
+            chunks.push(Arc::new(Mutex::new(Chunk {
+                envs,
+                actions: vec![0.0; n * info.act_dim],
+                obs: vec![0.0; n * info.obs_dim],
+                outcomes: Vec::with_capacity(n),
+            })));
         }
-        let workers = chunks[1..].iter().map(|chunk| spawn_worker(chunk.clone(), info.act_dim, info.obs_dim)).collect();
-        Ok(BatchEnv { suite, len: tasks.len(), obs_dim: info.obs_dim, act_dim: info.act_dim, offsets, chunks, workers })
+        let workers = chunks[1..]
+            .iter()
+            .map(|chunk| spawn_worker(chunk.clone(), info.act_dim, info.obs_dim))
+            .collect();
+        Ok(BatchEnv {
+            suite,
+            len: tasks.len(),
+            obs_dim: info.obs_dim,
+            act_dim: info.act_dim,
+            offsets,
+            chunks,
+            workers,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -176,15 +202,26 @@ impl BatchEnv {
             let chunk = lock(chunk);
             for (j, env) in chunk.envs.iter().enumerate() {
                 let i = self.offsets[k] + j;
-                let in_batch = |source| SimError::InBatch { env: i, source: Box::new(source) };
-                check_vector(name, "action", &actions[i * self.act_dim..(i + 1) * self.act_dim], self.act_dim).map_err(in_batch)?;
+                let in_batch = |source| SimError::InBatch {
+                    env: i,
+                    source: Box::new(source),
+                };
+                check_vector(
+                    name,
+                    "action",
+                    &actions[i * self.act_dim..(i + 1) * self.act_dim],
+                    self.act_dim,
+                )
+                .map_err(in_batch)?;
                 if env.is_done() {
                     return Err(in_batch(SimError::EpisodeOver { suite: name }));
                 }
             }
         }
         for (k, chunk) in self.chunks.iter().enumerate() {
-            lock(chunk).actions.copy_from_slice(&actions[self.offsets[k] * self.act_dim..self.offsets[k + 1] * self.act_dim]);
+            lock(chunk).actions.copy_from_slice(
+                &actions[self.offsets[k] * self.act_dim..self.offsets[k + 1] * self.act_dim],
+            );
         }
         for worker in &self.workers {
             worker.hand_off.start.notify();
@@ -196,7 +233,8 @@ impl BatchEnv {
         let mut outcomes = Vec::with_capacity(self.len);
         for (k, chunk) in self.chunks.iter().enumerate() {
             let chunk = lock(chunk);
-            obs[self.offsets[k] * self.obs_dim..self.offsets[k + 1] * self.obs_dim].copy_from_slice(&chunk.obs);
+            obs[self.offsets[k] * self.obs_dim..self.offsets[k + 1] * self.obs_dim]
+                .copy_from_slice(&chunk.obs);
             outcomes.extend_from_slice(&chunk.outcomes);
         }
         Ok(outcomes)
@@ -215,7 +253,17 @@ impl BatchEnv {
 
     fn check_batch(&self, what: &'static str, got: usize, per_env: usize) -> Result<(), SimError> {
         let expected = self.len * per_env;
-        if got == expected { Ok(()) } else { Err(SimError::BatchSize { what, envs: self.len, per_env, expected, got }) }
+        if got == expected {
+            Ok(())
+        } else {
+            Err(SimError::BatchSize {
+                what,
+                envs: self.len,
+                per_env,
+                expected,
+                got,
+            })
+        }
     }
 }
 
@@ -248,11 +296,17 @@ fn spawn_worker(chunk: Arc<Mutex<Chunk>>, act_dim: usize, obs_dim: usize) -> Wor
             }
         })
         .expect("spawning a batch worker thread");
-    Worker { hand_off, finished_seen: 0, thread: Some(thread) }
+    Worker {
+        hand_off,
+        finished_seen: 0,
+        thread: Some(thread),
+    }
 }
 
 fn lock(chunk: &Mutex<Chunk>) -> MutexGuard<'_, Chunk> {
     // A chunk is only poisoned if stepping panicked; its data is still the
     // last consistent state.
-    chunk.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    chunk
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
 }

@@ -11,11 +11,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use crate::SimError;
 use crate::assets::RobotModel;
 use crate::batch::BatchEnv;
 use crate::env::{Env, FRAME_SKIP};
 use crate::suite::{Robot, Suite};
-use crate::SimError;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchConfig {
@@ -29,7 +29,11 @@ pub struct BenchConfig {
 
 impl Default for BenchConfig {
     fn default() -> Self {
-        BenchConfig { steps: 50, repeats: 21, batch: 8 }
+        BenchConfig {
+            steps: 50,
+            repeats: 21,
+            batch: 8,
+        }
     }
 }
 
@@ -106,8 +110,11 @@ pub fn bench_suite(suite: Suite, config: &BenchConfig) -> Result<SuiteBench, Sim
         }
         let bare_s = t.elapsed().as_secs_f64() / taken as f64;
 
-        let seeds: Vec<u64> = (0..config.batch as u64).map(|i| rep as u64 * 1000 + i).collect();
-        let batch_actions = random_actions(config.steps * config.batch, info.act_dim, 1000 + rep as u64);
+        let seeds: Vec<u64> = (0..config.batch as u64)
+            .map(|i| rep as u64 * 1000 + i)
+            .collect();
+        let batch_actions =
+            random_actions(config.steps * config.batch, info.act_dim, 1000 + rep as u64);
         let mut time_batch = |batch: &mut BatchEnv| -> Result<f64, SimError> {
             batch.reset(&seeds, &mut batch_obs)?;
             let t = Instant::now();
@@ -154,7 +161,9 @@ pub fn bench_suite(suite: Suite, config: &BenchConfig) -> Result<SuiteBench, Sim
 
 fn random_actions(count: usize, act_dim: usize, seed: u64) -> Vec<f64> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..count * act_dim).map(|_| rng.random_range(-1.0..1.0)).collect()
+    (0..count * act_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect()
 }
 
 fn median(mut values: Vec<f64>) -> f64 {

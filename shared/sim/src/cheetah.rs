@@ -1,6 +1,6 @@
 //! HalfCheetah (cheetah-dir, cheetah-vel): observation and reward terms.
 
-use crate::env::{Physics, RewardTerms, FRAME_SKIP};
+use crate::env::{FRAME_SKIP, Physics, RewardTerms};
 
 /// Weight of Σa² in the cheetah reward (Prompt-DT's cheetah tasks).
 pub const CTRL_COST_WEIGHT: f64 = 0.05;

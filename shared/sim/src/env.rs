@@ -5,13 +5,13 @@ use std::sync::Arc;
 
 use mujoco_rs::prelude::{MjData, MjModel};
 use rand::{Rng, SeedableRng};
-use rand_distr::StandardNormal;
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::assets::RobotModel;
 use crate::suite::{Robot, Suite, SuiteInfo, TaskParams};
-use crate::{ant, cheetah, reach, SimError};
+use crate::{SimError, ant, cheetah, reach};
 
 /// Everything a caller needs to know about an environment before using it.
 #[derive(Debug, Clone, Serialize)]
@@ -39,9 +39,21 @@ pub struct PhysicsState {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum RewardTerms {
-    Cheetah { forward_vel: f64, ctrl_cost: f64 },
-    Ant { forward_reward: f64, ctrl_cost: f64, contact_cost: f64, healthy_reward: f64 },
-    Reach { distance: f64, in_place: f64, success: bool },
+    Cheetah {
+        forward_vel: f64,
+        ctrl_cost: f64,
+    },
+    Ant {
+        forward_reward: f64,
+        ctrl_cost: f64,
+        contact_cost: f64,
+        healthy_reward: f64,
+    },
+    Reach {
+        distance: f64,
+        in_place: f64,
+        success: bool,
+    },
 }
 
 /// Points to draw a robot with, and the (from, to) index pairs of the
@@ -114,8 +126,22 @@ impl Env {
         let params = suite.task(task)?;
         debug_assert_eq!(model.robot, info.robot);
         let data = MjData::new(model.mj.clone());
-        let spec = EnvSpec { suite, task, params, obs_dim: info.obs_dim, act_dim: info.act_dim, horizon: info.horizon };
-        let mut env = Env { spec, info, physics: Physics { model, data }, steps: 0, done: false, reach_frames: ReachFrames::default() };
+        let spec = EnvSpec {
+            suite,
+            task,
+            params,
+            obs_dim: info.obs_dim,
+            act_dim: info.act_dim,
+            horizon: info.horizon,
+        };
+        let mut env = Env {
+            spec,
+            info,
+            physics: Physics { model, data },
+            steps: 0,
+            done: false,
+            reach_frames: ReachFrames::default(),
+        };
         env.reset(0);
         Ok(env)
     }
@@ -142,7 +168,10 @@ impl Env {
         self.done = false;
         if self.info.robot == Robot::Sawyer {
             let frame = reach::frame(&self.physics);
-            self.reach_frames = ReachFrames { previous: frame, current: frame };
+            self.reach_frames = ReachFrames {
+                previous: frame,
+                current: frame,
+            };
         }
     }
 
@@ -150,7 +179,13 @@ impl Env {
     pub fn step(&mut self, action: &[f64]) -> Result<Step, SimError> {
         let mut obs = vec![0.0; self.spec.obs_dim];
         let outcome = self.step_into(action, &mut obs)?;
-        Ok(Step { obs, reward: outcome.reward, terminated: outcome.terminated, truncated: outcome.truncated, terms: outcome.terms })
+        Ok(Step {
+            obs,
+            reward: outcome.reward,
+            terminated: outcome.terminated,
+            truncated: outcome.truncated,
+            terms: outcome.terms,
+        })
     }
 
     /// `step`, writing the observation into `obs` (length obs_dim) instead of
@@ -159,13 +194,20 @@ impl Env {
         let name = self.info.name;
         check_vector(name, "action", action, self.spec.act_dim)?;
         if obs.len() != self.spec.obs_dim {
-            return Err(SimError::WrongLength { suite: name, what: "observation buffer", expected: self.spec.obs_dim, got: obs.len() });
+            return Err(SimError::WrongLength {
+                suite: name,
+                what: "observation buffer",
+                expected: self.spec.obs_dim,
+                got: obs.len(),
+            });
         }
         if self.done {
             return Err(SimError::EpisodeOver { suite: name });
         }
         let (terms, terminated) = match self.spec.params {
-            TaskParams::Direction { .. } | TaskParams::Velocity { .. } => (cheetah::step(&mut self.physics, action), false),
+            TaskParams::Direction { .. } | TaskParams::Velocity { .. } => {
+                (cheetah::step(&mut self.physics, action), false)
+            }
             TaskParams::Angle { theta } => ant::step(&mut self.physics, action, theta),
             TaskParams::Goal { goal, .. } => (reach::step(&mut self.physics, action, goal), false),
         };
@@ -173,7 +215,12 @@ impl Env {
         let truncated = self.steps >= self.spec.horizon;
         self.done = terminated || truncated;
         self.write_observation(obs);
-        Ok(Outcome { reward: reward(&terms, &self.spec.params), terminated, truncated, terms })
+        Ok(Outcome {
+            reward: reward(&terms, &self.spec.params),
+            terminated,
+            truncated,
+            terms,
+        })
     }
 
     /// The observation of the current state.
@@ -195,14 +242,21 @@ impl Env {
     /// observation becomes the previous one.
     fn write_observation(&mut self, obs: &mut [f64]) {
         if self.info.robot == Robot::Sawyer {
-            self.reach_frames = ReachFrames { previous: self.reach_frames.current, current: reach::frame(&self.physics) };
+            self.reach_frames = ReachFrames {
+                previous: self.reach_frames.current,
+                current: reach::frame(&self.physics),
+            };
         }
         self.observe_into(obs);
     }
 
     pub fn state(&self) -> PhysicsState {
         let data = &self.physics.data;
-        PhysicsState { qpos: data.qpos().to_vec(), qvel: data.qvel().to_vec(), mocap_pos: data.mocap_pos().to_vec() }
+        PhysicsState {
+            qpos: data.qpos().to_vec(),
+            qvel: data.qvel().to_vec(),
+            mocap_pos: data.mocap_pos().to_vec(),
+        }
     }
 
     /// Sets qpos, qvel (and mocap targets, where given), recomputes the
@@ -243,7 +297,10 @@ impl Env {
     /// pairs into `body_names`, the bodies hung on the world left out.
     pub fn limbs(&self) -> Vec<[usize; 2]> {
         let parents = self.physics.model.mj.body_parentid();
-        (2..parents.len()).filter(|&id| parents[id] > 0).map(|id| [parents[id] as usize - 1, id - 1]).collect()
+        (2..parents.len())
+            .filter(|&id| parents[id] > 0)
+            .map(|id| [parents[id] as usize - 1, id - 1])
+            .collect()
     }
 
     /// What an observation shows of the robot, for drawing a state that
@@ -265,9 +322,15 @@ impl Env {
                 }
                 self.physics.data.kinematics();
                 self.done = true;
-                Ok(Pose { points: self.body_positions().to_vec(), limbs: self.limbs() })
+                Ok(Pose {
+                    points: self.body_positions().to_vec(),
+                    limbs: self.limbs(),
+                })
             }
-            Robot::Sawyer => Ok(Pose { points: vec![[obs[0], obs[1], obs[2]], [obs[4], obs[5], obs[6]]], limbs: Vec::new() }),
+            Robot::Sawyer => Ok(Pose {
+                points: vec![[obs[0], obs[1], obs[2]], [obs[4], obs[5], obs[6]]],
+                limbs: Vec::new(),
+            }),
         }
     }
 
@@ -294,7 +357,10 @@ struct ReachFrames {
 
 impl Default for ReachFrames {
     fn default() -> Self {
-        ReachFrames { previous: [0.0; reach::FRAME_LEN], current: [0.0; reach::FRAME_LEN] }
+        ReachFrames {
+            previous: [0.0; reach::FRAME_LEN],
+            current: [0.0; reach::FRAME_LEN],
+        }
     }
 }
 
@@ -316,21 +382,57 @@ fn perturb_initial_state(p: &mut Physics, rng: &mut ChaCha8Rng) {
 /// The reward of a step from its terms and the task.
 pub fn reward(terms: &RewardTerms, params: &TaskParams) -> f64 {
     match (*terms, *params) {
-        (RewardTerms::Cheetah { forward_vel, ctrl_cost }, TaskParams::Direction { dir }) => dir * forward_vel - ctrl_cost,
-        (RewardTerms::Cheetah { forward_vel, ctrl_cost }, TaskParams::Velocity { goal_vel }) => -(forward_vel - goal_vel).abs() - ctrl_cost,
-        (RewardTerms::Ant { forward_reward, ctrl_cost, contact_cost, healthy_reward }, _) => forward_reward - ctrl_cost - contact_cost + healthy_reward,
+        (
+            RewardTerms::Cheetah {
+                forward_vel,
+                ctrl_cost,
+            },
+            TaskParams::Direction { dir },
+        ) => dir * forward_vel - ctrl_cost,
+        (
+            RewardTerms::Cheetah {
+                forward_vel,
+                ctrl_cost,
+            },
+            TaskParams::Velocity { goal_vel },
+        ) => -(forward_vel - goal_vel).abs() - ctrl_cost,
+        (
+            RewardTerms::Ant {
+                forward_reward,
+                ctrl_cost,
+                contact_cost,
+                healthy_reward,
+            },
+            _,
+        ) => forward_reward - ctrl_cost - contact_cost + healthy_reward,
         (RewardTerms::Reach { in_place, .. }, _) => 10.0 * in_place,
         (terms, params) => unreachable!("reward terms {terms:?} do not belong to task {params:?}"),
     }
 }
 
 /// Checks that a user-given vector has the right length and only finite values.
-pub(crate) fn check_vector(suite: &'static str, what: &'static str, values: &[f64], expected: usize) -> Result<(), SimError> {
+pub(crate) fn check_vector(
+    suite: &'static str,
+    what: &'static str,
+    values: &[f64],
+    expected: usize,
+) -> Result<(), SimError> {
     if values.len() != expected {
-        return Err(SimError::WrongLength { suite, what, expected, got: values.len() });
+        return Err(SimError::WrongLength {
+            suite,
+            what,
+            expected,
+            got: values.len(),
+        });
     }
     match values.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(SimError::NonFinite { suite, what, index, value: values[index], values: values.to_vec() }),
+        Some(index) => Err(SimError::NonFinite {
+            suite,
+            what,
+            index,
+            value: values[index],
+            values: values.to_vec(),
+        }),
         None => Ok(()),
     }
 }

@@ -9,13 +9,30 @@ pub enum SimError {
     UnknownSuite { name: String, known: String },
 
     #[error("suite {suite} has no task {index}: task indices run from 0 to {}", count - 1)]
-    UnknownTask { suite: &'static str, index: usize, count: usize },
+    UnknownTask {
+        suite: &'static str,
+        index: usize,
+        count: usize,
+    },
 
     #[error("{suite}: {what} has length {got}, expected {expected}")]
-    WrongLength { suite: &'static str, what: &'static str, expected: usize, got: usize },
+    WrongLength {
+        suite: &'static str,
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
 
-    #[error("{suite}: {what}[{index}] is {value}, expected a finite number (all values: {values:?})")]
-    NonFinite { suite: &'static str, what: &'static str, index: usize, value: f64, values: Vec<f64> },
+    #[error(
+        "{suite}: {what}[{index}] is {value}, expected a finite number (all values: {values:?})"
+    )]
+    NonFinite {
+        suite: &'static str,
+        what: &'static str,
+        index: usize,
+        value: f64,
+        values: Vec<f64>,
+    },
 
     #[error("model file {} is missing: run scripts/setup.sh to fetch the MuJoCo models", path.display())]
     MissingModel { path: PathBuf },
@@ -23,23 +40,42 @@ pub enum SimError {
     #[error("MuJoCo could not load {}: {message}", path.display())]
     ModelLoad { path: PathBuf, message: String },
 
-    #[error("{suite}: step called after the episode ended (terminated or truncated): call reset first")]
+    #[error(
+        "{suite}: step called after the episode ended (terminated or truncated): call reset first"
+    )]
     EpisodeOver { suite: &'static str },
 
-    #[error("batch of {envs} environments: {what} has length {got}, expected {expected} ({envs} × {per_env})")]
-    BatchSize { what: &'static str, envs: usize, per_env: usize, expected: usize, got: usize },
+    #[error(
+        "batch of {envs} environments: {what} has length {got}, expected {expected} ({envs} × {per_env})"
+    )]
+    BatchSize {
+        what: &'static str,
+        envs: usize,
+        per_env: usize,
+        expected: usize,
+        got: usize,
+    },
 
     #[error("environment {env} of the batch: {source}")]
     InBatch { env: usize, source: Box<SimError> },
 
-    #[error("policy {policy} cannot run suite {suite}: it is the reach expert, use a random policy for the other suites")]
-    PolicyNotForSuite { policy: &'static str, suite: &'static str },
+    #[error(
+        "policy {policy} cannot run suite {suite}: it is the reach expert, use a random policy for the other suites"
+    )]
+    PolicyNotForSuite {
+        policy: &'static str,
+        suite: &'static str,
+    },
 
     #[error("unknown dataset quality '{name}': expected expert, medium, random or replay")]
     UnknownQuality { name: String },
 
     #[error("invalid {what}: {value}; expected {expected}")]
-    InvalidSetting { what: &'static str, value: String, expected: &'static str },
+    InvalidSetting {
+        what: &'static str,
+        value: String,
+        expected: &'static str,
+    },
 
     #[error("batch has no environments: give at least one task")]
     EmptyBatch,
@@ -54,7 +90,10 @@ pub enum SimError {
     BadCheckpoint { path: PathBuf, reason: String },
 
     #[error("could not write {}: {source}", path.display())]
-    Write { path: PathBuf, source: std::io::Error },
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 
     #[error("tensor computation failed: {reason}")]
     Candle { reason: String },

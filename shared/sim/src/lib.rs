@@ -9,19 +9,19 @@
 //! The model files come from the pinned PyPI wheels via `scripts/setup.sh`.
 
 mod ant;
-pub mod atomic;
 mod assets;
+pub mod atomic;
 mod batch;
 mod bench;
 mod cheetah;
 mod env;
-mod mlp;
-mod mppi;
-mod policy;
 mod error;
 mod expert;
 pub mod heap;
 pub mod kernels;
+mod mlp;
+mod mppi;
+mod policy;
 mod reach;
 mod replay;
 mod rollout;
@@ -29,16 +29,22 @@ mod sac;
 mod suite;
 pub mod threads;
 
-pub use assets::{assets_dir, RobotModel};
+pub use assets::{RobotModel, assets_dir};
 pub use batch::BatchEnv;
-pub use env::{reward, Env, EnvSpec, Outcome, PhysicsState, Pose, RewardTerms, Step, FRAME_SKIP};
+pub use bench::{BenchConfig, SuiteBench, bench_suite};
+pub use env::{Env, EnvSpec, FRAME_SKIP, Outcome, PhysicsState, Pose, RewardTerms, Step, reward};
 pub use error::SimError;
 pub use expert::reach_expert_action;
-pub use reach::{long_tail_tolerance, tcp_center_of, HAND_INIT, TARGET_RADIUS};
-pub use suite::{Robot, Suite, SuiteInfo, TaskParams};
-pub use bench::{bench_suite, BenchConfig, SuiteBench};
-pub use replay::{replay, ReplayStep};
-pub use rollout::{run_episodes, EpisodeResult, ScriptedPolicy};
 pub use mppi::{MppiConfig, MppiExpert};
-pub use sac::{expert_name, goal_features, install_snapshots, snapshot_path, snapshots, EpisodeStats, Sac, SacConfig, SacEvent, SacPolicy};
-pub use policy::{expert_history_path, expert_policy_path, medium_random_share, mppi_config, BehaviourPolicy, CheetahExpert, Quality, ReplayHistory, ReplayStage};
+pub use policy::{
+    BehaviourPolicy, CheetahExpert, Quality, ReplayHistory, ReplayStage, expert_history_path,
+    expert_policy_path, medium_random_share, mppi_config,
+};
+pub use reach::{HAND_INIT, TARGET_RADIUS, long_tail_tolerance, tcp_center_of};
+pub use replay::{ReplayStep, replay};
+pub use rollout::{EpisodeResult, ScriptedPolicy, run_episodes};
+pub use sac::{
+    EpisodeStats, Sac, SacConfig, SacEvent, SacPolicy, expert_name, goal_features,
+    install_snapshots, snapshot_path, snapshots,
+};
+pub use suite::{Robot, Suite, SuiteInfo, TaskParams};

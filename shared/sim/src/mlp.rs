@@ -37,7 +37,10 @@ impl MlpDims {
 
     /// The shapes of the six parameter pieces, in order.
     pub(crate) fn piece_shapes(self) -> Vec<Vec<usize>> {
-        self.layers().iter().flat_map(|&(_, _, i, o)| [vec![i, o], vec![o]]).collect()
+        self.layers()
+            .iter()
+            .flat_map(|&(_, _, i, o)| [vec![i, o], vec![o]])
+            .collect()
     }
 }
 
@@ -58,18 +61,29 @@ pub(crate) struct Mlp {
 
 impl Mlp {
     /// Initialised like PyTorch's `nn.Linear`: U(−1/√in, 1/√in).
-    pub(crate) fn new(inputs: usize, hidden: usize, outputs: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<Mlp> {
+    pub(crate) fn new(
+        inputs: usize,
+        hidden: usize,
+        outputs: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<Mlp> {
         let dims = MlpDims([inputs, hidden, hidden, outputs]);
         let mut theta = Vec::with_capacity(dims.num_params());
         for (_, _, i, o) in dims.layers() {
             let bound = 1.0 / (i as f64).sqrt();
             theta.extend((0..i * o + o).map(|_| rng.random_range(-bound..bound) as f32));
         }
-        Ok(Mlp { dims, theta: Var::from_vec(theta, dims.num_params(), &Device::Cpu)? })
+        Ok(Mlp {
+            dims,
+            theta: Var::from_vec(theta, dims.num_params(), &Device::Cpu)?,
+        })
     }
 
     pub(crate) fn copy(&self) -> candle_core::Result<Mlp> {
-        Ok(Mlp { dims: self.dims, theta: Var::from_tensor(&self.theta.as_detached_tensor().copy()?)? })
+        Ok(Mlp {
+            dims: self.dims,
+            theta: Var::from_tensor(&self.theta.as_detached_tensor().copy()?)?,
+        })
     }
 
     /// `x: [n, in]` to `[n, out]` (gradients reach `x` either way).
@@ -96,9 +110,17 @@ impl Mlp {
     pub(crate) fn set_pieces(&self, pieces: &[Vec<f32>]) -> candle_core::Result<()> {
         let flat: Vec<f32> = pieces.concat();
         if flat.len() != self.dims.num_params() {
-            candle_core::bail!("{} parameter values for a network of {}", flat.len(), self.dims.num_params());
+            candle_core::bail!(
+                "{} parameter values for a network of {}",
+                flat.len(),
+                self.dims.num_params()
+            );
         }
-        self.theta.set(&Tensor::from_vec(flat, self.dims.num_params(), &Device::Cpu)?)
+        self.theta.set(&Tensor::from_vec(
+            flat,
+            self.dims.num_params(),
+            &Device::Cpu,
+        )?)
     }
 }
 
@@ -107,11 +129,28 @@ struct MlpOp {
 }
 
 /// `x · w + b` for each of the `n` rows of `x`, then ReLU if `relu`.
-fn dense(x: &[f32], theta: &[f32], (w, b, i, o): (usize, usize, usize, usize), n: usize, relu: bool) -> Vec<f32> {
+fn dense(
+    x: &[f32],
+    theta: &[f32],
+    (w, b, i, o): (usize, usize, usize, usize),
+    n: usize,
+    relu: bool,
+) -> Vec<f32> {
     let bias = &theta[b..b + o];
     let mut out = vec![0.0; n * o];
-    out.chunks_exact_mut(o).for_each(|row| row.copy_from_slice(bias));
-    matmul(&mut out, x, &theta[w..w + i * o], n, i, o, false, false, true);
+    out.chunks_exact_mut(o)
+        .for_each(|row| row.copy_from_slice(bias));
+    matmul(
+        &mut out,
+        x,
+        &theta[w..w + i * o],
+        n,
+        i,
+        o,
+        false,
+        false,
+        true,
+    );
     if relu {
         out.iter_mut().for_each(|v| *v = v.max(0.0));
     }
@@ -123,20 +162,39 @@ impl CustomOp2 for MlpOp {
         "relu-mlp"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (x, theta) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?);
         let [inputs, _, _, outputs] = self.dims.0;
         let (n, width) = l1.shape().dims2()?;
         if width != inputs || theta.len() != self.dims.num_params() {
-            candle_core::bail!("MLP of {:?} given input [{n}, {width}] and {} parameters", self.dims.0, theta.len());
+            candle_core::bail!(
+                "MLP of {:?} given input [{n}, {width}] and {} parameters",
+                self.dims.0,
+                theta.len()
+            );
         }
         let [l0, l1, l2] = self.dims.layers();
         let h1 = dense(x, theta, l0, n, true);
         let h2 = dense(&h1, theta, l1, n, true);
-        Ok((CpuStorage::F32(dense(&h2, theta, l2, n, false)), Shape::from((n, outputs))))
+        Ok((
+            CpuStorage::F32(dense(&h2, theta, l2, n, false)),
+            Shape::from((n, outputs)),
+        ))
     }
 
-    fn bwd(&self, x: &Tensor, theta: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        theta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (want_x, want_theta) = (needs_grad(x), needs_grad(theta));
         let (n, _) = x.dims2()?;
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
@@ -146,18 +204,25 @@ impl CustomOp2 for MlpOp {
         // The activations are recomputed: cheaper than keeping them alive.
         let h1 = dense(&xs, &ps, l0, n, true);
         let h2 = dense(&h1, &ps, l1, n, true);
-        let mut gp = if want_theta { vec![0.0; ps.len()] } else { Vec::new() };
-        let mut layer_grad = |g: &[f32], input: &[f32], (w, b, i, o): (usize, usize, usize, usize)| {
-            if want_theta {
-                matmul(&mut gp[w..w + i * o], input, g, i, n, o, true, false, false);
-                column_sums(g, n, o, &mut gp[b..b + o]);
-            }
+        let mut gp = if want_theta {
+            vec![0.0; ps.len()]
+        } else {
+            Vec::new()
         };
+        let mut layer_grad =
+            |g: &[f32], input: &[f32], (w, b, i, o): (usize, usize, usize, usize)| {
+                if want_theta {
+                    matmul(&mut gp[w..w + i * o], input, g, i, n, o, true, false, false);
+                    column_sums(g, n, o, &mut gp[b..b + o]);
+                }
+            };
         layer_grad(&g3, &h2, l2);
         let back = |g: &[f32], h: &[f32], (w, _, i, o): (usize, usize, usize, usize)| {
             let mut gh = vec![0.0; n * i];
             matmul(&mut gh, g, &ps[w..w + i * o], n, o, i, false, true, false);
-            gh.iter_mut().zip(h).for_each(|(g, &h)| *g = if h > 0.0 { *g } else { 0.0 });
+            gh.iter_mut()
+                .zip(h)
+                .for_each(|(g, &h)| *g = if h > 0.0 { *g } else { 0.0 });
             gh
         };
         let g2 = back(&g3, &h2, l2);
@@ -172,7 +237,11 @@ impl CustomOp2 for MlpOp {
         } else {
             None
         };
-        let gtheta = if want_theta { Some(Tensor::from_vec(gp, ps.len(), &Device::Cpu)?) } else { None };
+        let gtheta = if want_theta {
+            Some(Tensor::from_vec(gp, ps.len(), &Device::Cpu)?)
+        } else {
+            None
+        };
         Ok((gx, gtheta))
     }
 }
@@ -190,7 +259,12 @@ mod tests {
             .dims
             .layers()
             .iter()
-            .flat_map(|&(w, b, i, o)| [theta.narrow(0, w, i * o).and_then(|t| t.reshape((i, o))), theta.narrow(0, b, o)])
+            .flat_map(|&(w, b, i, o)| {
+                [
+                    theta.narrow(0, w, i * o).and_then(|t| t.reshape((i, o))),
+                    theta.narrow(0, b, o),
+                ]
+            })
             .collect::<candle_core::Result<_>>()?;
         assert_eq!(p.len(), pieces.len());
         let h = x.matmul(&pieces[0])?.broadcast_add(&pieces[1])?.relu()?;
@@ -199,27 +273,82 @@ mod tests {
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
     }
 
     #[test]
     fn forward_and_gradients_match_candles_own_operations() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mlp = Mlp::new(5, 7, 3, &mut rng).unwrap();
-        let x = Var::from_vec((0..20).map(|i| (i as f32 * 0.37).sin()).collect(), (4, 5), &Device::Cpu).unwrap();
-        let weights = Tensor::from_vec(vec![0.3f32, -1.0, 2.0, 0.5, 1.5, -0.2, 0.7, 0.1, -0.4, 1.1, 0.9, -0.8], (4, 3), &Device::Cpu).unwrap();
+        let x = Var::from_vec(
+            (0..20).map(|i| (i as f32 * 0.37).sin()).collect(),
+            (4, 5),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let weights = Tensor::from_vec(
+            vec![
+                0.3f32, -1.0, 2.0, 0.5, 1.5, -0.2, 0.7, 0.1, -0.4, 1.1, 0.9, -0.8,
+            ],
+            (4, 3),
+            &Device::Cpu,
+        )
+        .unwrap();
         let ours = mlp.forward(&x, Grad::Track).unwrap();
         let theirs = reference(&mlp, &x).unwrap();
         assert!(max_diff(&ours, &theirs) < 1e-5);
-        let g_ours = (ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
-        let g_theirs = (theirs * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_ours = (ours * &weights)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g_theirs = (theirs * &weights)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
         for var in [mlp.theta.as_tensor(), x.as_tensor()] {
             let (a, b) = (g_ours.get(var).unwrap(), g_theirs.get(var).unwrap());
-            assert!(max_diff(a, b) < 1e-5, "gradient differs by {}", max_diff(a, b));
-            assert!(a.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+            assert!(
+                max_diff(a, b) < 1e-5,
+                "gradient differs by {}",
+                max_diff(a, b)
+            );
+            assert!(
+                a.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0
+            );
         }
-        let constant = mlp.forward(&x, Grad::Constant).unwrap().sum_all().unwrap().backward().unwrap();
-        assert!(constant.get(mlp.theta.as_tensor()).is_none(), "constant weights get no gradient");
-        assert!(constant.get(x.as_tensor()).is_some(), "the input still does");
+        let constant = mlp
+            .forward(&x, Grad::Constant)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(
+            constant.get(mlp.theta.as_tensor()).is_none(),
+            "constant weights get no gradient"
+        );
+        assert!(
+            constant.get(x.as_tensor()).is_some(),
+            "the input still does"
+        );
     }
 }

@@ -11,10 +11,10 @@ use rand_distr::{Distribution, Normal};
 use serde::Serialize;
 use std::sync::Arc;
 
+use crate::SimError;
 use crate::cheetah::CTRL_COST_WEIGHT;
 use crate::env::{Env, FRAME_SKIP};
 use crate::suite::{Robot, TaskParams};
-use crate::SimError;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct MppiConfig {
@@ -40,14 +40,43 @@ impl MppiConfig {
     /// Checks every setting, naming the first one out of range.
     pub fn validate(&self) -> Result<(), SimError> {
         let checks = [
-            ("MPPI samples", self.samples >= 1, self.samples.to_string(), "at least 1"),
-            ("MPPI horizon", self.horizon >= 2, self.horizon.to_string(), "at least 2"),
-            ("MPPI noise_std", self.noise_std.is_finite() && self.noise_std >= 0.0, self.noise_std.to_string(), "a finite value ≥ 0"),
-            ("MPPI noise_correlation", (0.0..1.0).contains(&self.noise_correlation), self.noise_correlation.to_string(), "a correlation in [0, 1)"),
-            ("MPPI temperature", self.temperature.is_finite() && self.temperature > 0.0, self.temperature.to_string(), "a finite value > 0"),
+            (
+                "MPPI samples",
+                self.samples >= 1,
+                self.samples.to_string(),
+                "at least 1",
+            ),
+            (
+                "MPPI horizon",
+                self.horizon >= 2,
+                self.horizon.to_string(),
+                "at least 2",
+            ),
+            (
+                "MPPI noise_std",
+                self.noise_std.is_finite() && self.noise_std >= 0.0,
+                self.noise_std.to_string(),
+                "a finite value ≥ 0",
+            ),
+            (
+                "MPPI noise_correlation",
+                (0.0..1.0).contains(&self.noise_correlation),
+                self.noise_correlation.to_string(),
+                "a correlation in [0, 1)",
+            ),
+            (
+                "MPPI temperature",
+                self.temperature.is_finite() && self.temperature > 0.0,
+                self.temperature.to_string(),
+                "a finite value > 0",
+            ),
         ];
         match checks.into_iter().find(|(_, ok, _, _)| !ok) {
-            Some((what, _, value, expected)) => Err(SimError::InvalidSetting { what, value, expected }),
+            Some((what, _, value, expected)) => Err(SimError::InvalidSetting {
+                what,
+                value,
+                expected,
+            }),
             None => Ok(()),
         }
     }
@@ -55,7 +84,14 @@ impl MppiConfig {
 
 impl Default for MppiConfig {
     fn default() -> Self {
-        MppiConfig { samples: 32, horizon: 12, noise_std: 0.6, noise_correlation: 0.0, temperature: 0.1, upright_weight: 5.0 }
+        MppiConfig {
+            samples: 32,
+            horizon: 12,
+            noise_std: 0.6,
+            noise_correlation: 0.0,
+            temperature: 0.1,
+            upright_weight: 5.0,
+        }
     }
 }
 
@@ -76,8 +112,14 @@ impl MppiExpert {
     /// A planner for the cheetah environment `env`, seeded by `seed`.
     pub fn new(env: &Env, config: MppiConfig, seed: u64) -> Result<MppiExpert, SimError> {
         let physics = env.physics();
-        if !matches!(env.spec().params, TaskParams::Direction { .. } | TaskParams::Velocity { .. }) {
-            return Err(SimError::PolicyNotForSuite { policy: "mppi", suite: env.spec().suite.name() });
+        if !matches!(
+            env.spec().params,
+            TaskParams::Direction { .. } | TaskParams::Velocity { .. }
+        ) {
+            return Err(SimError::PolicyNotForSuite {
+                policy: "mppi",
+                suite: env.spec().suite.name(),
+            });
         }
         config.validate()?;
         let act_dim = env.spec().act_dim;
@@ -107,7 +149,8 @@ impl MppiExpert {
         let params = env.spec().params;
         let data = &env.physics().data;
         let (h, a) = (self.config.horizon, self.act_dim);
-        let noise = Normal::new(0.0, self.config.noise_std).expect("noise_std is finite and non-negative");
+        let noise =
+            Normal::new(0.0, self.config.noise_std).expect("noise_std is finite and non-negative");
         let rho = self.config.noise_correlation;
         let fresh = (1.0 - rho * rho).sqrt();
         let mut eps = vec![0.0; a];
@@ -126,7 +169,9 @@ impl MppiExpert {
             }
             self.scratch.qpos_mut().copy_from_slice(data.qpos());
             self.scratch.qvel_mut().copy_from_slice(data.qvel());
-            self.scratch.qacc_warmstart_mut().copy_from_slice(data.qacc_warmstart());
+            self.scratch
+                .qacc_warmstart_mut()
+                .copy_from_slice(data.qacc_warmstart());
             let mut total = 0.0;
             for action in candidate.chunks(a) {
                 let x_before = self.scratch.qpos()[0];
@@ -138,21 +183,37 @@ impl MppiExpert {
                 let ctrl_cost = CTRL_COST_WEIGHT * action.iter().map(|u| u * u).sum::<f64>();
                 let task_reward = match params {
                     TaskParams::Direction { dir } => dir * forward_vel - ctrl_cost,
-                    TaskParams::Velocity { goal_vel } => -(forward_vel - goal_vel).abs() - ctrl_cost,
+                    TaskParams::Velocity { goal_vel } => {
+                        -(forward_vel - goal_vel).abs() - ctrl_cost
+                    }
                     _ => unreachable!("MppiExpert::new accepts cheetah tasks only"),
                 };
-                total += task_reward - self.config.upright_weight * (1.0 - Robot::Cheetah.uprightness(self.scratch.qpos()));
+                total += task_reward
+                    - self.config.upright_weight
+                        * (1.0 - Robot::Cheetah.uprightness(self.scratch.qpos()));
             }
             self.returns[k] = total;
         }
-        let best = self.returns.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let best = self
+            .returns
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
         let worst = self.returns.iter().copied().fold(f64::INFINITY, f64::min);
         let span = (best - worst).max(1e-9);
-        let weights: Vec<f64> = self.returns.iter().map(|r| ((r - best) / span / self.config.temperature).exp()).collect();
+        let weights: Vec<f64> = self
+            .returns
+            .iter()
+            .map(|r| ((r - best) / span / self.config.temperature).exp())
+            .collect();
         let total_weight: f64 = weights.iter().sum();
         self.plan.fill(0.0);
         for (k, w) in weights.iter().enumerate() {
-            for (p, c) in self.plan.iter_mut().zip(&self.candidates[k * h * a..(k + 1) * h * a]) {
+            for (p, c) in self
+                .plan
+                .iter_mut()
+                .zip(&self.candidates[k * h * a..(k + 1) * h * a])
+            {
                 *p += w / total_weight * c;
             }
         }

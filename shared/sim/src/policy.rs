@@ -18,12 +18,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::SimError;
 use crate::env::Env;
 use crate::expert::reach_expert_action;
 use crate::mppi::{MppiConfig, MppiExpert};
-use crate::sac::{expert_name, SacPolicy};
+use crate::sac::{SacPolicy, expert_name};
 use crate::suite::{Suite, TaskParams};
-use crate::SimError;
 
 /// Dataset quality, i.e. which behaviour policy made the data.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -59,7 +59,13 @@ impl FromStr for Quality {
     type Err = SimError;
 
     fn from_str(name: &str) -> Result<Self, SimError> {
-        Quality::ALL.into_iter().chain([Quality::Replay]).find(|q| q.name() == name).ok_or_else(|| SimError::UnknownQuality { name: name.to_string() })
+        Quality::ALL
+            .into_iter()
+            .chain([Quality::Replay])
+            .find(|q| q.name() == name)
+            .ok_or_else(|| SimError::UnknownQuality {
+                name: name.to_string(),
+            })
     }
 }
 
@@ -84,8 +90,16 @@ pub fn medium_random_share(suite: Suite) -> f64 {
 /// with gentler noise and softer weights.
 pub fn mppi_config(suite: Suite) -> MppiConfig {
     match suite {
-        Suite::CheetahDir => MppiConfig { noise_std: 0.8, temperature: 0.01, ..MppiConfig::default() },
-        _ => MppiConfig { noise_std: 0.4, temperature: 0.05, ..MppiConfig::default() },
+        Suite::CheetahDir => MppiConfig {
+            noise_std: 0.8,
+            temperature: 0.01,
+            ..MppiConfig::default()
+        },
+        _ => MppiConfig {
+            noise_std: 0.4,
+            temperature: 0.05,
+            ..MppiConfig::default()
+        },
     }
 }
 
@@ -124,7 +138,9 @@ enum Expert {
     /// A snapshot of the SAC learner, acting as it explored: actions drawn
     /// from its Gaussian, not its mean.
     Snapshot(Box<SacPolicy>),
-    Reach { goal: [f64; 3] },
+    Reach {
+        goal: [f64; 3],
+    },
 }
 
 /// A behaviour policy of one quality on one environment.
@@ -146,21 +162,50 @@ impl BehaviourPolicy {
 
     /// As [`BehaviourPolicy::new`], a cheetah suite's expert being `cheetah`
     /// (the other robots' experts ignore it).
-    pub fn with_cheetah_expert(env: &Env, quality: Quality, seed: u64, cheetah: &CheetahExpert) -> Result<BehaviourPolicy, SimError> {
+    pub fn with_cheetah_expert(
+        env: &Env,
+        quality: Quality,
+        seed: u64,
+        cheetah: &CheetahExpert,
+    ) -> Result<BehaviourPolicy, SimError> {
         let spec = env.spec();
         let expert = match (quality, spec.params, cheetah) {
-            (Quality::Replay, _, _) => return Err(SimError::InvalidSetting { what: "quality", value: "replay".into(), expected: "a stage of a ReplayHistory (ReplayHistory::policy)" }),
+            (Quality::Replay, _, _) => {
+                return Err(SimError::InvalidSetting {
+                    what: "quality",
+                    value: "replay".into(),
+                    expected: "a stage of a ReplayHistory (ReplayHistory::policy)",
+                });
+            }
             (Quality::Random, _, _) => None,
             (_, TaskParams::Goal { goal, .. }, _) => Some(Expert::Reach { goal }),
-            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }, CheetahExpert::Mppi(mppi)) => Some(Expert::Mppi(Box::new(MppiExpert::new(env, mppi.clone(), seed ^ 0x6d70_7069)?))),
-            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }, CheetahExpert::Sac) | (_, TaskParams::Angle { .. }, _) => Some(Expert::Sac(Box::new(SacPolicy::load(&expert_policy_path(spec.suite), spec.suite)?))),
+            (
+                _,
+                TaskParams::Direction { .. } | TaskParams::Velocity { .. },
+                CheetahExpert::Mppi(mppi),
+            ) => Some(Expert::Mppi(Box::new(MppiExpert::new(
+                env,
+                mppi.clone(),
+                seed ^ 0x6d70_7069,
+            )?))),
+            (_, TaskParams::Direction { .. } | TaskParams::Velocity { .. }, CheetahExpert::Sac)
+            | (_, TaskParams::Angle { .. }, _) => Some(Expert::Sac(Box::new(SacPolicy::load(
+                &expert_policy_path(spec.suite),
+                spec.suite,
+            )?))),
         };
         let random_share = match quality {
             Quality::Expert => 0.0,
             Quality::Medium => medium_random_share(spec.suite),
             Quality::Random | Quality::Replay => 1.0,
         };
-        Ok(BehaviourPolicy { quality, random_share, expert, act_dim: spec.act_dim, rng: ChaCha8Rng::seed_from_u64(seed) })
+        Ok(BehaviourPolicy {
+            quality,
+            random_share,
+            expert,
+            act_dim: spec.act_dim,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        })
     }
 
     pub fn quality(&self) -> Quality {
@@ -190,9 +235,15 @@ impl BehaviourPolicy {
         let expert = match &self.expert {
             None => serde_json::json!(null),
             Some(Expert::Mppi(mppi)) => serde_json::json!({ "mppi": mppi.config() }),
-            Some(Expert::Sac(sac)) => serde_json::json!({ "sac": { "training_steps": sac.steps(), "action": "the mean of the policy" } }),
-            Some(Expert::Snapshot(sac)) => serde_json::json!({ "sac": { "training_steps": sac.steps(), "action": "drawn from the policy" } }),
-            Some(Expert::Reach { .. }) => serde_json::json!("scripted reach expert: 5·(goal − hand), gripper 0"),
+            Some(Expert::Sac(sac)) => {
+                serde_json::json!({ "sac": { "training_steps": sac.steps(), "action": "the mean of the policy" } })
+            }
+            Some(Expert::Snapshot(sac)) => {
+                serde_json::json!({ "sac": { "training_steps": sac.steps(), "action": "drawn from the policy" } })
+            }
+            Some(Expert::Reach { .. }) => {
+                serde_json::json!("scripted reach expert: 5·(goal − hand), gripper 0")
+            }
         };
         serde_json::json!({ "expert": expert, "random_action_share": self.random_share })
     }
@@ -212,13 +263,19 @@ impl BehaviourPolicy {
             None => None,
             Some(Expert::Mppi(mppi)) => Some(mppi.act(env)),
             Some(Expert::Sac(sac)) => Some(sac.act(obs, &env.spec().params)?),
-            Some(Expert::Snapshot(sac)) => Some(sac.sample(obs, &env.spec().params, &mut self.rng)?),
-            Some(Expert::Reach { goal }) => Some(reach_expert_action([obs[0], obs[1], obs[2]], *goal).to_vec()),
+            Some(Expert::Snapshot(sac)) => {
+                Some(sac.sample(obs, &env.spec().params, &mut self.rng)?)
+            }
+            Some(Expert::Reach { goal }) => {
+                Some(reach_expert_action([obs[0], obs[1], obs[2]], *goal).to_vec())
+            }
         };
         let random_step = self.rng.random_bool(self.random_share);
         Ok(match expert {
             Some(action) if !random_step => action,
-            _ => (0..self.act_dim).map(|_| self.rng.random_range(-1.0..1.0)).collect(),
+            _ => (0..self.act_dim)
+                .map(|_| self.rng.random_range(-1.0..1.0))
+                .collect(),
         })
     }
 }
@@ -263,13 +320,23 @@ impl ReplayHistory {
     /// As [`ReplayHistory::load`], the snapshots read from `folder`.
     pub fn from_folder(suite: Suite, folder: &Path) -> Result<ReplayHistory, SimError> {
         let stages = if suite == Suite::Reach {
-            (0..REACH_REPLAY_STAGES).map(|i| ReplayStage::Scripted { random_share: 1.0 - i as f64 / (REACH_REPLAY_STAGES - 1) as f64 }).collect()
+            (0..REACH_REPLAY_STAGES)
+                .map(|i| ReplayStage::Scripted {
+                    random_share: 1.0 - i as f64 / (REACH_REPLAY_STAGES - 1) as f64,
+                })
+                .collect()
         } else {
             let found = crate::sac::snapshots(folder)?;
             for (_, path) in &found {
                 SacPolicy::load(path, suite)?;
             }
-            std::iter::once(ReplayStage::Warmup).chain(found.into_iter().map(|(step, path)| ReplayStage::Snapshot { step, path })).collect()
+            std::iter::once(ReplayStage::Warmup)
+                .chain(
+                    found
+                        .into_iter()
+                        .map(|(step, path)| ReplayStage::Snapshot { step, path }),
+                )
+                .collect()
         };
         Ok(ReplayHistory { suite, stages })
     }
@@ -288,13 +355,30 @@ impl ReplayHistory {
         let spec = env.spec();
         let (expert, random_share) = match &self.stages[stage] {
             ReplayStage::Warmup => (None, 1.0),
-            ReplayStage::Snapshot { path, .. } => (Some(Expert::Snapshot(Box::new(SacPolicy::load(path, spec.suite)?))), 0.0),
+            ReplayStage::Snapshot { path, .. } => (
+                Some(Expert::Snapshot(Box::new(SacPolicy::load(
+                    path, spec.suite,
+                )?))),
+                0.0,
+            ),
             ReplayStage::Scripted { random_share } => match spec.params {
                 TaskParams::Goal { goal, .. } => (Some(Expert::Reach { goal }), *random_share),
-                _ => return Err(SimError::InvalidSetting { what: "replay stage", value: "scripted".into(), expected: "a snapshot or the warm-up outside reach" }),
+                _ => {
+                    return Err(SimError::InvalidSetting {
+                        what: "replay stage",
+                        value: "scripted".into(),
+                        expected: "a snapshot or the warm-up outside reach",
+                    });
+                }
             },
         };
-        Ok(BehaviourPolicy { quality: Quality::Replay, random_share, expert, act_dim: spec.act_dim, rng: ChaCha8Rng::seed_from_u64(seed) })
+        Ok(BehaviourPolicy {
+            quality: Quality::Replay,
+            random_share,
+            expert,
+            act_dim: spec.act_dim,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        })
     }
 
     /// The whole history, for a replay file's metadata: what each stage is

@@ -2,7 +2,7 @@
 //! follows a mocap target moved by the action; the reward is a long-tail
 //! tolerance of the gripper's distance to the goal.
 
-use crate::env::{Physics, RewardTerms, FRAME_SKIP};
+use crate::env::{FRAME_SKIP, Physics, RewardTerms};
 
 /// Hand xyz, gripper gap, object position and quaternion padded to 14.
 pub const FRAME_LEN: usize = 18;
@@ -81,7 +81,11 @@ pub(crate) fn step(p: &mut Physics, action: &[f64], goal: [f64; 3]) -> RewardTer
     p.data.forward();
     let d = distance(tcp_center(p), goal);
     let in_place = long_tail_tolerance(d, TARGET_RADIUS, distance(HAND_INIT, goal));
-    RewardTerms::Reach { distance: d, in_place, success: d <= TARGET_RADIUS }
+    RewardTerms::Reach {
+        distance: d,
+        in_place,
+        success: d <= TARGET_RADIUS,
+    }
 }
 
 /// The point between the two finger tips.

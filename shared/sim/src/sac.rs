@@ -25,12 +25,12 @@ use rand_distr::StandardNormal;
 use safetensors::tensor::TensorView;
 use serde::{Deserialize, Serialize};
 
+use crate::SimError;
 use crate::assets::RobotModel;
 use crate::atomic::write_atomically;
 use crate::env::{Env, RewardTerms};
 use crate::mlp::{Grad, Mlp};
 use crate::suite::{Robot, Suite, TaskParams};
-use crate::SimError;
 
 /// The settings of a run; the defaults are CleanRL's for MuJoCo.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -87,7 +87,11 @@ impl SacConfig {
             checkpoint_every: 25_000,
             snapshot_every: default_snapshot_every(),
             eval_every: 20_000,
-            upright_weight: if suite.info().robot == Robot::Cheetah { 1.0 } else { 0.0 },
+            upright_weight: if suite.info().robot == Robot::Cheetah {
+                1.0
+            } else {
+                0.0
+            },
         }
     }
 }
@@ -137,13 +141,27 @@ enum GoalSpace {
 
 impl GoalSpace {
     fn of(suite: Suite) -> Result<GoalSpace, SimError> {
-        let goals = (0..suite.info().num_tasks).map(|i| suite.task(i)).collect::<Result<Vec<_>, _>>()?;
+        let goals = (0..suite.info().num_tasks)
+            .map(|i| suite.task(i))
+            .collect::<Result<Vec<_>, _>>()?;
         match goals[0] {
             TaskParams::Angle { .. } => Ok(GoalSpace::Angle),
             TaskParams::Direction { .. } => Ok(GoalSpace::Direction),
             TaskParams::Velocity { .. } => {
-                let velocities: Vec<f64> = goals.iter().filter_map(|g| if let TaskParams::Velocity { goal_vel } = g { Some(*goal_vel) } else { None }).collect();
-                Ok(GoalSpace::Velocity { low: velocities.iter().copied().fold(f64::INFINITY, f64::min), high: velocities.iter().copied().fold(f64::NEG_INFINITY, f64::max) })
+                let velocities: Vec<f64> = goals
+                    .iter()
+                    .filter_map(|g| {
+                        if let TaskParams::Velocity { goal_vel } = g {
+                            Some(*goal_vel)
+                        } else {
+                            None
+                        }
+                    })
+                    .collect();
+                Ok(GoalSpace::Velocity {
+                    low: velocities.iter().copied().fold(f64::INFINITY, f64::min),
+                    high: velocities.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                })
             }
             TaskParams::Goal { .. } => Err(SimError::InvalidSetting {
                 what: "SAC suite",
@@ -155,9 +173,15 @@ impl GoalSpace {
 
     fn draw(self, rng: &mut ChaCha8Rng) -> TaskParams {
         match self {
-            GoalSpace::Angle => TaskParams::Angle { theta: rng.random_range(0.0..std::f64::consts::TAU) },
-            GoalSpace::Direction => TaskParams::Direction { dir: if rng.random() { 1.0 } else { -1.0 } },
-            GoalSpace::Velocity { low, high } => TaskParams::Velocity { goal_vel: rng.random_range(low..=high) },
+            GoalSpace::Angle => TaskParams::Angle {
+                theta: rng.random_range(0.0..std::f64::consts::TAU),
+            },
+            GoalSpace::Direction => TaskParams::Direction {
+                dir: if rng.random() { 1.0 } else { -1.0 },
+            },
+            GoalSpace::Velocity { low, high } => TaskParams::Velocity {
+                goal_vel: rng.random_range(low..=high),
+            },
         }
     }
 }
@@ -189,16 +213,25 @@ impl Actor {
         let out = self.net.forward(x, grad)?;
         let mean = out.narrow(1, 0, self.act_dim)?;
         let squashed = out.narrow(1, self.act_dim, self.act_dim)?.tanh()?;
-        let log_std = squashed.affine(0.5 * (LOG_STD_MAX - LOG_STD_MIN), LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN))?;
+        let log_std = squashed.affine(
+            0.5 * (LOG_STD_MAX - LOG_STD_MIN),
+            LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN),
+        )?;
         Ok((mean, log_std))
     }
 
     /// Actions drawn with the standard normal `noise`, and their log-density
     /// (the Gaussian's, corrected for the tanh).
-    fn sample(&self, x: &Tensor, noise: &Tensor, grad: Grad) -> candle_core::Result<(Tensor, Tensor)> {
+    fn sample(
+        &self,
+        x: &Tensor,
+        noise: &Tensor,
+        grad: Grad,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
         let (mean, log_std) = self.mean_and_log_std(x, grad)?;
         let action = (mean + (log_std.exp()? * noise)?)?.tanh()?;
-        let gaussian = ((noise.sqr()? * -0.5)? - log_std)?.affine(1.0, -0.5 * (2.0 * std::f64::consts::PI).ln())?;
+        let gaussian = ((noise.sqr()? * -0.5)? - log_std)?
+            .affine(1.0, -0.5 * (2.0 * std::f64::consts::PI).ln())?;
         let squash = (action.sqr()?.affine(-1.0, 1.0 + 1e-6))?.log()?;
         let log_prob = (gaussian - squash)?.sum_keepdim(1)?;
         Ok((action, log_prob))
@@ -219,10 +252,21 @@ const ADAM_EPS: f32 = 1e-8;
 
 impl Adam {
     fn new(vars: &[&Var], lr: f64) -> Adam {
-        Adam { lr, step: 0, moments: vars.iter().map(|v| (vec![0.0; v.elem_count()], vec![0.0; v.elem_count()])).collect() }
+        Adam {
+            lr,
+            step: 0,
+            moments: vars
+                .iter()
+                .map(|v| (vec![0.0; v.elem_count()], vec![0.0; v.elem_count()]))
+                .collect(),
+        }
     }
 
-    fn update(&mut self, vars: &[&Var], grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
+    fn update(
+        &mut self,
+        vars: &[&Var],
+        grads: &candle_core::backprop::GradStore,
+    ) -> candle_core::Result<()> {
         self.step += 1;
         let (b1, b2) = ADAM_BETAS;
         let step_size = (self.lr / (1.0 - (b1 as f64).powi(self.step))) as f32;
@@ -324,8 +368,13 @@ impl ReplayBuffer {
     /// `n` transitions drawn uniformly, each with a goal drawn from the suite's.
     fn sample(&self, n: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<Batch> {
         let (d, a, width) = (self.obs_dim, self.act_dim, self.obs_dim + self.goal_dim);
-        let (mut inputs, mut next_inputs) = (Vec::with_capacity(n * width), Vec::with_capacity(n * width));
-        let (mut actions, mut rewards, mut terminals) = (Vec::with_capacity(n * a), Vec::with_capacity(n), Vec::with_capacity(n));
+        let (mut inputs, mut next_inputs) =
+            (Vec::with_capacity(n * width), Vec::with_capacity(n * width));
+        let (mut actions, mut rewards, mut terminals) = (
+            Vec::with_capacity(n * a),
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+        );
         for _ in 0..n {
             let i = rng.random_range(0..self.len);
             let goal = self.goals.draw(rng);
@@ -335,7 +384,10 @@ impl ReplayBuffer {
             next_inputs.extend_from_slice(&self.next_observations[i * d..(i + 1) * d]);
             next_inputs.extend(features.iter().map(|&x| x as f32));
             actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
-            let velocity = [self.velocities[2 * i] as f64, self.velocities[2 * i + 1] as f64];
+            let velocity = [
+                self.velocities[2 * i] as f64,
+                self.velocities[2 * i + 1] as f64,
+            ];
             rewards.push(self.base_rewards[i] + goal_reward(&goal, velocity) as f32);
             terminals.push(self.terminals[i]);
         }
@@ -350,18 +402,36 @@ impl ReplayBuffer {
 }
 
 fn normal(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
-    (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+    (0..n)
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect()
 }
 
 /// What a running training reports.
 #[derive(Debug, Clone)]
 pub enum SacEvent {
     /// Every 1000 steps: the averages since the last report.
-    Progress { step: usize, total_steps: usize, steps_per_s: f64, q_loss: f64, actor_loss: f64, alpha: f64, episode_return: Option<f64> },
+    Progress {
+        step: usize,
+        total_steps: usize,
+        steps_per_s: f64,
+        q_loss: f64,
+        actor_loss: f64,
+        alpha: f64,
+        episode_return: Option<f64>,
+    },
     /// The deterministic policy's return on each test task.
-    Eval { step: usize, returns: Vec<(usize, f64)> },
-    Checkpoint { step: usize, path: PathBuf },
-    Resumed { step: usize },
+    Eval {
+        step: usize,
+        returns: Vec<(usize, f64)>,
+    },
+    Checkpoint {
+        step: usize,
+        path: PathBuf,
+    },
+    Resumed {
+        step: usize,
+    },
 }
 
 /// The learner: networks, optimisers and the replay buffer.
@@ -394,12 +464,19 @@ fn snapshot_name(step: usize) -> String {
 /// The policy snapshots in `folder` (a run's `snapshots/` or an installed
 /// history), by step; an error when there are none.
 pub fn snapshots(folder: &Path) -> Result<Vec<(usize, PathBuf)>, SimError> {
-    let missing = || SimError::MissingHistory { path: folder.to_path_buf() };
+    let missing = || SimError::MissingHistory {
+        path: folder.to_path_buf(),
+    };
     let entries = std::fs::read_dir(folder).map_err(|_| missing())?;
     let mut found = Vec::new();
     for entry in entries.flatten() {
         let path = entry.path();
-        let step = path.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("policy-")?.strip_suffix(".safetensors")?.parse().ok());
+        let step = path.file_name().and_then(|n| n.to_str()).and_then(|n| {
+            n.strip_prefix("policy-")?
+                .strip_suffix(".safetensors")?
+                .parse()
+                .ok()
+        });
         if let Some(step) = step {
             found.push((step, path));
         }
@@ -417,12 +494,21 @@ pub fn snapshots(folder: &Path) -> Result<Vec<(usize, PathBuf)>, SimError> {
 pub fn install_snapshots(run_dir: &Path, folder: &Path) -> Result<usize, SimError> {
     let found = snapshots(&run_dir.join(SNAPSHOT_DIR))?;
     for (_, stale) in snapshots(folder).unwrap_or_default() {
-        std::fs::remove_file(&stale).map_err(|source| SimError::Write { path: stale, source })?;
+        std::fs::remove_file(&stale).map_err(|source| SimError::Write {
+            path: stale,
+            source,
+        })?;
     }
     for (step, path) in &found {
-        let bytes = std::fs::read(path).map_err(|e| SimError::BadCheckpoint { path: path.clone(), reason: e.to_string() })?;
+        let bytes = std::fs::read(path).map_err(|e| SimError::BadCheckpoint {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
         let target = folder.join(snapshot_name(*step));
-        write_atomically(&target, &bytes).map_err(|source| SimError::Write { path: target, source })?;
+        write_atomically(&target, &bytes).map_err(|source| SimError::Write {
+            path: target,
+            source,
+        })?;
     }
     Ok(found.len())
 }
@@ -437,14 +523,31 @@ impl Sac {
         let info = config.suite.info();
         let input = info.obs_dim + buffer.goal_dim;
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-        let actor = Actor { net: Mlp::new(input, config.hidden, 2 * info.act_dim, &mut rng)?, act_dim: info.act_dim };
-        let q = [Mlp::new(input + info.act_dim, config.hidden, 1, &mut rng)?, Mlp::new(input + info.act_dim, config.hidden, 1, &mut rng)?];
+        let actor = Actor {
+            net: Mlp::new(input, config.hidden, 2 * info.act_dim, &mut rng)?,
+            act_dim: info.act_dim,
+        };
+        let q = [
+            Mlp::new(input + info.act_dim, config.hidden, 1, &mut rng)?,
+            Mlp::new(input + info.act_dim, config.hidden, 1, &mut rng)?,
+        ];
         let q_target = [q[0].copy()?, q[1].copy()?];
         let log_alpha = Var::zeros(1, DType::F32, &Device::Cpu)?;
         let actor_opt = Adam::new(&[&actor.net.theta], config.policy_lr);
         let q_opt = Adam::new(&q_vars(&q), config.q_lr);
         let alpha_opt = Adam::new(&[&log_alpha], config.q_lr);
-        Ok(Sac { config, actor, q, q_target, log_alpha, actor_opt, q_opt, alpha_opt, buffer, step: 0 })
+        Ok(Sac {
+            config,
+            actor,
+            q,
+            q_target,
+            log_alpha,
+            actor_opt,
+            q_opt,
+            alpha_opt,
+            buffer,
+            step: 0,
+        })
     }
 
     fn alpha(&self) -> candle_core::Result<f64> {
@@ -458,15 +561,26 @@ impl Sac {
         let batch = self.buffer.sample(n, rng)?;
         let alpha = self.alpha()?;
         let next_noise = Tensor::from_vec(normal(n * a, rng), (n, a), &Device::Cpu)?;
-        let (next_action, next_log_prob) = self.actor.sample(&batch.next_inputs, &next_noise, Grad::Constant)?;
+        let (next_action, next_log_prob) =
+            self.actor
+                .sample(&batch.next_inputs, &next_noise, Grad::Constant)?;
         let next_pair = Tensor::cat(&[&batch.next_inputs, &next_action], 1)?;
-        let next_q = self.q_target[0].forward(&next_pair, Grad::Constant)?.minimum(&self.q_target[1].forward(&next_pair, Grad::Constant)?)?;
+        let next_q = self.q_target[0]
+            .forward(&next_pair, Grad::Constant)?
+            .minimum(&self.q_target[1].forward(&next_pair, Grad::Constant)?)?;
         let soft_value = (next_q - (next_log_prob * alpha)?)?;
         let not_terminal = batch.terminals.affine(-1.0, 1.0)?;
-        let target = (batch.rewards + (not_terminal * soft_value)?.affine(self.config.gamma, 0.0)?)?.detach();
+        let target = (batch.rewards
+            + (not_terminal * soft_value)?.affine(self.config.gamma, 0.0)?)?
+        .detach();
 
         let pair = Tensor::cat(&[&batch.inputs, &batch.actions], 1)?;
-        let q_loss = ((self.q[0].forward(&pair, Grad::Track)? - &target)?.sqr()?.mean_all()? + (self.q[1].forward(&pair, Grad::Track)? - &target)?.sqr()?.mean_all()?)?;
+        let q_loss = ((self.q[0].forward(&pair, Grad::Track)? - &target)?
+            .sqr()?
+            .mean_all()?
+            + (self.q[1].forward(&pair, Grad::Track)? - &target)?
+                .sqr()?
+                .mean_all()?)?;
         let grads = q_loss.backward()?;
         self.q_opt.update(&q_vars(&self.q), &grads)?;
         let q_loss = q_loss.to_scalar::<f32>()? as f64;
@@ -477,7 +591,9 @@ impl Sac {
                 let noise = Tensor::from_vec(normal(n * a, rng), (n, a), &Device::Cpu)?;
                 let (action, log_prob) = self.actor.sample(&batch.inputs, &noise, Grad::Track)?;
                 let pair = Tensor::cat(&[&batch.inputs, &action], 1)?;
-                let q = self.q[0].forward(&pair, Grad::Constant)?.minimum(&self.q[1].forward(&pair, Grad::Constant)?)?;
+                let q = self.q[0]
+                    .forward(&pair, Grad::Constant)?
+                    .minimum(&self.q[1].forward(&pair, Grad::Constant)?)?;
                 let loss = ((&log_prob * self.alpha()?)? - q)?.mean_all()?;
                 let grads = loss.backward()?;
                 self.actor_opt.update(&[&self.actor.net.theta], &grads)?;
@@ -485,7 +601,8 @@ impl Sac {
 
                 let target_entropy = -(a as f64);
                 let entropy_gap = log_prob.detach().affine(1.0, target_entropy)?.mean_all()?;
-                let alpha_loss = (self.log_alpha.as_tensor().broadcast_mul(&entropy_gap)? * -1.0)?.sum_all()?;
+                let alpha_loss =
+                    (self.log_alpha.as_tensor().broadcast_mul(&entropy_gap)? * -1.0)?.sum_all()?;
                 let grads = alpha_loss.backward()?;
                 self.alpha_opt.update(&[&self.log_alpha], &grads)?;
             }
@@ -493,7 +610,9 @@ impl Sac {
 
         for (online, target) in self.q.iter().zip(self.q_target.iter()) {
             let (v, t) = (online.theta.as_tensor(), target.theta.as_tensor());
-            target.theta.set(&((v * self.config.tau)? + (t * (1.0 - self.config.tau))?)?)?;
+            target
+                .theta
+                .set(&((v * self.config.tau)? + (t * (1.0 - self.config.tau))?)?)?;
         }
         Ok((q_loss, actor_loss))
     }
@@ -501,7 +620,11 @@ impl Sac {
     /// Trains until `total_steps`, checkpointing into `dir` (resuming from
     /// its checkpoint if there is one) and writing the policy to
     /// `dir/policy.safetensors` at every checkpoint.
-    pub fn train(config: SacConfig, dir: &Path, on_event: &dyn Fn(SacEvent)) -> Result<PathBuf, SimError> {
+    pub fn train(
+        config: SacConfig,
+        dir: &Path,
+        on_event: &dyn Fn(SacEvent),
+    ) -> Result<PathBuf, SimError> {
         crate::heap::keep_tensors_on_the_heap();
         let checkpoint = dir.join(CHECKPOINT_FILE);
         let mut sac = if checkpoint.exists() {
@@ -521,17 +644,26 @@ impl Sac {
         let model = RobotModel::load(info.robot)?;
         // Noise and tasks depend on where the run (re)starts, so a resumed
         // run is reproducible from its checkpoint.
-        let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed ^ (self.step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
-        let mut envs: Vec<Worker> = (0..self.config.envs).map(|_| Worker::start(&model, suite, &mut rng)).collect::<Result<_, _>>()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            self.config.seed ^ (self.step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        );
+        let mut envs: Vec<Worker> = (0..self.config.envs)
+            .map(|_| Worker::start(&model, suite, &mut rng))
+            .collect::<Result<_, _>>()?;
         let mut meter = Meter::new(self.step);
         while self.step < self.config.total_steps {
             for worker in &mut envs {
                 let action = if self.step < self.config.learning_starts {
-                    (0..info.act_dim).map(|_| rng.random_range(-1.0f32..1.0)).collect()
+                    (0..info.act_dim)
+                        .map(|_| rng.random_range(-1.0f32..1.0))
+                        .collect()
                 } else {
-                    self.act(&worker.input(), Some(&mut rng)).map_err(candle_error)?
+                    self.act(&worker.input(), Some(&mut rng))
+                        .map_err(candle_error)?
                 };
-                if let Some(finished) = worker.step(&action, &mut self.buffer, &model, &self.config, &mut rng)? {
+                if let Some(finished) =
+                    worker.step(&action, &mut self.buffer, &model, &self.config, &mut rng)?
+                {
                     meter.returns.push(finished);
                 }
                 self.step += 1;
@@ -540,20 +672,36 @@ impl Sac {
                     meter.add(q_loss, actor_loss);
                 }
                 if self.step.is_multiple_of(1000) {
-                    on_event(meter.report(self.step, self.config.total_steps, self.alpha().map_err(candle_error)?));
+                    on_event(meter.report(
+                        self.step,
+                        self.config.total_steps,
+                        self.alpha().map_err(candle_error)?,
+                    ));
                 }
-                if self.step.is_multiple_of(self.config.eval_every) || self.step == self.config.total_steps {
+                if self.step.is_multiple_of(self.config.eval_every)
+                    || self.step == self.config.total_steps
+                {
                     let returns = self.evaluate(&model, &suite.test_tasks(), self.config.seed)?;
-                    on_event(SacEvent::Eval { step: self.step, returns });
+                    on_event(SacEvent::Eval {
+                        step: self.step,
+                        returns,
+                    });
                 }
-                if self.step.is_multiple_of(self.config.snapshot_every) || self.step == self.config.total_steps {
+                if self.step.is_multiple_of(self.config.snapshot_every)
+                    || self.step == self.config.total_steps
+                {
                     self.policy().save(&snapshot_path(dir, self.step))?;
                 }
-                if self.step.is_multiple_of(self.config.checkpoint_every) || self.step == self.config.total_steps {
+                if self.step.is_multiple_of(self.config.checkpoint_every)
+                    || self.step == self.config.total_steps
+                {
                     let path = dir.join(CHECKPOINT_FILE);
                     self.save_checkpoint(&path)?;
                     self.policy().save(&dir.join(POLICY_FILE))?;
-                    on_event(SacEvent::Checkpoint { step: self.step, path });
+                    on_event(SacEvent::Checkpoint {
+                        step: self.step,
+                        path,
+                    });
                 }
                 if self.step >= self.config.total_steps {
                     break;
@@ -569,7 +717,11 @@ impl Sac {
         let x = Tensor::from_slice(input, (1, input.len()), &Device::Cpu)?;
         let action = match rng {
             Some(rng) => {
-                let noise = Tensor::from_vec(normal(self.actor.act_dim, rng), (1, self.actor.act_dim), &Device::Cpu)?;
+                let noise = Tensor::from_vec(
+                    normal(self.actor.act_dim, rng),
+                    (1, self.actor.act_dim),
+                    &Device::Cpu,
+                )?;
                 self.actor.sample(&x, &noise, Grad::Constant)?.0
             }
             None => self.actor.mean_and_log_std(&x, Grad::Constant)?.0.tanh()?,
@@ -577,22 +729,55 @@ impl Sac {
         action.flatten_all()?.to_vec1()
     }
 
-    fn evaluate(&self, model: &Arc<RobotModel>, tasks: &[usize], seed: u64) -> Result<Vec<(usize, f64)>, SimError> {
+    fn evaluate(
+        &self,
+        model: &Arc<RobotModel>,
+        tasks: &[usize],
+        seed: u64,
+    ) -> Result<Vec<(usize, f64)>, SimError> {
         let policy = self.policy();
-        tasks.iter().map(|&task| Ok((task, policy.rollout(model, self.config.suite, task, seed)?.episode_return))).collect()
+        tasks
+            .iter()
+            .map(|&task| {
+                Ok((
+                    task,
+                    policy
+                        .rollout(model, self.config.suite, task, seed)?
+                        .episode_return,
+                ))
+            })
+            .collect()
     }
 
     /// The current deterministic policy, detached from training.
     pub fn policy(&self) -> SacPolicy {
-        let pieces = self.actor.net.pieces().expect("slicing the parameters on the CPU cannot fail");
-        let layers = pieces.chunks_exact(2).map(|p| (p[0].clone(), p[1].clone())).collect();
-        SacPolicy { suite: self.config.suite, act_dim: self.actor.act_dim, layers, steps: self.step }
+        let pieces = self
+            .actor
+            .net
+            .pieces()
+            .expect("slicing the parameters on the CPU cannot fail");
+        let layers = pieces
+            .chunks_exact(2)
+            .map(|p| (p[0].clone(), p[1].clone()))
+            .collect();
+        SacPolicy {
+            suite: self.config.suite,
+            act_dim: self.actor.act_dim,
+            layers,
+            steps: self.step,
+        }
     }
 
     /// The networks' parameters by checkpoint name: `<net>.<i>` for the
     /// pieces w0, b0, w1, b1, w2, b2 of each network.
     fn networks(&self) -> [(&'static str, &Mlp); 5] {
-        [("actor", &self.actor.net), ("q0", &self.q[0]), ("q1", &self.q[1]), ("q0_target", &self.q_target[0]), ("q1_target", &self.q_target[1])]
+        [
+            ("actor", &self.actor.net),
+            ("q0", &self.q[0]),
+            ("q1", &self.q[1]),
+            ("q0_target", &self.q_target[0]),
+            ("q1_target", &self.q_target[1]),
+        ]
     }
 
     fn named_tensors(&self) -> candle_core::Result<Vec<(String, Tensor)>> {
@@ -602,7 +787,10 @@ impl Sac {
                 named.push((format!("{prefix}.{i}"), piece));
             }
         }
-        named.push(("log_alpha.0".to_string(), self.log_alpha.as_detached_tensor()));
+        named.push((
+            "log_alpha.0".to_string(),
+            self.log_alpha.as_detached_tensor(),
+        ));
         Ok(named)
     }
 
@@ -616,7 +804,11 @@ impl Sac {
             .map(|(name, t)| Ok((name, t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?)))
             .collect::<candle_core::Result<_>>()
             .map_err(candle_error)?;
-        for (name, opt) in [("actor_opt", &self.actor_opt), ("q_opt", &self.q_opt), ("alpha_opt", &self.alpha_opt)] {
+        for (name, opt) in [
+            ("actor_opt", &self.actor_opt),
+            ("q_opt", &self.q_opt),
+            ("alpha_opt", &self.alpha_opt),
+        ] {
             for (i, (m, v)) in opt.moments.iter().enumerate() {
                 tensors.push((format!("{name}.m.{i}"), vec![m.len()], m.clone()));
                 tensors.push((format!("{name}.v.{i}"), vec![v.len()], v.clone()));
@@ -638,52 +830,91 @@ impl Sac {
             next_slot: b.next_slot,
             optimiser_steps: [self.actor_opt.step, self.q_opt.step, self.alpha_opt.step],
         };
-        let metadata = HashMap::from([("sac".to_string(), serde_json::to_string(&state).expect("plain data serialises"))]);
+        let metadata = HashMap::from([(
+            "sac".to_string(),
+            serde_json::to_string(&state).expect("plain data serialises"),
+        )]);
         write_f32_tensors(path, &tensors, metadata)
     }
 
     fn load_checkpoint(path: &Path, config: SacConfig) -> Result<Sac, SimError> {
-        let bad = |reason: String| SimError::BadCheckpoint { path: path.to_path_buf(), reason };
+        let bad = |reason: String| SimError::BadCheckpoint {
+            path: path.to_path_buf(),
+            reason,
+        };
         let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
         let state: CheckpointState = header
             .metadata()
             .as_ref()
             .and_then(|m| m.get("sac"))
             .ok_or_else(|| bad("no 'sac' metadata".into()))
             .and_then(|json| serde_json::from_str(json).map_err(|e| bad(e.to_string())))?;
-        let saved = CheckpointState { config: SacConfig { total_steps: config.total_steps, ..state.config.clone() }, ..state };
+        let saved = CheckpointState {
+            config: SacConfig {
+                total_steps: config.total_steps,
+                ..state.config.clone()
+            },
+            ..state
+        };
         if saved.config != config {
-            return Err(bad(format!("it was made with other settings ({:?}); delete its folder to start afresh, or rerun with those settings", state.config)));
+            return Err(bad(format!(
+                "it was made with other settings ({:?}); delete its folder to start afresh, or rerun with those settings",
+                state.config
+            )));
         }
         let file = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
         let mut sac = Sac::new(config)?;
         let get = |name: &str| -> Result<Vec<f32>, SimError> {
             let view = file.tensor(name).map_err(|e| bad(format!("{name}: {e}")))?;
-            Ok(view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+            Ok(view
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect())
         };
         let restore = |shape: &[usize], name: &str| -> Result<Vec<f32>, SimError> {
             let data = get(name)?;
             let expected: usize = shape.iter().product();
             if data.len() != expected {
-                return Err(bad(format!("{name} has {} values, expected {expected} ({shape:?})", data.len())));
+                return Err(bad(format!(
+                    "{name} has {} values, expected {expected} ({shape:?})",
+                    data.len()
+                )));
             }
             Ok(data)
         };
         for (prefix, net) in sac.networks() {
-            let pieces = net.dims.piece_shapes().iter().enumerate().map(|(i, shape)| restore(shape, &format!("{prefix}.{i}"))).collect::<Result<Vec<_>, _>>()?;
+            let pieces = net
+                .dims
+                .piece_shapes()
+                .iter()
+                .enumerate()
+                .map(|(i, shape)| restore(shape, &format!("{prefix}.{i}")))
+                .collect::<Result<Vec<_>, _>>()?;
             net.set_pieces(&pieces).map_err(candle_error)?;
         }
         let log_alpha = restore(&[1], "log_alpha.0")?;
-        sac.log_alpha.set(&Tensor::from_vec(log_alpha, 1, &Device::Cpu).map_err(candle_error)?).map_err(candle_error)?;
-        for (name, opt, step) in [("actor_opt", &mut sac.actor_opt, state.optimiser_steps[0]), ("q_opt", &mut sac.q_opt, state.optimiser_steps[1]), ("alpha_opt", &mut sac.alpha_opt, state.optimiser_steps[2])] {
+        sac.log_alpha
+            .set(&Tensor::from_vec(log_alpha, 1, &Device::Cpu).map_err(candle_error)?)
+            .map_err(candle_error)?;
+        for (name, opt, step) in [
+            ("actor_opt", &mut sac.actor_opt, state.optimiser_steps[0]),
+            ("q_opt", &mut sac.q_opt, state.optimiser_steps[1]),
+            ("alpha_opt", &mut sac.alpha_opt, state.optimiser_steps[2]),
+        ] {
             opt.step = step;
             for (i, (m, v)) in opt.moments.iter_mut().enumerate() {
                 for (kind, moment) in [("m", m), ("v", v)] {
                     let name = format!("{name}.{kind}.{i}");
                     let data = get(&name)?;
                     if data.len() != moment.len() {
-                        return Err(bad(format!("{name} has {} values, expected {}", data.len(), moment.len())));
+                        return Err(bad(format!(
+                            "{name} has {} values, expected {}",
+                            data.len(),
+                            moment.len()
+                        )));
                     }
                     *moment = data;
                 }
@@ -698,8 +929,17 @@ impl Sac {
         b.terminals = get("buffer.terminals")?;
         b.len = b.base_rewards.len();
         b.next_slot = state.next_slot;
-        let widths = [(&b.observations, b.obs_dim), (&b.next_observations, b.obs_dim), (&b.actions, b.act_dim), (&b.velocities, 2), (&b.terminals, 1)];
-        if widths.iter().any(|(data, width)| data.len() != b.len * width) {
+        let widths = [
+            (&b.observations, b.obs_dim),
+            (&b.next_observations, b.obs_dim),
+            (&b.actions, b.act_dim),
+            (&b.velocities, 2),
+            (&b.terminals, 1),
+        ];
+        if widths
+            .iter()
+            .any(|(data, width)| data.len() != b.len * width)
+        {
             return Err(bad("the replay buffer's arrays disagree in length".into()));
         }
         sac.step = state.step;
@@ -720,18 +960,48 @@ fn q_vars(q: &[Mlp; 2]) -> Vec<&Var> {
 }
 
 fn candle_error(e: candle_core::Error) -> SimError {
-    SimError::Candle { reason: e.to_string() }
+    SimError::Candle {
+        reason: e.to_string(),
+    }
 }
 
-fn write_f32_tensors(path: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)], metadata: HashMap<String, String>) -> Result<(), SimError> {
-    let bytes: Vec<(&str, Vec<usize>, Vec<u8>)> = tensors.iter().map(|(name, shape, data)| (name.as_str(), shape.clone(), data.iter().flat_map(|x| x.to_le_bytes()).collect())).collect();
+fn write_f32_tensors(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    metadata: HashMap<String, String>,
+) -> Result<(), SimError> {
+    let bytes: Vec<(&str, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(name, shape, data)| {
+            (
+                name.as_str(),
+                shape.clone(),
+                data.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            )
+        })
+        .collect();
     let views = bytes
         .iter()
-        .map(|(name, shape, data)| Ok((*name, TensorView::new(safetensors::Dtype::F32, shape.clone(), data)?)))
+        .map(|(name, shape, data)| {
+            Ok((
+                *name,
+                TensorView::new(safetensors::Dtype::F32, shape.clone(), data)?,
+            ))
+        })
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
-        .map_err(|e| SimError::BadCheckpoint { path: path.to_path_buf(), reason: e.to_string() })?;
-    let encoded = safetensors::serialize(views, Some(metadata)).map_err(|e| SimError::BadCheckpoint { path: path.to_path_buf(), reason: e.to_string() })?;
-    write_atomically(path, &encoded).map_err(|source| SimError::Write { path: path.to_path_buf(), source })
+        .map_err(|e| SimError::BadCheckpoint {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+    let encoded =
+        safetensors::serialize(views, Some(metadata)).map_err(|e| SimError::BadCheckpoint {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+    write_atomically(path, &encoded).map_err(|source| SimError::Write {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// One training environment: its task (redrawn every episode), its current
@@ -744,11 +1014,24 @@ struct Worker {
 }
 
 impl Worker {
-    fn start(model: &Arc<RobotModel>, suite: Suite, rng: &mut ChaCha8Rng) -> Result<Worker, SimError> {
-        let mut env = Env::with_model(model.clone(), suite, rng.random_range(0..suite.info().num_tasks))?;
+    fn start(
+        model: &Arc<RobotModel>,
+        suite: Suite,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Worker, SimError> {
+        let mut env = Env::with_model(
+            model.clone(),
+            suite,
+            rng.random_range(0..suite.info().num_tasks),
+        )?;
         let obs = env.reset(rng.random());
         let torso = env.body_names().iter().position(|name| name == "torso").ok_or_else(|| SimError::InvalidSetting { what: "SAC suite", value: suite.name().into(), expected: "a suite whose robot has a torso body (ant-dir, ant-dir-ood, cheetah-dir, cheetah-vel)" })?;
-        Ok(Worker { env, obs, torso, episode_return: 0.0 })
+        Ok(Worker {
+            env,
+            obs,
+            torso,
+            episode_return: 0.0,
+        })
     }
 
     fn input(&self) -> Vec<f32> {
@@ -758,7 +1041,14 @@ impl Worker {
     /// Steps with `action`, stores the transition (its reward less the goal's
     /// part, less the upright penalty); at the episode's end starts the next
     /// one and returns the finished return.
-    fn step(&mut self, action: &[f32], buffer: &mut ReplayBuffer, model: &Arc<RobotModel>, config: &SacConfig, rng: &mut ChaCha8Rng) -> Result<Option<f64>, SimError> {
+    fn step(
+        &mut self,
+        action: &[f32],
+        buffer: &mut ReplayBuffer,
+        model: &Arc<RobotModel>,
+        config: &SacConfig,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Option<f64>, SimError> {
         let before = self.env.body_positions()[self.torso];
         let action64: Vec<f64> = action.iter().map(|&a| a as f64).collect();
         let step = self.env.step(&action64)?;
@@ -771,11 +1061,25 @@ impl Worker {
                 [(after[0] - before[0]) / dt, (after[1] - before[1]) / dt]
             }
         };
-        let tilt = 1.0 - config.suite.info().robot.uprightness(&self.env.state().qpos);
-        let base_reward = step.reward - goal_reward(&self.env.spec().params, velocity) - config.upright_weight * tilt;
+        let tilt = 1.0
+            - config
+                .suite
+                .info()
+                .robot
+                .uprightness(&self.env.state().qpos);
+        let base_reward = step.reward
+            - goal_reward(&self.env.spec().params, velocity)
+            - config.upright_weight * tilt;
         let obs: Vec<f32> = self.obs.iter().map(|&x| x as f32).collect();
         let next_obs: Vec<f32> = step.obs.iter().map(|&x| x as f32).collect();
-        buffer.push(&Transition { obs: &obs, action, base_reward: base_reward as f32, velocity: [velocity[0] as f32, velocity[1] as f32], next_obs: &next_obs, terminal: step.terminated });
+        buffer.push(&Transition {
+            obs: &obs,
+            action,
+            base_reward: base_reward as f32,
+            velocity: [velocity[0] as f32, velocity[1] as f32],
+            next_obs: &next_obs,
+            terminal: step.terminated,
+        });
         self.episode_return += step.reward;
         if !(step.terminated || step.truncated) {
             self.obs = step.obs;
@@ -802,7 +1106,13 @@ struct Meter {
 
 impl Meter {
     fn new(step: usize) -> Meter {
-        Meter { since: Instant::now(), since_step: step, q_losses: Vec::new(), actor_losses: Vec::new(), returns: Vec::new() }
+        Meter {
+            since: Instant::now(),
+            since_step: step,
+            q_losses: Vec::new(),
+            actor_losses: Vec::new(),
+            returns: Vec::new(),
+        }
     }
 
     fn add(&mut self, q_loss: f64, actor_loss: Option<f64>) {
@@ -811,7 +1121,13 @@ impl Meter {
     }
 
     fn report(&mut self, step: usize, total_steps: usize, alpha: f64) -> SacEvent {
-        let mean = |v: &[f64]| if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 };
+        let mean = |v: &[f64]| {
+            if v.is_empty() {
+                f64::NAN
+            } else {
+                v.iter().sum::<f64>() / v.len() as f64
+            }
+        };
         let event = SacEvent::Progress {
             step,
             total_steps,
@@ -866,14 +1182,32 @@ impl SacPolicy {
     /// The action for observation `obs` in the task of `params`: the
     /// policy's mean.
     pub fn act(&self, obs: &[f64], params: &TaskParams) -> Result<Vec<f64>, SimError> {
-        let mean = || self.forward(obs, params)?.narrow(1, 0, self.act_dim)?.tanh()?.flatten_all()?.to_vec1::<f32>();
-        Ok(mean().map_err(candle_error)?.into_iter().map(f64::from).collect())
+        let mean = || {
+            self.forward(obs, params)?
+                .narrow(1, 0, self.act_dim)?
+                .tanh()?
+                .flatten_all()?
+                .to_vec1::<f32>()
+        };
+        Ok(mean()
+            .map_err(candle_error)?
+            .into_iter()
+            .map(f64::from)
+            .collect())
     }
 
     /// An action drawn from the policy as the learner explored with it:
     /// tanh of the Gaussian with the network's mean and standard deviation.
-    pub fn sample(&self, obs: &[f64], params: &TaskParams, rng: &mut ChaCha8Rng) -> Result<Vec<f64>, SimError> {
-        let out = self.forward(obs, params).and_then(|h| h.flatten_all()?.to_vec1::<f32>()).map_err(candle_error)?;
+    pub fn sample(
+        &self,
+        obs: &[f64],
+        params: &TaskParams,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<f64>, SimError> {
+        let out = self
+            .forward(obs, params)
+            .and_then(|h| h.flatten_all()?.to_vec1::<f32>())
+            .map_err(candle_error)?;
         let (mean, raw) = out.split_at(self.act_dim);
         let half_range = 0.5 * (LOG_STD_MAX - LOG_STD_MIN);
         Ok(mean
@@ -901,7 +1235,13 @@ impl SacPolicy {
     }
 
     /// One episode of `task` from reset seed `seed`.
-    pub fn rollout(&self, model: &Arc<RobotModel>, suite: Suite, task: usize, seed: u64) -> Result<EpisodeStats, SimError> {
+    pub fn rollout(
+        &self,
+        model: &Arc<RobotModel>,
+        suite: Suite,
+        task: usize,
+        seed: u64,
+    ) -> Result<EpisodeStats, SimError> {
         let mut env = Env::with_model(model.clone(), suite, task)?;
         let mut obs = env.reset(seed);
         let (mut total, mut steps, mut upright) = (0.0, 0, 0);
@@ -913,7 +1253,12 @@ impl SacPolicy {
                 upright += 1;
             }
             if step.terminated || step.truncated {
-                return Ok(EpisodeStats { episode_return: total, steps, upright_share: upright as f64 / steps as f64, terminated: step.terminated });
+                return Ok(EpisodeStats {
+                    episode_return: total,
+                    steps,
+                    upright_share: upright as f64 / steps as f64,
+                    terminated: step.terminated,
+                });
             }
             obs = step.obs;
         }
@@ -923,30 +1268,58 @@ impl SacPolicy {
         let mut tensors = Vec::new();
         for (i, (w, b)) in self.layers.iter().enumerate() {
             for (kind, t) in [("w", w), ("b", b)] {
-                let data = t.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(candle_error)?;
+                let data = t
+                    .flatten_all()
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .map_err(candle_error)?;
                 tensors.push((format!("actor.{i}.{kind}"), t.dims().to_vec(), data));
             }
         }
-        let metadata = PolicyMetadata { suite: self.suite, act_dim: self.act_dim, steps: self.steps };
-        write_f32_tensors(path, &tensors, HashMap::from([("sac_policy".to_string(), serde_json::to_string(&metadata).expect("plain data serialises"))]))
+        let metadata = PolicyMetadata {
+            suite: self.suite,
+            act_dim: self.act_dim,
+            steps: self.steps,
+        };
+        write_f32_tensors(
+            path,
+            &tensors,
+            HashMap::from([(
+                "sac_policy".to_string(),
+                serde_json::to_string(&metadata).expect("plain data serialises"),
+            )]),
+        )
     }
 
     /// Loads a policy saved by [`SacPolicy::save`] and checks it fits `suite`.
     pub fn load(path: &Path, suite: Suite) -> Result<SacPolicy, SimError> {
-        let bad = |reason: String| SimError::BadCheckpoint { path: path.to_path_buf(), reason };
+        let bad = |reason: String| SimError::BadCheckpoint {
+            path: path.to_path_buf(),
+            reason,
+        };
         let bytes = std::fs::read(path).map_err(|e| match e.kind() {
-            std::io::ErrorKind::NotFound => SimError::MissingExpert { path: path.to_path_buf(), suite: suite.name() },
+            std::io::ErrorKind::NotFound => SimError::MissingExpert {
+                path: path.to_path_buf(),
+                suite: suite.name(),
+            },
             _ => bad(e.to_string()),
         })?;
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
         let metadata: PolicyMetadata = header
             .metadata()
             .as_ref()
             .and_then(|m| m.get("sac_policy"))
             .ok_or_else(|| bad("no 'sac_policy' metadata: not a policy file".into()))
-            .and_then(|json| serde_json::from_str(json).map_err(|e| bad(format!("metadata: {e}"))))?;
-        if expert_name(metadata.suite) != expert_name(suite) || metadata.act_dim != suite.info().act_dim {
-            return Err(bad(format!("it is a {} policy, not one for {}", metadata.suite, suite)));
+            .and_then(|json| {
+                serde_json::from_str(json).map_err(|e| bad(format!("metadata: {e}")))
+            })?;
+        if expert_name(metadata.suite) != expert_name(suite)
+            || metadata.act_dim != suite.info().act_dim
+        {
+            return Err(bad(format!(
+                "it is a {} policy, not one for {}",
+                metadata.suite, suite
+            )));
         }
         let file = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
         let mut layers = Vec::new();
@@ -955,28 +1328,48 @@ impl SacPolicy {
             let mut pair = Vec::new();
             for kind in ["w", "b"] {
                 let name = format!("actor.{i}.{kind}");
-                let view = file.tensor(&name).map_err(|e| bad(format!("{name}: {e}")))?;
+                let view = file
+                    .tensor(&name)
+                    .map_err(|e| bad(format!("{name}: {e}")))?;
                 if view.dtype() != safetensors::Dtype::F32 {
                     return Err(bad(format!("{name} is {:?}, expected F32", view.dtype())));
                 }
-                let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+                let data: Vec<f32> = view
+                    .data()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect();
                 if data.iter().any(|x| !x.is_finite()) {
                     return Err(bad(format!("{name} holds a non-finite value")));
                 }
-                pair.push(Tensor::from_vec(data, view.shape(), &Device::Cpu).map_err(candle_error)?);
+                pair.push(
+                    Tensor::from_vec(data, view.shape(), &Device::Cpu).map_err(candle_error)?,
+                );
             }
             let (w, b) = (pair.remove(0), pair.remove(0));
             let dims = w.dims().to_vec();
             if dims.len() != 2 || dims[0] != expected_inputs || b.dims() != [dims[1]] {
-                return Err(bad(format!("layer {i} has weights {:?} and bias {:?}, expected [{expected_inputs}, _] and [_]", dims, b.dims())));
+                return Err(bad(format!(
+                    "layer {i} has weights {:?} and bias {:?}, expected [{expected_inputs}, _] and [_]",
+                    dims,
+                    b.dims()
+                )));
             }
             expected_inputs = dims[1];
             layers.push((w, b));
         }
         if expected_inputs != 2 * metadata.act_dim {
-            return Err(bad(format!("the last layer has {expected_inputs} outputs, expected {}", 2 * metadata.act_dim)));
+            return Err(bad(format!(
+                "the last layer has {expected_inputs} outputs, expected {}",
+                2 * metadata.act_dim
+            )));
         }
-        Ok(SacPolicy { suite, act_dim: metadata.act_dim, layers, steps: metadata.steps })
+        Ok(SacPolicy {
+            suite,
+            act_dim: metadata.act_dim,
+            layers,
+            steps: metadata.steps,
+        })
     }
 }
 
@@ -989,38 +1382,76 @@ mod tests {
     /// in that task, once the upright penalty is added back.
     #[test]
     fn a_relabelled_transition_earns_what_the_environment_pays_for_that_goal() {
-        for (suite, other) in [(Suite::AntDir, 13), (Suite::CheetahDir, 1), (Suite::CheetahVel, 17)] {
+        for (suite, other) in [
+            (Suite::AntDir, 13),
+            (Suite::CheetahDir, 1),
+            (Suite::CheetahVel, 17),
+        ] {
             let robot = suite.info().robot;
             let model = RobotModel::load(robot).unwrap();
-            let config = SacConfig { upright_weight: 0.5, ..SacConfig::new(suite) };
+            let config = SacConfig {
+                upright_weight: 0.5,
+                ..SacConfig::new(suite)
+            };
             let mut rng = ChaCha8Rng::seed_from_u64(5);
             let mut buffer = ReplayBuffer::new(10, suite).unwrap();
             let mut worker = Worker::start(&model, suite, &mut rng).unwrap();
-            let action: Vec<f32> = (0..suite.info().act_dim).map(|i| (0.37 * i as f32).sin()).collect();
+            let action: Vec<f32> = (0..suite.info().act_dim)
+                .map(|i| (0.37 * i as f32).sin())
+                .collect();
             let num_tasks = suite.info().num_tasks;
-            let mut twin = Env::with_model(model.clone(), suite, (worker.env.spec().task + other) % num_tasks).unwrap();
+            let mut twin = Env::with_model(
+                model.clone(),
+                suite,
+                (worker.env.spec().task + other) % num_tasks,
+            )
+            .unwrap();
             twin.set_state(&worker.env.state()).unwrap();
-            worker.step(&action, &mut buffer, &model, &config, &mut rng).unwrap();
+            worker
+                .step(&action, &mut buffer, &model, &config, &mut rng)
+                .unwrap();
             let action64: Vec<f64> = action.iter().map(|&a| f64::from(a)).collect();
             let paid = twin.step(&action64).unwrap().reward;
             let velocity = [buffer.velocities[0] as f64, buffer.velocities[1] as f64];
             let penalty = 0.5 * (1.0 - robot.uprightness(&twin.state().qpos));
-            let relabelled = buffer.base_rewards[0] as f64 + goal_reward(&twin.spec().params, velocity) + penalty;
-            assert!((relabelled - paid).abs() < 1e-4, "{suite}: relabelled {relabelled}, paid {paid}");
+            let relabelled = buffer.base_rewards[0] as f64
+                + goal_reward(&twin.spec().params, velocity)
+                + penalty;
+            assert!(
+                (relabelled - paid).abs() < 1e-4,
+                "{suite}: relabelled {relabelled}, paid {paid}"
+            );
         }
     }
 
     #[test]
     fn relabelled_goals_cover_the_suite_and_reach_is_refused() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let GoalSpace::Velocity { low, high } = GoalSpace::of(Suite::CheetahVel).unwrap() else { panic!("cheetah-vel's goal is a velocity") };
+        let GoalSpace::Velocity { low, high } = GoalSpace::of(Suite::CheetahVel).unwrap() else {
+            panic!("cheetah-vel's goal is a velocity")
+        };
         assert_eq!((low, high), (0.075, 3.0));
-        let directions: Vec<f64> = (0..64).map(|_| match GoalSpace::of(Suite::CheetahDir).unwrap().draw(&mut rng) {
-            TaskParams::Direction { dir } => dir,
-            other => panic!("{other:?}"),
-        }).collect();
-        assert!(directions.iter().all(|d| d.abs() == 1.0) && directions.contains(&1.0) && directions.contains(&-1.0), "{directions:?}");
-        let Err(err) = Sac::new(SacConfig::new(Suite::Reach)) else { panic!("reach has no SAC expert") };
-        assert!(matches!(err, SimError::InvalidSetting { .. }) && err.to_string().contains("reach's expert is scripted"), "{err}");
+        let directions: Vec<f64> = (0..64)
+            .map(
+                |_| match GoalSpace::of(Suite::CheetahDir).unwrap().draw(&mut rng) {
+                    TaskParams::Direction { dir } => dir,
+                    other => panic!("{other:?}"),
+                },
+            )
+            .collect();
+        assert!(
+            directions.iter().all(|d| d.abs() == 1.0)
+                && directions.contains(&1.0)
+                && directions.contains(&-1.0),
+            "{directions:?}"
+        );
+        let Err(err) = Sac::new(SacConfig::new(Suite::Reach)) else {
+            panic!("reach has no SAC expert")
+        };
+        assert!(
+            matches!(err, SimError::InvalidSetting { .. })
+                && err.to_string().contains("reach's expert is scripted"),
+            "{err}"
+        );
     }
 }

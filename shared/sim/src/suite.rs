@@ -87,11 +87,61 @@ pub struct SuiteInfo {
 const REACH_TRAIN: &[usize] = &[1, 2, 3, 4, 5, 7, 8, 10, 11, 12, 13, 14, 17, 18, 19];
 
 const SUITES: [SuiteInfo; 5] = [
-    SuiteInfo { suite: Suite::CheetahDir, name: "cheetah-dir", robot: Robot::Cheetah, obs_dim: 20, act_dim: 6, horizon: 200, num_tasks: 2, train: Some(&[0, 1]), test: &[0, 1] },
-    SuiteInfo { suite: Suite::CheetahVel, name: "cheetah-vel", robot: Robot::Cheetah, obs_dim: 20, act_dim: 6, horizon: 200, num_tasks: 40, train: None, test: &[2, 7, 15, 23, 26] },
-    SuiteInfo { suite: Suite::AntDir, name: "ant-dir", robot: Robot::Ant, obs_dim: 27, act_dim: 8, horizon: 200, num_tasks: 50, train: None, test: &[6, 17, 23, 30, 41] },
-    SuiteInfo { suite: Suite::AntDirOod, name: "ant-dir-ood", robot: Robot::Ant, obs_dim: 27, act_dim: 8, horizon: 200, num_tasks: 50, train: Some(&[8, 13, 16, 20, 22, 26, 32, 37]), test: &[1, 4, 41] },
-    SuiteInfo { suite: Suite::Reach, name: "reach", robot: Robot::Sawyer, obs_dim: 39, act_dim: 4, horizon: 500, num_tasks: 50, train: Some(REACH_TRAIN), test: &[6, 9, 15, 16, 20] },
+    SuiteInfo {
+        suite: Suite::CheetahDir,
+        name: "cheetah-dir",
+        robot: Robot::Cheetah,
+        obs_dim: 20,
+        act_dim: 6,
+        horizon: 200,
+        num_tasks: 2,
+        train: Some(&[0, 1]),
+        test: &[0, 1],
+    },
+    SuiteInfo {
+        suite: Suite::CheetahVel,
+        name: "cheetah-vel",
+        robot: Robot::Cheetah,
+        obs_dim: 20,
+        act_dim: 6,
+        horizon: 200,
+        num_tasks: 40,
+        train: None,
+        test: &[2, 7, 15, 23, 26],
+    },
+    SuiteInfo {
+        suite: Suite::AntDir,
+        name: "ant-dir",
+        robot: Robot::Ant,
+        obs_dim: 27,
+        act_dim: 8,
+        horizon: 200,
+        num_tasks: 50,
+        train: None,
+        test: &[6, 17, 23, 30, 41],
+    },
+    SuiteInfo {
+        suite: Suite::AntDirOod,
+        name: "ant-dir-ood",
+        robot: Robot::Ant,
+        obs_dim: 27,
+        act_dim: 8,
+        horizon: 200,
+        num_tasks: 50,
+        train: Some(&[8, 13, 16, 20, 22, 26, 32, 37]),
+        test: &[1, 4, 41],
+    },
+    SuiteInfo {
+        suite: Suite::Reach,
+        name: "reach",
+        robot: Robot::Sawyer,
+        obs_dim: 39,
+        act_dim: 4,
+        horizon: 500,
+        num_tasks: 50,
+        train: Some(REACH_TRAIN),
+        test: &[6, 9, 15, 16, 20],
+    },
 ];
 
 /// Reach goals and object positions are drawn once from this seed, so every
@@ -105,10 +155,19 @@ const REACH_OBJECT_HIGH: [f64; 3] = [0.1, 0.7, 0.02];
 const REACH_MIN_GOAL_OBJECT_XY: f64 = 0.15;
 
 impl Suite {
-    pub const ALL: [Suite; 5] = [Suite::CheetahDir, Suite::CheetahVel, Suite::AntDir, Suite::AntDirOod, Suite::Reach];
+    pub const ALL: [Suite; 5] = [
+        Suite::CheetahDir,
+        Suite::CheetahVel,
+        Suite::AntDir,
+        Suite::AntDirOod,
+        Suite::Reach,
+    ];
 
     pub fn info(self) -> &'static SuiteInfo {
-        SUITES.iter().find(|s| s.suite == self).expect("every suite has an entry in SUITES")
+        SUITES
+            .iter()
+            .find(|s| s.suite == self)
+            .expect("every suite has an entry in SUITES")
     }
 
     pub fn name(self) -> &'static str {
@@ -118,7 +177,15 @@ impl Suite {
     /// Checks a task index against the suite.
     pub fn check_task(self, index: usize) -> Result<(), SimError> {
         let count = self.info().num_tasks;
-        if index < count { Ok(()) } else { Err(SimError::UnknownTask { suite: self.name(), index, count }) }
+        if index < count {
+            Ok(())
+        } else {
+            Err(SimError::UnknownTask {
+                suite: self.name(),
+                index,
+                count,
+            })
+        }
     }
 
     /// The parameters of task `index`.
@@ -126,9 +193,15 @@ impl Suite {
         self.check_task(index)?;
         let i = index as f64;
         Ok(match self {
-            Suite::CheetahDir => TaskParams::Direction { dir: if index == 0 { 1.0 } else { -1.0 } },
-            Suite::CheetahVel => TaskParams::Velocity { goal_vel: 0.075 * (i + 1.0) },
-            Suite::AntDir | Suite::AntDirOod => TaskParams::Angle { theta: 2.0 * PI * i / 50.0 },
+            Suite::CheetahDir => TaskParams::Direction {
+                dir: if index == 0 { 1.0 } else { -1.0 },
+            },
+            Suite::CheetahVel => TaskParams::Velocity {
+                goal_vel: 0.075 * (i + 1.0),
+            },
+            Suite::AntDir | Suite::AntDirOod => TaskParams::Angle {
+                theta: 2.0 * PI * i / 50.0,
+            },
             Suite::Reach => reach_tasks()[index],
         })
     }
@@ -137,7 +210,9 @@ impl Suite {
         let info = self.info();
         match info.train {
             Some(train) => train.to_vec(),
-            None => (0..info.num_tasks).filter(|t| !info.test.contains(t)).collect(),
+            None => (0..info.num_tasks)
+                .filter(|t| !info.test.contains(t))
+                .collect(),
         }
     }
 
@@ -149,14 +224,22 @@ impl Suite {
 fn reach_tasks() -> Vec<TaskParams> {
     let mut rng = ChaCha8Rng::seed_from_u64(REACH_TASK_SEED);
     let mut draw = |low: [f64; 3], high: [f64; 3]| -> [f64; 3] {
-        std::array::from_fn(|k| if low[k] == high[k] { low[k] } else { rng.random_range(low[k]..high[k]) })
+        std::array::from_fn(|k| {
+            if low[k] == high[k] {
+                low[k]
+            } else {
+                rng.random_range(low[k]..high[k])
+            }
+        })
     };
     (0..Suite::Reach.info().num_tasks)
-        .map(|_| loop {
-            let object = draw(REACH_OBJECT_LOW, REACH_OBJECT_HIGH);
-            let goal = draw(REACH_GOAL_LOW, REACH_GOAL_HIGH);
-            if (object[0] - goal[0]).hypot(object[1] - goal[1]) >= REACH_MIN_GOAL_OBJECT_XY {
-                break TaskParams::Goal { goal, object };
+        .map(|_| {
+            loop {
+                let object = draw(REACH_OBJECT_LOW, REACH_OBJECT_HIGH);
+                let goal = draw(REACH_GOAL_LOW, REACH_GOAL_HIGH);
+                if (object[0] - goal[0]).hypot(object[1] - goal[1]) >= REACH_MIN_GOAL_OBJECT_XY {
+                    break TaskParams::Goal { goal, object };
+                }
             }
         })
         .collect()
@@ -172,9 +255,12 @@ impl FromStr for Suite {
     type Err = SimError;
 
     fn from_str(name: &str) -> Result<Self, SimError> {
-        Suite::ALL.into_iter().find(|s| s.name() == name).ok_or_else(|| SimError::UnknownSuite {
-            name: name.to_string(),
-            known: Suite::ALL.map(Suite::name).join(", "),
-        })
+        Suite::ALL
+            .into_iter()
+            .find(|s| s.name() == name)
+            .ok_or_else(|| SimError::UnknownSuite {
+                name: name.to_string(),
+                known: Suite::ALL.map(Suite::name).join(", "),
+            })
     }
 }

@@ -11,7 +11,13 @@ use pd_sim::{BatchEnv, Env, Suite};
 /// from the same seeds with the same actions, for `steps` steps; resets an
 /// environment (with its seed) wherever its episode ended. Returns how many
 /// episodes terminated and how many were truncated.
-fn assert_batch_matches_single(suite: Suite, tasks: &[usize], threads: usize, steps: usize, action_scale: f64) -> (usize, usize) {
+fn assert_batch_matches_single(
+    suite: Suite,
+    tasks: &[usize],
+    threads: usize,
+    steps: usize,
+    action_scale: f64,
+) -> (usize, usize) {
     let info = suite.info();
     let (n, obs_dim, act_dim) = (tasks.len(), info.obs_dim, info.act_dim);
     let seeds: Vec<u64> = (0..n as u64).map(|i| 100 + 7 * i).collect();
@@ -22,8 +28,17 @@ fn assert_batch_matches_single(suite: Suite, tasks: &[usize], threads: usize, st
     let mut batch_obs = vec![0.0; n * obs_dim];
     batch.reset(&seeds, &mut batch_obs).unwrap();
     for (i, env) in singles.iter_mut().enumerate() {
-        assert_eq!(&batch_obs[i * obs_dim..(i + 1) * obs_dim], &env.reset(seeds[i])[..], "{suite}: env {i} after reset");
-        assert_eq!(batch.spec(i).task, tasks[i], "{suite}: env {i} is not task {}", tasks[i]);
+        assert_eq!(
+            &batch_obs[i * obs_dim..(i + 1) * obs_dim],
+            &env.reset(seeds[i])[..],
+            "{suite}: env {i} after reset"
+        );
+        assert_eq!(
+            batch.spec(i).task,
+            tasks[i],
+            "{suite}: env {i} is not task {}",
+            tasks[i]
+        );
     }
 
     let mut actions = Actions::new(suite as u64 + 1);
@@ -33,12 +48,22 @@ fn assert_batch_matches_single(suite: Suite, tasks: &[usize], threads: usize, st
         let outcomes = batch.step(&step_actions, &mut batch_obs).unwrap();
         assert_eq!(outcomes.len(), n);
         for (i, env) in singles.iter_mut().enumerate() {
-            let single = env.step(&step_actions[i * act_dim..(i + 1) * act_dim]).unwrap();
+            let single = env
+                .step(&step_actions[i * act_dim..(i + 1) * act_dim])
+                .unwrap();
             let what = format!("{suite} env {i} (task {}) step {step}", tasks[i]);
-            assert_eq!(&batch_obs[i * obs_dim..(i + 1) * obs_dim], &single.obs[..], "{what}: observation");
+            assert_eq!(
+                &batch_obs[i * obs_dim..(i + 1) * obs_dim],
+                &single.obs[..],
+                "{what}: observation"
+            );
             assert_eq!(outcomes[i].reward, single.reward, "{what}: reward");
             assert_eq!(outcomes[i].terms, single.terms, "{what}: reward terms");
-            assert_eq!((outcomes[i].terminated, outcomes[i].truncated), (single.terminated, single.truncated), "{what}: flags");
+            assert_eq!(
+                (outcomes[i].terminated, outcomes[i].truncated),
+                (single.terminated, single.truncated),
+                "{what}: flags"
+            );
             if single.terminated || single.truncated {
                 terminated += usize::from(single.terminated);
                 truncated += usize::from(single.truncated);
@@ -48,8 +73,16 @@ fn assert_batch_matches_single(suite: Suite, tasks: &[usize], threads: usize, st
         }
     }
     for (i, env) in singles.iter().enumerate() {
-        assert_eq!(batch.with_env(i, |b| b.state()), env.state(), "{suite} env {i}: final state");
-        assert_eq!(batch.with_env(i, |b| b.elapsed_steps()), env.elapsed_steps(), "{suite} env {i}");
+        assert_eq!(
+            batch.with_env(i, |b| b.state()),
+            env.state(),
+            "{suite} env {i}: final state"
+        );
+        assert_eq!(
+            batch.with_env(i, |b| b.elapsed_steps()),
+            env.elapsed_steps(),
+            "{suite} env {i}"
+        );
     }
     (terminated, truncated)
 }
@@ -71,8 +104,12 @@ fn ant_dir_batch_equals_single_stepping() {
 #[test]
 fn ant_terminations_inside_a_batch_match_single_stepping() {
     // Large random actions make ants flip; the loop resets them on both sides.
-    let (terminated, truncated) = assert_batch_matches_single(Suite::AntDir, &[0, 12, 25], 2, 200, 1.0);
-    assert!(terminated > 0, "no ant terminated, so termination inside a batch went unchecked ({truncated} truncated)");
+    let (terminated, truncated) =
+        assert_batch_matches_single(Suite::AntDir, &[0, 12, 25], 2, 200, 1.0);
+    assert!(
+        terminated > 0,
+        "no ant terminated, so termination inside a batch went unchecked ({truncated} truncated)"
+    );
 }
 
 #[test]
@@ -84,7 +121,12 @@ fn reach_batch_equals_single_stepping() {
 fn one_thread_and_more_threads_than_tasks() {
     assert_batch_matches_single(Suite::CheetahDir, &[0, 1, 1], 1, 20, 1.0);
     assert_batch_matches_single(Suite::CheetahDir, &[1, 0], 8, 20, 1.0);
-    assert_eq!(BatchEnv::with_threads(Suite::CheetahDir, &[0], 0).unwrap().threads(), 1);
+    assert_eq!(
+        BatchEnv::with_threads(Suite::CheetahDir, &[0], 0)
+            .unwrap()
+            .threads(),
+        1
+    );
 }
 
 #[test]

@@ -12,10 +12,21 @@ fn a_missing_ant_expert_names_the_file_and_the_command() {
     unsafe { std::env::set_var("PD_EXPERTS_DIR", &empty) };
     let env = Env::new(Suite::AntDir, 6).unwrap();
     for quality in [Quality::Expert, Quality::Medium] {
-        let err = BehaviourPolicy::new(&env, quality, 0).err().expect("no ant expert in an empty folder");
-        assert!(matches!(&err, SimError::MissingExpert { suite: "ant-dir", path } if path == &empty.join("ant.safetensors")), "{err:?}");
-        assert!(err.to_string().contains("pd expert train --suite ant-dir"), "{err}");
+        let err = BehaviourPolicy::new(&env, quality, 0)
+            .err()
+            .expect("no ant expert in an empty folder");
+        assert!(
+            matches!(&err, SimError::MissingExpert { suite: "ant-dir", path } if path == &empty.join("ant.safetensors")),
+            "{err:?}"
+        );
+        assert!(
+            err.to_string().contains("pd expert train --suite ant-dir"),
+            "{err}"
+        );
     }
-    assert!(BehaviourPolicy::new(&env, Quality::Random, 0).is_ok(), "random data needs no expert");
+    assert!(
+        BehaviourPolicy::new(&env, Quality::Random, 0).is_ok(),
+        "random data needs no expert"
+    );
     std::fs::remove_dir_all(&empty).unwrap();
 }

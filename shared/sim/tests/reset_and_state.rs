@@ -4,8 +4,8 @@
 
 mod common;
 
-use common::{distinct_state, Actions};
-use pd_sim::{Env, PhysicsState, Suite, TaskParams, HAND_INIT};
+use common::{Actions, distinct_state};
+use pd_sim::{Env, HAND_INIT, PhysicsState, Suite, TaskParams};
 
 /// The models' qpos0 (from the XMLs): the cheetah's joints all start at 0
 /// (the torso's height 0.7 is its body position, not a joint value); the
@@ -26,7 +26,12 @@ fn qpos0(suite: Suite) -> Vec<f64> {
 
 #[test]
 fn same_seed_same_start_and_different_seeds_different_starts() {
-    for suite in [Suite::CheetahVel, Suite::CheetahDir, Suite::AntDir, Suite::AntDirOod] {
+    for suite in [
+        Suite::CheetahVel,
+        Suite::CheetahDir,
+        Suite::AntDir,
+        Suite::AntDirOod,
+    ] {
         let act_dim = suite.info().act_dim;
         let mut env = Env::new(suite, 1).unwrap();
         let first = env.reset(42);
@@ -36,20 +41,38 @@ fn same_seed_same_start_and_different_seeds_different_starts() {
         for _ in 0..10 {
             env.step(&actions.next(act_dim, 1.0)).unwrap();
         }
-        assert_eq!(env.reset(42), first, "{suite}: same seed, same first observation");
+        assert_eq!(
+            env.reset(42),
+            first,
+            "{suite}: same seed, same first observation"
+        );
         assert_eq!(env.state(), first_state, "{suite}: same seed, same state");
         assert_eq!(env.elapsed_steps(), 0);
         assert!(!env.is_done());
 
         let mut other = Env::new(suite, 1).unwrap();
-        assert_eq!(other.reset(42), first, "{suite}: a fresh environment with the same seed starts identically");
+        assert_eq!(
+            other.reset(42),
+            first,
+            "{suite}: a fresh environment with the same seed starts identically"
+        );
         let second = env.reset(43);
-        assert_ne!(second, first, "{suite}: seeds 42 and 43 gave the same start");
+        assert_ne!(
+            second, first,
+            "{suite}: seeds 42 and 43 gave the same start"
+        );
         // Every joint position and velocity is perturbed independently.
         let second_state = env.state();
-        let pairs = first_state.qpos.iter().zip(&second_state.qpos).chain(first_state.qvel.iter().zip(&second_state.qvel));
+        let pairs = first_state
+            .qpos
+            .iter()
+            .zip(&second_state.qpos)
+            .chain(first_state.qvel.iter().zip(&second_state.qvel));
         for (i, (a, b)) in pairs.enumerate() {
-            assert_ne!(a, b, "{suite}: entry {i} of qpos ++ qvel is the same under two seeds");
+            assert_ne!(
+                a, b,
+                "{suite}: entry {i} of qpos ++ qvel is the same under two seeds"
+            );
         }
     }
 }
@@ -66,38 +89,66 @@ fn cheetah_and_ant_reset_qpos_stays_within_a_tenth_of_qpos0() {
             let state = env.state();
             assert_eq!(state.qpos.len(), q0.len(), "{suite}");
             for (i, (q, q0)) in state.qpos.iter().zip(&q0).enumerate() {
-                assert!((q - q0).abs() <= 0.1, "{suite} seed {seed}: qpos[{i}] = {q}, qpos0 {q0}");
+                assert!(
+                    (q - q0).abs() <= 0.1,
+                    "{suite} seed {seed}: qpos[{i}] = {q}, qpos0 {q0}"
+                );
                 largest_noise = largest_noise.max((q - q0).abs());
             }
             largest_vel = state.qvel.iter().fold(largest_vel, |m, v| m.max(v.abs()));
         }
         // Over 50 resets the uniform noise gets close to its bound, and the
         // 0.1·N(0, 1) velocity noise beyond it.
-        assert!(largest_noise > 0.09, "{suite}: qpos noise never exceeded {largest_noise}");
-        assert!(largest_vel > 0.1 && largest_vel < 0.6, "{suite}: largest |qvel| {largest_vel} does not look like 0.1·N(0, 1)");
+        assert!(
+            largest_noise > 0.09,
+            "{suite}: qpos noise never exceeded {largest_noise}"
+        );
+        assert!(
+            largest_vel > 0.1 && largest_vel < 0.6,
+            "{suite}: largest |qvel| {largest_vel} does not look like 0.1·N(0, 1)"
+        );
     }
 }
 
 #[test]
 fn reach_reset_is_the_fixed_meta_world_start() {
     let mut env = Env::new(Suite::Reach, 12).unwrap();
-    let TaskParams::Goal { object, .. } = env.spec().params else { panic!("reach has goal tasks") };
+    let TaskParams::Goal { object, .. } = env.spec().params else {
+        panic!("reach has goal tasks")
+    };
     let first = env.reset(0);
     // The task fixes the start: the seed does not change it.
     assert_eq!(env.reset(99), first);
     let state = env.state();
-    assert_eq!(state.mocap_pos, vec![HAND_INIT], "mocap target at the hand start");
+    assert_eq!(
+        state.mocap_pos,
+        vec![HAND_INIT],
+        "mocap target at the hand start"
+    );
     for k in 0..3 {
-        common::assert_close(&format!("hand[{k}] after settling"), first[k], HAND_INIT[k], 0.01);
+        common::assert_close(
+            &format!("hand[{k}] after settling"),
+            first[k],
+            HAND_INIT[k],
+            0.01,
+        );
     }
     assert_eq!(&first[4..7], &object);
     assert_eq!(&state.qpos[9..12], &object);
-    assert!(state.qvel[9..15].iter().all(|&v| v == 0.0), "object at rest: {:?}", &state.qvel[9..15]);
+    assert!(
+        state.qvel[9..15].iter().all(|&v| v == 0.0),
+        "object at rest: {:?}",
+        &state.qvel[9..15]
+    );
 }
 
 #[test]
 fn state_returns_what_set_state_set() {
-    for (suite, nq, nv) in [(Suite::CheetahDir, 9, 9), (Suite::AntDir, 15, 14), (Suite::Reach, 16, 15)] {
+    for (suite, nq, nv) in [
+        (Suite::CheetahDir, 9, 9),
+        (Suite::AntDir, 15, 14),
+        (Suite::Reach, 16, 15),
+    ] {
         let mut env = Env::new(suite, 0).unwrap();
         let mut state = distinct_state(nq, nv);
         if suite == Suite::Reach {
@@ -133,7 +184,8 @@ fn set_state_starts_a_new_episode() {
     env.set_state(&start).unwrap();
     assert!(!env.is_done());
     assert_eq!(env.elapsed_steps(), 0);
-    env.step(&actions.next(6, 1.0)).expect("stepping after set_state");
+    env.step(&actions.next(6, 1.0))
+        .expect("stepping after set_state");
     assert_eq!(env.elapsed_steps(), 1);
 }
 

@@ -5,15 +5,21 @@
 
 mod common;
 
-use common::{assert_close, body_position, sum_of_squares, Actions};
-use pd_sim::{long_tail_tolerance, Env, RewardTerms, Suite, TaskParams, HAND_INIT, TARGET_RADIUS};
+use common::{Actions, assert_close, body_position, sum_of_squares};
+use pd_sim::{Env, HAND_INIT, RewardTerms, Suite, TARGET_RADIUS, TaskParams, long_tail_tolerance};
 use std::f64::consts::PI;
 
 const DT: f64 = 0.05;
 
 #[test]
 fn cheetah_reward_terms_follow_the_formulas() {
-    for (suite, task) in [(Suite::CheetahVel, 0), (Suite::CheetahVel, 13), (Suite::CheetahVel, 39), (Suite::CheetahDir, 0), (Suite::CheetahDir, 1)] {
+    for (suite, task) in [
+        (Suite::CheetahVel, 0),
+        (Suite::CheetahVel, 13),
+        (Suite::CheetahVel, 39),
+        (Suite::CheetahDir, 0),
+        (Suite::CheetahDir, 1),
+    ] {
         let mut env = Env::new(suite, task).unwrap();
         env.reset(task as u64);
         let mut actions = Actions::new(100 + task as u64);
@@ -23,23 +29,49 @@ fn cheetah_reward_terms_follow_the_formulas() {
             let x_before = env.state().qpos[0];
             let out = env.step(&action).unwrap();
             let x_after = env.state().qpos[0];
-            let RewardTerms::Cheetah { forward_vel, ctrl_cost } = out.terms else { panic!("{suite}: {:?}", out.terms) };
+            let RewardTerms::Cheetah {
+                forward_vel,
+                ctrl_cost,
+            } = out.terms
+            else {
+                panic!("{suite}: {:?}", out.terms)
+            };
             let what = format!("{suite} task {task} step {step}");
-            assert_close(&format!("{what} forward_vel"), forward_vel, (x_after - x_before) / DT, 1e-12);
-            assert_close(&format!("{what} ctrl_cost"), ctrl_cost, 0.05 * sum_of_squares(&action), 1e-15);
+            assert_close(
+                &format!("{what} forward_vel"),
+                forward_vel,
+                (x_after - x_before) / DT,
+                1e-12,
+            );
+            assert_close(
+                &format!("{what} ctrl_cost"),
+                ctrl_cost,
+                0.05 * sum_of_squares(&action),
+                1e-15,
+            );
             let expected = match suite {
                 Suite::CheetahVel => -(forward_vel - 0.075 * (task + 1) as f64).abs() - ctrl_cost,
                 _ => (if task == 0 { 1.0 } else { -1.0 }) * forward_vel - ctrl_cost,
             };
             assert_close(&format!("{what} reward"), out.reward, expected, 1e-12);
-            assert!(!out.terminated && !out.truncated, "{what}: the cheetah never terminates");
+            assert!(
+                !out.terminated && !out.truncated,
+                "{what}: the cheetah never terminates"
+            );
             // The observed torso position is MuJoCo's xpos, which mj_step leaves
             // one substep behind qpos (as Gymnasium's get_body_com reads it).
-            assert_eq!(&out.obs[17..20], &body_position(&env, "torso")[..], "{what}");
+            assert_eq!(
+                &out.obs[17..20],
+                &body_position(&env, "torso")[..],
+                "{what}"
+            );
             assert_eq!(&out.obs[..8], &env.state().qpos[1..], "{what}");
             fastest = fastest.max(forward_vel.abs());
         }
-        assert!(fastest > 0.05, "{suite}: the cheetah never moved ({fastest}), the check above says nothing");
+        assert!(
+            fastest > 0.05,
+            "{suite}: the cheetah never moved ({fastest}), the check above says nothing"
+        );
     }
 }
 
@@ -56,13 +88,25 @@ fn cheetah_actions_outside_the_box_are_clamped_by_the_ctrlrange() {
     assert_eq!(a.state(), b.state(), "MuJoCo clamps ctrl to [-1, 1]");
     assert_eq!(out_big.obs, out_clamped.obs);
     // The control cost is that of the action as given (as in Gymnasium).
-    let RewardTerms::Cheetah { ctrl_cost, .. } = out_big.terms else { panic!() };
-    assert_close("ctrl_cost of the unclamped action", ctrl_cost, 0.05 * sum_of_squares(&big), 1e-15);
+    let RewardTerms::Cheetah { ctrl_cost, .. } = out_big.terms else {
+        panic!()
+    };
+    assert_close(
+        "ctrl_cost of the unclamped action",
+        ctrl_cost,
+        0.05 * sum_of_squares(&big),
+        1e-15,
+    );
 }
 
 fn ant_terms(terms: RewardTerms) -> (f64, f64, f64, f64) {
     match terms {
-        RewardTerms::Ant { forward_reward, ctrl_cost, contact_cost, healthy_reward } => (forward_reward, ctrl_cost, contact_cost, healthy_reward),
+        RewardTerms::Ant {
+            forward_reward,
+            ctrl_cost,
+            contact_cost,
+            healthy_reward,
+        } => (forward_reward, ctrl_cost, contact_cost, healthy_reward),
         other => panic!("not ant terms: {other:?}"),
     }
 }
@@ -83,18 +127,43 @@ fn ant_reward_terms_follow_the_formulas() {
             let (forward, ctrl, contact, healthy) = ant_terms(out.terms);
             let what = format!("ant-dir task {task} step {step}");
             let (vx, vy) = ((after[0] - before[0]) / DT, (after[1] - before[1]) / DT);
-            assert_close(&format!("{what} forward_reward"), forward, vx * theta.cos() + vy * theta.sin(), 1e-9);
-            assert_close(&format!("{what} ctrl_cost"), ctrl, 0.5 * sum_of_squares(&action), 1e-15);
+            assert_close(
+                &format!("{what} forward_reward"),
+                forward,
+                vx * theta.cos() + vy * theta.sin(),
+                1e-9,
+            );
+            assert_close(
+                &format!("{what} ctrl_cost"),
+                ctrl,
+                0.5 * sum_of_squares(&action),
+                1e-15,
+            );
             // 0.5e-3 · Σ clip(cfrc_ext, −1, 1)² over 14 bodies × 6 entries.
-            assert!((0.0..=0.5e-3 * 14.0 * 6.0).contains(&contact), "{what}: contact_cost {contact}");
+            assert!(
+                (0.0..=0.5e-3 * 14.0 * 6.0).contains(&contact),
+                "{what}: contact_cost {contact}"
+            );
             contact_seen |= contact > 0.0;
             let z = env.state().qpos[2];
             let is_healthy = (0.2..=1.0).contains(&z);
-            assert_eq!(healthy, if is_healthy { 1.0 } else { 0.0 }, "{what}: torso z {z}");
+            assert_eq!(
+                healthy,
+                if is_healthy { 1.0 } else { 0.0 },
+                "{what}: torso z {z}"
+            );
             assert_eq!(out.terminated, !is_healthy, "{what}: torso z {z}");
-            assert_close(&format!("{what} reward"), out.reward, forward - ctrl - contact + healthy, 1e-12);
+            assert_close(
+                &format!("{what} reward"),
+                out.reward,
+                forward - ctrl - contact + healthy,
+                1e-12,
+            );
         }
-        assert!(contact_seen, "task {task}: the ant never touched the floor in 30 steps, so the contact cost went unchecked");
+        assert!(
+            contact_seen,
+            "task {task}: the ant never touched the floor in 30 steps, so the contact cost went unchecked"
+        );
     }
 }
 
@@ -107,13 +176,24 @@ fn ant_too_high_terminates_without_the_healthy_bonus() {
     env.set_state(&state).unwrap();
     let out = env.step(&[0.0; 8]).unwrap();
     let z = env.state().qpos[2];
-    assert!(z > 1.0, "one step of free fall from 1.5 leaves the ant at {z}");
-    assert!(out.terminated, "torso z {z} is above the healthy range [0.2, 1.0]");
+    assert!(
+        z > 1.0,
+        "one step of free fall from 1.5 leaves the ant at {z}"
+    );
+    assert!(
+        out.terminated,
+        "torso z {z} is above the healthy range [0.2, 1.0]"
+    );
     assert!(!out.truncated);
     let (forward, ctrl, contact, healthy) = ant_terms(out.terms);
     assert_eq!(healthy, 0.0);
     assert_eq!(ctrl, 0.0);
-    assert_close("reward of the terminal step", out.reward, forward - contact, 1e-12);
+    assert_close(
+        "reward of the terminal step",
+        out.reward,
+        forward - contact,
+        1e-12,
+    );
     assert!(env.is_done());
 }
 
@@ -125,7 +205,11 @@ fn ant_just_inside_the_healthy_range_does_not_terminate() {
     state.qvel.iter_mut().for_each(|v| *v = 0.0);
     env.set_state(&state).unwrap();
     let out = env.step(&[0.0; 8]).unwrap();
-    assert!(!out.terminated, "torso z {} is healthy", env.state().qpos[2]);
+    assert!(
+        !out.terminated,
+        "torso z {} is healthy",
+        env.state().qpos[2]
+    );
     assert_eq!(ant_terms(out.terms).3, 1.0);
 }
 
@@ -139,7 +223,10 @@ fn ant_heading_pi_flips_the_forward_reward() {
     let run = |suite: Suite, task: usize| {
         let mut env = Env::new(suite, task).unwrap();
         env.set_state(&start).unwrap();
-        let terms: Vec<_> = action_seq.iter().map(|a| ant_terms(env.step(a).unwrap().terms)).collect();
+        let terms: Vec<_> = action_seq
+            .iter()
+            .map(|a| ant_terms(env.step(a).unwrap().terms))
+            .collect();
         (terms, env.state())
     };
     let (t0, s0) = run(Suite::AntDir, 0);
@@ -149,11 +236,18 @@ fn ant_heading_pi_flips_the_forward_reward() {
     let mut largest = 0.0_f64;
     for (step, ((a, b), c)) in t0.iter().zip(&t25).zip(&t_ood).enumerate() {
         assert_close(&format!("step {step}: f25 = -f0"), b.0, -a.0, 1e-12);
-        assert_eq!((a.1, a.2, a.3), (b.1, b.2, b.3), "step {step}: only the forward reward depends on the heading");
+        assert_eq!(
+            (a.1, a.2, a.3),
+            (b.1, b.2, b.3),
+            "step {step}: only the forward reward depends on the heading"
+        );
         assert_eq!(b, c, "step {step}: ant-dir-ood task 25 is ant-dir task 25");
         largest = largest.max(a.0.abs());
     }
-    assert!(largest > 0.01, "the ant barely moved ({largest}): the sign check says nothing");
+    assert!(
+        largest > 0.01,
+        "the ant barely moved ({largest}): the sign check says nothing"
+    );
 }
 
 #[test]
@@ -163,16 +257,40 @@ fn long_tail_tolerance_at_hand_computed_points() {
     assert_eq!(long_tail_tolerance(0.03, 0.05, m), 1.0);
     assert_eq!(long_tail_tolerance(0.05, 0.05, m), 1.0);
     // x = 3·(d − 0.05)/m: 1 → 1/2, 3 → 1/10, 1.5 → 1/3.25.
-    assert_close("d = 0.15, m = 0.3", long_tail_tolerance(0.15, 0.05, m), 0.5, 1e-15);
-    assert_close("d = 0.35, m = 0.3", long_tail_tolerance(0.35, 0.05, m), 0.1, 1e-15);
-    assert_close("d = 0.15, m = 0.2", long_tail_tolerance(0.15, 0.05, 0.2), 1.0 / 3.25, 1e-15);
-    assert_close("d = 1.05, m = 0.5", long_tail_tolerance(1.05, 0.05, 0.5), 1.0 / 37.0, 1e-15);
+    assert_close(
+        "d = 0.15, m = 0.3",
+        long_tail_tolerance(0.15, 0.05, m),
+        0.5,
+        1e-15,
+    );
+    assert_close(
+        "d = 0.35, m = 0.3",
+        long_tail_tolerance(0.35, 0.05, m),
+        0.1,
+        1e-15,
+    );
+    assert_close(
+        "d = 0.15, m = 0.2",
+        long_tail_tolerance(0.15, 0.05, 0.2),
+        1.0 / 3.25,
+        1e-15,
+    );
+    assert_close(
+        "d = 1.05, m = 0.5",
+        long_tail_tolerance(1.05, 0.05, 0.5),
+        1.0 / 37.0,
+        1e-15,
+    );
     let just_outside = long_tail_tolerance(0.0501, 0.05, m);
     assert!(just_outside < 1.0 && just_outside > 0.999, "{just_outside}");
     let mut last = 1.0;
     for k in 1..100 {
         let v = long_tail_tolerance(0.05 + 0.01 * k as f64, 0.05, m);
-        assert!(v < last && v > 0.0, "not strictly decreasing at d = {}", 0.05 + 0.01 * k as f64);
+        assert!(
+            v < last && v > 0.0,
+            "not strictly decreasing at d = {}",
+            0.05 + 0.01 * k as f64
+        );
         last = v;
     }
 }
@@ -181,7 +299,9 @@ fn long_tail_tolerance_at_hand_computed_points() {
 fn reach_reward_is_ten_times_the_tolerance_of_the_tcp_distance() {
     for task in [0, 16, 49] {
         let mut env = Env::new(Suite::Reach, task).unwrap();
-        let TaskParams::Goal { goal, .. } = env.spec().params else { panic!() };
+        let TaskParams::Goal { goal, .. } = env.spec().params else {
+            panic!()
+        };
         let margin = common::norm3(HAND_INIT, goal);
         let mut obs = env.reset(0);
         let mut actions = Actions::new(task as u64);
@@ -192,14 +312,33 @@ fn reach_reward_is_ten_times_the_tolerance_of_the_tcp_distance() {
                 *a += n;
             }
             let out = env.step(&action).unwrap();
-            let RewardTerms::Reach { distance, in_place, success } = out.terms else { panic!("{:?}", out.terms) };
+            let RewardTerms::Reach {
+                distance,
+                in_place,
+                success,
+            } = out.terms
+            else {
+                panic!("{:?}", out.terms)
+            };
             let what = format!("reach task {task} step {step}");
-            assert_eq!(in_place, long_tail_tolerance(distance, TARGET_RADIUS, margin), "{what}");
-            assert_close(&format!("{what} reward"), out.reward, 10.0 * in_place, 1e-12);
+            assert_eq!(
+                in_place,
+                long_tail_tolerance(distance, TARGET_RADIUS, margin),
+                "{what}"
+            );
+            assert_close(
+                &format!("{what} reward"),
+                out.reward,
+                10.0 * in_place,
+                1e-12,
+            );
             assert_eq!(success, distance <= 0.05, "{what}: distance {distance}");
             // The tool centre point hangs a few centimetres off the hand body.
             let hand_distance = common::norm3([out.obs[0], out.obs[1], out.obs[2]], goal);
-            assert!((distance - hand_distance).abs() < 0.06, "{what}: tcp distance {distance}, hand distance {hand_distance}");
+            assert!(
+                (distance - hand_distance).abs() < 0.06,
+                "{what}: tcp distance {distance}, hand distance {hand_distance}"
+            );
             assert!(!out.terminated && !out.truncated, "{what}");
             obs = out.obs;
         }
@@ -214,7 +353,12 @@ fn reach_action_moves_the_mocap_target_by_a_hundredth_clipped_to_the_hand_box() 
     env.step(&a).unwrap();
     let target = env.state().mocap_pos[0];
     for k in 0..3 {
-        assert_close(&format!("mocap[{k}]"), target[k], HAND_INIT[k] + a[k] / 100.0, 1e-15);
+        assert_close(
+            &format!("mocap[{k}]"),
+            target[k],
+            HAND_INIT[k] + a[k] / 100.0,
+            1e-15,
+        );
     }
     // Beyond ±1 the action is clamped first: 5 moves like 1.
     env.step(&[5.0, 0.0, -9.0, 0.0]).unwrap();

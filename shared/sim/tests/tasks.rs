@@ -19,30 +19,57 @@ fn suite_table_matches_the_design() {
     assert_eq!(Suite::ALL.len(), expected.len());
     for (suite, name, obs, act, horizon, tasks) in expected {
         let info = suite.info();
-        assert_eq!((info.suite, info.name, info.obs_dim, info.act_dim, info.horizon, info.num_tasks), (suite, name, obs, act, horizon, tasks));
+        assert_eq!(
+            (
+                info.suite,
+                info.name,
+                info.obs_dim,
+                info.act_dim,
+                info.horizon,
+                info.num_tasks
+            ),
+            (suite, name, obs, act, horizon, tasks)
+        );
         assert_eq!(suite.to_string(), name);
         assert_eq!(name.parse::<Suite>().unwrap(), suite);
-        assert_eq!(serde_json::to_value(suite).unwrap(), serde_json::json!(name));
+        assert_eq!(
+            serde_json::to_value(suite).unwrap(),
+            serde_json::json!(name)
+        );
     }
 }
 
 #[test]
 fn test_and_train_splits_are_the_papers() {
-    let reach_train: Vec<usize> = [1..=5, 7..=8, 10..=14, 17..=19].into_iter().flatten().collect();
+    let reach_train: Vec<usize> = [1..=5, 7..=8, 10..=14, 17..=19]
+        .into_iter()
+        .flatten()
+        .collect();
     let cases: [(Suite, Vec<usize>, Option<Vec<usize>>); 5] = [
         (Suite::CheetahDir, vec![0, 1], Some(vec![0, 1])),
         (Suite::CheetahVel, vec![2, 7, 15, 23, 26], None),
         (Suite::AntDir, vec![6, 17, 23, 30, 41], None),
-        (Suite::AntDirOod, vec![1, 4, 41], Some(vec![8, 13, 16, 20, 22, 26, 32, 37])),
+        (
+            Suite::AntDirOod,
+            vec![1, 4, 41],
+            Some(vec![8, 13, 16, 20, 22, 26, 32, 37]),
+        ),
         (Suite::Reach, vec![6, 9, 15, 16, 20], Some(reach_train)),
     ];
     for (suite, test, train) in cases {
         assert_eq!(suite.test_tasks(), test, "{suite} test split");
         // None: every other task trains.
-        let train = train.unwrap_or_else(|| (0..suite.info().num_tasks).filter(|t| !test.contains(t)).collect());
+        let train = train.unwrap_or_else(|| {
+            (0..suite.info().num_tasks)
+                .filter(|t| !test.contains(t))
+                .collect()
+        });
         assert_eq!(suite.train_tasks(), train, "{suite} train split");
         if suite != Suite::CheetahDir {
-            assert!(train.iter().all(|t| !test.contains(t)), "{suite}: a task is in both splits");
+            assert!(
+                train.iter().all(|t| !test.contains(t)),
+                "{suite}: a task is in both splits"
+            );
         }
     }
     assert_eq!(Suite::CheetahVel.train_tasks().len(), 35);
@@ -52,11 +79,24 @@ fn test_and_train_splits_are_the_papers() {
 
 #[test]
 fn cheetah_and_ant_task_parameters() {
-    assert_eq!(Suite::CheetahDir.task(0).unwrap(), TaskParams::Direction { dir: 1.0 });
-    assert_eq!(Suite::CheetahDir.task(1).unwrap(), TaskParams::Direction { dir: -1.0 });
+    assert_eq!(
+        Suite::CheetahDir.task(0).unwrap(),
+        TaskParams::Direction { dir: 1.0 }
+    );
+    assert_eq!(
+        Suite::CheetahDir.task(1).unwrap(),
+        TaskParams::Direction { dir: -1.0 }
+    );
     for i in 0..40 {
-        let TaskParams::Velocity { goal_vel } = Suite::CheetahVel.task(i).unwrap() else { panic!("cheetah-vel task {i}") };
-        assert_close(&format!("goal_vel of task {i}"), goal_vel, 0.075 * (i + 1) as f64, 1e-12);
+        let TaskParams::Velocity { goal_vel } = Suite::CheetahVel.task(i).unwrap() else {
+            panic!("cheetah-vel task {i}")
+        };
+        assert_close(
+            &format!("goal_vel of task {i}"),
+            goal_vel,
+            0.075 * (i + 1) as f64,
+            1e-12,
+        );
     }
     let goal = |i| match Suite::CheetahVel.task(i).unwrap() {
         TaskParams::Velocity { goal_vel } => goal_vel,
@@ -68,8 +108,15 @@ fn cheetah_and_ant_task_parameters() {
     let mut last = -1.0;
     for suite in [Suite::AntDir, Suite::AntDirOod] {
         for i in 0..50 {
-            let TaskParams::Angle { theta } = suite.task(i).unwrap() else { panic!("{suite} task {i}") };
-            assert_close(&format!("{suite} theta of task {i}"), theta, 2.0 * PI * i as f64 / 50.0, 1e-12);
+            let TaskParams::Angle { theta } = suite.task(i).unwrap() else {
+                panic!("{suite} task {i}")
+            };
+            assert_close(
+                &format!("{suite} theta of task {i}"),
+                theta,
+                2.0 * PI * i as f64 / 50.0,
+                1e-12,
+            );
             if suite == Suite::AntDir {
                 assert!(theta > last, "the index grows with the angle");
                 last = theta;
@@ -94,12 +141,25 @@ fn reach_goals_are_fixed_and_inside_the_goal_box() {
     assert_eq!(first, second, "reach tasks are drawn from a fixed seed");
     let mut goals = Vec::new();
     for (i, params) in first.iter().enumerate() {
-        let TaskParams::Goal { goal, object } = *params else { panic!("reach task {i}: {params:?}") };
+        let TaskParams::Goal { goal, object } = *params else {
+            panic!("reach task {i}: {params:?}")
+        };
         for k in 0..3 {
-            assert!(LOW[k] <= goal[k] && goal[k] <= HIGH[k], "task {i}: goal[{k}] = {} outside [{}, {}]", goal[k], LOW[k], HIGH[k]);
+            assert!(
+                LOW[k] <= goal[k] && goal[k] <= HIGH[k],
+                "task {i}: goal[{k}] = {} outside [{}, {}]",
+                goal[k],
+                LOW[k],
+                HIGH[k]
+            );
         }
         // The object box (−0.1, 0.6, 0.02)–(0.1, 0.7, 0.02), as in Meta-World.
-        assert!((-0.1..=0.1).contains(&object[0]) && (0.6..=0.7).contains(&object[1]) && object[2] == 0.02, "task {i}: object {object:?}");
+        assert!(
+            (-0.1..=0.1).contains(&object[0])
+                && (0.6..=0.7).contains(&object[1])
+                && object[2] == 0.02,
+            "task {i}: object {object:?}"
+        );
         goals.push(goal);
     }
     for i in 0..goals.len() {
@@ -109,8 +169,13 @@ fn reach_goals_are_fixed_and_inside_the_goal_box() {
     }
     // The draws fill the box rather than bunching in a corner.
     for k in 0..3 {
-        let (lo, hi) = goals.iter().fold((f64::MAX, f64::MIN), |(lo, hi), g| (lo.min(g[k]), hi.max(g[k])));
-        assert!(hi - lo > 0.5 * (HIGH[k] - LOW[k]), "goal[{k}] only spans [{lo}, {hi}]");
+        let (lo, hi) = goals.iter().fold((f64::MAX, f64::MIN), |(lo, hi), g| {
+            (lo.min(g[k]), hi.max(g[k]))
+        });
+        assert!(
+            hi - lo > 0.5 * (HIGH[k] - LOW[k]),
+            "goal[{k}] only spans [{lo}, {hi}]"
+        );
     }
 }
 
@@ -121,7 +186,16 @@ fn env_spec_describes_the_task() {
         let task = suite.test_tasks()[0];
         let env = Env::new(suite, task).unwrap();
         let spec = env.spec();
-        assert_eq!((spec.suite, spec.task, spec.obs_dim, spec.act_dim, spec.horizon), (suite, task, info.obs_dim, info.act_dim, info.horizon));
+        assert_eq!(
+            (
+                spec.suite,
+                spec.task,
+                spec.obs_dim,
+                spec.act_dim,
+                spec.horizon
+            ),
+            (suite, task, info.obs_dim, info.act_dim, info.horizon)
+        );
         assert_eq!(spec.params, suite.task(task).unwrap());
         assert_eq!(env.observation().len(), info.obs_dim);
     }

@@ -13,7 +13,9 @@ use safetensors::{Dtype, SafeTensors};
 
 /// An empty folder of its own for one test, under Cargo's scratch space.
 pub fn scratch_dir(name: &str) -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pd-data").join(format!("{name}-{}", std::process::id()));
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join("pd-data")
+        .join(format!("{name}-{}", std::process::id()));
     if dir.exists() {
         fs::remove_dir_all(&dir).unwrap();
     }
@@ -24,11 +26,21 @@ pub fn scratch_dir(name: &str) -> PathBuf {
 /// An episode of `len` steps whose values are easy to recognise: reward of
 /// step t is `reward_base + t`, observation (t, j) is `t + j / 100`, action
 /// (t, j) is `(t + j) % 3 − 1`.
-pub fn episode(suite: Suite, len: usize, reward_base: f32, terminated: bool, truncated: bool) -> Episode {
+pub fn episode(
+    suite: Suite,
+    len: usize,
+    reward_base: f32,
+    terminated: bool,
+    truncated: bool,
+) -> Episode {
     let info = suite.info();
     Episode {
-        observations: (0..len).flat_map(|t| (0..info.obs_dim).map(move |j| t as f32 + j as f32 / 100.0)).collect(),
-        actions: (0..len).flat_map(|t| (0..info.act_dim).map(move |j| ((t + j) % 3) as f32 - 1.0)).collect(),
+        observations: (0..len)
+            .flat_map(|t| (0..info.obs_dim).map(move |j| t as f32 + j as f32 / 100.0))
+            .collect(),
+        actions: (0..len)
+            .flat_map(|t| (0..info.act_dim).map(move |j| ((t + j) % 3) as f32 - 1.0))
+            .collect(),
         rewards: (0..len).map(|t| reward_base + t as f32).collect(),
         terminated,
         truncated,
@@ -36,7 +48,10 @@ pub fn episode(suite: Suite, len: usize, reward_base: f32, terminated: bool, tru
 }
 
 pub fn generator() -> Generator {
-    Generator { name: "hand-made".to_string(), settings: serde_json::json!({ "note": "test data" }) }
+    Generator {
+        name: "hand-made".to_string(),
+        settings: serde_json::json!({ "note": "test data" }),
+    }
 }
 
 /// cheetah-vel task 3, expert: three episodes of 200 (time limit), 57
@@ -47,7 +62,11 @@ pub fn sample_key() -> DatasetKey {
 
 pub fn sample_dataset() -> Dataset {
     let suite = Suite::CheetahVel;
-    let episodes = [episode(suite, 200, 0.5, false, true), episode(suite, 57, -2.0, true, false), episode(suite, 1, 3.0, false, false)];
+    let episodes = [
+        episode(suite, 200, 0.5, false, true),
+        episode(suite, 57, -2.0, true, false),
+        episode(suite, 1, 3.0, false, false),
+    ];
     Dataset::from_episodes(sample_key(), generator(), 17, &episodes).unwrap()
 }
 
@@ -73,18 +92,39 @@ impl RawFile {
         let tensors = file
             .tensors()
             .into_iter()
-            .map(|(name, view)| (name, RawTensor { dtype: view.dtype(), shape: view.shape().to_vec(), bytes: view.data().to_vec() }))
+            .map(|(name, view)| {
+                (
+                    name,
+                    RawTensor {
+                        dtype: view.dtype(),
+                        shape: view.shape().to_vec(),
+                        bytes: view.data().to_vec(),
+                    },
+                )
+            })
             .collect();
-        RawFile { tensors, metadata: header.metadata().clone() }
+        RawFile {
+            tensors,
+            metadata: header.metadata().clone(),
+        }
     }
 
     pub fn write(&self, path: &Path) {
         let views: Vec<(String, TensorView<'_>)> = self
             .tensors
             .iter()
-            .map(|(name, t)| (name.clone(), TensorView::new(t.dtype, t.shape.clone(), &t.bytes).unwrap()))
+            .map(|(name, t)| {
+                (
+                    name.clone(),
+                    TensorView::new(t.dtype, t.shape.clone(), &t.bytes).unwrap(),
+                )
+            })
             .collect();
-        fs::write(path, safetensors::serialize(views, self.metadata.clone()).unwrap()).unwrap();
+        fs::write(
+            path,
+            safetensors::serialize(views, self.metadata.clone()).unwrap(),
+        )
+        .unwrap();
     }
 
     /// The `"pd"` metadata, parsed.
@@ -93,7 +133,10 @@ impl RawFile {
     }
 
     pub fn set_pd_metadata(&mut self, value: &serde_json::Value) {
-        self.metadata.as_mut().unwrap().insert("pd".to_string(), value.to_string());
+        self.metadata
+            .as_mut()
+            .unwrap()
+            .insert("pd".to_string(), value.to_string());
     }
 
     pub fn tensor(&mut self, name: &str) -> &mut RawTensor {

@@ -17,14 +17,14 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{first_and_final, parameter_count, TuneReport, TuneSettings};
+use super::{TuneReport, TuneSettings, first_and_final, parameter_count};
+use crate::ModelError;
 use crate::adamw::AdamW;
 use crate::fused::Linear;
-use crate::prompt_dt::{tokens_from_segments, Adaptor, Mode};
-use crate::train_diffuser::FrozenPlm;
-use crate::train_dt::{clip_grad_norm, save_tensors, varmap_tensors, DtCheckpoint, WEIGHTS_FILE};
+use crate::prompt_dt::{Adaptor, Mode, tokens_from_segments};
 use crate::seeded_init::seeded_var_builder;
-use crate::ModelError;
+use crate::train_diffuser::FrozenPlm;
+use crate::train_dt::{DtCheckpoint, WEIGHTS_FILE, clip_grad_norm, save_tensors, varmap_tensors};
 
 pub const METHOD: &str = "adaptor";
 
@@ -48,7 +48,12 @@ pub struct FilmAdaptors {
 
 impl FilmAdaptors {
     /// On `vb` (already at the `adaptor` prefix): fresh from a var map, or loaded.
-    pub fn new(config: AdaptorConfig, hidden: usize, n_layer: usize, vb: VarBuilder) -> candle_core::Result<FilmAdaptors> {
+    pub fn new(
+        config: AdaptorConfig,
+        hidden: usize,
+        n_layer: usize,
+        vb: VarBuilder,
+    ) -> candle_core::Result<FilmAdaptors> {
         let layers = (0..n_layer)
             .map(|l| {
                 let vb = vb.pp(format!("h.{l}"));
@@ -74,33 +79,77 @@ impl Adaptor for FilmAdaptors {
 
 /// The adaptors of an adapted checkpoint, if it has them (`dir` holds the
 /// PLM's and the adaptors' weights).
-pub fn load_adaptors(dir: &Path, checkpoint: &DtCheckpoint) -> Result<Option<FilmAdaptors>, ModelError> {
-    let Some(config) = checkpoint.adaptor else { return Ok(None) };
+pub fn load_adaptors(
+    dir: &Path,
+    checkpoint: &DtCheckpoint,
+) -> Result<Option<FilmAdaptors>, ModelError> {
+    let Some(config) = checkpoint.adaptor else {
+        return Ok(None);
+    };
     let weights = dir.join(WEIGHTS_FILE);
-    let bad = |e: candle_core::Error| ModelError::Checkpoint { path: weights.clone(), reason: e.to_string() };
+    let bad = |e: candle_core::Error| ModelError::Checkpoint {
+        path: weights.clone(),
+        reason: e.to_string(),
+    };
     let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(bad)?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
-    Ok(Some(FilmAdaptors::new(config, checkpoint.model.hidden, checkpoint.model.n_layer, vb.pp("adaptor")).map_err(bad)?))
+    Ok(Some(
+        FilmAdaptors::new(
+            config,
+            checkpoint.model.hidden,
+            checkpoint.model.n_layer,
+            vb.pp("adaptor"),
+        )
+        .map_err(bad)?,
+    ))
 }
 
 /// Trains adaptors for `task` on the PLM in `plm_dir` and writes the
 /// adapted checkpoint (the PLM's weights and the adaptors') into `out`.
-pub fn tune(plm_dir: &Path, task: usize, data: &Dataset, settings: &TuneSettings, out: &Path) -> Result<TuneReport, ModelError> {
+pub fn tune(
+    plm_dir: &Path,
+    task: usize,
+    data: &Dataset,
+    settings: &TuneSettings,
+    out: &Path,
+) -> Result<TuneReport, ModelError> {
     pd_sim::heap::keep_tensors_on_the_heap();
     let plm = FrozenPlm::load(plm_dir, data.suite())?;
     let checkpoint = &plm.checkpoint;
-    let sampler = SegmentSampler::new(checkpoint.segments, &checkpoint.state_stats, &[data], &[data])?;
+    let sampler = SegmentSampler::new(
+        checkpoint.segments,
+        &checkpoint.state_stats,
+        &[data],
+        &[data],
+    )?;
     let config = AdaptorConfig { bottleneck: 16 };
     let varmap = VarMap::new();
-    let adaptors = FilmAdaptors::new(config, checkpoint.model.hidden, checkpoint.model.n_layer, seeded_var_builder(&varmap, settings.seed).pp("adaptor"))?;
+    let adaptors = FilmAdaptors::new(
+        config,
+        checkpoint.model.hidden,
+        checkpoint.model.n_layer,
+        seeded_var_builder(&varmap, settings.seed).pp("adaptor"),
+    )?;
     let vars = varmap.all_vars();
-    let mut opt = AdamW::new(vars.clone(), ParamsAdamW { lr: settings.lr, weight_decay: settings.weight_decay, ..Default::default() })?;
+    let mut opt = AdamW::new(
+        vars.clone(),
+        ParamsAdamW {
+            lr: settings.lr,
+            weight_decay: settings.weight_decay,
+            ..Default::default()
+        },
+    )?;
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let mut losses = Vec::with_capacity(settings.steps);
     for _ in 0..settings.steps {
         let batch = sampler.sample_task(task, settings.batch_size, &mut rng)?;
-        let (history, prompt) = (tokens_from_segments(&batch.history, &Device::Cpu)?, tokens_from_segments(&batch.prompt, &Device::Cpu)?);
-        let loss = plm.model.action_loss(&history, Some(&prompt), Some(&adaptors), &mut Mode::Eval)?;
+        let (history, prompt) = (
+            tokens_from_segments(&batch.history, &Device::Cpu)?,
+            tokens_from_segments(&batch.prompt, &Device::Cpu)?,
+        );
+        let loss =
+            plm.model
+                .action_loss(&history, Some(&prompt), Some(&adaptors), &mut Mode::Eval)?;
         let mut grads = loss.backward()?;
         clip_grad_norm(&vars, &mut grads, settings.clip_norm)?;
         opt.step(&grads)?;
@@ -112,7 +161,16 @@ pub fn tune(plm_dir: &Path, task: usize, data: &Dataset, settings: &TuneSettings
     let own = varmap_tensors(&varmap);
     let tuned_parameters = own.values().map(Tensor::elem_count).sum();
     tensors.extend(own);
-    let adapted = DtCheckpoint { adaptor: Some(config), final_loss, ..checkpoint.clone() };
+    let adapted = DtCheckpoint {
+        adaptor: Some(config),
+        final_loss,
+        ..checkpoint.clone()
+    };
     save_tensors(&tensors, &adapted, out)?;
-    Ok(TuneReport { tuned_parameters, plm_parameters, first_loss, final_loss })
+    Ok(TuneReport {
+        tuned_parameters,
+        plm_parameters,
+        first_loss,
+        final_loss,
+    })
 }

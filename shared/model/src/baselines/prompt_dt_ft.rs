@@ -8,15 +8,20 @@ use std::path::Path;
 
 use pd_data::Dataset;
 
-use super::{first_and_final, parameter_count, TuneReport, TuneSettings};
-use crate::train_dt::{read_dt_config, DtEvent, DtTrainConfig, DtTrainer};
+use super::{TuneReport, TuneSettings, first_and_final, parameter_count};
 use crate::ModelError;
+use crate::train_dt::{DtEvent, DtTrainConfig, DtTrainer, read_dt_config};
 
 pub const METHOD: &str = "prompt-dt-ft";
 pub const METHOD_FULL: &str = "prompt-dt-ft-full";
 
 /// Fine-tunes the checkpoint in `plm_dir` on `data` (one task's) and writes the result into `out`.
-pub fn tune(plm_dir: &Path, data: &Dataset, settings: &TuneSettings, out: &Path) -> Result<TuneReport, ModelError> {
+pub fn tune(
+    plm_dir: &Path,
+    data: &Dataset,
+    settings: &TuneSettings,
+    out: &Path,
+) -> Result<TuneReport, ModelError> {
     let plm = read_dt_config(plm_dir, data.suite())?;
     let config = DtTrainConfig {
         steps: settings.steps,
@@ -38,7 +43,19 @@ pub fn tune(plm_dir: &Path, data: &Dataset, settings: &TuneSettings, out: &Path)
         }
     })?;
     let (first_loss, final_loss) = first_and_final(&losses.borrow());
-    trainer.save(&crate::DtCheckpoint { training: config, final_loss, ..plm.clone() }, out)?;
+    trainer.save(
+        &crate::DtCheckpoint {
+            training: config,
+            final_loss,
+            ..plm.clone()
+        },
+        out,
+    )?;
     let parameters = parameter_count(plm_dir)?;
-    Ok(TuneReport { tuned_parameters: parameters, plm_parameters: parameters, first_loss, final_loss })
+    Ok(TuneReport {
+        tuned_parameters: parameters,
+        plm_parameters: parameters,
+        first_loss,
+        final_loss,
+    })
 }

@@ -17,5 +17,9 @@ pub fn plm_dir() -> PathBuf {
 }
 
 pub fn fewshot_task2() -> Dataset {
-    Dataset::load(&repo().join("data/fewshot/cheetah-vel/task002-expert.safetensors"), None).unwrap()
+    Dataset::load(
+        &repo().join("data/fewshot/cheetah-vel/task002-expert.safetensors"),
+        None,
+    )
+    .unwrap()
 }

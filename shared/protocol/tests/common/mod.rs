@@ -17,8 +17,13 @@ impl TestRun {
         static COUNTER: AtomicU32 = AtomicU32::new(0);
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let id = format!("t{}-{n}-{tag}", std::process::id());
-        let id: String = id.chars().take(pd_protocol::names::MAX_RUN_ID_LEN).collect();
-        Self { id: RunId::new(&id).unwrap() }
+        let id: String = id
+            .chars()
+            .take(pd_protocol::names::MAX_RUN_ID_LEN)
+            .collect();
+        Self {
+            id: RunId::new(&id).unwrap(),
+        }
     }
 
     /// Every file or folder of this run that iceoryx2 left.
@@ -32,7 +37,8 @@ impl TestRun {
     pub fn assert_clean_after_drop(&self) {
         let left = self.leftovers();
         assert!(
-            left.iter().all(|p| p.to_string_lossy().ends_with(".global_mgmt")),
+            left.iter()
+                .all(|p| p.to_string_lossy().ends_with(".global_mgmt")),
             "files besides the node counter survived the drop: {left:?}"
         );
         pd_protocol::cleanup::remove_run_files(&self.id).unwrap();

@@ -32,7 +32,11 @@ impl Actions {
 /// |got − expected| ≤ tol, with a message that says which quantity failed.
 #[track_caller]
 pub fn assert_close(what: &str, got: f64, expected: f64, tol: f64) {
-    assert!((got - expected).abs() <= tol, "{what}: got {got}, expected {expected} (|diff| {:e} > {tol:e})", (got - expected).abs());
+    assert!(
+        (got - expected).abs() <= tol,
+        "{what}: got {got}, expected {expected} (|diff| {:e} > {tol:e})",
+        (got - expected).abs()
+    );
 }
 
 #[track_caller]
@@ -46,7 +50,10 @@ pub fn assert_all_close(what: &str, got: &[f64], expected: &[f64], tol: f64) {
 /// Index of body `name` in `env.body_names()` (and so in `env.body_positions()`).
 #[track_caller]
 pub fn body_index(env: &Env, name: &str) -> usize {
-    env.body_names().iter().position(|n| n == name).unwrap_or_else(|| panic!("no body named '{name}' in {:?}", env.body_names()))
+    env.body_names()
+        .iter()
+        .position(|n| n == name)
+        .unwrap_or_else(|| panic!("no body named '{name}' in {:?}", env.body_names()))
 }
 
 pub fn body_position(env: &Env, name: &str) -> [f64; 3] {
