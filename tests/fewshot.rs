@@ -68,7 +68,13 @@ fn committed_few_shot_data_is_complete_and_valid() {
 #[test]
 fn committed_replay_data_spans_random_to_expert() {
     let root = common::repo_root().join("data/fewshot");
-    for suite in [Suite::CheetahVel, Suite::AntDir, Suite::AntDirOod, Suite::Reach] {
+    for suite in [
+        Suite::CheetahVel,
+        Suite::CheetahDir,
+        Suite::AntDir,
+        Suite::AntDirOod,
+        Suite::Reach,
+    ] {
         for task in suite.test_tasks() {
             let load = |quality| {
                 Dataset::load(

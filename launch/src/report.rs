@@ -701,16 +701,7 @@ fn probe(
         let refs: Vec<&pd_data::Dataset> = datasets.iter().collect();
         let p = pd_model::probe_prompts(&model, &checkpoint, &refs, 256, 0).map_err(model_err)?;
         let n = p.tasks.len();
-        let own = (0..n).map(|i| p.loss[i][i]).sum::<f64>() / n as f64;
-        let others = if n > 1 {
-            (0..n)
-                .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
-                .map(|(i, j)| p.loss[i][j])
-                .sum::<f64>()
-                / (n * (n - 1)) as f64
-        } else {
-            f64::NAN
-        };
+        let (own, others) = (p.own_prompt_loss(), p.other_prompts_loss());
         let spread = (0..n)
             .map(|i| {
                 let row = &p.loss[i];

@@ -171,6 +171,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let stats = StateStats::from_datasets(&refs)?;
     let config = DtTrainConfig {
         batch_size: 128,
+        per_task: false,
         ..DtTrainConfig::new(suite, Scale::Cpu, true, 0)
     };
     let mut trainer = DtTrainer::new(&config, &refs, &refs, &stats)?;

@@ -76,6 +76,35 @@ pub fn probe_prompts(
 }
 
 impl PromptProbe {
+    /// The mean loss with each task's own prompt (the diagonal).
+    pub fn own_prompt_loss(&self) -> f64 {
+        let n = self.tasks.len();
+        (0..n).map(|i| self.loss[i][i]).sum::<f64>() / n as f64
+    }
+
+    /// The mean loss with other tasks' prompts (off the diagonal); NaN for
+    /// one task.
+    pub fn other_prompts_loss(&self) -> f64 {
+        let n = self.tasks.len();
+        let off: Vec<f64> = (0..n)
+            .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| self.loss[i][j])
+            .collect();
+        off.iter().sum::<f64>() / off.len() as f64
+    }
+
+    /// How much other tasks' prompts raise the loss over the own prompt's
+    /// (0.5: by 50 %): the measure of reading the prompt.
+    pub fn other_prompts_increase(&self) -> f64 {
+        self.other_prompts_loss() / self.own_prompt_loss() - 1.0
+    }
+
+    /// How much zeroing the returns-to-go raises the loss (own prompts).
+    pub fn rtg_zeroed_increase(&self) -> f64 {
+        self.rtg_zeroed.iter().sum::<f64>() / self.rtg_zeroed.len() as f64 / self.own_prompt_loss()
+            - 1.0
+    }
+
     pub fn table(&self) -> String {
         use std::fmt::Write;
         let mut out = String::from(
@@ -93,6 +122,40 @@ impl PromptProbe {
             }
             let _ = writeln!(out, " {:>10.4}", self.rtg_zeroed[i]);
         }
+        let _ = writeln!(
+            out,
+            "own prompts {:.4}, other tasks' prompts {:.4} ({:+.1} %), returns-to-go zeroed {:+.1} %",
+            self.own_prompt_loss(),
+            self.other_prompts_loss(),
+            100.0 * self.other_prompts_increase(),
+            100.0 * self.rtg_zeroed_increase()
+        );
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::PromptProbe;
+
+    #[test]
+    fn the_summary_compares_other_tasks_prompts_with_the_own_by_hand() {
+        // Own prompts 0.1 and 0.3 (mean 0.2); others 0.3 and 0.5 (mean 0.4): +100 %.
+        let probe = PromptProbe {
+            tasks: vec![2, 7],
+            loss: vec![vec![0.1, 0.3], vec![0.5, 0.3]],
+            rtg_zeroed: vec![0.2, 0.4],
+        };
+        assert!((probe.own_prompt_loss() - 0.2).abs() < 1e-12);
+        assert!((probe.other_prompts_loss() - 0.4).abs() < 1e-12);
+        assert!((probe.other_prompts_increase() - 1.0).abs() < 1e-12);
+        assert!((probe.rtg_zeroed_increase() - 0.5).abs() < 1e-12);
+        assert!(
+            probe
+                .table()
+                .contains("other tasks' prompts 0.4000 (+100.0 %), returns-to-go zeroed +50.0 %"),
+            "{}",
+            probe.table()
+        );
     }
 }

@@ -100,15 +100,15 @@ impl DtTrainConfig {
     pub fn new(suite: Suite, scale: Scale, prompted: bool, seed: u64) -> DtTrainConfig {
         let (steps, batch_size, warmup_steps) = match scale {
             Scale::Smoke => (20, 4, 5),
-            // 2000 steps of ~1.8 s at batch 128 on one core when this was
-            // chosen (`cargo bench -p pd-model --bench prompt_dt`): an hour;
-            // the data-parallel step takes ~0.3 s on two.
-            Scale::Cpu => (2_000, 128, 200),
+            // 4 segments from every training task (140 a step on
+            // cheetah-vel), the warm-up the original's fifth of the run: the
+            // A/B of docs/prompt-dt.md, 36-51 min on one core.
+            Scale::Cpu => (2_000, 4, 400),
             // Prompt-DT's own recipe: 5 000 iterations of 10 steps, each a
             // batch of 16 segments from every training task.
             Scale::Paper => (50_000, 16, 10_000),
         };
-        let per_task = scale == Scale::Paper;
+        let per_task = scale != Scale::Smoke;
         DtTrainConfig {
             suite,
             scale,

@@ -175,46 +175,37 @@ fn seeded_initialisers_follow_candles_distributions() {
 /// A run stopped at step 3 of 6 and started again ends with the bytes of
 /// an unbroken run: weights, moments, random stream and the loss window
 /// (reports every 4 steps, so the stop falls inside one) all come back.
-/// A stopped run of other settings is refused, by name.
+/// It trains as the paper scale does: per-task batches of replay history
+/// with expert prompts. A stopped run of other settings is refused, by name.
 #[test]
 fn a_stopped_run_goes_on_to_the_weights_of_an_unbroken_one() {
     let suite = Suite::CheetahVel;
-    let datasets = load_expert_data(&fewshot(), suite, &[2, 7]).unwrap();
     let config = DtTrainConfig {
         steps: 6,
+        per_task: true,
+        history_quality: pd_data::Quality::Replay,
         ..DtTrainConfig::new(suite, Scale::Smoke, true, 5)
     };
+    let data = DtData::load(&fewshot(), &config, &[2, 7]).unwrap();
+    assert_eq!(data.history[0].quality(), pd_data::Quality::Replay);
     let dir =
         |run: &str| std::env::temp_dir().join(format!("pd-dt-resume-{}-{run}", std::process::id()));
     let (unbroken, resumed) = (dir("unbroken"), dir("resumed"));
-    let whole = train_dt(
-        &config,
-        &DtData::expert(datasets.clone()),
-        &fewshot(),
-        &unbroken,
-        4,
-        &|_| {},
-    )
-    .unwrap();
+    let whole = train_dt(&config, &data, &fewshot(), &unbroken, 4, &|_| {}).unwrap();
 
-    let refs: Vec<&Dataset> = datasets.iter().collect();
-    let stats = pd_data::StateStats::from_datasets(&refs).unwrap();
+    let (history, prompts) = (data.history_refs(), data.prompt_refs());
+    let stats = pd_data::StateStats::from_datasets(&history).unwrap();
     std::fs::create_dir_all(&resumed).unwrap();
     let stopped_run = resumed.join(STOPPED_RUN_FILE);
-    let mut first = DtTrainer::new(&config, &refs, &refs, &stats).unwrap();
+    let mut first = DtTrainer::new(&config, &history, &prompts, &stats).unwrap();
     first.run(3, 4, Some(&stopped_run), &|_| {}).unwrap();
     assert!(stopped_run.is_file(), "the stop left its state");
     drop(first);
 
     let events = std::sync::Mutex::new(Vec::new());
-    let again = train_dt(
-        &config,
-        &DtData::expert(datasets.clone()),
-        &fewshot(),
-        &resumed,
-        4,
-        &|e| events.lock().unwrap().push(e),
-    )
+    let again = train_dt(&config, &data, &fewshot(), &resumed, 4, &|e| {
+        events.lock().unwrap().push(e)
+    })
     .unwrap();
     let events = events.into_inner().unwrap();
     assert!(
@@ -251,21 +242,13 @@ fn a_stopped_run_goes_on_to_the_weights_of_an_unbroken_one() {
         "a finished run removes its stopped state"
     );
 
-    let mut other = DtTrainer::new(&config, &refs, &refs, &stats).unwrap();
+    let mut other = DtTrainer::new(&config, &history, &prompts, &stats).unwrap();
     other.run(2, 4, Some(&stopped_run), &|_| {}).unwrap();
     let longer = DtTrainConfig {
         steps: 8,
         ..config.clone()
     };
-    let err = train_dt(
-        &longer,
-        &DtData::expert(datasets.clone()),
-        &fewshot(),
-        &resumed,
-        4,
-        &|_| {},
-    )
-    .unwrap_err();
+    let err = train_dt(&longer, &data, &fewshot(), &resumed, 4, &|_| {}).unwrap_err();
     let message = err.to_string();
     assert!(
         matches!(err, ModelError::Checkpoint { .. })
