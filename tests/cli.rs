@@ -39,10 +39,11 @@ fn env_list_shows_every_suite_with_its_split() {
 }
 
 /// `pd env list | head -0`: the reader gone before the first line, pd ends
-/// by SIGPIPE as other tools do, without a panic.
+/// quietly with the status a shell gives a tool SIGPIPE ended (141),
+/// without a panic (SIGPIPE itself stays ignored: dying of it mid-run left
+/// a run's files behind, tests/launcher_death.rs).
 #[test]
 fn a_closed_pipe_ends_pd_quietly() {
-    use std::os::unix::process::ExitStatusExt;
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
     let out = std::process::Command::new(common::binary("pd"))
@@ -51,7 +52,12 @@ fn a_closed_pipe_ends_pd_quietly() {
         .stderr(std::process::Stdio::piped())
         .output()
         .unwrap();
-    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{}", stderr(&out));
+    assert_eq!(
+        out.status.code(),
+        Some(128 + libc::SIGPIPE),
+        "{}",
+        stderr(&out)
+    );
     assert!(!stderr(&out).contains("panicked"), "{}", stderr(&out));
 }
 

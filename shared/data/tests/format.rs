@@ -212,7 +212,7 @@ fn builder_refuses_bad_episodes() {
 
 #[test]
 fn quality_names() {
-    for quality in Quality::ALL {
+    for quality in Quality::ALL.into_iter().chain([Quality::Replay]) {
         assert_eq!(quality.to_string().parse::<Quality>().unwrap(), quality);
         assert_eq!(
             serde_json::to_value(quality).unwrap(),
@@ -222,7 +222,7 @@ fn quality_names() {
     let error = "great".parse::<Quality>().unwrap_err();
     assert_eq!(
         error.to_string(),
-        "unknown dataset quality 'great': expected expert, medium or random"
+        "unknown dataset quality 'great': expected expert, medium, random or replay"
     );
     assert_eq!(
         sample_key().collect_command(),

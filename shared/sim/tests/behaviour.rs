@@ -98,7 +98,7 @@ fn bad_mppi_settings_and_qualities_are_refused() {
     let err = "excellent".parse::<Quality>().unwrap_err();
     assert_eq!(
         err.to_string(),
-        "unknown dataset quality 'excellent': expected expert, medium or random"
+        "unknown dataset quality 'excellent': expected expert, medium, random or replay"
     );
 }
 
