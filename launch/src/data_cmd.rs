@@ -205,27 +205,39 @@ pub fn collect(args: &CollectArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// Where each task's medium lands between its random and expert returns,
-/// for every task with all three files, against [`MEDIUM_BAND`].
-fn print_medium_places(datasets: &[Dataset]) {
+/// `measure(file, expert mean, random mean)` of every `quality` file whose
+/// task has expert and random files too, by suite.
+fn against_expert_and_random(
+    datasets: &[Dataset],
+    quality: Quality,
+    measure: impl Fn(&Dataset, f64, f64) -> Option<f64>,
+) -> std::collections::BTreeMap<&'static str, Vec<(usize, f64)>> {
     let mean = |suite: Suite, task: usize, quality: Quality| {
         datasets
             .iter()
             .find(|d| (d.suite(), d.task(), d.quality()) == (suite, task, quality))
             .map(|d| d.metadata().returns.mean)
     };
-    let mut places: std::collections::BTreeMap<&str, Vec<(usize, f64)>> = Default::default();
-    for d in datasets.iter().filter(|d| d.quality() == Quality::Medium) {
+    let mut found: std::collections::BTreeMap<&str, Vec<(usize, f64)>> = Default::default();
+    for d in datasets.iter().filter(|d| d.quality() == quality) {
         let (suite, task) = (d.suite(), d.task());
         if let (Some(expert), Some(random)) = (
             mean(suite, task, Quality::Expert),
             mean(suite, task, Quality::Random),
-        ) && let Some(place) =
-            pd_data::share_of_the_way(d.metadata().returns.mean, expert, random)
+        ) && let Some(value) = measure(d, expert, random)
         {
-            places.entry(suite.name()).or_default().push((task, place));
+            found.entry(suite.name()).or_default().push((task, value));
         }
     }
+    found
+}
+
+/// Where each task's medium lands between its random and expert returns,
+/// for every task with all three files, against [`MEDIUM_BAND`].
+fn print_medium_places(datasets: &[Dataset]) {
+    let places = against_expert_and_random(datasets, Quality::Medium, |d, expert, random| {
+        pd_data::share_of_the_way(d.metadata().returns.mean, expert, random)
+    });
     if places.is_empty() {
         return;
     }
@@ -263,26 +275,7 @@ fn print_medium_places(datasets: &[Dataset]) {
 /// For every replay file with its task's expert and random files beside it:
 /// how much of the way from random to expert its episodes span.
 fn print_replay_spreads(datasets: &[Dataset]) {
-    let mean = |suite: Suite, task: usize, quality: Quality| {
-        datasets
-            .iter()
-            .find(|d| (d.suite(), d.task(), d.quality()) == (suite, task, quality))
-            .map(|d| d.metadata().returns.mean)
-    };
-    let mut spreads: std::collections::BTreeMap<&str, Vec<(usize, f64)>> = Default::default();
-    for d in datasets.iter().filter(|d| d.quality() == Quality::Replay) {
-        let (suite, task) = (d.suite(), d.task());
-        if let (Some(expert), Some(random)) = (
-            mean(suite, task, Quality::Expert),
-            mean(suite, task, Quality::Random),
-        ) && let Some(spread) = pd_data::replay_spread(d, expert, random)
-        {
-            spreads
-                .entry(suite.name())
-                .or_default()
-                .push((task, spread));
-        }
-    }
+    let spreads = against_expert_and_random(datasets, Quality::Replay, pd_data::replay_spread);
     if spreads.is_empty() {
         return;
     }
