@@ -42,11 +42,14 @@ fn files_of_runs(stem: &str) -> Vec<PathBuf> {
     found
 }
 
-/// Processes whose command line holds `--run <stem>-` (the services of
-/// those runs) or whose parent is `launcher`.
-fn processes_of_runs(stem: &str) -> Vec<String> {
+/// The pid and command line of every process whose arguments hold
+/// `--run <stem>-` (the services of those runs).
+fn processes_of_runs(stem: &str) -> Vec<(i32, String)> {
     let mut found = Vec::new();
     for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Some(pid) = entry.file_name().to_str().and_then(|n| n.parse().ok()) else {
+            continue;
+        };
         let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
             continue;
         };
@@ -58,7 +61,7 @@ fn processes_of_runs(stem: &str) -> Vec<String> {
             .windows(2)
             .any(|w| w[0] == "--run" && w[1].starts_with(&format!("{stem}-")))
         {
-            found.push(args.join(" "));
+            found.push((pid, args.join(" ")));
         }
     }
     found
@@ -291,23 +294,8 @@ fn soak_random_kills_of_the_launcher_and_its_services_leave_nothing_and_change_n
             launcher_kills += 1;
             continue;
         }
-        let pid_of = |cmd: &str| -> Option<i32> {
-            std::fs::read_dir("/proc").unwrap().flatten().find_map(|e| {
-                let pid: i32 = e.file_name().to_str()?.parse().ok()?;
-                let cmdline = std::fs::read(e.path().join("cmdline")).ok()?;
-                (cmdline
-                    .split(|&b| b == 0)
-                    .map(|a| String::from_utf8_lossy(a).into_owned())
-                    .collect::<Vec<_>>()
-                    .join(" ")
-                    == cmd)
-                    .then_some(pid)
-            })
-        };
-        if let Some(pid) = pid_of(&services[victim]) {
-            // SAFETY: kill only sends a signal.
-            unsafe { libc::kill(pid, libc::SIGKILL) };
-        }
+        // SAFETY: kill only sends a signal.
+        unsafe { libc::kill(services[victim].0, libc::SIGKILL) };
         let out = run.wait_with_output().unwrap();
         assert!(
             out.status.success(),
