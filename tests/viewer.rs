@@ -102,7 +102,7 @@ fn published_frames(task: usize) -> Vec<(u32, Vec<f32>)> {
     let mut backend = spec.build();
     let request = PromptRequest::new(
         1,
-        pd_env::suite_index(Suite::CheetahVel),
+        pd_protocol::suite_wire_id(Suite::CheetahVel.name()).unwrap(),
         task as u32,
         0.0,
         pd_data::PROMPT_LEN,

@@ -4,7 +4,8 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand};
 use pd_data::{CollectEvent, CollectPlan, Dataset, MEDIUM_BAND, Quality};
-use pd_sim::{CheetahExpert, Suite};
+use pd_experts::CheetahExpert;
+use pd_sim::Suite;
 
 use crate::error::CliError;
 use crate::progress::progress_bar;
@@ -94,8 +95,8 @@ fn cheetah_expert(suite: Suite, args: &CollectArgs) -> Result<Option<CheetahExpe
     match args.expert.as_deref() {
         Some(_) if !is_cheetah => Err(CliError::Usage(format!("--expert chooses the cheetah's expert; {suite}'s is fixed (the ant's is SAC, reach's scripted): leave the flag out"))),
         Some("mppi") => {
-            let default = pd_sim::mppi_config(suite);
-            let config = pd_sim::MppiConfig { noise_correlation: args.mppi_noise_correlation.unwrap_or(default.noise_correlation), samples: args.mppi_samples.unwrap_or(default.samples), ..default };
+            let default = pd_experts::mppi_config(suite);
+            let config = pd_experts::MppiConfig { noise_correlation: args.mppi_noise_correlation.unwrap_or(default.noise_correlation), samples: args.mppi_samples.unwrap_or(default.samples), ..default };
             config.validate().map_err(|e| CliError::Usage(format!("--expert mppi with --mppi-samples {} and --mppi-noise-correlation {}: {e}", config.samples, config.noise_correlation)))?;
             Ok(Some(CheetahExpert::Mppi(config)))
         }

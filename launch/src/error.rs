@@ -3,12 +3,15 @@
 use std::path::PathBuf;
 
 use pd_data::DataError;
+use pd_experts::ExpertError;
 use pd_sim::SimError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {
     #[error(transparent)]
     Sim(#[from] SimError),
+    #[error(transparent)]
+    Expert(#[from] ExpertError),
     #[error(transparent)]
     Data(#[from] DataError),
     #[error(transparent)]

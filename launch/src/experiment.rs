@@ -887,9 +887,11 @@ impl ExperimentConfig {
         let path = self.result_path(cell);
         let mut json = serde_json::to_vec_pretty(&result).expect("plain data serialises");
         json.push(b'\n');
-        pd_sim::atomic::write_atomically(&path, &json).map_err(|source| LaunchError::Write {
-            path: path.clone(),
-            source,
+        pd_numerics::atomic::write_atomically(&path, &json).map_err(|source| {
+            LaunchError::Write {
+                path: path.clone(),
+                source,
+            }
         })?;
         if work.exists() {
             std::fs::remove_dir_all(&work).map_err(|source| LaunchError::Write {

@@ -156,7 +156,7 @@ pub fn experiment(args: &ExperimentArgs) -> Result<(), CliError> {
     // is, so its numbers do not depend on it; candle's products take as
     // many threads as RAYON_NUM_THREADS says (all cores if the user did
     // not set it, as `pd` settles it at start).
-    if pd_sim::threads::settled_variables().contains(&"RAYON_NUM_THREADS") {
+    if pd_numerics::threads::settled_variables().contains(&"RAYON_NUM_THREADS") {
         // SAFETY: no other thread runs yet; the cells' and the progress bar's start below.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
     }

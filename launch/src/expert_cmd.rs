@@ -3,10 +3,10 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
-use pd_sim::{
-    RobotModel, Sac, SacConfig, SacEvent, SacPolicy, Suite, expert_history_path,
-    expert_policy_path, install_snapshots,
+use pd_experts::{
+    Sac, SacConfig, SacEvent, SacPolicy, expert_history_path, expert_policy_path, install_snapshots,
 };
+use pd_sim::{RobotModel, Suite};
 
 use crate::error::CliError;
 use crate::progress::progress_bar;

@@ -416,7 +416,7 @@ impl LaunchPlan {
                 "random, expert or prompt-dt".into(),
             )
         })?;
-        let sac = pd_sim::expert_policy_path(suite);
+        let sac = pd_experts::expert_policy_path(suite);
         if policy_backend == BackendKind::Expert
             && matches!(suite, Suite::AntDir | Suite::AntDirOod)
             && !sac.is_file()

@@ -123,7 +123,7 @@ fn main() -> ExitCode {
         }
         default_hook(info);
     }));
-    pd_sim::threads::settle_candle_threads();
+    pd_numerics::threads::settle_candle_threads();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -336,7 +336,7 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
         denoising(&mut md, *suite, *task, diffuser, data, &plots)?;
     }
     let path = config.results.join("REPORT.md");
-    pd_sim::atomic::write_atomically(&path, md.as_bytes()).map_err(|source| {
+    pd_numerics::atomic::write_atomically(&path, md.as_bytes()).map_err(|source| {
         LaunchError::Write {
             path: path.clone(),
             source,
@@ -684,7 +684,7 @@ fn probe(
         .filter(|r| r.budget.scale != pd_model::Scale::Smoke)
         .map(|r| r.cell.suite)
         .collect();
-    suites.sort_by_key(|&s| pd_env::suite_index(s));
+    suites.sort_by_key(|&s| Suite::ALL.iter().position(|&known| known == s));
     suites.dedup();
     let model_err = |e: pd_model::ModelError| LaunchError::Experiment {
         reason: format!("probing the Prompt-DT: {e}"),
@@ -1366,7 +1366,9 @@ fn denoising(
     use pd_prompt::{Condition, DiffuserPrompts, PromptBackend};
     use pd_protocol::{GeneratorId, Message, Prompt, PromptRequest};
     let mut backend = DiffuserPrompts::new(diffuser, data, Quality::Expert, Condition::FewShot, 0);
-    let index = pd_env::suite_index(suite);
+    let index = pd_protocol::suite_wire_id(suite.name()).map_err(|e| LaunchError::Experiment {
+        reason: format!("the denoising plot of {}: {e}", suite.name()),
+    })?;
     let mut frames: Vec<(u32, Vec<f32>, usize)> = Vec::new();
     let mut prompt = Prompt::zeroed();
     backend.generate(

@@ -141,7 +141,7 @@ fn spawn(
     command
         .args(plan.arguments(process, completed))
         .stdin(Stdio::null());
-    for variable in pd_sim::threads::settled_variables() {
+    for variable in pd_numerics::threads::settled_variables() {
         command.env_remove(variable);
     }
     // The CPU set is made here, not in the child, where only async-signal-safe calls may run.

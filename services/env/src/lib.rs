@@ -117,19 +117,6 @@ pub struct EnvConfig {
     pub threads: usize,
 }
 
-/// The index of `suite` in [`Suite::ALL`]: what messages carry (the protocol does not know suites).
-pub fn suite_index(suite: Suite) -> u32 {
-    Suite::ALL
-        .iter()
-        .position(|&s| s == suite)
-        .expect("every suite is in Suite::ALL") as u32
-}
-
-/// The suite a message's suite index names.
-pub fn suite_from_index(index: u32) -> Option<Suite> {
-    Suite::ALL.get(index as usize).copied()
-}
-
 /// A batch of environments and the bookkeeping of their episodes.
 pub struct EnvBatch {
     config: EnvConfig,
@@ -151,6 +138,8 @@ pub struct EnvBatch {
     /// With [`EnvBatch::record_rollout`]: the last step's rollout frame of
     /// each environment that played a counted episode in it.
     frames: Option<Vec<RolloutFrame>>,
+    /// The suite's id in every message sent.
+    wire_suite: u32,
 }
 
 impl EnvBatch {
@@ -170,6 +159,7 @@ impl EnvBatch {
         };
         let batch = BatchEnv::with_threads(config.suite, &config.tasks, config.threads)?;
         let info = config.suite.info();
+        let wire_suite = pd_protocol::suite_wire_id(config.suite.name())?;
         let mut env = EnvBatch {
             batch,
             obs_dim: info.obs_dim,
@@ -186,6 +176,7 @@ impl EnvBatch {
             starts: vec![true; envs],
             dones: vec![false; envs],
             frames: None,
+            wire_suite,
             config,
         };
         env.restart_episodes();
@@ -319,7 +310,7 @@ impl EnvBatch {
     fn result(&self, i: usize) -> EpisodeResult {
         let mut result = EpisodeResult::zeroed();
         result.env = i as u32;
-        result.suite = suite_index(self.config.suite);
+        result.suite = self.wire_suite;
         result.task = self.config.tasks[i] as u32;
         result.episode = self.episode[i];
         result.episode_return = self.returns[i] as f32;
@@ -343,7 +334,7 @@ impl EnvBatch {
     fn rollout_frame(&self, i: usize, action: &[f32]) -> Result<RolloutFrame, ProtocolError> {
         let mut frame = RolloutFrame::zeroed();
         frame.env = i as u32;
-        frame.suite = suite_index(self.config.suite);
+        frame.suite = self.wire_suite;
         frame.task = self.config.tasks[i] as u32;
         frame.episode = self.episode[i];
         frame.step = self.lengths[i];

@@ -161,3 +161,26 @@ fn rollout_frames_cover_every_step_of_every_counted_episode_the_last_one_include
         assert_eq!((last.task, last.num_bodies()), (result.task, 7));
     }
 }
+
+/// The wire ids are pd-protocol's, by name; they are still each suite's
+/// position in `Suite::ALL`, so recordings made before the move read the same.
+#[test]
+fn every_suite_has_its_wire_id_and_results_carry_it() {
+    for (position, suite) in Suite::ALL.iter().enumerate() {
+        assert_eq!(
+            pd_protocol::suite_wire_id(suite.name()),
+            Ok(position as u32)
+        );
+    }
+    let mut env = EnvBatch::new(EnvConfig {
+        suite: Suite::AntDir,
+        ..config(vec![0], 1)
+    })
+    .unwrap();
+    let zeros = vec![0.0; env.act_dim()];
+    let mut results = Vec::new();
+    while results.is_empty() {
+        env.step(&zeros, env.act_dim(), &mut results).unwrap();
+    }
+    assert_eq!(results[0].suite, 2);
+}

@@ -19,12 +19,10 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-use pd_env::suite_index;
+use pd_experts::{BehaviourPolicy, CheetahExpert, ExpertError, Quality, mppi_config};
 use pd_model::{DtPolicy, ModelError, Observed, PromptStep};
 use pd_protocol::{GeneratorId, ObservationBatch, Prompt, PromptRequest, ProtocolError};
-use pd_sim::{
-    BehaviourPolicy, CheetahExpert, Env, PhysicsState, Quality, Robot, SimError, Suite, mppi_config,
-};
+use pd_sim::{Env, PhysicsState, Robot, SimError, Suite};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -32,6 +30,8 @@ use rand_chacha::ChaCha8Rng;
 pub enum PolicyError {
     #[error(transparent)]
     Sim(#[from] SimError),
+    #[error(transparent)]
+    Expert(#[from] ExpertError),
     #[error(transparent)]
     Protocol(#[from] ProtocolError),
     #[error(transparent)]
@@ -188,6 +188,8 @@ impl std::fmt::Display for BackendKind {
 /// The contexts of a batch, the prompt cache and the backend.
 pub struct PolicyCore {
     suite: Suite,
+    /// The suite's id in the prompt messages.
+    wire_suite: u32,
     tasks: Vec<usize>,
     backend: Box<dyn PolicyBackend>,
     contexts: Vec<EnvContext>,
@@ -219,6 +221,7 @@ impl PolicyCore {
             })
             .collect();
         Ok(PolicyCore {
+            wire_suite: pd_protocol::suite_wire_id(suite.name())?,
             suite,
             actions: vec![0.0; tasks.len() * info.act_dim],
             tasks,
@@ -270,7 +273,7 @@ impl PolicyCore {
         let target = self.backend.target_return().unwrap_or(0.0) as f32;
         Ok(PromptRequest::new(
             request_id,
-            suite_index(self.suite),
+            self.wire_suite,
             task as u32,
             target,
             self.backend.prompt_len(),
@@ -280,7 +283,7 @@ impl PolicyCore {
 
     /// Caches a prompt; returns whether it was one this policy asked for (its suite).
     pub fn add_prompt(&mut self, prompt: &Prompt) -> bool {
-        let ours = prompt.suite == suite_index(self.suite);
+        let ours = prompt.suite == self.wire_suite;
         if ours {
             self.prompts.insert(prompt.task as usize, *prompt);
         }

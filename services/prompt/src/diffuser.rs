@@ -14,7 +14,6 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use pd_data::Quality;
-use pd_env::suite_from_index;
 use pd_model::{DiffuserCheckpoint, GeneratorKind, PromptGenerator, load_diffuser};
 use pd_protocol::{DenoiseFrame, GeneratorId, Message, Prompt, PromptRequest, ProtocolError};
 use pd_sim::Suite;
@@ -104,7 +103,7 @@ impl DiffuserPrompts {
         condition: Condition,
         seed: u64,
     ) -> DiffuserPrompts {
-        pd_sim::heap::keep_tensors_on_the_heap();
+        pd_numerics::heap::keep_tensors_on_the_heap();
         DiffuserPrompts {
             dir: dir.to_path_buf(),
             condition,
@@ -124,16 +123,9 @@ impl DiffuserPrompts {
         }
     }
 
-    fn suite(request: &PromptRequest) -> Result<Suite, PromptError> {
-        suite_from_index(request.suite).ok_or(PromptError::UnknownSuite {
-            request_id: request.request_id,
-            index: request.suite,
-        })
-    }
-
     /// Loads (once) the diffuser of the request's task.
     fn load(&mut self, request: &PromptRequest) -> Result<(), PromptError> {
-        let suite = Self::suite(request)?;
+        let suite = crate::request_suite(request)?;
         if !self.models.contains_key(&(request.suite, request.task)) {
             let dir = diffuser_dir(&self.dir, request.task as usize);
             let loaded = load_diffuser(&dir, suite).map_err(|source| PromptError::Diffuser {
@@ -162,7 +154,7 @@ impl DiffuserPrompts {
                     .collect())
             }
             Condition::TargetReturn => Ok(target_return_condition(
-                Self::suite(request)?,
+                crate::request_suite(request)?,
                 request.target_return,
                 prompt_len,
             )),

@@ -18,7 +18,6 @@ use std::path::{Path, PathBuf};
 use pd_data::{
     DataError, Dataset, DatasetKey, HISTORY_LEN, Quality, SegmentConfig, Segments, StateStats,
 };
-use pd_env::suite_from_index;
 use pd_protocol::{DenoiseFrame, GeneratorId, Prompt, PromptRequest, ProtocolError};
 use pd_sim::Suite;
 use rand::{Rng, SeedableRng};
@@ -37,7 +36,7 @@ pub enum PromptError {
     Data(#[from] DataError),
     #[error(transparent)]
     Protocol(#[from] ProtocolError),
-    #[error("prompt request {request_id}: suite index {index} is not a suite (0 to {})", Suite::ALL.len() - 1)]
+    #[error("prompt request {request_id}: suite id {index} is not a suite (0 to {})", pd_protocol::SUITE_WIRE_NAMES.len() - 1)]
     UnknownSuite { request_id: u64, index: u32 },
     /// Boxed: a model error carries a data error.
     #[error(transparent)]
@@ -207,10 +206,7 @@ impl DatasetPrompts {
     }
 
     fn dataset(&mut self, request: &PromptRequest) -> Result<&Dataset, PromptError> {
-        let suite = suite_from_index(request.suite).ok_or(PromptError::UnknownSuite {
-            request_id: request.request_id,
-            index: request.suite,
-        })?;
+        let suite = request_suite(request)?;
         let key = DatasetKey::new(suite, request.task as usize, self.quality);
         if !self.datasets.contains_key(&(request.suite, request.task)) {
             let dataset = Dataset::load(&pd_data::dataset_path(&self.root, key), Some(key))?;
@@ -269,4 +265,14 @@ impl PromptBackend for DatasetPrompts {
         }
         Ok(())
     }
+}
+
+/// The suite a prompt request names by its wire id.
+pub(crate) fn request_suite(request: &PromptRequest) -> Result<Suite, PromptError> {
+    pd_protocol::suite_wire_name(request.suite)
+        .and_then(|name| name.parse().ok())
+        .ok_or(PromptError::UnknownSuite {
+            request_id: request.request_id,
+            index: request.suite,
+        })
 }

@@ -61,7 +61,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    pd_sim::threads::settle_candle_threads();
+    pd_numerics::threads::settle_candle_threads();
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -5,7 +5,6 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use pd_env::suite_from_index;
 use pd_model::baselines::TunedPrompt;
 use pd_protocol::{DenoiseFrame, GeneratorId, Prompt, PromptRequest, ProtocolError};
 
@@ -36,10 +35,7 @@ impl PromptBackend for TunedPrompts {
         _on_frame: &mut dyn FnMut(&DenoiseFrame) -> Result<(), ProtocolError>,
         prompt: &mut Prompt,
     ) -> Result<(), PromptError> {
-        let suite = suite_from_index(request.suite).ok_or(PromptError::UnknownSuite {
-            request_id: request.request_id,
-            index: request.suite,
-        })?;
+        let suite = crate::request_suite(request)?;
         let key = (request.suite, request.task);
         if !self.prompts.contains_key(&key) {
             let dir = task_dir(

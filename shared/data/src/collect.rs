@@ -5,7 +5,7 @@
 //! its episodes are in.
 //!
 //! `medium` is placed per task: its episodes are collected with the suite's
-//! share of random steps ([`pd_sim::medium_random_share`]) and, when their
+//! share of random steps ([`pd_experts::medium_random_share`]) and, when their
 //! mean return lands outside [`MEDIUM_BAND`] of the way from the task's
 //! random to its expert return, collected again with the share bisected,
 //! so a task whose expert runs faster than the others still gets a medium
@@ -16,7 +16,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
-use pd_sim::{BehaviourPolicy, CheetahExpert, Env, ReplayHistory, RobotModel, Suite};
+use pd_experts::{BehaviourPolicy, CheetahExpert, ReplayHistory};
+use pd_sim::{Env, RobotModel, Suite};
 
 use crate::DataError;
 use crate::dataset::{Dataset, Episode, Generator};
@@ -64,7 +65,7 @@ pub struct CollectPlan {
     pub seed: u64,
     pub threads: usize,
     /// The cheetah's expert, if not its default (SAC, as
-    /// [`pd_sim::BehaviourPolicy::new`] takes).
+    /// [`pd_experts::BehaviourPolicy::new`] takes).
     pub cheetah_expert: Option<CheetahExpert>,
 }
 
@@ -74,7 +75,7 @@ impl CollectPlan {
         env: &Env,
         quality: Quality,
         seed: u64,
-    ) -> Result<BehaviourPolicy, pd_sim::SimError> {
+    ) -> Result<BehaviourPolicy, pd_experts::ExpertError> {
         match &self.cheetah_expert {
             Some(cheetah) => BehaviourPolicy::with_cheetah_expert(env, quality, seed, cheetah),
             None => BehaviourPolicy::new(env, quality, seed),
@@ -205,7 +206,7 @@ pub fn collect(
                 && dataset.metadata().generator.settings["expert"] == *expert
         })
     };
-    pd_sim::atomic::remove_stale_temp_files(&crate::layout::suite_dir(&plan.root, plan.suite));
+    pd_numerics::atomic::remove_stale_temp_files(&crate::layout::suite_dir(&plan.root, plan.suite));
     let manifest = Mutex::new(
         SuiteManifest::load(&plan.root, plan.suite)
             .unwrap_or_else(|_| SuiteManifest::new(plan.suite)),
@@ -254,7 +255,7 @@ pub fn collect(
             };
             MediumSearch {
                 task,
-                random_share: pd_sim::medium_random_share(plan.suite),
+                random_share: pd_experts::medium_random_share(plan.suite),
                 bounds: (0.0, 1.0),
                 expert: mean(Quality::Expert),
                 random: mean(Quality::Random),

@@ -5,6 +5,7 @@
 
 use std::path::PathBuf;
 
+use pd_experts::ExpertError;
 use pd_sim::{SimError, Suite};
 
 use crate::layout::DatasetKey;
@@ -13,6 +14,8 @@ use crate::layout::DatasetKey;
 pub enum DataError {
     #[error(transparent)]
     Sim(#[from] SimError),
+    #[error(transparent)]
+    Expert(#[from] ExpertError),
 
     #[error("{key}: episode {episode}: {problem}")]
     InvalidEpisode {

@@ -18,7 +18,7 @@ use crate::dataset::{
     Dataset, DatasetMetadata, FORMAT_VERSION, ReturnsSummary, first_non_finite, task_params_json,
 };
 use crate::layout::{DatasetKey, regenerate_advice};
-use pd_sim::atomic::write_atomically;
+use pd_numerics::atomic::write_atomically;
 
 /// The `__metadata__` key that holds the dataset's JSON.
 const METADATA_KEY: &str = "pd";

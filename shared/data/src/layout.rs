@@ -12,7 +12,7 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-pub use pd_sim::Quality;
+pub use pd_experts::Quality;
 use pd_sim::Suite;
 
 /// Which dataset a file holds: everything its name and metadata identify.

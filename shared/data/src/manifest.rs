@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::dataset::FORMAT_VERSION;
 use crate::layout::{Quality, dataset_file_name, manifest_path};
 use crate::{DataError, Dataset};
-use pd_sim::atomic::write_atomically;
+use pd_numerics::atomic::write_atomically;
 
 /// One dataset file of the suite.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

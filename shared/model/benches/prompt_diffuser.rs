@@ -39,8 +39,8 @@ fn micros(inner: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    pd_sim::threads::settle_candle_threads();
-    pd_sim::heap::keep_tensors_on_the_heap();
+    pd_numerics::threads::settle_candle_threads();
+    pd_numerics::heap::keep_tensors_on_the_heap();
     let threads = candle_core::utils::get_num_threads();
     println!(
         "Prompt Diffuser speed, cheetah-vel shapes (K* = 5 tokens of 27 values, hidden 256, N = 100), candle on {threads} thread(s) (RAYON_NUM_THREADS); medians"

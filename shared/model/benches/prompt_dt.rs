@@ -52,8 +52,8 @@ fn random_tokens(
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    pd_sim::threads::settle_candle_threads();
-    pd_sim::heap::keep_tensors_on_the_heap();
+    pd_numerics::threads::settle_candle_threads();
+    pd_numerics::heap::keep_tensors_on_the_heap();
     let threads = candle_core::utils::get_num_threads();
     println!(
         "Prompt-DT speed, cheetah-vel shapes (state 20, action 6), candle's matmul on {threads} thread(s) (RAYON_NUM_THREADS); medians"

@@ -68,7 +68,7 @@ pub struct DtPolicy {
 impl DtPolicy {
     /// The checkpoint in `dir`, which must be one for `suite`.
     pub fn load(dir: &Path, suite: Suite) -> Result<DtPolicy, ModelError> {
-        pd_sim::heap::keep_tensors_on_the_heap();
+        pd_numerics::heap::keep_tensors_on_the_heap();
         let (checkpoint, model) = load_frozen(dir, suite)?;
         let adaptors = load_adaptors(dir, &checkpoint)?;
         Ok(DtPolicy {

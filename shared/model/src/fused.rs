@@ -21,7 +21,7 @@ use candle_core::{
     CpuStorage, CustomOp1, CustomOp3, D, DType, Device, Layout, Result, Shape, Storage, Tensor,
 };
 use candle_nn::VarBuilder;
-use pd_sim::kernels::{
+use pd_numerics::kernels::{
     Strided, column_sums, contiguous_f32, matmul, matmul_strided, needs_grad, product,
 };
 

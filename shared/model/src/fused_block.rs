@@ -19,7 +19,7 @@
 use std::sync::{Mutex, MutexGuard};
 
 use candle_core::{CpuStorage, CustomOp2, Device, Layout, Result, Shape, Tensor};
-use pd_sim::kernels::{Strided, contiguous_f32, matmul_strided, needs_grad};
+use pd_numerics::kernels::{Strided, contiguous_f32, matmul_strided, needs_grad};
 
 use crate::fused::{
     QueryRows, RowSums, Wanted, exp_or_zero, layer_norm_backward, layer_norm_rows, linear_backward,

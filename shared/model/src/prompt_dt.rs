@@ -21,7 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use pd_sim::kernels::needs_grad;
+use pd_numerics::kernels::needs_grad;
 
 use crate::fused::{LayerNorm, Linear, QueryRows, RowSums, cached_self_attention, self_attention};
 use crate::fused_block::{self, BlockOp};
@@ -622,7 +622,7 @@ impl PromptDt {
         adaptor: Option<&dyn Adaptor>,
     ) -> Result<Tensor> {
         let (batch, steps) = history.mask.dims2()?;
-        let threads = pd_sim::threads::candle_threads();
+        let threads = pd_numerics::threads::candle_threads();
         if threads < 2 {
             return self.next_action_in_parts(history, prompt, adaptor, 1);
         }

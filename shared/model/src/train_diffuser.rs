@@ -310,7 +310,7 @@ impl<'a> DiffuserTrainer<'a> {
         task: Option<usize>,
         start: Option<&Path>,
     ) -> Result<DiffuserTrainer<'a>, ModelError> {
-        pd_sim::heap::keep_tensors_on_the_heap();
+        pd_numerics::heap::keep_tensors_on_the_heap();
         let segments: SegmentConfig = plm.checkpoint.segments;
         let sampler =
             SegmentSampler::new(segments, &plm.checkpoint.state_stats, datasets, datasets)?;

@@ -328,7 +328,7 @@ fn loss_and_gradients(
     };
     // On one thread (`pd experiment`'s cells, side by side) the parts run
     // on the caller's: rayon's one worker would take every cell's in turn.
-    let per_part = if pd_sim::threads::candle_threads() > 1 {
+    let per_part = if pd_numerics::threads::candle_threads() > 1 {
         seeds
             .par_iter()
             .enumerate()
@@ -439,7 +439,7 @@ impl<'a> DtTrainer<'a> {
         stats: &'a StateStats,
         start: Option<&Path>,
     ) -> Result<DtTrainer<'a>, ModelError> {
-        pd_sim::heap::keep_tensors_on_the_heap();
+        pd_numerics::heap::keep_tensors_on_the_heap();
         let segments = SegmentConfig::for_suite(config.suite);
         let sampler = SegmentSampler::new(segments, stats, history, prompts)?
             .with_episode_starts(config.episode_start_share)?;
@@ -709,7 +709,7 @@ pub(crate) fn write_safetensors(
             path: path.to_path_buf(),
             reason: e.to_string(),
         })?;
-    pd_sim::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write {
+    pd_numerics::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write {
         path: path.to_path_buf(),
         source,
     })
@@ -720,7 +720,7 @@ fn write_config(checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelErro
     let config = out.join(CONFIG_FILE);
     let mut json = serde_json::to_vec_pretty(checkpoint).expect("plain data serialises");
     json.push(b'\n');
-    pd_sim::atomic::write_atomically(&config, &json).map_err(|source| ModelError::Write {
+    pd_numerics::atomic::write_atomically(&config, &json).map_err(|source| ModelError::Write {
         path: config,
         source,
     })
@@ -786,7 +786,7 @@ pub fn with_prompt_len(
         path: from.clone(),
         reason: e.to_string(),
     })?;
-    pd_sim::atomic::write_atomically(&to, &weights).map_err(|source| ModelError::Write {
+    pd_numerics::atomic::write_atomically(&to, &weights).map_err(|source| ModelError::Write {
         path: to.clone(),
         source,
     })?;

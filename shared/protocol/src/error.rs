@@ -25,6 +25,9 @@ pub enum ProtocolError {
         len: usize,
     },
 
+    #[error("suite '{name}' has no wire id: expected one of {known}")]
+    UnknownSuite { name: String, known: String },
+
     #[error("{what}: unknown value {value}")]
     UnknownValue { what: &'static str, value: u32 },
 

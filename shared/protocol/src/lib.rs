@@ -36,6 +36,7 @@ mod log;
 pub mod messages;
 pub mod names;
 pub mod qos;
+mod suites;
 pub mod version;
 
 pub use channel::{
@@ -49,6 +50,7 @@ pub use messages::{
     Prompt, PromptRequest, RolloutFrame, TokenView,
 };
 pub use names::{Channel, RunId};
+pub use suites::{SUITE_WIRE_NAMES, suite_wire_id, suite_wire_name};
 pub use version::{LAYOUT_REVISION, PROTOCOL_FINGERPRINT};
 
 /// The seed of episode `episode` of environment `env` in a run seeded with

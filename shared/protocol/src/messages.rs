@@ -338,7 +338,7 @@ pub struct PromptRequest {
     header: MessageHeader,
     pub request_id: u64,
     pub task: u32,
-    /// The suite's index in `pd-sim`'s suite list (this crate does not know suites).
+    /// The suite's wire id ([`crate::suite_wire_id`]).
     pub suite: u32,
     /// The condition y: the return the prompt should lead to.
     pub target_return: f32,

@@ -344,8 +344,14 @@ impl Env {
         self.steps
     }
 
-    pub(crate) fn physics(&self) -> &Physics {
-        &self.physics
+    /// The MuJoCo model, for planners that simulate ahead on a copy (MPPI).
+    pub fn mj_model(&self) -> &Arc<MjModel> {
+        &self.physics.model.mj
+    }
+
+    /// The MuJoCo state, for planners that copy it into their scratch data.
+    pub fn mj_data(&self) -> &MjData<Arc<MjModel>> {
+        &self.physics.data
     }
 }
 

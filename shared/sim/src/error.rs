@@ -67,34 +67,6 @@ pub enum SimError {
         suite: &'static str,
     },
 
-    #[error("unknown dataset quality '{name}': expected expert, medium, random or replay")]
-    UnknownQuality { name: String },
-
-    #[error("invalid {what}: {value}; expected {expected}")]
-    InvalidSetting {
-        what: &'static str,
-        value: String,
-        expected: &'static str,
-    },
-
     #[error("batch has no environments: give at least one task")]
     EmptyBatch,
-
-    #[error("the expert policy of {suite}, {}, is missing: train and install it with `pd expert train --suite {suite} --install` (resumable; see docs/datasets.md, \"The SAC experts\")", path.display())]
-    MissingExpert { path: PathBuf, suite: &'static str },
-
-    #[error("{} holds no policy snapshots (policy-<step>.safetensors): train the expert with `pd expert train --suite <suite> --install`, which keeps them", path.display())]
-    MissingHistory { path: PathBuf },
-
-    #[error("{} is not a usable SAC file: {reason}", path.display())]
-    BadCheckpoint { path: PathBuf, reason: String },
-
-    #[error("could not write {}: {source}", path.display())]
-    Write {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-
-    #[error("tensor computation failed: {reason}")]
-    Candle { reason: String },
 }

@@ -113,7 +113,7 @@ pub fn tune(
     settings: &TuneSettings,
     out: &Path,
 ) -> Result<TuneReport, ModelError> {
-    pd_sim::heap::keep_tensors_on_the_heap();
+    pd_numerics::heap::keep_tensors_on_the_heap();
     let plm = FrozenPlm::load(plm_dir, data.suite())?;
     let checkpoint = &plm.checkpoint;
     let sampler = SegmentSampler::new(

@@ -175,9 +175,11 @@ impl TunedPrompt {
         let path = dir.join(PROMPT_FILE);
         let mut json = serde_json::to_vec_pretty(self).expect("plain data serialises");
         json.push(b'\n');
-        pd_sim::atomic::write_atomically(&path, &json).map_err(|source| ModelError::Write {
-            path: path.clone(),
-            source,
+        pd_numerics::atomic::write_atomically(&path, &json).map_err(|source| {
+            ModelError::Write {
+                path: path.clone(),
+                source,
+            }
         })?;
         Ok(path)
     }

@@ -131,7 +131,7 @@ pub fn tune(
     init: &Dataset,
     settings: &RankSettings,
 ) -> Result<(TunedPrompt, TuneReport), ModelError> {
-    pd_sim::heap::keep_tensors_on_the_heap();
+    pd_numerics::heap::keep_tensors_on_the_heap();
     if settings.population < 2 || !settings.population.is_multiple_of(2) {
         return Err(ModelError::Prompt {
             reason: format!(

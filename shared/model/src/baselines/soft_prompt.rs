@@ -33,7 +33,7 @@ pub fn tune(
     init: &Dataset,
     settings: &TuneSettings,
 ) -> Result<(TunedPrompt, TuneReport), ModelError> {
-    pd_sim::heap::keep_tensors_on_the_heap();
+    pd_numerics::heap::keep_tensors_on_the_heap();
     let plm = FrozenPlm::load(plm_dir, data.suite())?;
     let checkpoint = &plm.checkpoint;
     let sampler = SegmentSampler::new(

@@ -18,12 +18,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::SimError;
-use crate::env::Env;
-use crate::expert::reach_expert_action;
+use crate::ExpertError;
 use crate::mppi::{MppiConfig, MppiExpert};
 use crate::sac::{SacPolicy, expert_name};
-use crate::suite::{Suite, TaskParams};
+use pd_sim::Env;
+use pd_sim::reach_expert_action;
+use pd_sim::{Suite, TaskParams};
 
 /// Dataset quality, i.e. which behaviour policy made the data.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -56,14 +56,14 @@ impl fmt::Display for Quality {
 }
 
 impl FromStr for Quality {
-    type Err = SimError;
+    type Err = ExpertError;
 
-    fn from_str(name: &str) -> Result<Self, SimError> {
+    fn from_str(name: &str) -> Result<Self, ExpertError> {
         Quality::ALL
             .into_iter()
             .chain([Quality::Replay])
             .find(|q| q.name() == name)
-            .ok_or_else(|| SimError::UnknownQuality {
+            .ok_or_else(|| ExpertError::UnknownQuality {
                 name: name.to_string(),
             })
     }
@@ -156,7 +156,7 @@ impl BehaviourPolicy {
     /// The policy of `quality` for `env`, drawing its randomness from `seed`;
     /// the expert is the committed data's: SAC for the cheetah and the ant,
     /// scripted for reach.
-    pub fn new(env: &Env, quality: Quality, seed: u64) -> Result<BehaviourPolicy, SimError> {
+    pub fn new(env: &Env, quality: Quality, seed: u64) -> Result<BehaviourPolicy, ExpertError> {
         BehaviourPolicy::with_cheetah_expert(env, quality, seed, &CheetahExpert::Sac)
     }
 
@@ -167,11 +167,11 @@ impl BehaviourPolicy {
         quality: Quality,
         seed: u64,
         cheetah: &CheetahExpert,
-    ) -> Result<BehaviourPolicy, SimError> {
+    ) -> Result<BehaviourPolicy, ExpertError> {
         let spec = env.spec();
         let expert = match (quality, spec.params, cheetah) {
             (Quality::Replay, _, _) => {
-                return Err(SimError::InvalidSetting {
+                return Err(ExpertError::InvalidSetting {
                     what: "quality",
                     value: "replay".into(),
                     expected: "a stage of a ReplayHistory (ReplayHistory::policy)",
@@ -256,7 +256,7 @@ impl BehaviourPolicy {
     }
 
     /// The action for `env`'s current state; `obs` is its latest observation.
-    pub fn act(&mut self, env: &Env, obs: &[f64]) -> Result<Vec<f64>, SimError> {
+    pub fn act(&mut self, env: &Env, obs: &[f64]) -> Result<Vec<f64>, ExpertError> {
         // The planner runs on every step, so its plan stays warm through the
         // random steps of the medium policy.
         let expert = match &mut self.expert {
@@ -313,12 +313,12 @@ impl ReplayHistory {
     /// The history of `suite`'s expert: the installed snapshots
     /// ([`expert_history_path`]) after the warm-up, or reach's scripted
     /// stages.
-    pub fn load(suite: Suite) -> Result<ReplayHistory, SimError> {
+    pub fn load(suite: Suite) -> Result<ReplayHistory, ExpertError> {
         ReplayHistory::from_folder(suite, &expert_history_path(suite))
     }
 
     /// As [`ReplayHistory::load`], the snapshots read from `folder`.
-    pub fn from_folder(suite: Suite, folder: &Path) -> Result<ReplayHistory, SimError> {
+    pub fn from_folder(suite: Suite, folder: &Path) -> Result<ReplayHistory, ExpertError> {
         let stages = if suite == Suite::Reach {
             (0..REACH_REPLAY_STAGES)
                 .map(|i| ReplayStage::Scripted {
@@ -351,7 +351,12 @@ impl ReplayHistory {
     }
 
     /// The behaviour of `stage` on `env`, its randomness from `seed`.
-    pub fn policy(&self, env: &Env, stage: usize, seed: u64) -> Result<BehaviourPolicy, SimError> {
+    pub fn policy(
+        &self,
+        env: &Env,
+        stage: usize,
+        seed: u64,
+    ) -> Result<BehaviourPolicy, ExpertError> {
         let spec = env.spec();
         let (expert, random_share) = match &self.stages[stage] {
             ReplayStage::Warmup => (None, 1.0),
@@ -364,7 +369,7 @@ impl ReplayHistory {
             ReplayStage::Scripted { random_share } => match spec.params {
                 TaskParams::Goal { goal, .. } => (Some(Expert::Reach { goal }), *random_share),
                 _ => {
-                    return Err(SimError::InvalidSetting {
+                    return Err(ExpertError::InvalidSetting {
                         what: "replay stage",
                         value: "scripted".into(),
                         expected: "a snapshot or the warm-up outside reach",

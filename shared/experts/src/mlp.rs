@@ -10,7 +10,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, Device, Layout, Shape, Tensor, Var};
 
-use crate::kernels::{column_sums, contiguous_f32, matmul, needs_grad};
+use pd_numerics::kernels::{column_sums, contiguous_f32, matmul, needs_grad};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 

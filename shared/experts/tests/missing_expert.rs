@@ -2,7 +2,8 @@
 //! missing and the command that makes it; random data needs no expert. Its
 //! own test binary: it points PD_EXPERTS_DIR at an empty folder.
 
-use pd_sim::{BehaviourPolicy, Env, Quality, SimError, Suite};
+use pd_experts::{BehaviourPolicy, ExpertError, Quality};
+use pd_sim::{Env, Suite};
 
 #[test]
 fn a_missing_ant_expert_names_the_file_and_the_command() {
@@ -16,7 +17,7 @@ fn a_missing_ant_expert_names_the_file_and_the_command() {
             .err()
             .expect("no ant expert in an empty folder");
         assert!(
-            matches!(&err, SimError::MissingExpert { suite: "ant-dir", path } if path == &empty.join("ant.safetensors")),
+            matches!(&err, ExpertError::MissingExpert { suite: "ant-dir", path } if path == &empty.join("ant.safetensors")),
             "{err:?}"
         );
         assert!(

@@ -11,10 +11,11 @@ use rand_distr::{Distribution, Normal};
 use serde::Serialize;
 use std::sync::Arc;
 
-use crate::SimError;
-use crate::cheetah::CTRL_COST_WEIGHT;
-use crate::env::{Env, FRAME_SKIP};
-use crate::suite::{Robot, TaskParams};
+use crate::ExpertError;
+use pd_sim::CHEETAH_CTRL_COST_WEIGHT as CTRL_COST_WEIGHT;
+use pd_sim::SimError;
+use pd_sim::{Env, FRAME_SKIP};
+use pd_sim::{Robot, TaskParams};
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct MppiConfig {
@@ -38,7 +39,7 @@ pub struct MppiConfig {
 
 impl MppiConfig {
     /// Checks every setting, naming the first one out of range.
-    pub fn validate(&self) -> Result<(), SimError> {
+    pub fn validate(&self) -> Result<(), ExpertError> {
         let checks = [
             (
                 "MPPI samples",
@@ -72,7 +73,7 @@ impl MppiConfig {
             ),
         ];
         match checks.into_iter().find(|(_, ok, _, _)| !ok) {
-            Some((what, _, value, expected)) => Err(SimError::InvalidSetting {
+            Some((what, _, value, expected)) => Err(ExpertError::InvalidSetting {
                 what,
                 value,
                 expected,
@@ -110,22 +111,21 @@ pub struct MppiExpert {
 
 impl MppiExpert {
     /// A planner for the cheetah environment `env`, seeded by `seed`.
-    pub fn new(env: &Env, config: MppiConfig, seed: u64) -> Result<MppiExpert, SimError> {
-        let physics = env.physics();
+    pub fn new(env: &Env, config: MppiConfig, seed: u64) -> Result<MppiExpert, ExpertError> {
         if !matches!(
             env.spec().params,
             TaskParams::Direction { .. } | TaskParams::Velocity { .. }
         ) {
-            return Err(SimError::PolicyNotForSuite {
+            return Err(ExpertError::Sim(SimError::PolicyNotForSuite {
                 policy: "mppi",
                 suite: env.spec().suite.name(),
-            });
+            }));
         }
         config.validate()?;
         let act_dim = env.spec().act_dim;
         Ok(MppiExpert {
-            scratch: MjData::new(physics.model.mj.clone()),
-            dt: physics.model.mj.opt().timestep * FRAME_SKIP as f64,
+            scratch: MjData::new(env.mj_model().clone()),
+            dt: env.mj_model().opt().timestep * FRAME_SKIP as f64,
             act_dim,
             plan: vec![0.0; config.horizon * act_dim],
             candidates: vec![0.0; config.samples * config.horizon * act_dim],
@@ -147,7 +147,7 @@ impl MppiExpert {
     /// Plans from `env`'s current state and returns the action to take.
     pub fn act(&mut self, env: &Env) -> Vec<f64> {
         let params = env.spec().params;
-        let data = &env.physics().data;
+        let data = env.mj_data();
         let (h, a) = (self.config.horizon, self.act_dim);
         let noise =
             Normal::new(0.0, self.config.noise_std).expect("noise_std is finite and non-negative");

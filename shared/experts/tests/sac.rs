@@ -4,7 +4,8 @@
 use std::path::PathBuf;
 use std::sync::Mutex;
 
-use pd_sim::{Sac, SacConfig, SacEvent, SacPolicy, SimError, Suite};
+use pd_experts::{ExpertError, Sac, SacConfig, SacEvent, SacPolicy};
+use pd_sim::Suite;
 
 fn tempdir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("pd-sac-{name}-{}", std::process::id()));
@@ -26,7 +27,10 @@ fn tiny(total_steps: usize) -> SacConfig {
     }
 }
 
-fn train(config: SacConfig, dir: &std::path::Path) -> (Result<PathBuf, SimError>, Vec<SacEvent>) {
+fn train(
+    config: SacConfig,
+    dir: &std::path::Path,
+) -> (Result<PathBuf, ExpertError>, Vec<SacEvent>) {
     let events = Mutex::new(Vec::new());
     let result = Sac::train(config, dir, &|e| events.lock().unwrap().push(e));
     (result, events.into_inner().unwrap())
@@ -80,7 +84,7 @@ fn a_tiny_run_trains_checkpoints_and_resumes() {
         ..tiny(450)
     };
     let err = train(other, &dir).0.unwrap_err();
-    assert!(matches!(err, SimError::BadCheckpoint { .. }), "{err:?}");
+    assert!(matches!(err, ExpertError::BadCheckpoint { .. }), "{err:?}");
     assert!(err.to_string().contains("other settings"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -92,7 +96,7 @@ fn a_policy_file_is_checked_on_load() {
     assert!(
         matches!(
             missing,
-            SimError::MissingExpert {
+            ExpertError::MissingExpert {
                 suite: "ant-dir",
                 ..
             }
@@ -138,7 +142,7 @@ fn a_policy_file_is_checked_on_load() {
     let truncated = dir.join("truncated.safetensors");
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
     let err = SacPolicy::load(&truncated, Suite::AntDir).unwrap_err();
-    assert!(matches!(err, SimError::BadCheckpoint { .. }), "{err:?}");
+    assert!(matches!(err, ExpertError::BadCheckpoint { .. }), "{err:?}");
     assert!(err.to_string().contains("truncated.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -151,7 +155,7 @@ fn a_run_keeps_its_snapshots_and_installs_them_as_a_history() {
         ..tiny(150)
     };
     train(config, &dir).0.unwrap();
-    let found = pd_sim::snapshots(&dir.join("snapshots")).unwrap();
+    let found = pd_experts::snapshots(&dir.join("snapshots")).unwrap();
     // Every 60 steps, and the last step.
     assert_eq!(
         found.iter().map(|s| s.0).collect::<Vec<_>>(),
@@ -168,15 +172,15 @@ fn a_run_keeps_its_snapshots_and_installs_them_as_a_history() {
         b"an earlier run's",
     )
     .unwrap();
-    assert_eq!(pd_sim::install_snapshots(&dir, &history).unwrap(), 3);
-    let replay = pd_sim::ReplayHistory::from_folder(Suite::AntDir, &history).unwrap();
+    assert_eq!(pd_experts::install_snapshots(&dir, &history).unwrap(), 3);
+    let replay = pd_experts::ReplayHistory::from_folder(Suite::AntDir, &history).unwrap();
     // The random warm-up, then each snapshot; the earlier run's is gone.
     assert_eq!(replay.stages.len(), 4);
-    assert_eq!(replay.stages[0], pd_sim::ReplayStage::Warmup);
+    assert_eq!(replay.stages[0], pd_experts::ReplayStage::Warmup);
     assert!(
         matches!(
             &replay.stages[3],
-            pd_sim::ReplayStage::Snapshot { step: 150, .. }
+            pd_experts::ReplayStage::Snapshot { step: 150, .. }
         ),
         "{:?}",
         replay.stages
@@ -184,8 +188,8 @@ fn a_run_keeps_its_snapshots_and_installs_them_as_a_history() {
 
     let empty = dir.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let err = pd_sim::ReplayHistory::from_folder(Suite::AntDir, &empty).unwrap_err();
-    assert!(matches!(err, SimError::MissingHistory { .. }), "{err:?}");
+    let err = pd_experts::ReplayHistory::from_folder(Suite::AntDir, &empty).unwrap_err();
+    assert!(matches!(err, ExpertError::MissingHistory { .. }), "{err:?}");
     assert!(
         err.to_string()
             .contains("pd expert train --suite <suite> --install"),
@@ -197,15 +201,16 @@ fn a_run_keeps_its_snapshots_and_installs_them_as_a_history() {
 #[test]
 fn replay_episodes_spread_evenly_over_the_history_ends_included() {
     let reach =
-        pd_sim::ReplayHistory::from_folder(Suite::Reach, std::path::Path::new("unused")).unwrap();
+        pd_experts::ReplayHistory::from_folder(Suite::Reach, std::path::Path::new("unused"))
+            .unwrap();
     assert_eq!(reach.stages.len(), 11);
     assert_eq!(
         reach.stages[0],
-        pd_sim::ReplayStage::Scripted { random_share: 1.0 }
+        pd_experts::ReplayStage::Scripted { random_share: 1.0 }
     );
     assert_eq!(
         reach.stages[10],
-        pd_sim::ReplayStage::Scripted { random_share: 0.0 }
+        pd_experts::ReplayStage::Scripted { random_share: 0.0 }
     );
     // round(e·10/(E−1)): the first episode the all-random stage, the last the expert.
     assert_eq!(

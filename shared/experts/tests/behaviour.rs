@@ -4,10 +4,10 @@
 //! MPPI actions (missing expert files: tests/missing_expert.rs; SAC
 //! training: tests/sac.rs).
 
-use pd_sim::{
-    BehaviourPolicy, CheetahExpert, Env, MppiConfig, MppiExpert, Quality, SimError, Suite,
-    mppi_config,
+use pd_experts::{
+    BehaviourPolicy, CheetahExpert, ExpertError, MppiConfig, MppiExpert, Quality, mppi_config,
 };
+use pd_sim::{Env, SimError, Suite};
 
 fn episode_return(suite: Suite, task: usize, quality: Quality, steps: usize) -> (f64, f64) {
     let mut env = Env::new(suite, task).unwrap();
@@ -86,14 +86,17 @@ fn bad_mppi_settings_and_qualities_are_refused() {
     ] {
         let err = MppiExpert::new(&env, bad, 0).unwrap_err();
         assert!(
-            matches!(err, SimError::InvalidSetting { what, .. } if what == field),
+            matches!(err, ExpertError::InvalidSetting { what, .. } if what == field),
             "{err:?}"
         );
     }
     let ant = Env::new(Suite::AntDir, 0).unwrap();
     assert!(matches!(
         MppiExpert::new(&ant, MppiConfig::default(), 0),
-        Err(SimError::PolicyNotForSuite { policy: "mppi", .. })
+        Err(ExpertError::Sim(SimError::PolicyNotForSuite {
+            policy: "mppi",
+            ..
+        }))
     ));
     let err = "excellent".parse::<Quality>().unwrap_err();
     assert_eq!(

@@ -25,12 +25,12 @@ use rand_distr::StandardNormal;
 use safetensors::tensor::TensorView;
 use serde::{Deserialize, Serialize};
 
-use crate::SimError;
-use crate::assets::RobotModel;
-use crate::atomic::write_atomically;
-use crate::env::{Env, RewardTerms};
+use crate::ExpertError;
 use crate::mlp::{Grad, Mlp};
-use crate::suite::{Robot, Suite, TaskParams};
+use pd_numerics::atomic::write_atomically;
+use pd_sim::RobotModel;
+use pd_sim::{Env, RewardTerms};
+use pd_sim::{Robot, Suite, TaskParams};
 
 /// The settings of a run; the defaults are CleanRL's for MuJoCo.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -120,7 +120,7 @@ pub fn expert_name(suite: Suite) -> &'static str {
     }
 }
 
-fn input_dim(suite: Suite) -> Result<usize, SimError> {
+fn input_dim(suite: Suite) -> Result<usize, ExpertError> {
     Ok(suite.info().obs_dim + goal_features(&suite.task(0)?).len())
 }
 
@@ -140,7 +140,7 @@ enum GoalSpace {
 }
 
 impl GoalSpace {
-    fn of(suite: Suite) -> Result<GoalSpace, SimError> {
+    fn of(suite: Suite) -> Result<GoalSpace, ExpertError> {
         let goals = (0..suite.info().num_tasks)
             .map(|i| suite.task(i))
             .collect::<Result<Vec<_>, _>>()?;
@@ -163,7 +163,7 @@ impl GoalSpace {
                     high: velocities.iter().copied().fold(f64::NEG_INFINITY, f64::max),
                 })
             }
-            TaskParams::Goal { .. } => Err(SimError::InvalidSetting {
+            TaskParams::Goal { .. } => Err(ExpertError::InvalidSetting {
                 what: "SAC suite",
                 value: suite.name().into(),
                 expected: "a suite whose goal is a direction or a velocity (ant-dir, ant-dir-ood, cheetah-dir, cheetah-vel); reach's expert is scripted",
@@ -324,7 +324,7 @@ struct Batch {
 }
 
 impl ReplayBuffer {
-    fn new(capacity: usize, suite: Suite) -> Result<ReplayBuffer, SimError> {
+    fn new(capacity: usize, suite: Suite) -> Result<ReplayBuffer, ExpertError> {
         let info = suite.info();
         Ok(ReplayBuffer {
             capacity,
@@ -463,8 +463,8 @@ fn snapshot_name(step: usize) -> String {
 
 /// The policy snapshots in `folder` (a run's `snapshots/` or an installed
 /// history), by step; an error when there are none.
-pub fn snapshots(folder: &Path) -> Result<Vec<(usize, PathBuf)>, SimError> {
-    let missing = || SimError::MissingHistory {
+pub fn snapshots(folder: &Path) -> Result<Vec<(usize, PathBuf)>, ExpertError> {
+    let missing = || ExpertError::MissingHistory {
         path: folder.to_path_buf(),
     };
     let entries = std::fs::read_dir(folder).map_err(|_| missing())?;
@@ -491,21 +491,21 @@ pub fn snapshots(folder: &Path) -> Result<Vec<(usize, PathBuf)>, SimError> {
 /// Copies a run's snapshots into `folder`, the history the replay datasets
 /// are rolled out from; snapshots of an earlier run there are removed first,
 /// so one history never mixes two runs.
-pub fn install_snapshots(run_dir: &Path, folder: &Path) -> Result<usize, SimError> {
+pub fn install_snapshots(run_dir: &Path, folder: &Path) -> Result<usize, ExpertError> {
     let found = snapshots(&run_dir.join(SNAPSHOT_DIR))?;
     for (_, stale) in snapshots(folder).unwrap_or_default() {
-        std::fs::remove_file(&stale).map_err(|source| SimError::Write {
+        std::fs::remove_file(&stale).map_err(|source| ExpertError::Write {
             path: stale,
             source,
         })?;
     }
     for (step, path) in &found {
-        let bytes = std::fs::read(path).map_err(|e| SimError::BadCheckpoint {
+        let bytes = std::fs::read(path).map_err(|e| ExpertError::BadCheckpoint {
             path: path.clone(),
             reason: e.to_string(),
         })?;
         let target = folder.join(snapshot_name(*step));
-        write_atomically(&target, &bytes).map_err(|source| SimError::Write {
+        write_atomically(&target, &bytes).map_err(|source| ExpertError::Write {
             path: target,
             source,
         })?;
@@ -514,7 +514,7 @@ pub fn install_snapshots(run_dir: &Path, folder: &Path) -> Result<usize, SimErro
 }
 
 impl Sac {
-    pub fn new(config: SacConfig) -> Result<Sac, SimError> {
+    pub fn new(config: SacConfig) -> Result<Sac, ExpertError> {
         let buffer = ReplayBuffer::new(config.buffer_size, config.suite)?;
         Sac::build(config, buffer).map_err(candle_error)
     }
@@ -624,8 +624,8 @@ impl Sac {
         config: SacConfig,
         dir: &Path,
         on_event: &dyn Fn(SacEvent),
-    ) -> Result<PathBuf, SimError> {
-        crate::heap::keep_tensors_on_the_heap();
+    ) -> Result<PathBuf, ExpertError> {
+        pd_numerics::heap::keep_tensors_on_the_heap();
         let checkpoint = dir.join(CHECKPOINT_FILE);
         let mut sac = if checkpoint.exists() {
             let sac = Sac::load_checkpoint(&checkpoint, config)?;
@@ -638,7 +638,7 @@ impl Sac {
         Ok(dir.join(POLICY_FILE))
     }
 
-    fn run(&mut self, dir: &Path, on_event: &dyn Fn(SacEvent)) -> Result<(), SimError> {
+    fn run(&mut self, dir: &Path, on_event: &dyn Fn(SacEvent)) -> Result<(), ExpertError> {
         let suite = self.config.suite;
         let info = suite.info();
         let model = RobotModel::load(info.robot)?;
@@ -734,7 +734,7 @@ impl Sac {
         model: &Arc<RobotModel>,
         tasks: &[usize],
         seed: u64,
-    ) -> Result<Vec<(usize, f64)>, SimError> {
+    ) -> Result<Vec<(usize, f64)>, ExpertError> {
         let policy = self.policy();
         tasks
             .iter()
@@ -794,7 +794,7 @@ impl Sac {
         Ok(named)
     }
 
-    fn save_checkpoint(&self, path: &Path) -> Result<(), SimError> {
+    fn save_checkpoint(&self, path: &Path) -> Result<(), ExpertError> {
         let b = &self.buffer;
         let (n, d, a) = (b.len, b.obs_dim, b.act_dim);
         let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = self
@@ -837,8 +837,8 @@ impl Sac {
         write_f32_tensors(path, &tensors, metadata)
     }
 
-    fn load_checkpoint(path: &Path, config: SacConfig) -> Result<Sac, SimError> {
-        let bad = |reason: String| SimError::BadCheckpoint {
+    fn load_checkpoint(path: &Path, config: SacConfig) -> Result<Sac, ExpertError> {
+        let bad = |reason: String| ExpertError::BadCheckpoint {
             path: path.to_path_buf(),
             reason,
         };
@@ -866,7 +866,7 @@ impl Sac {
         }
         let file = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
         let mut sac = Sac::new(config)?;
-        let get = |name: &str| -> Result<Vec<f32>, SimError> {
+        let get = |name: &str| -> Result<Vec<f32>, ExpertError> {
             let view = file.tensor(name).map_err(|e| bad(format!("{name}: {e}")))?;
             Ok(view
                 .data()
@@ -874,7 +874,7 @@ impl Sac {
                 .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
                 .collect())
         };
-        let restore = |shape: &[usize], name: &str| -> Result<Vec<f32>, SimError> {
+        let restore = |shape: &[usize], name: &str| -> Result<Vec<f32>, ExpertError> {
             let data = get(name)?;
             let expected: usize = shape.iter().product();
             if data.len() != expected {
@@ -959,8 +959,8 @@ fn q_vars(q: &[Mlp; 2]) -> Vec<&Var> {
     q.iter().map(|net| &net.theta).collect()
 }
 
-fn candle_error(e: candle_core::Error) -> SimError {
-    SimError::Candle {
+fn candle_error(e: candle_core::Error) -> ExpertError {
+    ExpertError::Candle {
         reason: e.to_string(),
     }
 }
@@ -969,7 +969,7 @@ fn write_f32_tensors(
     path: &Path,
     tensors: &[(String, Vec<usize>, Vec<f32>)],
     metadata: HashMap<String, String>,
-) -> Result<(), SimError> {
+) -> Result<(), ExpertError> {
     let bytes: Vec<(&str, Vec<usize>, Vec<u8>)> = tensors
         .iter()
         .map(|(name, shape, data)| {
@@ -989,16 +989,16 @@ fn write_f32_tensors(
             ))
         })
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
-        .map_err(|e| SimError::BadCheckpoint {
+        .map_err(|e| ExpertError::BadCheckpoint {
             path: path.to_path_buf(),
             reason: e.to_string(),
         })?;
     let encoded =
-        safetensors::serialize(views, Some(metadata)).map_err(|e| SimError::BadCheckpoint {
+        safetensors::serialize(views, Some(metadata)).map_err(|e| ExpertError::BadCheckpoint {
             path: path.to_path_buf(),
             reason: e.to_string(),
         })?;
-    write_atomically(path, &encoded).map_err(|source| SimError::Write {
+    write_atomically(path, &encoded).map_err(|source| ExpertError::Write {
         path: path.to_path_buf(),
         source,
     })
@@ -1018,14 +1018,14 @@ impl Worker {
         model: &Arc<RobotModel>,
         suite: Suite,
         rng: &mut ChaCha8Rng,
-    ) -> Result<Worker, SimError> {
+    ) -> Result<Worker, ExpertError> {
         let mut env = Env::with_model(
             model.clone(),
             suite,
             rng.random_range(0..suite.info().num_tasks),
         )?;
         let obs = env.reset(rng.random());
-        let torso = env.body_names().iter().position(|name| name == "torso").ok_or_else(|| SimError::InvalidSetting { what: "SAC suite", value: suite.name().into(), expected: "a suite whose robot has a torso body (ant-dir, ant-dir-ood, cheetah-dir, cheetah-vel)" })?;
+        let torso = env.body_names().iter().position(|name| name == "torso").ok_or_else(|| ExpertError::InvalidSetting { what: "SAC suite", value: suite.name().into(), expected: "a suite whose robot has a torso body (ant-dir, ant-dir-ood, cheetah-dir, cheetah-vel)" })?;
         Ok(Worker {
             env,
             obs,
@@ -1048,7 +1048,7 @@ impl Worker {
         model: &Arc<RobotModel>,
         config: &SacConfig,
         rng: &mut ChaCha8Rng,
-    ) -> Result<Option<f64>, SimError> {
+    ) -> Result<Option<f64>, ExpertError> {
         let before = self.env.body_positions()[self.torso];
         let action64: Vec<f64> = action.iter().map(|&a| a as f64).collect();
         let step = self.env.step(&action64)?;
@@ -1181,7 +1181,7 @@ impl SacPolicy {
 
     /// The action for observation `obs` in the task of `params`: the
     /// policy's mean.
-    pub fn act(&self, obs: &[f64], params: &TaskParams) -> Result<Vec<f64>, SimError> {
+    pub fn act(&self, obs: &[f64], params: &TaskParams) -> Result<Vec<f64>, ExpertError> {
         let mean = || {
             self.forward(obs, params)?
                 .narrow(1, 0, self.act_dim)?
@@ -1203,7 +1203,7 @@ impl SacPolicy {
         obs: &[f64],
         params: &TaskParams,
         rng: &mut ChaCha8Rng,
-    ) -> Result<Vec<f64>, SimError> {
+    ) -> Result<Vec<f64>, ExpertError> {
         let out = self
             .forward(obs, params)
             .and_then(|h| h.flatten_all()?.to_vec1::<f32>())
@@ -1241,7 +1241,7 @@ impl SacPolicy {
         suite: Suite,
         task: usize,
         seed: u64,
-    ) -> Result<EpisodeStats, SimError> {
+    ) -> Result<EpisodeStats, ExpertError> {
         let mut env = Env::with_model(model.clone(), suite, task)?;
         let mut obs = env.reset(seed);
         let (mut total, mut steps, mut upright) = (0.0, 0, 0);
@@ -1264,7 +1264,7 @@ impl SacPolicy {
         }
     }
 
-    pub fn save(&self, path: &Path) -> Result<(), SimError> {
+    pub fn save(&self, path: &Path) -> Result<(), ExpertError> {
         let mut tensors = Vec::new();
         for (i, (w, b)) in self.layers.iter().enumerate() {
             for (kind, t) in [("w", w), ("b", b)] {
@@ -1291,13 +1291,13 @@ impl SacPolicy {
     }
 
     /// Loads a policy saved by [`SacPolicy::save`] and checks it fits `suite`.
-    pub fn load(path: &Path, suite: Suite) -> Result<SacPolicy, SimError> {
-        let bad = |reason: String| SimError::BadCheckpoint {
+    pub fn load(path: &Path, suite: Suite) -> Result<SacPolicy, ExpertError> {
+        let bad = |reason: String| ExpertError::BadCheckpoint {
             path: path.to_path_buf(),
             reason,
         };
         let bytes = std::fs::read(path).map_err(|e| match e.kind() {
-            std::io::ErrorKind::NotFound => SimError::MissingExpert {
+            std::io::ErrorKind::NotFound => ExpertError::MissingExpert {
                 path: path.to_path_buf(),
                 suite: suite.name(),
             },
@@ -1449,7 +1449,7 @@ mod tests {
             panic!("reach has no SAC expert")
         };
         assert!(
-            matches!(err, SimError::InvalidSetting { .. })
+            matches!(err, ExpertError::InvalidSetting { .. })
                 && err.to_string().contains("reach's expert is scripted"),
             "{err}"
         );

@@ -1,0 +1,14 @@
+//! Numerics shared by every candle model of the workspace (SAC's networks in
+//! pd-experts, Prompt-DT and the diffuser in pd-model), and the one way files
+//! are written.
+//!
+//! * [`kernels`]: the `gemm` kernels of custom operations with hand-written
+//!   backward passes.
+//! * [`threads`] and [`heap`]: the thread count and the allocator setting
+//!   every training or inference loop starts with.
+//! * [`atomic`]: files written to a temporary name and renamed, never partial.
+
+pub mod atomic;
+pub mod heap;
+pub mod kernels;
+pub mod threads;
