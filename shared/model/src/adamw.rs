@@ -6,7 +6,7 @@
 //! run resumed with it would restart them from zero.
 
 use candle_core::backprop::GradStore;
-use candle_core::{Result, Tensor, Var};
+use candle_core::{DType, Result, Tensor, Var};
 use candle_nn::ParamsAdamW;
 
 /// AdamW (decoupled weight decay) over `vars`.
@@ -121,4 +121,29 @@ impl AdamW {
         self.step_t = state.steps;
         Ok(())
     }
+}
+
+/// Global L2 norm of all gradients, scaled down to `max_norm` if above; returns the norm before clipping.
+pub(crate) fn clip_grad_norm(vars: &[Var], grads: &mut GradStore, max_norm: f64) -> Result<f64> {
+    let mut total = 0.0f64;
+    for var in vars {
+        if let Some(g) = grads.get(var) {
+            total += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(DType::F64)?
+                .to_scalar::<f64>()?;
+        }
+    }
+    let norm = total.sqrt();
+    if norm > max_norm {
+        let scale = max_norm / (norm + 1e-6);
+        for var in vars {
+            if let Some(g) = grads.get(var) {
+                let scaled = (g * scale)?;
+                grads.insert(var, scaled);
+            }
+        }
+    }
+    Ok(norm)
 }

@@ -6,51 +6,10 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rand::Rng;
-use serde::{Deserialize, Serialize};
 
+use crate::prompt_diffuser::GeneratorKind;
 use crate::prompt_diffuser::{DiffuserConfig, PromptDiffuser};
 use crate::prompt_vae::PromptVae;
-
-/// Which model writes the prompts.
-#[derive(
-    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize,
-)]
-#[serde(rename_all = "lowercase")]
-pub enum GeneratorKind {
-    /// The conditional DDPM (Prompt Diffuser).
-    #[default]
-    Diffusion,
-    /// A conditional VAE (the ablation).
-    Vae,
-}
-
-impl GeneratorKind {
-    pub const ALL: [GeneratorKind; 2] = [GeneratorKind::Diffusion, GeneratorKind::Vae];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            GeneratorKind::Diffusion => "diffusion",
-            GeneratorKind::Vae => "vae",
-        }
-    }
-}
-
-impl std::fmt::Display for GeneratorKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for GeneratorKind {
-    type Err = String;
-
-    fn from_str(name: &str) -> std::result::Result<GeneratorKind, String> {
-        GeneratorKind::ALL
-            .into_iter()
-            .find(|g| g.name() == name)
-            .ok_or_else(|| format!("unknown generator '{name}': expected diffusion or vae"))
-    }
-}
 
 /// A generator of either kind.
 pub enum PromptGenerator {

@@ -11,13 +11,17 @@
 //! - [`guided_update`]: its update from the diffusion and the PLM's gradients.
 //! - [`train_diffuser`]: its pre-training and fine-tuning against a frozen PLM.
 //! - [`adamw`]: the optimiser every training here uses, its state saved for resuming.
+//! - [`checkpoint`]: the weights-and-config folder every model is saved as.
+//! - [`frozen_plm`]: the frozen Prompt-DT every tuning method adapts to.
 //! - [`stopped_run`]: a training run's state on disk, to go on after a stop.
 //! - [`baselines`]: the paper's other tuning methods on the same frozen PLM.
 
 pub mod adamw;
 pub mod baselines;
+pub mod checkpoint;
 pub mod dt_policy;
 mod error;
+pub mod frozen_plm;
 pub mod fused;
 mod fused_block;
 pub mod generator;
@@ -33,19 +37,19 @@ pub mod train_dt;
 
 pub use dt_policy::{DtPolicy, Observed, PromptStep};
 pub use error::ModelError;
-pub use generator::{GeneratorKind, PromptGenerator};
+pub use frozen_plm::FrozenPlm;
+pub use generator::PromptGenerator;
 pub use guided_update::{Guidance, GuidanceStats, GuidedUpdate, merge};
 pub use probe::{PromptProbe, probe_prompts};
 pub use prompt_diffuser::{
-    DiffuserConfig, MinMax, PromptBatch, PromptDiffuser, PromptScaling, Schedule,
+    DiffuserConfig, GeneratorKind, MinMax, PromptBatch, PromptDiffuser, PromptScaling, Schedule,
 };
 pub use prompt_dt::{
     Adaptor, EncodedPrompt, Mode, PromptDt, PromptDtConfig, Tokens, tokens_from_segments,
 };
 pub use train_diffuser::{
     DIFFUSER_VERSION, DiffuserCheckpoint, DiffuserEvent, DiffuserProgress, DiffuserTrainConfig,
-    DiffuserTrainer, FrozenPlm, Stage, StepLog, load_diffuser, read_diffuser_config,
-    run_diffuser_training,
+    DiffuserTrainer, Stage, StepLog, load_diffuser, read_diffuser_config, run_diffuser_training,
 };
 pub use train_dt::{
     CODE_VERSION, DtCheckpoint, DtData, DtEvent, DtTrainConfig, DtTrainer, Scale,

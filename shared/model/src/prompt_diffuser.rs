@@ -24,10 +24,50 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::fused::{Linear, mish};
-use crate::generator::GeneratorKind;
 
 /// The smallest and largest number of diffusion steps a model may have.
 pub const STEPS_RANGE: std::ops::RangeInclusive<usize> = 5..=1000;
+
+/// Which model writes the prompts.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum GeneratorKind {
+    /// The conditional DDPM (Prompt Diffuser).
+    #[default]
+    Diffusion,
+    /// A conditional VAE (the ablation).
+    Vae,
+}
+
+impl GeneratorKind {
+    pub const ALL: [GeneratorKind; 2] = [GeneratorKind::Diffusion, GeneratorKind::Vae];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            GeneratorKind::Diffusion => "diffusion",
+            GeneratorKind::Vae => "vae",
+        }
+    }
+}
+
+impl std::fmt::Display for GeneratorKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for GeneratorKind {
+    type Err = String;
+
+    fn from_str(name: &str) -> std::result::Result<GeneratorKind, String> {
+        GeneratorKind::ALL
+            .into_iter()
+            .find(|g| g.name() == name)
+            .ok_or_else(|| format!("unknown generator '{name}': expected diffusion or vae"))
+    }
+}
 
 /// The generator's shape (docs/design.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -127,6 +127,12 @@ impl Tokens {
     }
 }
 
+/// The Adaptor baseline's adaptors' shape (`baselines::adaptor`), stored in the adapted checkpoint's `config.json`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AdaptorConfig {
+    pub bottleneck: usize,
+}
+
 /// Per-layer modules applied to each block's output (Adaptor baseline).
 /// `Sync`: [`PromptDt::next_action`] runs parts of a batch on several threads.
 pub trait Adaptor: Sync {

@@ -16,7 +16,7 @@ use candle_nn::VarBuilder;
 use rand::Rng;
 
 use crate::fused::{Linear, mish};
-use crate::generator::GeneratorKind;
+use crate::prompt_diffuser::GeneratorKind;
 use crate::prompt_diffuser::{DiffuserConfig, gaussian};
 
 /// Width of z.

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::ModelError;
 use crate::adamw::{AdamW, AdamWState};
-use crate::train_dt::write_safetensors;
+use crate::checkpoint::write_safetensors;
 
 /// A stopped run's file, in the folder its checkpoint is written to.
 pub const STOPPED_RUN_FILE: &str = "stopped-run.safetensors";

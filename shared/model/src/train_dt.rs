@@ -21,6 +21,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::ModelError;
 use crate::adamw::AdamW;
+use crate::adamw::clip_grad_norm;
+use crate::checkpoint::{CONFIG_FILE, WEIGHTS_FILE, read_json, save_checkpoint, write_config};
 use crate::prompt_dt::{Mode, PromptDt, PromptDtConfig, Tokens, tokens_from_segments};
 use crate::seeded_init::seeded_var_builder;
 use crate::stopped_run::{self, RunOf, RunState, STOPPED_RUN_FILE, SaveClock, named_vars};
@@ -150,7 +152,7 @@ pub struct DtCheckpoint {
     pub final_loss: f64,
     /// The Adaptor baseline's modules, stored beside the PLM's weights.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub adaptor: Option<crate::baselines::adaptor::AdaptorConfig>,
+    pub adaptor: Option<crate::prompt_dt::AdaptorConfig>,
 }
 
 /// The return-to-go an evaluation episode starts from (docs/design.md):
@@ -260,35 +262,6 @@ impl DtData {
             .iter()
             .collect()
     }
-}
-
-/// Global L2 norm of all gradients, scaled down to `max_norm` if above; returns the norm before clipping.
-pub(crate) fn clip_grad_norm(
-    vars: &[candle_core::Var],
-    grads: &mut candle_core::backprop::GradStore,
-    max_norm: f64,
-) -> candle_core::Result<f64> {
-    let mut total = 0.0f64;
-    for var in vars {
-        if let Some(g) = grads.get(var) {
-            total += g
-                .sqr()?
-                .sum_all()?
-                .to_dtype(DType::F64)?
-                .to_scalar::<f64>()?;
-        }
-    }
-    let norm = total.sqrt();
-    if norm > max_norm {
-        let scale = max_norm / (norm + 1e-6);
-        for var in vars {
-            if let Some(g) = grads.get(var) {
-                let scaled = (g * scale)?;
-                grads.insert(var, scaled);
-            }
-        }
-    }
-    Ok(norm)
 }
 
 /// The segments of a training batch that go forward and backward together
@@ -663,82 +636,6 @@ pub fn train_dt(
         dir: out.to_path_buf(),
     });
     Ok(checkpoint)
-}
-
-pub(crate) const WEIGHTS_FILE: &str = "model.safetensors";
-pub(crate) const CONFIG_FILE: &str = "config.json";
-
-/// Writes `varmap`'s tensors and `checkpoint` into `out`, each file whole or not at all.
-pub(crate) fn save_checkpoint(
-    varmap: &VarMap,
-    checkpoint: &impl Serialize,
-    out: &Path,
-) -> Result<(), ModelError> {
-    save_tensors(&varmap_tensors(varmap), checkpoint, out)
-}
-
-/// The tensors of `varmap` by name.
-pub(crate) fn varmap_tensors(varmap: &VarMap) -> std::collections::HashMap<String, Tensor> {
-    varmap
-        .data()
-        .lock()
-        .expect("the var map is not poisoned")
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect()
-}
-
-/// Writes `tensors` and `checkpoint` into `out`, each file whole or not at all.
-pub(crate) fn save_tensors(
-    tensors: &std::collections::HashMap<String, Tensor>,
-    checkpoint: &impl Serialize,
-    out: &Path,
-) -> Result<(), ModelError> {
-    write_safetensors(tensors, None, &out.join(WEIGHTS_FILE))?;
-    write_config(checkpoint, out)
-}
-
-/// Writes `tensors` (and `metadata`, the header's strings) as safetensors at `path`, whole or not at all.
-pub(crate) fn write_safetensors(
-    tensors: &std::collections::HashMap<String, Tensor>,
-    metadata: Option<std::collections::HashMap<String, String>>,
-    path: &Path,
-) -> Result<(), ModelError> {
-    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), metadata)
-        .map_err(|e| ModelError::Checkpoint {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-    pd_numerics::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write {
-        path: path.to_path_buf(),
-        source,
-    })
-}
-
-/// Writes `checkpoint` as `out/config.json`, whole or not at all.
-fn write_config(checkpoint: &impl Serialize, out: &Path) -> Result<(), ModelError> {
-    let config = out.join(CONFIG_FILE);
-    let mut json = serde_json::to_vec_pretty(checkpoint).expect("plain data serialises");
-    json.push(b'\n');
-    pd_numerics::atomic::write_atomically(&config, &json).map_err(|source| ModelError::Write {
-        path: config,
-        source,
-    })
-}
-
-/// The JSON at `path`; `hint` says what to run when it is missing.
-pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
-    path: &Path,
-    hint: &str,
-) -> Result<T, ModelError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ModelError::Checkpoint {
-        path: path.to_path_buf(),
-        reason: format!("{e}: {hint}"),
-    })?;
-    serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })
 }
 
 /// `dir`'s `config.json`, checked against the code's version and `suite`.

@@ -3,7 +3,8 @@
 //! - [`messages`]: fixed-capacity `#[repr(C)]` payloads, zero-copy over iceoryx2.
 //! - [`names`]: the run id and the service name of every channel, derived from it.
 //! - [`qos`]: every quality-of-service number, and opening a channel with them.
-//! - [`version`]: the layout fingerprint that makes two different builds refuse to talk.
+//! - [`version`]: the layout hashes behind the fingerprint that makes two
+//!   different builds refuse to talk ([`PROTOCOL_FINGERPRINT`]).
 //! - [`Sender`] and [`Receiver`] ends of a channel, and the receiver's [`WaitStrategy`].
 //! - [`cleanup`]: finding and removing a run's files once it has ended.
 //! - [`log_line`]: one whole line on the stderr the launcher and its children share.
@@ -44,6 +45,7 @@ pub use channel::{
 };
 pub use error::{ProtocolError, Result};
 pub use log::log_line;
+pub use messages::PROTOCOL_FINGERPRINT;
 pub use messages::{
     ActionBatch, DenoiseFrame, EpisodeResult, GeneratorId, Hop, LatencySample, MAX_ACT_DIM,
     MAX_BODIES, MAX_ENVS, MAX_OBS_DIM, MAX_PROMPT_TOKENS, Message, MessageHeader, ObservationBatch,
@@ -51,7 +53,7 @@ pub use messages::{
 };
 pub use names::{Channel, RunId};
 pub use suites::{SUITE_WIRE_NAMES, suite_wire_id, suite_wire_name};
-pub use version::{LAYOUT_REVISION, PROTOCOL_FINGERPRINT};
+pub use version::LAYOUT_REVISION;
 
 /// The seed of episode `episode` of environment `env` in a run seeded with
 /// `seed`. The env process resets with it and the policy seeds its

@@ -15,7 +15,7 @@ use iceoryx2::prelude::ZeroCopySend;
 
 use crate::error::{ProtocolError, Result};
 use crate::names::Channel;
-use crate::version::{layout_hash, zero_copy_message};
+use crate::version::{FNV_OFFSET, LAYOUT_REVISION, fnv_u64, layout_hash, zero_copy_message};
 
 /// Largest observation of any suite: reach (Meta-World reach-v2) has 39; cheetah 20, ant 27.
 pub const MAX_OBS_DIM: usize = 39;
@@ -800,3 +800,26 @@ impl LatencySample {
         self.receive_ns.saturating_sub(self.send_ns)
     }
 }
+
+/// The fingerprint of this build's protocol; part of every message's iceoryx2 type name.
+pub const PROTOCOL_FINGERPRINT: u64 = {
+    let parts = [
+        MessageHeader::LAYOUT_HASH,
+        ObservationBatch::LAYOUT_HASH,
+        ActionBatch::LAYOUT_HASH,
+        PromptRequest::LAYOUT_HASH,
+        PromptToken::LAYOUT_HASH,
+        Prompt::LAYOUT_HASH,
+        RolloutFrame::LAYOUT_HASH,
+        EpisodeResult::LAYOUT_HASH,
+        DenoiseFrame::LAYOUT_HASH,
+        LatencySample::LAYOUT_HASH,
+    ];
+    let mut h = fnv_u64(FNV_OFFSET, LAYOUT_REVISION);
+    let mut i = 0;
+    while i < parts.len() {
+        h = fnv_u64(h, parts[i]);
+        i += 1;
+    }
+    h
+};

@@ -5,43 +5,16 @@
 //! payload's type name, size and alignment equal the creator's
 //! (`MessageTypeDetails::is_compatible_to`). Size and alignment alone miss a
 //! reordered field, so every message's type name ends in
-//! [`PROTOCOL_FINGERPRINT`]: a hash of [`LAYOUT_REVISION`] and, for every
+//! [`crate::PROTOCOL_FINGERPRINT`] (messages.rs, beside the messages it
+//! hashes): a hash of [`LAYOUT_REVISION`] and, for every
 //! message type, its name, size, alignment and the name and offset of each
 //! field. Any change to any message changes every type name, and iceoryx2's
 //! open fails with `IncompatibleTypes`, which [`crate::qos`] turns into
 //! [`crate::ProtocolError::IncompatibleBuild`].
 
-use crate::messages::{
-    ActionBatch, DenoiseFrame, EpisodeResult, LatencySample, MessageHeader, ObservationBatch,
-    Prompt, PromptRequest, PromptToken, RolloutFrame,
-};
-
 /// Bump when a field keeps its name, offset and type but changes meaning
 /// (units, normalisation, enum values): the one change the layout hash cannot see.
 pub const LAYOUT_REVISION: u64 = 2;
-
-/// The fingerprint of this build's protocol; part of every message's iceoryx2 type name.
-pub const PROTOCOL_FINGERPRINT: u64 = {
-    let parts = [
-        MessageHeader::LAYOUT_HASH,
-        ObservationBatch::LAYOUT_HASH,
-        ActionBatch::LAYOUT_HASH,
-        PromptRequest::LAYOUT_HASH,
-        PromptToken::LAYOUT_HASH,
-        Prompt::LAYOUT_HASH,
-        RolloutFrame::LAYOUT_HASH,
-        EpisodeResult::LAYOUT_HASH,
-        DenoiseFrame::LAYOUT_HASH,
-        LatencySample::LAYOUT_HASH,
-    ];
-    let mut h = fnv_u64(FNV_OFFSET, LAYOUT_REVISION);
-    let mut i = 0;
-    while i < parts.len() {
-        h = fnv_u64(h, parts[i]);
-        i += 1;
-    }
-    h
-};
 
 pub(crate) const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
 
@@ -103,8 +76,9 @@ macro_rules! layout_hash {
 }
 
 /// What `#[derive(ZeroCopySend)]` does (every field must be `ZeroCopySend`),
-/// plus a type name that carries [`PROTOCOL_FINGERPRINT`], which the derive's
-/// literal `#[type_name("...")]` cannot.
+/// plus a type name that carries `PROTOCOL_FINGERPRINT` (the one in scope
+/// where it is used: messages.rs), which the derive's literal
+/// `#[type_name("...")]` cannot.
 macro_rules! zero_copy_message {
     ($ty:ident { $($field:ident),* $(,)? }) => {
         layout_hash!($ty { $($field),* });
@@ -117,7 +91,7 @@ macro_rules! zero_copy_message {
                 const BASE: &str = concat!("pd_protocol::", stringify!($ty), "@");
                 const LEN: usize = BASE.len() + 16;
                 static NAME: [u8; LEN] =
-                    $crate::version::versioned_name::<LEN>(BASE, $crate::version::PROTOCOL_FINGERPRINT);
+                    $crate::version::versioned_name::<LEN>(BASE, PROTOCOL_FINGERPRINT);
                 match core::str::from_utf8(&NAME) {
                     Ok(name) => name,
                     Err(_) => unreachable!(),

@@ -1,6 +1,7 @@
 //! Ant (ant-dir, ant-dir-ood): observation, reward terms and termination.
 
-use crate::env::{FRAME_SKIP, Physics, RewardTerms};
+use crate::physics::{FRAME_SKIP, Physics};
+use crate::reward::RewardTerms;
 
 pub const CTRL_COST_WEIGHT: f64 = 0.5;
 pub const CONTACT_COST_WEIGHT: f64 = 0.5e-3;

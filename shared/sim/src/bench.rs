@@ -14,7 +14,8 @@ use serde::Serialize;
 use crate::SimError;
 use crate::assets::RobotModel;
 use crate::batch::BatchEnv;
-use crate::env::{Env, FRAME_SKIP};
+use crate::env::Env;
+use crate::physics::FRAME_SKIP;
 use crate::suite::{Robot, Suite};
 
 #[derive(Debug, Clone, Serialize)]

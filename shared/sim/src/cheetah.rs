@@ -1,6 +1,7 @@
 //! HalfCheetah (cheetah-dir, cheetah-vel): observation and reward terms.
 
-use crate::env::{FRAME_SKIP, Physics, RewardTerms};
+use crate::physics::{FRAME_SKIP, Physics};
+use crate::reward::RewardTerms;
 
 /// Weight of Σa² in the cheetah reward (Prompt-DT's cheetah tasks).
 pub const CTRL_COST_WEIGHT: f64 = 0.05;

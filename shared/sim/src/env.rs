@@ -10,6 +10,8 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::assets::RobotModel;
+use crate::physics::{FRAME_SKIP, Physics};
+use crate::reward::{RewardTerms, reward};
 use crate::suite::{Robot, Suite, SuiteInfo, TaskParams};
 use crate::{SimError, ant, cheetah, reach};
 
@@ -32,28 +34,6 @@ pub struct PhysicsState {
     pub qvel: Vec<f64>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub mocap_pos: Vec<[f64; 3]>,
-}
-
-/// The parts the reward is made of, so callers (and the conformance tests)
-/// can check each one.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum RewardTerms {
-    Cheetah {
-        forward_vel: f64,
-        ctrl_cost: f64,
-    },
-    Ant {
-        forward_reward: f64,
-        ctrl_cost: f64,
-        contact_cost: f64,
-        healthy_reward: f64,
-    },
-    Reach {
-        distance: f64,
-        in_place: f64,
-        success: bool,
-    },
 }
 
 /// Points to draw a robot with, and the (from, to) index pairs of the
@@ -82,24 +62,6 @@ pub struct Step {
     pub truncated: bool,
     pub terms: RewardTerms,
 }
-
-/// The MuJoCo model and data of one environment.
-#[derive(Debug)]
-pub(crate) struct Physics {
-    pub model: Arc<RobotModel>,
-    pub data: MjData<Arc<MjModel>>,
-}
-
-impl Physics {
-    pub fn step_frames(&mut self, frames: usize) {
-        for _ in 0..frames {
-            self.data.step();
-        }
-    }
-}
-
-/// MuJoCo steps per environment step, for every suite.
-pub const FRAME_SKIP: usize = 5;
 
 #[derive(Debug)]
 pub struct Env {
@@ -383,37 +345,6 @@ fn perturb_initial_state(p: &mut Physics, rng: &mut ChaCha8Rng) {
         *v += RESET_NOISE * rng.sample::<f64, _>(StandardNormal);
     }
     p.data.forward();
-}
-
-/// The reward of a step from its terms and the task.
-pub fn reward(terms: &RewardTerms, params: &TaskParams) -> f64 {
-    match (*terms, *params) {
-        (
-            RewardTerms::Cheetah {
-                forward_vel,
-                ctrl_cost,
-            },
-            TaskParams::Direction { dir },
-        ) => dir * forward_vel - ctrl_cost,
-        (
-            RewardTerms::Cheetah {
-                forward_vel,
-                ctrl_cost,
-            },
-            TaskParams::Velocity { goal_vel },
-        ) => -(forward_vel - goal_vel).abs() - ctrl_cost,
-        (
-            RewardTerms::Ant {
-                forward_reward,
-                ctrl_cost,
-                contact_cost,
-                healthy_reward,
-            },
-            _,
-        ) => forward_reward - ctrl_cost - contact_cost + healthy_reward,
-        (RewardTerms::Reach { in_place, .. }, _) => 10.0 * in_place,
-        (terms, params) => unreachable!("reward terms {terms:?} do not belong to task {params:?}"),
-    }
 }
 
 /// Checks that a user-given vector has the right length and only finite values.

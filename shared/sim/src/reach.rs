@@ -2,7 +2,8 @@
 //! follows a mocap target moved by the action; the reward is a long-tail
 //! tolerance of the gripper's distance to the goal.
 
-use crate::env::{FRAME_SKIP, Physics, RewardTerms};
+use crate::physics::{FRAME_SKIP, Physics};
+use crate::reward::RewardTerms;
 
 /// Hand xyz, gripper gap, object position and quaternion padded to 14.
 pub const FRAME_LEN: usize = 18;

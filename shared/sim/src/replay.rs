@@ -4,7 +4,8 @@
 use serde::Serialize;
 
 use crate::SimError;
-use crate::env::{Env, PhysicsState, RewardTerms};
+use crate::env::{Env, PhysicsState};
+use crate::reward::RewardTerms;
 use crate::suite::Suite;
 
 /// One replayed step: what `step` returned and the physics state after it.

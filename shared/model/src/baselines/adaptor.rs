@@ -15,24 +15,19 @@ use candle_nn::{Init, ParamsAdamW, VarBuilder, VarMap};
 use pd_data::{Dataset, SegmentSampler};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
 use super::{TuneReport, TuneSettings, first_and_final, parameter_count};
 use crate::ModelError;
 use crate::adamw::AdamW;
+use crate::adamw::clip_grad_norm;
+use crate::checkpoint::{WEIGHTS_FILE, save_tensors, varmap_tensors};
+use crate::frozen_plm::FrozenPlm;
 use crate::fused::Linear;
-use crate::prompt_dt::{Adaptor, Mode, tokens_from_segments};
+use crate::prompt_dt::{Adaptor, AdaptorConfig, Mode, tokens_from_segments};
 use crate::seeded_init::seeded_var_builder;
-use crate::train_diffuser::FrozenPlm;
-use crate::train_dt::{DtCheckpoint, WEIGHTS_FILE, clip_grad_norm, save_tensors, varmap_tensors};
+use crate::train_dt::DtCheckpoint;
 
 pub const METHOD: &str = "adaptor";
-
-/// The adaptors' shape, stored in the adapted checkpoint's `config.json`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct AdaptorConfig {
-    pub bottleneck: usize,
-}
 
 struct LayerAdaptor {
     down: Linear,

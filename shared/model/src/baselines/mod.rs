@@ -27,8 +27,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::ModelError;
+use crate::checkpoint::{WEIGHTS_FILE, read_json};
 use crate::prompt_dt::Tokens;
-use crate::train_dt::{DtCheckpoint, WEIGHTS_FILE, read_json};
+use crate::train_dt::DtCheckpoint;
 
 /// The optimisation settings the gradient baselines share.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

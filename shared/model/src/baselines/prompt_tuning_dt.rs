@@ -22,8 +22,8 @@ use super::{
     prompt_values, real_tokens,
 };
 use crate::ModelError;
+use crate::frozen_plm::FrozenPlm;
 use crate::prompt_dt::{Mode, tokens_from_segments};
-use crate::train_diffuser::FrozenPlm;
 
 pub const METHOD: &str = "prompt-tuning-dt";
 

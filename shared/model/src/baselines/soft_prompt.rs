@@ -18,9 +18,9 @@ use super::{
 };
 use crate::ModelError;
 use crate::adamw::AdamW;
+use crate::adamw::clip_grad_norm;
+use crate::frozen_plm::FrozenPlm;
 use crate::prompt_dt::{Mode, tokens_from_segments};
-use crate::train_diffuser::FrozenPlm;
-use crate::train_dt::clip_grad_norm;
 
 pub const METHOD: &str = "soft-prompt";
 
