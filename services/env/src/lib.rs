@@ -12,6 +12,10 @@
 //! fresh reset until the others are done (a batch steps as one), and its
 //! results are not reported.
 
+mod service;
+
+pub use service::{EnvChannels, EnvService, EnvSummary, ShmChannels};
+
 use std::str::FromStr;
 use std::time::Duration;
 

@@ -15,6 +15,12 @@
 //! [`pd_protocol::episode_seed`], so an episode rerun after a restart gets
 //! the same actions; Prompt-DT is deterministic.
 
+mod service;
+
+pub use service::{
+    ObservationSource, PolicyLinks, PolicyService, ShmLinks, ShmObservations, open_shm_channels,
+};
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;

@@ -24,10 +24,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 mod diffuser;
+mod service;
 mod tuned;
 pub use diffuser::{
     Condition, DiffuserPrompts, diffuser_dir, parse_temperature, target_return_condition, task_dir,
 };
+pub use service::{PromptChannels, ShmChannels, serve_prompts};
 pub use tuned::TunedPrompts;
 
 #[derive(Debug, thiserror::Error)]

@@ -1,19 +1,15 @@
-//! `pd-prompt`: the prompt process. Answers every prompt request of the run
-//! with its backend, publishing the backend's denoise frames on the
-//! telemetry topic as they come.
+//! `pd-prompt`: the prompt process. Parses its arguments, builds the
+//! backend and answers the run's prompt requests with [`pd_prompt::serve_prompts`].
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Duration;
 
 use clap::Parser;
 use pd_data::Quality;
-use pd_prompt::{Condition, PromptError, PromptSource, PromptSpec, parse_temperature};
-use pd_protocol::qos::POLL_INTERVAL;
-use pd_protocol::{
-    DenoiseFrame, Hop, LatencyLog, Message, Prompt, PromptRequest, ProtocolError, Receiver, RunId,
-    Sender, WaitStrategy, create_node,
+use pd_prompt::{
+    Condition, PromptError, PromptSource, PromptSpec, ShmChannels, parse_temperature, serve_prompts,
 };
+use pd_protocol::RunId;
 
 /// Answers the prompt requests of one run of the Prompt Diffuser runtime.
 /// Normally started by `pd launch`, which passes these arguments.
@@ -94,30 +90,7 @@ fn run(args: Args) -> Result<(), PromptError> {
         spec.describe(),
         args.data.display()
     ));
-    let node = create_node(&run, "prompt")?;
-    let requests = Receiver::<PromptRequest>::new(&node, &run, WaitStrategy::RARE)?;
-    let mut prompts = Sender::<Prompt>::new(&node, &run)?;
-    let mut denoise = Sender::<DenoiseFrame>::new(&node, &run)?;
-    let mut latency = LatencyLog::new(&node, &run, args.latency)?;
-    let mut prompt = Prompt::zeroed();
-    while node.wait(Duration::ZERO).is_ok() {
-        let received = match requests.receive(POLL_INTERVAL) {
-            Err(ProtocolError::Interrupted) => break,
-            received => received?,
-        };
-        let Some(request) = received else { continue };
-        latency.record(
-            Hop::PromptRequest,
-            request.header().sequence,
-            request.header().send_time_ns,
-            request.receive_ns,
-        )?;
-        backend.generate(
-            &request,
-            &mut |frame| denoise.send(frame).map(|_| ()),
-            &mut prompt,
-        )?;
-        prompts.send(&prompt)?;
-    }
+    let mut channels = ShmChannels::open(&run, args.latency)?;
+    serve_prompts(backend.as_mut(), &mut channels)?;
     Ok(())
 }

@@ -29,6 +29,17 @@ use crate::monotonic_ns;
 use crate::names::RunId;
 use crate::qos::{self, EventService, PubSubService};
 
+/// What one wait of a service loop for its next message gave.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Receipt<R> {
+    /// A message arrived; what the reader made of it.
+    Read(R),
+    /// Nothing within the timeout.
+    Timeout,
+    /// The process was asked to stop (SIGINT or SIGTERM).
+    Interrupted,
+}
+
 /// How a receiver waits for the next sample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum WaitStrategy {
@@ -402,6 +413,22 @@ impl<T: Message> Receiver<T> {
                     }
                     e => ProtocolError::iceoryx(&self.name, "waiting for a wake-up", e),
                 })?;
+        }
+    }
+
+    /// [`receive`](Receiver::receive) as a service loop reads it: the sample
+    /// and its receive time given to `read` in place, a stop signal as
+    /// [`Receipt::Interrupted`] rather than an error.
+    pub fn receive_receipt<R>(
+        &self,
+        timeout: Duration,
+        read: impl FnOnce(&T, u64) -> R,
+    ) -> Result<Receipt<R>> {
+        match self.receive(timeout) {
+            Err(ProtocolError::Interrupted) => Ok(Receipt::Interrupted),
+            Err(e) => Err(e),
+            Ok(None) => Ok(Receipt::Timeout),
+            Ok(Some(sample)) => Ok(Receipt::Read(read(&sample, sample.receive_ns))),
         }
     }
 

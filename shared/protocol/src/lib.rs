@@ -41,7 +41,8 @@ mod suites;
 pub mod version;
 
 pub use channel::{
-    LatencyLog, Received, Receiver, RunNode, Sender, WaitStrategy, create_node, reader_ready,
+    LatencyLog, Receipt, Received, Receiver, RunNode, Sender, WaitStrategy, create_node,
+    reader_ready,
 };
 pub use error::{ProtocolError, Result};
 pub use log::log_line;
