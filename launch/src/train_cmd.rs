@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
-use pd_model::{DtData, DtEvent, DtTrainConfig, Scale, train_dt};
+use pd_model::{DtData, DtEvent, DtTrainConfig, Scale, train_dt_with_snapshots};
 use pd_sim::Suite;
 
 use crate::data_cmd::parse_tasks;
@@ -78,6 +78,10 @@ pub struct TrainDtArgs {
     /// What to train.
     #[arg(long, value_enum, default_value_t = DtMethod::PromptDt)]
     method: DtMethod,
+    /// Also write a checkpoint every N steps into --out/step-NNNNNN, to
+    /// score a long run while it goes on (`pd eval`, `pd probe`); 0: none.
+    #[arg(long, default_value_t = 0)]
+    snapshot_every: usize,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -178,12 +182,13 @@ fn dt(args: &TrainDtArgs) -> Result<(), CliError> {
         DtEvent::Saved { dir } => bar.println(format!("checkpoint -> {}", dir.display())),
     };
     let report_every = (config.steps / 100).max(1);
-    let checkpoint = train_dt(
+    let checkpoint = train_dt_with_snapshots(
         &config,
         &data,
         &args.data,
         &args.out,
         report_every,
+        args.snapshot_every,
         &on_event,
     );
     bar.finish_and_clear();

@@ -54,5 +54,5 @@ pub use train_diffuser::{
 pub use train_dt::{
     CODE_VERSION, DtCheckpoint, DtData, DtEvent, DtTrainConfig, DtTrainer, Scale,
     eval_target_return, load_checkpoint, load_data, load_expert_data, load_frozen, read_dt_config,
-    train_dt, with_prompt_len,
+    snapshot_dir, train_dt, train_dt_with_snapshots, with_prompt_len,
 };

@@ -523,7 +523,12 @@ impl<'a> DtTrainer<'a> {
                 self.save_stopped_run(path)?;
             }
         }
-        Ok(self.window.0.iter().sum::<f64>() / self.window.0.len().max(1) as f64)
+        Ok(self.window_loss())
+    }
+
+    /// The mean loss of the current report window.
+    fn window_loss(&self) -> f64 {
+        self.window.0.iter().sum::<f64>() / self.window.0.len().max(1) as f64
     }
 
     /// The history segments of one step's batch.
@@ -595,6 +600,27 @@ pub fn train_dt(
     report_every: usize,
     on_event: &dyn Fn(DtEvent),
 ) -> Result<DtCheckpoint, ModelError> {
+    train_dt_with_snapshots(config, data, data_root, out, report_every, 0, on_event)
+}
+
+/// The folder of the snapshot [`train_dt_with_snapshots`] writes at `step`.
+pub fn snapshot_dir(out: &Path, step: usize) -> PathBuf {
+    out.join(format!("step-{step:06}"))
+}
+
+/// [`train_dt`], also writing a checkpoint of the weights every
+/// `snapshot_every` steps (0: none) into [`snapshot_dir`], so a long run
+/// can be scored while it goes on. The learning rate is flat after the
+/// warm-up, so the snapshot at step k holds the weights a run of k steps ends with.
+pub fn train_dt_with_snapshots(
+    config: &DtTrainConfig,
+    data: &DtData,
+    data_root: &Path,
+    out: &Path,
+    report_every: usize,
+    snapshot_every: usize,
+    on_event: &dyn Fn(DtEvent),
+) -> Result<DtCheckpoint, ModelError> {
     let (history, prompts) = (data.history_refs(), data.prompt_refs());
     let stats = StateStats::from_datasets(&history)?;
     let mut trainer = DtTrainer::new(config, &history, &prompts, &stats)?;
@@ -605,8 +631,7 @@ pub fn train_dt(
             path: stopped_run.clone(),
         });
     }
-    let final_loss = trainer.run(config.steps, report_every, Some(&stopped_run), on_event)?;
-    let checkpoint = DtCheckpoint {
+    let checkpoint_at = |trainer: &DtTrainer, final_loss: f64| DtCheckpoint {
         code_version: CODE_VERSION.to_string(),
         suite: config.suite,
         model: trainer.model_config.clone(),
@@ -621,6 +646,29 @@ pub fn train_dt(
         ),
         final_loss,
         adaptor: None,
+    };
+    let resumed_on_a_snapshot = snapshot_every > 0
+        && trainer.next_step > 0
+        && trainer.next_step < config.steps
+        && trainer.next_step % snapshot_every == 0;
+    if resumed_on_a_snapshot && !snapshot_dir(out, trainer.next_step).is_dir() {
+        // Killed between the stopped run's save and the snapshot's.
+        let dir = snapshot_dir(out, trainer.next_step);
+        trainer.save(&checkpoint_at(&trainer, trainer.window_loss()), &dir)?;
+        on_event(DtEvent::Saved { dir });
+    }
+    let checkpoint = loop {
+        let until = match snapshot_every {
+            0 => config.steps,
+            every => ((trainer.next_step / every + 1) * every).min(config.steps),
+        };
+        let loss = trainer.run(until, report_every, Some(&stopped_run), on_event)?;
+        if until == config.steps {
+            break checkpoint_at(&trainer, loss);
+        }
+        let dir = snapshot_dir(out, until);
+        trainer.save(&checkpoint_at(&trainer, loss), &dir)?;
+        on_event(DtEvent::Saved { dir });
     };
     trainer.save(&checkpoint, out)?;
     match std::fs::remove_file(&stopped_run) {

@@ -1,8 +1,8 @@
 //! Prompt-DT pre-training at smoke scale on the committed few-shot data: it
 //! runs, lowers the loss, writes a checkpoint that loads back with the same
 //! predictions, refuses a checkpoint of another suite or code version,
-//! makes the same model from the same seed, and goes on after a stop to
-//! the weights of an unbroken run.
+//! makes the same model from the same seed, goes on after a stop to
+//! the weights of an unbroken run, and writes snapshots along the way.
 
 use std::path::{Path, PathBuf};
 
@@ -11,7 +11,7 @@ use pd_data::{Dataset, SegmentSampler};
 use pd_model::stopped_run::STOPPED_RUN_FILE;
 use pd_model::{
     DtData, DtEvent, DtTrainConfig, DtTrainer, Mode, ModelError, Scale, load_checkpoint,
-    load_expert_data, tokens_from_segments, train_dt,
+    load_expert_data, snapshot_dir, tokens_from_segments, train_dt, train_dt_with_snapshots,
 };
 use pd_sim::Suite;
 use rand::SeedableRng;
@@ -321,4 +321,47 @@ fn adamw_updates_as_candles_does() {
         values(&Var::from_tensor(&start).unwrap()),
         "the steps moved the weights"
     );
+}
+
+#[test]
+fn a_snapshot_holds_the_weights_a_run_of_that_many_steps_ends_with() {
+    let suite = Suite::CheetahVel;
+    let config = |steps| DtTrainConfig {
+        steps,
+        per_task: true,
+        ..DtTrainConfig::new(suite, Scale::Smoke, true, 3)
+    };
+    let data = DtData::load(&fewshot(), &config(5), &[2, 7]).unwrap();
+    let dir =
+        |run: &str| std::env::temp_dir().join(format!("pd-dt-snap-{}-{run}", std::process::id()));
+    let (long, short) = (dir("long"), dir("short"));
+    let events = std::sync::Mutex::new(Vec::new());
+    train_dt_with_snapshots(&config(5), &data, &fewshot(), &long, 2, 2, &|e| {
+        events.lock().unwrap().push(e)
+    })
+    .unwrap();
+    let saved: Vec<PathBuf> = events
+        .into_inner()
+        .unwrap()
+        .into_iter()
+        .filter_map(|e| match e {
+            DtEvent::Saved { dir } => Some(dir),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        saved,
+        vec![snapshot_dir(&long, 2), snapshot_dir(&long, 4), long.clone()],
+        "a snapshot every 2 steps, then the final checkpoint"
+    );
+    train_dt(&config(4), &data, &fewshot(), &short, 2, &|_| {}).unwrap();
+    let weights = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
+    assert!(
+        weights(&snapshot_dir(&long, 4)) == weights(&short),
+        "the step-4 snapshot differs from a 4-step run's weights"
+    );
+    load_checkpoint(&snapshot_dir(&long, 2), suite).expect("a snapshot loads as a checkpoint");
+    for d in [long, short] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
 }
