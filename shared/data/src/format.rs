@@ -11,14 +11,14 @@ use std::path::{Path, PathBuf};
 
 use pd_sim::SuiteInfo;
 use safetensors::Dtype;
-use safetensors::tensor::{Metadata, TensorInfo, TensorView};
+use safetensors::tensor::{Metadata, TensorInfo};
 
 use crate::DataError;
 use crate::dataset::{
     Dataset, DatasetMetadata, FORMAT_VERSION, ReturnsSummary, first_non_finite, task_params_json,
 };
 use crate::layout::{DatasetKey, regenerate_advice};
-use pd_numerics::atomic::write_atomically;
+use pd_numerics::safetensors_file::{RawTensor, SafetensorsWriteError, write_safetensors};
 
 /// The `__metadata__` key that holds the dataset's JSON.
 const METADATA_KEY: &str = "pd";
@@ -53,53 +53,44 @@ impl Dataset {
         let (obs_dim, act_dim) = (self.obs_dim(), self.act_dim());
         let (steps, episodes) = (self.num_steps(), self.num_episodes());
         let ends: Vec<i64> = self.episode_ends.iter().map(|&end| end as i64).collect();
-        let buffers: [(&str, Dtype, Vec<usize>, Vec<u8>); 6] = [
+        let tensors = [
             (
                 "observations",
-                Dtype::F32,
-                vec![steps, obs_dim],
-                le_bytes(&self.observations, f32::to_le_bytes),
+                RawTensor::f32(vec![steps, obs_dim], &self.observations),
             ),
             (
                 "actions",
-                Dtype::F32,
-                vec![steps, act_dim],
-                le_bytes(&self.actions, f32::to_le_bytes),
+                RawTensor::f32(vec![steps, act_dim], &self.actions),
+            ),
+            ("rewards", RawTensor::f32(vec![steps], &self.rewards)),
+            (
+                "terminals",
+                RawTensor::u8(vec![steps], self.terminals.clone()),
             ),
             (
-                "rewards",
-                Dtype::F32,
-                vec![steps],
-                le_bytes(&self.rewards, f32::to_le_bytes),
+                "timeouts",
+                RawTensor::u8(vec![steps], self.timeouts.clone()),
             ),
-            ("terminals", Dtype::U8, vec![steps], self.terminals.clone()),
-            ("timeouts", Dtype::U8, vec![steps], self.timeouts.clone()),
-            (
-                "episode_ends",
-                Dtype::I64,
-                vec![episodes],
-                le_bytes(&ends, i64::to_le_bytes),
-            ),
+            ("episode_ends", RawTensor::i64(vec![episodes], &ends)),
         ];
         let encode_error = |reason: String| DataError::Encode {
             path: path.to_path_buf(),
             reason,
         };
-        let views = buffers
-            .iter()
-            .map(|(name, dtype, shape, bytes)| {
-                Ok((*name, TensorView::new(*dtype, shape.clone(), bytes)?))
-            })
-            .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
-            .map_err(|e| encode_error(e.to_string()))?;
         let json =
             serde_json::to_string(&self.metadata).map_err(|e| encode_error(e.to_string()))?;
         let header_metadata = HashMap::from([(METADATA_KEY.to_string(), json)]);
-        let bytes = safetensors::serialize(views, Some(header_metadata))
-            .map_err(|e| encode_error(e.to_string()))?;
-        write_atomically(path, &bytes).map_err(|source| DataError::Write {
-            path: path.to_path_buf(),
-            source,
+        write_safetensors(
+            path,
+            tensors.iter().map(|(name, t)| (*name, t)),
+            Some(header_metadata),
+        )
+        .map_err(|e| match e {
+            SafetensorsWriteError::Io(source) => DataError::Write {
+                path: path.to_path_buf(),
+                source,
+            },
+            SafetensorsWriteError::Encode(reason) => encode_error(reason),
         })
     }
 
@@ -573,10 +564,6 @@ impl FileCheck {
             None => Ok(()),
         }
     }
-}
-
-fn le_bytes<T: Copy, const W: usize>(values: &[T], to_bytes: fn(T) -> [u8; W]) -> Vec<u8> {
-    values.iter().flat_map(|&v| to_bytes(v)).collect()
 }
 
 fn from_le_bytes<T, const W: usize>(bytes: &[u8], from_bytes: fn([u8; W]) -> T) -> Vec<T> {

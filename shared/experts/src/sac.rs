@@ -22,12 +22,12 @@ use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use safetensors::tensor::TensorView;
 use serde::{Deserialize, Serialize};
 
 use crate::ExpertError;
 use crate::mlp::{Grad, Mlp};
 use pd_numerics::atomic::write_atomically;
+use pd_numerics::safetensors_file::{RawTensor, SafetensorsWriteError, write_safetensors};
 use pd_sim::RobotModel;
 use pd_sim::{Env, RewardTerms};
 use pd_sim::{Robot, Suite, TaskParams};
@@ -970,37 +970,21 @@ fn write_f32_tensors(
     tensors: &[(String, Vec<usize>, Vec<f32>)],
     metadata: HashMap<String, String>,
 ) -> Result<(), ExpertError> {
-    let bytes: Vec<(&str, Vec<usize>, Vec<u8>)> = tensors
+    let raw: Vec<(&str, RawTensor)> = tensors
         .iter()
-        .map(|(name, shape, data)| {
-            (
-                name.as_str(),
-                shape.clone(),
-                data.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            )
-        })
+        .map(|(name, shape, data)| (name.as_str(), RawTensor::f32(shape.clone(), data)))
         .collect();
-    let views = bytes
-        .iter()
-        .map(|(name, shape, data)| {
-            Ok((
-                *name,
-                TensorView::new(safetensors::Dtype::F32, shape.clone(), data)?,
-            ))
-        })
-        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
-        .map_err(|e| ExpertError::BadCheckpoint {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-    let encoded =
-        safetensors::serialize(views, Some(metadata)).map_err(|e| ExpertError::BadCheckpoint {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-    write_atomically(path, &encoded).map_err(|source| ExpertError::Write {
-        path: path.to_path_buf(),
-        source,
+    write_safetensors(path, raw.iter().map(|(name, t)| (*name, t)), Some(metadata)).map_err(|e| {
+        match e {
+            SafetensorsWriteError::Io(source) => ExpertError::Write {
+                path: path.to_path_buf(),
+                source,
+            },
+            SafetensorsWriteError::Encode(reason) => ExpertError::BadCheckpoint {
+                path: path.to_path_buf(),
+                reason,
+            },
+        }
     })
 }
 

@@ -7,6 +7,7 @@ use std::path::Path;
 
 use candle_core::Tensor;
 use candle_nn::VarMap;
+use pd_numerics::safetensors_file::SafetensorsWriteError;
 use serde::Serialize;
 
 use crate::ModelError;
@@ -50,14 +51,20 @@ pub(crate) fn write_safetensors(
     metadata: Option<HashMap<String, String>>,
     path: &Path,
 ) -> Result<(), ModelError> {
-    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), metadata)
-        .map_err(|e| ModelError::Checkpoint {
+    pd_numerics::safetensors_file::write_safetensors(
+        path,
+        tensors.iter().map(|(k, v)| (k.as_str(), v)),
+        metadata,
+    )
+    .map_err(|e| match e {
+        SafetensorsWriteError::Io(source) => ModelError::Write {
             path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-    pd_numerics::atomic::write_atomically(path, &bytes).map_err(|source| ModelError::Write {
-        path: path.to_path_buf(),
-        source,
+            source,
+        },
+        SafetensorsWriteError::Encode(reason) => ModelError::Checkpoint {
+            path: path.to_path_buf(),
+            reason,
+        },
     })
 }
 

@@ -6,12 +6,8 @@ use candle_core::{CpuStorage, Layout};
 use gemm::Parallelism;
 
 /// Products of at least this many multiply-adds are split over the cores
-/// (a Prompt-DT training step's are 200–630 million). Below it, waking the
-/// workers costs more than it saves: with the threshold at 2²⁰, one
-/// environment's action, whose products are 1–4 million, took 1.84–2.53 ms
-/// on 2 threads in eight runs against 1.45–1.75 ms on one in four (the
-/// hour's first, 2.81 ms, aside; `cargo bench -p pd-model --bench
-/// prompt_dt`, 2026-12-21).
+/// (a Prompt-DT training step's are 200–630 million); below it, waking the
+/// workers costs more than it saves (docs/performance.md, "Thresholds").
 const THREADED_FROM: usize = 1 << 23;
 
 /// `dst[m, n] = a · b` (or `+=` with `accumulate`), `a` being `[m, k]`, or

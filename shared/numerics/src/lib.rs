@@ -6,9 +6,11 @@
 //!   backward passes.
 //! * [`threads`] and [`heap`]: the thread count and the allocator setting
 //!   every training or inference loop starts with.
-//! * [`atomic`]: files written to a temporary name and renamed, never partial.
+//! * [`atomic`]: files written to a temporary name and renamed, never partial;
+//!   [`safetensors_file`]: the one safetensors writer, through it.
 
 pub mod atomic;
 pub mod heap;
 pub mod kernels;
+pub mod safetensors_file;
 pub mod threads;

@@ -26,10 +26,8 @@ pub fn candle_threads() -> usize {
 ///   spins between operations. Our passes split their work over rayon's
 ///   threads themselves (a Prompt-DT training batch into parts,
 ///   `next_action`'s batch into runs of environments); beside them that
-///   pool only makes the parts queue and takes a core from them: a
-///   data-parallel training step at batch 128 on 2 cores ran at 112
-///   segments/s with the pool and 245 without it (`cargo bench -p pd-model
-///   --bench prompt_dt`, 2026-12-21).
+///   pool only makes the parts queue and takes a core from them
+///   (docs/performance.md, "Thresholds").
 ///
 /// Call it first in `main`, before any thread starts: it writes the
 /// process environment, which candle and rayon read once.
