@@ -531,11 +531,9 @@ pub fn self_attention(
 
 /// Mish, x·tanh(softplus(x)), element-wise. candle's own `ops::mish` returns
 /// NaN gradients above x ≈ 88 (docs/design.md). The f32 path uses one
-/// exponential, e = eˣ and n = e(e + 2): tanh(ln(1 + e)) = n/(n + 2) (glibc's
-/// tanh and log1p made Mish half of a reverse step's time; per element on
-/// [−4, 4], one exponential was 6.5× faster forward and 10.6× backward,
-/// within 5e-7, as `cargo bench -p pd-model --bench prompt_diffuser` at
-/// commit 09093ad measured, beside the two-pass form it then still held).
+/// exponential, e = eˣ and n = e(e + 2): tanh(ln(1 + e)) = n/(n + 2), as
+/// glibc's tanh and log1p made Mish half of a reverse step's time
+/// (docs/performance.md, "Thresholds").
 pub fn mish(x: &Tensor) -> Result<Tensor> {
     if x.dtype() != DType::F32 {
         let softplus = (x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;

@@ -616,11 +616,9 @@ impl PromptDt {
     /// take in turn, so that every operation of the pass runs side by side,
     /// not only the large products ([`PromptDt::next_action_in_parts`]).
     /// A run stays below [`CANDLE_SERIAL_ELEMENTS`] per element-wise
-    /// operation: above it candle hands the operation to its own pool,
-    /// which takes one caller at a time, and two halves of a batch of 32
-    /// waited on each other there (0.54–0.74× the unsplit batch's speed,
-    /// against 1.4–1.5× faster in runs of two environments, measured with
-    /// `cargo bench -p pd-model --bench prompt_dt` on 2 cores).
+    /// operation: above it candle hands the operation to its own pool, one
+    /// caller at a time, and the threads wait on each other there
+    /// (docs/performance.md, "Thresholds").
     pub fn next_action(
         &self,
         history: &Tokens,
