@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use pd_data::{Dataset, DatasetKey, Quality, dataset_path};
 use pd_model::{
-    DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Scale,
-    Stage, load_expert_data, read_diffuser_config, run_diffuser_training,
+    DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance,
+    NoiseSchedule, Scale, Stage, load_expert_data, read_diffuser_config, run_diffuser_training,
 };
 use pd_sim::Suite;
 
@@ -70,6 +70,11 @@ pub struct TrainDiffuserArgs {
     /// diffuser pre-trained with the diffusion loss alone.
     #[arg(long, value_name = "DIR")]
     from: Option<PathBuf>,
+    /// The noise schedule of a fresh diffuser: cosine (improved-diffusion's,
+    /// β capped at 0.999) or linear (DDPM's, scaled to N steps). Default:
+    /// cosine, or the --from checkpoint's.
+    #[arg(long)]
+    schedule: Option<NoiseSchedule>,
 }
 
 #[derive(Args)]
@@ -205,6 +210,11 @@ fn train(
 pub fn train_diffuser(args: &TrainDiffuserArgs) -> Result<(), CliError> {
     let (suite, mut config) = run_config(&args.run, Stage::Pretrain, Guidance::Dm)?;
     config.generator = args.generator;
+    config.schedule = match (args.schedule, &args.from) {
+        (Some(schedule), _) => schedule,
+        (None, Some(from)) => read_diffuser_config(from, suite)?.model.schedule,
+        (None, None) => NoiseSchedule::Cosine,
+    };
     let plm = FrozenPlm::load(&args.run.plm, suite)?;
     let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
     let refs: Vec<&Dataset> = datasets.iter().collect();
@@ -220,7 +230,8 @@ pub fn train_diffuser(args: &TrainDiffuserArgs) -> Result<(), CliError> {
 
 pub fn tune_diffuser(args: &TuneDiffuserArgs) -> Result<(), CliError> {
     let (suite, mut config) = run_config(&args.run, Stage::Tune, Guidance::Projected)?;
-    config.generator = read_diffuser_config(&args.diffuser, suite)?.model.generator;
+    let start = read_diffuser_config(&args.diffuser, suite)?.model;
+    (config.generator, config.schedule) = (start.generator, start.schedule);
     let plm = FrozenPlm::load(&args.run.plm, suite)?;
     suite.task(args.task)?;
     let key = DatasetKey::new(suite, args.task, args.quality);

@@ -42,7 +42,8 @@ pub use generator::PromptGenerator;
 pub use guided_update::{Guidance, GuidanceStats, GuidedUpdate, merge};
 pub use probe::{PromptProbe, probe_prompts};
 pub use prompt_diffuser::{
-    DiffuserConfig, GeneratorKind, MinMax, PromptBatch, PromptDiffuser, PromptScaling, Schedule,
+    DiffuserConfig, GeneratorKind, MinMax, NoiseSchedule, PromptBatch, PromptDiffuser,
+    PromptScaling, Schedule,
 };
 pub use prompt_dt::{
     Adaptor, EncodedPrompt, Mode, PromptDt, PromptDtConfig, Tokens, tokens_from_segments,

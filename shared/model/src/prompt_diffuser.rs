@@ -9,7 +9,7 @@
 //! condition y is the K* × (return-to-go, timestep) of the same steps, scaled
 //! the same way. ε_θ is a 3-layer MLP (256 hidden, Mish) on [x^k, y, e(k)],
 //! e(k) a sinusoidal embedding of the step. The schedule is improved-
-//! diffusion's cosine one; the reverse chain uses the small (posterior)
+//! diffusion's cosine one (or its linear one); the reverse chain uses the small (posterior)
 //! variance, times a temperature β (below 1: low-temperature sampling;
 //! 0: deterministic given x^N).
 //!
@@ -69,6 +69,46 @@ impl std::str::FromStr for GeneratorKind {
     }
 }
 
+/// The noise schedule β_1..β_N.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NoiseSchedule {
+    /// improved-diffusion's cosine schedule, β capped at 0.999.
+    #[default]
+    Cosine,
+    /// DDPM's linear schedule as improved-diffusion scales it to N steps
+    /// (its default): β from 0.1/N to 20/N.
+    Linear,
+}
+
+impl NoiseSchedule {
+    pub const ALL: [NoiseSchedule; 2] = [NoiseSchedule::Cosine, NoiseSchedule::Linear];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            NoiseSchedule::Cosine => "cosine",
+            NoiseSchedule::Linear => "linear",
+        }
+    }
+}
+
+impl std::fmt::Display for NoiseSchedule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for NoiseSchedule {
+    type Err = String;
+
+    fn from_str(name: &str) -> std::result::Result<NoiseSchedule, String> {
+        NoiseSchedule::ALL
+            .into_iter()
+            .find(|g| g.name() == name)
+            .ok_or_else(|| format!("unknown noise schedule '{name}': expected cosine or linear"))
+    }
+}
+
 /// The generator's shape (docs/design.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DiffuserConfig {
@@ -84,6 +124,9 @@ pub struct DiffuserConfig {
     /// The model that writes the prompts (absent in checkpoints made before the VAE ablation: diffusion).
     #[serde(default)]
     pub generator: GeneratorKind,
+    /// β's schedule (absent in checkpoints made before the linear one: cosine).
+    #[serde(default)]
+    pub schedule: NoiseSchedule,
 }
 
 impl DiffuserConfig {
@@ -97,6 +140,7 @@ impl DiffuserConfig {
             steps: 100,
             step_embedding: 32,
             generator: GeneratorKind::Diffusion,
+            schedule: NoiseSchedule::Cosine,
         }
     }
 
@@ -141,6 +185,25 @@ const COSINE_OFFSET: f64 = 0.008;
 const MAX_BETA: f64 = 0.999;
 
 impl Schedule {
+    /// The schedule `kind` over `steps` steps.
+    pub fn new(kind: NoiseSchedule, steps: usize) -> Schedule {
+        match kind {
+            NoiseSchedule::Cosine => Schedule::cosine(steps),
+            NoiseSchedule::Linear => Schedule::linear(steps),
+        }
+    }
+
+    /// β_k evenly from 0.0001·1000/N to 0.02·1000/N (improved-diffusion's
+    /// `linear`, DDPM's 1000-step schedule scaled to N steps).
+    pub fn linear(steps: usize) -> Schedule {
+        let scale = 1000.0 / steps as f64;
+        let (first, last) = (1e-4 * scale, 0.02 * scale);
+        let betas: Vec<f64> = (0..steps)
+            .map(|i| first + (last - first) * i as f64 / (steps - 1).max(1) as f64)
+            .collect();
+        Schedule::from_betas(betas)
+    }
+
     /// ᾱ(t) = cos²((t/N + s)/(1 + s)·π/2) / ᾱ(0), β_k = min(1 − ᾱ(k)/ᾱ(k − 1), 0.999).
     pub fn cosine(steps: usize) -> Schedule {
         let f = |k: usize| {
@@ -152,6 +215,10 @@ impl Schedule {
         let betas: Vec<f64> = (1..=steps)
             .map(|k| (1.0 - f(k) / f(k - 1)).min(MAX_BETA))
             .collect();
+        Schedule::from_betas(betas)
+    }
+
+    fn from_betas(betas: Vec<f64>) -> Schedule {
         let alpha_bars = betas.iter().scan(1.0, |product, beta| {
             *product *= 1.0 - beta;
             Some(*product)
@@ -332,7 +399,7 @@ impl PromptDiffuser {
             vb,
         )?;
         Ok(PromptDiffuser {
-            schedule: Schedule::cosine(config.steps),
+            schedule: Schedule::new(config.schedule, config.steps),
             config,
             step_embeddings,
             model,

@@ -30,7 +30,7 @@ use crate::frozen_plm::FrozenPlm;
 use crate::generator::PromptGenerator;
 use crate::guided_update::{Guidance, GuidanceStats, GuidedUpdate};
 use crate::prompt_diffuser::GeneratorKind;
-use crate::prompt_diffuser::{DiffuserConfig, MinMax, PromptScaling};
+use crate::prompt_diffuser::{DiffuserConfig, MinMax, NoiseSchedule, PromptScaling};
 use crate::prompt_dt::{Mode, tokens_from_segments};
 use crate::prompt_vae::vae_config;
 use crate::seeded_init::seeded_var_builder;
@@ -73,6 +73,9 @@ pub struct DiffuserTrainConfig {
     /// The model a fresh run builds (a run from a checkpoint must match it).
     #[serde(default)]
     pub generator: GeneratorKind,
+    /// The noise schedule a fresh run builds (a run from a checkpoint must match it).
+    #[serde(default)]
+    pub schedule: NoiseSchedule,
 }
 
 impl DiffuserTrainConfig {
@@ -110,6 +113,7 @@ impl DiffuserTrainConfig {
             temperature: 0.5,
             seed,
             generator: GeneratorKind::Diffusion,
+            schedule: NoiseSchedule::Cosine,
         }
     }
 }
@@ -251,6 +255,7 @@ impl<'a> DiffuserTrainer<'a> {
         let mut varmap = VarMap::new();
         let diffusion = DiffuserConfig {
             prompt_len: segments.prompt_len,
+            schedule: config.schedule,
             ..DiffuserConfig::new(info.obs_dim, info.act_dim)
         };
         let model_config = match config.generator {
@@ -266,6 +271,15 @@ impl<'a> DiffuserTrainer<'a> {
                         reason: format!(
                             "a {} generator, and the run asks for {}: start from a {} checkpoint",
                             checkpoint.model.generator, config.generator, config.generator
+                        ),
+                    });
+                }
+                if checkpoint.model.schedule != config.schedule {
+                    return Err(ModelError::Checkpoint {
+                        path: dir.join(CONFIG_FILE),
+                        reason: format!(
+                            "a diffuser of the {} noise schedule, and the run asks for {}: start from a {} checkpoint",
+                            checkpoint.model.schedule, config.schedule, config.schedule
                         ),
                     });
                 }

@@ -816,6 +816,34 @@ fn the_cosine_schedule_matches_its_closed_form() {
     }
 }
 
+/// `Schedule::linear` at N = 100 by hand: β from 0.001 to 0.2 in equal
+/// steps (improved-diffusion's linear schedule scaled from 1 000 steps),
+/// ᾱ their running product; at N = 1 000, DDPM's own 1e-4 to 0.02.
+#[test]
+fn the_linear_schedule_matches_its_hand_computed_values() {
+    let schedule = Schedule::linear(100);
+    assert_eq!(schedule.steps(), 100);
+    let step = (0.2 - 0.001) / 99.0;
+    for (i, &beta) in schedule.betas.iter().enumerate() {
+        let want = 0.001 + step * i as f64;
+        assert!(
+            (beta - want).abs() < 1e-15,
+            "β_{} = {beta}, want {want}",
+            i + 1
+        );
+    }
+    let bar_3 = (1.0 - 0.001) * (1.0 - 0.001 - step) * (1.0 - 0.001 - 2.0 * step);
+    assert!((schedule.alpha_bar(3) - bar_3).abs() < 1e-15);
+    let bar_n: f64 = (0..100).map(|i| 1.0 - 0.001 - step * i as f64).product();
+    assert!((schedule.alpha_bar(100) - bar_n).abs() <= 1e-12 * bar_n);
+    let ddpm = Schedule::linear(1000);
+    assert!((ddpm.betas[0] - 1e-4).abs() < 1e-15 && (ddpm.betas[999] - 0.02).abs() < 1e-15);
+    assert_eq!(
+        Schedule::new(pd_model::NoiseSchedule::Linear, 100).betas,
+        schedule.betas
+    );
+}
+
 /// Mean and variance of `v`.
 fn mean_var(v: &[f64]) -> (f64, f64) {
     let n = v.len() as f64;
