@@ -461,7 +461,7 @@ fn tuned_prompts_and_adaptors_serve_a_launched_run() {
 #[test]
 fn cells_made_from_other_checkpoints_are_stale() {
     use pd_data::Quality;
-    use pd_launch::experiment::{
+    use pd_harness::experiment::{
         Budget, Cell, CellResult, Experiment, ExperimentConfig, Method, checkpoint_digest,
     };
     use pd_model::{GeneratorKind, Guidance, Scale};
@@ -602,8 +602,8 @@ fn cells_made_from_other_checkpoints_are_stale() {
 #[test]
 fn a_part_done_seed_is_left_out_of_the_summary() {
     use pd_data::Quality;
-    use pd_launch::experiment::{Budget, Cell, CellResult, Experiment, Method};
-    use pd_launch::report::summarise;
+    use pd_harness::experiment::{Budget, Cell, CellResult, Experiment, Method};
+    use pd_harness::report::summarise;
     use pd_model::{GeneratorKind, Guidance, Scale};
     use pd_sim::Suite;
 
@@ -673,7 +673,7 @@ fn a_part_done_seed_is_left_out_of_the_summary() {
 /// into `dir/results`, with its checkpoints under `dir/checkpoints`.
 fn write_tuning_cell(
     dir: &Path,
-    method: pd_launch::experiment::Method,
+    method: pd_harness::experiment::Method,
     guidance: pd_model::Guidance,
     lambda: f64,
     tune_steps: Option<usize>,
@@ -681,7 +681,7 @@ fn write_tuning_cell(
     mean_return: f64,
 ) {
     use pd_data::Quality;
-    use pd_launch::experiment::{Budget, Cell, CellResult, Experiment, ExperimentConfig};
+    use pd_harness::experiment::{Budget, Cell, CellResult, Experiment, ExperimentConfig};
     use pd_model::{GeneratorKind, Scale};
     use pd_sim::Suite;
 
@@ -757,7 +757,7 @@ fn tuning_length_report(dir: &Path, steps: usize) -> (String, Vec<String>) {
 /// whose column shows its count alone.
 #[test]
 fn a_part_done_tuning_length_column_is_left_out_alone() {
-    use pd_launch::experiment::Method;
+    use pd_harness::experiment::Method;
     use pd_model::Guidance;
 
     let dir = tempdir("part-done-length");
@@ -822,7 +822,7 @@ fn a_part_done_tuning_length_column_is_left_out_alone() {
 /// at the longest it is compared with `dm` and with the expert prompts.
 #[test]
 fn the_second_lambda_is_judged_at_the_longest_tuning_length() {
-    use pd_launch::experiment::Method;
+    use pd_harness::experiment::Method;
     use pd_model::Guidance;
 
     let dir = tempdir("second-lambda");

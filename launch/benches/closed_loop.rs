@@ -24,6 +24,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use pd_env::EnvBatch;
+use pd_harness::LocalPolicy;
 use pd_launch::LaunchPlan;
 use pd_protocol::{ActionBatch, Hop, Message, ObservationBatch, WaitStrategy};
 
@@ -235,11 +236,13 @@ fn env_loop(
     timings.medians()
 }
 
+/// The plan's policy and prompt services, called directly.
+fn local_policy(plan: &LaunchPlan) -> LocalPolicy {
+    LocalPolicy::new(plan.suite, plan.tasks.clone(), &plan.policy, &plan.prompt).unwrap()
+}
+
 /// The policy's answer as an action batch.
-fn answer(
-    policy: &mut pd_launch::LocalPolicy,
-    observations: &ObservationBatch,
-) -> Box<ActionBatch> {
+fn answer(policy: &mut LocalPolicy, observations: &ObservationBatch) -> Box<ActionBatch> {
     let act_dim = policy.act_dim();
     let mut actions = Box::new(ActionBatch::zeroed());
     actions
@@ -258,7 +261,7 @@ fn crossbeam(plan: &LaunchPlan) -> (f64, f64) {
     let (act_tx, act_rx) = crossbeam::channel::bounded::<Box<ActionBatch>>(1);
     let policy_plan = plan.clone();
     let policy = std::thread::spawn(move || {
-        let mut policy = pd_launch::LocalPolicy::new(&policy_plan).unwrap();
+        let mut policy = local_policy(&policy_plan);
         for observations in obs_rx {
             act_tx.send(answer(&mut policy, &observations)).unwrap();
         }
@@ -386,7 +389,7 @@ fn unix_socket(file: &Path, plan: &LaunchPlan) -> (f64, f64) {
 /// The policy side of [`unix_socket`].
 fn uds_policy(socket: &Path, plan: &LaunchPlan) {
     let mut stream = UnixStream::connect(socket).unwrap();
-    let mut policy = pd_launch::LocalPolicy::new(plan).unwrap();
+    let mut policy = local_policy(plan);
     let mut observations = Box::new(ObservationBatch::zeroed());
     let mut bytes = Vec::new();
     while receive_frame(&mut stream, &mut bytes) {

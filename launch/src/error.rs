@@ -42,6 +42,9 @@ pub enum CliError {
     /// Boxed: a launch error carries the errors of every service.
     #[error(transparent)]
     Launch(Box<pd_launch::LaunchError>),
+    /// Boxed: as a launch error, it carries the errors of every service.
+    #[error(transparent)]
+    Harness(Box<pd_harness::HarnessError>),
     #[error("the run failed: {what}")]
     RunFailed { what: String },
 }
@@ -49,5 +52,11 @@ pub enum CliError {
 impl From<pd_launch::LaunchError> for CliError {
     fn from(e: pd_launch::LaunchError) -> CliError {
         CliError::Launch(Box::new(e))
+    }
+}
+
+impl From<pd_harness::HarnessError> for CliError {
+    fn from(e: pd_harness::HarnessError) -> CliError {
+        CliError::Harness(Box::new(e))
     }
 }

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 use pd_data::Quality;
-use pd_launch::{EvalConfig, evaluate};
+use pd_harness::{EvalConfig, evaluate};
 use pd_model::DtCheckpoint;
 use pd_policy::{BackendKind, BackendSpec};
 use pd_prompt::{Condition, PromptSource, PromptSpec, parse_temperature};

@@ -7,7 +7,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use clap::Args;
-use pd_launch::experiment::{
+use pd_harness::experiment::{
     Budget, Cell, Experiment, ExperimentConfig, Method, checkpoint_digest,
 };
 use pd_model::Scale;
@@ -309,7 +309,7 @@ pub fn report(args: &ReportArgs) -> Result<(), CliError> {
             args.data.clone(),
         ))
     };
-    let path = pd_launch::report::write_report(&pd_launch::report::ReportConfig {
+    let path = pd_harness::report::write_report(&pd_harness::report::ReportConfig {
         results: args.results.clone(),
         font: args.font.clone(),
         diffuser,

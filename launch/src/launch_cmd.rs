@@ -109,7 +109,7 @@ pub fn launch(args: &LaunchArgs) -> Result<(), CliError> {
     };
     let identical = in_process
         .as_ref()
-        .map(|reference| pd_launch::in_process::same_returns(&report.results, reference));
+        .map(|reference| pd_harness::same_returns(&report.results, reference));
     if args.json {
         let latency = plan.telemetry.latency.then(|| {
             LatencyProfile::new(

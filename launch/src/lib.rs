@@ -1,29 +1,26 @@
 //! The library behind `pd launch` and `pd profile`: launch files, starting
-//! and watching the service processes, the same loop in one process, and
-//! latency statistics. The `pd` commands only parse arguments and call these.
+//! and watching the service processes, the same run in one process, and
+//! latency statistics. The `pd` commands only parse arguments and call these;
+//! `pd eval`, `pd experiment` and `pd report` call the research harness,
+//! [`pd_harness`].
 //!
 //! - [`launch_file`]: the TOML launch file, checked into a [`LaunchPlan`].
 //! - [`supervise`]: starts the env, policy and prompt processes of a plan,
 //!   restarts them per their restart policy, stops them all and leaves no
 //!   shared-memory files behind ([`launch`]).
-//! - [`in_process`]: the same services' library code in one process ([`run_in_process`]).
+//! - [`run_in_process`]: a plan's run with the same services' library code
+//!   in one process ([`pd_harness::in_process`]).
 //! - [`profile`]: per-hop latency statistics from the run's latency samples.
-//! - [`evaluate`]: a policy backend's returns and normalised scores on test tasks (`pd eval`).
-//! - [`experiment`]: the paper's experiments as resumable grids of cells (`pd experiment`).
-//! - [`report`]: their tables beside the paper's, the claims that held, the plots (`pd report`).
 
-pub mod evaluate;
-pub mod experiment;
-pub mod in_process;
 pub mod launch_file;
 pub mod profile;
-pub mod report;
 pub mod supervise;
 
 use std::path::{Path, PathBuf};
 
-pub use evaluate::{EvalConfig, EvalReport, TaskResult, evaluate};
-pub use in_process::{LocalPolicy, run_in_process, run_local};
+use pd_harness::{HarnessError, LocalPolicy, run_local};
+use pd_protocol::EpisodeResult;
+
 pub use launch_file::{LaunchPlan, ProcessPlan, RestartPolicy, Telemetry};
 pub use profile::{CpuTimes, HopStats, LatencyProfile};
 pub use supervise::{Outcome, RestartEvent, RunReport, launch};
@@ -62,15 +59,22 @@ pub enum LaunchError {
     Prompt(#[from] pd_prompt::PromptError),
     #[error(transparent)]
     Data(#[from] pd_data::DataError),
-    #[error("evaluation: {reason}")]
-    Eval { reason: String },
-    #[error("experiment: {reason}")]
-    Experiment { reason: String },
-    #[error("could not write {}: {source}", path.display())]
-    Write {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    /// A run in one process (`check_in_process = true`); boxed, as it
+    /// carries the errors of every service.
+    #[error(transparent)]
+    Harness(Box<HarnessError>),
+}
+
+impl From<HarnessError> for LaunchError {
+    fn from(e: HarnessError) -> LaunchError {
+        LaunchError::Harness(Box::new(e))
+    }
+}
+
+/// Every episode of `plan` run in one process, in the order they ended.
+pub fn run_in_process(plan: &LaunchPlan) -> Result<Vec<EpisodeResult>, LaunchError> {
+    let mut policy = LocalPolicy::new(plan.suite, plan.tasks.clone(), &plan.policy, &plan.prompt)?;
+    Ok(run_local(plan.env_config(Vec::new()), &mut policy)?)
 }
 
 /// The service binary `name`: in `$PD_BIN_DIR` if set, else next to the

@@ -29,7 +29,7 @@ use pd_prompt::{Condition, PromptSource, PromptSpec};
 use pd_sim::Suite;
 use serde::{Deserialize, Serialize};
 
-use crate::{EvalConfig, LaunchError, evaluate};
+use crate::{EvalConfig, HarnessError, evaluate};
 
 /// The methods of the paper's Table 1, in its column order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -519,7 +519,7 @@ pub fn checkpoint_digest(
     root: &Path,
     suite: Suite,
     scale: Scale,
-) -> Result<Option<String>, LaunchError> {
+) -> Result<Option<String>, HarnessError> {
     use sha2::{Digest, Sha256};
     if scale == Scale::Smoke {
         return Ok(None);
@@ -528,7 +528,7 @@ pub fn checkpoint_digest(
     // No folder: no models, a digest no cell has (the run then says what to train).
     let entries = match std::fs::read_dir(&dir) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-        entries => Some(entries.map_err(|source| LaunchError::Read {
+        entries => Some(entries.map_err(|source| HarnessError::Read {
             path: dir.clone(),
             source,
         })?),
@@ -546,7 +546,7 @@ pub fn checkpoint_digest(
     let mut hasher = Sha256::new();
     for (name, model) in &models {
         hasher.update(name.as_encoded_bytes());
-        hasher.update(std::fs::read(model).map_err(|source| LaunchError::Read {
+        hasher.update(std::fs::read(model).map_err(|source| HarnessError::Read {
             path: model.clone(),
             source,
         })?);
@@ -659,7 +659,7 @@ impl ExperimentConfig {
         suite: Suite,
         task: usize,
         quality: Quality,
-    ) -> Result<Dataset, LaunchError> {
+    ) -> Result<Dataset, HarnessError> {
         let key = DatasetKey::new(suite, task, quality);
         Ok(Dataset::load(&dataset_path(root, key), Some(key))?)
     }
@@ -675,8 +675,8 @@ impl ExperimentConfig {
         tasks: &[usize],
         digest: Option<String>,
         note: &dyn Fn(&str),
-    ) -> Result<SuiteModels, LaunchError> {
-        let model_err = |e: pd_model::ModelError| LaunchError::Experiment {
+    ) -> Result<SuiteModels, HarnessError> {
+        let model_err = |e: pd_model::ModelError| HarnessError::Experiment {
             reason: e.to_string(),
         };
         // Models made from other checkpoints are never reused.
@@ -714,12 +714,12 @@ impl ExperimentConfig {
             });
         }
         let root = self.checkpoints.join(suite.name());
-        let need = |name: &str, how: String| -> Result<PathBuf, LaunchError> {
+        let need = |name: &str, how: String| -> Result<PathBuf, HarnessError> {
             let dir = root.join(name);
             if dir.join("config.json").is_file() {
                 Ok(dir)
             } else {
-                Err(LaunchError::Experiment {
+                Err(HarnessError::Experiment {
                     reason: format!(
                         "{suite} has no {name} checkpoint at {}: make one with `{how} --out {}`",
                         dir.display(),
@@ -762,10 +762,10 @@ impl ExperimentConfig {
         smoke_tasks: &[usize],
         work: &Path,
         note: &dyn Fn(&str),
-    ) -> Result<PathBuf, LaunchError> {
+    ) -> Result<PathBuf, HarnessError> {
         // A generator writes prompts of its PLM's K*.
         let prompt_len = read_dt_config(plm_dir, suite)
-            .map_err(|e| LaunchError::Experiment {
+            .map_err(|e| HarnessError::Experiment {
                 reason: e.to_string(),
             })?
             .segments
@@ -777,7 +777,7 @@ impl ExperimentConfig {
         }
         let dir = work.join(&name);
         if !dir.join("config.json").is_file() {
-            let model_err = |e: pd_model::ModelError| LaunchError::Experiment {
+            let model_err = |e: pd_model::ModelError| HarnessError::Experiment {
                 reason: format!("pre-training the {suite} {name}: {e}"),
             };
             let (root, tasks) = if self.budget.scale == Scale::Smoke {
@@ -838,7 +838,7 @@ impl ExperimentConfig {
         cell: &Cell,
         models: &SuiteModels,
         note: &dyn Fn(&str),
-    ) -> Result<CellResult, LaunchError> {
+    ) -> Result<CellResult, HarnessError> {
         let work = self
             .work_dir()
             .join(cell.experiment.name())
@@ -888,13 +888,13 @@ impl ExperimentConfig {
         let mut json = serde_json::to_vec_pretty(&result).expect("plain data serialises");
         json.push(b'\n');
         pd_numerics::atomic::write_atomically(&path, &json).map_err(|source| {
-            LaunchError::Write {
+            HarnessError::Write {
                 path: path.clone(),
                 source,
             }
         })?;
         if work.exists() {
-            std::fs::remove_dir_all(&work).map_err(|source| LaunchError::Write {
+            std::fs::remove_dir_all(&work).map_err(|source| HarnessError::Write {
                 path: work.clone(),
                 source,
             })?;
@@ -911,7 +911,7 @@ impl ExperimentConfig {
         cell: &Cell,
         models: &SuiteModels,
         note: &dyn Fn(&str),
-    ) -> Result<(), LaunchError> {
+    ) -> Result<(), HarnessError> {
         let plm = self.plm_for(cell, models)?;
         if cell.method == Method::PromptDiffuser && !cell.zero_shot {
             self.generator_for(cell, models, &plm, note)?;
@@ -922,7 +922,7 @@ impl ExperimentConfig {
     /// The suite's PLM read with the cell's K*: the shared one at the
     /// paper's 5, else a copy that reads `cell.prompt_len` tokens (made once
     /// into the work folder).
-    fn plm_for(&self, cell: &Cell, models: &SuiteModels) -> Result<PathBuf, LaunchError> {
+    fn plm_for(&self, cell: &Cell, models: &SuiteModels) -> Result<PathBuf, HarnessError> {
         if cell.prompt_len == PROMPT_LEN {
             return Ok(models.plm.clone());
         }
@@ -932,7 +932,7 @@ impl ExperimentConfig {
         let dir = models.work.join(name);
         if !dir.join("config.json").is_file() {
             with_prompt_len(&models.plm, cell.suite, cell.prompt_len, &dir).map_err(|e| {
-                LaunchError::Experiment {
+                HarnessError::Experiment {
                     reason: format!(
                         "the {} Prompt-DT read with K* = {}: {e}",
                         cell.suite, cell.prompt_len
@@ -952,7 +952,7 @@ impl ExperimentConfig {
         models: &SuiteModels,
         plm: &Path,
         note: &dyn Fn(&str),
-    ) -> Result<PathBuf, LaunchError> {
+    ) -> Result<PathBuf, HarnessError> {
         if cell.generator == GeneratorKind::Diffusion && cell.prompt_len == PROMPT_LEN {
             return Ok(models.diffuser.clone());
         }
@@ -978,8 +978,8 @@ impl ExperimentConfig {
         work: &Path,
         note: &dyn Fn(&str),
         guidance: &mut Option<GuidanceSummary>,
-    ) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), LaunchError> {
-        let model_err = |e: pd_model::ModelError| LaunchError::Experiment {
+    ) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), HarnessError> {
+        let model_err = |e: pd_model::ModelError| HarnessError::Experiment {
             reason: format!(
                 "{} {} task {} seed {}: {e}",
                 cell.method.name(),
@@ -1008,7 +1008,7 @@ impl ExperimentConfig {
                 models
                     .mt_orl
                     .clone()
-                    .map_err(|reason| LaunchError::Experiment { reason })?,
+                    .map_err(|reason| HarnessError::Experiment { reason })?,
                 PromptSource::Dataset,
                 Quality::Expert,
             ),

@@ -1,16 +1,17 @@
-//! The run of a launch plan in one process: the env, policy and prompt
-//! services' library code called in turn, no transport. With the same seeds
-//! it gives the multi-process run's episode results bit for bit (the
-//! integration tests and `check_in_process = true` compare them).
+//! A run in one process: the env, policy and prompt services' library code
+//! called in turn, no transport. With the same seeds it gives the
+//! multi-process run's episode results bit for bit (the integration tests
+//! and a launch file's `check_in_process = true` compare them).
 
 use pd_env::{EnvBatch, EnvConfig};
-use pd_policy::PolicyCore;
-use pd_prompt::PromptBackend;
+use pd_policy::{BackendSpec, PolicyCore};
+use pd_prompt::{PromptBackend, PromptSpec};
 use pd_protocol::{EpisodeResult, Message, ObservationBatch, Prompt};
+use pd_sim::Suite;
 
-use crate::{LaunchError, LaunchPlan};
+use crate::HarnessError;
 
-/// The policy and prompt services of a plan, called directly: prompts are
+/// The policy and prompt services of a run, called directly: prompts are
 /// asked for (and cached) as the policy process asks for them.
 pub struct LocalPolicy {
     core: PolicyCore,
@@ -20,13 +21,16 @@ pub struct LocalPolicy {
 }
 
 impl LocalPolicy {
-    pub fn new(plan: &LaunchPlan) -> Result<LocalPolicy, LaunchError> {
-        let core = PolicyCore::new(
-            plan.suite,
-            plan.tasks.clone(),
-            plan.policy.build(plan.suite)?,
-        )?;
-        Ok(LocalPolicy::from_parts(core, plan.prompt.build()))
+    /// The backend of `policy` acting in `suite`'s `tasks` (one per
+    /// environment), with the prompts of `prompt`.
+    pub fn new(
+        suite: Suite,
+        tasks: Vec<usize>,
+        policy: &BackendSpec,
+        prompt: &PromptSpec,
+    ) -> Result<LocalPolicy, HarnessError> {
+        let core = PolicyCore::new(suite, tasks, policy.build(suite)?)?;
+        Ok(LocalPolicy::from_parts(core, prompt.build()))
     }
 
     /// A policy core answered by `prompts`.
@@ -44,7 +48,7 @@ impl LocalPolicy {
     }
 
     /// The actions that answer `observations` (`act_dim` per environment).
-    pub fn answer(&mut self, observations: &ObservationBatch) -> Result<&[f32], LaunchError> {
+    pub fn answer(&mut self, observations: &ObservationBatch) -> Result<&[f32], HarnessError> {
         for task in self.core.missing_prompts(observations) {
             self.request_id += 1;
             self.prompts.generate(
@@ -58,16 +62,11 @@ impl LocalPolicy {
     }
 }
 
-/// Every episode of `plan`, in the order they ended.
-pub fn run_in_process(plan: &LaunchPlan) -> Result<Vec<EpisodeResult>, LaunchError> {
-    run_local(plan.env_config(Vec::new()), &mut LocalPolicy::new(plan)?)
-}
-
 /// Every episode of the environments of `env`, answered by `policy`, in the order they ended.
 pub fn run_local(
     env: EnvConfig,
     policy: &mut LocalPolicy,
-) -> Result<Vec<EpisodeResult>, LaunchError> {
+) -> Result<Vec<EpisodeResult>, HarnessError> {
     let mut env = EnvBatch::new(env)?;
     let mut observations = Box::new(ObservationBatch::zeroed());
     let mut results = Vec::new();

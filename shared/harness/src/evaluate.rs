@@ -17,7 +17,7 @@ use pd_protocol::MAX_ENVS;
 use pd_sim::Suite;
 use serde::Serialize;
 
-use crate::LaunchError;
+use crate::HarnessError;
 use crate::in_process::{LocalPolicy, run_local};
 
 /// What to evaluate, where the prompts come from, and how much.
@@ -91,7 +91,7 @@ fn dataset_return(
     config: &EvalConfig,
     task: usize,
     quality: Quality,
-) -> Result<Option<f64>, LaunchError> {
+) -> Result<Option<f64>, HarnessError> {
     let key = DatasetKey::new(config.suite, task, quality);
     let path = dataset_path(&config.data, key);
     if !path.is_file() {
@@ -106,16 +106,16 @@ fn dataset_return(
 pub fn evaluate(
     config: &EvalConfig,
     on_seed: &mut dyn FnMut(usize, usize),
-) -> Result<EvalReport, LaunchError> {
+) -> Result<EvalReport, HarnessError> {
     if config.tasks.is_empty() || config.episodes == 0 || config.seeds.is_empty() {
-        return Err(LaunchError::Eval {
+        return Err(HarnessError::Eval {
             reason: "nothing to evaluate: give at least one task, one episode and one seed".into(),
         });
     }
     // Environments per task: as many of the episodes as fit in one batch, the rest played one after another.
     let envs_per_task = config.episodes.min(MAX_ENVS / config.tasks.len());
     if envs_per_task == 0 {
-        return Err(LaunchError::Eval {
+        return Err(HarnessError::Eval {
             reason: format!(
                 "{} tasks do not fit a batch of at most {MAX_ENVS} environments",
                 config.tasks.len()

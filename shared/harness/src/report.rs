@@ -16,14 +16,14 @@ use pd_model::{GeneratorKind, Guidance};
 use pd_sim::Suite;
 use plotters::prelude::*;
 
-use crate::LaunchError;
+use crate::HarnessError;
 use crate::evaluate::{mean_std, median};
 use crate::experiment::{CellResult, Experiment, Method, checkpoint_digest};
 
 /// Every cell result under `dir` (`<experiment>/<suite>/<cell>.json`).
-pub fn load_results(dir: &Path) -> Result<Vec<CellResult>, LaunchError> {
+pub fn load_results(dir: &Path) -> Result<Vec<CellResult>, HarnessError> {
     let read_dir = |d: &Path| {
-        std::fs::read_dir(d).map_err(|source| LaunchError::Read {
+        std::fs::read_dir(d).map_err(|source| HarnessError::Read {
             path: d.to_path_buf(),
             source,
         })
@@ -36,7 +36,7 @@ pub fn load_results(dir: &Path) -> Result<Vec<CellResult>, LaunchError> {
         }
         for suite in read_dir(&folder)? {
             let suite = suite
-                .map_err(|source| LaunchError::Read {
+                .map_err(|source| HarnessError::Read {
                     path: folder.clone(),
                     source,
                 })?
@@ -50,11 +50,11 @@ pub fn load_results(dir: &Path) -> Result<Vec<CellResult>, LaunchError> {
                 .collect();
             files.sort();
             for path in files {
-                let text = std::fs::read_to_string(&path).map_err(|source| LaunchError::Read {
+                let text = std::fs::read_to_string(&path).map_err(|source| HarnessError::Read {
                     path: path.clone(),
                     source,
                 })?;
-                let result: CellResult = serde_json::from_str(&text).map_err(|e| LaunchError::Parse { path: path.clone(), message: format!("not a cell result of `pd experiment`: {e}; delete it and run the experiment again") })?;
+                let result: CellResult = serde_json::from_str(&text).map_err(|e| HarnessError::Parse { path: path.clone(), message: format!("not a cell result of `pd experiment`: {e}; delete it and run the experiment again") })?;
                 results.push(result);
             }
         }
@@ -285,10 +285,10 @@ pub struct ReportConfig {
 }
 
 /// Writes `<results>/REPORT.md` and `<results>/plots/*.png`; returns the report's path.
-pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
+pub fn write_report(config: &ReportConfig) -> Result<PathBuf, HarnessError> {
     let loaded = load_results(&config.results)?;
     if loaded.is_empty() {
-        return Err(LaunchError::Experiment {
+        return Err(HarnessError::Experiment {
             reason: format!(
                 "{} holds no cell results: run `pd experiment NAME --out {}` first",
                 config.results.display(),
@@ -297,7 +297,7 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
         });
     }
     let (results, stale) = split_stale(loaded, &config.checkpoints)?;
-    let font = std::fs::read(&config.font).map_err(|source| LaunchError::Read {
+    let font = std::fs::read(&config.font).map_err(|source| HarnessError::Read {
         path: config.font.clone(),
         source,
     })?;
@@ -306,14 +306,14 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
         FontStyle::Normal,
         Box::leak(font.into_boxed_slice()),
     )
-    .map_err(|_| LaunchError::Experiment {
+    .map_err(|_| HarnessError::Experiment {
         reason: format!(
             "{} is not a TrueType font: run scripts/setup.sh to fetch DejaVu Sans",
             config.font.display()
         ),
     })?;
     let plots = config.results.join("plots");
-    std::fs::create_dir_all(&plots).map_err(|source| LaunchError::Write {
+    std::fs::create_dir_all(&plots).map_err(|source| HarnessError::Write {
         path: plots.clone(),
         source,
     })?;
@@ -337,7 +337,7 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
     }
     let path = config.results.join("REPORT.md");
     pd_numerics::atomic::write_atomically(&path, md.as_bytes()).map_err(|source| {
-        LaunchError::Write {
+        HarnessError::Write {
             path: path.clone(),
             source,
         }
@@ -351,7 +351,7 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, LaunchError> {
 fn split_stale(
     results: Vec<CellResult>,
     checkpoints: &Path,
-) -> Result<(Vec<CellResult>, Vec<CellResult>), LaunchError> {
+) -> Result<(Vec<CellResult>, Vec<CellResult>), HarnessError> {
     let mut digests = BTreeMap::new();
     let (mut current, mut stale) = (Vec::new(), Vec::new());
     for r in results {
@@ -678,7 +678,7 @@ fn probe(
     md: &mut String,
     results: &[CellResult],
     config: &ReportConfig,
-) -> Result<(), LaunchError> {
+) -> Result<(), HarnessError> {
     let mut suites: Vec<Suite> = results
         .iter()
         .filter(|r| r.budget.scale != pd_model::Scale::Smoke)
@@ -686,7 +686,7 @@ fn probe(
         .collect();
     suites.sort_by_key(|&s| Suite::ALL.iter().position(|&known| known == s));
     suites.dedup();
-    let model_err = |e: pd_model::ModelError| LaunchError::Experiment {
+    let model_err = |e: pd_model::ModelError| HarnessError::Experiment {
         reason: format!("probing the Prompt-DT: {e}"),
     };
     let mut rows = Vec::new();
@@ -799,7 +799,7 @@ fn table2(md: &mut String, cells: &[&CellResult]) {
 }
 
 /// One bar per variant and suite: the normalised score minus `dm`'s.
-fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), LaunchError> {
+fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), HarnessError> {
     if !section(
         md,
         "Guidance ablation: the four update variants, relative to `dm`",
@@ -878,7 +878,7 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
         "Guidance variants: normalised score minus dm's",
         &bars,
     )
-    .map_err(|e| LaunchError::Experiment {
+    .map_err(|e| HarnessError::Experiment {
         reason: format!("drawing {}: {e}", path.display()),
     })?;
     md.push_str("![guidance](plots/guidance.png)\n\n");
@@ -1047,7 +1047,7 @@ fn ood(md: &mut String, cells: &[&CellResult]) {
     md.push('\n');
 }
 
-fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), LaunchError> {
+fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), HarnessError> {
     if !section(md, "λ sweep (cheetah-vel, projected guidance)", cells) {
         return Ok(());
     }
@@ -1084,7 +1084,7 @@ fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), La
         "λ",
         &points,
     )
-    .map_err(|e| LaunchError::Experiment {
+    .map_err(|e| HarnessError::Experiment {
         reason: format!("drawing {}: {e}", path.display()),
     })?;
     md.push_str("![lambda](plots/lambda.png)\n\n");
@@ -1362,11 +1362,11 @@ fn denoising(
     diffuser: &Path,
     data: &Path,
     plots: &Path,
-) -> Result<(), LaunchError> {
+) -> Result<(), HarnessError> {
     use pd_prompt::{Condition, DiffuserPrompts, PromptBackend};
     use pd_protocol::{GeneratorId, Message, Prompt, PromptRequest};
     let mut backend = DiffuserPrompts::new(diffuser, data, Quality::Expert, Condition::FewShot, 0);
-    let index = pd_protocol::suite_wire_id(suite.name()).map_err(|e| LaunchError::Experiment {
+    let index = pd_protocol::suite_wire_id(suite.name()).map_err(|e| HarnessError::Experiment {
         reason: format!("the denoising plot of {}: {e}", suite.name()),
     })?;
     let mut frames: Vec<(u32, Vec<f32>, usize)> = Vec::new();
@@ -1409,7 +1409,7 @@ fn denoising(
         &series(width - 1),
         &series(0),
     )
-    .map_err(|e| LaunchError::Experiment {
+    .map_err(|e| HarnessError::Experiment {
         reason: format!("drawing {}: {e}", path.display()),
     })?;
     let _ = writeln!(
