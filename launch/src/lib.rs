@@ -51,14 +51,6 @@ pub enum LaunchError {
     },
     #[error(transparent)]
     Protocol(#[from] pd_protocol::ProtocolError),
-    #[error(transparent)]
-    Env(#[from] pd_env::EnvError),
-    #[error(transparent)]
-    Policy(#[from] pd_policy::PolicyError),
-    #[error(transparent)]
-    Prompt(#[from] pd_prompt::PromptError),
-    #[error(transparent)]
-    Data(#[from] pd_data::DataError),
     /// A run in one process (`check_in_process = true`); boxed, as it
     /// carries the errors of every service.
     #[error(transparent)]

@@ -108,18 +108,14 @@ pub fn evaluate(
     on_seed: &mut dyn FnMut(usize, usize),
 ) -> Result<EvalReport, HarnessError> {
     if config.tasks.is_empty() || config.episodes == 0 || config.seeds.is_empty() {
-        return Err(HarnessError::Eval {
-            reason: "nothing to evaluate: give at least one task, one episode and one seed".into(),
-        });
+        return Err(HarnessError::NothingToEvaluate);
     }
     // Environments per task: as many of the episodes as fit in one batch, the rest played one after another.
     let envs_per_task = config.episodes.min(MAX_ENVS / config.tasks.len());
     if envs_per_task == 0 {
-        return Err(HarnessError::Eval {
-            reason: format!(
-                "{} tasks do not fit a batch of at most {MAX_ENVS} environments",
-                config.tasks.len()
-            ),
+        return Err(HarnessError::TooManyTasks {
+            tasks: config.tasks.len(),
+            max: MAX_ENVS,
         });
     }
     let rounds = config.episodes.div_ceil(envs_per_task) as u32;

@@ -29,7 +29,7 @@ use pd_prompt::{Condition, PromptSource, PromptSpec};
 use pd_sim::Suite;
 use serde::{Deserialize, Serialize};
 
-use crate::{EvalConfig, HarnessError, evaluate};
+use crate::{EvalConfig, HarnessError, MissingCheckpoint, evaluate};
 
 /// The methods of the paper's Table 1, in its column order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -608,7 +608,7 @@ pub struct ExperimentConfig {
 pub struct SuiteModels {
     pub plm: PathBuf,
     /// The MT-ORL network, or why there is none (only its cells need it).
-    pub mt_orl: Result<PathBuf, String>,
+    pub mt_orl: Result<PathBuf, MissingCheckpoint>,
     pub diffuser: PathBuf,
     /// Their [`checkpoint_digest`].
     pub digest: Option<String>,
@@ -676,18 +676,14 @@ impl ExperimentConfig {
         digest: Option<String>,
         note: &dyn Fn(&str),
     ) -> Result<SuiteModels, HarnessError> {
-        let model_err = |e: pd_model::ModelError| HarnessError::Experiment {
-            reason: e.to_string(),
-        };
         // Models made from other checkpoints are never reused.
         let work = self.work_dir().join(match &digest {
             Some(d) => format!("{suite}-{d}"),
             None => suite.name().to_string(),
         });
         if self.budget.scale == Scale::Smoke {
-            let data = pd_model::DtData::expert(
-                pd_model::load_expert_data(&self.data, suite, tasks).map_err(model_err)?,
-            );
+            let data =
+                pd_model::DtData::expert(pd_model::load_expert_data(&self.data, suite, tasks)?);
             let plm = work.join("prompt-dt");
             for (out, prompted) in [(plm.clone(), true), (work.join("mt-orl"), false)] {
                 if !out.join("config.json").is_file() {
@@ -698,8 +694,7 @@ impl ExperimentConfig {
                         &out,
                         usize::MAX,
                         &|_| {},
-                    )
-                    .map_err(model_err)?;
+                    )?;
                 }
             }
             let diffuser =
@@ -714,17 +709,16 @@ impl ExperimentConfig {
             });
         }
         let root = self.checkpoints.join(suite.name());
-        let need = |name: &str, how: String| -> Result<PathBuf, HarnessError> {
-            let dir = root.join(name);
+        let need = |model: &'static str, command: String| -> Result<PathBuf, MissingCheckpoint> {
+            let dir = root.join(model);
             if dir.join("config.json").is_file() {
                 Ok(dir)
             } else {
-                Err(HarnessError::Experiment {
-                    reason: format!(
-                        "{suite} has no {name} checkpoint at {}: make one with `{how} --out {}`",
-                        dir.display(),
-                        dir.display()
-                    ),
+                Err(MissingCheckpoint {
+                    suite,
+                    model,
+                    dir,
+                    command,
                 })
             }
         };
@@ -735,8 +729,7 @@ impl ExperimentConfig {
         let mt_orl = need(
             "mt-orl",
             format!("pd train dt --suite {suite} --scale cpu --method mt-orl --data datasets"),
-        )
-        .map_err(|e| e.to_string());
+        );
         let diffuser =
             self.pretrained(suite, GeneratorKind::Diffusion, &plm, tasks, &work, note)?;
         Ok(SuiteModels {
@@ -764,12 +757,7 @@ impl ExperimentConfig {
         note: &dyn Fn(&str),
     ) -> Result<PathBuf, HarnessError> {
         // A generator writes prompts of its PLM's K*.
-        let prompt_len = read_dt_config(plm_dir, suite)
-            .map_err(|e| HarnessError::Experiment {
-                reason: e.to_string(),
-            })?
-            .segments
-            .prompt_len;
+        let prompt_len = read_dt_config(plm_dir, suite)?.segments.prompt_len;
         let name = generator_folder(kind, prompt_len);
         let committed = self.checkpoints.join(suite.name()).join(&name);
         if self.budget.scale != Scale::Smoke && committed.join("config.json").is_file() {
@@ -777,8 +765,10 @@ impl ExperimentConfig {
         }
         let dir = work.join(&name);
         if !dir.join("config.json").is_file() {
-            let model_err = |e: pd_model::ModelError| HarnessError::Experiment {
-                reason: format!("pre-training the {suite} {name}: {e}"),
+            let model_err = |source| HarnessError::Pretraining {
+                suite,
+                generator: name.clone(),
+                source: Box::new(source),
             };
             let (root, tasks) = if self.budget.scale == Scale::Smoke {
                 (&self.data, smoke_tasks.to_vec())
@@ -894,7 +884,7 @@ impl ExperimentConfig {
             }
         })?;
         if work.exists() {
-            std::fs::remove_dir_all(&work).map_err(|source| HarnessError::Write {
+            std::fs::remove_dir_all(&work).map_err(|source| HarnessError::Remove {
                 path: work.clone(),
                 source,
             })?;
@@ -931,12 +921,11 @@ impl ExperimentConfig {
         let _making = lock.lock().unwrap_or_else(|p| p.into_inner());
         let dir = models.work.join(name);
         if !dir.join("config.json").is_file() {
-            with_prompt_len(&models.plm, cell.suite, cell.prompt_len, &dir).map_err(|e| {
-                HarnessError::Experiment {
-                    reason: format!(
-                        "the {} Prompt-DT read with K* = {}: {e}",
-                        cell.suite, cell.prompt_len
-                    ),
+            with_prompt_len(&models.plm, cell.suite, cell.prompt_len, &dir).map_err(|source| {
+                HarnessError::PromptLength {
+                    suite: cell.suite,
+                    prompt_len: cell.prompt_len,
+                    source: Box::new(source),
                 }
             })?;
         }
@@ -979,14 +968,12 @@ impl ExperimentConfig {
         note: &dyn Fn(&str),
         guidance: &mut Option<GuidanceSummary>,
     ) -> Result<(Option<TuneReport>, PathBuf, PromptSource, Quality), HarnessError> {
-        let model_err = |e: pd_model::ModelError| HarnessError::Experiment {
-            reason: format!(
-                "{} {} task {} seed {}: {e}",
-                cell.method.name(),
-                cell.suite,
-                cell.task,
-                cell.seed
-            ),
+        let model_err = |source| HarnessError::Tuning {
+            method: cell.method.name(),
+            suite: cell.suite,
+            task: cell.task,
+            seed: cell.seed,
+            source: Box::new(source),
         };
         let budget = &self.budget;
         let tune_steps = cell.tuning_steps(budget);
@@ -1005,10 +992,7 @@ impl ExperimentConfig {
             Method::PromptDtRandom => (None, plm, PromptSource::Dataset, Quality::Random),
             Method::MtOrl => (
                 None,
-                models
-                    .mt_orl
-                    .clone()
-                    .map_err(|reason| HarnessError::Experiment { reason })?,
+                models.mt_orl.clone()?,
                 PromptSource::Dataset,
                 Quality::Expert,
             ),

@@ -54,7 +54,11 @@ pub fn load_results(dir: &Path) -> Result<Vec<CellResult>, HarnessError> {
                     path: path.clone(),
                     source,
                 })?;
-                let result: CellResult = serde_json::from_str(&text).map_err(|e| HarnessError::Parse { path: path.clone(), message: format!("not a cell result of `pd experiment`: {e}; delete it and run the experiment again") })?;
+                let result: CellResult =
+                    serde_json::from_str(&text).map_err(|source| HarnessError::NotACellResult {
+                        path: path.clone(),
+                        source,
+                    })?;
                 results.push(result);
             }
         }
@@ -288,16 +292,12 @@ pub struct ReportConfig {
 pub fn write_report(config: &ReportConfig) -> Result<PathBuf, HarnessError> {
     let loaded = load_results(&config.results)?;
     if loaded.is_empty() {
-        return Err(HarnessError::Experiment {
-            reason: format!(
-                "{} holds no cell results: run `pd experiment NAME --out {}` first",
-                config.results.display(),
-                config.results.display()
-            ),
+        return Err(HarnessError::NoResults {
+            dir: config.results.clone(),
         });
     }
     let (results, stale) = split_stale(loaded, &config.checkpoints)?;
-    let font = std::fs::read(&config.font).map_err(|source| HarnessError::Read {
+    let font = std::fs::read(&config.font).map_err(|source| HarnessError::FontUnreadable {
         path: config.font.clone(),
         source,
     })?;
@@ -306,11 +306,8 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, HarnessError> {
         FontStyle::Normal,
         Box::leak(font.into_boxed_slice()),
     )
-    .map_err(|_| HarnessError::Experiment {
-        reason: format!(
-            "{} is not a TrueType font: run scripts/setup.sh to fetch DejaVu Sans",
-            config.font.display()
-        ),
+    .map_err(|_| HarnessError::NotAFont {
+        path: config.font.clone(),
     })?;
     let plots = config.results.join("plots");
     std::fs::create_dir_all(&plots).map_err(|source| HarnessError::Write {
@@ -686,11 +683,12 @@ fn probe(
         .collect();
     suites.sort_by_key(|&s| Suite::ALL.iter().position(|&known| known == s));
     suites.dedup();
-    let model_err = |e: pd_model::ModelError| HarnessError::Experiment {
-        reason: format!("probing the Prompt-DT: {e}"),
-    };
     let mut rows = Vec::new();
     for suite in suites {
+        let model_err = |source| HarnessError::Probe {
+            suite,
+            source: Box::new(source),
+        };
         let dir = config.checkpoints.join(suite.name()).join("prompt-dt");
         if !dir.join("config.json").is_file() {
             continue;
@@ -878,8 +876,9 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
         "Guidance variants: normalised score minus dm's",
         &bars,
     )
-    .map_err(|e| HarnessError::Experiment {
-        reason: format!("drawing {}: {e}", path.display()),
+    .map_err(|source| HarnessError::Plot {
+        path: path.clone(),
+        source,
     })?;
     md.push_str("![guidance](plots/guidance.png)\n\n");
     Ok(())
@@ -1084,8 +1083,9 @@ fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), Ha
         "λ",
         &points,
     )
-    .map_err(|e| HarnessError::Experiment {
-        reason: format!("drawing {}: {e}", path.display()),
+    .map_err(|source| HarnessError::Plot {
+        path: path.clone(),
+        source,
     })?;
     md.push_str("![lambda](plots/lambda.png)\n\n");
     Ok(())
@@ -1366,9 +1366,8 @@ fn denoising(
     use pd_prompt::{Condition, DiffuserPrompts, PromptBackend};
     use pd_protocol::{GeneratorId, Message, Prompt, PromptRequest};
     let mut backend = DiffuserPrompts::new(diffuser, data, Quality::Expert, Condition::FewShot, 0);
-    let index = pd_protocol::suite_wire_id(suite.name()).map_err(|e| HarnessError::Experiment {
-        reason: format!("the denoising plot of {}: {e}", suite.name()),
-    })?;
+    let index = pd_protocol::suite_wire_id(suite.name())
+        .map_err(|source| HarnessError::Denoising { suite, source })?;
     let mut frames: Vec<(u32, Vec<f32>, usize)> = Vec::new();
     let mut prompt = Prompt::zeroed();
     backend.generate(
@@ -1409,8 +1408,9 @@ fn denoising(
         &series(width - 1),
         &series(0),
     )
-    .map_err(|e| HarnessError::Experiment {
-        reason: format!("drawing {}: {e}", path.display()),
+    .map_err(|source| HarnessError::Plot {
+        path: path.clone(),
+        source,
     })?;
     let _ = writeln!(
         md,
@@ -1420,7 +1420,7 @@ fn denoising(
     Ok(())
 }
 
-type DrawResult = Result<(), Box<dyn std::error::Error>>;
+type DrawResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
 
 const PALETTE: [RGBColor; 5] = [
     RGBColor(31, 119, 180),
