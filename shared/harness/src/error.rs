@@ -6,6 +6,8 @@ use std::path::PathBuf;
 use pd_model::ModelError;
 use pd_sim::Suite;
 
+use crate::template::TemplateError;
+
 /// The model errors of a step are boxed: they would double the size of every result.
 #[derive(Debug, thiserror::Error)]
 pub enum HarnessError {
@@ -23,6 +25,9 @@ pub enum HarnessError {
     Model(#[from] ModelError),
     #[error(transparent)]
     MissingCheckpoint(#[from] MissingCheckpoint),
+    /// The report's code and one of its templates disagree.
+    #[error(transparent)]
+    Template(#[from] TemplateError),
     #[error("cannot read {}: {source}", path.display())]
     Read {
         path: PathBuf,

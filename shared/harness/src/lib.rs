@@ -8,6 +8,7 @@
 //! - [`evaluate`]: a policy backend's returns and normalised scores on test tasks (`pd eval`).
 //! - [`experiment`]: the paper's experiments as resumable grids of cells (`pd experiment`).
 //! - [`report`]: their tables beside the paper's, the claims that held, the plots (`pd report`).
+//! - [`template`]: the report's prose, Markdown templates with named placeholders.
 //! - [`error`]: [`HarnessError`]: the error of the crate each came from, and the cell or file it stopped at.
 
 pub mod error;
@@ -15,6 +16,7 @@ pub mod evaluate;
 pub mod experiment;
 pub mod in_process;
 pub mod report;
+pub mod template;
 
 pub use error::{HarnessError, MissingCheckpoint};
 pub use evaluate::{EvalConfig, EvalReport, TaskResult, evaluate};

@@ -6,9 +6,13 @@
 //! A table entry is the mean over the suite's test tasks, then mean ±
 //! population std over seeds, of the return and of the normalised score
 //! 100·(R − R_random)/(R_expert − R_random) (the few-shot data's returns).
+//!
+//! Its prose (headings, the paragraphs that explain the tables, the
+//! claims) is in `templates/*.md`, filled by [`crate::template::fill`];
+//! the tables' rows are built here.
 
 use std::collections::BTreeMap;
-use std::fmt::Write as _;
+use std::fmt::{Display, Write as _};
 use std::path::{Path, PathBuf};
 
 use pd_data::Quality;
@@ -19,6 +23,64 @@ use plotters::prelude::*;
 use crate::HarnessError;
 use crate::evaluate::{mean_std, median};
 use crate::experiment::{CellResult, Experiment, Method, checkpoint_digest};
+use crate::template::{Template, fill, template};
+
+// The report's prose, in the order it comes: `templates/*.md` (see
+// [`crate::template`] for how they are written).
+const REPORT: Template = template!("report.md");
+const STALE: Template = template!("stale.md");
+const STALE_CELLS: Template = template!("stale-cells.md");
+const BUDGET: Template = template!("budget.md");
+const TABLE1: Template = template!("table1.md");
+const TABLE1_LEFT_OUT: Template = template!("table1-left-out.md");
+const TABLE1_MISSING: Template = template!("table1-missing.md");
+const TABLE1_CLAIMS: Template = template!("table1-claims.md");
+const TABLE1_PEFT: Template = template!("table1-peft.md");
+const TABLE1_MEASURED: Template = template!("table1-measured.md");
+const TABLE1_STEERED: Template = template!("table1-steered.md");
+const TABLE1_FT_FULL: Template = template!("table1-ft-full.md");
+const TABLE1_EXPERT_PROMPTS: Template = template!("table1-expert-prompts.md");
+const TABLE1_SUITE: Template = template!("table1-suite.md");
+const PROBE: Template = template!("probe.md");
+const TABLE2: Template = template!("table2.md");
+const TABLE2_CLAIM: Template = template!("table2-claim.md");
+const GUIDANCE: Template = template!("guidance.md");
+const GUIDANCE_SHARES: Template = template!("guidance-shares.md");
+const GUIDANCE_PLOT: Template = template!("guidance-plot.md");
+const UPDATES: Template = template!("updates.md");
+const OOD: Template = template!("ood.md");
+const OOD_FEW_SHOT: Template = template!("ood-few-shot.md");
+const OOD_ZERO_SHOT: Template = template!("ood-zero-shot.md");
+const LAMBDA: Template = template!("lambda.md");
+const LAMBDA_BEST: Template = template!("lambda-best.md");
+const LAMBDA_PLOT: Template = template!("lambda-plot.md");
+const GENERATOR: Template = template!("generator.md");
+const PROMPT_LENGTH: Template = template!("prompt-length.md");
+const TUNING_LENGTH: Template = template!("tuning-length.md");
+const TUNING_LENGTH_HIGH: Template = template!("tuning-length-high.md");
+const TUNING_LENGTH_HIGH_UNFINISHED: Template = template!("tuning-length-high-unfinished.md");
+const DENOISING: Template = template!("denoising.md");
+
+/// `template` filled with `values`, added to `md`.
+fn put(
+    md: &mut String,
+    template: Template,
+    values: &[(&str, &dyn Display)],
+) -> Result<(), HarnessError> {
+    md.push_str(&fill(template, values)?);
+    Ok(())
+}
+
+/// [`put`], then the blank line that ends a paragraph.
+fn paragraph(
+    md: &mut String,
+    template: Template,
+    values: &[(&str, &dyn Display)],
+) -> Result<(), HarnessError> {
+    put(md, template, values)?;
+    md.push('\n');
+    Ok(())
+}
 
 /// Every cell result under `dir` (`<experiment>/<suite>/<cell>.json`).
 pub fn load_results(dir: &Path) -> Result<Vec<CellResult>, HarnessError> {
@@ -314,21 +376,21 @@ pub fn write_report(config: &ReportConfig) -> Result<PathBuf, HarnessError> {
         path: plots.clone(),
         source,
     })?;
-    let mut md = String::from("# Prompt Diffuser: the paper's experiments, run here\n\n");
-    md.push_str("Written by `pd report` from the cell results beside it (`<experiment>/<suite>/<cell>.json`, one per method × task × seed × setting, made by `pd experiment`). Each entry is the mean over the suite's test tasks, then mean ± std over seeds, of the episode return, with the normalised score 100·(R − R_random)/(R_expert − R_random) against the few-shot data's expert and random returns in brackets; the paper's number for the same cell beside it. \"Held\" compares point estimates; where a claim compares two entries, the note says whether the gap exceeds the larger std over seeds.\n\n");
-    stale_note(&mut md, &stale, &config.checkpoints);
+    let mut md = String::new();
+    paragraph(&mut md, REPORT, &[])?;
+    stale_note(&mut md, &stale, &config.checkpoints)?;
     let of = |e: Experiment| -> Vec<&CellResult> {
         results.iter().filter(|r| r.cell.experiment == e).collect()
     };
-    table1(&mut md, &of(Experiment::Table1), &of(Experiment::Guidance));
+    table1(&mut md, &of(Experiment::Table1), &of(Experiment::Guidance))?;
     probe(&mut md, &results, config)?;
-    table2(&mut md, &of(Experiment::Table2));
+    table2(&mut md, &of(Experiment::Table2))?;
     guidance(&mut md, &of(Experiment::Guidance), &plots)?;
-    ood(&mut md, &of(Experiment::Ood));
+    ood(&mut md, &of(Experiment::Ood))?;
     lambda(&mut md, &of(Experiment::Lambda), &plots)?;
-    generator(&mut md, &of(Experiment::Generator));
-    prompt_length(&mut md, &of(Experiment::PromptLength));
-    tuning_length(&mut md, &of(Experiment::TuningLength));
+    generator(&mut md, &of(Experiment::Generator))?;
+    prompt_length(&mut md, &of(Experiment::PromptLength))?;
+    tuning_length(&mut md, &of(Experiment::TuningLength))?;
     if let Some((suite, task, diffuser, data)) = &config.diffuser {
         denoising(&mut md, *suite, *task, diffuser, data, &plots)?;
     }
@@ -370,7 +432,11 @@ fn split_stale(
 }
 
 /// Says which cells were left out as stale, and what runs them again.
-fn stale_note(md: &mut String, stale: &[CellResult], checkpoints: &Path) {
+fn stale_note(
+    md: &mut String,
+    stale: &[CellResult],
+    checkpoints: &Path,
+) -> Result<(), HarnessError> {
     let mut groups: BTreeMap<(&str, &str, &str), usize> = BTreeMap::new();
     for r in stale {
         *groups
@@ -382,54 +448,48 @@ fn stale_note(md: &mut String, stale: &[CellResult], checkpoints: &Path) {
             .or_default() += 1;
     }
     if groups.is_empty() {
-        return;
+        return Ok(());
     }
-    md.push_str(
-        "## Left out: stale cells
-
-",
-    );
-    let _ = writeln!(md, "These cells were made from other models than {} holds now (or before a cell recorded which), so no table below uses them:
-", checkpoints.display());
+    let mut cells = String::new();
     for ((experiment, suite, scale), n) in groups {
-        let _ = writeln!(
-            md,
-            "- {experiment} on {suite}: {n} cells; `pd experiment {experiment} --suites {suite} --scale {scale}` runs them again."
-        );
+        put(
+            &mut cells,
+            STALE_CELLS,
+            &[
+                ("experiment", &experiment),
+                ("suite", &suite),
+                ("cells", &n),
+                ("scale", &scale),
+            ],
+        )?;
     }
-    md.push('\n');
+    put(
+        md,
+        STALE,
+        &[("checkpoints", &checkpoints.display()), ("cells", &cells)],
+    )
 }
 
-/// Opens an experiment's section (its title and budget) if it has cells; whether it did.
-fn section(md: &mut String, title: &str, cells: &[&CellResult]) -> bool {
-    if cells.is_empty() {
-        return false;
-    }
-    let _ = write!(md, "## {title}\n\n");
-    budget_line(md, cells);
-    true
-}
-
-fn budget_line(md: &mut String, cells: &[&CellResult]) {
-    if let Some(c) = cells.first() {
-        let b = c.budget;
-        let _ = writeln!(
-            md,
-            "Scale `{}`: {} evaluation episodes per cell; {} tuning steps of batch {} (Soft Prompt, Adaptor, Prompt-DT-FT, Prompt Diffuser), {} for Prompt-DT-FT-Full, {} Prompt-Tuning DT iterations. {} cells.\n",
-            b.scale.name(),
-            b.episodes,
-            b.tune_steps,
-            b.batch_size,
-            b.full_steps,
-            b.rank_iterations,
-            cells.len()
-        );
-        let _ = writeln!(
-            md,
-            "Time in the cells (tuning plus evaluation, summed over them; shared models trained by the run itself, such as a pre-trained diffuser, come on top): {}.\n",
-            cell_minutes(cells)
-        );
-    }
+/// The paragraphs under an experiment's heading: its budget, the number
+/// of its cells and the time they took.
+fn budget(cells: &[&CellResult]) -> Result<String, HarnessError> {
+    let Some(c) = cells.first() else {
+        return Ok(String::new());
+    };
+    let b = c.budget;
+    Ok(fill(
+        BUDGET,
+        &[
+            ("scale", &b.scale.name()),
+            ("episodes", &b.episodes),
+            ("tune_steps", &b.tune_steps),
+            ("batch_size", &b.batch_size),
+            ("full_steps", &b.full_steps),
+            ("rank_iterations", &b.rank_iterations),
+            ("cells", &cells.len()),
+            ("minutes", &cell_minutes(cells)),
+        ],
+    )?)
 }
 
 /// Each suite's summed `tune_seconds + eval_seconds`, in minutes.
@@ -481,17 +541,22 @@ fn complete_triples<'a>(cells: &[&'a CellResult]) -> Vec<&'a CellResult> {
 
 /// Table 1 from `all`; `updates` (the guidance ablation's cells) says what
 /// the guided update did where Prompt Diffuser falls short.
-fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
-    if !section(md, "Table 1: every method on the four suites", all) {
-        return;
+fn table1(
+    md: &mut String,
+    all: &[&CellResult],
+    updates: &[&CellResult],
+) -> Result<(), HarnessError> {
+    if all.is_empty() {
+        return Ok(());
     }
+    put(md, TABLE1, &[("budget", &budget(all)?)])?;
     let cells = &complete_triples(all);
     if cells.len() < all.len() {
-        let _ = writeln!(
+        paragraph(
             md,
-            "{} cells of (task, seed) pairs that not every method has finished are left out of the table; `pd experiment table1` resumes them.\n",
-            all.len() - cells.len()
-        );
+            TABLE1_LEFT_OUT,
+            &[("cells", &(all.len() - cells.len()))],
+        )?;
     }
     let suites: Vec<Suite> = Experiment::Table1
         .suites()
@@ -582,13 +647,9 @@ fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
         .map(|s| s.to_string())
         .collect();
     if !missing.is_empty() {
-        let _ = writeln!(
-            md,
-            "Not in these results: {} (`pd experiment table1 --suites NAME` runs a suite, and names any checkpoint it lacks).\n",
-            missing.join(", ")
-        );
+        paragraph(md, TABLE1_MISSING, &[("suites", &missing.join(", "))])?;
     }
-    md.push_str("Claims of the paper:\n\n");
+    paragraph(md, TABLE1_CLAIMS, &[])?;
     let pd = average(Method::PromptDiffuser);
     let peft: Vec<(Method, f64)> = [Method::SoftPrompt, Method::Adaptor, Method::PromptTuningDt]
         .into_iter()
@@ -600,58 +661,71 @@ fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
             .copied()
             .max_by(|a, b| a.1.total_cmp(&b.1))
             .expect("not empty");
-        let _ = writeln!(
+        let (pd_score, best_score) = (format!("{pd:.1}"), format!("{:.1}", best.1));
+        put(
             md,
-            "- Prompt Diffuser has the best average normalised score of the parameter-efficient methods: {} (Prompt Diffuser {pd:.1}, best other {} {:.1}).",
-            held(pd > best.1),
-            best.0.label(),
-            best.1
-        );
+            TABLE1_PEFT,
+            &[
+                ("held", &held(pd > best.1)),
+                ("prompt_diffuser", &pd_score),
+                ("best", &best.0.label()),
+                ("best_score", &best_score),
+            ],
+        )?;
         if let (true, Some(expert)) = (pd <= best.1, average(Method::PromptDtExpert)) {
             let versus = if pd > expert {
                 "better than"
             } else {
                 "no better than"
             };
-            let _ = writeln!(
+            put(
                 md,
-                "  As far as measured: Prompt Diffuser's tuned prompts score {pd:.1} against {expert:.1} for the few-shot data's own expert prompts, {versus} the prompts it learns from, and below {} ({:.1}); the probe below shows how strongly each PLM reads its prompt, which bounds every prompt method.",
-                best.0.label(),
-                best.1
-            );
+                TABLE1_MEASURED,
+                &[
+                    ("prompt_diffuser", &pd_score),
+                    ("expert", &format!("{expert:.1}")),
+                    ("versus", &versus),
+                    ("best", &best.0.label()),
+                    ("best_score", &best_score),
+                ],
+            )?;
             let mut table = String::new();
             let same_settings: Vec<&CellResult> = updates
                 .iter()
                 .copied()
                 .filter(|c| c.cell.guidance == Guidance::Projected && c.cell.lambda == 1.0)
                 .collect();
-            let rows = update_table(&mut table, &same_settings);
+            let rows = update_table(&mut table, &same_settings)?;
             if !rows.is_empty() {
-                let _ = writeln!(
-                    md,
-                    "  What steered the tuning, from the guidance ablation's `projected` cells (this table's settings): the median step's ‖g_DT‖ as a share of ‖g_DM‖ (and the share of steps where g_DT outweighed g_DM) was {}. Where the share is small the update is mostly the diffusion loss's, which pulls the generator towards the few-shot prompts themselves; the ablation below scores each update on its own.\n",
-                    update_shares(&rows)
-                );
+                paragraph(md, TABLE1_STEERED, &[("shares", &update_shares(&rows))])?;
                 md.push_str(&table);
             }
         }
     }
     if let (Some(pd), Some(full)) = (pd, average(Method::PromptDtFtFull)) {
-        let _ = writeln!(
+        put(
             md,
-            "- Prompt-DT-FT-Full, the upper bound, is at or above Prompt Diffuser: {} ({full:.1} against {pd:.1}).",
-            held(full >= pd)
-        );
+            TABLE1_FT_FULL,
+            &[
+                ("held", &held(full >= pd)),
+                ("full", &format!("{full:.1}")),
+                ("prompt_diffuser", &format!("{pd:.1}")),
+            ],
+        )?;
     }
     if let (Some(e), Some(r)) = (
         average(Method::PromptDtExpert),
         average(Method::PromptDtRandom),
     ) {
-        let _ = writeln!(
+        put(
             md,
-            "- Expert prompts beat random ones for Prompt-DT: {} ({e:.1} against {r:.1}).",
-            held(e > r)
-        );
+            TABLE1_EXPERT_PROMPTS,
+            &[
+                ("held", &held(e > r)),
+                ("expert", &format!("{e:.1}")),
+                ("random", &format!("{r:.1}")),
+            ],
+        )?;
     }
     for &suite in &suites {
         if let (Some(pd), Some(expert)) = (
@@ -659,14 +733,20 @@ fn table1(md: &mut String, all: &[&CellResult], updates: &[&CellResult]) {
             get(suite, Method::PromptDtExpert),
         ) {
             let (gap, spread) = compare(pd, expert);
-            let _ = writeln!(
+            put(
                 md,
-                "- {suite}: Prompt Diffuser beats Prompt-DT with expert prompts: {} (by {gap:+.1}; {spread}).",
-                held(gap > 0.0)
-            );
+                TABLE1_SUITE,
+                &[
+                    ("suite", &suite),
+                    ("held", &held(gap > 0.0)),
+                    ("gap", &format!("{gap:+.1}")),
+                    ("spread", &spread),
+                ],
+            )?;
         }
     }
     md.push('\n');
+    Ok(())
 }
 
 /// For each suite of the cpu- and paper-scale results: does its Prompt-DT
@@ -683,7 +763,7 @@ fn probe(
         .collect();
     suites.sort_by_key(|&s| Suite::ALL.iter().position(|&known| known == s));
     suites.dedup();
-    let mut rows = Vec::new();
+    let mut rows = String::new();
     for suite in suites {
         let model_err = |source| HarnessError::Probe {
             suite,
@@ -711,36 +791,28 @@ fn probe(
         let rtg = (0..n)
             .map(|i| (p.rtg_zeroed[i] - p.loss[i][i]).abs() / p.loss[i][i])
             .fold(0.0, f64::max);
-        rows.push(format!(
+        let _ = writeln!(
+            rows,
             "| {suite} | `{}` | {own:.4} | {others:.4} | {:.1}% | {:.1}% |",
             dir.display(),
             100.0 * spread,
             100.0 * rtg
-        ));
+        );
     }
     if rows.is_empty() {
         return Ok(());
     }
-    md.push_str("### Does the frozen Prompt-DT read its prompt?\n\nEvery prompt-tuning method (Soft Prompt, Prompt-Tuning DT, Prompt Diffuser) acts only through the prompt the PLM is given. The probe (`pd probe`, 256 segments per test task of the few-shot data): the PLM's offline action loss on each task's history with the task's own prompt and with the other tasks' prompts, the largest spread of a row relative to its own-prompt loss, and the largest relative change when the history's returns-to-go are zeroed. A PLM that reads its prompt scores clearly better with its own.\n\n| suite | Prompt-DT | own prompt | other tasks' prompts | largest row spread | returns-to-go zeroed |\n|---|---|---|---|---|---|\n");
-    for row in rows {
-        let _ = writeln!(md, "{row}");
-    }
-    md.push('\n');
-    Ok(())
+    put(md, PROBE, &[("rows", &rows)])
 }
 
-fn table2(md: &mut String, cells: &[&CellResult]) {
-    if !section(
-        md,
-        "Table 2: prompt initialisation × tuning data (cheetah-vel)",
-        cells,
-    ) {
-        return;
+fn table2(md: &mut String, cells: &[&CellResult]) -> Result<(), HarnessError> {
+    if cells.is_empty() {
+        return Ok(());
     }
-    md.push_str("Rows: the few-shot data tuned on. Columns: the data the initial prompt (Prompt-Tuning DT) or the condition (Prompt Diffuser) comes from.\n\n");
     let methods = [Method::PromptTuningDt, Method::PromptDiffuser];
+    let mut table = String::new();
     let _ = writeln!(
-        md,
+        table,
         "| dataset | {} |",
         methods
             .iter()
@@ -748,7 +820,7 @@ fn table2(md: &mut String, cells: &[&CellResult]) {
             .collect::<Vec<_>>()
             .join(" | ")
     );
-    let _ = writeln!(md, "|---|{}", "---|".repeat(6));
+    let _ = writeln!(table, "|---|{}", "---|".repeat(6));
     let get = |m: Method, init: Quality, data: Quality| {
         summarise(
             &cells
@@ -771,8 +843,13 @@ fn table2(md: &mut String, cells: &[&CellResult]) {
                 })
             })
             .collect();
-        let _ = writeln!(md, "| {data} | {} |", row.join(" | "));
+        let _ = writeln!(table, "| {data} | {} |", row.join(" | "));
     }
+    put(
+        md,
+        TABLE2,
+        &[("budget", &budget(cells)?), ("table", &table)],
+    )?;
     let spread = |m: Method| -> Option<f64> {
         let v: Vec<f64> = Quality::ALL
             .iter()
@@ -787,22 +864,22 @@ fn table2(md: &mut String, cells: &[&CellResult]) {
         spread(Method::PromptTuningDt),
         spread(Method::PromptDiffuser),
     ) {
-        let _ = writeln!(
+        paragraph(
             md,
-            "\n- Prompt Diffuser is less sensitive to initialisation and data than Prompt-Tuning DT (range of the nine returns): {} ({d:.1} against {p:.1}).",
-            held(d < p)
-        );
+            TABLE2_CLAIM,
+            &[
+                ("held", &held(d < p)),
+                ("prompt_diffuser", &format!("{d:.1}")),
+                ("prompt_tuning_dt", &format!("{p:.1}")),
+            ],
+        )?;
     }
-    md.push('\n');
+    Ok(())
 }
 
 /// One bar per variant and suite: the normalised score minus `dm`'s.
 fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), HarnessError> {
-    if !section(
-        md,
-        "Guidance ablation: the four update variants, relative to `dm`",
-        cells,
-    ) {
+    if cells.is_empty() {
         return Ok(());
     }
     let suites: Vec<Suite> = Experiment::Guidance
@@ -819,12 +896,13 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
                 .collect::<Vec<_>>(),
         )
     };
+    let mut table = String::new();
     let _ = writeln!(
-        md,
+        table,
         "| suite | {} | projected − dm |",
         Guidance::ALL.map(|g| format!("`{g}`")).join(" | ")
     );
-    let _ = writeln!(md, "|---|{}---|", "---|".repeat(4));
+    let _ = writeln!(table, "|---|{}---|", "---|".repeat(4));
     let mut bars = Vec::new();
     for &suite in &suites {
         let dm = get(suite, Guidance::Dm);
@@ -838,7 +916,7 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
             )
         };
         let _ = writeln!(
-            md,
+            table,
             "| {suite} | {} | {} |",
             row.join(" | "),
             delta(Guidance::Projected).map_or("-".into(), |d| format!("{d:+.2}"))
@@ -855,20 +933,23 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
             scores.map(|v| v[3] >= v.iter().copied().fold(f64::MIN, f64::max))
         })
         .collect();
-    let _ = writeln!(
+    paragraph(
         md,
-        "\n- Projected guidance is the best variant in every suite: {} (best in {} of {} suites).\n",
-        held(!projected_best.is_empty() && projected_best.iter().all(|&b| b)),
-        projected_best.iter().filter(|&&b| b).count(),
-        projected_best.len()
-    );
-    let rows = update_table(md, cells);
+        GUIDANCE,
+        &[
+            ("budget", &budget(cells)?),
+            ("table", &table),
+            (
+                "held",
+                &held(!projected_best.is_empty() && projected_best.iter().all(|&b| b)),
+            ),
+            ("best", &projected_best.iter().filter(|&&b| b).count()),
+            ("suites", &projected_best.len()),
+        ],
+    )?;
+    let rows = update_table(md, cells)?;
     if !rows.is_empty() {
-        let _ = writeln!(
-            md,
-            "With `projected`, the median step's ‖g_DT‖ as a share of ‖g_DM‖ (and the share of steps where g_DT outweighed g_DM): {}. Where it is small the diffusion loss steers the tuning; `dt` follows the PLM's loss alone.\n",
-            update_shares(&rows)
-        );
+        paragraph(md, GUIDANCE_SHARES, &[("shares", &update_shares(&rows))])?;
     }
     let path = plots.join("guidance.png");
     draw_bars(
@@ -880,8 +961,7 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
         path: path.clone(),
         source,
     })?;
-    md.push_str("![guidance](plots/guidance.png)\n\n");
-    Ok(())
+    paragraph(md, GUIDANCE_PLOT, &[])
 }
 
 /// What the guided update did in `cells`' diffuser tunings (those that
@@ -891,7 +971,10 @@ fn guidance(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), 
 /// merged update and g_DM (medians and means over the cells). Returns, for
 /// each suite's `projected` row, the median ratio ‖g_DT‖/‖g_DM‖ and the
 /// share of steps where g_DT outweighed g_DM.
-fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)> {
+fn update_table(
+    md: &mut String,
+    cells: &[&CellResult],
+) -> Result<Vec<(Suite, f64, f64)>, HarnessError> {
     let mut groups: BTreeMap<(usize, usize, u64, usize), Vec<crate::experiment::GuidanceSummary>> =
         BTreeMap::new();
     let suites = Experiment::Table1.suites();
@@ -910,10 +993,9 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
     }
     let mut projected = Vec::new();
     if groups.is_empty() {
-        return projected;
+        return Ok(projected);
     }
-    md.push_str("What the guided update did: per cell the median over its tuning steps of each gradient's norm (the gradient through the reverse chain spikes on some steps), the largest ‖g_DT‖, the share of steps where ‖g_DT‖ > ‖g_DM‖, the mean cosines, how often the projection fired, and ‖∂L_DT/∂x⁰‖, L_DT's gradient in the sampled prompts, whose ratio to ‖g_DT‖ is the reverse chain's gain (\"-\" for cells made before it was recorded); then the median (norms, ratios) or mean (the rest) over the cells. `pd tune diffuser` prints the per-step numbers.\n\n");
-    md.push_str("| suite | variant | λ | tuning steps | cells | ‖g_DM‖ | ‖g_DT‖ | ‖g_DT‖/‖g_DM‖ | largest ‖g_DT‖ | steps with ‖g_DT‖ > ‖g_DM‖ | cosine | projection fired | update's angle to g_DM | ‖∂L_DT/∂x⁰‖ | chain gain ‖g_DT‖/‖∂L_DT/∂x⁰‖ |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut rows = String::new();
     for ((s, v, lambda, steps), gs) in &groups {
         let mean = |f: &dyn Fn(&crate::experiment::GuidanceSummary) -> f64| {
             gs.iter().map(f).sum::<f64>() / gs.len() as f64
@@ -949,7 +1031,7 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
         let prompt_norm = prompt_norms.map(median);
         let text = |x: Option<String>| x.unwrap_or_else(|| "-".into());
         let _ = writeln!(
-            md,
+            rows,
             "| {} | `{}` | {} | {} | {} | {:.3} | {:.3} | {} | {:.3e} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} |",
             suites[*s],
             Guidance::ALL[*v],
@@ -971,8 +1053,8 @@ fn update_table(md: &mut String, cells: &[&CellResult]) -> Vec<(Suite, f64, f64)
             projected.push((suites[*s], ratio, mean(&|g| g.dt_larger_share)));
         }
     }
-    md.push('\n');
-    projected
+    put(md, UPDATES, &[("rows", &rows)])?;
+    Ok(projected)
 }
 
 /// "cheetah-vel 34 % (7 % of steps)"-style list of [`update_table`]'s rows.
@@ -989,15 +1071,10 @@ fn update_shares(rows: &[(Suite, f64, f64)]) -> String {
         .join(", ")
 }
 
-fn ood(md: &mut String, cells: &[&CellResult]) {
-    if !section(
-        md,
-        "Out of distribution (ant-dir-ood), few-shot and zero-shot",
-        cells,
-    ) {
-        return;
+fn ood(md: &mut String, cells: &[&CellResult]) -> Result<(), HarnessError> {
+    if cells.is_empty() {
+        return Ok(());
     }
-    let _ = writeln!(md, "| method | setting | here | paper |\n|---|---|---|---|");
     let get = |method: Method, zero_shot: bool| {
         summarise(
             &cells
@@ -1007,6 +1084,7 @@ fn ood(md: &mut String, cells: &[&CellResult]) {
                 .collect::<Vec<_>>(),
         )
     };
+    let mut rows = String::new();
     for (method, zero_shot) in [
         (Method::PromptDtExpert, false),
         (Method::PromptTuningDt, false),
@@ -1014,7 +1092,7 @@ fn ood(md: &mut String, cells: &[&CellResult]) {
         (Method::PromptDiffuser, true),
     ] {
         let _ = writeln!(
-            md,
+            rows,
             "| {} | {} | {} | {} |",
             method.label(),
             if zero_shot { "zero-shot" } else { "few-shot" },
@@ -1022,7 +1100,7 @@ fn ood(md: &mut String, cells: &[&CellResult]) {
             theirs(paper::ood(method, zero_shot))
         );
     }
-    md.push('\n');
+    put(md, OOD, &[("budget", &budget(cells)?), ("rows", &rows)])?;
     if let (Some(pd), Some(expert), Some(tuning)) = (
         get(Method::PromptDiffuser, false),
         get(Method::PromptDtExpert, false),
@@ -1030,27 +1108,37 @@ fn ood(md: &mut String, cells: &[&CellResult]) {
     ) {
         let ((over_expert, expert_spread), (over_tuning, tuning_spread)) =
             (compare(pd, expert), compare(pd, tuning));
-        let _ = writeln!(
+        put(
             md,
-            "- Few-shot, Prompt Diffuser beats Prompt-DT with expert prompts and Prompt-Tuning DT: {} (by {over_expert:+.1}, {expert_spread}; by {over_tuning:+.1}, {tuning_spread}).",
-            held(over_expert > 0.0 && over_tuning > 0.0)
-        );
+            OOD_FEW_SHOT,
+            &[
+                ("held", &held(over_expert > 0.0 && over_tuning > 0.0)),
+                ("over_expert", &format!("{over_expert:+.1}")),
+                ("expert_spread", &expert_spread),
+                ("over_tuning", &format!("{over_tuning:+.1}")),
+                ("tuning_spread", &tuning_spread),
+            ],
+        )?;
     }
     if let Some(score) = get(Method::PromptDiffuser, true).and_then(|s| s.normalised) {
-        let _ = writeln!(
+        put(
             md,
-            "- Zero-shot, Prompt Diffuser's prompts do better than uniform random actions (a normalised score above 0): {} ({score:.1}).",
-            held(score > 0.0)
-        );
+            OOD_ZERO_SHOT,
+            &[
+                ("held", &held(score > 0.0)),
+                ("score", &format!("{score:.1}")),
+            ],
+        )?;
     }
     md.push('\n');
+    Ok(())
 }
 
 fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), HarnessError> {
-    if !section(md, "λ sweep (cheetah-vel, projected guidance)", cells) {
+    if cells.is_empty() {
         return Ok(());
     }
-    let _ = writeln!(md, "| λ | here |\n|---|---|");
+    put(md, LAMBDA, &[("budget", &budget(cells)?)])?;
     let mut points = Vec::new();
     for lambda in Experiment::LAMBDAS {
         let s = summarise(
@@ -1070,11 +1158,8 @@ fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), Ha
         }
     }
     if let Some(best) = points.iter().max_by(|a, b| a.1.total_cmp(&b.1)) {
-        let _ = writeln!(
-            md,
-            "\nThe best λ here is {} (the paper uses λ = 1 throughout).\n",
-            best.0
-        );
+        md.push('\n');
+        paragraph(md, LAMBDA_BEST, &[("lambda", &best.0)])?;
     }
     let path = plots.join("lambda.png");
     draw_line(
@@ -1087,19 +1172,13 @@ fn lambda(md: &mut String, cells: &[&CellResult], plots: &Path) -> Result<(), Ha
         path: path.clone(),
         source,
     })?;
-    md.push_str("![lambda](plots/lambda.png)\n\n");
-    Ok(())
+    paragraph(md, LAMBDA_PLOT, &[])
 }
 
-fn generator(md: &mut String, cells: &[&CellResult]) {
-    if !section(
-        md,
-        "Generator ablation: diffusion against a VAE of about the same size",
-        cells,
-    ) {
-        return;
+fn generator(md: &mut String, cells: &[&CellResult]) -> Result<(), HarnessError> {
+    if cells.is_empty() {
+        return Ok(());
     }
-    md.push_str("Both are pre-trained by their generative loss alone (L_DM, or the VAE's negative ELBO) on the training tasks and tuned with projected guidance on the task's few-shot data; the VAE's hidden width is the widest with no more weights than the diffuser's ε_θ.\n\n");
     let suites: Vec<Suite> = Experiment::Generator
         .suites()
         .into_iter()
@@ -1118,10 +1197,7 @@ fn generator(md: &mut String, cells: &[&CellResult]) {
             .find_map(|c| c.tuning.map(|t| t.tuned_parameters.to_string()))
             .unwrap_or_else(|| "-".into())
     };
-    let _ = writeln!(
-        md,
-        "| suite | diffusion | VAE | diffusion − VAE | weights (diffusion / VAE) |\n|---|---|---|---|---|"
-    );
+    let mut rows = String::new();
     let mut wins = Vec::new();
     for &suite in &suites {
         let (d, v) = (
@@ -1150,7 +1226,7 @@ fn generator(md: &mut String, cells: &[&CellResult]) {
             format!("{:+.2}{note}", a - b)
         });
         let _ = writeln!(
-            md,
+            rows,
             "| {suite} | {} | {} | {} | {} / {} |",
             ours(d),
             ours(v),
@@ -1159,23 +1235,27 @@ fn generator(md: &mut String, cells: &[&CellResult]) {
             size(suite, GeneratorKind::Vae)
         );
     }
-    let _ = writeln!(
+    paragraph(
         md,
-        "\n- The diffusion generator beats the VAE in every suite: {} (in {} of {} suites).\n",
-        held(!wins.is_empty() && wins.iter().all(|&w| w)),
-        wins.iter().filter(|&&w| w).count(),
-        wins.len()
-    );
+        GENERATOR,
+        &[
+            ("budget", &budget(cells)?),
+            ("rows", &rows),
+            ("held", &held(!wins.is_empty() && wins.iter().all(|&w| w))),
+            ("wins", &wins.iter().filter(|&&w| w).count()),
+            ("suites", &wins.len()),
+        ],
+    )
 }
 
-fn prompt_length(md: &mut String, cells: &[&CellResult]) {
-    if !section(md, "Prompt length K*", cells) {
-        return;
+fn prompt_length(md: &mut String, cells: &[&CellResult]) -> Result<(), HarnessError> {
+    if cells.is_empty() {
+        return Ok(());
     }
-    md.push_str("The same frozen Prompt-DT (pre-trained with K* = 5; it has no positional embedding, so it reads any K*) prompted with K* tokens: expert prompts from the task's few-shot data, or Prompt Diffuser's, pre-trained and tuned for that K*.\n\n");
     let lengths = Experiment::PROMPT_LENGTHS;
+    let mut table = String::new();
     let _ = writeln!(
-        md,
+        table,
         "| suite | method | {} |\n|---|---|{}",
         lengths.map(|k| format!("K* = {k}")).join(" | "),
         "---|".repeat(lengths.len())
@@ -1200,7 +1280,7 @@ fn prompt_length(md: &mut String, cells: &[&CellResult]) {
         };
         for method in [Method::PromptDtExpert, Method::PromptDiffuser] {
             let _ = writeln!(
-                md,
+                table,
                 "| {suite} | {} | {} |",
                 method.label(),
                 lengths.map(|k| ours(of(method, k))).join(" | ")
@@ -1219,11 +1299,18 @@ fn prompt_length(md: &mut String, cells: &[&CellResult]) {
         }
     }
     let (verdict, ahead, gaps) = tally(&verdicts);
-    let _ = writeln!(
+    paragraph(
         md,
-        "\n- Prompt Diffuser scores at or above Prompt-DT's expert prompts at every K*: {verdict} ({ahead} of {}; Prompt Diffuser − Prompt-DT: {gaps}).\n",
-        verdicts.len()
-    );
+        PROMPT_LENGTH,
+        &[
+            ("budget", &budget(cells)?),
+            ("table", &table),
+            ("held", &verdict),
+            ("ahead", &ahead),
+            ("compared", &verdicts.len()),
+            ("gaps", &gaps),
+        ],
+    )
 }
 
 /// A claim over several comparisons, each (whether it went the claim's
@@ -1238,15 +1325,11 @@ fn tally(verdicts: &[(bool, String)]) -> (&'static str, usize, String) {
     )
 }
 
-fn tuning_length(md: &mut String, cells: &[&CellResult]) {
-    if !section(md, "Tuning length (cheetah-vel)", cells) {
-        return;
+fn tuning_length(md: &mut String, cells: &[&CellResult]) -> Result<(), HarnessError> {
+    if cells.is_empty() {
+        return Ok(());
     }
     let high = Experiment::TUNING_LAMBDA;
-    let _ = writeln!(
-        md,
-        "The committed pre-trained diffuser tuned for each row's steps (instead of the budget's) with the diffusion loss alone (`dm`) or with projected guidance at λ = 1, and at the longest length also at λ = {high} (the λ sweep's largest), against Prompt-DT with the task's expert prompts (untuned: the same in every row).\n"
-    );
     let of = |m: Method, g: Option<Guidance>, lambda: f64, steps: Option<usize>| {
         cells
             .iter()
@@ -1260,11 +1343,7 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
             .collect::<Vec<_>>()
     };
     let expert = summarise(&of(Method::PromptDtExpert, None, 1.0, None));
-    let _ = writeln!(md, "Prompt-DT with expert prompts: {}.\n", ours(expert));
-    let _ = writeln!(
-        md,
-        "| tuning steps | `dm` | `projected` | projected − dm | projected − expert prompts | `projected`, λ = {high} | λ = {high} − dm | λ = {high} − expert prompts |\n|---|---|---|---|---|---|---|---|"
-    );
+    let mut rows = String::new();
     let steps: std::collections::BTreeSet<usize> =
         cells.iter().filter_map(|c| c.cell.tune_steps).collect();
     let longest = steps.last().copied();
@@ -1310,7 +1389,7 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
             ("not run".to_string(), "-".to_string(), "-".to_string())
         };
         let _ = writeln!(
-            md,
+            rows,
             "| {n} | {dm_text} | {projected_text} | {to_dm} | {to_expert} | {high_text} | {high_to_dm} | {high_to_expert} |"
         );
     }
@@ -1318,28 +1397,30 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
         let (verdict, ahead, gaps) = tally(verdicts);
         format!("{verdict} ({ahead} of {} lengths: {gaps})", verdicts.len())
     };
-    let _ = writeln!(
+    put(
         md,
-        "\n- `projected` beats `dm` at every tuning length where both are finished: {}.",
-        claim(&over_dm)
-    );
-    let _ = writeln!(
-        md,
-        "- Tuned Prompt Diffuser (`projected`) beats Prompt-DT's expert prompts at every tuning length where `projected` is finished: {}.",
-        claim(&over_expert)
-    );
+        TUNING_LENGTH,
+        &[
+            ("budget", &budget(cells)?),
+            ("high", &high),
+            ("expert", &ours(expert)),
+            ("rows", &rows),
+            ("over_dm", &claim(&over_dm)),
+            ("over_expert", &claim(&over_expert)),
+        ],
+    )?;
     if high_over_expert.is_empty() {
-        let _ = writeln!(
-            md,
-            "- `projected` at λ = {high} is not finished: it is judged once all its cells are.\n"
-        );
+        paragraph(md, TUNING_LENGTH_HIGH_UNFINISHED, &[("high", &high)])?;
     } else {
-        let _ = writeln!(
+        paragraph(
             md,
-            "- At the longest tuning length, `projected` at λ = {high} beats `dm`: {}; and Prompt-DT's expert prompts: {}.\n",
-            claim(&high_over_dm),
-            claim(&high_over_expert)
-        );
+            TUNING_LENGTH_HIGH,
+            &[
+                ("high", &high),
+                ("over_dm", &claim(&high_over_dm)),
+                ("over_expert", &claim(&high_over_expert)),
+            ],
+        )?;
     }
     // How far λ moves the update off g_DM at each length: the mechanism behind the rows above.
     update_table(
@@ -1351,7 +1432,8 @@ fn tuning_length(md: &mut String, cells: &[&CellResult]) {
                 c.cell.method == Method::PromptDiffuser && c.cell.guidance == Guidance::Projected
             })
             .collect::<Vec<_>>(),
-    );
+    )?;
+    Ok(())
 }
 
 /// The reverse chain of one generated prompt: each token's reward value, and its first state value, against the step.
@@ -1412,12 +1494,16 @@ fn denoising(
         path: path.clone(),
         source,
     })?;
-    let _ = writeln!(
+    paragraph(
         md,
-        "## The denoising process\n\nThe reverse chain of the diffuser in `{}` answering a prompt request for {suite} task {task} (seed 0): x^k de-normalised, one line per prompt token, from pure noise (step 0, k = N) to the prompt (step N = {total}).\n\n![denoising](plots/denoising.png)\n",
-        diffuser.display()
-    );
-    Ok(())
+        DENOISING,
+        &[
+            ("diffuser", &diffuser.display()),
+            ("suite", &suite),
+            ("task", &task),
+            ("steps", &total),
+        ],
+    )
 }
 
 type DrawResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
@@ -1559,4 +1645,68 @@ fn draw_chains(
     }
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const ALL: [Template; 33] = [
+        REPORT,
+        STALE,
+        STALE_CELLS,
+        BUDGET,
+        TABLE1,
+        TABLE1_LEFT_OUT,
+        TABLE1_MISSING,
+        TABLE1_CLAIMS,
+        TABLE1_PEFT,
+        TABLE1_MEASURED,
+        TABLE1_STEERED,
+        TABLE1_FT_FULL,
+        TABLE1_EXPERT_PROMPTS,
+        TABLE1_SUITE,
+        PROBE,
+        TABLE2,
+        TABLE2_CLAIM,
+        GUIDANCE,
+        GUIDANCE_SHARES,
+        GUIDANCE_PLOT,
+        UPDATES,
+        OOD,
+        OOD_FEW_SHOT,
+        OOD_ZERO_SHOT,
+        LAMBDA,
+        LAMBDA_BEST,
+        LAMBDA_PLOT,
+        GENERATOR,
+        PROMPT_LENGTH,
+        TUNING_LENGTH,
+        TUNING_LENGTH_HIGH,
+        TUNING_LENGTH_HIGH_UNFINISHED,
+        DENOISING,
+    ];
+
+    /// Every file under templates/ is read by the report, and ends as
+    /// [`crate::template`] says: with its last line's newline and no blank
+    /// line (an editor that trims or adds one would change REPORT.md).
+    #[test]
+    fn every_template_is_used_and_ends_with_one_newline() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("templates");
+        let mut files: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        files.sort();
+        let mut used: Vec<String> = ALL.iter().map(|t| t.name.to_string()).collect();
+        used.sort();
+        assert_eq!(files, used, "templates/ against the report's templates");
+        for t in ALL {
+            assert!(
+                t.text.ends_with('\n') && !t.text.ends_with("\n\n"),
+                "{} must end with exactly one newline",
+                t.name
+            );
+        }
+    }
 }
