@@ -119,6 +119,7 @@ impl MppiExpert {
             return Err(ExpertError::Sim(SimError::PolicyNotForSuite {
                 policy: "mppi",
                 suite: env.spec().suite.name(),
+                runs_on: "the cheetah suites (cheetah-dir, cheetah-vel)",
             }));
         }
         config.validate()?;

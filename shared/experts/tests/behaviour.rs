@@ -91,13 +91,14 @@ fn bad_mppi_settings_and_qualities_are_refused() {
         );
     }
     let ant = Env::new(Suite::AntDir, 0).unwrap();
-    assert!(matches!(
-        MppiExpert::new(&ant, MppiConfig::default(), 0),
-        Err(ExpertError::Sim(SimError::PolicyNotForSuite {
-            policy: "mppi",
-            ..
-        }))
-    ));
+    let err = MppiExpert::new(&ant, MppiConfig::default(), 0).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            ExpertError::Sim(SimError::PolicyNotForSuite { policy: "mppi", .. })
+        ) && err.to_string().contains("runs only on the cheetah suites"),
+        "{err}"
+    );
     let err = "excellent".parse::<Quality>().unwrap_err();
     assert_eq!(
         err.to_string(),

@@ -60,11 +60,12 @@ pub enum SimError {
     InBatch { env: usize, source: Box<SimError> },
 
     #[error(
-        "policy {policy} cannot run suite {suite}: it is the reach expert, use a random policy for the other suites"
+        "policy {policy} cannot run suite {suite}: it runs only on {runs_on}; use a random policy for the other suites"
     )]
     PolicyNotForSuite {
         policy: &'static str,
         suite: &'static str,
+        runs_on: &'static str,
     },
 
     #[error("batch has no environments: give at least one task")]

@@ -60,6 +60,7 @@ pub fn run_episodes(
         return Err(SimError::PolicyNotForSuite {
             policy: policy.name(),
             suite: suite.name(),
+            runs_on: "reach",
         });
     }
     let mut batch = BatchEnv::new(suite, tasks)?;

@@ -504,10 +504,14 @@ fn reach_expert_only_runs_reach() {
             err,
             SimError::PolicyNotForSuite {
                 policy: "reach-expert",
-                suite: "cheetah-vel"
+                suite: "cheetah-vel",
+                runs_on: "reach",
             }
         ),
         "{err:?}"
     );
-    assert!(err.to_string().contains("random policy"), "{err}");
+    assert!(
+        err.to_string().contains("runs only on reach") && err.to_string().contains("random policy"),
+        "{err}"
+    );
 }
