@@ -356,6 +356,8 @@ pub struct DtTrainer<'a> {
     next_step: usize,
     /// The losses and gradient norms since the last report.
     window: (Vec<f64>, Vec<f64>),
+    /// The mean loss of the last report, for a run that stops right after one.
+    last_report: f64,
 }
 
 /// What a stopped run must match to go on, and where it was.
@@ -451,6 +453,7 @@ impl<'a> DtTrainer<'a> {
             rng,
             next_step: 0,
             window: Default::default(),
+            last_report: f64::NAN,
         })
     }
 
@@ -516,6 +519,7 @@ impl<'a> DtTrainer<'a> {
                     segments_per_s,
                 });
                 if step + 1 < steps {
+                    self.last_report = mean(losses);
                     (since, timed, self.window) = (Instant::now(), 0, Default::default());
                 }
             }
@@ -526,9 +530,13 @@ impl<'a> DtTrainer<'a> {
         Ok(self.window_loss())
     }
 
-    /// The mean loss of the current report window.
+    /// The mean loss of the current report window, or of the last report
+    /// when the window has just been reported.
     fn window_loss(&self) -> f64 {
-        self.window.0.iter().sum::<f64>() / self.window.0.len().max(1) as f64
+        match self.window.0.len() {
+            0 => self.last_report,
+            n => self.window.0.iter().sum::<f64>() / n as f64,
+        }
     }
 
     /// The history segments of one step's batch.

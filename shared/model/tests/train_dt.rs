@@ -360,7 +360,13 @@ fn a_snapshot_holds_the_weights_a_run_of_that_many_steps_ends_with() {
         weights(&snapshot_dir(&long, 4)) == weights(&short),
         "the step-4 snapshot differs from a 4-step run's weights"
     );
-    load_checkpoint(&snapshot_dir(&long, 2), suite).expect("a snapshot loads as a checkpoint");
+    let (snapshot, _) =
+        load_checkpoint(&snapshot_dir(&long, 2), suite).expect("a snapshot loads as a checkpoint");
+    assert!(
+        snapshot.final_loss.is_finite() && snapshot.final_loss > 0.0,
+        "a snapshot taken right after a report keeps that report's loss: {}",
+        snapshot.final_loss
+    );
     for d in [long, short] {
         std::fs::remove_dir_all(d).unwrap();
     }
