@@ -4,6 +4,7 @@
 
 use crate::physics::{FRAME_SKIP, Physics};
 use crate::reward::RewardTerms;
+use crate::suite::BoxBounds;
 
 /// Hand xyz, gripper gap, object position and quaternion padded to 14.
 pub const FRAME_LEN: usize = 18;
@@ -14,6 +15,38 @@ pub const HAND_HIGH: [f64; 3] = [0.5, 1.0, 0.5];
 /// Bounds the observed hand position is clipped to (Meta-World's hand space).
 const OBS_HAND_LOW: [f64; 3] = [-0.525, 0.348, -0.0525];
 const OBS_HAND_HIGH: [f64; 3] = [0.525, 1.025, 0.7];
+/// The observation's bounds: Meta-World's `sawyer_observation_space` with
+/// the goal hidden. In each of the two frames the hand lies in the hand
+/// space, the gripper in [−1, 1] and the object's 14 slots are unbounded;
+/// the three goal slots are 0 (the task is read from the prompt).
+pub(crate) const OBSERVATION_SPACE: BoxBounds = BoxBounds {
+    low: &OBSERVATION_LOW,
+    high: &OBSERVATION_HIGH,
+};
+const OBSERVATION_LOW: [f64; OBS_DIM] = observation_bounds(OBS_HAND_LOW, -1.0, f64::NEG_INFINITY);
+const OBSERVATION_HIGH: [f64; OBS_DIM] = observation_bounds(OBS_HAND_HIGH, 1.0, f64::INFINITY);
+/// Two frames and the goal's three slots.
+const OBS_DIM: usize = 2 * FRAME_LEN + 3;
+
+const fn observation_bounds(hand: [f64; 3], gripper: f64, object: f64) -> [f64; OBS_DIM] {
+    let mut bounds = [0.0; OBS_DIM];
+    let mut frame = 0;
+    while frame < 2 {
+        let start = frame * FRAME_LEN;
+        let mut k = 0;
+        while k < FRAME_LEN {
+            bounds[start + k] = match k {
+                0..3 => hand[k],
+                3 => gripper,
+                _ => object,
+            };
+            k += 1;
+        }
+        frame += 1;
+    }
+    bounds
+}
+
 /// Mocap target moves by action / ACTION_SCALE_INV per step.
 const ACTION_SCALE_INV: f64 = 100.0;
 /// Meta-World's fixed mocap orientation (normalised by MuJoCo).

@@ -82,7 +82,57 @@ pub struct SuiteInfo {
     #[serde(skip)]
     train: Option<&'static [usize]>,
     pub test: &'static [usize],
+    /// The bounds of the observations, as Gymnasium's `Box` observation
+    /// space of the environment gives them.
+    pub observation_space: BoxBounds,
+    /// The bounds of the actions: every actuator's control range.
+    pub action_space: BoxBounds,
 }
+
+/// The per-dimension bounds of a Gymnasium `Box` space; an unbounded side
+/// is infinite (JSON: the strings `"-inf"` and `"inf"`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct BoxBounds {
+    #[serde(serialize_with = "bounds_as_json")]
+    pub low: &'static [f64],
+    #[serde(serialize_with = "bounds_as_json")]
+    pub high: &'static [f64],
+}
+
+/// Numbers, with the infinities as `"inf"` and `"-inf"`, which JSON has no
+/// number for (Python's `float()` and numpy read both forms).
+fn bounds_as_json<S: serde::Serializer>(bounds: &&[f64], s: S) -> Result<S::Ok, S::Error> {
+    use serde::ser::SerializeSeq;
+    let mut seq = s.serialize_seq(Some(bounds.len()))?;
+    for &b in bounds.iter() {
+        match b {
+            f64::INFINITY => seq.serialize_element("inf")?,
+            f64::NEG_INFINITY => seq.serialize_element("-inf")?,
+            _ => seq.serialize_element(&b)?,
+        }
+    }
+    seq.end()
+}
+
+/// Gymnasium's HalfCheetah and Ant observation spaces are unbounded.
+const UNBOUNDED: BoxBounds = BoxBounds {
+    low: &[f64::NEG_INFINITY; 27],
+    high: &[f64::INFINITY; 27],
+};
+
+/// The first `dim` dimensions of `bounds`.
+const fn first(bounds: BoxBounds, dim: usize) -> BoxBounds {
+    BoxBounds {
+        low: bounds.low.split_at(dim).0,
+        high: bounds.high.split_at(dim).0,
+    }
+}
+
+/// Every actuator of the three robots takes controls in [−1, 1].
+const UNIT_ACTIONS: BoxBounds = BoxBounds {
+    low: &[-1.0; 8],
+    high: &[1.0; 8],
+};
 
 const REACH_TRAIN: &[usize] = &[1, 2, 3, 4, 5, 7, 8, 10, 11, 12, 13, 14, 17, 18, 19];
 
@@ -97,6 +147,8 @@ const SUITES: [SuiteInfo; 5] = [
         num_tasks: 2,
         train: Some(&[0, 1]),
         test: &[0, 1],
+        observation_space: first(UNBOUNDED, 20),
+        action_space: first(UNIT_ACTIONS, 6),
     },
     SuiteInfo {
         suite: Suite::CheetahVel,
@@ -108,6 +160,8 @@ const SUITES: [SuiteInfo; 5] = [
         num_tasks: 40,
         train: None,
         test: &[2, 7, 15, 23, 26],
+        observation_space: first(UNBOUNDED, 20),
+        action_space: first(UNIT_ACTIONS, 6),
     },
     SuiteInfo {
         suite: Suite::AntDir,
@@ -119,6 +173,8 @@ const SUITES: [SuiteInfo; 5] = [
         num_tasks: 50,
         train: None,
         test: &[6, 17, 23, 30, 41],
+        observation_space: first(UNBOUNDED, 27),
+        action_space: first(UNIT_ACTIONS, 8),
     },
     SuiteInfo {
         suite: Suite::AntDirOod,
@@ -130,6 +186,8 @@ const SUITES: [SuiteInfo; 5] = [
         num_tasks: 50,
         train: Some(&[8, 13, 16, 20, 22, 26, 32, 37]),
         test: &[1, 4, 41],
+        observation_space: first(UNBOUNDED, 27),
+        action_space: first(UNIT_ACTIONS, 8),
     },
     SuiteInfo {
         suite: Suite::Reach,
@@ -141,6 +199,8 @@ const SUITES: [SuiteInfo; 5] = [
         num_tasks: 50,
         train: Some(REACH_TRAIN),
         test: &[6, 9, 15, 16, 20],
+        observation_space: crate::reach::OBSERVATION_SPACE,
+        action_space: first(UNIT_ACTIONS, 4),
     },
 ];
 

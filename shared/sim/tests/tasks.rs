@@ -200,3 +200,69 @@ fn env_spec_describes_the_task() {
         assert_eq!(env.observation().len(), info.obs_dim);
     }
 }
+
+/// The spaces `pd env list --json` and the Minari export give: one bound
+/// per dimension; the cheetah's and the ant's actions within their
+/// actuators' control range, which is [−1, 1]; reach's observations, over
+/// scripted and random episodes, within Meta-World's bounds.
+#[test]
+fn observation_and_action_spaces_fit_the_environments() {
+    for suite in Suite::ALL {
+        let info = suite.info();
+        for (what, space, dim) in [
+            ("observation", info.observation_space, info.obs_dim),
+            ("action", info.action_space, info.act_dim),
+        ] {
+            assert_eq!(
+                (space.low.len(), space.high.len()),
+                (dim, dim),
+                "{suite} {what}"
+            );
+            assert!(
+                space.low.iter().zip(space.high).all(|(l, h)| l <= h),
+                "{suite} {what}"
+            );
+        }
+        assert!(info.action_space.low.iter().all(|&l| l == -1.0), "{suite}");
+        assert!(info.action_space.high.iter().all(|&h| h == 1.0), "{suite}");
+        if suite != Suite::Reach {
+            let model = pd_sim::RobotModel::load(info.robot).unwrap();
+            let ranges = model.mj.actuator_ctrlrange();
+            assert_eq!(ranges.len(), info.act_dim, "{suite}");
+            assert!(
+                ranges.iter().all(|&r| r == [-1.0, 1.0]),
+                "{suite}: {ranges:?}"
+            );
+        }
+    }
+    let info = Suite::Reach.info();
+    let mut actions = common::Actions::new(5);
+    for task in [0, 6, 20] {
+        let mut env = Env::new(Suite::Reach, task).unwrap();
+        let TaskParams::Goal { goal, .. } = env.spec().params else {
+            panic!("reach tasks have goals")
+        };
+        for scripted in [true, false] {
+            env.reset(task as u64);
+            for _ in 0..info.horizon {
+                let obs = env.observation();
+                for (k, &v) in obs.iter().enumerate() {
+                    let (low, high) = (
+                        info.observation_space.low[k],
+                        info.observation_space.high[k],
+                    );
+                    assert!(
+                        (low..=high).contains(&v),
+                        "reach task {task} obs[{k}] = {v}, outside [{low}, {high}]"
+                    );
+                }
+                let action = if scripted {
+                    pd_sim::reach_expert_action([obs[0], obs[1], obs[2]], goal).to_vec()
+                } else {
+                    actions.next(info.act_dim, 1.0)
+                };
+                env.step(&action).unwrap();
+            }
+        }
+    }
+}
