@@ -4,14 +4,21 @@
 # run finds everything in place and does nothing.
 #
 #   scripts/setup.sh           MuJoCo library, headers and model files
-#   scripts/setup.sh --venv    also the Python venv (gymnasium, mujoco, safetensors) that
-#                              the conformance tests compare against
+#   scripts/setup.sh --venv    also the Python venv (gymnasium, mujoco, safetensors, minari)
+#                              that the conformance tests compare against and that
+#                              `pd data export/import --format minari` runs
 set -euo pipefail
 
 MUJOCO_VERSION=3.17.0
 GYMNASIUM_VERSION=1.2.2
 METAWORLD_VERSION=3.1.1
 SAFETENSORS_VERSION=0.6.2
+# Minari (Farama's successor to D4RL) for `pd data export/import --format
+# minari`, with what its HDF5 storage imports: h5py, and Pillow, which
+# minari 0.5.4 imports without declaring it.
+MINARI_VERSION=0.5.4
+H5PY_VERSION=3.16.0
+PILLOW_VERSION=13.0.0
 # Only for its DejaVu Sans font, which `pd report` draws its plots' text with.
 MATPLOTLIB_VERSION=3.10.8
 
@@ -107,7 +114,7 @@ if [ ! -e "$cache/fonts/DejaVuSans.ttf" ]; then
 fi
 
 # The venv is remade whenever its requirement list changes.
-requirements="gymnasium[mujoco]==$GYMNASIUM_VERSION mujoco==$MUJOCO_VERSION safetensors==$SAFETENSORS_VERSION"
+requirements="gymnasium[mujoco]==$GYMNASIUM_VERSION mujoco==$MUJOCO_VERSION safetensors==$SAFETENSORS_VERSION minari[hdf5]==$MINARI_VERSION h5py==$H5PY_VERSION pillow==$PILLOW_VERSION"
 if [ "$want_venv" = 1 ] && [ "$(cat "$venv/.complete" 2>/dev/null)" != "$requirements" ]; then
   echo "setup: creating the conformance venv ($requirements)"
   rm -rf "$venv"
