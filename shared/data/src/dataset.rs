@@ -25,6 +25,11 @@ pub struct Generator {
     pub settings: serde_json::Value,
 }
 
+/// How far a stated returns summary may be from the one the rewards give:
+/// relative, but never tighter than this absolute amount, since returns
+/// near 0 (cheetah-vel) have no meaningful relative error.
+const RETURNS_TOLERANCE: f64 = 1e-3;
+
 /// The undiscounted returns of a dataset's episodes. `std` is the population
 /// standard deviation (divides by the episode count), as numpy's default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -57,6 +62,31 @@ impl ReturnsSummary {
             max,
             per_episode,
         })
+    }
+
+    /// The first field of this (stated) summary that is further than the
+    /// tolerance from `computed` (the one the rewards give), with both
+    /// values: `mean`, `std`, `min`, `max` or `per_episode[i]`. The lengths
+    /// are the caller's to check.
+    pub(crate) fn disagreement(&self, computed: &ReturnsSummary) -> Option<(String, f64, f64)> {
+        let fields = [
+            ("mean".to_string(), self.mean, computed.mean),
+            ("std".to_string(), self.std, computed.std),
+            ("min".to_string(), self.min, computed.min),
+            ("max".to_string(), self.max, computed.max),
+        ];
+        let per_episode = self
+            .per_episode
+            .iter()
+            .zip(&computed.per_episode)
+            .enumerate()
+            .map(|(i, (&found, &computed))| (format!("per_episode[{i}]"), found, computed));
+        fields
+            .into_iter()
+            .chain(per_episode)
+            .find(|(_, found, computed)| {
+                (found - computed).abs() > RETURNS_TOLERANCE * computed.abs().max(1.0)
+            })
     }
 }
 

@@ -41,11 +41,6 @@ const HEADER_LEN_BYTES: usize = 8;
 /// something else, not a cut-off dataset.
 const MAX_HEADER_BYTES: u64 = 100_000_000;
 
-/// How far the returns summary in the metadata may be from the one the
-/// rewards give: relative, but never tighter than this absolute amount, since
-/// returns near 0 (cheetah-vel) have no meaningful relative error.
-const RETURNS_TOLERANCE: f64 = 1e-3;
-
 impl Dataset {
     /// Writes the dataset to `path` atomically (creating the parent folders):
     /// readers see the previous file or this one, never a partial file.
@@ -73,25 +68,11 @@ impl Dataset {
             ),
             ("episode_ends", RawTensor::i64(vec![episodes], &ends)),
         ];
-        let encode_error = |reason: String| DataError::Encode {
+        let json = serde_json::to_string(&self.metadata).map_err(|e| DataError::Encode {
             path: path.to_path_buf(),
-            reason,
-        };
-        let json =
-            serde_json::to_string(&self.metadata).map_err(|e| encode_error(e.to_string()))?;
-        let header_metadata = HashMap::from([(METADATA_KEY.to_string(), json)]);
-        write_safetensors(
-            path,
-            tensors.iter().map(|(name, t)| (*name, t)),
-            Some(header_metadata),
-        )
-        .map_err(|e| match e {
-            SafetensorsWriteError::Io(source) => DataError::Write {
-                path: path.to_path_buf(),
-                source,
-            },
-            SafetensorsWriteError::Encode(reason) => encode_error(reason),
-        })
+            reason: e.to_string(),
+        })?;
+        write_tensors(path, &tensors, METADATA_KEY, json)
     }
 
     /// Loads and checks a dataset file. With `expected`, the file must hold
@@ -157,6 +138,32 @@ impl Dataset {
         check.returns(&dataset)?;
         Ok(dataset)
     }
+}
+
+/// Writes `tensors` to `path` as safetensors, atomically, with `json`
+/// under the header key `key`: the one writer of this crate's files.
+pub(crate) fn write_tensors(
+    path: &Path,
+    tensors: &[(&str, RawTensor)],
+    key: &str,
+    json: String,
+) -> Result<(), DataError> {
+    let header_metadata = HashMap::from([(key.to_string(), json)]);
+    write_safetensors(
+        path,
+        tensors.iter().map(|(name, t)| (*name, t)),
+        Some(header_metadata),
+    )
+    .map_err(|e| match e {
+        SafetensorsWriteError::Io(source) => DataError::Write {
+            path: path.to_path_buf(),
+            source,
+        },
+        SafetensorsWriteError::Encode(reason) => DataError::Encode {
+            path: path.to_path_buf(),
+            reason,
+        },
+    })
 }
 
 /// The checks of one file being loaded: each names the file and ends with
@@ -536,24 +543,7 @@ impl FileCheck {
         let computed: ReturnsSummary = dataset
             .returns_from_rewards()
             .expect("episode_ends checked there is at least one episode");
-        let fields = [
-            ("mean".to_string(), stated.mean, computed.mean),
-            ("std".to_string(), stated.std, computed.std),
-            ("min".to_string(), stated.min, computed.min),
-            ("max".to_string(), stated.max, computed.max),
-        ];
-        let per_episode = stated
-            .per_episode
-            .iter()
-            .zip(&computed.per_episode)
-            .enumerate()
-            .map(|(i, (&found, &computed))| (format!("per_episode[{i}]"), found, computed));
-        match fields
-            .into_iter()
-            .chain(per_episode)
-            .find(|(_, found, computed)| {
-                (found - computed).abs() > RETURNS_TOLERANCE * computed.abs().max(1.0)
-            }) {
+        match stated.disagreement(&computed) {
             Some((field, found, computed)) => Err(DataError::ReturnsMismatch {
                 path: self.path.clone(),
                 field,
@@ -566,7 +556,10 @@ impl FileCheck {
     }
 }
 
-fn from_le_bytes<T, const W: usize>(bytes: &[u8], from_bytes: fn([u8; W]) -> T) -> Vec<T> {
+pub(crate) fn from_le_bytes<T, const W: usize>(
+    bytes: &[u8],
+    from_bytes: fn([u8; W]) -> T,
+) -> Vec<T> {
     bytes
         .chunks_exact(W)
         .map(|chunk| from_bytes(chunk.try_into().expect("chunks_exact yields W bytes")))
