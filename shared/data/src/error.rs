@@ -209,6 +209,53 @@ pub enum DataError {
         reason: String,
     },
 
+    // Minari export and import (`crate::minari`).
+    #[error("{}: no such file: `pd data {action} --format minari` runs Minari in the set-up's Python venv; make it with `scripts/setup.sh --venv`", python.display())]
+    MinariVenvMissing {
+        python: PathBuf,
+        action: &'static str,
+    },
+
+    #[error("{} {action} failed ({status}): {detail}", script.display())]
+    MinariToolFailed {
+        script: PathBuf,
+        action: &'static str,
+        status: String,
+        detail: String,
+    },
+
+    /// Something about a whole Minari dataset: it cannot be found or read,
+    /// or its spaces or metadata do not fit the suite.
+    #[error("Minari dataset {dataset}: {problem}")]
+    MinariDataset {
+        dataset: String,
+        field: Option<String>,
+        problem: String,
+    },
+
+    /// Something about one episode (its index in the dataset) of a Minari
+    /// dataset; `problem` names the field.
+    #[error("Minari dataset {dataset}: episode {episode}: {problem}")]
+    MinariEpisode {
+        dataset: String,
+        episode: usize,
+        field: Option<String>,
+        problem: String,
+    },
+
+    #[error("{key} is in two files, {} and {}: give a folder that holds each dataset once", first.display(), second.display())]
+    DuplicateDataset {
+        key: DatasetKey,
+        first: PathBuf,
+        second: PathBuf,
+    },
+
+    #[error("{}: already exists; {advice}", path.display())]
+    AlreadyExists { path: PathBuf, advice: &'static str },
+
+    #[error("Minari namespace {namespace:?}: {reason}")]
+    BadMinariNamespace { namespace: String, reason: String },
+
     // State statistics and sampling.
     #[error("state statistics need at least one step: got no datasets or only empty ones")]
     NoStates,

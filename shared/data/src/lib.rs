@@ -7,6 +7,8 @@
 //! * [`StateStats`]: the per-suite state mean and std.
 //! * [`SegmentSampler`]: Prompt-DT history segments and tail prompts,
 //!   left-padded and normalised, in flat arrays ready for tensors.
+//! * [`export_minari`], [`import_minari`]: the datasets in Minari's format
+//!   (Farama's successor to D4RL), through Minari's own Python API.
 //!
 //! # The file
 //!
@@ -49,6 +51,7 @@ mod error;
 mod format;
 mod layout;
 mod manifest;
+mod minari;
 mod sampling;
 mod state_stats;
 
@@ -62,6 +65,10 @@ pub use dataset::{
 pub use error::{DataError, EpisodeProblem};
 pub use layout::{DatasetKey, Quality, dataset_file_name, dataset_path, manifest_path, suite_dir};
 pub use manifest::{ManifestEntry, SuiteManifest};
+pub use minari::{
+    DEFAULT_NAMESPACE, ExportedDataset, ImportOptions, ImportedFile, MINARI_VERSION, MinariSource,
+    MinariTool, export_minari, import_minari, minari_dataset_id,
+};
 pub use sampling::{
     HISTORY_LEN, PAD_ACTION, PROMPT_LEN, SegmentBatch, SegmentConfig, SegmentSampler, Segments,
     history_window, prompt_window, rtg_scale,
