@@ -1,9 +1,13 @@
-//! `pd collect` and `pd data ...`: make datasets and look into them.
+//! `pd collect` and `pd data ...`: make datasets, look into them, export
+//! them to and import them from Minari.
 
 use std::path::{Path, PathBuf};
 
-use clap::{Args, Subcommand};
-use pd_data::{CollectEvent, CollectPlan, Dataset, MEDIUM_BAND, Quality};
+use clap::{Args, Subcommand, ValueEnum};
+use pd_data::{
+    CollectEvent, CollectPlan, Dataset, ImportOptions, MEDIUM_BAND, MinariSource, MinariTool,
+    Quality,
+};
 use pd_experts::CheetahExpert;
 use pd_sim::Suite;
 
@@ -18,6 +22,139 @@ pub enum DataCommand {
         /// A .safetensors file, a suite folder or a data root.
         path: PathBuf,
     },
+    /// Write the datasets under DIR as Minari datasets under OUT, one per
+    /// (suite, quality), id <namespace>/<suite>-<quality>-v0, one episode
+    /// per trajectory with its task in the episode's metadata. Runs Minari
+    /// in the venv of `scripts/setup.sh --venv`.
+    Export(ExportArgs),
+    /// Read Minari datasets into this project's files
+    /// (OUT/<suite>/task<III>-<quality>.safetensors, one per task), each
+    /// episode checked against the suite. A `pd data export` comes back byte
+    /// for byte. Runs Minari in the venv of `scripts/setup.sh --venv`.
+    Import(ImportArgs),
+}
+
+/// The formats `pd data export` and `pd data import` speak.
+#[derive(Clone, Copy, ValueEnum)]
+pub enum DataFormat {
+    /// Minari (Farama's successor to D4RL), HDF5 storage.
+    Minari,
+}
+
+#[derive(Args)]
+pub struct ExportArgs {
+    /// The format to write.
+    #[arg(long, value_enum)]
+    format: DataFormat,
+    /// A .safetensors file, a suite folder or a data root.
+    dir: PathBuf,
+    /// The Minari datasets root to write to (read it with
+    /// MINARI_DATASETS_PATH=OUT); existing datasets are never overwritten.
+    out: PathBuf,
+    /// The namespace of the dataset ids.
+    #[arg(long, default_value = pd_data::DEFAULT_NAMESPACE)]
+    namespace: String,
+}
+
+#[derive(Args)]
+pub struct ImportArgs {
+    /// The format to read.
+    #[arg(long, value_enum)]
+    format: DataFormat,
+    /// Minari datasets: each a dataset's folder or its id (among the local
+    /// datasets: MINARI_DATASETS_PATH, else ~/.minari/datasets).
+    #[arg(required = true, value_name = "NAME_OR_PATH")]
+    sources: Vec<String>,
+    /// The suite the datasets hold (see `pd env list`).
+    #[arg(long)]
+    suite: String,
+    /// Data root: files go to OUT/<suite>/task<III>-<quality>.safetensors;
+    /// existing files are never overwritten.
+    #[arg(long, default_value = "datasets")]
+    out: PathBuf,
+    /// The task of every episode, for a dataset whose episodes' metadata
+    /// has none (one `pd data export` did not make).
+    #[arg(long)]
+    task: Option<usize>,
+    /// The quality, for a dataset whose metadata has none.
+    #[arg(long)]
+    quality: Option<String>,
+    /// The seed to record, for a dataset whose metadata has none (default 0).
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+impl DataCommand {
+    pub fn run(&self) -> Result<(), CliError> {
+        match self {
+            DataCommand::Info { path } => data_info(path),
+            DataCommand::Export(args) => export(args),
+            DataCommand::Import(args) => import(args),
+        }
+    }
+}
+
+fn export(args: &ExportArgs) -> Result<(), CliError> {
+    let DataFormat::Minari = args.format;
+    let tool = MinariTool::from_setup();
+    let exported = pd_data::export_minari(&tool, &args.dir, &args.out, &args.namespace)?;
+    if exported.is_empty() {
+        return Err(CliError::NoDatasets {
+            path: args.dir.clone(),
+        });
+    }
+    for d in &exported {
+        println!(
+            "wrote   {}: {} episodes, {} steps, tasks {:?} -> {}",
+            d.dataset_id,
+            d.episodes,
+            d.steps,
+            d.tasks,
+            d.path.display()
+        );
+    }
+    println!(
+        "{} Minari datasets in {}: read them with MINARI_DATASETS_PATH={} and minari.load_dataset(\"{}\")",
+        exported.len(),
+        args.out.display(),
+        args.out.display(),
+        exported[0].dataset_id
+    );
+    Ok(())
+}
+
+fn import(args: &ImportArgs) -> Result<(), CliError> {
+    let DataFormat::Minari = args.format;
+    let options = ImportOptions {
+        suite: args.suite.parse()?,
+        out: args.out.clone(),
+        task: args.task,
+        quality: args.quality.as_deref().map(str::parse).transpose()?,
+        seed: args.seed,
+    };
+    let sources: Vec<MinariSource> = args
+        .sources
+        .iter()
+        .map(|s| MinariSource::from_arg(s))
+        .collect();
+    let imported = pd_data::import_minari(&MinariTool::from_setup(), &sources, &options)?;
+    for f in &imported {
+        println!(
+            "wrote   {} from {}: {} episodes, mean return {:.1} -> {}",
+            f.key,
+            f.dataset_id,
+            f.episodes,
+            f.mean_return,
+            f.path.display()
+        );
+    }
+    println!(
+        "{}: {} files in {}",
+        options.suite,
+        imported.len(),
+        pd_data::suite_dir(&options.out, options.suite).display()
+    );
+    Ok(())
 }
 
 #[derive(Args)]

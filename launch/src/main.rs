@@ -68,7 +68,7 @@ enum Command {
     /// Train and measure the learned experts of data collection.
     #[command(subcommand)]
     Expert(expert_cmd::ExpertCommand),
-    /// Inspect datasets.
+    /// Inspect datasets; export them to and import them from Minari.
     #[command(subcommand)]
     Data(DataCommand),
     /// Run a launch file: the env, policy and prompt processes over
@@ -145,7 +145,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Tune(TuneCommand::Diffuser(args)) => diffuser_cmd::tune_diffuser(&args),
         Command::Eval(args) => eval_cmd::eval(&args),
         Command::Probe(args) => eval_cmd::probe(&args),
-        Command::Data(DataCommand::Info { path }) => data_cmd::data_info(&path),
+        Command::Data(command) => command.run(),
         Command::Launch(args) => launch_cmd::launch(&args),
         Command::Profile(args) => launch_cmd::profile(&args),
         Command::Clean => clean(),
