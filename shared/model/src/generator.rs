@@ -8,7 +8,7 @@ use candle_nn::VarBuilder;
 use rand::Rng;
 
 use crate::prompt_diffuser::GeneratorKind;
-use crate::prompt_diffuser::{DiffuserConfig, PromptDiffuser};
+use crate::prompt_diffuser::{DiffuserConfig, OnStepWithEstimate, PromptDiffuser};
 use crate::prompt_vae::PromptVae;
 
 /// A generator of either kind.
@@ -54,6 +54,24 @@ impl PromptGenerator {
         match self {
             PromptGenerator::Diffusion(d) => d.sample(y, temperature, rng, on_step),
             PromptGenerator::Vae(v) => v.sample(y, temperature, rng, on_step),
+        }
+    }
+
+    /// [`Self::sample`] with the diffuser's x̂⁰ beside each x^k
+    /// ([`crate::PromptDiffuser::sample_with_estimates`]); the VAE's one
+    /// step has none.
+    pub fn sample_with_estimates(
+        &self,
+        y: &Tensor,
+        temperature: f64,
+        rng: &mut impl Rng,
+        on_step: &mut OnStepWithEstimate<'_>,
+    ) -> Result<Tensor> {
+        match self {
+            PromptGenerator::Diffusion(d) => d.sample_with_estimates(y, temperature, rng, on_step),
+            PromptGenerator::Vae(v) => {
+                v.sample(y, temperature, rng, &mut |k, x| on_step(k, x, None))
+            }
         }
     }
 

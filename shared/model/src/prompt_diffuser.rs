@@ -184,6 +184,10 @@ pub struct Schedule {
 const COSINE_OFFSET: f64 = 0.008;
 const MAX_BETA: f64 = 0.999;
 
+/// What sees each step of the reverse chain with its x̂⁰:
+/// `(k, x^k, Some(x̂⁰))` for k ≥ 1, then `(0, x⁰, None)`.
+pub type OnStepWithEstimate<'a> = dyn FnMut(usize, &Tensor, Option<&Tensor>) -> Result<()> + 'a;
+
 impl Schedule {
     /// The schedule `kind` over `steps` steps.
     pub fn new(kind: NoiseSchedule, steps: usize) -> Schedule {
@@ -459,6 +463,21 @@ impl PromptDiffuser {
         rng: &mut impl Rng,
         on_step: &mut dyn FnMut(usize, &Tensor) -> Result<()>,
     ) -> Result<Tensor> {
+        self.sample_with_estimates(y, temperature, rng, &mut |k, x, _| on_step(k, x))
+    }
+
+    /// [`Self::sample`], showing with each x^k (k ≥ 1) the clipped x̂⁰ that
+    /// ε_θ's prediction at step k makes of it, the estimate step k's
+    /// posterior mean is built on: `on_step(k, x^k, Some(x̂⁰))` for k = N … 1,
+    /// then `on_step(0, x⁰, None)`. The chain, and every draw from `rng`,
+    /// is [`Self::sample`]'s.
+    pub fn sample_with_estimates(
+        &self,
+        y: &Tensor,
+        temperature: f64,
+        rng: &mut impl Rng,
+        on_step: &mut OnStepWithEstimate<'_>,
+    ) -> Result<Tensor> {
         check_temperature(temperature)?;
         let b = y.dim(0)?;
         let mut x = gaussian(
@@ -466,12 +485,13 @@ impl PromptDiffuser {
             &[b, self.config.prompt_len, self.config.token_dim()],
             y.device(),
         )?;
-        on_step(self.config.steps, &x)?;
         for k in (1..=self.config.steps).rev() {
             let epsilon = self.epsilon(&x, y, &vec![k; b])?;
-            x = self.denoise_step(&x, &epsilon, k, temperature, rng)?;
-            on_step(k - 1, &x)?;
+            let (x0, next) = self.denoise_parts(&x, &epsilon, k, temperature, rng)?;
+            on_step(k, &x, Some(&x0))?;
+            x = next;
         }
+        on_step(0, &x, None)?;
         Ok(x)
     }
 
@@ -486,15 +506,30 @@ impl PromptDiffuser {
         temperature: f64,
         rng: &mut impl Rng,
     ) -> Result<Tensor> {
+        Ok(self.denoise_parts(x, epsilon, k, temperature, rng)?.1)
+    }
+
+    /// [`Self::denoise_step`]'s clipped x̂⁰ (its gradient passed straight
+    /// through the clip) and x^{k−1}.
+    fn denoise_parts(
+        &self,
+        x: &Tensor,
+        epsilon: &Tensor,
+        k: usize,
+        temperature: f64,
+        rng: &mut impl Rng,
+    ) -> Result<(Tensor, Tensor)> {
         let bar = self.schedule.alpha_bar(k);
         let raw = ((x * (1.0 / bar).sqrt())? - (epsilon * (1.0 / bar - 1.0).sqrt())?)?;
         let x0 = (&raw + (raw.clamp(-CLIP_X0, CLIP_X0)? - &raw)?.detach())?;
         let (c0, ck, variance) = self.schedule.posterior(k);
-        let mean = ((x0 * c0)? + (x * ck)?)?;
+        let mean = ((&x0 * c0)? + (x * ck)?)?;
         if k == 1 || temperature == 0.0 {
-            return Ok(mean);
+            return Ok((x0, mean));
         }
-        mean + (gaussian(rng, x.dims(), x.device())? * (temperature * variance).sqrt())?
+        let next =
+            (mean + (gaussian(rng, x.dims(), x.device())? * (temperature * variance).sqrt())?)?;
+        Ok((x0, next))
     }
 }
 

@@ -1,7 +1,8 @@
 //! The prompt diffuser's behaviour: the guided update's projection, L_DT's
 //! gradient through the whole reverse chain into every ε_θ call and every
 //! parameter, the frozen PLM left bit-identical by tuning, a tiny diffuser
-//! learning a 2-D Gaussian, deterministic sampling at β = 0, the forward
+//! learning a 2-D Gaussian, deterministic sampling at β = 0, the chain's
+//! x̂⁰ estimates beside the chain it does not change, the forward
 //! process against its closed form, the min/max scaling, and a stopped
 //! tuning run going on to the bytes of an unbroken one.
 
@@ -775,6 +776,69 @@ fn zero_temperature_is_deterministic_given_the_noise() {
         assert!(err.to_string().contains("temperature"), "{err}");
     }
     assert!(sample(1.0, 3).is_ok() && sample(0.0, 3).is_ok());
+}
+
+/// `sample_with_estimates` is `sample`'s chain, with each step's x̂⁰: every
+/// x^k bit for bit at β = 0 and β = 0.5 (the same draws), an estimate with
+/// every x^k but x⁰, each estimate within the clip, and x⁰ the last
+/// estimate (at k = 1 the posterior mean is x̂⁰ alone).
+#[test]
+fn the_chain_with_its_estimates_is_the_chain() {
+    let varmap = VarMap::new();
+    let diffuser = tiny_diffuser(&varmap, 20);
+    let y = gaussian(&mut ChaCha8Rng::seed_from_u64(1), &[4, 1, 2], &CPU).unwrap();
+    let bits = |x: &Tensor| values(x).iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+    for temperature in [0.0, 0.5] {
+        let mut plain = Vec::new();
+        diffuser
+            .sample(
+                &y,
+                temperature,
+                &mut ChaCha8Rng::seed_from_u64(7),
+                &mut |k, x| {
+                    plain.push((k, bits(x)));
+                    Ok(())
+                },
+            )
+            .unwrap();
+        let mut with = Vec::new();
+        let mut estimates = Vec::new();
+        diffuser
+            .sample_with_estimates(
+                &y,
+                temperature,
+                &mut ChaCha8Rng::seed_from_u64(7),
+                &mut |k, x, x0| {
+                    with.push((k, bits(x)));
+                    estimates.push((k, x0.map(values)));
+                    Ok(())
+                },
+            )
+            .unwrap();
+        assert_eq!(plain, with, "β = {temperature}: the same chain");
+        assert!(estimates.iter().all(|(k, e)| e.is_some() == (*k > 0)));
+        assert!(
+            estimates
+                .iter()
+                .filter_map(|(_, e)| e.as_ref())
+                .flatten()
+                .all(|v| v.abs() <= 1.0 + 1e-6)
+        );
+        let last_estimate = estimates[estimates.len() - 2].1.as_ref().unwrap();
+        let x0 = values(
+            &diffuser
+                .sample(
+                    &y,
+                    temperature,
+                    &mut ChaCha8Rng::seed_from_u64(7),
+                    &mut |_, _| Ok(()),
+                )
+                .unwrap(),
+        );
+        for (a, b) in last_estimate.iter().zip(&x0) {
+            assert!((a - b).abs() < 1e-6, "x⁰ {b} is not x̂⁰ at k = 1, {a}");
+        }
+    }
 }
 
 /// improved-diffusion's ᾱ_k = f(k)/f(0), f(t) = cos²((t/N + s)/(1 + s)·π/2).
