@@ -1,6 +1,7 @@
 //! The diffusion backend: a prompt generated from noise by a tuned prompt
 //! diffuser, every step of its reverse chain published as a
-//! [`DenoiseFrame`].
+//! [`DenoiseFrame`]: x^k, and beside it the x̂⁰ the denoiser estimates from
+//! it (none at k = 0, where x^0 is the prompt).
 //!
 //! The condition y (each token's return-to-go and timestep) comes from the
 //! tail of a few-shot expert episode of the task, the episode chosen by the
@@ -207,8 +208,12 @@ impl PromptBackend for DiffuserPrompts {
         let frame = &mut self.frame;
         // A frame that cannot be published stops the answer, but after the chain: candle's callback carries candle errors only.
         let mut frame_error: Option<ProtocolError> = None;
-        let mut publish = |k: usize, x: &Tensor| -> candle_core::Result<()> {
-            let values: Vec<f32> = scaling.x.denormalise(x)?.flatten_all()?.to_vec1()?;
+        let raw = |x: &Tensor| -> candle_core::Result<Vec<f32>> {
+            scaling.x.denormalise(x)?.flatten_all()?.to_vec1()
+        };
+        let mut publish = |k: usize, x: &Tensor, x0: Option<&Tensor>| -> candle_core::Result<()> {
+            let values = raw(x)?;
+            let estimate = x0.map(raw).transpose()?;
             frame.request_id = request.request_id;
             frame.task = request.task;
             frame.k = k as u32;
@@ -216,6 +221,11 @@ impl PromptBackend for DiffuserPrompts {
             if frame_error.is_none() {
                 frame_error = frame
                     .write(obs_dim, act_dim, &values)
+                    .and_then(|()| match &estimate {
+                        // A prompt longer than half the frame goes without its x̂⁰.
+                        Some(e) if frame.estimate_fits() => frame.write_estimate(e),
+                        _ => Ok(()),
+                    })
                     .and_then(|()| on_frame(frame))
                     .err();
             }
@@ -224,7 +234,7 @@ impl PromptBackend for DiffuserPrompts {
         let x0 = scaling
             .y
             .normalise(&y_raw)
-            .and_then(|y| diffuser.sample(&y, temperature, &mut rng, &mut publish))
+            .and_then(|y| diffuser.sample_with_estimates(&y, temperature, &mut rng, &mut publish))
             .and_then(|x0| scaling.x.denormalise(&x0)?.flatten_all()?.to_vec1::<f32>())
             .map_err(pd_model::ModelError::from)?;
         if let Some(e) = frame_error {

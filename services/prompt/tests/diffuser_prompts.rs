@@ -32,7 +32,7 @@ fn answer(
 }
 
 #[test]
-fn every_reverse_step_is_a_frame_and_the_last_is_the_prompt() {
+fn every_reverse_step_is_a_frame_with_its_estimate_and_the_last_is_the_prompt() {
     let mut backend = DiffuserPrompts::new(
         &data("checkpoints/cheetah-vel/diffuser-tuned"),
         &data("fewshot"),
@@ -62,7 +62,17 @@ fn every_reverse_step_is_a_frame_and_the_last_is_the_prompt() {
             .iter()
             .all(|f| (f.request_id, f.task, f.total_steps, f.num_tokens()) == (11, 2, 100, 5))
     );
+    // Beside every x^k but the prompt, the denoiser's x̂⁰; the one made from
+    // x^1 is the prompt (the last step's posterior mean is x̂⁰ alone).
+    assert!(frames.iter().all(|f| f.estimate().is_some() == (f.k > 0)));
     let last = frames.last().unwrap().values();
+    let from_x1 = frames[frames.len() - 2].estimate().unwrap();
+    for (a, b) in from_x1.iter().zip(last) {
+        assert!(
+            (a - b).abs() <= 1e-4 * b.abs().max(1.0),
+            "x̂⁰ at k = 1 {a}, x⁰ {b}"
+        );
+    }
     for (i, token) in prompt.tokens().enumerate() {
         let row = &last[i * 27..(i + 1) * 27];
         assert_eq!(

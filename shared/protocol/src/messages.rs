@@ -644,7 +644,15 @@ pub struct DenoiseFrame {
     obs_dim: u32,
     act_dim: u32,
     num_tokens: u32,
-    /// `num_tokens` rows of (state, action, reward), each `obs_dim + act_dim + 1` values, packed.
+    /// 1 when `values` holds x̂⁰ after x^k, 0 when it holds x^k alone.
+    has_estimate: u8,
+    _pad: [u8; 3],
+    /// `num_tokens` rows of (state, action, reward), each `obs_dim + act_dim + 1`
+    /// values, packed: x^k, then (where `has_estimate`) as many of x̂⁰, the
+    /// estimate of the prompt the denoiser makes from x^k (the one step k's
+    /// posterior mean is built on). Both fit where the prompt takes at most
+    /// half the capacity: K* up to 20 tokens of any suite (the committed
+    /// diffusers' K* is 5).
     values: [f32; MAX_PROMPT_TOKENS * DENOISE_TOKEN_CAPACITY],
 }
 zero_copy_message!(DenoiseFrame {
@@ -656,6 +664,8 @@ zero_copy_message!(DenoiseFrame {
     obs_dim,
     act_dim,
     num_tokens,
+    has_estimate,
+    _pad,
     values
 });
 impl_message!(DenoiseFrame, Channel::Denoise);
@@ -676,7 +686,32 @@ impl DenoiseFrame {
         self.act_dim = act_dim as u32;
         self.num_tokens = n as u32;
         self.values[..values.len()].copy_from_slice(values);
+        self.has_estimate = 0;
         Ok(())
+    }
+    /// Whether x̂⁰ fits beside the x^k that [`Self::write`] set.
+    pub fn estimate_fits(&self) -> bool {
+        2 * self.values().len() <= self.values.len()
+    }
+    /// Sets x̂⁰ beside the x^k that [`Self::write`] set: as many values, laid
+    /// out alike; refused where both do not fit ([`Self::estimate_fits`]).
+    pub fn write_estimate(&mut self, estimate: &[f32]) -> Result<()> {
+        let n = self.values().len();
+        if estimate.len() != n {
+            return Err(ProtocolError::Shape {
+                what: "denoise frame estimate",
+                detail: format!("{} values, x^k has {n}", estimate.len()),
+            });
+        }
+        check_capacity("denoise frame x^k and estimate", 2 * n, self.values.len())?;
+        self.values[n..2 * n].copy_from_slice(estimate);
+        self.has_estimate = 1;
+        Ok(())
+    }
+    /// x̂⁰ at this step, where the frame has one.
+    pub fn estimate(&self) -> Option<&[f32]> {
+        let n = self.values().len();
+        (self.has_estimate != 0 && 2 * n <= self.values.len()).then(|| &self.values[n..2 * n])
     }
     pub fn obs_dim(&self) -> usize {
         (self.obs_dim as usize).min(MAX_OBS_DIM)

@@ -77,10 +77,12 @@ pub const PROMPT_BUFFER: usize = MAX_ENVS;
 /// Prompt channels: the policy subscribes before it asks, so no history.
 pub const PROMPT_HISTORY: usize = 0;
 
-/// Rollout frames: one per env per step; sixteen full batches of slack
-/// (a 32-environment cheetah batch steps in ~1.6 ms here: ~50 ms) for a
-/// viewer that gets a core only when the run leaves one idle.
-pub const ROLLOUT_BUFFER: usize = 16 * MAX_ENVS;
+/// Rollout frames: one per env per step; forty-eight full batches of slack
+/// (a 32-environment cheetah batch steps in ~1.6 ms here: ~150 ms) for a
+/// viewer that gets a core only when the run leaves one idle, and every
+/// frame of the viewer's launch files (reach: 5 × 500) for one that gets
+/// none until the run ends.
+pub const ROLLOUT_BUFFER: usize = 48 * MAX_ENVS;
 
 /// Episode results: rare (one per env per episode) but each one counts, so a
 /// viewer that attaches late sees the last batch of them.

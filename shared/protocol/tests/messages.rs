@@ -98,6 +98,35 @@ fn oversize_and_misshapen_slices_are_refused_not_panicked_on() {
 }
 
 #[test]
+fn a_denoise_frame_holds_its_estimate_beside_x_k_where_both_fit() {
+    let mut frame = DenoiseFrame::zeroed();
+    let x: Vec<f32> = (0..12).map(|v| v as f32).collect();
+    let estimate: Vec<f32> = (0..12).map(|v| -(v as f32)).collect();
+    frame.write(3, 2, &x).unwrap();
+    assert_eq!(frame.estimate(), None, "no estimate until one is written");
+    assert!(frame.estimate_fits());
+    frame.write_estimate(&estimate).unwrap();
+    assert_eq!(frame.values(), &x[..], "x^k unchanged");
+    assert_eq!(frame.estimate(), Some(&estimate[..]));
+    assert!(matches!(
+        frame.write_estimate(&estimate[..6]),
+        Err(ProtocolError::Shape { .. })
+    ));
+    frame.write(3, 2, &x).unwrap();
+    assert_eq!(frame.estimate(), None, "a new x^k drops the old estimate");
+
+    // More than half the capacity (21 tokens of the widest suite): x^k alone.
+    let long = vec![0.0; (MAX_OBS_DIM + MAX_ACT_DIM + 1) * (MAX_PROMPT_TOKENS / 2 + 1)];
+    frame.write(MAX_OBS_DIM, MAX_ACT_DIM, &long).unwrap();
+    assert!(!frame.estimate_fits());
+    assert!(matches!(
+        frame.write_estimate(&long),
+        Err(ProtocolError::Capacity { .. })
+    ));
+    assert_eq!(frame.estimate(), None);
+}
+
+#[test]
 fn a_prompt_request_asks_for_one_to_max_tokens() {
     for len in [1, 5, MAX_PROMPT_TOKENS] {
         assert_eq!(
