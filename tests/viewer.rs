@@ -1,7 +1,9 @@
 //! The viewer against real runs: `pd launch` with a `[viewer]` records the
 //! run to `.rrd`, rerun's own decoder reads it back, and what it holds is
-//! what the processes published; a viewer killed mid-run changes nothing
-//! the run measures.
+//! what the processes published; the recordings of the demo and of the
+//! ant-dir and reach launch files open on a layout whose every view has
+//! data on its timeline, the robots and prompt poses in frame; a viewer
+//! killed mid-run changes nothing the run measures.
 
 mod common;
 
@@ -86,8 +88,8 @@ fn returns(report: &Value) -> BTreeMap<(u64, u64), (u64, u32, u64)> {
 }
 
 /// Every frame the diffuser backend publishes for `task`'s prompt, made in
-/// this process with the launch file's settings: (k, values).
-fn published_frames(task: usize) -> Vec<(u32, Vec<f32>)> {
+/// this process with the launch file's settings: (k, x^k, x̂⁰ where it has one).
+fn published_frames(task: usize) -> Vec<(u32, Vec<f32>, Option<Vec<f32>>)> {
     let data = repo_root().join("data");
     let spec = PromptSpec {
         source: PromptSource::Diffuser {
@@ -115,7 +117,11 @@ fn published_frames(task: usize) -> Vec<(u32, Vec<f32>)> {
         .generate(
             &request,
             &mut |frame| {
-                frames.push((frame.k, frame.values().to_vec()));
+                frames.push((
+                    frame.k,
+                    frame.values().to_vec(),
+                    frame.estimate().map(<[f32]>::to_vec),
+                ));
                 Ok(())
             },
             &mut prompt,
@@ -213,21 +219,35 @@ fn a_recorded_run_holds_every_denoise_step_and_every_rollout_step_as_published()
         let returns_plot =
             entity(&format!("episodes/returns/task{task:03}/env{env:02}")).scalars_on("episode");
         assert_eq!(returns_plot, vec![(episode as i64, vec![episode_return])]);
+        // One environment a task: the task's bar at the episode's end is its return.
+        let bar = entity(&pd_viewer::record::return_bar_path(task as usize));
+        let last = bar.latest_at("step", length as i64).unwrap();
+        assert_eq!(
+            last.instances.get("BarChart:values"),
+            Some(&1),
+            "one bar per task"
+        );
+        assert_eq!(bar.rows_on("step").len() as u64, length, "a bar per step");
     }
     assert_eq!(entity("episodes/log").rows.len(), TASKS.len());
 
-    // Denoising: one chain of N + 1 frames per task, the values pd-prompt published.
+    // Denoising: one chain of N + 1 frames per task, the values pd-prompt
+    // published, x^k's and x̂⁰'s, on denoise_step (N − k) and on step (−k).
     for task in TASKS {
         let prefix = format!("denoise_k/task{task:03}");
         let chains: Vec<&str> = recording.under(&prefix).map(|(p, _)| p).collect();
         assert_eq!(
-            chains.len(),
-            1,
-            "task {task}: one prompt request, one chain: {chains:?}"
+            chains,
+            vec![format!("denoise_k/task{task:03}/prompt0").as_str()],
+            "task {task}: one prompt request, one chain, named by the task"
         );
-        let chain = chains[0].trim_start_matches("denoise_k/");
+        let chain = format!("task{task:03}/prompt0");
         let frames = published_frames(task);
         assert_eq!(frames.len(), 101, "N = 100: N + 1 frames");
+        assert!(
+            frames.iter().all(|(k, _, e)| e.is_some() == (*k > 0)),
+            "x̂⁰ beside every x^k but the last"
+        );
         assert_eq!(
             entity(&format!("denoise_tokens/{chain}")).rows.len(),
             frames.len(),
@@ -237,6 +257,12 @@ fn a_recorded_run_holds_every_denoise_step_and_every_rollout_step_as_published()
         assert_eq!(
             ks.iter().map(|(t, k)| (*t, k[0])).collect::<Vec<_>>(),
             (0..=100).map(|t| (t, (100 - t) as f64)).collect::<Vec<_>>()
+        );
+        let on_step = entity(&format!("denoise_k/{chain}")).scalars_on("step");
+        assert_eq!(
+            on_step.iter().map(|(t, k)| (*t, k[0])).collect::<Vec<_>>(),
+            (0..=100).rev().map(|k| (-k, k as f64)).collect::<Vec<_>>(),
+            "on step, x^k is at −k"
         );
         let width = 20 + 6 + 1;
         let kind = |values: &[f32], range: std::ops::Range<usize>| -> Vec<f64> {
@@ -252,7 +278,7 @@ fn a_recorded_run_holds_every_denoise_step_and_every_rollout_step_as_published()
         ] {
             let recorded = entity(&format!("{root}/{chain}")).scalars_on("denoise_step");
             assert_eq!(recorded.len(), frames.len());
-            for ((step, values), (k, published)) in recorded.iter().zip(&frames) {
+            for ((step, values), (k, published, _)) in recorded.iter().zip(&frames) {
                 assert_eq!(*step, 100 - i64::from(*k));
                 assert_eq!(
                     values,
@@ -261,18 +287,29 @@ fn a_recorded_run_holds_every_denoise_step_and_every_rollout_step_as_published()
                 );
             }
         }
-        let poses = entity(&format!("denoise/{chain}/poses/bodies"));
-        assert_eq!(poses.rows.len(), frames.len());
-        assert_eq!(
-            poses
-                .rows
-                .last()
-                .unwrap()
-                .instances
-                .get("Points3D:positions"),
-            Some(&(5 * 7)),
-            "the prompt's 5 states, 7 bodies each"
-        );
+        let estimates = entity(&format!("denoise_reward/{chain}/x0")).scalars_on("denoise_step");
+        assert_eq!(estimates.len(), frames.len());
+        for ((_, values), (k, published, estimate)) in estimates.iter().zip(&frames) {
+            assert_eq!(
+                values,
+                &kind(estimate.as_ref().unwrap_or(published), 26..27),
+                "x̂⁰'s rewards at k = {k} (at k = 0, the prompt's)"
+            );
+        }
+        for column in ["xk", "x0"] {
+            let poses = entity(&format!("denoise/{chain}/{column}/bodies"));
+            assert_eq!(poses.rows.len(), frames.len());
+            assert_eq!(
+                poses
+                    .rows
+                    .last()
+                    .unwrap()
+                    .instances
+                    .get("Points3D:positions"),
+                Some(&(5 * 7)),
+                "{column}: the prompt's 5 states, 7 bodies each"
+            );
+        }
     }
 
     // `pd-viewer inspect` reads the same file back for a user.
@@ -493,5 +530,226 @@ fn training_curves_reach_the_recording_as_the_progress_lines_show_them() {
         !bad.exists() && !pd_viewer::Output::partial_path(&bad).exists(),
         "a refused recording leaves no file"
     );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Runs the repository's launch file `name` recording to `dir/NAME.rrd`:
+/// its report and the recording.
+fn record_launch_file(dir: &Path, name: &str) -> (Value, Recording) {
+    let rrd = dir.join(format!("{name}.rrd"));
+    let file = repo_root().join("launch").join(format!("{name}.toml"));
+    let report = launch(&file, &["--viewer-save", rrd.to_str().unwrap()]);
+    (report, Recording::read(&rrd).unwrap())
+}
+
+/// The steps a tab is looked at on: its first, middle and last.
+fn first_middle_last(first: i64, last: i64) -> [i64; 3] {
+    [first, first + (last - first) / 2, last]
+}
+
+/// What a person sees when the viewer opens `recording` on its default
+/// layout, checked from the recording alone: the time panel's timeline is
+/// `step`; every view has entities under its origin with data on `step`
+/// (or, for a note, static text), shown at the step the viewer opens on
+/// (the last); the Rollouts tab has a view per environment, following
+/// the robot where it travels, and the robot is within its ring at the
+/// first, middle and last step; a run with denoise frames has a pose view
+/// per task whose eye is the layout's and every pose of every step inside
+/// the box that eye frames; every hop the run reports has its series and
+/// its histogram, with as many samples as the report counts.
+fn check_layout(name: &str, recording: &Recording, report: &Value, denoising: bool) {
+    use pd_viewer::record::{PoseLayout, follow_path};
+    let summary = || recording.summary();
+    assert_eq!(
+        recording.blueprint_timeline().as_deref(),
+        Some(pd_viewer::blueprint::TIMELINE),
+        "{name}: the time panel opens on step"
+    );
+    let (first, last) = recording.range("step").unwrap();
+    let views = recording.blueprint_views();
+    assert!(!views.is_empty(), "{name}: no views in the blueprint");
+    for view in &views {
+        let origin = view.origin.trim_start_matches('/');
+        let under: Vec<(&str, &pd_viewer::recording::Entity)> = recording
+            .entities
+            .iter()
+            .filter(|(p, _)| *p == origin || p.starts_with(&format!("{origin}/")))
+            .map(|(p, e)| (p.as_str(), e))
+            .collect();
+        assert!(
+            !under.is_empty(),
+            "{name}: view '{}' ({}) shows nothing: no entity under {origin}\n{}",
+            view.name,
+            view.class,
+            summary()
+        );
+        if view.class == "TextDocument" {
+            assert!(
+                under.iter().any(|(_, e)| e
+                    .static_row
+                    .as_ref()
+                    .is_some_and(|r| r.strings.values().any(|t| !t[0].is_empty()))),
+                "{name}: note '{}' has no text",
+                view.name
+            );
+            continue;
+        }
+        assert!(
+            under
+                .iter()
+                .any(|(_, e)| e.rows_on("step").iter().any(|(t, _)| *t <= last)),
+            "{name}: view '{}' has no data on step under {origin}",
+            view.name
+        );
+    }
+    let named = |prefix: &str| -> Vec<&pd_viewer::recording::BlueprintView> {
+        views
+            .iter()
+            .filter(|v| v.name.starts_with(prefix))
+            .collect()
+    };
+
+    // Rollouts: each environment's view, following a travelling robot.
+    let results = report["report"]["results"].as_array().unwrap();
+    let envs: Vec<(u64, u64, u64)> = results
+        .iter()
+        .map(|r| {
+            (
+                r["env"].as_u64().unwrap(),
+                r["task"].as_u64().unwrap(),
+                r["length"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    for &(env, task, length) in &envs {
+        let label = pd_viewer::blueprint::env_label(env as usize, task as usize);
+        let view = named(&label)
+            .into_iter()
+            .find(|v| v.class == "3D")
+            .unwrap_or_else(|| panic!("{name}: no 3D view '{label}'"));
+        assert_eq!(view.origin, format!("/rollout/env{env:02}"));
+        let bodies = recording
+            .entity(&format!("rollout/env{env:02}/episode000/bodies"))
+            .unwrap();
+        let Some(tracking) = &view.tracking else {
+            // A robot that stays where it is (reach): the view frames the scene.
+            continue;
+        };
+        assert_eq!(tracking, &format!("/{}", follow_path(env as u32)));
+        let ring = recording.entity(tracking.trim_start_matches('/')).unwrap();
+        assert_eq!(ring.rows_on("step").len() as u64, length, "a ring a step");
+        for step in first_middle_last(1, length as i64) {
+            let points = &bodies.latest_at("step", step).unwrap().positions["Points3D:positions"];
+            let row = ring.latest_at("step", step).unwrap();
+            let strip = &row.instances["LineStrips3D:strips"];
+            assert_eq!(*strip, 1, "one ring");
+            let torso = points[0];
+            for p in points {
+                let d = ((p[0] - torso[0]).powi(2) + (p[1] - torso[1]).powi(2)).sqrt();
+                assert!(
+                    d < 1.2,
+                    "{name}: env {env} at step {step}: a body {d:.2} m from the torso the view follows"
+                );
+            }
+        }
+    }
+
+    // Denoising: a pose view per task, every pose in the box its eye frames.
+    let tasks = pd_viewer::record::distinct_tasks(
+        &envs.iter().map(|&(_, t, _)| t as usize).collect::<Vec<_>>(),
+    );
+    let pose_views: Vec<_> = views
+        .iter()
+        .filter(|v| v.class == "3D" && v.origin.starts_with("/denoise/"))
+        .collect();
+    if !denoising {
+        assert!(pose_views.is_empty(), "{name}: pose views without a chain");
+        assert!(
+            views.iter().any(|v| v.origin == "/notes/denoising"),
+            "{name}: the Denoising tab says there is no chain"
+        );
+    } else {
+        assert_eq!(
+            pose_views.len(),
+            tasks.len(),
+            "{name}: a pose view per task"
+        );
+        let layout = PoseLayout::for_suite(name_suite(name));
+        let [lo, hi] = layout.frame();
+        for view in pose_views {
+            assert_eq!(
+                view.eye,
+                Some(layout.eye()),
+                "{}: the layout's eye",
+                view.name
+            );
+            let origin = view.origin.trim_start_matches('/');
+            for column in ["xk", "x0"] {
+                let bodies = recording
+                    .entity(&format!("{origin}/prompt0/{column}/bodies"))
+                    .unwrap_or_else(|| panic!("{name}: no {origin}/prompt0/{column}/bodies"));
+                assert_eq!(bodies.rows_on("step").len(), 101, "a pose a step");
+                for step in first_middle_last(first, 0) {
+                    let points =
+                        &bodies.latest_at("step", step).unwrap().positions["Points3D:positions"];
+                    assert!(!points.is_empty());
+                    for p in points {
+                        assert!(
+                            (0..3).all(|i| p[i] >= lo[i] && p[i] <= hi[i]),
+                            "{name}: {origin} {column} at step {step}: {p:?} outside the framed box {lo:?} … {hi:?}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    // Latency: every hop the run reports, its series and its histogram.
+    let hops = report["latency"]["hops"].as_array().unwrap();
+    assert_eq!(
+        hops.len(),
+        pd_protocol::Hop::ALL.len(),
+        "{name}: every hop measured"
+    );
+    for hop in pd_protocol::Hop::ALL {
+        let reported = hops
+            .iter()
+            .find(|h| h["hop"] == hop.name())
+            .unwrap_or_else(|| panic!("{name}: the report has no {}", hop.name()));
+        let slug = pd_viewer::record::hop_slug(hop);
+        let series = recording
+            .entity(&format!("latency/{slug}"))
+            .unwrap_or_else(|| panic!("{name}: no latency/{slug}"));
+        assert_eq!(
+            series.rows_on("step").len() as u64,
+            reported["count"].as_u64().unwrap(),
+            "{name}: every {} sample the run reports is recorded",
+            hop.name()
+        );
+        assert!(
+            recording
+                .entity(&format!("latency_histogram/{slug}"))
+                .and_then(|h| h.latest_at("step", last))
+                .is_some(),
+            "{name}: the {} histogram at the last step",
+            hop.name()
+        );
+    }
+}
+
+fn name_suite(name: &str) -> pd_sim::Suite {
+    match name {
+        "demo" => pd_sim::Suite::CheetahVel,
+        other => other.parse().unwrap(),
+    }
+}
+
+#[test]
+fn the_demo_and_the_suite_launch_files_open_with_data_in_every_tab() {
+    let dir = tempdir("viewer-layout");
+    for (name, denoising) in [("demo", true), ("ant-dir", false), ("reach", true)] {
+        let (report, recording) = record_launch_file(&dir, name);
+        check_layout(name, &recording, &report, denoising);
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

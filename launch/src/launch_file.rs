@@ -583,6 +583,13 @@ impl LaunchPlan {
             "viewer" => {
                 flag("suite", self.suite.to_string());
                 flag("tasks", list(&mut self.tasks.iter().map(usize::to_string)));
+                // What the run will not publish: the viewer's layout says so in those tabs.
+                if !matches!(self.prompt.source, PromptSource::Diffuser { .. }) {
+                    args.push("--no-denoising".into());
+                }
+                if !self.telemetry.latency {
+                    args.push("--no-latency".into());
+                }
                 args.extend(self.viewer.iter().flatten().cloned());
             }
             "env" => {

@@ -25,6 +25,12 @@ pub enum ViewerError {
         "{path}: not a Rerun recording this build can read: {detail} (it reads what rerun 0.36 writes)"
     )]
     Decode { path: PathBuf, detail: String },
+    #[error("{path}: nothing is logged on the timeline '{timeline}' (it has: {known})")]
+    NoTimeline {
+        path: PathBuf,
+        timeline: String,
+        known: String,
+    },
     #[error(
         "the `rerun` command was not found ({detail}); it comes with the viewer that reads what this build writes: `pip install rerun-sdk==0.36.3`, or record to a file with `--save FILE.rrd`"
     )]

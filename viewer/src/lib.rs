@@ -7,7 +7,8 @@
 //!   holds up the hot path (every telemetry channel has safe overflow on).
 //! - [`record`]: the Rerun side. Turns each message into entities on the
 //!   `step`, `episode`, `denoise_step` and `time` timelines.
-//! - [`blueprint`]: the default layout a viewer opens with.
+//! - [`blueprint`]: the default layout a viewer opens with: Rollouts,
+//!   Denoising and Latency, each with data on open, all on the `step` timeline.
 //! - [`output`]: where the recording goes: an `.rrd` file, a spawned viewer,
 //!   a running viewer, or the web viewer.
 //! - [`recording`]: reading an `.rrd` file back (`pd-viewer inspect`, the tests).
@@ -49,7 +50,23 @@ pub struct ViewerConfig {
     pub suite: Suite,
     /// The task of each environment of the batch.
     pub tasks: Vec<usize>,
+    /// The prompt service publishes denoise frames (else the Denoising tab says it has none).
+    pub denoising: bool,
+    /// The run has latency samples on (else the Latency tab says how to get them).
+    pub latency: bool,
     pub output: Output,
+}
+
+impl ViewerConfig {
+    /// What the default layout needs to know of the run.
+    pub fn layout(&self) -> blueprint::RunLayout {
+        blueprint::RunLayout {
+            suite: self.suite,
+            tasks: self.tasks.clone(),
+            denoising: self.denoising,
+            latency: self.latency,
+        }
+    }
 }
 
 /// What a viewer saw and recorded.
@@ -75,10 +92,16 @@ pub fn run(config: &ViewerConfig) -> Result<ViewerReport> {
     let mut tap = Tap::new(&node, &config.run)?;
     let opened = config.output.open(
         config.run.as_str(),
-        Some(blueprint::default_blueprint(&config.tasks)),
+        Some(&blueprint::default_blueprint(&config.layout())),
     )?;
     let destination = opened.destination();
-    let mut recorder = Recorder::new(opened.stream().clone(), config.suite, &config.tasks)?;
+    let mut recorder = Recorder::new(
+        opened.stream().clone(),
+        config.suite,
+        &config.tasks,
+        config.denoising,
+        config.latency,
+    )?;
     let (queue, received) = crossbeam::channel::bounded::<Telemetry>(QUEUE_CAPACITY);
     let recording = std::thread::Builder::new()
         .name("pd-viewer-record".into())

@@ -42,6 +42,9 @@ enum Command {
         file: PathBuf,
         #[arg(long)]
         json: bool,
+        /// Print only the first and last time on this timeline (e.g. step), as `MIN MAX`.
+        #[arg(long, value_name = "TIMELINE", conflicts_with = "json")]
+        range: Option<String>,
     },
 }
 
@@ -56,6 +59,13 @@ struct Record {
     /// The task of each environment of the batch, e.g. 2,7,15.
     #[arg(long, value_delimiter = ',', required = true)]
     tasks: Vec<usize>,
+    /// The run publishes no denoise frames (its prompts are not a
+    /// diffuser's): the Denoising tab says so instead of showing empty views.
+    #[arg(long)]
+    no_denoising: bool,
+    /// The run has no latency samples: the Latency tab says how to get them.
+    #[arg(long)]
+    no_latency: bool,
     #[command(flatten)]
     output: OutputArgs,
 }
@@ -111,9 +121,20 @@ fn main() -> ExitCode {
 
 fn run(args: Args) -> Result<(), ViewerError> {
     match args.command {
-        Command::Inspect { file, json } => {
+        Command::Inspect { file, json, range } => {
             let recording = Recording::read(&file)?;
-            if json {
+            if let Some(timeline) = range {
+                match recording.range(&timeline) {
+                    Some((first, last)) => println!("{first} {last}"),
+                    None => {
+                        return Err(ViewerError::NoTimeline {
+                            known: recording.timelines().join(", "),
+                            path: file,
+                            timeline,
+                        });
+                    }
+                }
+            } else if json {
                 println!(
                     "{}",
                     serde_json::to_string(&recording).expect("a recording serialises")
@@ -139,6 +160,8 @@ fn run(args: Args) -> Result<(), ViewerError> {
                 run: RunId::new(&r.run)?,
                 suite: r.suite,
                 tasks: r.tasks,
+                denoising: !r.no_denoising,
+                latency: !r.no_latency,
                 output: r.output.output(),
             };
             let report = pd_viewer::run(&config)?;

@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use rerun::blueprint::Blueprint;
 use rerun::{RecordingStream, RecordingStreamBuilder};
 
+use crate::blueprint::Layout;
 use crate::{Result, ViewerError};
 
 /// The application id the recordings carry (the viewer groups by it).
@@ -44,14 +44,10 @@ impl Output {
         file.with_file_name(name)
     }
 
-    /// Opens a recording named `name` on this output, laid out by `blueprint`
+    /// Opens a recording named `name` on this output, laid out by `layout`
     /// (the viewer's own heuristics where none).
-    pub fn open(&self, name: &str, blueprint: Option<Blueprint>) -> Result<Opened> {
+    pub fn open(&self, name: &str, layout: Option<&Layout>) -> Result<Opened> {
         let builder = RecordingStreamBuilder::new(APPLICATION_ID).recording_name(name);
-        let builder = match blueprint {
-            Some(b) => builder.with_blueprint(b),
-            None => builder,
-        };
         let (stream, file, web) = match self {
             Output::Save(file) => {
                 if let Some(parent) = file.parent().filter(|p| !p.as_os_str().is_empty()) {
@@ -79,6 +75,9 @@ impl Output {
                 (stream, None, Some((pid, *web_port, *grpc_port)))
             }
         };
+        if let Some(layout) = layout {
+            layout.send(&stream, APPLICATION_ID)?;
+        }
         Ok(Opened {
             stream: Some(stream),
             file,
