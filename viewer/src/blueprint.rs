@@ -486,7 +486,7 @@ fn latency_tab(run: &RunLayout) -> Container {
         .iter()
         .map(|&hop| {
             let slug = record::hop_slug(hop);
-            vertical(vec![
+            horizontal(vec![
                 View::new(
                     "TimeSeries",
                     format!("{} (µs)", hop.name()),
@@ -506,7 +506,7 @@ fn latency_tab(run: &RunLayout) -> Container {
         })
         .collect();
     let mut grid = container(bpc::ContainerKind::Grid, cells);
-    grid.grid_columns = Some(4);
+    grid.grid_columns = Some(2);
     grid
 }
 

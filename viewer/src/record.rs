@@ -238,6 +238,9 @@ pub struct Recorder {
     rollout_steps: Vec<(u64, i64)>,
     /// The last step of [`Self::rollout_steps`]: where the histograms' last rows go.
     step: i64,
+    /// Latency samples received after the last rollout frame known to be
+    /// sent: their step is known once a later frame comes (or the run ends).
+    pending_latency: std::collections::VecDeque<LatencySample>,
     first_latency_ns: Option<u64>,
     histograms: BTreeMap<u8, Histogram>,
 }
@@ -332,6 +335,7 @@ impl Recorder {
             named_episodes: Default::default(),
             prompts: BTreeMap::new(),
             rollout_steps: Vec::new(),
+            pending_latency: Default::default(),
             step: 0,
             first_latency_ns: None,
             histograms: BTreeMap::new(),
@@ -349,12 +353,14 @@ impl Recorder {
         }
     }
 
-    /// Logs the histograms once more with every sample in them.
+    /// Logs the latency samples still waiting for their step, then the
+    /// histograms once more with every sample in them, at the last step.
     pub fn finish(&mut self) -> Result<()> {
+        self.flush_latency(true)?;
         self.stream.reset_time();
         let hops: Vec<u8> = self.histograms.keys().copied().collect();
         for hop in hops {
-            self.log_histogram(hop)?;
+            self.log_histogram(hop, self.step.max(0))?;
         }
         Ok(())
     }
@@ -446,7 +452,8 @@ impl Recorder {
         {
             self.rollout_steps.push((sent, i64::from(frame.step)));
         }
-        self.log_returns_per_task(task)
+        self.log_returns_per_task(task)?;
+        self.flush_latency(false)
     }
 
     /// Each task's bar: its environments' mean return so far, at x = the
@@ -672,10 +679,33 @@ impl Recorder {
     }
 
     fn latency(&mut self, sample: &LatencySample) -> Result<()> {
+        self.pending_latency.push_back(*sample);
+        self.flush_latency(false)
+    }
+
+    /// Logs the waiting latency samples whose step is known (a rollout
+    /// frame sent after them has come), or all of them.
+    fn flush_latency(&mut self, all: bool) -> Result<()> {
+        let known = self.rollout_steps.last().map_or(0, |&(sent, _)| sent);
+        while let Some(sample) = self.pending_latency.front().copied() {
+            if !all && sample.receive_ns >= known {
+                break;
+            }
+            self.pending_latency.pop_front();
+            self.log_latency(&sample)?;
+        }
+        Ok(())
+    }
+
+    fn log_latency(&mut self, sample: &LatencySample) -> Result<()> {
         let Ok(hop) = sample.hop() else { return Ok(()) };
         let first = *self.first_latency_ns.get_or_insert(sample.receive_ns);
         let micros = sample.latency_ns() as f64 / 1e3;
-        self.set_latency_time(sample.receive_ns, sample.receive_ns.saturating_sub(first));
+        self.stream.reset_time();
+        let step = self.step_at(sample.receive_ns);
+        self.stream.set_time_sequence("step", step);
+        self.stream
+            .set_duration_secs("time", sample.receive_ns.saturating_sub(first) as f64 / 1e9);
         self.stream.log(
             format!("latency/{}", hop_slug(hop)),
             &Scalars::new([micros]),
@@ -690,38 +720,42 @@ impl Recorder {
         histogram.counts[bin(micros)] += 1;
         histogram.since_logged += 1;
         if histogram.since_logged >= HISTOGRAM_EVERY {
-            self.log_histogram(hop as u8)?;
+            self.log_histogram(hop as u8, step)?;
         }
         Ok(())
     }
 
-    /// A latency sample's place on `step` (the step of the last rollout
-    /// frame sent before `receive_ns`; 0 before the first) and on `time`
-    /// (`since_first_ns`).
-    fn set_latency_time(&self, receive_ns: u64, since_first_ns: u64) {
+    /// The step under way at `receive_ns`: the last rollout frame's sent
+    /// before it, 0 before the first.
+    fn step_at(&self, receive_ns: u64) -> i64 {
         let before = self
             .rollout_steps
             .partition_point(|&(sent, _)| sent <= receive_ns);
-        let step = before.checked_sub(1).map_or(0, |i| self.rollout_steps[i].1);
-        self.stream.set_time_sequence("step", step);
-        self.stream
-            .set_duration_secs("time", since_first_ns as f64 / 1e9);
+        before.checked_sub(1).map_or(0, |i| self.rollout_steps[i].1)
     }
 
-    fn log_histogram(&mut self, hop: u8) -> Result<()> {
+    /// Logs `hop`'s histogram at `step` (and at the stream's `time`, where set),
+    /// from its first to its last bin with samples.
+    fn log_histogram(&mut self, hop: u8, step: i64) -> Result<()> {
         let (Ok(name), Some(histogram)) = (Hop::from_u8(hop), self.histograms.get_mut(&hop)) else {
             return Ok(());
         };
         histogram.since_logged = 0;
-        let counts: Vec<f64> = histogram.counts.iter().map(|&c| c as f64).collect();
-        // x = 10·log10(µs) of each bin's lower edge: 10 is 10 µs, 30 is 1 ms.
-        let positions: Vec<f64> = (0..counts.len())
-            .map(|i| 10.0 * bin_lower_edge(i).log10())
+        let used = |c: &&u64| **c > 0;
+        let first = histogram.counts.iter().position(|c| used(&c)).unwrap_or(0);
+        let last = histogram.counts.iter().rposition(|c| used(&c)).unwrap_or(0);
+        // One empty bin either side, so a single full bin still reads as a bar.
+        let bins = first.saturating_sub(1)..(last + 2).min(histogram.counts.len());
+        let counts: Vec<f64> = histogram.counts[bins.clone()]
+            .iter()
+            .map(|&c| c as f64)
             .collect();
+        // x = 10·log10(µs) of each bin's lower edge: 10 is 10 µs, 30 is 1 ms.
+        let positions: Vec<f64> = bins.map(|i| 10.0 * bin_lower_edge(i).log10()).collect();
         let chart = BarChart::new(counts)
             .with_abscissa(positions)
             .with_widths([0.9 * 10.0 / BINS_PER_DECADE as f32]);
-        self.stream.set_time_sequence("step", self.step.max(0));
+        self.stream.set_time_sequence("step", step);
         self.stream
             .log(format!("latency_histogram/{}", hop_slug(name)), &chart)?;
         Ok(())
