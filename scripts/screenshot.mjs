@@ -26,7 +26,8 @@ const WIDTH = 1600, HEIGHT = 1000;
 // The tabs' titles in the viewer's top bar at 1600 × 1000 (blueprint.rs TABS).
 const TABS = [["rollouts", 44], ["denoising", 134], ["latency", 219]];
 const LOAD_TIMEOUT_MS = Number(process.env.SCREENSHOT_LOAD_TIMEOUT_MS ?? 300000);
-const SETTLE_MS = Number(process.env.SCREENSHOT_SETTLE_MS ?? 6000);
+const SETTLE_MS = Number(process.env.SCREENSHOT_SETTLE_MS ?? 3000);
+const SETTLE_TIMEOUT_MS = Number(process.env.SCREENSHOT_SETTLE_TIMEOUT_MS ?? 120000);
 
 const browser = await chromium.launch({
   executablePath: "/usr/bin/chromium",
@@ -82,6 +83,34 @@ try {
     }
     throw new Error(`the viewer's time would not go to step ${t}`);
   };
+  // The viewer draws a tab's plots over several frames (a few a second on
+  // SwiftShader), and egui draws a frame only when something happens: the
+  // pointer is moved over the empty top bar before each shot, and a shot
+  // is taken once two in a row, SETTLE_MS apart, are the same picture.
+  let wiggle = 0;
+  const nudge = async () => {
+    wiggle = 1 - wiggle;
+    await page.mouse.move(800 + 4 * wiggle, 12);
+  };
+  const settledShot = async (path) => {
+    const began = Date.now();
+    await nudge();
+    let previous = await page.screenshot();
+    for (;;) {
+      await page.waitForTimeout(SETTLE_MS);
+      await nudge();
+      await page.waitForTimeout(500);
+      const shot = await page.screenshot();
+      if (shot.equals(previous)) break;
+      if (Date.now() - began > SETTLE_TIMEOUT_MS) {
+        console.error(`${path}: the picture still changed after ${SETTLE_TIMEOUT_MS / 1000} s; saved as it was`);
+        break;
+      }
+      previous = shot;
+    }
+    await page.screenshot({ path });
+    return ((Date.now() - began) / 1000).toFixed(0);
+  };
   const steps = {
     rollouts: max >= 1 ? [["first", 1], ["middle", Math.round(max / 2)]] : [],
     denoising: min < 0 ? [["first", min], ["middle", Math.round(min / 2)]] : [],
@@ -89,19 +118,16 @@ try {
   };
   for (const [tab, x] of TABS) {
     await page.mouse.click(x, 40);
-    await page.waitForTimeout(SETTLE_MS);
     if (frames) {
       for (const [name, t] of steps[tab]) {
         await setTime(t);
-        await page.waitForTimeout(SETTLE_MS);
-        await page.screenshot({ path: `${prefix}-${tab}-${name}.png` });
-        console.log(`${prefix}-${tab}-${name}.png: step ${t}`);
+        const took = await settledShot(`${prefix}-${tab}-${name}.png`);
+        console.log(`${prefix}-${tab}-${name}.png: step ${t} (settled in ${took} s)`);
       }
       await setTime(opened);
-      await page.waitForTimeout(SETTLE_MS);
     }
-    await page.screenshot({ path: `${prefix}-${tab}.png` });
-    console.log(`${prefix}-${tab}.png: step ${opened}, as opened`);
+    const took = await settledShot(`${prefix}-${tab}.png`);
+    console.log(`${prefix}-${tab}.png: step ${opened}, as opened (settled in ${took} s)`);
   }
 } finally {
   await browser.close();
