@@ -8,7 +8,7 @@ use std::sync::Arc;
 use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
 use crate::SimError;
-use crate::suite::Robot;
+use crate::robot::Robot;
 
 /// The folder the model files are read from.
 pub fn assets_dir() -> PathBuf {

@@ -16,7 +16,8 @@ use crate::assets::RobotModel;
 use crate::batch::BatchEnv;
 use crate::env::Env;
 use crate::physics::FRAME_SKIP;
-use crate::suite::{Robot, Suite};
+use crate::robot::Robot;
+use crate::suite::Suite;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchConfig {

@@ -12,7 +12,9 @@ use serde::{Deserialize, Serialize};
 use crate::assets::RobotModel;
 use crate::physics::{FRAME_SKIP, Physics};
 use crate::reward::{RewardTerms, reward};
-use crate::suite::{Robot, Suite, SuiteInfo, TaskParams};
+use crate::robot::Robot;
+use crate::suite::{Suite, SuiteInfo};
+use crate::task::TaskParams;
 use crate::{SimError, ant, cheetah, reach};
 
 /// Everything a caller needs to know about an environment before using it.

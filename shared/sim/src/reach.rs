@@ -4,7 +4,7 @@
 
 use crate::physics::{FRAME_SKIP, Physics};
 use crate::reward::RewardTerms;
-use crate::suite::BoxBounds;
+use crate::space::BoxBounds;
 
 /// Hand xyz, gripper gap, object position and quaternion padded to 14.
 pub const FRAME_LEN: usize = 18;

@@ -3,7 +3,7 @@
 
 use serde::Serialize;
 
-use crate::suite::TaskParams;
+use crate::task::TaskParams;
 
 /// The parts the reward is made of, so callers (and the conformance tests)
 /// can check each one.

@@ -8,7 +8,8 @@ use serde::Serialize;
 use crate::SimError;
 use crate::batch::BatchEnv;
 use crate::expert::reach_expert_action;
-use crate::suite::{Suite, TaskParams};
+use crate::suite::Suite;
+use crate::task::TaskParams;
 
 /// A policy that needs no training.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -10,6 +10,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::SimError;
+use crate::robot::Robot;
+use crate::space::{BoxBounds, UNBOUNDED, UNIT_ACTIONS, first};
+use crate::task::TaskParams;
 
 /// A benchmark suite: a family of tasks on one MuJoCo model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -21,50 +24,6 @@ pub enum Suite {
     /// The ant-dir tasks with the paper's out-of-distribution split.
     AntDirOod,
     Reach,
-}
-
-/// The MuJoCo model a suite runs on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Robot {
-    Cheetah,
-    Ant,
-    Sawyer,
-}
-
-impl Robot {
-    pub fn name(self) -> &'static str {
-        match self {
-            Robot::Cheetah => "cheetah",
-            Robot::Ant => "ant",
-            Robot::Sawyer => "sawyer",
-        }
-    }
-
-    /// The cosine of the torso's tilt from upright in state `qpos`: 1
-    /// upright, −1 on its back (the cheetah's pitch, rooty; for the ant, the
-    /// world z of its torso's z axis, 1 − 2(x² + y²) of its quaternion
-    /// (w, x, y, z); the arm does not tilt).
-    pub fn uprightness(self, qpos: &[f64]) -> f64 {
-        match self {
-            Robot::Cheetah => qpos[2].cos(),
-            Robot::Ant => 1.0 - 2.0 * (qpos[4] * qpos[4] + qpos[5] * qpos[5]),
-            Robot::Sawyer => 1.0,
-        }
-    }
-}
-
-/// What tells the tasks of a suite apart.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum TaskParams {
-    /// cheetah-dir: +1 runs forward, −1 backward.
-    Direction { dir: f64 },
-    /// cheetah-vel: the forward velocity to hold.
-    Velocity { goal_vel: f64 },
-    /// ant-dir: the heading to run along, radians.
-    Angle { theta: f64 },
-    /// reach: where the gripper must go, and where the (untouched) object stands.
-    Goal { goal: [f64; 3], object: [f64; 3] },
 }
 
 /// The static description of a suite.
@@ -88,51 +47,6 @@ pub struct SuiteInfo {
     /// The bounds of the actions: every actuator's control range.
     pub action_space: BoxBounds,
 }
-
-/// The per-dimension bounds of a Gymnasium `Box` space; an unbounded side
-/// is infinite (JSON: the strings `"-inf"` and `"inf"`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct BoxBounds {
-    #[serde(serialize_with = "bounds_as_json")]
-    pub low: &'static [f64],
-    #[serde(serialize_with = "bounds_as_json")]
-    pub high: &'static [f64],
-}
-
-/// Numbers, with the infinities as `"inf"` and `"-inf"`, which JSON has no
-/// number for (Python's `float()` and numpy read both forms).
-fn bounds_as_json<S: serde::Serializer>(bounds: &&[f64], s: S) -> Result<S::Ok, S::Error> {
-    use serde::ser::SerializeSeq;
-    let mut seq = s.serialize_seq(Some(bounds.len()))?;
-    for &b in bounds.iter() {
-        match b {
-            f64::INFINITY => seq.serialize_element("inf")?,
-            f64::NEG_INFINITY => seq.serialize_element("-inf")?,
-            _ => seq.serialize_element(&b)?,
-        }
-    }
-    seq.end()
-}
-
-/// Gymnasium's HalfCheetah and Ant observation spaces are unbounded.
-const UNBOUNDED: BoxBounds = BoxBounds {
-    low: &[f64::NEG_INFINITY; 27],
-    high: &[f64::INFINITY; 27],
-};
-
-/// The first `dim` dimensions of `bounds`.
-const fn first(bounds: BoxBounds, dim: usize) -> BoxBounds {
-    BoxBounds {
-        low: bounds.low.split_at(dim).0,
-        high: bounds.high.split_at(dim).0,
-    }
-}
-
-/// Every actuator of the three robots takes controls in [−1, 1].
-const UNIT_ACTIONS: BoxBounds = BoxBounds {
-    low: &[-1.0; 8],
-    high: &[1.0; 8],
-};
 
 const REACH_TRAIN: &[usize] = &[1, 2, 3, 4, 5, 7, 8, 10, 11, 12, 13, 14, 17, 18, 19];
 
