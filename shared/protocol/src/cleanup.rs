@@ -16,7 +16,9 @@
 //! to a process started at another time. A live run's files are never
 //! touched, whichever launch file it came from.
 
+use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use iceoryx2::prelude::Config;
 
@@ -62,6 +64,62 @@ pub fn remove_run_files(run_id: &RunId) -> Result<Vec<PathBuf>> {
         }
     }
     Ok(found)
+}
+
+/// iceoryx2 writes a service's static config with these permissions and makes
+/// it read-only once it is complete (`iceoryx2-cal`'s file static storage).
+const UNFINISHED_CONFIG_MODE: u32 = 0o600;
+
+/// Removes the service configs of `run_id` that their creator never finished
+/// and that are older than `older_than`: a process killed in the moment
+/// between creating a service's static config and completing it leaves the
+/// file behind, and every later `open_or_create` of that service waits
+/// iceoryx2's creation timeout and fails with `HangsInCreation`, for as long
+/// as the file stays. Returns what it removed.
+pub fn remove_unfinished_service_configs(
+    run_id: &RunId,
+    older_than: Duration,
+) -> Result<Vec<PathBuf>> {
+    let config = Config::default();
+    let dir = Path::new(&config.global.root_path().to_string())
+        .join(config.global.service.directory.to_string());
+    let prefix = run_id.file_prefix();
+    let suffix = config
+        .global
+        .service
+        .static_config_storage_suffix
+        .to_string();
+    let mut removed = Vec::new();
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Ok(removed);
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if !name.starts_with(&prefix) || !name.ends_with(&suffix) {
+            continue;
+        }
+        let Ok(metadata) = entry.metadata() else {
+            continue;
+        };
+        let age = metadata.modified().ok().and_then(|t| t.elapsed().ok());
+        if metadata.permissions().mode() & 0o777 != UNFINISHED_CONFIG_MODE
+            || age.is_none_or(|age| age < older_than)
+        {
+            continue;
+        }
+        match std::fs::remove_file(entry.path()) {
+            Ok(()) => removed.push(entry.path()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                return Err(ProtocolError::Iceoryx {
+                    service: run_id.to_string(),
+                    operation: "removing a service config its creator left unfinished",
+                    detail: format!("{}: {e}", entry.path().display()),
+                });
+            }
+        }
+    }
+    Ok(removed)
 }
 
 /// The claim's name after the run's prefix: `/dev/shm/pd_<run>_launcher`.

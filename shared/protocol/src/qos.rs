@@ -18,11 +18,13 @@
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
 use iceoryx2::service::builder::publish_subscribe::{
     PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
 };
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
+use crate::cleanup;
 use crate::error::{ProtocolError, Result};
 use crate::messages::{MAX_ENVS, Message};
 use crate::names::{Channel, RunId, iceoryx_service_name};
@@ -159,17 +161,45 @@ pub fn open_or_create<T: Message>(
 ) -> Result<PubSubService<T>> {
     let name = T::CHANNEL.service_name(run_id);
     let qos = T::CHANNEL.qos();
-    node.service_builder(&iceoryx_service_name(&name)?)
-        .publish_subscribe::<T>()
-        .subscriber_max_buffer_size(qos.subscriber_max_buffer_size)
-        .history_size(qos.history_size)
-        .max_publishers(qos.max_publishers)
-        .max_subscribers(qos.max_subscribers)
-        .max_nodes(qos.max_nodes)
-        .enable_safe_overflow(qos.enable_safe_overflow)
-        .subscriber_max_borrowed_samples(qos.subscriber_max_borrowed_samples)
-        .open_or_create()
+    let service_name = iceoryx_service_name(&name)?;
+    let open = || {
+        node.service_builder(&service_name)
+            .publish_subscribe::<T>()
+            .subscriber_max_buffer_size(qos.subscriber_max_buffer_size)
+            .history_size(qos.history_size)
+            .max_publishers(qos.max_publishers)
+            .max_subscribers(qos.max_subscribers)
+            .max_nodes(qos.max_nodes)
+            .enable_safe_overflow(qos.enable_safe_overflow)
+            .subscriber_max_borrowed_samples(qos.subscriber_max_borrowed_samples)
+            .open_or_create()
+    };
+    let hangs = PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+        PublishSubscribeOpenError::HangsInCreation,
+    );
+    retry_after_unfinished_creation(node, run_id, open, hangs)?
         .map_err(|e| open_error::<T>(&name, e))
+}
+
+/// Runs `open`; if it fails with `hangs` (a service whose config a killed
+/// creator left unfinished, see
+/// [`cleanup::remove_unfinished_service_configs`]), removes the run's
+/// unfinished configs older than iceoryx2's creation timeout (the open has
+/// just waited that long) and runs it once more.
+fn retry_after_unfinished_creation<R, E: PartialEq>(
+    node: &Node<ipc::Service>,
+    run_id: &RunId,
+    open: impl Fn() -> std::result::Result<R, E>,
+    hangs: E,
+) -> Result<std::result::Result<R, E>> {
+    match open() {
+        Err(e) if e == hangs => {
+            let timeout = node.config().global.creation_timeout;
+            let removed = cleanup::remove_unfinished_service_configs(run_id, timeout)?;
+            Ok(if removed.is_empty() { Err(e) } else { open() })
+        }
+        opened => Ok(opened),
+    }
 }
 
 /// Opens the wake-up event service of `channel`, creating it if needed.
@@ -180,22 +210,26 @@ pub fn open_or_create_wake_event(
 ) -> Result<EventService> {
     let name = channel.wake_event_name(run_id);
     let qos = channel.qos();
-    node.service_builder(&iceoryx_service_name(&name)?)
-        .event()
-        .max_notifiers(qos.max_publishers)
-        .max_listeners(qos.max_subscribers)
-        .max_nodes(qos.max_nodes)
-        .event_id_max_value(WAKE_EVENT_ID_MAX)
-        // Nobody acts on port life-cycle events here; a dead publisher is the
-        // launcher's to notice, and such events would only be spurious wake-ups.
-        .disable_notifier_created_event()
-        .disable_notifier_dropped_event()
-        .disable_notifier_dead_event()
-        .disable_deadline()
-        .open_or_create()
-        .map_err(|e| {
-            ProtocolError::iceoryx(&name, "opening or creating the wake-up event service", e)
-        })
+    let service_name = iceoryx_service_name(&name)?;
+    let open = || {
+        node.service_builder(&service_name)
+            .event()
+            .max_notifiers(qos.max_publishers)
+            .max_listeners(qos.max_subscribers)
+            .max_nodes(qos.max_nodes)
+            .event_id_max_value(WAKE_EVENT_ID_MAX)
+            // Nobody acts on port life-cycle events here; a dead publisher is the
+            // launcher's to notice, and such events would only be spurious wake-ups.
+            .disable_notifier_created_event()
+            .disable_notifier_dropped_event()
+            .disable_notifier_dead_event()
+            .disable_deadline()
+            .open_or_create()
+    };
+    let hangs = EventOpenOrCreateError::EventOpenError(EventOpenError::HangsInCreation);
+    retry_after_unfinished_creation(node, run_id, open, hangs)?.map_err(|e| {
+        ProtocolError::iceoryx(&name, "opening or creating the wake-up event service", e)
+    })
 }
 
 pub(crate) fn create_publisher<T: Message>(

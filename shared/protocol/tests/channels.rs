@@ -316,3 +316,56 @@ fn nothing_of_the_run_is_left_after_drop() {
     // ... and none once everything is dropped.
     run.assert_clean_after_drop();
 }
+
+/// A service config a killed creator left unfinished (written, never made
+/// read-only) no longer blocks the run: the next `Sender` of that channel
+/// removes it once it is older than iceoryx2's creation timeout and creates
+/// the service afresh, where iceoryx2 alone fails with `HangsInCreation`.
+#[test]
+fn a_service_config_left_unfinished_by_a_killed_creator_is_replaced() {
+    use std::os::unix::fs::PermissionsExt;
+    let run = TestRun::new("unfinished");
+    let node = create_node(&run.id, "creator").unwrap();
+    let configs = || -> Vec<(std::path::PathBuf, Vec<u8>)> {
+        run.leftovers()
+            .into_iter()
+            .filter(|p| p.to_string_lossy().ends_with(".service"))
+            .map(|p| {
+                let bytes = std::fs::read(&p).unwrap();
+                (p, bytes)
+            })
+            .collect()
+    };
+    let sender = Sender::<ActionBatch>::new(&node, &run.id).unwrap();
+    let written = configs();
+    assert_eq!(
+        written.len(),
+        2,
+        "the channel and its wake-up event: {written:?}"
+    );
+    drop(sender);
+    assert!(
+        configs().is_empty(),
+        "dropping the last port removes the configs"
+    );
+
+    // What a creator killed mid-creation leaves: the configs, owner
+    // read-write, a second old.
+    let old = std::time::SystemTime::now() - Duration::from_secs(5);
+    for (path, bytes) in &written {
+        std::fs::write(path, bytes).unwrap();
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        std::fs::File::options()
+            .write(true)
+            .open(path)
+            .unwrap()
+            .set_modified(old)
+            .unwrap();
+    }
+    let mut sender = Sender::<ActionBatch>::new(&node, &run.id).unwrap();
+    let receiver = Receiver::<ActionBatch>::new(&node, &run.id, WaitStrategy::Block).unwrap();
+    sender.send(&ActionBatch::zeroed()).unwrap();
+    assert!(receiver.receive(TIMEOUT).unwrap().is_some());
+    drop((sender, receiver, node));
+    run.assert_clean_after_drop();
+}
