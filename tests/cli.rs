@@ -938,7 +938,9 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
         "{}",
         stderr(&bad)
     );
-    for task in ["2", "7"] {
+    // Task 7 is tuned as Table 2's random initialisation: x⁰ and y from its
+    // random episodes, L_DT on its expert ones.
+    for (task, init) in [("2", "expert"), ("7", "random")] {
         let out = pd(&[
             "tune",
             "diffuser",
@@ -956,6 +958,8 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
             "smoke",
             "--data",
             &s(&fewshot),
+            "--init-quality",
+            init,
             "--out",
             &s(&tuned.join(format!("task{task:0>3}"))),
         ]);
@@ -973,6 +977,16 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
         tuned_config["start"].as_str(),
         Some(s(&pre).as_str()),
         "a tuned checkpoint names the diffuser it was tuned from"
+    );
+    let every = serde_json::json!(["expert", "medium", "random"]);
+    assert_eq!(
+        (
+            &config["scaling_qualities"],
+            &tuned_config["prompt_qualities"],
+            &tuned_config["scaling_qualities"]
+        ),
+        (&every, &serde_json::json!(["random"]), &every),
+        "the scaler is fitted on every quality and kept in tuning; the prompts are the initialisation's"
     );
     let bad = pd(&[
         "tune",
@@ -1062,6 +1076,12 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
         report["tasks"], own["tasks"],
         "β = 0 gives other prompts, so other returns"
     );
+    // Table 2's random initialisation: the condition from a random episode.
+    let random_init = eval_at(&["--init-quality", "random"]);
+    assert_ne!(
+        random_init["tasks"], own["tasks"],
+        "a random episode's y gives other prompts, so other returns"
+    );
     for (flags, expected) in [
         (["--temperature", "1.5"], "expected 0 ≤ β ≤ 1"),
         (["--temperature", "cold"], "'cold' is not a number"),
@@ -1098,6 +1118,20 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
     ]);
     assert!(
         stderr(&bad).contains("--temperature is for --method prompt-diffuser"),
+        "{}",
+        stderr(&bad)
+    );
+    let bad = pd(&[
+        "eval",
+        "--suite",
+        "cheetah-vel",
+        "--checkpoint",
+        &s(&plm),
+        "--init-quality",
+        "random",
+    ]);
+    assert!(
+        stderr(&bad).contains("--init-quality is for --method prompt-diffuser"),
         "{}",
         stderr(&bad)
     );

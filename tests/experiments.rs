@@ -279,6 +279,25 @@ fn every_smoke_experiment_scores_every_cell_and_the_report_holds_them() {
     ] {
         assert!(md.contains(needle), "REPORT.md lacks {needle:?}:\n{md}");
     }
+    // Table 2's diffusers were tuned on the initial prompt; a cell made before
+    // that (no `init_gives_prompts`) is named as such in the report.
+    let before_init = "were made before tuning drew x⁰ and y from the initial prompt";
+    assert!(!md.contains(before_init), "{md}");
+    let old_cell = std::fs::read_dir(out.join("table2/cheetah-vel"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| {
+            let v: Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+            v["init_gives_prompts"] == Value::Bool(true) && v["cell"]["init"] != v["cell"]["data"]
+        })
+        .expect("a Prompt Diffuser cell of Table 2 whose initialisation is not its data");
+    let mut v: Value = serde_json::from_slice(&std::fs::read(&old_cell).unwrap()).unwrap();
+    v.as_object_mut().unwrap().remove("init_gives_prompts");
+    std::fs::write(&old_cell, serde_json::to_vec(&v).unwrap()).unwrap();
+    let report = pd(&["report", out_arg]);
+    assert!(report.status.success(), "{}", text(&report));
+    let marked = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
+    assert!(marked.contains(&format!("1 of the 6 Prompt Diffuser cells whose initialisation differs from their tuning data {before_init}")), "{marked}");
     // The cells record L_DT's pull on the prompt, so the chain's gain is a number.
     let update = md
         .lines()
@@ -545,6 +564,7 @@ fn cells_made_from_other_checkpoints_are_stale() {
         eval_seconds: 1.0,
         checkpoints: first.clone(),
         guidance: None,
+        init_gives_prompts: false,
     };
     let path = config.result_path(&cell);
     std::fs::create_dir_all(path.parent().unwrap()).unwrap();
@@ -636,6 +656,7 @@ fn a_part_done_seed_is_left_out_of_the_summary() {
             eval_seconds: 1.0,
             checkpoints: None,
             guidance: None,
+            init_gives_prompts: true,
         }
     };
     let cells = [
@@ -720,6 +741,7 @@ fn write_tuning_cell(
         eval_seconds: 1.0,
         checkpoints: None,
         guidance: None,
+        init_gives_prompts: false,
     };
     let path = config.result_path(&cell);
     std::fs::create_dir_all(path.parent().unwrap()).unwrap();

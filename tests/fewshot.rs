@@ -174,3 +174,89 @@ fn readme_python_snippet_reads_a_dataset() {
     let printed = String::from_utf8_lossy(&out.stdout);
     assert!(printed.starts_with("cheetah-vel 2 expert -"), "{printed}");
 }
+
+/// Table 2 conditions the cheetah-vel diffuser on expert, medium and random
+/// episodes of the test tasks. A scaler fitted as `pd train diffuser` fits
+/// it, on the training tasks' episodes of every quality (collected here, 2
+/// per file), holds every one of those conditions inside [−1, 1]; the
+/// expert-only scaler of the first diffusers put the random ones far below.
+#[test]
+fn every_initialisations_condition_lies_inside_the_diffusers_scaler() {
+    use pd_model::FrozenPlm;
+    use pd_model::train_diffuser::{episode_tail_prompts, fit_scaling};
+    let suite = Suite::CheetahVel;
+    let train = common::tempdir("scaler-train");
+    let out = common::pd(&[
+        "collect",
+        "--suite",
+        "cheetah-vel",
+        "--tasks",
+        "train",
+        "--quality",
+        "expert,medium,random",
+        "--episodes",
+        "2",
+        "--threads",
+        "1",
+        "--out",
+        train.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let root = common::repo_root();
+    let plm = FrozenPlm::load(&root.join("data/checkpoints/cheetah-vel/prompt-dt"), suite).unwrap();
+    let load = |dir: &std::path::Path, tasks: &[usize], qualities: &[Quality]| -> Vec<Dataset> {
+        let mut found = Vec::new();
+        for &task in tasks {
+            for &quality in qualities {
+                let key = DatasetKey::new(suite, task, quality);
+                found.push(Dataset::load(&dataset_path(dir, key), Some(key)).unwrap());
+            }
+        }
+        found
+    };
+    let every = Quality::ALL;
+    let training = load(&train, &suite.train_tasks(), &every);
+    let scaler = |qualities: &[Quality]| {
+        let refs: Vec<&Dataset> = training
+            .iter()
+            .filter(|d| qualities.contains(&d.quality()))
+            .collect();
+        fit_scaling(&plm, &refs).unwrap()
+    };
+    let (all, expert_only) = (scaler(&every), scaler(&[Quality::Expert]));
+    let few_shot = root.join("data/fewshot");
+    let range = |scaling: &pd_model::prompt_diffuser::PromptScaling, quality| {
+        let data = load(&few_shot, &suite.test_tasks(), &[quality]);
+        let y = episode_tail_prompts(&plm, &data.iter().collect::<Vec<_>>())
+            .unwrap()
+            .y;
+        let y: Vec<f32> = scaling
+            .y
+            .normalise(&y)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        y.iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+                (lo.min(v), hi.max(v))
+            })
+    };
+    for quality in every {
+        let (lo, hi) = range(&all, quality);
+        assert!(
+            (-1.0..=1.0).contains(&lo) && (-1.0..=1.0).contains(&hi),
+            "{quality} conditions span {lo:.3}..{hi:.3} of the scaler"
+        );
+    }
+    let (lo, _) = range(&expert_only, Quality::Random);
+    assert!(
+        lo < -2.0,
+        "an expert-only scaler puts random conditions at {lo:.3}"
+    );
+}

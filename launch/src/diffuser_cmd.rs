@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use pd_data::{Dataset, DatasetKey, Quality, dataset_path};
 use pd_model::{
-    DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance,
-    NoiseSchedule, Scale, Stage, load_expert_data, read_diffuser_config, run_diffuser_training,
+    DiffuserData, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind,
+    Guidance, NoiseSchedule, Scale, Stage, load_data, load_expert_data, read_diffuser_config,
+    run_diffuser_training,
 };
 use pd_sim::Suite;
 
@@ -75,6 +76,13 @@ pub struct TrainDiffuserArgs {
     /// cosine, or the --from checkpoint's.
     #[arg(long)]
     schedule: Option<NoiseSchedule>,
+    /// The qualities of the training tasks' data a fresh diffuser's prompt
+    /// scaler is fitted on: every quality whose episodes may later give its
+    /// condition (Table 2 initialises tuning from medium and random
+    /// episodes), so that no condition falls outside [−1, 1]. Each must be
+    /// under --data (`pd collect --quality expert,medium,random`).
+    #[arg(long, value_delimiter = ',', default_value = "expert,medium,random")]
+    scaling_quality: Vec<Quality>,
 }
 
 #[derive(Args)]
@@ -93,9 +101,16 @@ pub struct TuneDiffuserArgs {
     /// Data root of the few-shot data, <suite>/task<III>-<quality>.safetensors.
     #[arg(long, default_value = "data/fewshot")]
     data: PathBuf,
-    /// Quality of the few-shot data: expert, medium or random.
+    /// Quality of the few-shot data whose segments L_DT is taken on:
+    /// expert, medium or random.
     #[arg(long, default_value = "expert")]
     quality: Quality,
+    /// Quality of the initial prompt τ*_initial (Algorithm 1): the task's
+    /// episodes whose tails give x⁰ and the condition y in tuning, and y
+    /// when the tuned diffuser is sampled (`pd eval --init-quality`).
+    /// Default: --quality.
+    #[arg(long)]
+    init_quality: Option<Quality>,
 }
 
 /// The run's settings from the shared arguments, `default_guidance` where none is given.
@@ -216,9 +231,22 @@ pub fn train_diffuser(args: &TrainDiffuserArgs) -> Result<(), CliError> {
         (None, None) => NoiseSchedule::Cosine,
     };
     let plm = FrozenPlm::load(&args.run.plm, suite)?;
-    let datasets = load_expert_data(&args.data, suite, &parse_tasks(suite, &args.tasks)?)?;
+    let tasks = parse_tasks(suite, &args.tasks)?;
+    let datasets = load_expert_data(&args.data, suite, &tasks)?;
     let refs: Vec<&Dataset> = datasets.iter().collect();
-    let mut trainer = DiffuserTrainer::new(&config, &plm, &refs, None, args.from.as_deref())?;
+    // The scaler is fitted only for a fresh model; one --from keeps its own.
+    let mut scaling_data = Vec::new();
+    if args.from.is_none() {
+        for &quality in &args.scaling_quality {
+            scaling_data.extend(load_data(&args.data, suite, &tasks, quality)?);
+        }
+    }
+    let scaling: Vec<&Dataset> = scaling_data.iter().collect();
+    let data = DiffuserData {
+        scaling: &scaling,
+        ..DiffuserData::all(&refs)
+    };
+    let mut trainer = DiffuserTrainer::new(&config, &plm, data, None, args.from.as_deref())?;
     train(
         &mut trainer,
         &config,
@@ -234,16 +262,28 @@ pub fn tune_diffuser(args: &TuneDiffuserArgs) -> Result<(), CliError> {
     (config.generator, config.schedule) = (start.generator, start.schedule);
     let plm = FrozenPlm::load(&args.run.plm, suite)?;
     suite.task(args.task)?;
-    let key = DatasetKey::new(suite, args.task, args.quality);
-    let full = Dataset::load(&dataset_path(&args.data, key), Some(key))?;
-    let dataset = match args.shots {
-        Some(0) => return Err(CliError::Zero { what: "--shots" }),
-        Some(n) => full.first_episodes(n)?,
-        None => full,
+    let few_shot = |quality: Quality| -> Result<Dataset, CliError> {
+        let key = DatasetKey::new(suite, args.task, quality);
+        let full = Dataset::load(&dataset_path(&args.data, key), Some(key))?;
+        Ok(match args.shots {
+            Some(0) => return Err(CliError::Zero { what: "--shots" }),
+            Some(n) => full.first_episodes(n)?,
+            None => full,
+        })
     };
-    let refs = [&dataset];
+    let history = few_shot(args.quality)?;
+    let init = match args.init_quality {
+        Some(quality) if quality != args.quality => Some(few_shot(quality)?),
+        _ => None,
+    };
+    let (history, prompts) = ([&history], [init.as_ref().unwrap_or(&history)]);
+    let data = DiffuserData {
+        history: &history,
+        prompts: &prompts,
+        scaling: &[],
+    };
     let mut trainer =
-        DiffuserTrainer::new(&config, &plm, &refs, Some(args.task), Some(&args.diffuser))?;
+        DiffuserTrainer::new(&config, &plm, data, Some(args.task), Some(&args.diffuser))?;
     train(
         &mut trainer,
         &config,

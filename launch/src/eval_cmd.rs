@@ -37,6 +37,11 @@ pub struct EvalArgs {
     /// target-return (zero-shot: y from the target return alone).
     #[arg(long, default_value = "few-shot")]
     condition: Condition,
+    /// prompt-diffuser, few-shot: the quality of the episode y comes from,
+    /// the initial prompt τ*_initial (Table 2): expert, medium or random.
+    /// Default: expert.
+    #[arg(long)]
+    init_quality: Option<Quality>,
     /// prompt-diffuser: the reverse chain's temperature β, 0 ≤ β ≤ 1 (0:
     /// deterministic given the starting noise; 1: plain DDPM). Default: the
     /// one each diffuser was tuned with (its config.json).
@@ -77,10 +82,15 @@ pub fn eval(args: &EvalArgs) -> Result<(), CliError> {
     let suite: Suite = args.suite.parse()?;
     let (checkpoint, _) = pd_model::load_checkpoint(&args.checkpoint, suite)?;
     check_method(&checkpoint, args)?;
-    let quality = if args.method == EvalMethod::PromptDtRandom {
-        Quality::Random
-    } else {
-        Quality::Expert
+    let quality = match (args.method, args.init_quality) {
+        (EvalMethod::PromptDiffuser, init) => init.unwrap_or(Quality::Expert),
+        (_, Some(_)) => {
+            return Err(CliError::Usage(
+                "--init-quality is for --method prompt-diffuser".into(),
+            ));
+        }
+        (EvalMethod::PromptDtRandom, None) => Quality::Random,
+        (_, None) => Quality::Expert,
     };
     let source = match (&args.diffuser, args.method) {
         (Some(dir), EvalMethod::PromptDiffuser) => PromptSource::Diffuser {

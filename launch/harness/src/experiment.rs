@@ -15,14 +15,14 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use pd_data::{Dataset, DatasetKey, PROMPT_LEN, Quality, dataset_path};
+use pd_data::{Dataset, DatasetKey, PROMPT_LEN, Quality, SuiteManifest, dataset_path};
 use pd_model::baselines::{
     TuneReport, TuneSettings, adaptor, first_and_final, parameter_count, prompt_dt_ft,
     prompt_tuning_dt, soft_prompt,
 };
 use pd_model::{
-    DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm, GeneratorKind,
-    Guidance, Scale, Stage, read_dt_config, run_diffuser_training, with_prompt_len,
+    DiffuserData, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, DtTrainConfig, FrozenPlm,
+    GeneratorKind, Guidance, Scale, Stage, read_dt_config, run_diffuser_training, with_prompt_len,
 };
 use pd_policy::{BackendKind, BackendSpec};
 use pd_prompt::{Condition, PromptSource, PromptSpec};
@@ -459,6 +459,12 @@ pub struct CellResult {
     /// other methods, and in cells made before it was recorded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guidance: Option<GuidanceSummary>,
+    /// A tuned diffuser's x⁰ and y came from the initial prompt's episodes
+    /// (Algorithm 1's τ*_initial); false in cells made before, whose
+    /// diffusers were tuned on the tuning data's own prompts and only
+    /// sampled at the initialisation's y.
+    #[serde(default)]
+    pub init_gives_prompts: bool,
 }
 
 /// What a diffuser's guided updates did over its tuning steps
@@ -778,6 +784,26 @@ impl ExperimentConfig {
             let datasets = pd_model::load_expert_data(root, suite, &tasks).map_err(model_err)?;
             let plm = FrozenPlm::load(plm_dir, suite).map_err(model_err)?;
             let refs: Vec<&Dataset> = datasets.iter().collect();
+            // Every quality of the suite's few-shot data (Table 2 conditions on each), so
+            // that no condition falls outside the scaler's range.
+            let manifest =
+                SuiteManifest::load(&self.data, suite).map_err(|e| model_err(e.into()))?;
+            let few_shot_qualities = Quality::ALL.into_iter().filter(|&q| {
+                suite
+                    .test_tasks()
+                    .iter()
+                    .all(|&t| manifest.entry(t, q).is_some())
+            });
+            let mut scaling_data = Vec::new();
+            for quality in few_shot_qualities {
+                scaling_data
+                    .extend(pd_model::load_data(root, suite, &tasks, quality).map_err(model_err)?);
+            }
+            let scaling: Vec<&Dataset> = scaling_data.iter().collect();
+            let data = DiffuserData {
+                scaling: &scaling,
+                ..DiffuserData::all(&refs)
+            };
             let config = DiffuserTrainConfig {
                 generator: kind,
                 ..DiffuserTrainConfig::new(
@@ -790,7 +816,7 @@ impl ExperimentConfig {
                 )
             };
             let mut trainer =
-                DiffuserTrainer::new(&config, &plm, &refs, None, None).map_err(model_err)?;
+                DiffuserTrainer::new(&config, &plm, data, None, None).map_err(model_err)?;
             let report_every = (config.steps / 20).max(1);
             run_diffuser_training(
                 &mut trainer,
@@ -873,6 +899,7 @@ impl ExperimentConfig {
             eval_seconds: started.elapsed().as_secs_f64(),
             checkpoints: models.digest.clone(),
             guidance,
+            init_gives_prompts: cell.method == Method::PromptDiffuser && !cell.zero_shot,
         };
         let path = self.result_path(cell);
         let mut json = serde_json::to_vec_pretty(&result).expect("plain data serialises");
@@ -1063,8 +1090,15 @@ impl ExperimentConfig {
             ),
             Method::PromptDiffuser => {
                 let frozen = FrozenPlm::load(&plm, cell.suite).map_err(model_err)?;
-                let data = few_shot()?;
-                let refs = [&data];
+                // Algorithm 1's tuning: x⁰ and y from the initial prompt τ*_initial, L_DT
+                // on the tuning data's segments; sampled later at τ*_initial's y too.
+                let (history, initial) = (few_shot()?, init()?);
+                let (history, prompts) = ([&history], [&initial]);
+                let data = DiffuserData {
+                    history: &history,
+                    prompts: &prompts,
+                    scaling: &[],
+                };
                 let mut config = DiffuserTrainConfig {
                     generator: cell.generator,
                     ..DiffuserTrainConfig::new(
@@ -1079,7 +1113,7 @@ impl ExperimentConfig {
                 (config.steps, config.batch_size) = (tune_steps, budget.batch_size);
                 let start = self.generator_for(cell, models, &plm, note)?;
                 let mut trainer =
-                    DiffuserTrainer::new(&config, &frozen, &refs, Some(cell.task), Some(&start))
+                    DiffuserTrainer::new(&config, &frozen, data, Some(cell.task), Some(&start))
                         .map_err(model_err)?;
                 let (mut losses, mut steps) = (Vec::new(), Vec::new());
                 let checkpoint =

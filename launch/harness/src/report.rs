@@ -44,6 +44,7 @@ const TABLE1_SUITE: Template = template!("table1-suite.md");
 const PROBE: Template = template!("probe.md");
 const TABLE2: Template = template!("table2.md");
 const TABLE2_CLAIM: Template = template!("table2-claim.md");
+const TABLE2_BEFORE_INIT: Template = template!("table2-before-init.md");
 const GUIDANCE: Template = template!("guidance.md");
 const GUIDANCE_SHARES: Template = template!("guidance-shares.md");
 const GUIDANCE_PLOT: Template = template!("guidance-plot.md");
@@ -850,6 +851,19 @@ fn table2(md: &mut String, cells: &[&CellResult]) -> Result<(), HarnessError> {
         TABLE2,
         &[("budget", &budget(cells)?), ("table", &table)],
     )?;
+    let diffuser_cells = || {
+        cells
+            .iter()
+            .filter(|c| c.cell.method == Method::PromptDiffuser && c.cell.init != c.cell.data)
+    };
+    let before = diffuser_cells().filter(|c| !c.init_gives_prompts).count();
+    if before > 0 {
+        paragraph(
+            md,
+            TABLE2_BEFORE_INIT,
+            &[("before", &before), ("of", &diffuser_cells().count())],
+        )?;
+    }
     let spread = |m: Method| -> Option<f64> {
         let v: Vec<f64> = Quality::ALL
             .iter()

@@ -254,7 +254,8 @@ fn a_task_without_a_tuned_diffuser_is_named_with_the_command_that_makes_one() {
 #[test]
 fn a_vae_checkpoint_answers_with_one_frame_and_its_generator_id() {
     use pd_model::{
-        DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Scale, Stage,
+        DiffuserData, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance,
+        Scale, Stage,
     };
     use pd_sim::Suite;
     let plm_dir = data("checkpoints/cheetah-vel/prompt-dt");
@@ -274,7 +275,8 @@ fn a_vae_checkpoint_answers_with_one_frame_and_its_generator_id() {
             0,
         )
     };
-    let mut trainer = DiffuserTrainer::new(&config, &plm, &datasets, None, None).unwrap();
+    let mut trainer =
+        DiffuserTrainer::new(&config, &plm, DiffuserData::all(&datasets), None, None).unwrap();
     trainer.step().unwrap();
     let out = std::env::temp_dir().join(format!("pd-prompt-vae-{}", std::process::id()));
     trainer

@@ -26,8 +26,8 @@ use candle_nn::{VarBuilder, VarMap};
 use pd_data::Dataset;
 use pd_model::prompt_diffuser::gaussian;
 use pd_model::{
-    DiffuserConfig, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Guidance, PromptDiffuser,
-    Scale, Stage,
+    DiffuserConfig, DiffuserData, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Guidance,
+    PromptDiffuser, Scale, Stage,
 };
 use pd_sim::Suite;
 use rand::SeedableRng;
@@ -162,7 +162,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let step_time = |guidance: Guidance| -> Result<f64, pd_model::ModelError> {
         let config = DiffuserTrainConfig::new(suite, Stage::Tune, Scale::Cpu, guidance, 1.0, 0);
         assert_eq!(config.batch_size, 32);
-        let mut trainer = DiffuserTrainer::new(&config, &plm, &datasets, Some(2), None)?;
+        let mut trainer =
+            DiffuserTrainer::new(&config, &plm, DiffuserData::all(&datasets), Some(2), None)?;
         assert_eq!(trainer.diffuser().config().steps, 100);
         Ok(median_seconds(9, || {
             trainer.step().expect("a tuning step");

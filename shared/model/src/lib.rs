@@ -49,8 +49,9 @@ pub use prompt_dt::{
     Adaptor, EncodedPrompt, Mode, PromptDt, PromptDtConfig, Tokens, tokens_from_segments,
 };
 pub use train_diffuser::{
-    DIFFUSER_VERSION, DiffuserCheckpoint, DiffuserEvent, DiffuserProgress, DiffuserTrainConfig,
-    DiffuserTrainer, Stage, StepLog, load_diffuser, read_diffuser_config, run_diffuser_training,
+    DIFFUSER_VERSION, DiffuserCheckpoint, DiffuserData, DiffuserEvent, DiffuserProgress,
+    DiffuserTrainConfig, DiffuserTrainer, Stage, StepLog, load_diffuser, read_diffuser_config,
+    run_diffuser_training,
 };
 pub use train_dt::{
     CODE_VERSION, DtCheckpoint, DtData, DtEvent, DtTrainConfig, DtTrainer, Scale,

@@ -18,7 +18,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{ParamsAdamW, VarMap};
-use pd_data::{Dataset, SegmentConfig, SegmentSampler, Segments};
+use pd_data::{Dataset, Quality, SegmentConfig, SegmentSampler, Segments};
 use pd_sim::Suite;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -30,7 +30,7 @@ use crate::frozen_plm::FrozenPlm;
 use crate::generator::PromptGenerator;
 use crate::guided_update::{Guidance, GuidanceStats, GuidedUpdate};
 use crate::prompt_diffuser::GeneratorKind;
-use crate::prompt_diffuser::{DiffuserConfig, MinMax, NoiseSchedule, PromptScaling};
+use crate::prompt_diffuser::{DiffuserConfig, MinMax, NoiseSchedule, PromptBatch, PromptScaling};
 use crate::prompt_dt::{Mode, tokens_from_segments};
 use crate::prompt_vae::vae_config;
 use crate::seeded_init::seeded_var_builder;
@@ -136,9 +136,29 @@ pub struct DiffuserCheckpoint {
     /// Checkpoints made before it was recorded read as none.
     #[serde(default)]
     pub start: Option<PathBuf>,
+    /// The qualities of the episodes x⁰ and y were drawn from (in tuning,
+    /// the initial trajectory's).
+    #[serde(default)]
+    pub prompt_qualities: Vec<Quality>,
+    /// The qualities the prompt scaler was fitted on (kept from the start
+    /// checkpoint when there is one); empty in checkpoints made before it
+    /// was recorded, whose scalers were fitted on expert data.
+    #[serde(default)]
+    pub scaling_qualities: Vec<Quality>,
     /// The mean losses of the run's last report.
     pub final_dm_loss: Option<f64>,
     pub final_dt_loss: Option<f64>,
+}
+
+/// The distinct qualities of `datasets`, in their order.
+fn qualities_of(datasets: &[&Dataset]) -> Vec<Quality> {
+    let mut found = Vec::new();
+    for quality in datasets.iter().map(|d| d.quality()) {
+        if !found.contains(&quality) {
+            found.push(quality);
+        }
+    }
+    found
 }
 
 /// One optimisation step's numbers.
@@ -149,16 +169,51 @@ pub struct StepLog {
     pub guidance: GuidanceStats,
 }
 
-/// The per-feature ranges of every episode tail (the prompts Prompt-DT
-/// sees) in `datasets`.
-pub fn fit_scaling(plm: &FrozenPlm, datasets: &[&Dataset]) -> Result<PromptScaling, ModelError> {
+/// What a diffuser run learns from, task by task.
+#[derive(Clone, Copy)]
+pub struct DiffuserData<'a> {
+    /// The history segments L_DT scores the sampled prompts on.
+    pub history: &'a [&'a Dataset],
+    /// The episodes whose tails give x⁰ (L_DM's target) and the condition y
+    /// (of L_DM and of L_DT's reverse chain): in tuning, the initial
+    /// trajectory τ*_initial of Algorithm 1.
+    pub prompts: &'a [&'a Dataset],
+    /// A fresh model's scaler is fitted on these episodes' tails: every
+    /// quality whose condition the diffuser will be given, so that none
+    /// lies outside [−1, 1]. Not read when the run starts from a checkpoint,
+    /// whose scaler it keeps.
+    pub scaling: &'a [&'a Dataset],
+}
+
+impl<'a> DiffuserData<'a> {
+    /// History, prompts and scaler all from `datasets`.
+    pub fn all(datasets: &'a [&'a Dataset]) -> DiffuserData<'a> {
+        DiffuserData {
+            history: datasets,
+            prompts: datasets,
+            scaling: datasets,
+        }
+    }
+}
+
+/// Every episode tail of `datasets` (the prompt Prompt-DT sees of each
+/// episode) as the diffuser's raw x⁰ and y, one row per episode.
+pub fn episode_tail_prompts(
+    plm: &FrozenPlm,
+    datasets: &[&Dataset],
+) -> Result<PromptBatch, ModelError> {
     let config = plm.checkpoint.segments;
     let tails: Vec<Segments> = datasets
         .iter()
         .flat_map(|d| d.episodes())
         .map(|e| Segments::prompt(&e, &plm.checkpoint.state_stats, &config))
         .collect::<Result<_, _>>()?;
-    let batch = plm.raw_prompts(&Segments::concat(&tails.iter().collect::<Vec<_>>()))?;
+    plm.raw_prompts(&Segments::concat(&tails.iter().collect::<Vec<_>>()))
+}
+
+/// The per-feature ranges of every episode tail in `datasets`.
+pub fn fit_scaling(plm: &FrozenPlm, datasets: &[&Dataset]) -> Result<PromptScaling, ModelError> {
+    let batch = episode_tail_prompts(plm, datasets)?;
     let rows = |t: &Tensor| -> Result<(Vec<f32>, usize), ModelError> {
         Ok((t.flatten_all()?.to_vec1()?, t.dim(2)?))
     };
@@ -179,6 +234,8 @@ pub struct DiffuserTrainer<'a> {
     diffuser: PromptGenerator,
     varmap: VarMap,
     scaling: PromptScaling,
+    prompt_qualities: Vec<Quality>,
+    scaling_qualities: Vec<Quality>,
     /// The trained variables and their names, in name order (as the update holds them).
     vars: Vec<Var>,
     names: Vec<String>,
@@ -237,20 +294,24 @@ impl RunState for StoppedRun {
 }
 
 impl<'a> DiffuserTrainer<'a> {
-    /// A trainer on `datasets` (history and prompts), fine-tuning one `task`
-    /// or pre-training on all; `start` is a checkpoint to continue from
-    /// (its weights and scaling), or a fresh model scaled to the data.
+    /// A trainer on `data`, fine-tuning one `task` or pre-training on all;
+    /// `start` is a checkpoint to continue from (its weights and scaling),
+    /// or a fresh model scaled to `data.scaling`.
     pub fn new(
         config: &DiffuserTrainConfig,
         plm: &'a FrozenPlm,
-        datasets: &'a [&'a Dataset],
+        data: DiffuserData<'a>,
         task: Option<usize>,
         start: Option<&Path>,
     ) -> Result<DiffuserTrainer<'a>, ModelError> {
         pd_numerics::heap::keep_tensors_on_the_heap();
         let segments: SegmentConfig = plm.checkpoint.segments;
-        let sampler =
-            SegmentSampler::new(segments, &plm.checkpoint.state_stats, datasets, datasets)?;
+        let sampler = SegmentSampler::new(
+            segments,
+            &plm.checkpoint.state_stats,
+            data.history,
+            data.prompts,
+        )?;
         let info = config.suite.info();
         let mut varmap = VarMap::new();
         let diffusion = DiffuserConfig {
@@ -262,7 +323,7 @@ impl<'a> DiffuserTrainer<'a> {
             GeneratorKind::Diffusion => diffusion,
             GeneratorKind::Vae => vae_config(&diffusion),
         };
-        let (diffuser, scaling) = match start {
+        let (diffuser, scaling, scaling_qualities) = match start {
             Some(dir) => {
                 let checkpoint = read_diffuser_config(dir, config.suite)?;
                 if checkpoint.model.generator != config.generator {
@@ -297,11 +358,13 @@ impl<'a> DiffuserTrainer<'a> {
                         PromptGenerator::new(checkpoint.model.clone(), vb)
                     })?,
                     checkpoint.scaling,
+                    checkpoint.scaling_qualities,
                 )
             }
             None => (
                 PromptGenerator::new(model_config, seeded_var_builder(&varmap, config.seed))?,
-                fit_scaling(plm, datasets)?,
+                fit_scaling(plm, data.scaling)?,
+                qualities_of(data.scaling),
             ),
         };
         let params = ParamsAdamW {
@@ -329,6 +392,8 @@ impl<'a> DiffuserTrainer<'a> {
             diffuser,
             varmap,
             scaling,
+            prompt_qualities: qualities_of(data.prompts),
+            scaling_qualities,
             vars,
             names,
             update,
@@ -438,6 +503,8 @@ impl<'a> DiffuserTrainer<'a> {
             tasks: self.tasks(),
             data_root: data_root.to_path_buf(),
             start: self.start.clone(),
+            prompt_qualities: self.prompt_qualities.clone(),
+            scaling_qualities: self.scaling_qualities.clone(),
             final_dm_loss,
             final_dt_loss,
         };

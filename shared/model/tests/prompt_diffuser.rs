@@ -17,9 +17,9 @@ use pd_model::seeded_init::seeded_var_builder;
 use pd_model::stopped_run::STOPPED_RUN_FILE;
 use pd_model::train_diffuser::fit_scaling;
 use pd_model::{
-    DiffuserConfig, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, Guidance,
-    MinMax, Mode, ModelError, PromptDiffuser, Scale, Schedule, Stage, merge, run_diffuser_training,
-    tokens_from_segments,
+    DiffuserConfig, DiffuserData, DiffuserEvent, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm,
+    Guidance, MinMax, Mode, ModelError, PromptDiffuser, Scale, Schedule, Stage, merge,
+    run_diffuser_training, tokens_from_segments,
 };
 use pd_sim::Suite;
 use rand::SeedableRng;
@@ -326,7 +326,8 @@ fn tuning_leaves_the_plm_bit_identical() {
             0,
         )
     };
-    let mut trainer = DiffuserTrainer::new(&config, &plm, &datasets, Some(2), None).unwrap();
+    let mut trainer =
+        DiffuserTrainer::new(&config, &plm, DiffuserData::all(&datasets), Some(2), None).unwrap();
     let dm_loss = |t: &DiffuserTrainer| {
         t.diffuser()
             .generative_loss(&x0, &y, &mut ChaCha8Rng::seed_from_u64(11))
@@ -388,7 +389,7 @@ fn a_stopped_tuning_run_goes_on_to_the_weights_of_an_unbroken_one() {
         )
     };
     let trainer = |config: &DiffuserTrainConfig| {
-        DiffuserTrainer::new(config, &plm, &datasets, Some(2), None).unwrap()
+        DiffuserTrainer::new(config, &plm, DiffuserData::all(&datasets), Some(2), None).unwrap()
     };
     let data_root = repo().join("data/fewshot");
     let dir = |run: &str| {

@@ -13,8 +13,8 @@ use pd_model::prompt_vae::{PromptVae, parameters, vae_config};
 use pd_model::seeded_init::seeded_var_builder;
 use pd_model::train_diffuser::fit_scaling;
 use pd_model::{
-    DiffuserConfig, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind, Guidance, Mode,
-    PromptGenerator, Scale, Stage, tokens_from_segments,
+    DiffuserConfig, DiffuserData, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind,
+    Guidance, Mode, PromptGenerator, Scale, Stage, tokens_from_segments,
 };
 use pd_sim::Suite;
 use rand::SeedableRng;
@@ -213,10 +213,16 @@ fn tuning_a_vae_from_a_diffusion_checkpoint_is_refused() {
         )
     };
     let diffuser = repo().join("data/checkpoints/cheetah-vel/diffuser");
-    let message = DiffuserTrainer::new(&config, &plm, &datasets, Some(2), Some(&diffuser))
-        .err()
-        .expect("a diffusion checkpoint cannot start a VAE run")
-        .to_string();
+    let message = DiffuserTrainer::new(
+        &config,
+        &plm,
+        DiffuserData::all(&datasets),
+        Some(2),
+        Some(&diffuser),
+    )
+    .err()
+    .expect("a diffusion checkpoint cannot start a VAE run")
+    .to_string();
     assert!(
         message.contains("a diffusion generator, and the run asks for vae"),
         "{message}"
