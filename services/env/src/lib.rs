@@ -12,8 +12,10 @@
 //! fresh reset until the others are done (a batch steps as one), and its
 //! results are not reported.
 
+mod process;
 mod service;
 
+pub use process::{EnvArgs, run_process};
 pub use service::{EnvChannels, EnvService, EnvSummary, ShmChannels};
 
 use std::str::FromStr;

@@ -1,77 +1,18 @@
 //! `pd-env`: the environment process. Parses its arguments and runs
-//! [`pd_env::EnvService`] on the run's iceoryx2 channels.
+//! [`pd_env::EnvService`] on the run's iceoryx2 channels. The arguments and the
+//! work are [`pd_env::EnvArgs`] and [`pd_env::run_process`].
 
 use std::process::ExitCode;
 
 use clap::Parser;
-use pd_env::{EnvBatch, EnvConfig, EnvError, EnvService, Pacing, ShmChannels};
-use pd_protocol::{RunId, WaitStrategy};
-use pd_sim::Suite;
-
-/// Steps a batch of environments for one run of the Prompt Diffuser runtime.
-/// Normally started by `pd launch`, which passes these arguments.
-#[derive(Parser)]
-#[command(name = "pd-env", version)]
-struct Args {
-    /// The run id: every channel of the run is named after it.
-    #[arg(long)]
-    run: String,
-    /// cheetah-dir, cheetah-vel, ant-dir, ant-dir-ood or reach.
-    #[arg(long)]
-    suite: Suite,
-    /// The task of each environment, comma-separated (one environment per entry).
-    #[arg(long, value_delimiter = ',', required = true)]
-    tasks: Vec<usize>,
-    /// Episodes per environment.
-    #[arg(long, default_value_t = 1)]
-    episodes: u32,
-    /// Seed of the resets.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Per environment, episodes already played (a restart resumes after them).
-    #[arg(long, value_delimiter = ',')]
-    completed: Vec<u32>,
-    /// lockstep, or realtime:<steps per second>.
-    #[arg(long, default_value = "lockstep")]
-    pacing: Pacing,
-    /// How to wait for actions: spin, block, yield or spin-then-block:<µs>.
-    #[arg(long, default_value_t = WaitStrategy::HOT_PATH)]
-    wait: WaitStrategy,
-    /// Threads that step the batch.
-    #[arg(long, default_value_t = 1)]
-    threads: usize,
-    /// Publish a rollout frame per environment and step.
-    #[arg(long)]
-    rollout: bool,
-    /// Publish latency samples (action transport, env step, step round trip).
-    #[arg(long)]
-    latency: bool,
-}
+use pd_env::{EnvArgs, run_process};
 
 fn main() -> ExitCode {
-    match run(Args::parse()) {
+    match run_process(EnvArgs::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             pd_protocol::log_line(&format!("pd-env: error: {e}"));
             ExitCode::FAILURE
         }
     }
-}
-
-fn run(args: Args) -> Result<(), EnvError> {
-    let run = RunId::new(&args.run)?;
-    let mut env = EnvBatch::new(EnvConfig {
-        suite: args.suite,
-        tasks: args.tasks,
-        episodes: args.episodes,
-        seed: args.seed,
-        completed: args.completed,
-        threads: args.threads,
-    })?;
-    if args.rollout {
-        env.record_rollout();
-    }
-    let mut channels = ShmChannels::open(&run, args.wait, args.rollout, args.latency)?;
-    EnvService::new(env, args.pacing).run(&mut channels)?;
-    Ok(())
 }

@@ -15,8 +15,10 @@
 //! [`pd_protocol::episode_seed`], so an episode rerun after a restart gets
 //! the same actions; Prompt-DT is deterministic.
 
+mod process;
 mod service;
 
+pub use process::{PolicyArgs, run_process};
 pub use service::{
     ObservationSource, PolicyLinks, PolicyService, ShmLinks, ShmObservations, open_shm_channels,
 };

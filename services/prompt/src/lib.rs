@@ -24,11 +24,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 mod diffuser;
+mod process;
 mod service;
 mod tuned;
 pub use diffuser::{
     Condition, DiffuserPrompts, diffuser_dir, parse_temperature, target_return_condition, task_dir,
 };
+pub use process::{PromptArgs, run_process};
 pub use service::{PromptChannels, ShmChannels, serve_prompts};
 pub use tuned::TunedPrompts;
 
