@@ -20,12 +20,14 @@ pub mod blueprint;
 pub mod curves;
 mod error;
 pub mod output;
+mod process;
 pub mod record;
 pub mod recording;
 pub mod tap;
 
 pub use error::{Result, ViewerError};
 pub use output::Output;
+pub use process::{ViewerArgs, run_process};
 pub use record::Recorder;
 pub use recording::Recording;
 pub use tap::{Tap, TapCounts, Telemetry};
