@@ -1665,7 +1665,7 @@ fn draw_chains(
 mod tests {
     use super::*;
 
-    const ALL: [Template; 33] = [
+    const ALL: [Template; 34] = [
         REPORT,
         STALE,
         STALE_CELLS,
@@ -1683,6 +1683,7 @@ mod tests {
         PROBE,
         TABLE2,
         TABLE2_CLAIM,
+        TABLE2_BEFORE_INIT,
         GUIDANCE,
         GUIDANCE_SHARES,
         GUIDANCE_PLOT,
