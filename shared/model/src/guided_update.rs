@@ -13,7 +13,7 @@ use candle_nn::ParamsAdamW;
 use serde::{Deserialize, Serialize};
 
 use crate::ModelError;
-use crate::adamw::AdamW;
+use pd_numerics::adamw::AdamW;
 
 /// Which gradients make the update.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -10,13 +10,11 @@
 //!   the one type the trainer and the prompt service use for either model.
 //! - [`guided_update`]: its update from the diffusion and the PLM's gradients.
 //! - [`train_diffuser`]: its pre-training and fine-tuning against a frozen PLM.
-//! - [`adamw`]: the optimiser every training here uses, its state saved for resuming.
 //! - [`checkpoint`]: the weights-and-config folder every model is saved as.
 //! - [`frozen_plm`]: the frozen Prompt-DT every tuning method adapts to.
 //! - [`stopped_run`]: a training run's state on disk, to go on after a stop.
 //! - [`baselines`]: the paper's other tuning methods on the same frozen PLM.
 
-pub mod adamw;
 pub mod baselines;
 pub mod checkpoint;
 pub mod dt_policy;
@@ -30,7 +28,6 @@ pub mod probe;
 pub mod prompt_diffuser;
 pub mod prompt_dt;
 pub mod prompt_vae;
-pub mod seeded_init;
 pub mod stopped_run;
 pub mod train_diffuser;
 pub mod train_dt;

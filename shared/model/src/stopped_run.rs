@@ -17,8 +17,8 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::ModelError;
-use crate::adamw::{AdamW, AdamWState};
 use crate::checkpoint::write_safetensors;
+use pd_numerics::adamw::{AdamW, AdamWState};
 
 /// A stopped run's file, in the folder its checkpoint is written to.
 pub const STOPPED_RUN_FILE: &str = "stopped-run.safetensors";

@@ -33,9 +33,9 @@ use crate::prompt_diffuser::GeneratorKind;
 use crate::prompt_diffuser::{DiffuserConfig, MinMax, NoiseSchedule, PromptBatch, PromptScaling};
 use crate::prompt_dt::{Mode, tokens_from_segments};
 use crate::prompt_vae::vae_config;
-use crate::seeded_init::seeded_var_builder;
 use crate::stopped_run::{self, RunOf, RunState, STOPPED_RUN_FILE, SaveClock, named_vars};
 use crate::train_dt::{DtTrainConfig, Scale, build_on_weights};
+use pd_numerics::seeded_init::seeded_var_builder;
 
 /// The version that must match between the code and a diffuser checkpoint.
 pub const DIFFUSER_VERSION: &str = concat!(

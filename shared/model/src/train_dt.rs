@@ -20,12 +20,12 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::ModelError;
-use crate::adamw::AdamW;
-use crate::adamw::clip_grad_norm;
 use crate::checkpoint::{CONFIG_FILE, WEIGHTS_FILE, read_json, save_checkpoint, write_config};
 use crate::prompt_dt::{Mode, PromptDt, PromptDtConfig, Tokens, tokens_from_segments};
-use crate::seeded_init::seeded_var_builder;
 use crate::stopped_run::{self, RunOf, RunState, STOPPED_RUN_FILE, SaveClock, named_vars};
+use pd_numerics::adamw::AdamW;
+use pd_numerics::adamw::clip_grad_norm;
+use pd_numerics::seeded_init::seeded_var_builder;
 
 /// How much training a run gets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -13,7 +13,6 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use common::{fewshot_task2, plm_dir, repo};
 use pd_data::SegmentSampler;
 use pd_model::prompt_diffuser::gaussian;
-use pd_model::seeded_init::seeded_var_builder;
 use pd_model::stopped_run::STOPPED_RUN_FILE;
 use pd_model::train_diffuser::fit_scaling;
 use pd_model::{
@@ -21,6 +20,7 @@ use pd_model::{
     Guidance, MinMax, Mode, ModelError, PromptDiffuser, Scale, Schedule, Stage, merge,
     run_diffuser_training, tokens_from_segments,
 };
+use pd_numerics::seeded_init::seeded_var_builder;
 use pd_sim::Suite;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

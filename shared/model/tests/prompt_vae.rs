@@ -10,12 +10,12 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use common::{fewshot_task2, plm_dir, repo};
 use pd_data::SegmentSampler;
 use pd_model::prompt_vae::{PromptVae, parameters, vae_config};
-use pd_model::seeded_init::seeded_var_builder;
 use pd_model::train_diffuser::fit_scaling;
 use pd_model::{
     DiffuserConfig, DiffuserData, DiffuserTrainConfig, DiffuserTrainer, FrozenPlm, GeneratorKind,
     Guidance, Mode, PromptGenerator, Scale, Stage, tokens_from_segments,
 };
+use pd_numerics::seeded_init::seeded_var_builder;
 use pd_sim::Suite;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -146,7 +146,7 @@ fn seeded_initialisers_follow_candles_distributions() {
         (mean, std, max)
     };
     let varmap = candle_nn::VarMap::new();
-    let vb = pd_model::seeded_init::seeded_var_builder(&varmap, 7);
+    let vb = pd_numerics::seeded_init::seeded_var_builder(&varmap, 7);
     let layer = candle_nn::linear(256, 512, vb.pp("fc")).unwrap();
     let (mean, std, _) = stats(layer.weight());
     let expected = 2f64.sqrt() / 256f64.sqrt();
@@ -164,7 +164,7 @@ fn seeded_initialisers_follow_candles_distributions() {
         .get_with_hints(16, "ln.weight", candle_nn::Init::Const(1.0))
         .unwrap();
     assert_eq!(stats(&gain), (1.0, 0.0, 1.0));
-    let again = pd_model::seeded_init::seeded_var_builder(&candle_nn::VarMap::new(), 7);
+    let again = pd_numerics::seeded_init::seeded_var_builder(&candle_nn::VarMap::new(), 7);
     let same = candle_nn::linear(256, 512, again.pp("fc")).unwrap();
     assert_eq!(
         same.weight().to_vec2::<f32>().unwrap(),
@@ -284,7 +284,7 @@ fn adamw_updates_as_candles_does() {
         Var::from_tensor(&start).unwrap(),
         Var::from_tensor(&start).unwrap(),
     );
-    let mut ours_opt = pd_model::adamw::AdamW::new(vec![ours.clone()], params.clone()).unwrap();
+    let mut ours_opt = pd_numerics::adamw::AdamW::new(vec![ours.clone()], params.clone()).unwrap();
     let mut theirs_opt = candle_nn::AdamW::new(vec![theirs.clone()], params).unwrap();
     for step in 0..4 {
         let lr = 3e-3 / (step + 1) as f64;

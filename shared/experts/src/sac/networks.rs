@@ -1,7 +1,7 @@
-//! SAC's networks and their optimiser: the goal features the networks read,
-//! the tanh-squashed Gaussian actor, and Adam as one loop per parameter.
+//! SAC's networks: the goal features the networks read
+//! and the tanh-squashed Gaussian actor.
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Tensor, Var};
 use pd_sim::{Suite, TaskParams};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -65,54 +65,6 @@ impl Actor {
         let squash = (action.sqr()?.affine(-1.0, 1.0 + 1e-6))?.log()?;
         let log_prob = (gaussian - squash)?.sum_keepdim(1)?;
         Ok((action, log_prob))
-    }
-}
-
-/// Adam with bias correction (Kingma and Ba 2015) as one loop over each
-/// parameter's values: candle would spend ten allocating tensor operations
-/// per parameter per step. Its moments are kept so a run can stop and resume.
-pub(super) struct Adam {
-    pub(super) lr: f64,
-    pub(super) step: i32,
-    pub(super) moments: Vec<(Vec<f32>, Vec<f32>)>,
-}
-
-pub(super) const ADAM_BETAS: (f32, f32) = (0.9, 0.999);
-pub(super) const ADAM_EPS: f32 = 1e-8;
-
-impl Adam {
-    pub(super) fn new(vars: &[&Var], lr: f64) -> Adam {
-        Adam {
-            lr,
-            step: 0,
-            moments: vars
-                .iter()
-                .map(|v| (vec![0.0; v.elem_count()], vec![0.0; v.elem_count()]))
-                .collect(),
-        }
-    }
-
-    pub(super) fn update(
-        &mut self,
-        vars: &[&Var],
-        grads: &candle_core::backprop::GradStore,
-    ) -> candle_core::Result<()> {
-        self.step += 1;
-        let (b1, b2) = ADAM_BETAS;
-        let step_size = (self.lr / (1.0 - (b1 as f64).powi(self.step))) as f32;
-        let v_correction = 1.0 / (1.0 - (b2 as f64).powi(self.step)) as f32;
-        for (var, (m, v)) in vars.iter().zip(self.moments.iter_mut()) {
-            let Some(g) = grads.get(var) else { continue };
-            let g = g.flatten_all()?.to_vec1::<f32>()?;
-            let mut p = var.flatten_all()?.to_vec1::<f32>()?;
-            for i in 0..p.len() {
-                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                p[i] -= step_size * m[i] / ((v[i] * v_correction).sqrt() + ADAM_EPS);
-            }
-            var.set(&Tensor::from_vec(p, var.dims(), &Device::Cpu)?)?;
-        }
-        Ok(())
     }
 }
 

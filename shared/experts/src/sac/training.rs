@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
+use pd_numerics::adam::Adam;
 use pd_numerics::atomic::write_atomically;
 use pd_numerics::safetensors_file::{RawTensor, SafetensorsWriteError, write_safetensors};
 use pd_sim::RobotModel;
@@ -20,7 +21,7 @@ use crate::ExpertError;
 use crate::mlp::{Grad, Mlp};
 
 use super::config::SacConfig;
-use super::networks::{Actor, Adam, goal_features, network_input, normal, q_vars};
+use super::networks::{Actor, goal_features, network_input, normal, q_vars};
 use super::policy::SacPolicy;
 use super::replay::{ReplayBuffer, Transition, goal_reward};
 

@@ -18,14 +18,14 @@ use rand_chacha::ChaCha8Rng;
 
 use super::{TuneReport, TuneSettings, first_and_final, parameter_count};
 use crate::ModelError;
-use crate::adamw::AdamW;
-use crate::adamw::clip_grad_norm;
 use crate::checkpoint::{WEIGHTS_FILE, save_tensors, varmap_tensors};
 use crate::frozen_plm::FrozenPlm;
 use crate::fused::Linear;
 use crate::prompt_dt::{Adaptor, AdaptorConfig, Mode, tokens_from_segments};
-use crate::seeded_init::seeded_var_builder;
 use crate::train_dt::DtCheckpoint;
+use pd_numerics::adamw::AdamW;
+use pd_numerics::adamw::clip_grad_norm;
+use pd_numerics::seeded_init::seeded_var_builder;
 
 pub const METHOD: &str = "adaptor";
 

@@ -17,10 +17,10 @@ use super::{
     prompt_tokens, prompt_values, real_tokens,
 };
 use crate::ModelError;
-use crate::adamw::AdamW;
-use crate::adamw::clip_grad_norm;
 use crate::frozen_plm::FrozenPlm;
 use crate::prompt_dt::{Mode, tokens_from_segments};
+use pd_numerics::adamw::AdamW;
+use pd_numerics::adamw::clip_grad_norm;
 
 pub const METHOD: &str = "soft-prompt";
 

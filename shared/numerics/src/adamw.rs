@@ -124,7 +124,7 @@ impl AdamW {
 }
 
 /// Global L2 norm of all gradients, scaled down to `max_norm` if above; returns the norm before clipping.
-pub(crate) fn clip_grad_norm(vars: &[Var], grads: &mut GradStore, max_norm: f64) -> Result<f64> {
+pub fn clip_grad_norm(vars: &[Var], grads: &mut GradStore, max_norm: f64) -> Result<f64> {
     let mut total = 0.0f64;
     for var in vars {
         if let Some(g) = grads.get(var) {
