@@ -11,7 +11,11 @@
 # snapshot's row: the loss of its last report, the returns with expert and
 # random prompts (normalised in brackets), how much other tasks' prompts
 # raise the action loss over the task's own, and the same for a zeroed
-# return-to-go. Set PD to the pd binary to use (default target/release/pd).
+# return-to-go. A run of MT-ORL (`pd train dt --method mt-orl`, e.g.
+# RUN_DIR data/training/SUITE-mt-orl) is scored by `pd eval --method mt-orl`
+# alone, into results/ab/SUITE-long-mt-orl-step-NNNNNN.json, and its rows
+# are its loss and return. Set PD to the pd binary to use (default
+# target/release/pd).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -24,6 +28,30 @@ shopt -s nullglob
 snapshots=("$run"/step-*/)
 [ ${#snapshots[@]} -gt 0 ] || { echo "error: $run has no step-NNNNNN snapshot yet" >&2; exit 1; }
 mkdir -p results/ab
+prompted() {
+    python3 -c "import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))['training']['prompted'] else 1)" "$1/config.json"
+}
+if ! prompted "${snapshots[0]%/}"; then
+    echo "| step | loss (last report) | MT-ORL |"
+    echo "|---|---|---|"
+    for dir in "${snapshots[@]}"; do
+        dir="${dir%/}"
+        step="${dir##*/step-}"
+        out="results/ab/$suite-long-mt-orl-step-$step.json"
+        if [ ! -f "$out" ]; then
+            RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1 "$pd" eval --suite "$suite" --checkpoint "$dir" \
+                --method mt-orl --episodes 10 --seeds 0,1,2 --json > "$out.tmp"
+            mv "$out.tmp" "$out"
+        fi
+        python3 - "$out" "$dir/config.json" "$step" <<'PY'
+import json, sys
+r, c, step = json.load(open(sys.argv[1])), json.load(open(sys.argv[2])), sys.argv[3]
+loss = f"{c['final_loss']:.4f}" if c.get("final_loss") else "-"
+print(f"| {int(step)} | {loss} | {r['mean']:.1f} ± {r['std']:.1f} ({r['normalised']:.1f}) |")
+PY
+    done
+    exit 0
+fi
 for dir in "${snapshots[@]}"; do
     dir="${dir%/}"
     step="${dir##*/step-}"
