@@ -196,7 +196,16 @@ fn retry_after_unfinished_creation<R, E: PartialEq>(
         Err(e) if e == hangs => {
             let timeout = node.config().global.creation_timeout;
             let removed = cleanup::remove_unfinished_service_configs(run_id, timeout)?;
-            Ok(if removed.is_empty() { Err(e) } else { open() })
+            if removed.is_empty() {
+                return Ok(Err(e));
+            }
+            crate::log_line(&format!(
+                "{}: removed {} channel config(s) of run {run_id} a killed process left unfinished ({}); opening again",
+                node.name(),
+                removed.len(),
+                removed[0].display()
+            ));
+            Ok(open())
         }
         opened => Ok(opened),
     }
