@@ -67,7 +67,7 @@ impl SacConfig {
     }
 }
 
-pub(super) fn default_snapshot_every() -> usize {
+fn default_snapshot_every() -> usize {
     10_000
 }
 

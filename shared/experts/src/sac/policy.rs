@@ -30,10 +30,10 @@ pub struct SacPolicy {
 }
 
 #[derive(Serialize, Deserialize)]
-pub(super) struct PolicyMetadata {
-    pub(super) suite: Suite,
-    pub(super) act_dim: usize,
-    pub(super) steps: usize,
+struct PolicyMetadata {
+    suite: Suite,
+    act_dim: usize,
+    steps: usize,
 }
 
 impl SacPolicy {
@@ -89,7 +89,7 @@ impl SacPolicy {
 
     /// The network's raw outputs, [1, 2·act_dim]: the means, then the
     /// unsquashed log standard deviations.
-    pub(super) fn forward(&self, obs: &[f64], params: &TaskParams) -> candle_core::Result<Tensor> {
+    fn forward(&self, obs: &[f64], params: &TaskParams) -> candle_core::Result<Tensor> {
         let input = network_input(obs, &goal_features(params));
         let mut h = Tensor::from_slice(&input, (1, input.len()), &Device::Cpu)?;
         for (i, (w, b)) in self.layers.iter().enumerate() {

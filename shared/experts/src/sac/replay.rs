@@ -88,10 +88,10 @@ pub(super) fn goal_reward(params: &TaskParams, velocity: [f64; 2]) -> f64 {
 /// sampled transition gets a goal drawn from [`GoalSpace`] (any early
 /// stumble in some direction already pays for that direction).
 pub(super) struct ReplayBuffer {
-    pub(super) capacity: usize,
+    capacity: usize,
     pub(super) obs_dim: usize,
     pub(super) act_dim: usize,
-    pub(super) goals: GoalSpace,
+    goals: GoalSpace,
     pub(super) goal_dim: usize,
     pub(super) len: usize,
     pub(super) next_slot: usize,

@@ -54,28 +54,28 @@ pub enum SacEvent {
 
 /// The learner: networks, optimisers and the replay buffer.
 pub struct Sac {
-    pub(super) config: SacConfig,
-    pub(super) actor: Actor,
-    pub(super) q: [Mlp; 2],
-    pub(super) q_target: [Mlp; 2],
-    pub(super) log_alpha: Var,
-    pub(super) actor_opt: Adam,
-    pub(super) q_opt: Adam,
-    pub(super) alpha_opt: Adam,
-    pub(super) buffer: ReplayBuffer,
-    pub(super) step: usize,
+    config: SacConfig,
+    actor: Actor,
+    q: [Mlp; 2],
+    q_target: [Mlp; 2],
+    log_alpha: Var,
+    actor_opt: Adam,
+    q_opt: Adam,
+    alpha_opt: Adam,
+    buffer: ReplayBuffer,
+    step: usize,
 }
 
-pub(super) const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
-pub(super) const POLICY_FILE: &str = "policy.safetensors";
-pub(super) const SNAPSHOT_DIR: &str = "snapshots";
+const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+const POLICY_FILE: &str = "policy.safetensors";
+const SNAPSHOT_DIR: &str = "snapshots";
 
 /// Where a run in `dir` keeps its policy as it was after `step` steps.
 pub fn snapshot_path(dir: &Path, step: usize) -> PathBuf {
     dir.join(SNAPSHOT_DIR).join(snapshot_name(step))
 }
 
-pub(super) fn snapshot_name(step: usize) -> String {
+fn snapshot_name(step: usize) -> String {
     format!("policy-{step:07}.safetensors")
 }
 
@@ -137,7 +137,7 @@ impl Sac {
         Sac::build(config, buffer).map_err(candle_error)
     }
 
-    pub(super) fn build(config: SacConfig, buffer: ReplayBuffer) -> candle_core::Result<Sac> {
+    fn build(config: SacConfig, buffer: ReplayBuffer) -> candle_core::Result<Sac> {
         let info = config.suite.info();
         let input = info.obs_dim + buffer.goal_dim;
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
@@ -168,16 +168,13 @@ impl Sac {
         })
     }
 
-    pub(super) fn alpha(&self) -> candle_core::Result<f64> {
+    fn alpha(&self) -> candle_core::Result<f64> {
         Ok(self.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0] as f64)
     }
 
     /// One gradient step of the critics and, on its turn, of the actor and
     /// the temperature. Returns (critic loss, actor loss if updated).
-    pub(super) fn update(
-        &mut self,
-        rng: &mut ChaCha8Rng,
-    ) -> candle_core::Result<(f64, Option<f64>)> {
+    fn update(&mut self, rng: &mut ChaCha8Rng) -> candle_core::Result<(f64, Option<f64>)> {
         let (n, a) = (self.config.batch_size, self.actor.act_dim);
         let batch = self.buffer.sample(n, rng)?;
         let alpha = self.alpha()?;
@@ -259,11 +256,7 @@ impl Sac {
         Ok(dir.join(POLICY_FILE))
     }
 
-    pub(super) fn run(
-        &mut self,
-        dir: &Path,
-        on_event: &dyn Fn(SacEvent),
-    ) -> Result<(), ExpertError> {
+    fn run(&mut self, dir: &Path, on_event: &dyn Fn(SacEvent)) -> Result<(), ExpertError> {
         let suite = self.config.suite;
         let info = suite.info();
         let model = RobotModel::load(info.robot)?;
@@ -338,11 +331,7 @@ impl Sac {
 
     /// The policy's action for one network input; with `rng` drawn from it,
     /// without, its mean.
-    pub(super) fn act(
-        &self,
-        input: &[f32],
-        rng: Option<&mut ChaCha8Rng>,
-    ) -> candle_core::Result<Vec<f32>> {
+    fn act(&self, input: &[f32], rng: Option<&mut ChaCha8Rng>) -> candle_core::Result<Vec<f32>> {
         let x = Tensor::from_slice(input, (1, input.len()), &Device::Cpu)?;
         let action = match rng {
             Some(rng) => {
@@ -358,7 +347,7 @@ impl Sac {
         action.flatten_all()?.to_vec1()
     }
 
-    pub(super) fn evaluate(
+    fn evaluate(
         &self,
         model: &Arc<RobotModel>,
         tasks: &[usize],
@@ -399,7 +388,7 @@ impl Sac {
 
     /// The networks' parameters by checkpoint name: `<net>.<i>` for the
     /// pieces w0, b0, w1, b1, w2, b2 of each network.
-    pub(super) fn networks(&self) -> [(&'static str, &Mlp); 5] {
+    fn networks(&self) -> [(&'static str, &Mlp); 5] {
         [
             ("actor", &self.actor.net),
             ("q0", &self.q[0]),
@@ -409,7 +398,7 @@ impl Sac {
         ]
     }
 
-    pub(super) fn named_tensors(&self) -> candle_core::Result<Vec<(String, Tensor)>> {
+    fn named_tensors(&self) -> candle_core::Result<Vec<(String, Tensor)>> {
         let mut named = Vec::new();
         for (prefix, net) in self.networks() {
             for (i, piece) in net.pieces()?.into_iter().enumerate() {
@@ -423,7 +412,7 @@ impl Sac {
         Ok(named)
     }
 
-    pub(super) fn save_checkpoint(&self, path: &Path) -> Result<(), ExpertError> {
+    fn save_checkpoint(&self, path: &Path) -> Result<(), ExpertError> {
         let b = &self.buffer;
         let (n, d, a) = (b.len, b.obs_dim, b.act_dim);
         let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = self
@@ -466,7 +455,7 @@ impl Sac {
         write_f32_tensors(path, &tensors, metadata)
     }
 
-    pub(super) fn load_checkpoint(path: &Path, config: SacConfig) -> Result<Sac, ExpertError> {
+    fn load_checkpoint(path: &Path, config: SacConfig) -> Result<Sac, ExpertError> {
         let bad = |reason: String| ExpertError::BadCheckpoint {
             path: path.to_path_buf(),
             reason,
@@ -577,11 +566,11 @@ impl Sac {
 }
 
 #[derive(Serialize, Deserialize)]
-pub(super) struct CheckpointState {
-    pub(super) config: SacConfig,
-    pub(super) step: usize,
-    pub(super) next_slot: usize,
-    pub(super) optimiser_steps: [i32; 3],
+struct CheckpointState {
+    config: SacConfig,
+    step: usize,
+    next_slot: usize,
+    optimiser_steps: [i32; 3],
 }
 
 pub(super) fn candle_error(e: candle_core::Error) -> ExpertError {
@@ -617,9 +606,9 @@ pub(super) fn write_f32_tensors(
 /// observation and the return so far.
 pub(super) struct Worker {
     pub(super) env: Env,
-    pub(super) obs: Vec<f64>,
-    pub(super) torso: usize,
-    pub(super) episode_return: f64,
+    obs: Vec<f64>,
+    torso: usize,
+    episode_return: f64,
 }
 
 impl Worker {
@@ -643,7 +632,7 @@ impl Worker {
         })
     }
 
-    pub(super) fn input(&self) -> Vec<f32> {
+    fn input(&self) -> Vec<f32> {
         network_input(&self.obs, &goal_features(&self.env.spec().params))
     }
 
@@ -701,16 +690,16 @@ impl Worker {
 }
 
 /// Averages between two progress reports.
-pub(super) struct Meter {
-    pub(super) since: Instant,
-    pub(super) since_step: usize,
-    pub(super) q_losses: Vec<f64>,
-    pub(super) actor_losses: Vec<f64>,
-    pub(super) returns: Vec<f64>,
+struct Meter {
+    since: Instant,
+    since_step: usize,
+    q_losses: Vec<f64>,
+    actor_losses: Vec<f64>,
+    returns: Vec<f64>,
 }
 
 impl Meter {
-    pub(super) fn new(step: usize) -> Meter {
+    fn new(step: usize) -> Meter {
         Meter {
             since: Instant::now(),
             since_step: step,
@@ -720,12 +709,12 @@ impl Meter {
         }
     }
 
-    pub(super) fn add(&mut self, q_loss: f64, actor_loss: Option<f64>) {
+    fn add(&mut self, q_loss: f64, actor_loss: Option<f64>) {
         self.q_losses.push(q_loss);
         self.actor_losses.extend(actor_loss);
     }
 
-    pub(super) fn report(&mut self, step: usize, total_steps: usize, alpha: f64) -> SacEvent {
+    fn report(&mut self, step: usize, total_steps: usize, alpha: f64) -> SacEvent {
         let mean = |v: &[f64]| {
             if v.is_empty() {
                 f64::NAN
