@@ -1107,34 +1107,22 @@ fn diffuser_commands_train_tune_and_serve_prompts() {
             stderr(&bad)
         );
     }
-    let bad = pd(&[
-        "eval",
-        "--suite",
-        "cheetah-vel",
-        "--checkpoint",
-        &s(&plm),
-        "--temperature",
-        "0",
-    ]);
-    assert!(
-        stderr(&bad).contains("--temperature is for --method prompt-diffuser"),
-        "{}",
-        stderr(&bad)
-    );
-    let bad = pd(&[
-        "eval",
-        "--suite",
-        "cheetah-vel",
-        "--checkpoint",
-        &s(&plm),
-        "--init-quality",
-        "random",
-    ]);
-    assert!(
-        stderr(&bad).contains("--init-quality is for --method prompt-diffuser"),
-        "{}",
-        stderr(&bad)
-    );
+    for (flag, value) in [("--temperature", "0"), ("--init-quality", "random")] {
+        let bad = pd(&[
+            "eval",
+            "--suite",
+            "cheetah-vel",
+            "--checkpoint",
+            &s(&plm),
+            flag,
+            value,
+        ]);
+        assert!(
+            stderr(&bad).contains(&format!("{flag} is for --method prompt-diffuser")),
+            "{}",
+            stderr(&bad)
+        );
+    }
     let untuned = pd(&[
         "eval",
         "--suite",

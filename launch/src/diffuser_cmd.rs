@@ -235,13 +235,22 @@ pub fn train_diffuser(args: &TrainDiffuserArgs) -> Result<(), CliError> {
     let datasets = load_expert_data(&args.data, suite, &tasks)?;
     let refs: Vec<&Dataset> = datasets.iter().collect();
     // The scaler is fitted only for a fresh model; one --from keeps its own.
-    let mut scaling_data = Vec::new();
-    if args.from.is_none() {
-        for &quality in &args.scaling_quality {
-            scaling_data.extend(load_data(&args.data, suite, &tasks, quality)?);
-        }
+    // The expert files are loaded above already.
+    let qualities: &[Quality] = if args.from.is_none() {
+        &args.scaling_quality
+    } else {
+        &[]
+    };
+    let mut other_qualities = Vec::new();
+    for &quality in qualities.iter().filter(|&&q| q != Quality::Expert) {
+        other_qualities.extend(load_data(&args.data, suite, &tasks, quality)?);
     }
-    let scaling: Vec<&Dataset> = scaling_data.iter().collect();
+    let scaling: Vec<&Dataset> = refs
+        .iter()
+        .copied()
+        .filter(|_| qualities.contains(&Quality::Expert))
+        .chain(&other_qualities)
+        .collect();
     let data = DiffuserData {
         scaling: &scaling,
         ..DiffuserData::all(&refs)

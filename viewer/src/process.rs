@@ -3,10 +3,11 @@
 
 use std::path::PathBuf;
 
-use crate::{Output, Recording, ViewerConfig, ViewerError};
 use clap::{Args as ClapArgs, Parser, Subcommand};
 use pd_protocol::RunId;
 use pd_sim::Suite;
+
+use crate::{Output, Recording, ViewerConfig, ViewerError};
 
 #[derive(Parser)]
 #[command(

@@ -794,12 +794,13 @@ impl ExperimentConfig {
                     .iter()
                     .all(|&t| manifest.entry(t, q).is_some())
             });
-            let mut scaling_data = Vec::new();
-            for quality in few_shot_qualities {
-                scaling_data
+            // Expert data is every suite's, and loaded above already.
+            let mut other_qualities = Vec::new();
+            for quality in few_shot_qualities.filter(|&q| q != Quality::Expert) {
+                other_qualities
                     .extend(pd_model::load_data(root, suite, &tasks, quality).map_err(model_err)?);
             }
-            let scaling: Vec<&Dataset> = scaling_data.iter().collect();
+            let scaling: Vec<&Dataset> = refs.iter().copied().chain(&other_qualities).collect();
             let data = DiffuserData {
                 scaling: &scaling,
                 ..DiffuserData::all(&refs)

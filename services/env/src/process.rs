@@ -1,10 +1,11 @@
 //! The `pd-env` process: its arguments and what it runs, so that
 //! `main.rs` only parses them and reports the outcome.
 
-use crate::{EnvBatch, EnvConfig, EnvError, EnvService, Pacing, ShmChannels};
 use clap::Parser;
 use pd_protocol::{RunId, WaitStrategy};
 use pd_sim::Suite;
+
+use crate::{EnvBatch, EnvConfig, EnvError, EnvService, Pacing, ShmChannels};
 
 /// Steps a batch of environments for one run of the Prompt Diffuser runtime.
 /// Normally started by `pd launch`, which passes these arguments.

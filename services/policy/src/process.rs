@@ -1,10 +1,11 @@
 //! The `pd-policy` process: its arguments and what it runs, so that
 //! `main.rs` only parses them and reports the outcome.
 
-use crate::{BackendKind, BackendSpec, PolicyCore, PolicyError, PolicyService, open_shm_channels};
 use clap::Parser;
 use pd_protocol::{RunId, WaitStrategy, monotonic_ns};
 use pd_sim::Suite;
+
+use crate::{BackendKind, BackendSpec, PolicyCore, PolicyError, PolicyService, open_shm_channels};
 
 /// Computes the actions of a batch of environments for one run of the Prompt
 /// Diffuser runtime. Normally started by `pd launch`, which passes these arguments.

@@ -3,12 +3,13 @@
 
 use std::path::PathBuf;
 
-use crate::{
-    Condition, PromptError, PromptSource, PromptSpec, ShmChannels, parse_temperature, serve_prompts,
-};
 use clap::Parser;
 use pd_data::Quality;
 use pd_protocol::RunId;
+
+use crate::{
+    Condition, PromptError, PromptSource, PromptSpec, ShmChannels, parse_temperature, serve_prompts,
+};
 
 /// Answers the prompt requests of one run of the Prompt Diffuser runtime.
 /// Normally started by `pd launch`, which passes these arguments.
